@@ -1,0 +1,1 @@
+//! endosfm-colmap: COLMAP database, model files (binary and text) and PLY point clouds.

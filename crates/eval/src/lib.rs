@@ -1,0 +1,1 @@
+//! endosfm-eval: Metrics, model comparison, ground-truth evaluation and reports.

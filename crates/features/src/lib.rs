@@ -1,0 +1,1 @@
+//! endosfm-features: Learned local features through ONNX Runtime, matching and geometric verification.

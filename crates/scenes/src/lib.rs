@@ -1,0 +1,1 @@
+//! endosfm-scenes: Procedural synthetic colonoscopy scenes with exact ground truth.

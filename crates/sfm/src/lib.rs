@@ -1,0 +1,1 @@
+//! endosfm-sfm: Reconstruction state, bundle adjustment on faer, incremental mapper.

@@ -1,0 +1,50 @@
+//! One module per subcommand: its clap arguments (with examples in `--help`) and its `run`.
+
+pub mod compare;
+pub mod db;
+pub mod eval;
+pub mod export;
+pub mod extract;
+pub mod map;
+pub mod matching;
+pub mod model;
+pub mod ply;
+pub mod reconstruct;
+pub mod scene;
+
+use crate::{Command, GlobalArgs};
+
+/// A subcommand whose issue has not landed yet. Exits with code 2 (usage), not 1 (bad input).
+#[derive(Debug, thiserror::Error)]
+#[error("'endosfm {0}' is not yet implemented")]
+pub struct NotImplemented(pub &'static str);
+
+/// A usage error found after parsing (e.g. two options that contradict each other). Exit code 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct UsageError(pub String);
+
+pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
+    match command {
+        Command::Reconstruct(args) => reconstruct::run(args, global),
+        Command::Extract(args) => extract::run(args, global),
+        Command::Match(args) => matching::run(args, global),
+        Command::Map(args) => map::run(args, global),
+        Command::Export(args) => export::run(args, global),
+        Command::Compare(args) => compare::run(args, global),
+        Command::Eval(args) => eval::run(args, global),
+        Command::Scene(args) => scene::run(args, global),
+        Command::Db(args) => db::run(args, global),
+        Command::Ply(args) => ply::run(args, global),
+        Command::Model(args) => model::run(args, global),
+    }
+}
+
+/// 2 for usage errors and unimplemented subcommands, 1 for everything else (bad input, I/O).
+pub fn exit_code(error: &anyhow::Error) -> u8 {
+    if error.is::<NotImplemented>() || error.is::<UsageError>() {
+        2
+    } else {
+        1
+    }
+}

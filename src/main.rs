@@ -1,0 +1,121 @@
+//! `endosfm`: the command-line front end. Argument parsing, wiring and output only; the work is
+//! done by the crates under `crates/`.
+
+mod commands;
+mod progress;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Structure from motion for endoscopy videos: learned features, COLMAP-compatible databases,
+/// a native incremental mapper and COLMAP/PLY exports.
+#[derive(Debug, Parser)]
+#[command(name = "endosfm", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(flatten)]
+    pub global: GlobalArgs,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Flags every subcommand accepts.
+#[derive(Debug, Clone, clap::Args)]
+pub struct GlobalArgs {
+    /// More log output (-v: debug, -vv: trace). RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    /// Less output: warnings and errors only, no progress bars.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    pub quiet: bool,
+    /// Worker threads (default: all cores).
+    #[arg(long, global = true, value_name = "N")]
+    pub threads: Option<usize>,
+    /// Seed for every randomised step (RANSAC, sampling); the same input and seed give the same result.
+    #[arg(long, global = true, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl GlobalArgs {
+    /// The number of worker threads to use.
+    pub fn threads(&self) -> usize {
+        self.threads.filter(|&n| n > 0).unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the whole pipeline on a video or a folder of frames: decode, select, mask, extract, match, map, export.
+    Reconstruct(commands::reconstruct::Args),
+    /// Decode a video, select frames, mask them and extract learned features into a COLMAP database.
+    Extract(commands::extract::Args),
+    /// Select image pairs, match features and verify them geometrically (two-view geometries).
+    Match(commands::matching::Args),
+    /// Build sparse models (one per trackable colon segment) from a COLMAP database.
+    Map(commands::map::Args),
+    /// Convert a COLMAP model to COLMAP binary, COLMAP text or PLY.
+    Export(commands::export::Args),
+    /// Compare two reconstructions (e.g. endosfm against a COLMAP SIFT run), metric for metric.
+    Compare(commands::compare::Args),
+    /// Evaluate matches or models (against ground truth or a reference model).
+    Eval(commands::eval::Args),
+    /// Synthetic colonoscopy scenes with exact ground truth: list and render.
+    Scene(commands::scene::Args),
+    /// Inspect COLMAP databases.
+    Db(commands::db::Args),
+    /// Inspect PLY point clouds.
+    Ply(commands::ply::Args),
+    /// Feature models: list, inspect, import user checkpoints.
+    Model(commands::model::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            // Help and version go to stdout with exit 0; usage errors exit 2.
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    init_logging(&cli.global);
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(cli.global.threads())
+        .build_global()
+    {
+        tracing::debug!("thread pool already initialised: {e}");
+    }
+    match commands::run(cli.command, &cli.global) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let code = commands::exit_code(&e);
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::from(code)
+        }
+    }
+}
+
+fn init_logging(global: &GlobalArgs) {
+    use tracing_subscriber::EnvFilter;
+    let default = match (global.quiet, global.verbose) {
+        (true, _) => "warn",
+        (false, 0) => "info",
+        (false, 1) => "debug",
+        _ => "trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(progress::LogWriter::default)
+        .with_target(false)
+        .without_time()
+        .init();
+    progress::set_quiet(global.quiet);
+}

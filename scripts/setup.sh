@@ -1,0 +1,100 @@
+#!/usr/bin/env bash
+# Installs what endosfm needs on a fresh Debian/Ubuntu machine with Rust: ffmpeg, ONNX Runtime 1.31.1
+# (the shared library only, taken from its PyPI wheel; no Python at run time) and, with --test, a Python
+# venv holding the test oracles (pycolmap 4.2.1, plyfile). Idempotent: a second run only checks.
+#
+#   scripts/setup.sh          runtime dependencies
+#   scripts/setup.sh --test   runtime dependencies + test oracles
+#
+# Everything goes under .endosfm/ in the repository (git-ignored); endosfm finds it there by itself.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PREFIX="$ROOT/.endosfm"
+ORT_VERSION="1.31.1"
+WANT_TEST=0
+for arg in "$@"; do
+  case "$arg" in
+    --test) WANT_TEST=1 ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
+    *) echo "setup.sh: unknown argument '$arg'" >&2; exit 2 ;;
+  esac
+done
+
+say() { printf '[setup] %s\n' "$*" >&2; }
+die() { printf '[setup] error: %s\n' "$*" >&2; exit 1; }
+
+mkdir -p "$PREFIX/bin" "$PREFIX/lib" "$PREFIX/cache"
+
+command -v cargo >/dev/null 2>&1 || die "cargo not found: install Rust (rustup) first"
+PYTHON="${PYTHON:-$(command -v python3 || true)}"
+
+# --- ffmpeg / ffprobe ---------------------------------------------------------------------------
+if command -v ffmpeg >/dev/null 2>&1 && command -v ffprobe >/dev/null 2>&1; then
+  say "ffmpeg: $(command -v ffmpeg)"
+elif [ -x "$PREFIX/bin/ffmpeg" ]; then
+  say "ffmpeg: $PREFIX/bin/ffmpeg"
+elif [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  say "installing ffmpeg (Debian package)"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq >/dev/null
+  apt-get install -y -qq ffmpeg >/dev/null
+  say "ffmpeg: $(command -v ffmpeg)"
+elif [ -n "$PYTHON" ]; then
+  # No root: the imageio-ffmpeg wheel ships a static ffmpeg (no ffprobe; endosfm falls back to ffmpeg -i).
+  say "installing ffmpeg from the imageio-ffmpeg wheel (no root)"
+  tmp="$(mktemp -d)"
+  "$PYTHON" -m pip download -q --no-deps --only-binary=:all: imageio-ffmpeg -d "$tmp"
+  (cd "$tmp" && "$PYTHON" -m zipfile -e ./*.whl x >/dev/null)
+  bin="$(find "$tmp/x" -name 'ffmpeg-*' -type f | head -n1)"
+  [ -n "$bin" ] || die "the imageio-ffmpeg wheel holds no ffmpeg binary"
+  install -m 755 "$bin" "$PREFIX/bin/ffmpeg"
+  rm -rf "$tmp"
+  say "ffmpeg: $PREFIX/bin/ffmpeg"
+else
+  die "ffmpeg is missing and neither apt-get (as root) nor python3 is available: install ffmpeg"
+fi
+
+# --- ONNX Runtime (shared library from the PyPI wheel) -------------------------------------------
+ORT_LIB="$PREFIX/lib/libonnxruntime.so.$ORT_VERSION"
+if [ -f "$ORT_LIB" ]; then
+  say "ONNX Runtime: $ORT_LIB"
+else
+  [ -n "$PYTHON" ] || die "python3 with pip is needed once to fetch the onnxruntime==$ORT_VERSION wheel"
+  say "fetching ONNX Runtime $ORT_VERSION (PyPI wheel)"
+  whl="$(ls "$PREFIX"/cache/onnxruntime-"$ORT_VERSION"-*.whl 2>/dev/null | head -n1 || true)"
+  if [ -z "$whl" ]; then
+    "$PYTHON" -m pip download -q --no-deps --only-binary=:all: "onnxruntime==$ORT_VERSION" -d "$PREFIX/cache"
+    whl="$(ls "$PREFIX"/cache/onnxruntime-"$ORT_VERSION"-*.whl | head -n1)"
+  fi
+  "$PYTHON" - "$whl" "$ORT_LIB" <<'PY'
+import shutil, sys, zipfile
+wheel, dest = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(wheel) as z:
+    name = next(n for n in z.namelist() if n.startswith("onnxruntime/capi/libonnxruntime.so."))
+    with z.open(name) as src, open(dest + ".part", "wb") as out:
+        shutil.copyfileobj(src, out)
+import os; os.replace(dest + ".part", dest)
+PY
+  say "ONNX Runtime: $ORT_LIB"
+fi
+ln -sf "libonnxruntime.so.$ORT_VERSION" "$PREFIX/lib/libonnxruntime.so"
+
+# --- test oracles ---------------------------------------------------------------------------------
+if [ "$WANT_TEST" = 1 ]; then
+  [ -n "$PYTHON" ] || die "python3 is needed for the test oracles (pycolmap)"
+  VENV="$PREFIX/venv"
+  REQ="$ROOT/scripts/requirements-test.txt"
+  STAMP="$VENV/.requirements.sha256"
+  want="$(sha256sum "$REQ" | cut -d' ' -f1)"
+  if [ -x "$VENV/bin/python" ] && [ "$(cat "$STAMP" 2>/dev/null)" = "$want" ]; then
+    say "test venv: $VENV"
+  else
+    say "creating the test venv (pycolmap 4.2.1 and friends)"
+    [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$REQ"
+    echo "$want" > "$STAMP"
+    say "test venv: $VENV"
+  fi
+fi
+say "done"

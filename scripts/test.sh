@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Sets up everything the tests need (ffmpeg, ONNX Runtime, the pycolmap oracle venv) and runs the whole
+# test suite. CI (.ci/run) calls exactly this.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+scripts/setup.sh --test
+# Oracle-backed tests fail instead of skipping when their tools are missing.
+export ENDOSFM_REQUIRE_ORACLES=1
+export ENDOSFM_PYTHON="$PWD/.endosfm/venv/bin/python"
+cargo test --workspace --locked "$@"

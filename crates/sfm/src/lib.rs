@@ -1,1 +1,5 @@
 //! endosfm-sfm: Reconstruction state, bundle adjustment on faer, incremental mapper.
+
+pub mod absolute_pose;
+pub mod correspondence;
+pub mod triangulation;

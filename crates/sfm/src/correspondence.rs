@@ -1,0 +1,400 @@
+//! Correspondence graph: which keypoint of which image was matched (and verified) to which keypoint
+//! of which other image, plus the image graph (petgraph) and feature tracks (union-find).
+//!
+//! The graph is independent of where the matches came from: it is filled from the verified
+//! `two_view_geometries` of any COLMAP database (ours or one written by COLMAP/pycolmap with SIFT).
+
+use std::collections::BTreeMap;
+
+use petgraph::graph::{NodeIndex, UnGraph};
+
+/// One observation: (image id, keypoint index in that image).
+pub type Observation = (u32, u32);
+
+/// Errors while building the graph: these name the pair and the offending match.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CorrespondenceError {
+    /// A pair refers to an image that was not added.
+    #[error("image pair ({0}, {1}): image {2} has no keypoints record")]
+    UnknownImage(u32, u32, u32),
+    /// A match refers to a keypoint index beyond the image's keypoint count.
+    #[error("image pair ({image1}, {image2}): match #{match_index} refers to keypoint {point2d} of image {image}, which has only {num_points} keypoints")]
+    PointOutOfRange {
+        image1: u32,
+        image2: u32,
+        match_index: usize,
+        image: u32,
+        point2d: u32,
+        num_points: u32,
+    },
+    /// An image matched to itself.
+    #[error("image pair ({0}, {0}): an image cannot be matched to itself")]
+    SelfPair(u32),
+}
+
+#[derive(Debug, Clone)]
+struct ImageEntry {
+    node: NodeIndex,
+    /// Per keypoint: the observations in other images it corresponds to.
+    corrs: Vec<Vec<Observation>>,
+    num_correspondences: usize,
+}
+
+/// Verified correspondences between the keypoints of all images.
+#[derive(Debug, Clone, Default)]
+pub struct CorrespondenceGraph {
+    images: BTreeMap<u32, ImageEntry>,
+    /// (min id, max id) -> matches stored in that order.
+    pairs: BTreeMap<(u32, u32), Vec<(u32, u32)>>,
+    graph: UnGraph<u32, usize>,
+}
+
+impl CorrespondenceGraph {
+    /// An empty graph.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds an image with `num_points` keypoints. Adding it again keeps the first entry.
+    pub fn add_image(&mut self, image_id: u32, num_points: u32) {
+        if self.images.contains_key(&image_id) {
+            return;
+        }
+        let node = self.graph.add_node(image_id);
+        self.images.insert(
+            image_id,
+            ImageEntry {
+                node,
+                corrs: vec![Vec::new(); num_points as usize],
+                num_correspondences: 0,
+            },
+        );
+    }
+
+    /// Adds the verified matches `(idx in image1, idx in image2)` of a pair. Duplicate matches of a
+    /// keypoint are kept once; a pair added twice adds its new matches only.
+    pub fn add_pair(
+        &mut self,
+        image1: u32,
+        image2: u32,
+        matches: &[(u32, u32)],
+    ) -> Result<(), CorrespondenceError> {
+        if image1 == image2 {
+            return Err(CorrespondenceError::SelfPair(image1));
+        }
+        for id in [image1, image2] {
+            if !self.images.contains_key(&id) {
+                return Err(CorrespondenceError::UnknownImage(image1, image2, id));
+            }
+        }
+        let n1 = self.images[&image1].corrs.len() as u32;
+        let n2 = self.images[&image2].corrs.len() as u32;
+        for (k, &(a, b)) in matches.iter().enumerate() {
+            for (image, p, n) in [(image1, a, n1), (image2, b, n2)] {
+                if p >= n {
+                    return Err(CorrespondenceError::PointOutOfRange {
+                        image1,
+                        image2,
+                        match_index: k,
+                        image,
+                        point2d: p,
+                        num_points: n,
+                    });
+                }
+            }
+        }
+        let key = (image1.min(image2), image1.max(image2));
+        let mut added = Vec::new();
+        for &(a, b) in matches {
+            let (pa, pb) = if image1 < image2 { (a, b) } else { (b, a) };
+            let e1 = &self.images[&key.0].corrs[pa as usize];
+            if e1.contains(&(key.1, pb)) {
+                continue;
+            }
+            self.images.get_mut(&key.0).unwrap().corrs[pa as usize].push((key.1, pb));
+            self.images.get_mut(&key.1).unwrap().corrs[pb as usize].push((key.0, pa));
+            added.push((pa, pb));
+        }
+        if added.is_empty() {
+            return Ok(());
+        }
+        for id in [key.0, key.1] {
+            self.images.get_mut(&id).unwrap().num_correspondences += added.len();
+        }
+        let entry = self.pairs.entry(key).or_default();
+        entry.extend(added);
+        let (na, nb) = (self.images[&key.0].node, self.images[&key.1].node);
+        let count = entry.len();
+        match self.graph.find_edge(na, nb) {
+            Some(e) => self.graph[e] = count,
+            None => {
+                self.graph.add_edge(na, nb, count);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the image was added.
+    pub fn contains_image(&self, image_id: u32) -> bool {
+        self.images.contains_key(&image_id)
+    }
+
+    /// All image ids, ascending.
+    pub fn image_ids(&self) -> impl Iterator<Item = u32> + '_ {
+        self.images.keys().copied()
+    }
+
+    /// Number of keypoints of an image (0 when unknown).
+    pub fn num_points(&self, image_id: u32) -> usize {
+        self.images.get(&image_id).map_or(0, |e| e.corrs.len())
+    }
+
+    /// Number of correspondences of an image, summed over its pairs.
+    pub fn num_correspondences(&self, image_id: u32) -> usize {
+        self.images
+            .get(&image_id)
+            .map_or(0, |e| e.num_correspondences)
+    }
+
+    /// Number of keypoints of an image that have at least one correspondence.
+    pub fn num_observations(&self, image_id: u32) -> usize {
+        self.images
+            .get(&image_id)
+            .map_or(0, |e| e.corrs.iter().filter(|c| !c.is_empty()).count())
+    }
+
+    /// The correspondences of one keypoint.
+    pub fn correspondences(&self, image_id: u32, point2d: u32) -> &[Observation] {
+        self.images
+            .get(&image_id)
+            .and_then(|e| e.corrs.get(point2d as usize))
+            .map_or(&[], |v| v.as_slice())
+    }
+
+    /// Verified matches between two images, as (idx in `image1`, idx in `image2`).
+    pub fn matches_between(&self, image1: u32, image2: u32) -> Vec<(u32, u32)> {
+        let key = (image1.min(image2), image1.max(image2));
+        match self.pairs.get(&key) {
+            None => Vec::new(),
+            Some(m) if image1 < image2 => m.clone(),
+            Some(m) => m.iter().map(|&(a, b)| (b, a)).collect(),
+        }
+    }
+
+    /// Number of verified matches between two images.
+    pub fn num_matches_between(&self, image1: u32, image2: u32) -> usize {
+        let key = (image1.min(image2), image1.max(image2));
+        self.pairs.get(&key).map_or(0, |m| m.len())
+    }
+
+    /// All pairs with at least one match as (id1 < id2, number of matches), ascending ids.
+    pub fn pairs(&self) -> impl Iterator<Item = ((u32, u32), usize)> + '_ {
+        self.pairs.iter().map(|(&k, m)| (k, m.len()))
+    }
+
+    /// Images that share matches with `image_id`, with their match counts, ascending ids.
+    pub fn neighbors(&self, image_id: u32) -> Vec<(u32, usize)> {
+        let Some(e) = self.images.get(&image_id) else {
+            return Vec::new();
+        };
+        let mut out: Vec<(u32, usize)> = self
+            .graph
+            .edges(e.node)
+            .map(|edge| {
+                let other = if petgraph::visit::EdgeRef::source(&edge) == e.node {
+                    petgraph::visit::EdgeRef::target(&edge)
+                } else {
+                    petgraph::visit::EdgeRef::source(&edge)
+                };
+                (self.graph[other], *edge.weight())
+            })
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
+    /// Connected components of the image graph (images without matches are singletons), each
+    /// sorted, largest first (ties: smallest first id).
+    pub fn connected_components(&self) -> Vec<Vec<u32>> {
+        let mut uf = UnionFind::new(self.graph.node_count());
+        for e in self.graph.edge_indices() {
+            let (a, b) = self.graph.edge_endpoints(e).expect("edge exists");
+            uf.union(a.index(), b.index());
+        }
+        let mut groups: BTreeMap<usize, Vec<u32>> = BTreeMap::new();
+        for (id, entry) in &self.images {
+            groups
+                .entry(uf.find(entry.node.index()))
+                .or_default()
+                .push(*id);
+        }
+        let mut out: Vec<Vec<u32>> = groups.into_values().collect();
+        out.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
+        out
+    }
+
+    /// Feature tracks: connected sets of observations (union-find over all correspondences).
+    /// A set that contains two keypoints of the same image is inconsistent (a wrong match somewhere);
+    /// it is kept with the first such keypoint (lowest index) per image only. Tracks shorter than two
+    /// observations are left out. Sorted by their first observation.
+    pub fn tracks(&self) -> Vec<Vec<Observation>> {
+        let mut offsets = BTreeMap::new();
+        let mut total = 0usize;
+        for (id, e) in &self.images {
+            offsets.insert(*id, total);
+            total += e.corrs.len();
+        }
+        let mut uf = UnionFind::new(total);
+        for (&(i1, i2), matches) in &self.pairs {
+            let (o1, o2) = (offsets[&i1], offsets[&i2]);
+            for &(a, b) in matches {
+                uf.union(o1 + a as usize, o2 + b as usize);
+            }
+        }
+        let mut groups: BTreeMap<usize, Vec<Observation>> = BTreeMap::new();
+        for (id, e) in &self.images {
+            let o = offsets[id];
+            for (p, c) in e.corrs.iter().enumerate() {
+                if !c.is_empty() {
+                    groups
+                        .entry(uf.find(o + p))
+                        .or_default()
+                        .push((*id, p as u32));
+                }
+            }
+        }
+        let mut tracks: Vec<Vec<Observation>> = groups
+            .into_values()
+            .map(|mut t| {
+                t.sort_unstable();
+                t.dedup_by_key(|o| o.0);
+                t
+            })
+            .filter(|t| t.len() >= 2)
+            .collect();
+        tracks.sort_unstable();
+        tracks
+    }
+}
+
+/// Disjoint-set forest with path halving and union by size.
+#[derive(Debug, Clone)]
+pub struct UnionFind {
+    parent: Vec<usize>,
+    size: Vec<usize>,
+}
+
+impl UnionFind {
+    /// `n` singletons.
+    pub fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n).collect(),
+            size: vec![1; n],
+        }
+    }
+
+    /// The representative of `x`'s set.
+    pub fn find(&mut self, mut x: usize) -> usize {
+        while self.parent[x] != x {
+            self.parent[x] = self.parent[self.parent[x]];
+            x = self.parent[x];
+        }
+        x
+    }
+
+    /// Merges the sets of `a` and `b`; returns whether they were different.
+    pub fn union(&mut self, a: usize, b: usize) -> bool {
+        let (mut ra, mut rb) = (self.find(a), self.find(b));
+        if ra == rb {
+            return false;
+        }
+        if self.size[ra] < self.size[rb] {
+            std::mem::swap(&mut ra, &mut rb);
+        }
+        self.parent[rb] = ra;
+        self.size[ra] += self.size[rb];
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn graph() -> CorrespondenceGraph {
+        let mut g = CorrespondenceGraph::new();
+        g.add_image(1, 5);
+        g.add_image(2, 5);
+        g.add_image(3, 5);
+        g.add_image(7, 2);
+        g.add_pair(1, 2, &[(0, 1), (1, 2), (2, 3)]).unwrap();
+        g.add_pair(3, 2, &[(0, 1), (4, 4)]).unwrap();
+        g
+    }
+
+    #[test]
+    fn correspondences_are_symmetric() {
+        let g = graph();
+        assert_eq!(g.correspondences(1, 0), &[(2, 1)]);
+        let mut c = g.correspondences(2, 1).to_vec();
+        c.sort();
+        assert_eq!(c, vec![(1, 0), (3, 0)]);
+        assert_eq!(g.matches_between(2, 3), vec![(1, 0), (4, 4)]);
+        assert_eq!(g.matches_between(3, 2), vec![(0, 1), (4, 4)]);
+        assert_eq!(g.num_correspondences(2), 5);
+        assert_eq!(g.num_observations(2), 4);
+        assert_eq!(g.neighbors(2), vec![(1, 3), (3, 2)]);
+    }
+
+    #[test]
+    fn tracks_from_union_find() {
+        let g = graph();
+        assert_eq!(
+            g.tracks(),
+            vec![
+                vec![(1, 0), (2, 1), (3, 0)],
+                vec![(1, 1), (2, 2)],
+                vec![(1, 2), (2, 3)],
+                vec![(2, 4), (3, 4)],
+            ]
+        );
+        assert_eq!(g.connected_components(), vec![vec![1, 2, 3], vec![7]]);
+    }
+
+    #[test]
+    fn inconsistent_track_keeps_one_point_per_image() {
+        let mut g = CorrespondenceGraph::new();
+        for i in 0..3 {
+            g.add_image(i, 3);
+        }
+        g.add_pair(0, 1, &[(0, 0)]).unwrap();
+        g.add_pair(1, 2, &[(0, 0)]).unwrap();
+        g.add_pair(2, 0, &[(0, 1)]).unwrap(); // closes the loop on another keypoint of image 0
+        assert_eq!(g.tracks(), vec![vec![(0, 0), (1, 0), (2, 0)]]);
+    }
+
+    #[test]
+    fn bad_pairs_are_typed_errors() {
+        let mut g = graph();
+        assert_eq!(
+            g.add_pair(1, 9, &[]),
+            Err(CorrespondenceError::UnknownImage(1, 9, 9))
+        );
+        assert_eq!(g.add_pair(1, 1, &[]), Err(CorrespondenceError::SelfPair(1)));
+        let e = g.add_pair(1, 7, &[(0, 0), (1, 2)]).unwrap_err();
+        assert!(matches!(
+            e,
+            CorrespondenceError::PointOutOfRange {
+                match_index: 1,
+                image: 7,
+                point2d: 2,
+                ..
+            }
+        ));
+        // Nothing of the failed pair was added.
+        assert_eq!(g.num_matches_between(1, 7), 0);
+        // Duplicates are ignored.
+        g.add_pair(2, 1, &[(1, 0)]).unwrap();
+        assert_eq!(g.num_matches_between(1, 2), 3);
+    }
+}

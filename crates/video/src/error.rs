@@ -1,0 +1,110 @@
+//! The crate's error type: every failure names the file (and where it helps, the record or byte
+//! offset) and says what to do about it.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while reading a video, an image folder, a mask or a camera file.
+#[derive(Debug, thiserror::Error)]
+pub enum VideoError {
+    /// The input path does not exist.
+    #[error("{path}: no such file or directory")]
+    NotFound { path: PathBuf },
+
+    /// ffmpeg or ffprobe could not be found or started.
+    #[error(
+        "{tool} not found (tried: {tried}). Install it with `apt-get install ffmpeg` (or run \
+         scripts/setup.sh, which puts a static build into .endosfm/bin/), or point ENDOSFM_{env} \
+         at the binary"
+    )]
+    ToolMissing {
+        tool: &'static str,
+        env: &'static str,
+        tried: String,
+    },
+
+    /// ffprobe could not read the file as a media file at all.
+    #[error("{path}: not a video ffmpeg can read: {detail}")]
+    NotAVideo { path: PathBuf, detail: String },
+
+    /// The file is a media file but has no video stream (e.g. audio only).
+    #[error("{path}: the file has no video stream")]
+    NoVideoStream { path: PathBuf },
+
+    /// The stream opened but not a single frame could be decoded.
+    #[error("{path}: no decodable frames{}", fmt_detail(.detail))]
+    NoFrames { path: PathBuf, detail: String },
+
+    /// An image folder without PNG or JPEG files.
+    #[error("{path}: the folder contains no PNG or JPEG images")]
+    EmptyFolder { path: PathBuf },
+
+    /// An image in a folder could not be decoded.
+    #[error("{path}: cannot decode image: {source}")]
+    Image {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
+
+    /// Images of one folder (or a mask and its frames) must share one size.
+    #[error("{path}: image is {found_w}x{found_h}, expected {expected_w}x{expected_h}")]
+    SizeMismatch {
+        path: PathBuf,
+        found_w: u32,
+        found_h: u32,
+        expected_w: u32,
+        expected_h: u32,
+    },
+
+    /// Options that contradict each other or the input (crop outside the frame, end before start...).
+    #[error("invalid option: {0}")]
+    InvalidOption(String),
+
+    /// A malformed record in a text file (cameras.txt, a crop string...).
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+
+    /// A camera given by the user or a file that the geometry crate rejects.
+    #[error("camera: {0}")]
+    Camera(String),
+
+    /// Output of ffmpeg/ffprobe that this crate does not understand (a bug or an unusual build).
+    #[error("{path}: unexpected output from {tool}: {detail}")]
+    ToolOutput {
+        path: PathBuf,
+        tool: &'static str,
+        detail: String,
+    },
+
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn fmt_detail(detail: &str) -> String {
+    if detail.is_empty() {
+        String::new()
+    } else {
+        format!(" (ffmpeg said: {detail})")
+    }
+}
+
+impl VideoError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        VideoError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = VideoError> = std::result::Result<T, E>;

@@ -1,1 +1,26 @@
 //! endosfm-colmap: COLMAP database, model files (binary and text) and PLY point clouds.
+//!
+//! - [`Database`]: the COLMAP 4.x SQLite schema, typed reads, transactional batched writes;
+//!   reads COLMAP 3.x databases too.
+//! - [`Reconstruction`]: the in-memory sparse model (cameras, images with 2D points, 3D points with
+//!   tracks, rigs and frames) that the mapper edits, with COLMAP binary/text reading and writing.
+//! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
+//!   inspection statistics and a rendered preview.
+//!
+//! Conventions are COLMAP's: poses are `cam_from_world`, quaternions (w, x, y, z), image
+//! coordinates put the centre of the top-left pixel at (0.5, 0.5).
+
+mod bytes;
+pub mod database;
+pub mod error;
+pub mod features;
+
+pub use database::{
+    image_ids_from_pair_id, pair_id, CountStats, Database, DbImage, DbStats, RigFrameState,
+    SchemaInfo, SchemaLayout, Writer, MAX_NUM_IMAGES,
+};
+pub use error::{Error, Result};
+pub use features::{
+    DbCamera, DescriptorType, Descriptors, Keypoints, Matches, TwoViewConfig, TwoViewGeometry,
+    PIXEL_CENTER_OFFSET,
+};

@@ -1,0 +1,200 @@
+//! Trajectory accuracy against a reference (ground truth or another reconstruction), after a robust
+//! Sim3 alignment: ATE, RTE and ROT as the SimCol3D challenge reports them, plus per-frame rotation
+//! errors for the paper's percentile tables.
+//!
+//! Definitions (all on frames present in both trajectories, in frame order):
+//! - ATE: root mean square of the camera-centre distances after aligning the estimate onto the
+//!   reference with a Sim3 (units of the reference; also given as a fraction of its path length).
+//! - RTE: mean, over consecutive frame pairs, of `|t_ref - s * t_est|` where `t` is the translation of
+//!   the relative pose `cam_{i+1}_from_cam_i` and `s` the alignment scale (reference units).
+//! - ROT: mean, over the same pairs, of the angle between the relative rotations (degrees).
+//! - Rotation error per frame: angle between the reference orientation and the aligned estimate's.
+
+use endosfm_geometry::{rotation_angle_between, Rigid3, Sim3};
+use nalgebra::Vector3;
+
+use crate::align::{robust_sim3, AlignOptions, Alignment};
+use crate::stats;
+
+/// One frame present in both trajectories.
+#[derive(Debug, Clone, Copy)]
+pub struct PosePair {
+    pub reference: Rigid3,
+    pub estimate: Rigid3,
+}
+
+/// Accuracy of an estimated trajectory.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrajectoryErrors {
+    pub frames: usize,
+    /// Frames within the alignment's inlier threshold.
+    pub alignment_inliers: usize,
+    pub alignment_scale: f64,
+    pub reference_path_length: f64,
+    pub ate_rmse: f64,
+    pub ate_median: f64,
+    pub ate_max: f64,
+    /// `ate_rmse / reference_path_length` (0 when the path has no length).
+    pub ate_fraction_of_path: f64,
+    pub rte_mean: f64,
+    pub rot_mean_deg: f64,
+    /// Per-frame position errors after alignment (reference units), in frame order.
+    pub position_errors: Vec<f64>,
+    /// Per-frame rotation errors after alignment (degrees), in frame order.
+    pub rotation_errors_deg: Vec<f64>,
+}
+
+/// Aligns `pairs`' estimates onto their references and measures the errors. `None` when fewer than
+/// three frames are shared or their centres are degenerate (see [`robust_sim3`]).
+pub fn trajectory_errors(pairs: &[PosePair], options: &AlignOptions) -> Option<TrajectoryErrors> {
+    let reference: Vec<Vector3<f64>> = pairs.iter().map(|p| p.reference.center()).collect();
+    let estimate: Vec<Vector3<f64>> = pairs.iter().map(|p| p.estimate.center()).collect();
+    let Alignment { sim3, inliers, .. } = robust_sim3(&estimate, &reference, options)?;
+    Some(errors_given_alignment(
+        pairs,
+        &sim3,
+        inliers.iter().filter(|&&b| b).count(),
+    ))
+}
+
+/// The errors of `pairs` under a given alignment `reference ≈ sim3(estimate)`.
+pub fn errors_given_alignment(
+    pairs: &[PosePair],
+    sim3: &Sim3,
+    alignment_inliers: usize,
+) -> TrajectoryErrors {
+    let mut position_errors = Vec::with_capacity(pairs.len());
+    let mut rotation_errors_deg = Vec::with_capacity(pairs.len());
+    for p in pairs {
+        let aligned = sim3.transform_pose(&p.estimate);
+        position_errors.push((aligned.center() - p.reference.center()).norm());
+        rotation_errors_deg
+            .push(rotation_angle_between(&aligned.rotation, &p.reference.rotation).to_degrees());
+    }
+    let mut rte = Vec::new();
+    let mut rot = Vec::new();
+    for w in pairs.windows(2) {
+        let rel_ref = w[1].reference * w[0].reference.inverse();
+        let rel_est = w[1].estimate * w[0].estimate.inverse();
+        rte.push((rel_ref.translation - sim3.scale * rel_est.translation).norm());
+        rot.push(rotation_angle_between(&rel_ref.rotation, &rel_est.rotation).to_degrees());
+    }
+    let reference_path_length: f64 = pairs
+        .windows(2)
+        .map(|w| (w[1].reference.center() - w[0].reference.center()).norm())
+        .sum();
+    let ate_rmse = stats::rms(&position_errors).unwrap_or(0.0);
+    TrajectoryErrors {
+        frames: pairs.len(),
+        alignment_inliers,
+        alignment_scale: sim3.scale,
+        reference_path_length,
+        ate_rmse,
+        ate_median: stats::median(&position_errors).unwrap_or(0.0),
+        ate_max: position_errors.iter().copied().fold(0.0, f64::max),
+        ate_fraction_of_path: if reference_path_length > 0.0 {
+            ate_rmse / reference_path_length
+        } else {
+            0.0
+        },
+        rte_mean: stats::mean(&rte).unwrap_or(0.0),
+        rot_mean_deg: stats::mean(&rot).unwrap_or(0.0),
+        position_errors,
+        rotation_errors_deg,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    /// Cameras on a curve looking along +z of their own frame, with some rotation variety.
+    fn reference_poses(n: usize) -> Vec<Rigid3> {
+        (0..n)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                let world_from_cam = Rigid3::new(
+                    UnitQuaternion::from_euler_angles(0.1 * t, 0.3 * t.sin(), 0.05 * i as f64),
+                    Vector3::new(t.sin(), 0.5 * (2.0 * t).cos(), t),
+                );
+                world_from_cam.inverse()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_exactly_similar_trajectory_has_zero_error() {
+        let reference = reference_poses(30);
+        // estimate = the reference seen in another world frame: est = inverse(S) applied.
+        let s = Sim3::new(
+            0.25,
+            UnitQuaternion::from_euler_angles(0.4, 0.1, -0.9),
+            Vector3::new(-1.0, 2.0, 3.0),
+        );
+        let pairs: Vec<_> = reference
+            .iter()
+            .map(|r| PosePair {
+                reference: *r,
+                estimate: s.inverse().transform_pose(r),
+            })
+            .collect();
+        let e = trajectory_errors(&pairs, &AlignOptions::default()).unwrap();
+        assert_eq!(e.frames, 30);
+        assert_eq!(e.alignment_inliers, 30);
+        assert!(
+            (e.alignment_scale - 0.25).abs() < 1e-9,
+            "{}",
+            e.alignment_scale
+        );
+        assert!(
+            e.ate_rmse < 1e-9 && e.rte_mean < 1e-9 && e.rot_mean_deg < 1e-6,
+            "{e:?}"
+        );
+        assert!(e.rotation_errors_deg.iter().all(|&r| r < 1e-6));
+    }
+
+    #[test]
+    fn hand_computed_values() {
+        // Reference: identity rotations, centres at x = 0, 1, 2, 3 (path length 3).
+        // Estimate: the same, but the third camera is displaced by 0.3 along y and rotated 10° about z.
+        let centre_pose =
+            |x: f64| Rigid3::new(UnitQuaternion::identity(), Vector3::new(-x, 0.0, 0.0));
+        let reference: Vec<_> = (0..4).map(|i| centre_pose(i as f64)).collect();
+        let mut estimate = reference.clone();
+        let rot = UnitQuaternion::from_euler_angles(0.0, 0.0, 10f64.to_radians());
+        let c = Vector3::new(2.0, 0.3, 0.0);
+        estimate[2] = Rigid3::new(rot, -(rot * c));
+        let pairs: Vec<_> = reference
+            .iter()
+            .zip(&estimate)
+            .map(|(r, e)| PosePair {
+                reference: *r,
+                estimate: *e,
+            })
+            .collect();
+        // Identity alignment (the known truth), so every number can be computed by hand.
+        let e = errors_given_alignment(&pairs, &Sim3::identity(), 4);
+        assert!((e.reference_path_length - 3.0).abs() < 1e-12);
+        assert!((e.position_errors[2] - 0.3).abs() < 1e-12);
+        assert!((e.ate_rmse - (0.09f64 / 4.0).sqrt()).abs() < 1e-12);
+        assert!((e.ate_median - 0.0).abs() < 1e-12);
+        assert!((e.rotation_errors_deg[2] - 10.0).abs() < 1e-9);
+        // Relative rotations: pairs (1,2) and (2,3) are each off by 10°, (0,1) by 0: mean 20/3.
+        assert!(
+            (e.rot_mean_deg - 20.0 / 3.0).abs() < 1e-9,
+            "{}",
+            e.rot_mean_deg
+        );
+        // Relative translation error of pair (1,2): cam2_from_cam1 ref t = (-1,0,0);
+        // est: R(10°)·(c1 - c2') with c1=(1,0,0), c2'=(2,0.3,0).
+        let t12 = rot * Vector3::new(-1.0, -0.3, 0.0);
+        let rte12 = (Vector3::new(-1.0, 0.0, 0.0) - t12).norm();
+        // Pair (2,3): est cam3_from_cam2 = T3 * T2^-1, T3 = identity rotation at x=3, T2^-1 maps cam2 to world.
+        let rel23 = estimate[3] * estimate[2].inverse();
+        let rte23 = (Vector3::new(-1.0, 0.0, 0.0) - rel23.translation).norm();
+        assert!((e.rte_mean - (0.0 + rte12 + rte23) / 3.0).abs() < 1e-12);
+        assert!(rte12 > 0.1 && rte23 > 0.1);
+        assert!((e.ate_fraction_of_path - e.ate_rmse / 3.0).abs() < 1e-15);
+    }
+}

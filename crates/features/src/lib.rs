@@ -1,1 +1,22 @@
-//! endosfm-features: Learned local features through ONNX Runtime, matching and geometric verification.
+//! endosfm-features: learned local features through ONNX Runtime.
+//!
+//! - [`runtime`]: finding and loading the ONNX Runtime library, one environment per process,
+//!   one session per model.
+//! - [`extract`]: the [`Extractor`] interface, XFeat (the shipped default) and the SuperPoint
+//!   family, with their post-processing in Rust.
+//! - [`models`]: named models, where their files are found, identifying user files.
+//! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
+//!
+//! Matching and geometric verification live in their own modules (issue 7).
+
+pub mod extract;
+pub mod models;
+pub mod onnx;
+pub mod runtime;
+
+pub use extract::{
+    open_extractor, Architecture, Extractor, ExtractorOptions, FeatureError, Features, GrayFrame,
+    Interpolation, Keypoint, MaskOptions, SPECULAR_THRESHOLD,
+};
+pub use models::{resolve_model, ModelInfo, ResolvedModel, DEFAULT_MODEL, KNOWN_MODELS};
+pub use runtime::{RuntimeError, SessionOptions};

@@ -3,3 +3,4 @@
 pub mod absolute_pose;
 pub mod correspondence;
 pub mod triangulation;
+pub mod bundle_adjustment;

@@ -1,0 +1,1236 @@
+//! Levenberg-Marquardt on the Schur complement of the points (Ceres' SPARSE_SCHUR / DENSE_SCHUR).
+//!
+//! Parameter blocks on the camera side: one 6-vector per variable image pose (rotation update
+//! δθ applied on the left, R ← exp(δθ) R, and translation update t ← t + δt) and one per refined
+//! camera intrinsics; 3-vectors for variable points. Each LM step eliminates the points, solves the
+//! reduced camera system S δc = b with a dense or sparse Cholesky (the sparse symbolic factorisation
+//! is built once per solve and reused), and back-substitutes the point updates.
+//!
+//! Reductions are done over a fixed number of contiguous point chunks, summed in chunk order, so
+//! results do not depend on the thread count or on rayon's scheduling.
+
+use std::time::Instant;
+
+use endosfm_geometry::{Camera, Rigid3};
+use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
+use faer::{Mat, MatMut, Side};
+use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+use rayon::prelude::*;
+
+use super::loss::{Corrector, LossFunction};
+use super::problem::{
+    refined_intrinsic_indices, BaError, BaOptions, BaProblem, BaSelection, BaSummary, BlockState,
+    Gauge, LinearSolverType, Termination,
+};
+
+const RES_CHUNK: usize = 4096;
+
+/// One residual block (an observation that takes part).
+#[derive(Debug, Clone, Copy)]
+struct Res {
+    image: u32,
+    point: u32,
+    camera: u32,
+    pose_block: u32, // NONE when the pose is constant
+    int_block: u32,  // NONE when the intrinsics are constant
+    uv: Vector2<f64>,
+}
+
+const NONE: u32 = u32::MAX;
+
+/// Residual and Jacobian columns (robust-corrected, gauge-masked) of one residual block.
+#[derive(Debug, Clone, Copy, Default)]
+struct ResJac {
+    r: [f64; 2],
+    jpose: [[f64; 2]; 6],
+    jpt: [[f64; 2]; 3],
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct PointData {
+    v: [[f64; 3]; 3], // undamped JᵀJ block
+    gp: [f64; 3],     // gradient Jᵀr
+    vinv: [[f64; 3]; 3],
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Block {
+    offset: usize,
+    size: usize,
+}
+
+/// Block-sparse lower triangle of the reduced camera system.
+struct BlockPattern {
+    /// For block column b: sorted row blocks a ≥ b and the value offset of pair (a, b).
+    cols: Vec<Vec<(u32, usize)>>,
+    num_values: usize,
+}
+
+impl BlockPattern {
+    #[inline]
+    fn offset(&self, a: u32, b: u32) -> usize {
+        let col = &self.cols[b as usize];
+        let i = col.binary_search_by_key(&a, |&(r, _)| r).expect("pair in pattern");
+        col[i].1
+    }
+}
+
+enum Factor {
+    Dense,
+    Sparse {
+        pattern: SymbolicSparseColMat<usize>,
+        src: Vec<usize>,
+        symbolic: SymbolicLlt<usize>,
+    },
+}
+
+struct Setup {
+    res: Vec<Res>,
+    /// Participating points (problem indices) and CSR into `res` (sorted by point).
+    pts: Vec<u32>,
+    pt_ptr: Vec<usize>,
+    /// Variable-slot of each participating point, NONE when constant.
+    pt_var: Vec<u32>,
+    n_var_pts: usize,
+    blocks: Vec<Block>,
+    nc: usize,
+    image_block: Vec<u32>,
+    camera_block: Vec<u32>,
+    camera_int: Vec<Vec<usize>>,
+    /// Per image: pose coordinates held fixed by the gauge.
+    pose_mask: Vec<[bool; 6]>,
+    masked: Vec<usize>,
+    nint: usize,
+    pattern: BlockPattern,
+    factor: Factor,
+    dropped: usize,
+    underconstrained: usize,
+    linear_solver: LinearSolverType,
+}
+
+/// Current parameter values.
+#[derive(Clone)]
+struct State {
+    poses: Vec<Rigid3>,
+    points: Vec<Vector3<f64>>,
+    cameras: Vec<Camera>,
+}
+
+#[inline]
+fn skew_mul_cols(a: &nalgebra::Matrix2x3<f64>, v: &Vector3<f64>) -> [[f64; 2]; 3] {
+    // Columns of A·(−[v]×): d(exp(δθ)·v)/dδθ = −[v]×.
+    let m = nalgebra::Matrix3::new(0.0, v.z, -v.y, -v.z, 0.0, v.x, v.y, -v.x, 0.0);
+    let p = a * m;
+    [[p[(0, 0)], p[(1, 0)]], [p[(0, 1)], p[(1, 1)]], [p[(0, 2)], p[(1, 2)]]]
+}
+
+/// Evaluates one residual with Jacobians; None if the projection is invalid.
+fn eval_jac(
+    cam: &Camera,
+    pose: &Rigid3,
+    x: &Vector3<f64>,
+    uv: &Vector2<f64>,
+    int_idx: &[usize],
+    out: &mut ResJac,
+    jint: &mut [f64],
+) -> Option<f64> {
+    let rx = pose.rotation * x;
+    let pc = rx + pose.translation;
+    let pj = cam.project_with_jacobians(&pc)?;
+    let r = pj.uv - uv;
+    if !(r.x.is_finite() && r.y.is_finite()) {
+        return None;
+    }
+    out.r = [r.x, r.y];
+    let a = pj.d_point;
+    let jr = skew_mul_cols(&a, &rx);
+    let jp = a * pose.rotation.to_rotation_matrix().matrix();
+    for c in 0..3 {
+        out.jpose[c] = jr[c];
+        out.jpose[3 + c] = [a[(0, c)], a[(1, c)]];
+        out.jpt[c] = [jp[(0, c)], jp[(1, c)]];
+    }
+    for (c, &i) in int_idx.iter().enumerate() {
+        jint[2 * c] = pj.d_params[(0, i)];
+        jint[2 * c + 1] = pj.d_params[(1, i)];
+    }
+    Some(r.norm_squared())
+}
+
+fn residual_sq(cam: &Camera, pose: &Rigid3, x: &Vector3<f64>, uv: &Vector2<f64>) -> Option<f64> {
+    let pc = pose.transform_point(x);
+    let p = cam.project(&pc)?;
+    let s = (p - uv).norm_squared();
+    s.is_finite().then_some(s)
+}
+
+impl Setup {
+    fn new(problem: &BaProblem, sel: &BaSelection, options: &BaOptions) -> Result<Self, BaError> {
+        let mut image_state = sel.images.clone();
+        if !options.refine_poses {
+            for s in image_state.iter_mut() {
+                if *s == BlockState::Variable {
+                    *s = BlockState::Constant;
+                }
+            }
+        }
+        let mut point_state = sel.points.clone();
+        if !options.refine_points {
+            for s in point_state.iter_mut() {
+                if *s == BlockState::Variable {
+                    *s = BlockState::Constant;
+                }
+            }
+        }
+
+        // Residual blocks whose initial projection is valid, sorted by point.
+        let mut obs_idx: Vec<usize> = Vec::with_capacity(problem.observations.len());
+        let mut dropped = 0;
+        for (k, o) in problem.observations.iter().enumerate() {
+            if image_state[o.image] == BlockState::Excluded
+                || point_state[o.point] == BlockState::Excluded
+            {
+                continue;
+            }
+            let img = &problem.images[o.image];
+            if residual_sq(&problem.cameras[img.camera], &img.cam_from_world, &problem.points[o.point], &o.uv)
+                .is_none()
+            {
+                dropped += 1;
+                continue;
+            }
+            obs_idx.push(k);
+        }
+        obs_idx.sort_by_key(|&k| (problem.observations[k].point, problem.observations[k].image));
+
+        let n_img = problem.images.len();
+        let mut img_used = vec![false; n_img];
+        for &k in &obs_idx {
+            img_used[problem.observations[k].image] = true;
+        }
+
+        // Gauge: hold the first variable image constant, fix the scale through one translation
+        // coordinate of a second one.
+        let mut pose_mask = vec![[false; 6]; n_img];
+        let mut const_pts = 0usize;
+        {
+            let mut last = usize::MAX;
+            for &k in &obs_idx {
+                let p = problem.observations[k].point;
+                if p != last && point_state[p] == BlockState::Constant {
+                    const_pts += 1;
+                }
+                last = p;
+            }
+        }
+        if options.gauge == Gauge::TwoImages && const_pts < 3 {
+            let participating: Vec<usize> = (0..n_img).filter(|&i| img_used[i]).collect();
+            let mut constants: Vec<usize> = participating
+                .iter()
+                .copied()
+                .filter(|&i| image_state[i] == BlockState::Constant)
+                .collect();
+            let variables: Vec<usize> = participating
+                .iter()
+                .copied()
+                .filter(|&i| image_state[i] == BlockState::Variable)
+                .collect();
+            let mut var_iter = variables.iter();
+            if constants.is_empty() {
+                if let Some(&first) = var_iter.next() {
+                    pose_mask[first] = [true; 6];
+                    constants.push(first);
+                }
+            }
+            if constants.len() == 1 {
+                let c_ref = problem.images[constants[0]].cam_from_world.center();
+                for &i in var_iter {
+                    let pose = &problem.images[i].cam_from_world;
+                    let baseline = pose.rotation * (c_ref - pose.center());
+                    if baseline.norm() > 1e-12 * (1.0 + c_ref.norm()) {
+                        let (k, _) = baseline.iamax_full();
+                        pose_mask[i][3 + k] = true;
+                        break;
+                    }
+                }
+            }
+        }
+
+        // Camera-side blocks: poses first, then intrinsics.
+        let mut blocks = Vec::new();
+        let mut nc = 0usize;
+        let mut image_block = vec![NONE; n_img];
+        for i in 0..n_img {
+            if img_used[i] && image_state[i] == BlockState::Variable && pose_mask[i] != [true; 6] {
+                image_block[i] = blocks.len() as u32;
+                blocks.push(Block { offset: nc, size: 6 });
+                nc += 6;
+            }
+        }
+        let mut cam_used = vec![false; problem.cameras.len()];
+        for i in 0..n_img {
+            if img_used[i] {
+                cam_used[problem.images[i].camera] = true;
+            }
+        }
+        let mut camera_block = vec![NONE; problem.cameras.len()];
+        let mut camera_int = vec![Vec::new(); problem.cameras.len()];
+        let mut nint = 0;
+        for (c, cam) in problem.cameras.iter().enumerate() {
+            if !cam_used[c] || sel.constant_cameras[c] {
+                continue;
+            }
+            let idx = refined_intrinsic_indices(cam.model, options);
+            if idx.is_empty() {
+                continue;
+            }
+            camera_block[c] = blocks.len() as u32;
+            blocks.push(Block { offset: nc, size: idx.len() });
+            nc += idx.len();
+            nint = nint.max(idx.len());
+            camera_int[c] = idx;
+        }
+        let mut masked = Vec::new();
+        for i in 0..n_img {
+            if image_block[i] != NONE {
+                let off = blocks[image_block[i] as usize].offset;
+                for k in 0..6 {
+                    if pose_mask[i][k] {
+                        masked.push(off + k);
+                    }
+                }
+            }
+        }
+
+        let res: Vec<Res> = obs_idx
+            .iter()
+            .map(|&k| {
+                let o = &problem.observations[k];
+                let cam = problem.images[o.image].camera;
+                Res {
+                    image: o.image as u32,
+                    point: o.point as u32,
+                    camera: cam as u32,
+                    pose_block: image_block[o.image],
+                    int_block: camera_block[cam],
+                    uv: o.uv,
+                }
+            })
+            .collect();
+
+        let mut pts = Vec::new();
+        let mut pt_ptr = vec![0usize];
+        let mut pt_var = Vec::new();
+        let mut n_var_pts = 0;
+        for (k, r) in res.iter().enumerate() {
+            if pts.last() != Some(&r.point) {
+                if k > 0 {
+                    pt_ptr.push(k);
+                }
+                pts.push(r.point);
+                if point_state[r.point as usize] == BlockState::Variable {
+                    pt_var.push(n_var_pts as u32);
+                    n_var_pts += 1;
+                } else {
+                    pt_var.push(NONE);
+                }
+            }
+        }
+        if !res.is_empty() {
+            pt_ptr.push(res.len());
+        }
+
+        // Pattern of the reduced camera system (lower block triangle).
+        let mut cols: Vec<Vec<u32>> = vec![Vec::new(); blocks.len()];
+        let mut scratch: Vec<u32> = Vec::new();
+        for (j, w) in pt_ptr.windows(2).enumerate() {
+            scratch.clear();
+            for r in &res[w[0]..w[1]] {
+                for b in [r.pose_block, r.int_block] {
+                    if b != NONE {
+                        scratch.push(b);
+                    }
+                }
+                if r.pose_block != NONE && r.int_block != NONE {
+                    let (a, b) = (r.pose_block.max(r.int_block), r.pose_block.min(r.int_block));
+                    cols[b as usize].push(a);
+                }
+            }
+            scratch.sort_unstable();
+            scratch.dedup();
+            if pt_var[j] != NONE {
+                for (x, &b) in scratch.iter().enumerate() {
+                    for &a in &scratch[x..] {
+                        cols[b as usize].push(a);
+                    }
+                }
+            } else {
+                for &b in scratch.iter() {
+                    cols[b as usize].push(b);
+                }
+            }
+        }
+        let mut num_values = 0;
+        let mut pcols = Vec::with_capacity(blocks.len());
+        for (b, col) in cols.iter_mut().enumerate() {
+            col.push(b as u32); // diagonal block always present (damping)
+            col.sort_unstable();
+            col.dedup();
+            let mut v = Vec::with_capacity(col.len());
+            for &a in col.iter() {
+                v.push((a, num_values));
+                num_values += blocks[a as usize].size * blocks[b].size;
+            }
+            pcols.push(v);
+        }
+        drop(cols);
+        let pattern = BlockPattern { cols: pcols, num_values };
+
+        let linear_solver = match options.solver.linear_solver {
+            LinearSolverType::Auto => {
+                if nc <= options.solver.max_dense_camera_params {
+                    LinearSolverType::DenseSchur
+                } else {
+                    LinearSolverType::SparseSchur
+                }
+            }
+            other => other,
+        };
+        let factor = if linear_solver == LinearSolverType::SparseSchur && nc > 0 {
+            build_sparse(&blocks, &pattern, nc)?
+        } else {
+            Factor::Dense
+        };
+
+        // Points whose depth is unconstrained: < 2 distinct centres or rays within 0.01°.
+        let mut underconstrained = 0;
+        let min_cos = (0.01f64.to_radians()).cos();
+        for (j, w) in pt_ptr.windows(2).enumerate() {
+            if pt_var[j] == NONE {
+                continue;
+            }
+            let x = problem.points[pts[j] as usize];
+            let rays: Vec<Vector3<f64>> = res[w[0]..w[1]]
+                .iter()
+                .map(|r| problem.images[r.image as usize].cam_from_world.center() - x)
+                .filter(|d| d.norm() > 0.0)
+                .map(|d| d.normalize())
+                .collect();
+            let mut ok = false;
+            'outer: for a in 0..rays.len() {
+                for b in a + 1..rays.len() {
+                    if rays[a].dot(&rays[b]) < min_cos {
+                        ok = true;
+                        break 'outer;
+                    }
+                }
+            }
+            if !ok {
+                underconstrained += 1;
+            }
+        }
+
+        Ok(Self {
+            res,
+            pts,
+            pt_ptr,
+            pt_var,
+            n_var_pts,
+            blocks,
+            nc,
+            image_block,
+            camera_block,
+            camera_int,
+            pose_mask,
+            masked,
+            nint,
+            pattern,
+            factor,
+            dropped,
+            underconstrained,
+            linear_solver,
+        })
+    }
+
+    fn num_params(&self) -> usize {
+        self.nc - self.masked.len() + 3 * self.n_var_pts
+    }
+
+    /// Number of contiguous point chunks for reductions: fixed by the problem, not the machine.
+    fn num_chunks(&self) -> usize {
+        let bytes = 8 * (self.pattern.num_values + self.nc).max(1);
+        (32usize << 20).div_ceil(bytes).clamp(2, 8).min(self.pts.len().max(1))
+    }
+
+    fn chunk_len(&self) -> usize {
+        self.pts.len().div_ceil(self.num_chunks()).max(1)
+    }
+}
+
+fn build_sparse(blocks: &[Block], pattern: &BlockPattern, nc: usize) -> Result<Factor, BaError> {
+    // Column-major lower triangle; `src` maps each CSC value to its block-storage slot.
+    let mut col_ptr = Vec::with_capacity(nc + 1);
+    let mut row_idx = Vec::new();
+    let mut src = Vec::new();
+    col_ptr.push(0usize);
+    for (b, col) in pattern.cols.iter().enumerate() {
+        let bb = blocks[b];
+        for q in 0..bb.size {
+            for &(a, off) in col {
+                let ba = blocks[a as usize];
+                let start = if a as usize == b { q } else { 0 };
+                for r in start..ba.size {
+                    row_idx.push(ba.offset + r);
+                    src.push(off + r * bb.size + q);
+                }
+            }
+            col_ptr.push(row_idx.len());
+        }
+    }
+    let pattern = SymbolicSparseColMat::new_checked(nc, nc, col_ptr, None, row_idx);
+    let symbolic = SymbolicLlt::try_new(pattern.as_ref(), Side::Lower)
+        .map_err(|e| BaError::Symbolic(format!("{e:?}")))?;
+    Ok(Factor::Sparse { pattern, src, symbolic })
+}
+
+/// Working buffers of one solve.
+struct Solver<'a> {
+    setup: &'a Setup,
+    loss: LossFunction,
+    jac: Vec<ResJac>,
+    jint: Vec<f64>,
+    pdata: Vec<PointData>,
+    /// Camera-side gradient and JᵀJ diagonal at the current point.
+    gc: Vec<f64>,
+    diag_c: Vec<f64>,
+    /// Jacobi scaling (squared column scale), camera side then point slots.
+    scale_c: Vec<f64>,
+    scale_p: Vec<[f64; 3]>,
+    dense: Mat<f64>,
+}
+
+impl<'a> Solver<'a> {
+    fn new(setup: &'a Setup, loss: LossFunction) -> Self {
+        let n = setup.res.len();
+        let dense = if setup.factor_is_dense() { Mat::zeros(setup.nc, setup.nc) } else { Mat::zeros(0, 0) };
+        Self {
+            setup,
+            loss,
+            jac: vec![ResJac::default(); n],
+            jint: vec![0.0; n * 2 * setup.nint],
+            pdata: vec![PointData::default(); setup.pts.len()],
+            gc: vec![0.0; setup.nc],
+            diag_c: vec![0.0; setup.nc],
+            scale_c: vec![1.0; setup.nc],
+            scale_p: vec![[1.0; 3]; setup.pts.len()],
+            dense,
+        }
+    }
+
+    /// Cost ½Σρ at `state`; None if any residual is invalid.
+    fn cost(&self, st: &State) -> Option<f64> {
+        let s = self.setup;
+        let loss = self.loss;
+        let partial: Vec<Option<f64>> = s
+            .res
+            .par_chunks(RES_CHUNK)
+            .map(|chunk| {
+                let mut c = 0.0;
+                for r in chunk {
+                    let sq = residual_sq(
+                        &st.cameras[r.camera as usize],
+                        &st.poses[r.image as usize],
+                        &st.points[r.point as usize],
+                        &r.uv,
+                    )?;
+                    c += 0.5 * loss.evaluate(sq)[0];
+                }
+                Some(c)
+            })
+            .collect();
+        let mut total = 0.0;
+        for p in partial {
+            total += p?;
+        }
+        Some(total)
+    }
+
+    /// Residuals and Jacobians at `state` (robust-corrected, gauge-masked), then gradient and
+    /// JᵀJ diagonal. Returns the cost, or None if a residual is invalid.
+    fn linearize(&mut self, st: &State) -> Option<f64> {
+        let s = self.setup;
+        let loss = self.loss;
+        let nint = s.nint.max(1);
+        let stride = 2 * s.nint;
+        let jint_chunks: Vec<&mut [f64]> = if stride == 0 {
+            (0..s.res.len().div_ceil(RES_CHUNK)).map(|_| &mut [][..]).collect()
+        } else {
+            self.jint.chunks_mut(RES_CHUNK * stride).collect()
+        };
+        let partial: Vec<Option<f64>> = s
+            .res
+            .par_chunks(RES_CHUNK)
+            .zip(self.jac.par_chunks_mut(RES_CHUNK))
+            .zip(jint_chunks.into_par_iter())
+            .map(|((rs, js), ji)| {
+                let mut cost = 0.0;
+                let mut tmp = [0.0f64; 32];
+                for (k, (r, j)) in rs.iter().zip(js.iter_mut()).enumerate() {
+                    let idx = &s.camera_int[r.camera as usize];
+                    let jint_k = if r.int_block != NONE { &mut tmp[..2 * idx.len()] } else { &mut tmp[..0] };
+                    let int_idx: &[usize] = if r.int_block != NONE { idx } else { &[] };
+                    let sq = eval_jac(
+                        &st.cameras[r.camera as usize],
+                        &st.poses[r.image as usize],
+                        &st.points[r.point as usize],
+                        &r.uv,
+                        int_idx,
+                        j,
+                        jint_k,
+                    )?;
+                    let rho = loss.evaluate(sq);
+                    cost += 0.5 * rho[0];
+                    let corr = Corrector::new(sq, rho);
+                    let rr = j.r;
+                    corr.correct_jacobian_cols(rr, &mut j.jpose);
+                    corr.correct_jacobian_cols(rr, &mut j.jpt);
+                    let mut cols = [[0.0; 2]; 16];
+                    for c in 0..int_idx.len() {
+                        cols[c] = [jint_k[2 * c], jint_k[2 * c + 1]];
+                    }
+                    corr.correct_jacobian_cols(rr, &mut cols[..int_idx.len()]);
+                    for c in 0..int_idx.len() {
+                        ji[k * stride + 2 * c] = cols[c][0];
+                        ji[k * stride + 2 * c + 1] = cols[c][1];
+                    }
+                    let sc = corr.residual_scaling();
+                    j.r = [rr[0] * sc, rr[1] * sc];
+                    let mask = &s.pose_mask[r.image as usize];
+                    for c in 0..6 {
+                        if mask[c] || r.pose_block == NONE {
+                            j.jpose[c] = [0.0; 2];
+                        }
+                    }
+                    if r.pose_block == NONE {
+                        continue;
+                    }
+                }
+                let _ = nint;
+                Some(cost)
+            })
+            .collect();
+        let mut total = 0.0;
+        for p in partial {
+            total += p?;
+        }
+        self.gradient();
+        Some(total)
+    }
+
+    #[inline]
+    fn jint_of(&self, k: usize) -> &[f64] {
+        let stride = 2 * self.setup.nint;
+        &self.jint[k * stride..(k + 1) * stride]
+    }
+
+    /// Gradient Jᵀr and diag(JᵀJ) on both sides; the undamped point blocks V.
+    fn gradient(&mut self) {
+        let s = self.setup;
+        let cl = s.chunk_len();
+        let nc = s.nc;
+        let jac = &self.jac;
+        let jint = &self.jint;
+        let stride = 2 * s.nint;
+        let parts: Vec<(Vec<f64>, Vec<f64>)> = self
+            .pdata
+            .par_chunks_mut(cl)
+            .enumerate()
+            .map(|(ci, pd)| {
+                let mut g = vec![0.0; nc];
+                let mut d = vec![0.0; nc];
+                for (jj, p) in pd.iter_mut().enumerate() {
+                    let j = ci * cl + jj;
+                    let mut v = [[0.0; 3]; 3];
+                    let mut gp = [0.0; 3];
+                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
+                        let r = &s.res[k];
+                        let jk = &jac[k];
+                        for a in 0..3 {
+                            gp[a] += jk.jpt[a][0] * jk.r[0] + jk.jpt[a][1] * jk.r[1];
+                            for b in 0..3 {
+                                v[a][b] += jk.jpt[a][0] * jk.jpt[b][0] + jk.jpt[a][1] * jk.jpt[b][1];
+                            }
+                        }
+                        if r.pose_block != NONE {
+                            let off = s.blocks[r.pose_block as usize].offset;
+                            for c in 0..6 {
+                                let col = jk.jpose[c];
+                                g[off + c] += col[0] * jk.r[0] + col[1] * jk.r[1];
+                                d[off + c] += col[0] * col[0] + col[1] * col[1];
+                            }
+                        }
+                        if r.int_block != NONE {
+                            let bl = s.blocks[r.int_block as usize];
+                            let ji = &jint[k * stride..];
+                            for c in 0..bl.size {
+                                let (x0, x1) = (ji[2 * c], ji[2 * c + 1]);
+                                g[bl.offset + c] += x0 * jk.r[0] + x1 * jk.r[1];
+                                d[bl.offset + c] += x0 * x0 + x1 * x1;
+                            }
+                        }
+                    }
+                    p.v = v;
+                    p.gp = gp;
+                }
+                (g, d)
+            })
+            .collect();
+        self.gc.iter_mut().for_each(|x| *x = 0.0);
+        self.diag_c.iter_mut().for_each(|x| *x = 0.0);
+        for (g, d) in parts {
+            for i in 0..nc {
+                self.gc[i] += g[i];
+                self.diag_c[i] += d[i];
+            }
+        }
+        for &m in &s.masked {
+            self.gc[m] = 0.0;
+            self.diag_c[m] = 0.0;
+        }
+    }
+
+    fn set_jacobi_scaling(&mut self, enabled: bool) {
+        let f = |d: f64| if enabled { 1.0 / (1.0 + d.sqrt()) } else { 1.0 };
+        for i in 0..self.setup.nc {
+            let sc = f(self.diag_c[i]);
+            self.scale_c[i] = sc * sc;
+        }
+        for (j, p) in self.pdata.iter().enumerate() {
+            for a in 0..3 {
+                let sc = f(p.v[a][a]);
+                self.scale_p[j][a] = sc * sc;
+            }
+        }
+    }
+
+    fn gradient_max_norm(&self) -> f64 {
+        let mut m = self.gc.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        for (j, p) in self.pdata.iter().enumerate() {
+            if self.setup.pt_var[j] != NONE {
+                for a in 0..3 {
+                    m = m.max(p.gp[a].abs());
+                }
+            }
+        }
+        m
+    }
+
+    /// LM damping added to diagonal entry with JᵀJ value `h` and squared Jacobi scale `sc2`:
+    /// clamp(sc²·h)/sc²/radius, i.e. Ceres' D²/radius expressed in unscaled variables.
+    #[inline]
+    fn damping(h: f64, sc2: f64, radius: f64, min_d: f64, max_d: f64) -> f64 {
+        (sc2 * h).clamp(min_d, max_d) / sc2 / radius
+    }
+
+    /// Solves the damped normal equations by Schur elimination. Returns the step (camera side
+    /// then variable point slots) and the model cost decrease, or None on a numerical failure.
+    fn solve_step(&mut self, radius: f64, opts: &super::problem::SolverOptions) -> Option<(Vec<f64>, f64)> {
+        let s = self.setup;
+        let nc = s.nc;
+        let nv = s.pattern.num_values;
+        let cl = s.chunk_len();
+        let (min_d, max_d) = (opts.min_lm_diagonal, opts.max_lm_diagonal);
+        let jac = &self.jac;
+        let jint = &self.jint;
+        let stride = 2 * s.nint;
+        let scale_p = &self.scale_p;
+
+        // 1. Eliminate points chunk by chunk.
+        let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = self
+            .pdata
+            .par_chunks_mut(cl)
+            .enumerate()
+            .map(|(ci, pd)| {
+                let mut sv = vec![0.0; nv];
+                let mut rhs = vec![0.0; nc];
+                // Per point: distinct blocks and their W = Σ Jbᵀ Jp (size × 3, row-major).
+                let mut wb: Vec<(u32, [[f64; 3]; 16])> = Vec::with_capacity(32);
+                for (jj, p) in pd.iter_mut().enumerate() {
+                    let j = ci * cl + jj;
+                    let var = s.pt_var[j] != NONE;
+                    wb.clear();
+                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
+                        let r = &s.res[k];
+                        let jk = &jac[k];
+                        let ji = &jint[k * stride..(k + 1) * stride];
+                        let pb = r.pose_block;
+                        let ib = r.int_block;
+                        if pb != NONE {
+                            let off = s.pattern.offset(pb, pb);
+                            let o = s.blocks[pb as usize].offset;
+                            for a in 0..6 {
+                                let ca = jk.jpose[a];
+                                rhs[o + a] -= ca[0] * jk.r[0] + ca[1] * jk.r[1];
+                                for b in 0..6 {
+                                    let cb = jk.jpose[b];
+                                    sv[off + a * 6 + b] += ca[0] * cb[0] + ca[1] * cb[1];
+                                }
+                            }
+                        }
+                        if ib != NONE {
+                            let bl = s.blocks[ib as usize];
+                            let n = bl.size;
+                            let off = s.pattern.offset(ib, ib);
+                            for a in 0..n {
+                                let (a0, a1) = (ji[2 * a], ji[2 * a + 1]);
+                                rhs[bl.offset + a] -= a0 * jk.r[0] + a1 * jk.r[1];
+                                for b in 0..n {
+                                    sv[off + a * n + b] += a0 * ji[2 * b] + a1 * ji[2 * b + 1];
+                                }
+                            }
+                        }
+                        if pb != NONE && ib != NONE {
+                            let n = s.blocks[ib as usize].size;
+                            if ib > pb {
+                                // block (ib, pb): rows intrinsics, cols pose
+                                let off = s.pattern.offset(ib, pb);
+                                for a in 0..n {
+                                    for b in 0..6 {
+                                        sv[off + a * 6 + b] += ji[2 * a] * jk.jpose[b][0] + ji[2 * a + 1] * jk.jpose[b][1];
+                                    }
+                                }
+                            } else {
+                                let off = s.pattern.offset(pb, ib);
+                                for a in 0..6 {
+                                    for b in 0..n {
+                                        sv[off + a * n + b] += jk.jpose[a][0] * ji[2 * b] + jk.jpose[a][1] * ji[2 * b + 1];
+                                    }
+                                }
+                            }
+                        }
+                        if !var {
+                            continue;
+                        }
+                        for (blk, is_pose) in [(pb, true), (ib, false)] {
+                            if blk == NONE {
+                                continue;
+                            }
+                            let pos = match wb.iter().position(|(b, _)| *b == blk) {
+                                Some(x) => x,
+                                None => {
+                                    wb.push((blk, [[0.0; 3]; 16]));
+                                    wb.len() - 1
+                                }
+                            };
+                            let w = &mut wb[pos].1;
+                            if is_pose {
+                                for a in 0..6 {
+                                    for c in 0..3 {
+                                        w[a][c] += jk.jpose[a][0] * jk.jpt[c][0] + jk.jpose[a][1] * jk.jpt[c][1];
+                                    }
+                                }
+                            } else {
+                                for a in 0..s.blocks[blk as usize].size {
+                                    for c in 0..3 {
+                                        w[a][c] += ji[2 * a] * jk.jpt[c][0] + ji[2 * a + 1] * jk.jpt[c][1];
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    if !var {
+                        continue;
+                    }
+                    let mut vm = Matrix3::from_fn(|a, b| p.v[a][b]);
+                    for a in 0..3 {
+                        vm[(a, a)] += Self::damping(p.v[a][a], scale_p[j][a], radius, min_d, max_d);
+                    }
+                    let vinv = vm.cholesky()?.inverse();
+                    if !vinv.iter().all(|x| x.is_finite()) {
+                        return None;
+                    }
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            p.vinv[a][b] = vinv[(a, b)];
+                        }
+                    }
+                    wb.sort_unstable_by_key(|(b, _)| *b);
+                    // Z_a = W_a V⁻¹; S_ab −= Z_a W_bᵀ (a ≥ b); rhs_a += Z_a g_p.
+                    let mut z: Vec<[[f64; 3]; 16]> = Vec::with_capacity(wb.len());
+                    for (blk, w) in wb.iter() {
+                        let n = s.blocks[*blk as usize].size;
+                        let mut za = [[0.0; 3]; 16];
+                        for a in 0..n {
+                            for c in 0..3 {
+                                za[a][c] = w[a][0] * vinv[(0, c)] + w[a][1] * vinv[(1, c)] + w[a][2] * vinv[(2, c)];
+                            }
+                        }
+                        let o = s.blocks[*blk as usize].offset;
+                        for a in 0..n {
+                            rhs[o + a] += za[a][0] * p.gp[0] + za[a][1] * p.gp[1] + za[a][2] * p.gp[2];
+                        }
+                        z.push(za);
+                    }
+                    for (x, (ba, _)) in wb.iter().enumerate() {
+                        let na = s.blocks[*ba as usize].size;
+                        let za = &z[x];
+                        for (bb, wbv) in wb[..=x].iter() {
+                            let nb = s.blocks[*bb as usize].size;
+                            let off = s.pattern.offset(*ba, *bb);
+                            for a in 0..na {
+                                let row = &mut sv[off + a * nb..off + (a + 1) * nb];
+                                for (b, dst) in row.iter_mut().enumerate() {
+                                    *dst -= za[a][0] * wbv[b][0] + za[a][1] * wbv[b][1] + za[a][2] * wbv[b][2];
+                                }
+                            }
+                        }
+                    }
+                }
+                Some((sv, rhs))
+            })
+            .collect();
+        let mut parts: Vec<(Vec<f64>, Vec<f64>)> = parts.into_iter().collect::<Option<Vec<_>>>()?;
+        let (mut sv, mut rhs) = parts.swap_remove(0);
+        // swap_remove moved the last chunk to 0; keep a fixed summation order regardless.
+        {
+            let rest = &parts;
+            sv.par_chunks_mut(1 << 14).enumerate().for_each(|(ci, dst)| {
+                let base = ci << 14;
+                for p in rest {
+                    for (i, d) in dst.iter_mut().enumerate() {
+                        *d += p.0[base + i];
+                    }
+                }
+            });
+            for p in rest {
+                for i in 0..nc {
+                    rhs[i] += p.1[i];
+                }
+            }
+        }
+        // 2. Camera-side damping; gauge-fixed coordinates become identity rows.
+        for (b, bl) in s.blocks.iter().enumerate() {
+            let off = s.pattern.offset(b as u32, b as u32);
+            for a in 0..bl.size {
+                let i = bl.offset + a;
+                sv[off + a * bl.size + a] += Self::damping(self.diag_c[i], self.scale_c[i], radius, min_d, max_d);
+            }
+        }
+        for &m in &s.masked {
+            let (b, a) = s.block_of(m);
+            let bl = s.blocks[b];
+            let off = s.pattern.offset(b as u32, b as u32);
+            sv[off + a * bl.size + a] = 1.0;
+            rhs[m] = 0.0;
+        }
+        // 3. Reduced camera system.
+        let mut dc = rhs;
+        if nc > 0 {
+            match &s.factor {
+                Factor::Dense => {
+                    let m = &mut self.dense;
+                    for (b, col) in s.pattern.cols.iter().enumerate() {
+                        let bb = s.blocks[b];
+                        for &(a, off) in col {
+                            let ba = s.blocks[a as usize];
+                            for r in 0..ba.size {
+                                for q in 0..bb.size {
+                                    m[(ba.offset + r, bb.offset + q)] = sv[off + r * bb.size + q];
+                                }
+                            }
+                        }
+                    }
+                    let llt = m.as_ref().llt(Side::Lower).ok()?;
+                    llt.solve_in_place(MatMut::from_column_major_slice_mut(&mut dc, nc, 1));
+                }
+                Factor::Sparse { pattern, src, symbolic } => {
+                    let vals: Vec<f64> = src.par_iter().map(|&i| sv[i]).collect();
+                    let a = SparseColMatRef::new(pattern.as_ref(), &vals);
+                    let llt = SparseLlt::try_new_with_symbolic(symbolic.clone(), a, Side::Lower).ok()?;
+                    llt.solve_in_place(MatMut::from_column_major_slice_mut(&mut dc, nc, 1));
+                }
+            }
+            if !dc.iter().all(|x| x.is_finite()) {
+                return None;
+            }
+        }
+        // 4. Back-substitute points and accumulate the model decrease −(Jδ)·r − ½|Jδ|².
+        let mut dp = vec![0.0; 3 * s.n_var_pts];
+        let dc_ref = &dc;
+        let pdata = &self.pdata;
+        let partial: Vec<(usize, Vec<f64>, f64)> = (0..s.num_chunks())
+            .into_par_iter()
+            .map(|ci| {
+                let lo = (ci * cl).min(s.pts.len());
+                let hi = ((ci + 1) * cl).min(s.pts.len());
+                let mut out = Vec::new();
+                let mut model = 0.0;
+                for j in lo..hi {
+                    let mut jc: Vec<[f64; 2]> = Vec::new();
+                    let mut t = [0.0; 3];
+                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
+                        let v = Self::camera_jdelta(s, &jac[k], &jint[k * stride..(k + 1) * stride], &s.res[k], dc_ref);
+                        jc.push(v);
+                        for a in 0..3 {
+                            t[a] += jac[k].jpt[a][0] * v[0] + jac[k].jpt[a][1] * v[1];
+                        }
+                    }
+                    let mut d = [0.0; 3];
+                    if s.pt_var[j] != NONE {
+                        let p = &pdata[j];
+                        for a in 0..3 {
+                            t[a] += p.gp[a];
+                        }
+                        for a in 0..3 {
+                            d[a] = -(p.vinv[a][0] * t[0] + p.vinv[a][1] * t[1] + p.vinv[a][2] * t[2]);
+                        }
+                        out.extend_from_slice(&d);
+                    }
+                    for (x, k) in (s.pt_ptr[j]..s.pt_ptr[j + 1]).enumerate() {
+                        let jk = &jac[k];
+                        let mut v = jc[x];
+                        for a in 0..3 {
+                            v[0] += jk.jpt[a][0] * d[a];
+                            v[1] += jk.jpt[a][1] * d[a];
+                        }
+                        model -= v[0] * jk.r[0] + v[1] * jk.r[1] + 0.5 * (v[0] * v[0] + v[1] * v[1]);
+                    }
+                }
+                (lo, out, model)
+            })
+            .collect();
+        let mut model = 0.0;
+        let mut w = 0;
+        for (_, out, m) in partial {
+            dp[w..w + out.len()].copy_from_slice(&out);
+            w += out.len();
+            model += m;
+        }
+        let mut delta = dc;
+        delta.extend_from_slice(&dp);
+        Some((delta, model))
+    }
+
+    #[inline]
+    fn camera_jdelta(s: &Setup, jk: &ResJac, ji: &[f64], r: &Res, dc: &[f64]) -> [f64; 2] {
+        let mut v = [0.0; 2];
+        if r.pose_block != NONE {
+            let o = s.blocks[r.pose_block as usize].offset;
+            for c in 0..6 {
+                v[0] += jk.jpose[c][0] * dc[o + c];
+                v[1] += jk.jpose[c][1] * dc[o + c];
+            }
+        }
+        if r.int_block != NONE {
+            let bl = s.blocks[r.int_block as usize];
+            for c in 0..bl.size {
+                v[0] += ji[2 * c] * dc[bl.offset + c];
+                v[1] += ji[2 * c + 1] * dc[bl.offset + c];
+            }
+        }
+        v
+    }
+}
+
+impl Setup {
+    fn factor_is_dense(&self) -> bool {
+        matches!(self.factor, Factor::Dense)
+    }
+
+    fn block_of(&self, i: usize) -> (usize, usize) {
+        let b = self.blocks.partition_point(|bl| bl.offset <= i) - 1;
+        (b, i - self.blocks[b].offset)
+    }
+
+    /// x ⊞ δ.
+    fn apply(&self, st: &State, delta: &[f64]) -> State {
+        let mut out = st.clone();
+        for (i, &b) in self.image_block.iter().enumerate() {
+            if b == NONE {
+                continue;
+            }
+            let o = self.blocks[b as usize].offset;
+            let dr = Vector3::new(delta[o], delta[o + 1], delta[o + 2]);
+            let dt = Vector3::new(delta[o + 3], delta[o + 4], delta[o + 5]);
+            let pose = &mut out.poses[i];
+            pose.rotation = UnitQuaternion::from_scaled_axis(dr) * pose.rotation;
+            pose.translation += dt;
+        }
+        for (c, &b) in self.camera_block.iter().enumerate() {
+            if b == NONE {
+                continue;
+            }
+            let o = self.blocks[b as usize].offset;
+            for (x, &pi) in self.camera_int[c].iter().enumerate() {
+                out.cameras[c].params[pi] += delta[o + x];
+            }
+        }
+        for (j, &v) in self.pt_var.iter().enumerate() {
+            if v == NONE {
+                continue;
+            }
+            let o = self.nc + 3 * v as usize;
+            out.points[self.pts[j] as usize] += Vector3::new(delta[o], delta[o + 1], delta[o + 2]);
+        }
+        out
+    }
+
+    /// Norm of the variable parameters in their ambient representation (quaternion, translation,
+    /// intrinsics, points), for the parameter tolerance.
+    fn x_norm(&self, st: &State) -> f64 {
+        let mut n = 0.0;
+        for (i, &b) in self.image_block.iter().enumerate() {
+            if b != NONE {
+                n += 1.0 + st.poses[i].translation.norm_squared();
+            }
+        }
+        for (c, &b) in self.camera_block.iter().enumerate() {
+            if b != NONE {
+                n += self.camera_int[c].iter().map(|&i| st.cameras[c].params[i].powi(2)).sum::<f64>();
+            }
+        }
+        for (j, &v) in self.pt_var.iter().enumerate() {
+            if v != NONE {
+                n += st.points[self.pts[j] as usize].norm_squared();
+            }
+        }
+        n.sqrt()
+    }
+}
+
+/// Runs bundle adjustment on `problem` in place with the blocks chosen by `selection`.
+///
+/// Returns the report; invalid input gives a [`BaError`] and leaves `problem` untouched.
+/// A solve that does not converge (iteration limit, repeated numerical failures) still returns
+/// `Ok` with the best parameters found and the reason in [`BaSummary::termination`].
+pub fn solve(
+    problem: &mut BaProblem,
+    selection: &BaSelection,
+    options: &BaOptions,
+) -> Result<BaSummary, BaError> {
+    let t0 = Instant::now();
+    problem.validate()?;
+    selection.check(problem)?;
+    if !options.loss.is_valid() {
+        return Err(BaError::InvalidLoss(options.loss));
+    }
+    let opts = &options.solver;
+    let setup = Setup::new(problem, selection, options)?;
+    let mut state = State {
+        poses: problem.images.iter().map(|i| i.cam_from_world.clone()).collect(),
+        points: problem.points.clone(),
+        cameras: problem.cameras.clone(),
+    };
+    let mut solver = Solver::new(&setup, options.loss);
+    let mut summary = BaSummary {
+        initial_cost: 0.0,
+        final_cost: 0.0,
+        iterations: 0,
+        successful_steps: 0,
+        unsuccessful_steps: 0,
+        termination: Termination::NothingToOptimize,
+        total_time_s: 0.0,
+        time_per_iteration_s: 0.0,
+        num_observations: setup.res.len(),
+        num_dropped_observations: setup.dropped,
+        num_parameters: setup.num_params(),
+        num_camera_parameters: setup.nc - setup.masked.len(),
+        num_underconstrained_points: setup.underconstrained,
+        linear_solver: setup.linear_solver,
+    };
+    // Initial projections were checked in Setup, so linearisation succeeds.
+    let Some(mut cost) = solver.linearize(&state) else {
+        summary.total_time_s = t0.elapsed().as_secs_f64();
+        summary.termination = Termination::TooManyInvalidSteps;
+        return Ok(summary);
+    };
+    summary.initial_cost = cost;
+    summary.final_cost = cost;
+    if setup.res.is_empty() || setup.num_params() == 0 {
+        summary.total_time_s = t0.elapsed().as_secs_f64();
+        return Ok(summary);
+    }
+    solver.set_jacobi_scaling(opts.jacobi_scaling);
+    let t_loop = Instant::now();
+    let mut radius = opts.initial_trust_region_radius;
+    let mut decrease_factor = 2.0;
+    let mut invalid = 0usize;
+    let termination = loop {
+        if solver.gradient_max_norm() <= opts.gradient_tolerance {
+            break Termination::GradientTolerance;
+        }
+        if summary.iterations >= opts.max_num_iterations {
+            break Termination::MaxIterations;
+        }
+        if radius < opts.min_trust_region_radius {
+            break Termination::MinTrustRegionRadius;
+        }
+        summary.iterations += 1;
+        let step = solver.solve_step(radius, opts);
+        let mut reject = |radius: &mut f64, decrease_factor: &mut f64| {
+            *radius /= *decrease_factor;
+            *decrease_factor *= 2.0;
+        };
+        let Some((delta, model_change)) = step.filter(|(_, m)| m.is_finite() && *m > 0.0) else {
+            invalid += 1;
+            summary.unsuccessful_steps += 1;
+            if invalid > opts.max_num_consecutive_invalid_steps {
+                break Termination::TooManyInvalidSteps;
+            }
+            reject(&mut radius, &mut decrease_factor);
+            continue;
+        };
+        let step_norm = delta.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let x_norm = setup.x_norm(&state);
+        if step_norm <= opts.parameter_tolerance * (x_norm + opts.parameter_tolerance) {
+            summary.unsuccessful_steps += 1;
+            break Termination::ParameterTolerance;
+        }
+        let candidate = setup.apply(&state, &delta);
+        let Some(new_cost) = solver.cost(&candidate) else {
+            invalid += 1;
+            summary.unsuccessful_steps += 1;
+            if invalid > opts.max_num_consecutive_invalid_steps {
+                break Termination::TooManyInvalidSteps;
+            }
+            reject(&mut radius, &mut decrease_factor);
+            continue;
+        };
+        invalid = 0;
+        let change = cost - new_cost;
+        if change.abs() <= opts.function_tolerance * cost {
+            if change > 0.0 {
+                state = candidate;
+                cost = new_cost;
+                summary.successful_steps += 1;
+            } else {
+                summary.unsuccessful_steps += 1;
+            }
+            break Termination::FunctionTolerance;
+        }
+        let rho = change / model_change;
+        if rho > opts.min_relative_decrease {
+            state = candidate;
+            summary.successful_steps += 1;
+            cost = solver.linearize(&state).unwrap_or(new_cost);
+            radius = (radius / (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).min(opts.max_trust_region_radius);
+            decrease_factor = 2.0;
+        } else {
+            summary.unsuccessful_steps += 1;
+            reject(&mut radius, &mut decrease_factor);
+        }
+    };
+    summary.termination = termination;
+    summary.final_cost = cost;
+    let loop_time = t_loop.elapsed().as_secs_f64();
+    summary.time_per_iteration_s = if summary.iterations > 0 { loop_time / summary.iterations as f64 } else { 0.0 };
+    for (i, img) in problem.images.iter_mut().enumerate() {
+        img.cam_from_world = state.poses[i].clone();
+    }
+    problem.points = state.points;
+    problem.cameras = state.cameras;
+    summary.total_time_s = t0.elapsed().as_secs_f64();
+    Ok(summary)
+}

@@ -1,1 +1,52 @@
-//! endosfm-scenes: Procedural synthetic colonoscopy scenes with exact ground truth.
+//! endosfm-scenes: procedural synthetic colonoscopy scenes with exact ground truth.
+//!
+//! A scene ([`SceneSpec`], TOML in `scenes/*.toml`) defines a colon (centerline spline, radius
+//! profile, haustral folds, taeniae, optional peristalsis), its tissue (albedo, vessels,
+//! micro-relief, specular), co-located spot lights, a camera (any COLMAP model through
+//! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
+//! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and
+//! highlight masks, [`ground_truth`] samples 3D points with their true tracks, and [`output`]
+//! writes everything (PNG, MP4, depth, poses, COLMAP model, PLY mesh).
+//!
+//! Everything is seeded: the same scene and seed give the same bytes.
+
+pub mod centerline;
+pub mod ground_truth;
+pub mod material;
+pub mod noise;
+pub mod output;
+pub mod realism;
+pub mod render;
+pub mod spec;
+pub mod trajectory;
+pub mod tube;
+
+use std::path::PathBuf;
+
+pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
+pub use output::{render_scene, RenderOptions, RenderSummary};
+pub use render::{Frame, Renderer, Scene};
+pub use spec::{SceneSpec, BUNDLED};
+
+/// Errors of scene loading, rendering and writing.
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    /// The TOML does not parse or does not match the schema.
+    #[error("{file}:{line}:{column}: {message}")]
+    Parse { file: String, line: usize, column: usize, message: String },
+    /// A field has a value the renderer cannot use.
+    #[error("{file}: field '{field}': {message}")]
+    Invalid { file: String, field: String, message: String },
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    /// Encoding an image failed.
+    #[error("{path}: {source}")]
+    Image { path: PathBuf, source: image::ImageError },
+    /// The ffmpeg CLI failed or is missing.
+    #[error("ffmpeg: {0}")]
+    Ffmpeg(String),
+    /// Writing the ground-truth COLMAP model failed.
+    #[error("COLMAP model {path}: {message}")]
+    Colmap { path: PathBuf, message: String },
+}

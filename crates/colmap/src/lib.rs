@@ -14,6 +14,7 @@ mod bytes;
 pub mod database;
 pub mod error;
 pub mod features;
+pub mod reconstruction;
 
 pub use database::{
     image_ids_from_pair_id, pair_id, CountStats, Database, DbImage, DbStats, RigFrameState,
@@ -23,4 +24,7 @@ pub use error::{Error, Result};
 pub use features::{
     DbCamera, DescriptorType, Descriptors, Keypoints, Matches, TwoViewConfig, TwoViewGeometry,
     PIXEL_CENTER_OFFSET,
+};
+pub use reconstruction::{
+    Frame, Image, Point2D, Point3D, Reconstruction, Rig, SensorId, SensorType, TrackElement,
 };

@@ -13,14 +13,25 @@
 
 pub mod error;
 pub mod folder;
+pub mod imgproc;
 pub mod options;
 pub mod probe;
+pub mod select;
 pub mod source;
+pub mod specular;
 pub mod tools;
 
 pub use error::{Result, VideoError};
 pub use folder::natural_cmp;
 pub use options::{parse_time, CropRect, DecodeOptions, FrameGeometry};
 pub use probe::{probe, VideoInfo};
+pub use select::{
+    csv_line, write_frames_csv, DropReason, FrameDecision, FrameSelector, FramesCsvWriter,
+    SelectionOptions, FRAMES_CSV_HEADER,
+};
 pub use source::{rgb_to_gray, DecodeReport, Frame, FrameSource, SourceKind};
+pub use specular::{
+    specular_pixels, specular_pixels_with, specularity_weight, specularity_weight_with,
+    weight_to_gray, SpecularityParams, WeightMap,
+};
 pub use tools::FfmpegTools;

@@ -1,0 +1,435 @@
+//! Frame selection for structure from motion: drop badly exposed frames, blurred frames
+//! (variance of the Laplacian below a fraction of its running median) and frames that barely
+//! differ from the last kept one. Every frame gets a decision with its reason and measurements,
+//! written to `frames.csv` so that a user can see why a stretch was skipped.
+//!
+//! The checks run in this order: exposure, blur, motion. Only the masked (valid) region of the
+//! frame is measured when an endoscope mask is set.
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use image::GrayImage;
+
+use crate::error::{Result, VideoError};
+use crate::imgproc::{laplacian_variance, thumbnail, Thumbnail};
+use crate::source::Frame;
+
+/// Thresholds of the selection policy.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelectionOptions {
+    /// Frames in the running window of sharpness values (including the current one).
+    pub blur_window: usize,
+    /// A frame is blurred when its sharpness is below this fraction of the window's median.
+    pub blur_ratio: f64,
+    /// A frame is blurred when its sharpness is below this absolute value (0 disables).
+    pub min_sharpness: f64,
+    /// Under-exposed when the mean gray level of the valid region is below this.
+    pub min_mean: f64,
+    /// Over-exposed when the mean gray level is above this.
+    pub max_mean: f64,
+    /// Over-exposed when more than this fraction of valid pixels is saturated (>= 250).
+    pub max_saturated_fraction: f64,
+    /// Too little motion when the mean absolute difference (gray levels) of 8x8-block thumbnails
+    /// against the last kept frame is below this (0 disables).
+    pub min_motion: f64,
+    /// Keep a frame anyway after this many consecutive "too little motion" drops (0 = never), so
+    /// that slow stretches still get a frame now and then.
+    pub max_static_run: usize,
+}
+
+impl Default for SelectionOptions {
+    fn default() -> Self {
+        SelectionOptions {
+            blur_window: 31,
+            blur_ratio: 0.5,
+            min_sharpness: 0.0,
+            min_mean: 20.0,
+            max_mean: 235.0,
+            max_saturated_fraction: 0.3,
+            min_motion: 1.0,
+            max_static_run: 25,
+        }
+    }
+}
+
+impl SelectionOptions {
+    /// A policy that keeps every frame (selection off), still measuring each one.
+    pub fn keep_all() -> Self {
+        SelectionOptions {
+            blur_ratio: 0.0,
+            min_sharpness: 0.0,
+            min_mean: f64::NEG_INFINITY,
+            max_mean: f64::INFINITY,
+            max_saturated_fraction: f64::INFINITY,
+            min_motion: 0.0,
+            ..Default::default()
+        }
+    }
+}
+
+/// Why a frame was dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DropReason {
+    /// Sharpness below the adaptive or absolute threshold.
+    Blurred,
+    /// Too dark.
+    UnderExposed,
+    /// Too bright or too much saturation.
+    OverExposed,
+    /// Nearly identical to the last kept frame.
+    TooLittleMotion,
+}
+
+impl DropReason {
+    /// The word written to frames.csv.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            DropReason::Blurred => "blurred",
+            DropReason::UnderExposed => "underexposed",
+            DropReason::OverExposed => "overexposed",
+            DropReason::TooLittleMotion => "too_little_motion",
+        }
+    }
+}
+
+impl fmt::Display for DropReason {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The decision for one frame and the measurements behind it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameDecision {
+    /// The frame's index.
+    pub index: u64,
+    /// The frame's time stamp in seconds.
+    pub timestamp_s: f64,
+    /// `None` when kept.
+    pub dropped: Option<DropReason>,
+    /// Variance of the Laplacian in the valid region.
+    pub sharpness: f64,
+    /// The blur threshold in force for this frame.
+    pub sharpness_threshold: f64,
+    /// Mean gray level of the valid region.
+    pub mean: f64,
+    /// Fraction of valid pixels at 250 or above.
+    pub saturated_fraction: f64,
+    /// Difference to the last kept frame (None for the first frame or when not measured).
+    pub motion: Option<f64>,
+}
+
+impl FrameDecision {
+    /// True when the frame is kept.
+    pub fn kept(&self) -> bool {
+        self.dropped.is_none()
+    }
+}
+
+/// Decides, frame by frame in decoding order, which frames to keep.
+#[derive(Debug, Clone)]
+pub struct FrameSelector {
+    opts: SelectionOptions,
+    mask: Option<GrayImage>,
+    history: VecDeque<f64>,
+    last_kept: Option<Thumbnail>,
+    static_run: usize,
+}
+
+impl FrameSelector {
+    /// A selector without a mask (the whole frame is measured).
+    pub fn new(opts: SelectionOptions) -> Self {
+        FrameSelector {
+            opts,
+            mask: None,
+            history: VecDeque::new(),
+            last_kept: None,
+            static_run: 0,
+        }
+    }
+
+    /// Measures only where `mask` is non-zero (it must have the frames' size).
+    pub fn with_mask(mut self, mask: GrayImage) -> Self {
+        self.mask = Some(mask);
+        self
+    }
+
+    /// Decides about `frame`.
+    pub fn decide(&mut self, frame: &Frame) -> FrameDecision {
+        self.decide_gray(frame.index, frame.timestamp_s, &frame.gray)
+    }
+
+    /// Decides about a gray image with the given index and time stamp.
+    pub fn decide_gray(&mut self, index: u64, timestamp_s: f64, gray: &GrayImage) -> FrameDecision {
+        let mask = self
+            .mask
+            .as_ref()
+            .filter(|m| m.dimensions() == gray.dimensions());
+        let (mean, saturated_fraction) = exposure(gray, mask);
+        let sharpness = laplacian_variance(gray, mask);
+        let mut d = FrameDecision {
+            index,
+            timestamp_s,
+            dropped: None,
+            sharpness,
+            sharpness_threshold: 0.0,
+            mean,
+            saturated_fraction,
+            motion: None,
+        };
+        let o = &self.opts;
+        if mean < o.min_mean {
+            d.dropped = Some(DropReason::UnderExposed);
+            return d;
+        }
+        if mean > o.max_mean || saturated_fraction > o.max_saturated_fraction {
+            d.dropped = Some(DropReason::OverExposed);
+            return d;
+        }
+        // Badly exposed frames stay out of the history: their sharpness says nothing about focus.
+        self.history.push_back(sharpness);
+        while self.history.len() > o.blur_window.max(1) {
+            self.history.pop_front();
+        }
+        let mut sorted: Vec<f64> = self.history.iter().copied().collect();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        d.sharpness_threshold = (o.blur_ratio * median).max(o.min_sharpness);
+        if sharpness < d.sharpness_threshold {
+            d.dropped = Some(DropReason::Blurred);
+            return d;
+        }
+        let thumb = thumbnail(gray, mask, 8);
+        if let Some(last) = &self.last_kept {
+            d.motion = thumb.mean_abs_diff(last);
+            let forced = o.max_static_run > 0 && self.static_run >= o.max_static_run;
+            if d.motion.is_some_and(|m| m < o.min_motion) && !forced {
+                self.static_run += 1;
+                d.dropped = Some(DropReason::TooLittleMotion);
+                return d;
+            }
+        }
+        self.static_run = 0;
+        self.last_kept = Some(thumb);
+        d
+    }
+}
+
+fn exposure(gray: &GrayImage, mask: Option<&GrayImage>) -> (f64, f64) {
+    let (mut sum, mut sat, mut n) = (0u64, 0u64, 0u64);
+    match mask {
+        None => {
+            for &v in gray.as_raw() {
+                sum += v as u64;
+                sat += (v >= 250) as u64;
+            }
+            n = gray.as_raw().len() as u64;
+        }
+        Some(m) => {
+            for (&v, &mv) in gray.as_raw().iter().zip(m.as_raw()) {
+                if mv != 0 {
+                    sum += v as u64;
+                    sat += (v >= 250) as u64;
+                    n += 1;
+                }
+            }
+        }
+    }
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    (sum as f64 / n as f64, sat as f64 / n as f64)
+}
+
+/// The header line of frames.csv.
+pub const FRAMES_CSV_HEADER: &str =
+    "index,timestamp_s,kept,reason,sharpness,sharpness_threshold,mean,saturated_fraction,motion";
+
+/// Writes frames.csv incrementally (one line per decision, flushed at the end).
+pub struct FramesCsvWriter {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl FramesCsvWriter {
+    /// Creates (truncates) `path` and writes the header.
+    pub fn create(path: &Path) -> Result<Self> {
+        let f = std::fs::File::create(path).map_err(|e| VideoError::io(path, e))?;
+        let mut w = FramesCsvWriter {
+            path: path.to_path_buf(),
+            out: std::io::BufWriter::new(f),
+        };
+        writeln!(w.out, "{FRAMES_CSV_HEADER}").map_err(|e| VideoError::io(path, e))?;
+        Ok(w)
+    }
+
+    /// Appends one decision.
+    pub fn write(&mut self, d: &FrameDecision) -> Result<()> {
+        writeln!(self.out, "{}", csv_line(d)).map_err(|e| VideoError::io(&self.path, e))
+    }
+
+    /// Flushes the file.
+    pub fn finish(mut self) -> Result<()> {
+        self.out.flush().map_err(|e| VideoError::io(&self.path, e))
+    }
+}
+
+/// One frames.csv line (without newline).
+pub fn csv_line(d: &FrameDecision) -> String {
+    format!(
+        "{},{:.6},{},{},{:.3},{:.3},{:.3},{:.6},{}",
+        d.index,
+        d.timestamp_s,
+        d.kept() as u8,
+        d.dropped.map(|r| r.as_str()).unwrap_or("kept"),
+        d.sharpness,
+        d.sharpness_threshold,
+        d.mean,
+        d.saturated_fraction,
+        d.motion.map(|m| format!("{m:.3}")).unwrap_or_default()
+    )
+}
+
+/// Writes all decisions to `path` as frames.csv.
+pub fn write_frames_csv(path: &Path, decisions: &[FrameDecision]) -> Result<()> {
+    let mut w = FramesCsvWriter::create(path)?;
+    for d in decisions {
+        w.write(d)?;
+    }
+    w.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn noise(w: u32, h: u32, seed: u32, amp: u32) -> GrayImage {
+        GrayImage::from_fn(w, h, |x, y| {
+            let v = (x.wrapping_mul(73_856_093)
+                ^ y.wrapping_mul(19_349_663)
+                ^ seed.wrapping_mul(83_492_791))
+                % 997;
+            image::Luma([(128 - amp / 2 + v % amp.max(1)) as u8])
+        })
+    }
+
+    #[test]
+    fn exposure_checks() {
+        let mut s = FrameSelector::new(SelectionOptions::default());
+        let dark = GrayImage::from_pixel(32, 32, image::Luma([10]));
+        assert_eq!(
+            s.decide_gray(0, 0.0, &dark).dropped,
+            Some(DropReason::UnderExposed)
+        );
+        let bright = GrayImage::from_pixel(32, 32, image::Luma([240]));
+        assert_eq!(
+            s.decide_gray(1, 0.0, &bright).dropped,
+            Some(DropReason::OverExposed)
+        );
+        // 40% saturated pixels with a normal mean are still over-exposed.
+        let sat = GrayImage::from_fn(40, 10, |x, _| image::Luma([if x < 16 { 255 } else { 60 }]));
+        let d = s.decide_gray(2, 0.0, &sat);
+        assert_eq!(d.dropped, Some(DropReason::OverExposed));
+        assert!((d.saturated_fraction - 0.4).abs() < 1e-12);
+        // The mask decides what is measured: a dark border does not make a frame under-exposed.
+        let mut framed = noise(32, 32, 1, 100);
+        let mut mask = GrayImage::new(32, 32);
+        for y in 8..24 {
+            for x in 8..24 {
+                mask.put_pixel(x, y, image::Luma([255]));
+            }
+        }
+        for (x, y, p) in framed.enumerate_pixels_mut() {
+            if mask.get_pixel(x, y)[0] == 0 {
+                p[0] = 0;
+            }
+        }
+        let d = FrameSelector::new(SelectionOptions {
+            min_mean: 60.0,
+            ..Default::default()
+        })
+        .with_mask(mask)
+        .decide_gray(0, 0.0, &framed);
+        assert!(d.kept(), "{d:?}");
+    }
+
+    #[test]
+    fn blur_is_relative_to_the_running_median_and_motion_to_the_last_kept() {
+        let mut s = FrameSelector::new(SelectionOptions::default());
+        // Sharp noisy frames with changing content are kept.
+        for i in 0..10 {
+            let d = s.decide_gray(i, 0.0, &noise(48, 48, i as u32, 100));
+            assert!(d.kept(), "{d:?}");
+        }
+        // Lower-contrast noise has a quarter of the Laplacian variance or less: blurred.
+        let d = s.decide_gray(10, 0.0, &noise(48, 48, 99, 40));
+        assert_eq!(d.dropped, Some(DropReason::Blurred), "{d:?}");
+        assert!(d.sharpness < d.sharpness_threshold);
+        // The same image as the last kept frame: too little motion.
+        let d = s.decide_gray(11, 0.0, &noise(48, 48, 9, 100));
+        assert_eq!(d.dropped, Some(DropReason::TooLittleMotion), "{d:?}");
+        assert_eq!(d.motion, Some(0.0));
+        // keep_all keeps even that.
+        let mut all = FrameSelector::new(SelectionOptions::keep_all());
+        assert!(all.decide_gray(0, 0.0, &noise(48, 48, 1, 100)).kept());
+        assert!(all.decide_gray(1, 0.0, &noise(48, 48, 1, 100)).kept());
+    }
+
+    #[test]
+    fn static_runs_are_broken_periodically() {
+        let opts = SelectionOptions {
+            max_static_run: 3,
+            ..Default::default()
+        };
+        let mut s = FrameSelector::new(opts);
+        let img = noise(32, 32, 5, 100);
+        let kept: Vec<bool> = (0..9).map(|i| s.decide_gray(i, 0.0, &img).kept()).collect();
+        assert_eq!(
+            kept,
+            vec![true, false, false, false, true, false, false, false, true]
+        );
+    }
+
+    #[test]
+    fn csv_lines() {
+        let d = FrameDecision {
+            index: 7,
+            timestamp_s: 0.28,
+            dropped: Some(DropReason::Blurred),
+            sharpness: 12.5,
+            sharpness_threshold: 30.25,
+            mean: 100.0,
+            saturated_fraction: 0.01,
+            motion: None,
+        };
+        assert_eq!(
+            csv_line(&d),
+            "7,0.280000,0,blurred,12.500,30.250,100.000,0.010000,"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("frames.csv");
+        write_frames_csv(
+            &p,
+            &[
+                d.clone(),
+                FrameDecision {
+                    dropped: None,
+                    motion: Some(3.0),
+                    ..d
+                },
+            ],
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[0], FRAMES_CSV_HEADER);
+        assert_eq!(
+            lines[2],
+            "7,0.280000,1,kept,12.500,30.250,100.000,0.010000,3.000"
+        );
+    }
+}

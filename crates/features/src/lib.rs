@@ -5,6 +5,7 @@
 //! - [`extract`]: the [`Extractor`] interface, XFeat (the shipped default) and the SuperPoint
 //!   family, with their post-processing in Rust.
 //! - [`models`]: named models, where their files are found, identifying user files.
+//! - [`pipeline`]: `endosfm extract` — decode, extract, write the COLMAP database, resumable.
 //! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
 //!
 //! Matching and geometric verification live in their own modules (issue 7).
@@ -12,6 +13,7 @@
 pub mod extract;
 pub mod models;
 pub mod onnx;
+pub mod pipeline;
 pub mod runtime;
 
 pub use extract::{

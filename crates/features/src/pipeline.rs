@@ -1,0 +1,436 @@
+//! `endosfm extract`: frames from the video crate's [`FrameSource`] (decoded on its own thread)
+//! go through one [`Extractor`] on this thread, and the features are written to the COLMAP
+//! database by a third thread as they are produced, one transaction per frame. A killed run
+//! resumes: frames whose image already has keypoints are decoded but not extracted again.
+//!
+//! Besides COLMAP's tables the database gets `endosfm_feature_stats` (one row per image name:
+//! model, keypoint count, specular keypoints, scores) and `endosfm_extract_runs` (one row per run).
+//! COLMAP ignores tables it does not know.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::Instant;
+
+use endosfm_colmap::{Database, DescriptorType, Descriptors, Keypoints};
+use endosfm_geometry::{Camera, CameraModelId};
+use endosfm_video::{DecodeOptions, FrameSource};
+use rusqlite::{params, Connection, OptionalExtension};
+
+use crate::extract::{open_extractor, ExtractorOptions, FeatureError, Features, GrayFrame, MaskOptions};
+use crate::models::ResolvedModel;
+
+/// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
+pub const STATS_TABLE: &str = "endosfm_feature_stats";
+/// The per-run table.
+pub const RUNS_TABLE: &str = "endosfm_extract_runs";
+
+/// Errors of an extraction run.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// Decoding failed.
+    #[error(transparent)]
+    Video(#[from] endosfm_video::VideoError),
+    /// The database could not be read or written.
+    #[error(transparent)]
+    Colmap(#[from] endosfm_colmap::Error),
+    /// The statistics tables could not be read or written.
+    #[error("{path}: {what}: {source}")]
+    Sqlite {
+        /// The database.
+        path: PathBuf,
+        /// What was being done.
+        what: String,
+        /// SQLite's error.
+        source: rusqlite::Error,
+    },
+    /// Feature extraction failed.
+    #[error(transparent)]
+    Feature(#[from] FeatureError),
+    /// A camera specification that does not parse or fit.
+    #[error("camera: {0}")]
+    Camera(String),
+    /// The mask does not fit the frames.
+    #[error("mask '{path}': {detail}")]
+    Mask {
+        /// The mask file.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The database already holds features that this run cannot extend.
+    #[error("{path}: {detail}")]
+    Incompatible {
+        /// The database.
+        path: PathBuf,
+        /// What is wrong and how to proceed.
+        detail: String,
+    },
+    /// The writer thread stopped.
+    #[error("database writer stopped unexpectedly")]
+    WriterGone,
+}
+
+/// What to extract, from where, into where.
+#[derive(Debug, Clone)]
+pub struct ExtractJob {
+    /// A video file or a folder of images.
+    pub input: PathBuf,
+    /// The COLMAP database (created when missing).
+    pub database: PathBuf,
+    /// Decoding options (time range, step, fps, crop, resize).
+    pub decode: DecodeOptions,
+    /// Camera model name (COLMAP's, e.g. SIMPLE_RADIAL, OPENCV_FISHEYE); default SIMPLE_RADIAL.
+    pub camera_model: Option<String>,
+    /// Camera parameters as "p1,p2,..."; default: COLMAP-like guess from the frame size.
+    pub camera_params: Option<String>,
+    /// Valid-region mask image (non-zero = valid), the size of the delivered frames.
+    pub mask: Option<PathBuf>,
+    /// Drop keypoints on pixels brighter than this (0..1; e.g. 0.7 for specularities).
+    pub max_gray: Option<f32>,
+    /// The model to run.
+    pub model: ResolvedModel,
+    /// Extractor settings.
+    pub extractor: ExtractorOptions,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ExtractSummary {
+    /// Frames delivered by the decoder.
+    pub frames: u64,
+    /// Frames extracted in this run.
+    pub extracted: u64,
+    /// Frames skipped because the database already had their keypoints.
+    pub resumed: u64,
+    /// Keypoints written in this run.
+    pub keypoints: u64,
+    /// Of those, on specular pixels (gray > 0.7).
+    pub specular_keypoints: u64,
+    /// Wall time of the run in seconds.
+    pub seconds: f64,
+    /// Time spent in extraction (inference + post-processing) in seconds.
+    pub extract_seconds: f64,
+    /// The camera id used.
+    pub camera_id: u32,
+}
+
+impl ExtractSummary {
+    /// Fraction of this run's keypoints on specular pixels.
+    pub fn specular_fraction(&self) -> f64 {
+        if self.keypoints == 0 {
+            0.0
+        } else {
+            self.specular_keypoints as f64 / self.keypoints as f64
+        }
+    }
+}
+
+/// Progress callback: (frames delivered so far, frames extracted so far).
+pub type Progress<'a> = &'a mut dyn FnMut(u64, u64);
+
+fn sql_err<'a>(path: &'a Path, what: &str) -> impl FnOnce(rusqlite::Error) -> PipelineError + 'a {
+    let what = what.to_string();
+    move |source| PipelineError::Sqlite {
+        path: path.to_path_buf(),
+        what,
+        source,
+    }
+}
+
+fn open_stats(path: &Path) -> Result<Connection, PipelineError> {
+    let conn = Connection::open(path).map_err(sql_err(path, "opening the statistics tables"))?;
+    conn.busy_timeout(std::time::Duration::from_secs(30))
+        .map_err(sql_err(path, "setting busy timeout"))?;
+    conn.execute_batch(&format!(
+        "CREATE TABLE IF NOT EXISTS {STATS_TABLE} (
+            name TEXT PRIMARY KEY NOT NULL,
+            model TEXT NOT NULL,
+            frame_index INTEGER NOT NULL,
+            timestamp_s REAL NOT NULL,
+            num_keypoints INTEGER NOT NULL,
+            num_specular INTEGER NOT NULL,
+            specular_fraction REAL NOT NULL,
+            scores BLOB NOT NULL);
+         CREATE TABLE IF NOT EXISTS {RUNS_TABLE} (
+            run_id INTEGER PRIMARY KEY,
+            model TEXT NOT NULL,
+            input TEXT NOT NULL,
+            frames INTEGER NOT NULL,
+            extracted INTEGER NOT NULL,
+            resumed INTEGER NOT NULL,
+            keypoints INTEGER NOT NULL,
+            specular_keypoints INTEGER NOT NULL,
+            specular_fraction REAL NOT NULL,
+            seconds REAL NOT NULL);"
+    ))
+    .map_err(sql_err(path, "creating the statistics tables"))?;
+    Ok(conn)
+}
+
+/// Image names whose keypoints are already stored.
+fn done_images(conn: &Connection, path: &Path) -> Result<std::collections::HashSet<String>, PipelineError> {
+    let mut st = conn
+        .prepare("SELECT images.name FROM images JOIN keypoints ON keypoints.image_id = images.image_id")
+        .map_err(sql_err(path, "listing extracted images"))?;
+    let rows = st
+        .query_map([], |r| r.get::<_, String>(0))
+        .map_err(sql_err(path, "listing extracted images"))?;
+    rows.collect::<rusqlite::Result<_>>()
+        .map_err(sql_err(path, "listing extracted images"))
+}
+
+fn stored_models(conn: &Connection, path: &Path) -> Result<Vec<String>, PipelineError> {
+    let mut st = conn
+        .prepare(&format!("SELECT DISTINCT model FROM {STATS_TABLE}"))
+        .map_err(sql_err(path, "reading stored models"))?;
+    let rows = st
+        .query_map([], |r| r.get::<_, String>(0))
+        .map_err(sql_err(path, "reading stored models"))?;
+    rows.collect::<rusqlite::Result<_>>()
+        .map_err(sql_err(path, "reading stored models"))
+}
+
+fn load_mask(path: &Path, w: u32, h: u32) -> Result<Vec<u8>, PipelineError> {
+    let img = image::open(path).map_err(|e| PipelineError::Mask {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let g = img.to_luma8();
+    if g.dimensions() != (w, h) {
+        return Err(PipelineError::Mask {
+            path: path.to_path_buf(),
+            detail: format!(
+                "is {}x{}, the delivered frames are {w}x{h}",
+                g.width(),
+                g.height()
+            ),
+        });
+    }
+    Ok(g.into_raw())
+}
+
+/// The camera for a run: the one the database's images use when it has images (it must have the
+/// frames' size), else a new one from the job's model and parameters.
+fn choose_camera(db: &mut Database, job: &ExtractJob, w: u32, h: u32) -> Result<u32, PipelineError> {
+    let images = db.images()?;
+    if let Some(first) = images.first() {
+        let cam = db.camera(first.camera_id)?.ok_or_else(|| PipelineError::Incompatible {
+            path: job.database.clone(),
+            detail: format!("image '{}' refers to missing camera {}", first.name, first.camera_id),
+        })?;
+        if (cam.camera.width, cam.camera.height) != (w as u64, h as u64) {
+            return Err(PipelineError::Incompatible {
+                path: job.database.clone(),
+                detail: format!(
+                    "its camera {} is {}x{}, the delivered frames are {w}x{h}; use a new database or the same crop/resize",
+                    cam.camera_id, cam.camera.width, cam.camera.height
+                ),
+            });
+        }
+        return Ok(cam.camera_id);
+    }
+    let model_name = job.camera_model.as_deref().unwrap_or("SIMPLE_RADIAL");
+    let camera = match &job.camera_params {
+        Some(p) => Camera::from_params_str(model_name, w as u64, h as u64, p)
+            .map_err(|e| PipelineError::Camera(e.to_string()))?,
+        None => {
+            let model: CameraModelId = model_name
+                .parse()
+                .map_err(|e: endosfm_geometry::UnknownCameraModel| PipelineError::Camera(e.to_string()))?;
+            Camera::default_guess(model, w as u64, h as u64)
+        }
+    };
+    let prior = job.camera_params.is_some();
+    Ok(db.write(|wr| wr.add_camera(&camera, prior))?)
+}
+
+struct Produced {
+    name: String,
+    frame_index: u64,
+    timestamp_s: f64,
+    features: Features,
+}
+
+/// Runs an extraction job.
+pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> Result<ExtractSummary, PipelineError> {
+    let start = Instant::now();
+    let source = FrameSource::open(&job.input, &job.decode)?;
+    let geom = *source.geometry();
+    let (w, h) = (geom.width, geom.height);
+    let mut db = Database::create(&job.database)?;
+    let stats = open_stats(&job.database)?;
+    let model_label = job
+        .model
+        .info
+        .map(|i| i.name.to_string())
+        .unwrap_or_else(|| job.model.path.display().to_string());
+    let existing = stored_models(&stats, &job.database)?;
+    if let Some(other) = existing.iter().find(|m| **m != model_label) {
+        return Err(PipelineError::Incompatible {
+            path: job.database.clone(),
+            detail: format!("holds features of model '{other}', this run uses '{model_label}'; use a new database"),
+        });
+    }
+    let done = done_images(&stats, &job.database)?;
+    let camera_id = choose_camera(&mut db, job, w, h)?;
+    let mask = match &job.mask {
+        Some(p) => Some(load_mask(p, w, h)?),
+        None => None,
+    };
+    let mut extractor = open_extractor(&job.model.path, job.model.architecture, &job.extractor)?;
+    let dim = extractor.descriptor_dim();
+    let kind = DescriptorType::from_id(extractor.colmap_descriptor_type());
+
+    // The writer thread: one stats row, then one COLMAP transaction (image, keypoints,
+    // descriptors) per frame, in the order produced.
+    let (tx, rx) = mpsc::sync_channel::<Produced>(4);
+    let db_path = job.database.clone();
+    let label = model_label.clone();
+    let writer = std::thread::Builder::new()
+        .name("endosfm-db-writer".into())
+        .spawn(move || -> Result<(), PipelineError> {
+            for p in rx {
+                let scores: Vec<u8> = p.features.keypoints.iter().flat_map(|k| k.score.to_le_bytes()).collect();
+                stats
+                    .execute(
+                        &format!("INSERT OR REPLACE INTO {STATS_TABLE} (name, model, frame_index, timestamp_s, num_keypoints, num_specular, specular_fraction, scores) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)"),
+                        params![
+                            p.name,
+                            label,
+                            p.frame_index as i64,
+                            p.timestamp_s,
+                            p.features.len() as i64,
+                            p.features.specular_keypoints as i64,
+                            p.features.specular_fraction(),
+                            scores
+                        ],
+                    )
+                    .map_err(sql_err(&db_path, "writing feature statistics"))?;
+                let kps = Keypoints::from_xy(&p.features.colmap_keypoints());
+                let desc = Descriptors::from_f32(kind, dim, &p.features.descriptors)?;
+                // An image row without keypoints (added by another tool) is reused.
+                let existing = db.image_by_name(&p.name)?.map(|i| i.image_id);
+                db.write(|wr| {
+                    let id = match existing {
+                        Some(id) => id,
+                        None => wr.add_image(&p.name, camera_id)?,
+                    };
+                    wr.write_keypoints(id, &kps)?;
+                    wr.write_descriptors(id, &desc)
+                })?;
+            }
+            Ok(())
+        })
+        .map_err(|e| PipelineError::Camera(format!("cannot start the writer thread: {e}")))?;
+
+    let mut summary = ExtractSummary {
+        camera_id,
+        ..Default::default()
+    };
+    let mut progress = progress;
+    let mut failure = None;
+    for frame in source {
+        let frame = match frame {
+            Ok(f) => f,
+            Err(e) => {
+                failure = Some(PipelineError::from(e));
+                break;
+            }
+        };
+        summary.frames += 1;
+        let name = frame.image_name();
+        if done.contains(&name) {
+            summary.resumed += 1;
+            continue;
+        }
+        let t = Instant::now();
+        let gf = GrayFrame::new(frame.gray.width() as usize, frame.gray.height() as usize, frame.gray.as_raw())?;
+        let features = match extractor.extract(
+            &gf,
+            &MaskOptions {
+                valid: mask.as_deref(),
+                max_gray: job.max_gray,
+            },
+        ) {
+            Ok(f) => f,
+            Err(e) => {
+                failure = Some(e.into());
+                break;
+            }
+        };
+        summary.extract_seconds += t.elapsed().as_secs_f64();
+        summary.extracted += 1;
+        summary.keypoints += features.len() as u64;
+        summary.specular_keypoints += features.specular_keypoints as u64;
+        tracing::debug!(
+            "{name}: {} keypoints, {:.1}% specular",
+            features.len(),
+            100.0 * features.specular_fraction()
+        );
+        if tx
+            .send(Produced {
+                name,
+                frame_index: frame.index,
+                timestamp_s: frame.timestamp_s,
+                features,
+            })
+            .is_err()
+        {
+            break; // the writer failed; its error is reported below
+        }
+        if let Some(p) = progress.as_mut() {
+            p(summary.frames, summary.extracted);
+        }
+    }
+    drop(tx);
+    let written = writer.join().map_err(|_| PipelineError::WriterGone)?;
+    written?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    summary.seconds = start.elapsed().as_secs_f64();
+    let stats = open_stats(&job.database)?;
+    stats
+        .execute(
+            &format!("INSERT INTO {RUNS_TABLE} (model, input, frames, extracted, resumed, keypoints, specular_keypoints, specular_fraction, seconds) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)"),
+            params![
+                model_label,
+                job.input.display().to_string(),
+                summary.frames as i64,
+                summary.extracted as i64,
+                summary.resumed as i64,
+                summary.keypoints as i64,
+                summary.specular_keypoints as i64,
+                summary.specular_fraction(),
+                summary.seconds
+            ],
+        )
+        .map_err(sql_err(&job.database, "writing the run statistics"))?;
+    Ok(summary)
+}
+
+/// Per-image statistics as stored: (name, model, keypoints, specular keypoints).
+pub fn read_stats(database: &Path) -> Result<Vec<(String, String, u64, u64)>, PipelineError> {
+    let conn = Connection::open(database).map_err(sql_err(database, "opening"))?;
+    let exists: Option<String> = conn
+        .query_row(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name = ?1",
+            [STATS_TABLE],
+            |r| r.get(0),
+        )
+        .optional()
+        .map_err(sql_err(database, "reading the schema"))?;
+    if exists.is_none() {
+        return Ok(Vec::new());
+    }
+    let mut st = conn
+        .prepare(&format!("SELECT name, model, num_keypoints, num_specular FROM {STATS_TABLE} ORDER BY frame_index, name"))
+        .map_err(sql_err(database, "reading feature statistics"))?;
+    let rows = st
+        .query_map([], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as u64, r.get::<_, i64>(3)? as u64))
+        })
+        .map_err(sql_err(database, "reading feature statistics"))?;
+    rows.collect::<rusqlite::Result<_>>()
+        .map_err(sql_err(database, "reading feature statistics"))
+}

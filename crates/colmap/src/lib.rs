@@ -14,6 +14,7 @@ mod bytes;
 pub mod database;
 pub mod error;
 pub mod features;
+pub mod model;
 pub mod reconstruction;
 
 pub use database::{
@@ -25,6 +26,7 @@ pub use features::{
     DbCamera, DescriptorType, Descriptors, Keypoints, Matches, TwoViewConfig, TwoViewGeometry,
     PIXEL_CENTER_OFFSET,
 };
+pub use model::{detect_format, BinaryModelBytes, ModelFormat};
 pub use reconstruction::{
     Frame, Image, Point2D, Point3D, Reconstruction, Rig, SensorId, SensorType, TrackElement,
 };

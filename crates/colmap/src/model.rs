@@ -1,0 +1,1058 @@
+//! COLMAP model files: `cameras`, `images`, `points3D` (and `rigs`, `frames` when present) in the
+//! binary (`.bin`, little-endian) and text (`.txt`) formats, as COLMAP 4 reads and writes them.
+//!
+//! Readers check every count against the bytes that remain, every id reference and both
+//! directions of every observation; errors name the file, the record and the byte offset (binary)
+//! or line (text). Writers emit only registered images (like COLMAP) and always write
+//! `rigs`/`frames` too: COLMAP 3.x ignores those files and COLMAP 4 needs them to match the
+//! images, which [`Reconstruction::rigs_and_frames_for_writing`] guarantees. Text numbers use 17
+//! significant digits, so text models round-trip exactly. Each file is written to a temporary
+//! name and renamed, so an interrupted write never leaves a truncated model file.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Vector2, Vector3};
+
+use endosfm_geometry::{format_g17, Camera, CameraModelId, Rigid3};
+
+use crate::bytes::{ByteReader, PutLe};
+use crate::error::{Error, Result};
+use crate::reconstruction::{
+    Frame, Image, Point2D, Point3D, Reconstruction, Rig, SensorId, SensorType, TrackElement,
+};
+
+/// The on-disk flavour of a model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelFormat {
+    Binary,
+    Text,
+}
+
+/// The raw bytes of a binary model (what [`Reconstruction::from_binary_bytes`] parses; used by
+/// the fuzz targets). `rigs` and `frames` are optional, as on disk.
+#[derive(Debug, Clone, Default)]
+pub struct BinaryModelBytes<'a> {
+    pub cameras: &'a [u8],
+    pub images: &'a [u8],
+    pub points3d: &'a [u8],
+    pub rigs: Option<&'a [u8]>,
+    pub frames: Option<&'a [u8]>,
+}
+
+/// Which format the model in `dir` has: binary when `cameras.bin` exists, text when
+/// `cameras.txt` does; `None` otherwise.
+pub fn detect_format(dir: &Path) -> Option<ModelFormat> {
+    if dir.join("cameras.bin").is_file() {
+        Some(ModelFormat::Binary)
+    } else if dir.join("cameras.txt").is_file() {
+        Some(ModelFormat::Text)
+    } else {
+        None
+    }
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+fn read_optional(path: &Path) -> Result<Option<Vec<u8>>> {
+    match std::fs::read(path) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ));
+    std::fs::write(&tmp, data).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+impl Reconstruction {
+    /// Reads the model in `dir`, binary if `cameras.bin` exists, else text.
+    pub fn read(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        match detect_format(dir) {
+            Some(ModelFormat::Binary) => Self::read_binary(dir),
+            Some(ModelFormat::Text) => Self::read_text(dir),
+            None => Err(Error::io(
+                dir,
+                std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "no COLMAP model here (neither cameras.bin nor cameras.txt)",
+                ),
+            )),
+        }
+    }
+
+    /// Writes the model to `dir` (created if missing) in `format`.
+    pub fn write(&self, dir: impl AsRef<Path>, format: ModelFormat) -> Result<()> {
+        match format {
+            ModelFormat::Binary => self.write_binary(dir),
+            ModelFormat::Text => self.write_text(dir),
+        }
+    }
+
+    /// Reads `cameras.bin`, `images.bin`, `points3D.bin` (and `rigs.bin`, `frames.bin` if present).
+    pub fn read_binary(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        let cameras = read_file(&dir.join("cameras.bin"))?;
+        let images = read_file(&dir.join("images.bin"))?;
+        let points3d = read_file(&dir.join("points3D.bin"))?;
+        let rigs = read_optional(&dir.join("rigs.bin"))?;
+        let frames = read_optional(&dir.join("frames.bin"))?;
+        let bytes = BinaryModelBytes {
+            cameras: &cameras,
+            images: &images,
+            points3d: &points3d,
+            rigs: rigs.as_deref(),
+            frames: frames.as_deref(),
+        };
+        parse_binary(dir, &bytes)
+    }
+
+    /// Parses a binary model from memory; errors name files as if the model were in `dir`.
+    pub fn from_binary_bytes(dir: impl AsRef<Path>, bytes: &BinaryModelBytes<'_>) -> Result<Self> {
+        parse_binary(dir.as_ref(), bytes)
+    }
+
+    /// Writes `cameras.bin`, `images.bin`, `points3D.bin`, `rigs.bin`, `frames.bin` to `dir`.
+    pub fn write_binary(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let files = self.to_binary_files();
+        for (name, data) in files {
+            write_atomic(&dir.join(name), &data)?;
+        }
+        Ok(())
+    }
+
+    /// The five binary files, in memory.
+    pub fn to_binary_files(&self) -> Vec<(&'static str, Vec<u8>)> {
+        let (rigs, frames) = self.rigs_and_frames_for_writing();
+        let mut out = Vec::new();
+
+        let mut b = Vec::new();
+        b.put_u64(rigs.len() as u64);
+        for rig in rigs.values() {
+            b.put_u32(rig.rig_id);
+            let n = rig.ref_sensor.is_some() as u32 + rig.sensors.len() as u32;
+            b.put_u32(n);
+            if let Some(r) = rig.ref_sensor {
+                b.put_i32(r.sensor_type.id());
+                b.put_u32(r.id);
+            }
+            for (s, pose) in &rig.sensors {
+                b.put_i32(s.sensor_type.id());
+                b.put_u32(s.id);
+                b.put_u8(pose.is_some() as u8);
+                if let Some(p) = pose {
+                    put_pose(&mut b, p);
+                }
+            }
+        }
+        out.push(("rigs.bin", b));
+
+        let mut b = Vec::new();
+        b.put_u64(self.cameras.len() as u64);
+        for (&id, c) in &self.cameras {
+            b.put_u32(id);
+            b.put_i32(c.model.id());
+            b.put_u64(c.width);
+            b.put_u64(c.height);
+            for &p in &c.params {
+                b.put_f64(p);
+            }
+        }
+        out.push(("cameras.bin", b));
+
+        let mut b = Vec::new();
+        b.put_u64(frames.len() as u64);
+        for f in frames.values() {
+            b.put_u32(f.frame_id);
+            b.put_u32(f.rig_id);
+            put_pose(&mut b, &f.rig_from_world.unwrap_or_else(Rigid3::identity));
+            b.put_u32(f.data_ids.len() as u32);
+            for (s, id) in &f.data_ids {
+                b.put_i32(s.sensor_type.id());
+                b.put_u32(s.id);
+                b.put_u64(*id);
+            }
+        }
+        out.push(("frames.bin", b));
+
+        let mut b = Vec::new();
+        let registered: Vec<&Image> = self
+            .images()
+            .values()
+            .filter(|i| i.is_registered())
+            .collect();
+        b.put_u64(registered.len() as u64);
+        for image in registered {
+            b.put_u32(image.image_id);
+            put_pose(&mut b, image.cam_from_world.as_ref().expect("registered"));
+            b.put_u32(image.camera_id);
+            b.extend_from_slice(image.name.as_bytes());
+            b.put_u8(0);
+            b.put_u64(image.points2d.len() as u64);
+            for p in &image.points2d {
+                b.put_f64(p.xy.x);
+                b.put_f64(p.xy.y);
+                b.put_u64(p.point3d_id.unwrap_or(u64::MAX));
+            }
+        }
+        out.push(("images.bin", b));
+
+        let mut b = Vec::new();
+        b.put_u64(self.points3d().len() as u64);
+        for (&id, p) in self.points3d() {
+            b.put_u64(id);
+            for k in 0..3 {
+                b.put_f64(p.xyz[k]);
+            }
+            for k in 0..3 {
+                b.put_u8(p.color[k]);
+            }
+            b.put_f64(p.error);
+            b.put_u64(p.track.len() as u64);
+            for el in &p.track {
+                b.put_u32(el.image_id);
+                b.put_u32(el.point2d_idx);
+            }
+        }
+        out.push(("points3D.bin", b));
+        out
+    }
+
+    /// Reads `cameras.txt`, `images.txt`, `points3D.txt` (and `rigs.txt`, `frames.txt` if present).
+    pub fn read_text(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        let text = |name: &str| -> Result<(PathBuf, String)> {
+            let p = dir.join(name);
+            let bytes = read_file(&p)?;
+            let s = String::from_utf8(bytes).map_err(|e| {
+                Error::corrupt(
+                    &p,
+                    "file",
+                    e.utf8_error().valid_up_to() as u64,
+                    "not UTF-8 text",
+                )
+            })?;
+            Ok((p, s))
+        };
+        let optional = |name: &str| -> Result<Option<(PathBuf, String)>> {
+            if dir.join(name).is_file() {
+                text(name).map(Some)
+            } else {
+                Ok(None)
+            }
+        };
+        let cameras = text("cameras.txt")?;
+        let images = text("images.txt")?;
+        let points = text("points3D.txt")?;
+        let rigs = optional("rigs.txt")?;
+        let frames = optional("frames.txt")?;
+        parse_text(cameras, images, points, rigs, frames)
+    }
+
+    /// Writes `cameras.txt`, `images.txt`, `points3D.txt`, `rigs.txt`, `frames.txt` to `dir`.
+    pub fn write_text(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        for (name, data) in self.to_text_files() {
+            write_atomic(&dir.join(name), data.as_bytes())?;
+        }
+        Ok(())
+    }
+
+    /// The five text files, in memory.
+    pub fn to_text_files(&self) -> Vec<(&'static str, String)> {
+        let g = format_g17;
+        let pose = |s: &mut String, p: &Rigid3| {
+            let q = p.qvec_wxyz();
+            let t = p.tvec();
+            let _ = write!(
+                s,
+                "{} {} {} {} {} {} {}",
+                g(q[0]),
+                g(q[1]),
+                g(q[2]),
+                g(q[3]),
+                g(t[0]),
+                g(t[1]),
+                g(t[2])
+            );
+        };
+        let (rigs, frames) = self.rigs_and_frames_for_writing();
+        let mut out = Vec::new();
+
+        let mut s = String::new();
+        s.push_str("# Rig calib list with one line of data per calib:\n");
+        s.push_str("#   RIG_ID, NUM_SENSORS, REF_SENSOR_TYPE, REF_SENSOR_ID, SENSORS[] as (SENSOR_TYPE, SENSOR_ID, HAS_POSE, [QW, QX, QY, QZ, TX, TY, TZ])\n");
+        let _ = writeln!(s, "# Number of rigs: {}", rigs.len());
+        for rig in rigs.values() {
+            let n = rig.ref_sensor.is_some() as usize + rig.sensors.len();
+            let _ = write!(s, "{} {}", rig.rig_id, n);
+            if let Some(r) = rig.ref_sensor {
+                let _ = write!(s, " {} {}", r.sensor_type.name(), r.id);
+            }
+            for (sensor, p) in &rig.sensors {
+                let _ = write!(
+                    s,
+                    " {} {} {}",
+                    sensor.sensor_type.name(),
+                    sensor.id,
+                    p.is_some() as u8
+                );
+                if let Some(p) = p {
+                    s.push(' ');
+                    pose(&mut s, p);
+                }
+            }
+            s.push('\n');
+        }
+        out.push(("rigs.txt", s));
+
+        let mut s = String::new();
+        s.push_str("# Camera list with one line of data per camera:\n");
+        s.push_str("#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n");
+        let _ = writeln!(s, "# Number of cameras: {}", self.cameras.len());
+        for (id, c) in &self.cameras {
+            let _ = write!(s, "{id} {} {} {}", c.model.name(), c.width, c.height);
+            for &p in &c.params {
+                let _ = write!(s, " {}", g(p));
+            }
+            s.push('\n');
+        }
+        out.push(("cameras.txt", s));
+
+        let mut s = String::new();
+        s.push_str("# Frame list with one line of data per frame:\n");
+        s.push_str("#   FRAME_ID, RIG_ID, RIG_FROM_WORLD[QW, QX, QY, QZ, TX, TY, TZ], NUM_DATA_IDS, DATA_IDS[] as (SENSOR_TYPE, SENSOR_ID, DATA_ID)\n");
+        let _ = writeln!(s, "# Number of frames: {}", frames.len());
+        for f in frames.values() {
+            let _ = write!(s, "{} {} ", f.frame_id, f.rig_id);
+            pose(&mut s, &f.rig_from_world.unwrap_or_else(Rigid3::identity));
+            let _ = write!(s, " {}", f.data_ids.len());
+            for (sensor, id) in &f.data_ids {
+                let _ = write!(s, " {} {} {}", sensor.sensor_type.name(), sensor.id, id);
+            }
+            s.push('\n');
+        }
+        out.push(("frames.txt", s));
+
+        let mut s = String::new();
+        s.push_str("# Image list with two lines of data per image:\n");
+        s.push_str("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n");
+        s.push_str("#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
+        let registered: Vec<&Image> = self
+            .images()
+            .values()
+            .filter(|i| i.is_registered())
+            .collect();
+        let mean_obs = if registered.is_empty() {
+            0.0
+        } else {
+            registered.iter().map(|i| i.num_points3d()).sum::<usize>() as f64
+                / registered.len() as f64
+        };
+        let _ = writeln!(
+            s,
+            "# Number of images: {}, mean observations per image: {}",
+            registered.len(),
+            g(mean_obs)
+        );
+        for image in registered {
+            let _ = write!(s, "{} ", image.image_id);
+            pose(&mut s, image.cam_from_world.as_ref().expect("registered"));
+            let _ = writeln!(s, " {} {}", image.camera_id, image.name);
+            let mut first = true;
+            for p in &image.points2d {
+                if !first {
+                    s.push(' ');
+                }
+                first = false;
+                let id = p
+                    .point3d_id
+                    .map_or_else(|| "-1".to_string(), |v| v.to_string());
+                let _ = write!(s, "{} {} {}", g(p.xy.x), g(p.xy.y), id);
+            }
+            s.push('\n');
+        }
+        out.push(("images.txt", s));
+
+        let mut s = String::new();
+        s.push_str("# 3D point list with one line of data per point:\n");
+        s.push_str("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
+        let _ = writeln!(
+            s,
+            "# Number of points: {}, mean track length: {}",
+            self.points3d().len(),
+            g(self.mean_track_length())
+        );
+        for (id, p) in self.points3d() {
+            let _ = write!(
+                s,
+                "{id} {} {} {} {} {} {} {}",
+                g(p.xyz.x),
+                g(p.xyz.y),
+                g(p.xyz.z),
+                p.color[0],
+                p.color[1],
+                p.color[2],
+                g(p.error)
+            );
+            for el in &p.track {
+                let _ = write!(s, " {} {}", el.image_id, el.point2d_idx);
+            }
+            s.push('\n');
+        }
+        out.push(("points3D.txt", s));
+        out
+    }
+}
+
+fn put_pose(b: &mut Vec<u8>, p: &Rigid3) {
+    for v in p.qvec_wxyz() {
+        b.put_f64(v);
+    }
+    for v in p.tvec() {
+        b.put_f64(v);
+    }
+}
+
+fn read_pose(r: &mut ByteReader<'_>, what: &str) -> Result<Rigid3> {
+    let at = r.offset();
+    let mut q = [0.0; 4];
+    for v in &mut q {
+        *v = r.f64(what)?;
+    }
+    let mut t = [0.0; 3];
+    for v in &mut t {
+        *v = r.f64(what)?;
+    }
+    pose_from(q, t).map_err(|m| r.error_at(at, format!("{what}: {m}")))
+}
+
+fn pose_from(q: [f64; 4], t: [f64; 3]) -> std::result::Result<Rigid3, String> {
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !norm.is_finite() || norm < 1e-12 || t.iter().any(|v| !v.is_finite()) {
+        return Err(format!(
+            "invalid pose (quaternion {q:?}, translation {t:?})"
+        ));
+    }
+    Ok(rigid_from_colmap_exact(q, t))
+}
+
+/// Like [`Rigid3::from_colmap`] but keeps an already unit quaternion bit for bit (COLMAP stores
+/// what it reads without renormalising, so read-write cycles must not change the last digit).
+pub(crate) fn rigid_from_colmap_exact(q: [f64; 4], t: [f64; 3]) -> Rigid3 {
+    let quat = nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]);
+    if (quat.norm() - 1.0).abs() < 1e-12 {
+        Rigid3::new(
+            nalgebra::UnitQuaternion::new_unchecked(quat),
+            Vector3::new(t[0], t[1], t[2]),
+        )
+    } else {
+        Rigid3::from_colmap(q, t)
+    }
+}
+
+fn check_end(r: &ByteReader<'_>) -> Result<()> {
+    if r.is_empty() {
+        Ok(())
+    } else {
+        Err(r.error(format!(
+            "{} trailing bytes after the last record",
+            r.remaining()
+        )))
+    }
+}
+
+fn parse_binary(dir: &Path, bytes: &BinaryModelBytes<'_>) -> Result<Reconstruction> {
+    let mut rec = Reconstruction::new();
+
+    if let Some(data) = bytes.rigs {
+        let path = dir.join("rigs.bin");
+        let mut r = ByteReader::new(data, &path);
+        let n = r.count("number of rigs", 8)?;
+        for i in 0..n {
+            r.set_record("rig", i, n);
+            let rig_id = r.u32("rig_id")?;
+            let at = r.offset();
+            let num_sensors = r.u32("number of sensors")?;
+            if num_sensors as usize > r.remaining() / 8 {
+                return Err(r.error_at(
+                    at,
+                    format!("number of sensors {num_sensors} exceeds the remaining data"),
+                ));
+            }
+            let mut rig = Rig {
+                rig_id,
+                ref_sensor: None,
+                sensors: Vec::new(),
+            };
+            if num_sensors > 0 {
+                let t = r.i32("reference sensor type")?;
+                let id = r.u32("reference sensor id")?;
+                rig.ref_sensor = Some(SensorId {
+                    sensor_type: SensorType::from_id(t),
+                    id,
+                });
+            }
+            for _ in 1..num_sensors.max(1) {
+                let t = r.i32("sensor type")?;
+                let id = r.u32("sensor id")?;
+                let has_pose = r.u8("has_pose")?;
+                let pose = if has_pose != 0 {
+                    Some(read_pose(&mut r, "sensor_from_rig")?)
+                } else {
+                    None
+                };
+                rig.sensors.push((
+                    SensorId {
+                        sensor_type: SensorType::from_id(t),
+                        id,
+                    },
+                    pose,
+                ));
+            }
+            if rec.rigs.insert(rig_id, rig).is_some() {
+                return Err(r.error(format!("duplicate rig_id {rig_id}")));
+            }
+        }
+        check_end(&r)?;
+    }
+
+    let path = dir.join("cameras.bin");
+    let mut r = ByteReader::new(bytes.cameras, &path);
+    let n = r.count("number of cameras", 24)?;
+    for i in 0..n {
+        r.set_record("camera", i, n);
+        let start = r.offset();
+        let id = r.u32("camera_id")?;
+        let model_at = r.offset();
+        let model_id = r.i32("model")?;
+        let model = CameraModelId::from_id(model_id)
+            .ok_or_else(|| r.error_at(model_at, format!("unknown camera model id {model_id}")))?;
+        let width = r.u64("width")?;
+        let height = r.u64("height")?;
+        let mut params = Vec::with_capacity(model.num_params());
+        for _ in 0..model.num_params() {
+            params.push(r.f64("params")?);
+        }
+        let camera = Camera::new(model, width, height, params)
+            .map_err(|e| r.error_at(start, e.to_string()))?;
+        if rec.cameras.insert(id, camera).is_some() {
+            return Err(r.error_at(start, format!("duplicate camera_id {id}")));
+        }
+    }
+    check_end(&r)?;
+
+    if let Some(data) = bytes.frames {
+        let path = dir.join("frames.bin");
+        let mut r = ByteReader::new(data, &path);
+        let n = r.count("number of frames", 68)?;
+        for i in 0..n {
+            r.set_record("frame", i, n);
+            let start = r.offset();
+            let frame_id = r.u32("frame_id")?;
+            let rig_id = r.u32("rig_id")?;
+            let pose = read_pose(&mut r, "rig_from_world")?;
+            let at = r.offset();
+            let nd = r.u32("number of data ids")?;
+            if nd as usize > r.remaining() / 16 {
+                return Err(r.error_at(
+                    at,
+                    format!("number of data ids {nd} exceeds the remaining data"),
+                ));
+            }
+            let mut data_ids = Vec::with_capacity(nd as usize);
+            for _ in 0..nd {
+                let t = r.i32("sensor type")?;
+                let id = r.u32("sensor id")?;
+                let data_id = r.u64("data id")?;
+                data_ids.push((
+                    SensorId {
+                        sensor_type: SensorType::from_id(t),
+                        id,
+                    },
+                    data_id,
+                ));
+            }
+            if !rec.rigs.contains_key(&rig_id) {
+                return Err(r.error_at(
+                    start,
+                    format!("frame {frame_id} references rig {rig_id}, not in rigs.bin"),
+                ));
+            }
+            if rec
+                .frames
+                .insert(
+                    frame_id,
+                    Frame {
+                        frame_id,
+                        rig_id,
+                        rig_from_world: Some(pose),
+                        data_ids,
+                    },
+                )
+                .is_some()
+            {
+                return Err(r.error_at(start, format!("duplicate frame_id {frame_id}")));
+            }
+        }
+        check_end(&r)?;
+    }
+
+    let images_path = dir.join("images.bin");
+    let mut r = ByteReader::new(bytes.images, &images_path);
+    let n = r.count("number of images", 73)?;
+    let mut image_offsets = BTreeMap::new();
+    for i in 0..n {
+        r.set_record("image", i, n);
+        let start = r.offset();
+        let id = r.u32("image_id")?;
+        let pose = read_pose(&mut r, "cam_from_world")?;
+        let cam_at = r.offset();
+        let camera_id = r.u32("camera_id")?;
+        if !rec.cameras.contains_key(&camera_id) {
+            return Err(r.error_at(
+                cam_at,
+                format!("image {id} references camera {camera_id}, not in cameras.bin"),
+            ));
+        }
+        let name = r.cstring("name")?;
+        let np = r.count("number of 2D points", 24)?;
+        let mut points2d = Vec::with_capacity(np as usize);
+        for _ in 0..np {
+            let x = r.f64("x")?;
+            let y = r.f64("y")?;
+            let pid = r.u64("point3D_id")?;
+            points2d.push(Point2D {
+                xy: Vector2::new(x, y),
+                point3d_id: (pid != u64::MAX).then_some(pid),
+            });
+        }
+        if image_offsets.insert(id, (i, start)).is_some() {
+            return Err(r.error_at(start, format!("duplicate image_id {id}")));
+        }
+        rec.insert_image_unchecked(Image {
+            image_id: id,
+            camera_id,
+            name,
+            cam_from_world: Some(pose),
+            points2d,
+        });
+    }
+    check_end(&r)?;
+
+    let path = dir.join("points3D.bin");
+    let mut r = ByteReader::new(bytes.points3d, &path);
+    let n = r.count("number of 3D points", 51)?;
+    let mut links_seen: u64 = 0;
+    for i in 0..n {
+        r.set_record("3D point", i, n);
+        let start = r.offset();
+        let id = r.u64("point3D_id")?;
+        let mut xyz = Vector3::zeros();
+        for k in 0..3 {
+            xyz[k] = r.f64("xyz")?;
+        }
+        let mut color = [0u8; 3];
+        for c in &mut color {
+            *c = r.u8("rgb")?;
+        }
+        let error = r.f64("error")?;
+        let nt = r.count("track length", 8)?;
+        let mut track = Vec::with_capacity(nt as usize);
+        for _ in 0..nt {
+            let at = r.offset();
+            let image_id = r.u32("track image_id")?;
+            let point2d_idx = r.u32("track point2D_idx")?;
+            let linked = rec
+                .image(image_id)
+                .and_then(|im| im.points2d.get(point2d_idx as usize))
+                .is_some_and(|p| p.point3d_id == Some(id));
+            if !linked {
+                return Err(r.error_at(
+                    at,
+                    format!("3D point {id}: track element (image {image_id}, point2D {point2d_idx}) is not a 2D point of images.bin that references this point"),
+                ));
+            }
+            track.push(TrackElement {
+                image_id,
+                point2d_idx,
+            });
+        }
+        let mut sorted = track.clone();
+        sorted.sort_unstable();
+        if sorted.windows(2).any(|w| w[0] == w[1]) {
+            return Err(r.error_at(start, format!("3D point {id}: duplicate track element")));
+        }
+        links_seen += track.len() as u64;
+        if rec.point3d(id).is_some() {
+            return Err(r.error_at(start, format!("duplicate point3D_id {id}")));
+        }
+        rec.insert_point3d_unchecked(
+            id,
+            Point3D {
+                xyz,
+                color,
+                error,
+                track,
+            },
+        );
+    }
+    check_end(&r)?;
+
+    // Every track element links back (checked above); links without a track element remain.
+    let total_links: u64 = rec.images().values().map(|i| i.num_points3d() as u64).sum();
+    if total_links != links_seen {
+        for (id, image) in rec.images() {
+            for (idx, p) in image.points2d.iter().enumerate() {
+                if let Some(pid) = p.point3d_id {
+                    let in_track = rec.point3d(pid).is_some_and(|pt| {
+                        pt.track
+                            .iter()
+                            .any(|e| e.image_id == *id && e.point2d_idx as usize == idx)
+                    });
+                    if !in_track {
+                        let (i, off) = image_offsets[id];
+                        return Err(Error::corrupt(
+                            &images_path,
+                            format!("image {} of {} (image_id {id})", i + 1, image_offsets.len()),
+                            off,
+                            format!("2D point {idx} references 3D point {pid}, which points3D.bin does not list it in"),
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    Ok(rec)
+}
+
+struct Lines<'a> {
+    path: &'a Path,
+    iter: std::iter::Enumerate<std::str::Lines<'a>>,
+}
+
+impl<'a> Lines<'a> {
+    fn new(path: &'a Path, text: &'a str) -> Self {
+        Lines {
+            path,
+            iter: text.lines().enumerate(),
+        }
+    }
+    /// Next non-empty, non-comment line with its 1-based number.
+    fn next_data(&mut self) -> Option<(usize, &'a str)> {
+        for (i, l) in self.iter.by_ref() {
+            let t = l.trim();
+            if !t.is_empty() && !t.starts_with('#') {
+                return Some((i + 1, t));
+            }
+        }
+        None
+    }
+    /// The very next line (images.txt's 2D-point line may be empty).
+    fn next_raw(&mut self) -> Option<(usize, &'a str)> {
+        self.iter.next().map(|(i, l)| (i + 1, l.trim()))
+    }
+}
+
+struct Tokens<'a> {
+    path: &'a Path,
+    line: usize,
+    record: String,
+    it: std::str::SplitWhitespace<'a>,
+}
+
+impl<'a> Tokens<'a> {
+    fn err(&self, m: impl Into<String>) -> Error {
+        Error::text(self.path, self.line, self.record.clone(), m)
+    }
+    fn next_str(&mut self, what: &str) -> Result<&'a str> {
+        self.it
+            .next()
+            .ok_or_else(|| self.err(format!("missing {what}")))
+    }
+    fn parse<T: std::str::FromStr>(&mut self, what: &str) -> Result<T> {
+        let s = self.next_str(what)?;
+        s.parse().map_err(|_| self.err(format!("bad {what} '{s}'")))
+    }
+    fn pose(&mut self, what: &str) -> Result<Rigid3> {
+        let mut q = [0.0; 4];
+        for v in &mut q {
+            *v = self.parse(what)?;
+        }
+        let mut t = [0.0; 3];
+        for v in &mut t {
+            *v = self.parse(what)?;
+        }
+        pose_from(q, t).map_err(|m| self.err(format!("{what}: {m}")))
+    }
+    fn sensor(&mut self) -> Result<SensorId> {
+        let t = self.next_str("sensor type")?;
+        let sensor_type =
+            SensorType::from_name(t).ok_or_else(|| self.err(format!("bad sensor type '{t}'")))?;
+        Ok(SensorId {
+            sensor_type,
+            id: self.parse("sensor id")?,
+        })
+    }
+    fn end(&mut self) -> Result<()> {
+        match self.it.next() {
+            None => Ok(()),
+            Some(t) => Err(self.err(format!("unexpected extra value '{t}'"))),
+        }
+    }
+}
+
+fn tokens<'a>(path: &'a Path, line: usize, record: String, text: &'a str) -> Tokens<'a> {
+    Tokens {
+        path,
+        line,
+        record,
+        it: text.split_whitespace(),
+    }
+}
+
+type TextFile = (PathBuf, String);
+
+fn parse_text(
+    cameras: TextFile,
+    images: TextFile,
+    points: TextFile,
+    rigs: Option<TextFile>,
+    frames: Option<TextFile>,
+) -> Result<Reconstruction> {
+    let mut rec = Reconstruction::new();
+    if let Some((path, text)) = &rigs {
+        let mut lines = Lines::new(path, text);
+        while let Some((ln, l)) = lines.next_data() {
+            let mut t = tokens(lines.path, ln, "rig".into(), l);
+            let rig_id: u32 = t.parse("RIG_ID")?;
+            t.record = format!("rig {rig_id}");
+            let n: u32 = t.parse("NUM_SENSORS")?;
+            let mut rig = Rig {
+                rig_id,
+                ref_sensor: None,
+                sensors: Vec::new(),
+            };
+            if n > 0 {
+                rig.ref_sensor = Some(t.sensor()?);
+            }
+            for _ in 1..n.max(1) {
+                let s = t.sensor()?;
+                let has: u8 = t.parse("HAS_POSE")?;
+                let pose = if has != 0 {
+                    Some(t.pose("sensor_from_rig")?)
+                } else {
+                    None
+                };
+                rig.sensors.push((s, pose));
+            }
+            t.end()?;
+            if rec.rigs.insert(rig_id, rig).is_some() {
+                return Err(t.err(format!("duplicate rig id {rig_id}")));
+            }
+        }
+    }
+
+    let (path, text) = &cameras;
+    let mut lines = Lines::new(path, text);
+    while let Some((ln, l)) = lines.next_data() {
+        let mut t = tokens(path, ln, "camera".into(), l);
+        let id: u32 = t.parse("CAMERA_ID")?;
+        t.record = format!("camera {id}");
+        let model_name = t.next_str("MODEL")?;
+        let model: CameraModelId = model_name
+            .parse()
+            .map_err(|_| t.err(format!("unknown camera model '{model_name}'")))?;
+        let width: u64 = t.parse("WIDTH")?;
+        let height: u64 = t.parse("HEIGHT")?;
+        let mut params = Vec::new();
+        for _ in 0..model.num_params() {
+            params.push(t.parse::<f64>("PARAMS")?);
+        }
+        t.end()?;
+        let camera = Camera::new(model, width, height, params).map_err(|e| t.err(e.to_string()))?;
+        if rec.cameras.insert(id, camera).is_some() {
+            return Err(t.err(format!("duplicate camera id {id}")));
+        }
+    }
+
+    if let Some((path, text)) = &frames {
+        let mut lines = Lines::new(path, text);
+        while let Some((ln, l)) = lines.next_data() {
+            let mut t = tokens(path, ln, "frame".into(), l);
+            let frame_id: u32 = t.parse("FRAME_ID")?;
+            t.record = format!("frame {frame_id}");
+            let rig_id: u32 = t.parse("RIG_ID")?;
+            let pose = t.pose("RIG_FROM_WORLD")?;
+            let n: u32 = t.parse("NUM_DATA_IDS")?;
+            let mut data_ids = Vec::new();
+            for _ in 0..n {
+                let s = t.sensor()?;
+                data_ids.push((s, t.parse::<u64>("DATA_ID")?));
+            }
+            t.end()?;
+            if !rec.rigs.contains_key(&rig_id) {
+                return Err(t.err(format!("rig {rig_id} is not in rigs.txt")));
+            }
+            if rec
+                .frames
+                .insert(
+                    frame_id,
+                    Frame {
+                        frame_id,
+                        rig_id,
+                        rig_from_world: Some(pose),
+                        data_ids,
+                    },
+                )
+                .is_some()
+            {
+                return Err(t.err(format!("duplicate frame id {frame_id}")));
+            }
+        }
+    }
+
+    let (path, text) = &images;
+    let mut lines = Lines::new(path, text);
+    let mut image_lines = BTreeMap::new();
+    while let Some((ln, l)) = lines.next_data() {
+        let mut t = tokens(path, ln, "image".into(), l);
+        let id: u32 = t.parse("IMAGE_ID")?;
+        t.record = format!("image {id}");
+        let pose = t.pose("QW QX QY QZ TX TY TZ")?;
+        let camera_id: u32 = t.parse("CAMERA_ID")?;
+        // The name is the rest of the line (it may contain spaces).
+        let name = l.split_whitespace().nth(9).map(|_| {
+            let mut rest = l;
+            for _ in 0..9 {
+                rest = rest.trim_start();
+                rest = &rest[rest.find(char::is_whitespace).unwrap_or(rest.len())..];
+            }
+            rest.trim().to_string()
+        });
+        let name = name.ok_or_else(|| t.err("missing NAME"))?;
+        if !rec.cameras.contains_key(&camera_id) {
+            return Err(t.err(format!("camera {camera_id} is not in cameras.txt")));
+        }
+        let (pln, pl) = lines.next_raw().unwrap_or((ln + 1, ""));
+        let mut t = tokens(path, pln, format!("2D points of image {id}"), pl);
+        let mut points2d = Vec::new();
+        while let Some(xs) = t.it.next() {
+            let x: f64 = xs.parse().map_err(|_| t.err(format!("bad X '{xs}'")))?;
+            let y: f64 = t.parse("Y")?;
+            let pid: i64 = t.parse("POINT3D_ID")?;
+            let point3d_id = match pid {
+                -1 => None,
+                p if p >= 0 => Some(p as u64),
+                p => return Err(t.err(format!("bad POINT3D_ID {p}"))),
+            };
+            points2d.push(Point2D {
+                xy: Vector2::new(x, y),
+                point3d_id,
+            });
+        }
+        if image_lines.insert(id, ln).is_some() {
+            return Err(Error::text(
+                path,
+                ln,
+                format!("image {id}"),
+                "duplicate image id",
+            ));
+        }
+        rec.insert_image_unchecked(Image {
+            image_id: id,
+            camera_id,
+            name,
+            cam_from_world: Some(pose),
+            points2d,
+        });
+    }
+
+    let (ppath, text) = &points;
+    let mut lines = Lines::new(ppath, text);
+    let mut links_seen = 0u64;
+    while let Some((ln, l)) = lines.next_data() {
+        let mut t = tokens(ppath, ln, "3D point".into(), l);
+        let id: u64 = t.parse("POINT3D_ID")?;
+        t.record = format!("3D point {id}");
+        let xyz = Vector3::new(t.parse("X")?, t.parse("Y")?, t.parse("Z")?);
+        let color = [t.parse("R")?, t.parse("G")?, t.parse("B")?];
+        let error: f64 = t.parse("ERROR")?;
+        let mut track = Vec::new();
+        while let Some(s) = t.it.next() {
+            let image_id: u32 = s
+                .parse()
+                .map_err(|_| t.err(format!("bad IMAGE_ID '{s}'")))?;
+            let point2d_idx: u32 = t.parse("POINT2D_IDX")?;
+            let linked = rec
+                .image(image_id)
+                .and_then(|im| im.points2d.get(point2d_idx as usize))
+                .is_some_and(|p| p.point3d_id == Some(id));
+            if !linked
+                || track.contains(&TrackElement {
+                    image_id,
+                    point2d_idx,
+                })
+            {
+                return Err(t.err(format!(
+                    "track element (image {image_id}, point2D {point2d_idx}) is duplicated or not a 2D point of images.txt that references this point"
+                )));
+            }
+            track.push(TrackElement {
+                image_id,
+                point2d_idx,
+            });
+        }
+        if rec.point3d(id).is_some() {
+            return Err(t.err("duplicate 3D point id"));
+        }
+        links_seen += track.len() as u64;
+        rec.insert_point3d_unchecked(
+            id,
+            Point3D {
+                xyz,
+                color,
+                error,
+                track,
+            },
+        );
+    }
+    let total_links: u64 = rec.images().values().map(|i| i.num_points3d() as u64).sum();
+    if total_links != links_seen {
+        for (id, image) in rec.images() {
+            for (idx, p) in image.points2d.iter().enumerate() {
+                if let Some(pid) = p.point3d_id {
+                    if !rec.point3d(pid).is_some_and(|pt| {
+                        pt.track
+                            .iter()
+                            .any(|e| e.image_id == *id && e.point2d_idx as usize == idx)
+                    }) {
+                        return Err(Error::text(
+                            path,
+                            image_lines[id] + 1,
+                            format!("2D points of image {id}"),
+                            format!("2D point {idx} references 3D point {pid}, which points3D.txt does not list it in"),
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    Ok(rec)
+}
+
+#[cfg(test)]
+mod tests;

@@ -27,7 +27,11 @@ fn centre_error(est: &BaProblem, truth: &BaProblem) -> f64 {
     let b = centres(truth);
     let s = Sim3::umeyama(&a, &b, true).expect("alignment");
     let len = (b[0] - b[b.len() - 1]).norm();
-    a.iter().zip(&b).map(|(x, y)| (s.transform_point(x) - y).norm()).fold(0.0, f64::max) / len
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (s.transform_point(x) - y).norm())
+        .fold(0.0, f64::max)
+        / len
 }
 
 fn max_rel_param_error(est: &BaProblem, truth: &BaProblem) -> f64 {
@@ -35,7 +39,11 @@ fn max_rel_param_error(est: &BaProblem, truth: &BaProblem) -> f64 {
     for (c, t) in est.cameras.iter().zip(&truth.cameras) {
         for (i, (a, b)) in c.params.iter().zip(&t.params).enumerate() {
             let name = c.model.param_names()[i];
-            let scale = if matches!(name, "f" | "fx" | "fy" | "cx" | "cy") { b.abs() } else { 1.0 };
+            let scale = if matches!(name, "f" | "fx" | "fy" | "cx" | "cy") {
+                b.abs()
+            } else {
+                1.0
+            };
             m = m.max((a - b).abs() / scale);
         }
     }

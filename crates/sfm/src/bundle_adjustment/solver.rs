@@ -72,7 +72,9 @@ impl BlockPattern {
     #[inline]
     fn offset(&self, a: u32, b: u32) -> usize {
         let col = &self.cols[b as usize];
-        let i = col.binary_search_by_key(&a, |&(r, _)| r).expect("pair in pattern");
+        let i = col
+            .binary_search_by_key(&a, |&(r, _)| r)
+            .expect("pair in pattern");
         col[i].1
     }
 }
@@ -123,7 +125,11 @@ fn skew_mul_cols(a: &nalgebra::Matrix2x3<f64>, v: &Vector3<f64>) -> [[f64; 2]; 3
     // Columns of A·(−[v]×): d(exp(δθ)·v)/dδθ = −[v]×.
     let m = nalgebra::Matrix3::new(0.0, v.z, -v.y, -v.z, 0.0, v.x, v.y, -v.x, 0.0);
     let p = a * m;
-    [[p[(0, 0)], p[(1, 0)]], [p[(0, 1)], p[(1, 1)]], [p[(0, 2)], p[(1, 2)]]]
+    [
+        [p[(0, 0)], p[(1, 0)]],
+        [p[(0, 1)], p[(1, 1)]],
+        [p[(0, 2)], p[(1, 2)]],
+    ]
 }
 
 /// Evaluates one residual with Jacobians; None if the projection is invalid.
@@ -195,8 +201,13 @@ impl Setup {
                 continue;
             }
             let img = &problem.images[o.image];
-            if residual_sq(&problem.cameras[img.camera], &img.cam_from_world, &problem.points[o.point], &o.uv)
-                .is_none()
+            if residual_sq(
+                &problem.cameras[img.camera],
+                &img.cam_from_world,
+                &problem.points[o.point],
+                &o.uv,
+            )
+            .is_none()
             {
                 dropped += 1;
                 continue;
@@ -265,7 +276,10 @@ impl Setup {
         for i in 0..n_img {
             if img_used[i] && image_state[i] == BlockState::Variable && pose_mask[i] != [true; 6] {
                 image_block[i] = blocks.len() as u32;
-                blocks.push(Block { offset: nc, size: 6 });
+                blocks.push(Block {
+                    offset: nc,
+                    size: 6,
+                });
                 nc += 6;
             }
         }
@@ -287,7 +301,10 @@ impl Setup {
                 continue;
             }
             camera_block[c] = blocks.len() as u32;
-            blocks.push(Block { offset: nc, size: idx.len() });
+            blocks.push(Block {
+                offset: nc,
+                size: idx.len(),
+            });
             nc += idx.len();
             nint = nint.max(idx.len());
             camera_int[c] = idx;
@@ -386,7 +403,10 @@ impl Setup {
             pcols.push(v);
         }
         drop(cols);
-        let pattern = BlockPattern { cols: pcols, num_values };
+        let pattern = BlockPattern {
+            cols: pcols,
+            num_values,
+        };
 
         let linear_solver = match options.solver.linear_solver {
             LinearSolverType::Auto => {
@@ -461,7 +481,10 @@ impl Setup {
     /// Number of contiguous point chunks for reductions: fixed by the problem, not the machine.
     fn num_chunks(&self) -> usize {
         let bytes = 8 * (self.pattern.num_values + self.nc).max(1);
-        (32usize << 20).div_ceil(bytes).clamp(2, 8).min(self.pts.len().max(1))
+        (32usize << 20)
+            .div_ceil(bytes)
+            .clamp(2, 8)
+            .min(self.pts.len().max(1))
     }
 
     fn chunk_len(&self) -> usize {
@@ -492,7 +515,11 @@ fn build_sparse(blocks: &[Block], pattern: &BlockPattern, nc: usize) -> Result<F
     let pattern = SymbolicSparseColMat::new_checked(nc, nc, col_ptr, None, row_idx);
     let symbolic = SymbolicLlt::try_new(pattern.as_ref(), Side::Lower)
         .map_err(|e| BaError::Symbolic(format!("{e:?}")))?;
-    Ok(Factor::Sparse { pattern, src, symbolic })
+    Ok(Factor::Sparse {
+        pattern,
+        src,
+        symbolic,
+    })
 }
 
 /// Working buffers of one solve.
@@ -514,7 +541,11 @@ struct Solver<'a> {
 impl<'a> Solver<'a> {
     fn new(setup: &'a Setup, loss: LossFunction) -> Self {
         let n = setup.res.len();
-        let dense = if setup.factor_is_dense() { Mat::zeros(setup.nc, setup.nc) } else { Mat::zeros(0, 0) };
+        let dense = if setup.factor_is_dense() {
+            Mat::zeros(setup.nc, setup.nc)
+        } else {
+            Mat::zeros(0, 0)
+        };
         Self {
             setup,
             loss,
@@ -565,7 +596,9 @@ impl<'a> Solver<'a> {
         let nint = s.nint.max(1);
         let stride = 2 * s.nint;
         let jint_chunks: Vec<&mut [f64]> = if stride == 0 {
-            (0..s.res.len().div_ceil(RES_CHUNK)).map(|_| &mut [][..]).collect()
+            (0..s.res.len().div_ceil(RES_CHUNK))
+                .map(|_| &mut [][..])
+                .collect()
         } else {
             self.jint.chunks_mut(RES_CHUNK * stride).collect()
         };
@@ -579,7 +612,11 @@ impl<'a> Solver<'a> {
                 let mut tmp = [0.0f64; 32];
                 for (k, (r, j)) in rs.iter().zip(js.iter_mut()).enumerate() {
                     let idx = &s.camera_int[r.camera as usize];
-                    let jint_k = if r.int_block != NONE { &mut tmp[..2 * idx.len()] } else { &mut tmp[..0] };
+                    let jint_k = if r.int_block != NONE {
+                        &mut tmp[..2 * idx.len()]
+                    } else {
+                        &mut tmp[..0]
+                    };
                     let int_idx: &[usize] = if r.int_block != NONE { idx } else { &[] };
                     let sq = eval_jac(
                         &st.cameras[r.camera as usize],
@@ -660,7 +697,8 @@ impl<'a> Solver<'a> {
                         for a in 0..3 {
                             gp[a] += jk.jpt[a][0] * jk.r[0] + jk.jpt[a][1] * jk.r[1];
                             for b in 0..3 {
-                                v[a][b] += jk.jpt[a][0] * jk.jpt[b][0] + jk.jpt[a][1] * jk.jpt[b][1];
+                                v[a][b] +=
+                                    jk.jpt[a][0] * jk.jpt[b][0] + jk.jpt[a][1] * jk.jpt[b][1];
                             }
                         }
                         if r.pose_block != NONE {
@@ -736,7 +774,11 @@ impl<'a> Solver<'a> {
 
     /// Solves the damped normal equations by Schur elimination. Returns the step (camera side
     /// then variable point slots) and the model cost decrease, or None on a numerical failure.
-    fn solve_step(&mut self, radius: f64, opts: &super::problem::SolverOptions) -> Option<(Vec<f64>, f64)> {
+    fn solve_step(
+        &mut self,
+        radius: f64,
+        opts: &super::problem::SolverOptions,
+    ) -> Option<(Vec<f64>, f64)> {
         let s = self.setup;
         let nc = s.nc;
         let nv = s.pattern.num_values;
@@ -798,14 +840,16 @@ impl<'a> Solver<'a> {
                                 let off = s.pattern.offset(ib, pb);
                                 for a in 0..n {
                                     for b in 0..6 {
-                                        sv[off + a * 6 + b] += ji[2 * a] * jk.jpose[b][0] + ji[2 * a + 1] * jk.jpose[b][1];
+                                        sv[off + a * 6 + b] += ji[2 * a] * jk.jpose[b][0]
+                                            + ji[2 * a + 1] * jk.jpose[b][1];
                                     }
                                 }
                             } else {
                                 let off = s.pattern.offset(pb, ib);
                                 for a in 0..6 {
                                     for b in 0..n {
-                                        sv[off + a * n + b] += jk.jpose[a][0] * ji[2 * b] + jk.jpose[a][1] * ji[2 * b + 1];
+                                        sv[off + a * n + b] += jk.jpose[a][0] * ji[2 * b]
+                                            + jk.jpose[a][1] * ji[2 * b + 1];
                                     }
                                 }
                             }
@@ -828,13 +872,15 @@ impl<'a> Solver<'a> {
                             if is_pose {
                                 for a in 0..6 {
                                     for c in 0..3 {
-                                        w[a][c] += jk.jpose[a][0] * jk.jpt[c][0] + jk.jpose[a][1] * jk.jpt[c][1];
+                                        w[a][c] += jk.jpose[a][0] * jk.jpt[c][0]
+                                            + jk.jpose[a][1] * jk.jpt[c][1];
                                     }
                                 }
                             } else {
                                 for a in 0..s.blocks[blk as usize].size {
                                     for c in 0..3 {
-                                        w[a][c] += ji[2 * a] * jk.jpt[c][0] + ji[2 * a + 1] * jk.jpt[c][1];
+                                        w[a][c] +=
+                                            ji[2 * a] * jk.jpt[c][0] + ji[2 * a + 1] * jk.jpt[c][1];
                                     }
                                 }
                             }
@@ -864,12 +910,15 @@ impl<'a> Solver<'a> {
                         let mut za = [[0.0; 3]; 16];
                         for a in 0..n {
                             for c in 0..3 {
-                                za[a][c] = w[a][0] * vinv[(0, c)] + w[a][1] * vinv[(1, c)] + w[a][2] * vinv[(2, c)];
+                                za[a][c] = w[a][0] * vinv[(0, c)]
+                                    + w[a][1] * vinv[(1, c)]
+                                    + w[a][2] * vinv[(2, c)];
                             }
                         }
                         let o = s.blocks[*blk as usize].offset;
                         for a in 0..n {
-                            rhs[o + a] += za[a][0] * p.gp[0] + za[a][1] * p.gp[1] + za[a][2] * p.gp[2];
+                            rhs[o + a] +=
+                                za[a][0] * p.gp[0] + za[a][1] * p.gp[1] + za[a][2] * p.gp[2];
                         }
                         z.push(za);
                     }
@@ -882,7 +931,9 @@ impl<'a> Solver<'a> {
                             for a in 0..na {
                                 let row = &mut sv[off + a * nb..off + (a + 1) * nb];
                                 for (b, dst) in row.iter_mut().enumerate() {
-                                    *dst -= za[a][0] * wbv[b][0] + za[a][1] * wbv[b][1] + za[a][2] * wbv[b][2];
+                                    *dst -= za[a][0] * wbv[b][0]
+                                        + za[a][1] * wbv[b][1]
+                                        + za[a][2] * wbv[b][2];
                                 }
                             }
                         }
@@ -896,14 +947,16 @@ impl<'a> Solver<'a> {
         // swap_remove moved the last chunk to 0; keep a fixed summation order regardless.
         {
             let rest = &parts;
-            sv.par_chunks_mut(1 << 14).enumerate().for_each(|(ci, dst)| {
-                let base = ci << 14;
-                for p in rest {
-                    for (i, d) in dst.iter_mut().enumerate() {
-                        *d += p.0[base + i];
+            sv.par_chunks_mut(1 << 14)
+                .enumerate()
+                .for_each(|(ci, dst)| {
+                    let base = ci << 14;
+                    for p in rest {
+                        for (i, d) in dst.iter_mut().enumerate() {
+                            *d += p.0[base + i];
+                        }
                     }
-                }
-            });
+                });
             for p in rest {
                 for i in 0..nc {
                     rhs[i] += p.1[i];
@@ -915,7 +968,8 @@ impl<'a> Solver<'a> {
             let off = s.pattern.offset(b as u32, b as u32);
             for a in 0..bl.size {
                 let i = bl.offset + a;
-                sv[off + a * bl.size + a] += Self::damping(self.diag_c[i], self.scale_c[i], radius, min_d, max_d);
+                sv[off + a * bl.size + a] +=
+                    Self::damping(self.diag_c[i], self.scale_c[i], radius, min_d, max_d);
             }
         }
         for &m in &s.masked {
@@ -945,10 +999,15 @@ impl<'a> Solver<'a> {
                     let llt = m.as_ref().llt(Side::Lower).ok()?;
                     llt.solve_in_place(MatMut::from_column_major_slice_mut(&mut dc, nc, 1));
                 }
-                Factor::Sparse { pattern, src, symbolic } => {
+                Factor::Sparse {
+                    pattern,
+                    src,
+                    symbolic,
+                } => {
                     let vals: Vec<f64> = src.par_iter().map(|&i| sv[i]).collect();
                     let a = SparseColMatRef::new(pattern.as_ref(), &vals);
-                    let llt = SparseLlt::try_new_with_symbolic(symbolic.clone(), a, Side::Lower).ok()?;
+                    let llt =
+                        SparseLlt::try_new_with_symbolic(symbolic.clone(), a, Side::Lower).ok()?;
                     llt.solve_in_place(MatMut::from_column_major_slice_mut(&mut dc, nc, 1));
                 }
             }
@@ -971,7 +1030,13 @@ impl<'a> Solver<'a> {
                     let mut jc: Vec<[f64; 2]> = Vec::new();
                     let mut t = [0.0; 3];
                     for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
-                        let v = Self::camera_jdelta(s, &jac[k], &jint[k * stride..(k + 1) * stride], &s.res[k], dc_ref);
+                        let v = Self::camera_jdelta(
+                            s,
+                            &jac[k],
+                            &jint[k * stride..(k + 1) * stride],
+                            &s.res[k],
+                            dc_ref,
+                        );
                         jc.push(v);
                         for a in 0..3 {
                             t[a] += jac[k].jpt[a][0] * v[0] + jac[k].jpt[a][1] * v[1];
@@ -984,7 +1049,8 @@ impl<'a> Solver<'a> {
                             t[a] += p.gp[a];
                         }
                         for a in 0..3 {
-                            d[a] = -(p.vinv[a][0] * t[0] + p.vinv[a][1] * t[1] + p.vinv[a][2] * t[2]);
+                            d[a] =
+                                -(p.vinv[a][0] * t[0] + p.vinv[a][1] * t[1] + p.vinv[a][2] * t[2]);
                         }
                         out.extend_from_slice(&d);
                     }
@@ -995,7 +1061,8 @@ impl<'a> Solver<'a> {
                             v[0] += jk.jpt[a][0] * d[a];
                             v[1] += jk.jpt[a][1] * d[a];
                         }
-                        model -= v[0] * jk.r[0] + v[1] * jk.r[1] + 0.5 * (v[0] * v[0] + v[1] * v[1]);
+                        model -=
+                            v[0] * jk.r[0] + v[1] * jk.r[1] + 0.5 * (v[0] * v[0] + v[1] * v[1]);
                     }
                 }
                 (lo, out, model)
@@ -1088,7 +1155,10 @@ impl Setup {
         }
         for (c, &b) in self.camera_block.iter().enumerate() {
             if b != NONE {
-                n += self.camera_int[c].iter().map(|&i| st.cameras[c].params[i].powi(2)).sum::<f64>();
+                n += self.camera_int[c]
+                    .iter()
+                    .map(|&i| st.cameras[c].params[i].powi(2))
+                    .sum::<f64>();
             }
         }
         for (j, &v) in self.pt_var.iter().enumerate() {
@@ -1119,7 +1189,11 @@ pub fn solve(
     let opts = &options.solver;
     let setup = Setup::new(problem, selection, options)?;
     let mut state = State {
-        poses: problem.images.iter().map(|i| i.cam_from_world.clone()).collect(),
+        poses: problem
+            .images
+            .iter()
+            .map(|i| i.cam_from_world.clone())
+            .collect(),
         points: problem.points.clone(),
         cameras: problem.cameras.clone(),
     };
@@ -1215,7 +1289,8 @@ pub fn solve(
             state = candidate;
             summary.successful_steps += 1;
             cost = solver.linearize(&state).unwrap_or(new_cost);
-            radius = (radius / (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).min(opts.max_trust_region_radius);
+            radius = (radius / (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3)))
+                .min(opts.max_trust_region_radius);
             decrease_factor = 2.0;
         } else {
             summary.unsuccessful_steps += 1;
@@ -1225,7 +1300,11 @@ pub fn solve(
     summary.termination = termination;
     summary.final_cost = cost;
     let loop_time = t_loop.elapsed().as_secs_f64();
-    summary.time_per_iteration_s = if summary.iterations > 0 { loop_time / summary.iterations as f64 } else { 0.0 };
+    summary.time_per_iteration_s = if summary.iterations > 0 {
+        loop_time / summary.iterations as f64
+    } else {
+        0.0
+    };
     for (i, img) in problem.images.iter_mut().enumerate() {
         img.cam_from_world = state.poses[i].clone();
     }
@@ -1233,4 +1312,182 @@ pub fn solve(
     problem.cameras = state.cameras;
     summary.total_time_s = t0.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundle_adjustment::synthetic::{generate, SyntheticSpec};
+    use endosfm_geometry::CameraModelId;
+
+    /// Raw residuals (trivial loss) of every residual block at `st`.
+    fn residuals(s: &Setup, st: &State) -> Vec<f64> {
+        let mut out = Vec::new();
+        for r in &s.res {
+            let img = &st.poses[r.image as usize];
+            let p = img.transform_point(&st.points[r.point as usize]);
+            let uv = st.cameras[r.camera as usize].project(&p).unwrap();
+            out.push(uv.x - r.uv.x);
+            out.push(uv.y - r.uv.y);
+        }
+        out
+    }
+
+    fn state_of(p: &BaProblem) -> State {
+        State {
+            poses: p.images.iter().map(|i| i.cam_from_world).collect(),
+            points: p.points.clone(),
+            cameras: p.cameras.clone(),
+        }
+    }
+
+    /// Dense Jacobian (rows: residuals; columns: camera side then point slots) from the solver's
+    /// per-residual storage.
+    fn dense_jacobian(solver: &Solver, s: &Setup) -> Vec<Vec<f64>> {
+        let n = s.nc + 3 * s.n_var_pts;
+        let mut rows = vec![vec![0.0; n]; 2 * s.res.len()];
+        for (j, w) in s.pt_ptr.windows(2).enumerate() {
+            for k in w[0]..w[1] {
+                let r = &s.res[k];
+                let jk = &solver.jac[k];
+                for d in 0..2 {
+                    let row = &mut rows[2 * k + d];
+                    if r.pose_block != NONE {
+                        let o = s.blocks[r.pose_block as usize].offset;
+                        for c in 0..6 {
+                            row[o + c] = jk.jpose[c][d];
+                        }
+                    }
+                    if r.int_block != NONE {
+                        let bl = s.blocks[r.int_block as usize];
+                        let ji = &solver.jint[k * 2 * s.nint..];
+                        for c in 0..bl.size {
+                            row[bl.offset + c] = ji[2 * c + d];
+                        }
+                    }
+                    if s.pt_var[j] != NONE {
+                        let o = s.nc + 3 * s.pt_var[j] as usize;
+                        for c in 0..3 {
+                            row[o + c] = jk.jpt[c][d];
+                        }
+                    }
+                }
+            }
+        }
+        rows
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences_for_every_model() {
+        let models = [
+            CameraModelId::SimplePinhole,
+            CameraModelId::Pinhole,
+            CameraModelId::SimpleRadial,
+            CameraModelId::Radial,
+            CameraModelId::OpenCv,
+            CameraModelId::OpenCvFisheye,
+            CameraModelId::FullOpenCv,
+        ];
+        for model in models {
+            let spec = SyntheticSpec {
+                num_images: 4,
+                num_points: 12,
+                min_obs: 2,
+                max_obs: 4,
+                model,
+                shared_camera: false,
+                seed: 3,
+                ..Default::default()
+            };
+            let problem = generate(&spec).initial;
+            let options = BaOptions {
+                refine_principal_point: true,
+                gauge: Gauge::Unfixed,
+                ..Default::default()
+            };
+            let sel = BaSelection::global(&problem);
+            let setup = Setup::new(&problem, &sel, &options).unwrap();
+            let st = state_of(&problem);
+            let mut solver = Solver::new(&setup, LossFunction::Trivial);
+            solver.linearize(&st).unwrap();
+            let jac = dense_jacobian(&solver, &setup);
+            let n = setup.nc + 3 * setup.n_var_pts;
+            assert_eq!(n, 4 * (6 + model.num_params()) + 36);
+            let mut worst = 0.0f64;
+            for col in 0..n {
+                let mut d = vec![0.0; n];
+                let h = 1e-6;
+                d[col] = h;
+                let rp = residuals(&setup, &setup.apply(&st, &d));
+                d[col] = -h;
+                let rm = residuals(&setup, &setup.apply(&st, &d));
+                for row in 0..rp.len() {
+                    let fd = (rp[row] - rm[row]) / (2.0 * h);
+                    let an = jac[row][col];
+                    let err = (fd - an).abs() / (1.0 + fd.abs().max(an.abs()));
+                    worst = worst.max(err);
+                    assert!(
+                        err < 1e-5,
+                        "{model}: column {col} row {row}: analytic {an} vs numeric {fd}"
+                    );
+                }
+            }
+            assert!(worst < 1e-5);
+        }
+    }
+
+    #[test]
+    fn robust_gradient_matches_finite_difference_of_cost() {
+        let spec = SyntheticSpec {
+            num_images: 5,
+            num_points: 30,
+            min_obs: 2,
+            max_obs: 5,
+            outlier_fraction: 0.2,
+            perturbation: 0.3,
+            seed: 5,
+            ..Default::default()
+        };
+        let problem = generate(&spec).initial;
+        for loss in [
+            LossFunction::Huber { scale: 2.0 },
+            LossFunction::SoftL1 { scale: 1.5 },
+            LossFunction::Cauchy { scale: 3.0 },
+        ] {
+            let options = BaOptions {
+                gauge: Gauge::TwoImages,
+                loss,
+                ..Default::default()
+            };
+            let sel = BaSelection::global(&problem);
+            let setup = Setup::new(&problem, &sel, &options).unwrap();
+            assert_eq!(setup.masked.len(), 1, "scale coordinate fixed");
+            let st = state_of(&problem);
+            let mut solver = Solver::new(&setup, loss);
+            let cost = solver.linearize(&st).unwrap();
+            assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
+            let mut grad = solver.gc.clone();
+            for (j, p) in solver.pdata.iter().enumerate() {
+                if setup.pt_var[j] != NONE {
+                    grad.extend_from_slice(&p.gp);
+                }
+            }
+            let n = grad.len();
+            for col in 0..n {
+                let mut d = vec![0.0; n];
+                let h = 1e-6;
+                d[col] = h;
+                let cp = solver.cost(&setup.apply(&st, &d)).unwrap();
+                d[col] = -h;
+                let cm = solver.cost(&setup.apply(&st, &d)).unwrap();
+                let fd = (cp - cm) / (2.0 * h);
+                let expected = if setup.masked.contains(&col) { 0.0 } else { fd };
+                assert!(
+                    (grad[col] - expected).abs() < 1e-4 * (1.0 + fd.abs()),
+                    "{loss:?} column {col}: analytic {} vs numeric {fd}",
+                    grad[col]
+                );
+            }
+        }
+    }
 }

@@ -14,6 +14,7 @@
 pub mod error;
 pub mod folder;
 pub mod imgproc;
+pub mod mask;
 pub mod options;
 pub mod probe;
 pub mod select;
@@ -23,6 +24,10 @@ pub mod tools;
 
 pub use error::{Result, VideoError};
 pub use folder::natural_cmp;
+pub use mask::{
+    mask_iou, save_gray_png, Circle, EndoscopeMask, MaskAccumulator, MaskOptions, MaskOrigin,
+    MaskShape,
+};
 pub use options::{parse_time, CropRect, DecodeOptions, FrameGeometry};
 pub use probe::{probe, VideoInfo};
 pub use select::{

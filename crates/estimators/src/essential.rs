@@ -1,0 +1,468 @@
+//! Essential matrices from unit bearing vectors: the five-point minimal solver and the linear
+//! N-point solver, plus [`EssentialEstimator`] for [`crate::LoRansac`].
+//!
+//! The five-point solver follows Stewénius, Engels and Nistér (2006): the nine epipolar rows of five
+//! correspondences leave a four-dimensional null space `E = xX + yY + zZ + W`; the ten cubic
+//! constraints `det E = 0` and `2 E Eᵀ E − tr(E Eᵀ) E = 0` are reduced by Gauss-Jordan elimination
+//! and the real solutions are the real eigenvalues of the 10x10 action matrix of `x`.
+//! Working on rays instead of normalised image points makes it valid for any central camera.
+
+use nalgebra::{Matrix3, SMatrix, Vector3};
+
+use crate::linalg::{epipolar_row, mat3_from_row_major, right_singular_vectors_9};
+use crate::ransac::Estimator;
+use crate::BearingPair;
+
+type Lin = [f64; 4];
+type Quad = [f64; 10];
+type Cubic = [f64; 20];
+
+/// Exponents (x, y, z) of the cubic monomial basis; the last ten are the quadratic basis and also
+/// the basis of the quotient ring used for the action matrix.
+const CUBIC_EXP: [(u8, u8, u8); 20] = [
+    (3, 0, 0),
+    (2, 1, 0),
+    (2, 0, 1),
+    (1, 2, 0),
+    (1, 1, 1),
+    (1, 0, 2),
+    (0, 3, 0),
+    (0, 2, 1),
+    (0, 1, 2),
+    (0, 0, 3),
+    (2, 0, 0),
+    (1, 1, 0),
+    (1, 0, 1),
+    (0, 2, 0),
+    (0, 1, 1),
+    (0, 0, 2),
+    (1, 0, 0),
+    (0, 1, 0),
+    (0, 0, 1),
+    (0, 0, 0),
+];
+const LIN_EXP: [(u8, u8, u8); 4] = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)];
+
+const fn cubic_index(e: (u8, u8, u8)) -> usize {
+    let mut i = 0;
+    while i < 20 {
+        let c = CUBIC_EXP[i];
+        if c.0 == e.0 && c.1 == e.1 && c.2 == e.2 {
+            return i;
+        }
+        i += 1;
+    }
+    panic!("monomial outside the cubic basis")
+}
+
+/// lin × lin → index into the quadratic basis.
+const LL: [[usize; 4]; 4] = {
+    let mut t = [[0usize; 4]; 4];
+    let mut i = 0;
+    while i < 4 {
+        let mut j = 0;
+        while j < 4 {
+            let a = LIN_EXP[i];
+            let b = LIN_EXP[j];
+            t[i][j] = cubic_index((a.0 + b.0, a.1 + b.1, a.2 + b.2)) - 10;
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
+/// quad × lin → index into the cubic basis.
+const QL: [[usize; 4]; 10] = {
+    let mut t = [[0usize; 4]; 10];
+    let mut i = 0;
+    while i < 10 {
+        let mut j = 0;
+        while j < 4 {
+            let a = CUBIC_EXP[i + 10];
+            let b = LIN_EXP[j];
+            t[i][j] = cubic_index((a.0 + b.0, a.1 + b.1, a.2 + b.2));
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
+fn mul_ll(a: &Lin, b: &Lin) -> Quad {
+    let mut q = [0.0; 10];
+    for i in 0..4 {
+        for j in 0..4 {
+            q[LL[i][j]] += a[i] * b[j];
+        }
+    }
+    q
+}
+
+fn mul_ql(a: &Quad, b: &Lin) -> Cubic {
+    let mut c = [0.0; 20];
+    for i in 0..10 {
+        if a[i] == 0.0 {
+            continue;
+        }
+        for j in 0..4 {
+            c[QL[i][j]] += a[i] * b[j];
+        }
+    }
+    c
+}
+
+fn add_assign<const N: usize>(a: &mut [f64; N], b: &[f64; N], s: f64) {
+    for i in 0..N {
+        a[i] += s * b[i];
+    }
+}
+
+/// All essential matrices (up to ten, Frobenius-normalised) consistent with five ray pairs.
+///
+/// Returns an empty vector for degenerate configurations (e.g. repeated or collinear samples).
+pub fn essential_five_point(x1: &[Vector3<f64>; 5], x2: &[Vector3<f64>; 5]) -> Vec<Matrix3<f64>> {
+    let rows: Vec<[f64; 9]> = (0..5).map(|i| epipolar_row(&x1[i], &x2[i])).collect();
+    let Some(v) = right_singular_vectors_9(&rows) else {
+        return Vec::new();
+    };
+    let basis = [v[0], v[1], v[2], v[3]];
+    // E entries as linear polynomials in (x, y, z, 1).
+    let mut e = [[[0.0f64; 4]; 3]; 3];
+    for r in 0..3 {
+        for c in 0..3 {
+            for (k, b) in basis.iter().enumerate() {
+                e[r][c][k] = b[3 * r + c];
+            }
+        }
+    }
+    // E Eᵀ (quadratic).
+    let mut eet = [[[0.0f64; 10]; 3]; 3];
+    for i in 0..3 {
+        for j in i..3 {
+            let mut q = [0.0; 10];
+            for k in 0..3 {
+                add_assign(&mut q, &mul_ll(&e[i][k], &e[j][k]), 1.0);
+            }
+            eet[i][j] = q;
+            eet[j][i] = q;
+        }
+    }
+    let mut trace = [0.0; 10];
+    for (i, row) in eet.iter().enumerate() {
+        add_assign(&mut trace, &row[i], 1.0);
+    }
+    // A = 2 E Eᵀ − tr(E Eᵀ) I, then the nine constraints A E = 0.
+    let mut a = eet;
+    for (i, row) in a.iter_mut().enumerate() {
+        for q in row.iter_mut() {
+            for v in q.iter_mut() {
+                *v *= 2.0;
+            }
+        }
+        add_assign(&mut row[i], &trace, -1.0);
+    }
+    let mut m = SMatrix::<f64, 10, 20>::zeros();
+    for i in 0..3 {
+        for j in 0..3 {
+            let mut c = [0.0; 20];
+            for k in 0..3 {
+                add_assign(&mut c, &mul_ql(&a[i][k], &e[k][j]), 1.0);
+            }
+            for (col, val) in c.iter().enumerate() {
+                m[(3 * i + j, col)] = *val;
+            }
+        }
+    }
+    // det E by cofactor expansion along the third row.
+    let minor = |r0: usize, c0: usize, r1: usize, c1: usize| -> Quad {
+        let mut q = mul_ll(&e[r0][c0], &e[r1][c1]);
+        add_assign(&mut q, &mul_ll(&e[r0][c1], &e[r1][c0]), -1.0);
+        q
+    };
+    let mut det = mul_ql(&minor(0, 1, 1, 2), &e[2][0]);
+    add_assign(&mut det, &mul_ql(&minor(0, 2, 1, 0), &e[2][1]), 1.0);
+    add_assign(&mut det, &mul_ql(&minor(0, 0, 1, 1), &e[2][2]), 1.0);
+    for (col, val) in det.iter().enumerate() {
+        m[(9, col)] = *val;
+    }
+
+    // Gauss-Jordan: express the ten cubic monomials in the quotient basis.
+    let lead = m.fixed_view::<10, 10>(0, 0).into_owned();
+    let rest = m.fixed_view::<10, 10>(0, 10).into_owned();
+    let Some(reduced) = lead.lu().solve(&rest) else {
+        return Vec::new();
+    };
+    if !reduced.iter().all(|v| v.is_finite()) {
+        return Vec::new();
+    }
+    // Action matrix of x on the basis [x², xy, xz, y², yz, z², x, y, z, 1].
+    let mut action = SMatrix::<f64, 10, 10>::zeros();
+    for i in 0..6 {
+        for j in 0..10 {
+            action[(i, j)] = -reduced[(i, j)];
+        }
+    }
+    action[(6, 0)] = 1.0;
+    action[(7, 1)] = 1.0;
+    action[(8, 2)] = 1.0;
+    action[(9, 6)] = 1.0;
+
+    let Some(schur) = nalgebra::linalg::Schur::try_new(action, f64::EPSILON, 1000) else {
+        return Vec::new();
+    };
+    let eigenvalues = schur.complex_eigenvalues();
+    let mut out = Vec::new();
+    for lambda in eigenvalues.iter() {
+        if lambda.im.abs() > 1e-8 * (1.0 + lambda.re.abs()) {
+            continue;
+        }
+        let Some(vec) = eigenvector_by_inverse_iteration(&action, lambda.re) else {
+            continue;
+        };
+        if vec[9].abs() < 1e-12 * vec.norm() {
+            continue;
+        }
+        let vec = vec / vec[9];
+        let (x, y, z) = (vec[6], vec[7], vec[8]);
+        let ev = basis[0] * x + basis[1] * y + basis[2] * z + basis[3];
+        let em = mat3_from_row_major(&ev);
+        let n = em.norm();
+        if n > 0.0 && n.is_finite() {
+            out.push(em / n);
+        }
+    }
+    out
+}
+
+/// Eigenvector of `m` for the (real, simple) eigenvalue `lambda`.
+fn eigenvector_by_inverse_iteration(
+    m: &SMatrix<f64, 10, 10>,
+    lambda: f64,
+) -> Option<SMatrix<f64, 10, 1>> {
+    // A tiny relative shift keeps the LU factorisation regular without hurting convergence.
+    let shift = lambda + 1e-10 * (1.0 + lambda.abs());
+    let mut a = *m;
+    for i in 0..10 {
+        a[(i, i)] -= shift;
+    }
+    let lu = a.lu();
+    let mut v = SMatrix::<f64, 10, 1>::from_element(1.0);
+    for _ in 0..3 {
+        let w = lu.solve(&v)?;
+        let n = w.norm();
+        if !n.is_finite() || n == 0.0 {
+            return None;
+        }
+        v = w / n;
+    }
+    Some(v)
+}
+
+/// Least-squares essential matrix from eight or more ray pairs, projected onto the essential
+/// manifold (singular values 1, 1, 0). `None` if fewer than eight pairs or degenerate.
+pub fn essential_linear(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Option<Matrix3<f64>> {
+    if x1.len() < 8 || x1.len() != x2.len() {
+        return None;
+    }
+    let rows: Vec<[f64; 9]> = x1.iter().zip(x2).map(|(a, b)| epipolar_row(a, b)).collect();
+    let v = right_singular_vectors_9(&rows)?;
+    let e = mat3_from_row_major(&v[0]);
+    project_to_essential(&e)
+}
+
+/// Closest essential matrix (Frobenius) up to scale: singular values (1, 1, 0).
+pub fn project_to_essential(e: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let svd = e.try_svd(true, true, f64::EPSILON, 200)?;
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut s = svd.singular_values;
+    // nalgebra sorts singular values in descending order for 3x3.
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
+    let mut d = Matrix3::zeros();
+    d[(idx[0], idx[0])] = 1.0;
+    d[(idx[1], idx[1])] = 1.0;
+    s[idx[2]] = 0.0;
+    let out = u * d * v_t;
+    let n = out.norm();
+    (n > 0.0 && n.is_finite()).then(|| out / n)
+}
+
+/// Squared angular epipolar error of a ray pair under `e`: the mean of the squared sines of the
+/// angles between each ray and its epipolar plane. Multiply the square root by a focal length to
+/// get an error comparable to pixels at the image centre.
+pub fn angular_epipolar_error_sq(e: &Matrix3<f64>, x1: &Vector3<f64>, x2: &Vector3<f64>) -> f64 {
+    let ex1 = e * x1;
+    let etx2 = e.tr_mul(x2);
+    let c = x2.dot(&ex1);
+    let n2 = ex1.norm_squared();
+    let n1 = etx2.norm_squared();
+    if n1 == 0.0 || n2 == 0.0 {
+        return f64::INFINITY;
+    }
+    0.5 * c * c * (1.0 / n1 + 1.0 / n2)
+}
+
+/// [`Estimator`] for essential matrices on [`BearingPair`]s; residuals are
+/// [`angular_epipolar_error_sq`] (radians²), so the RANSAC threshold is `(pixels / focal)²`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EssentialEstimator;
+
+impl Estimator for EssentialEstimator {
+    type Datum = BearingPair;
+    type Model = Matrix3<f64>;
+
+    fn min_samples(&self) -> usize {
+        5
+    }
+
+    fn estimate(&self, samples: &[BearingPair]) -> Vec<Matrix3<f64>> {
+        match samples.len() {
+            0..=4 => Vec::new(),
+            5..=7 => {
+                let x1: [Vector3<f64>; 5] = std::array::from_fn(|i| samples[i].x1);
+                let x2: [Vector3<f64>; 5] = std::array::from_fn(|i| samples[i].x2);
+                essential_five_point(&x1, &x2)
+            }
+            _ => {
+                let x1: Vec<_> = samples.iter().map(|s| s.x1).collect();
+                let x2: Vec<_> = samples.iter().map(|s| s.x2).collect();
+                essential_linear(&x1, &x2).into_iter().collect()
+            }
+        }
+    }
+
+    fn residual(&self, model: &Matrix3<f64>, datum: &BearingPair) -> f64 {
+        angular_epipolar_error_sq(model, &datum.x1, &datum.x2)
+    }
+
+    fn is_valid(&self, d: &BearingPair) -> bool {
+        d.x1.iter().chain(d.x2.iter()).all(|v| v.is_finite())
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, UnitQuaternion};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A random scene: relative pose and `n` exact ray pairs (points in front of both cameras,
+    /// optionally wide-angle so that some rays have z <= 0 as with a fisheye lens).
+    pub(crate) fn synthetic_pair(
+        seed: u64,
+        n: usize,
+        wide: bool,
+    ) -> (UnitQuaternion<f64>, Vector3<f64>, Vec<BearingPair>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        let angle = rng.random_range(0.05..0.5);
+        let r = UnitQuaternion::from_scaled_axis(axis.normalize() * angle);
+        let t = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-0.5..0.5),
+        )
+        .normalize();
+        let mut pairs = Vec::with_capacity(n);
+        while pairs.len() < n {
+            // Points around camera 1; a wide field of view includes points beside and behind.
+            let p = if wide {
+                let dir = Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-0.3..1.0),
+                );
+                dir.normalize() * rng.random_range(2.0..8.0)
+            } else {
+                Vector3::new(
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(3.0..8.0),
+                )
+            };
+            let q = r * p + t;
+            if !wide && q.z < 0.5 {
+                continue;
+            }
+            pairs.push(BearingPair::new(p, q));
+        }
+        (r, t, pairs)
+    }
+
+    pub(crate) fn essential_from_pose(r: &UnitQuaternion<f64>, t: &Vector3<f64>) -> Matrix3<f64> {
+        let e = crate::linalg::skew(t) * r.to_rotation_matrix().into_inner();
+        e / e.norm()
+    }
+
+    fn distance_up_to_sign(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+        (a - b).norm().min((a + b).norm())
+    }
+
+    #[test]
+    fn five_point_recovers_exact_essential() {
+        for seed in 0..50 {
+            let wide = seed % 2 == 1;
+            let (r, t, pairs) = synthetic_pair(seed, 5, wide);
+            let x1: [Vector3<f64>; 5] = std::array::from_fn(|i| pairs[i].x1);
+            let x2: [Vector3<f64>; 5] = std::array::from_fn(|i| pairs[i].x2);
+            let sols = essential_five_point(&x1, &x2);
+            assert!(!sols.is_empty() && sols.len() <= 10, "seed {seed}");
+            let truth = essential_from_pose(&r, &t);
+            let best = sols
+                .iter()
+                .map(|e| distance_up_to_sign(e, &truth))
+                .fold(f64::INFINITY, f64::min);
+            assert!(best < 1e-9, "seed {seed}: best {best}");
+            // Every returned solution satisfies the five epipolar constraints.
+            for e in &sols {
+                for i in 0..5 {
+                    assert!(x2[i].dot(&(e * x1[i])).abs() < 1e-9);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn linear_recovers_exact_essential() {
+        let (r, t, pairs) = synthetic_pair(7, 30, true);
+        let x1: Vec<_> = pairs.iter().map(|p| p.x1).collect();
+        let x2: Vec<_> = pairs.iter().map(|p| p.x2).collect();
+        let e = essential_linear(&x1, &x2).unwrap();
+        assert!(distance_up_to_sign(&e, &essential_from_pose(&r, &t)) < 1e-10);
+        assert!(essential_linear(&x1[..7], &x2[..7]).is_none());
+    }
+
+    #[test]
+    fn degenerate_samples_do_not_panic() {
+        let x = Vector3::new(0.0, 0.0, 1.0);
+        let sols = essential_five_point(&[x; 5], &[x; 5]);
+        for e in sols {
+            assert!(e.iter().all(|v| v.is_finite()));
+        }
+        let nan = Vector3::new(f64::NAN, 0.0, 1.0);
+        let sols = essential_five_point(&[nan; 5], &[x; 5]);
+        assert!(sols.iter().all(|e| e.iter().all(|v| v.is_finite())));
+    }
+
+    #[test]
+    fn angular_error_matches_geometry() {
+        // Pure translation along x: epipolar planes contain the x axis. A ray in camera 2 tilted by
+        // a known angle out of its epipolar plane has exactly that sine as error.
+        let e = essential_from_pose(&UnitQuaternion::identity(), &Vector3::x());
+        let x1 = Vector3::new(0.0, 0.0, 1.0);
+        let a = 0.01f64;
+        let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), a);
+        let x2 = rot * x1;
+        let err = angular_epipolar_error_sq(&e, &x1, &x2);
+        // Both rays are off their epipolar planes by sin(a)·cos(0)…: the plane through the x axis
+        // and x1 is y = 0 in both frames; x2 has y = sin(a), x1 has y = 0 for plane of x2.
+        let expected = 0.5 * (a.sin().powi(2) + a.sin().powi(2));
+        assert!((err - expected).abs() < 1e-15, "{err} vs {expected}");
+    }
+}

@@ -1,0 +1,394 @@
+//! A generic, seeded LO-RANSAC.
+//!
+//! Hypotheses come from random minimal samples; each is scored with MSAC (truncated squared
+//! residuals), which ranks models more stably than plain inlier counts. Whenever a new best model
+//! appears, local optimisation re-estimates it from all its inliers (non-minimal solver) until the
+//! score stops improving (Chum et al., "Locally optimized RANSAC"). The number of iterations follows
+//! the usual confidence bound `log(1 - p) / log(1 - wᵐ)` on the best inlier ratio `w`.
+//! Sampling uses ChaCha8 seeded by [`RansacOptions::seed`], so results are reproducible.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// A model family that RANSAC can fit: a minimal solver, a non-minimal solver and a residual.
+pub trait Estimator {
+    /// One observation (e.g. a correspondence).
+    type Datum: Clone;
+    /// A fitted model.
+    type Model: Clone;
+
+    /// Number of data in a minimal sample.
+    fn min_samples(&self) -> usize;
+
+    /// All models consistent with `samples` (minimal when `samples.len() == min_samples()`,
+    /// least squares otherwise). Degenerate samples give an empty vector, never a panic.
+    fn estimate(&self, samples: &[Self::Datum]) -> Vec<Self::Model>;
+
+    /// Squared residual of one datum (same unit as [`RansacOptions::max_error`] squared).
+    fn residual(&self, model: &Self::Model, datum: &Self::Datum) -> f64;
+
+    /// Whether a datum can be used at all (finite coordinates); invalid data are an error.
+    fn is_valid(&self, _datum: &Self::Datum) -> bool {
+        true
+    }
+
+    /// Minimum number of inliers for the non-minimal re-estimation of local optimisation.
+    fn min_nonminimal_samples(&self) -> usize {
+        self.min_samples()
+    }
+}
+
+/// RANSAC settings. Defaults follow COLMAP and the paper: confidence 0.9999.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RansacOptions {
+    /// Inlier threshold on the (unsquared) residual.
+    pub max_error: f64,
+    /// Probability of having drawn at least one all-inlier sample when stopping.
+    pub confidence: f64,
+    /// Lower bound on the iteration count.
+    pub min_iterations: usize,
+    /// Upper bound on the iteration count.
+    pub max_iterations: usize,
+    /// Maximum number of re-estimation rounds per local optimisation.
+    pub local_iterations: usize,
+    /// Seed of the sampler.
+    pub seed: u64,
+}
+
+impl Default for RansacOptions {
+    fn default() -> Self {
+        Self {
+            max_error: 1.0,
+            confidence: 0.9999,
+            min_iterations: 20,
+            max_iterations: 10_000,
+            local_iterations: 10,
+            seed: 0,
+        }
+    }
+}
+
+/// The best model found, its inliers and bookkeeping.
+#[derive(Debug, Clone)]
+pub struct RansacReport<M> {
+    /// Best model by MSAC score.
+    pub model: M,
+    /// `inliers[i]`: residual of datum `i` within the threshold.
+    pub inliers: Vec<bool>,
+    /// Number of `true` entries in `inliers`.
+    pub num_inliers: usize,
+    /// Hypothesis iterations run.
+    pub iterations: usize,
+    /// MSAC score (lower is better).
+    pub score: f64,
+}
+
+/// Why RANSAC produced no model.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RansacError {
+    /// Fewer data than a minimal sample.
+    #[error("RANSAC needs at least {needed} data, got {got}")]
+    NotEnoughData {
+        /// Minimal sample size.
+        needed: usize,
+        /// Data given.
+        got: usize,
+    },
+    /// A datum with non-finite coordinates.
+    #[error("datum {index} is not finite")]
+    InvalidDatum {
+        /// Index of the offending datum.
+        index: usize,
+    },
+    /// Option out of range.
+    #[error("invalid RANSAC option: {0}")]
+    InvalidOptions(&'static str),
+    /// Every sample was degenerate; no model has a minimal set of inliers.
+    #[error("no model found (degenerate data)")]
+    NoModel,
+}
+
+/// LO-RANSAC over an [`Estimator`].
+#[derive(Debug, Clone)]
+pub struct LoRansac<E> {
+    /// The model family.
+    pub estimator: E,
+    /// Settings.
+    pub options: RansacOptions,
+}
+
+/// Iterations needed so that an all-inlier minimal sample was drawn with probability `confidence`.
+pub fn required_iterations(inlier_ratio: f64, min_samples: usize, confidence: f64) -> usize {
+    if inlier_ratio >= 1.0 {
+        return 1;
+    }
+    let p_good = inlier_ratio.powi(min_samples as i32);
+    if p_good <= 0.0 {
+        return usize::MAX;
+    }
+    let denom = (1.0 - p_good).ln();
+    if denom >= 0.0 {
+        return usize::MAX;
+    }
+    let n = ((1.0 - confidence).ln() / denom).ceil();
+    if n.is_finite() && n >= 0.0 {
+        n.min(usize::MAX as f64 / 2.0) as usize
+    } else {
+        usize::MAX
+    }
+}
+
+impl<E: Estimator> LoRansac<E> {
+    /// A RANSAC with the given estimator and options.
+    pub fn new(estimator: E, options: RansacOptions) -> Self {
+        Self { estimator, options }
+    }
+
+    /// MSAC score of `model`, stopping early once it exceeds `bound`.
+    fn score(&self, model: &E::Model, data: &[E::Datum], t2: f64, bound: f64) -> f64 {
+        let mut s = 0.0;
+        for d in data {
+            let r = self.estimator.residual(model, d);
+            s += if r < t2 { r } else { t2 };
+            if s > bound {
+                return f64::INFINITY;
+            }
+        }
+        s
+    }
+
+    fn inliers(&self, model: &E::Model, data: &[E::Datum], t2: f64) -> (Vec<bool>, usize) {
+        let mask: Vec<bool> = data
+            .iter()
+            .map(|d| self.estimator.residual(model, d) <= t2)
+            .collect();
+        let n = mask.iter().filter(|&&b| b).count();
+        (mask, n)
+    }
+
+    /// Re-estimates from inliers while the score improves.
+    fn local_optimize(
+        &self,
+        mut model: E::Model,
+        mut score: f64,
+        data: &[E::Datum],
+        t2: f64,
+        buffer: &mut Vec<E::Datum>,
+    ) -> (E::Model, f64) {
+        for _ in 0..self.options.local_iterations {
+            buffer.clear();
+            buffer.extend(
+                data.iter()
+                    .filter(|d| self.estimator.residual(&model, d) <= t2)
+                    .cloned(),
+            );
+            if buffer.len() < self.estimator.min_nonminimal_samples().max(1)
+                || buffer.len() <= self.estimator.min_samples()
+            {
+                break;
+            }
+            let mut improved = false;
+            for candidate in self.estimator.estimate(buffer) {
+                let s = self.score(&candidate, data, t2, score);
+                if s < score {
+                    score = s;
+                    model = candidate;
+                    improved = true;
+                }
+            }
+            if !improved {
+                break;
+            }
+        }
+        (model, score)
+    }
+
+    /// Runs RANSAC on `data`.
+    pub fn run(&self, data: &[E::Datum]) -> Result<RansacReport<E::Model>, RansacError> {
+        let m = self.estimator.min_samples();
+        let o = &self.options;
+        if !(o.max_error > 0.0 && o.max_error.is_finite()) {
+            return Err(RansacError::InvalidOptions(
+                "max_error must be positive and finite",
+            ));
+        }
+        if !(o.confidence > 0.0 && o.confidence < 1.0) {
+            return Err(RansacError::InvalidOptions("confidence must be in (0, 1)"));
+        }
+        if o.max_iterations == 0 || o.min_iterations > o.max_iterations {
+            return Err(RansacError::InvalidOptions(
+                "need 0 < max_iterations and min_iterations <= max_iterations",
+            ));
+        }
+        if data.len() < m {
+            return Err(RansacError::NotEnoughData {
+                needed: m,
+                got: data.len(),
+            });
+        }
+        if let Some(index) = data.iter().position(|d| !self.estimator.is_valid(d)) {
+            return Err(RansacError::InvalidDatum { index });
+        }
+        let t2 = o.max_error * o.max_error;
+        let n = data.len();
+        let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+        let mut sample: Vec<E::Datum> = Vec::with_capacity(m);
+        let mut buffer: Vec<E::Datum> = Vec::new();
+        let mut best: Option<(E::Model, f64)> = None;
+        let mut max_iter = o.max_iterations;
+        let mut iterations = 0;
+        while iterations < max_iter.max(o.min_iterations) && iterations < o.max_iterations {
+            iterations += 1;
+            sample.clear();
+            sample.extend(
+                rand::seq::index::sample(&mut rng, n, m)
+                    .into_iter()
+                    .map(|i| data[i].clone()),
+            );
+            for model in self.estimator.estimate(&sample) {
+                let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
+                let s = self.score(&model, data, t2, bound);
+                if s < bound {
+                    let (model, s) = self.local_optimize(model, s, data, t2, &mut buffer);
+                    let (_, count) = self.inliers(&model, data, t2);
+                    best = Some((model, s));
+                    let w = count as f64 / n as f64;
+                    max_iter = required_iterations(w, m, o.confidence).min(o.max_iterations);
+                }
+            }
+        }
+        let (model, score) = best.ok_or(RansacError::NoModel)?;
+        let (inliers, num_inliers) = self.inliers(&model, data, t2);
+        if num_inliers < m {
+            return Err(RansacError::NoModel);
+        }
+        Ok(RansacReport {
+            model,
+            inliers,
+            num_inliers,
+            iterations,
+            score,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    /// A line y = a x + b through two points; residual squared vertical distance.
+    struct Line;
+    impl Estimator for Line {
+        type Datum = (f64, f64);
+        type Model = (f64, f64);
+        fn min_samples(&self) -> usize {
+            2
+        }
+        fn estimate(&self, s: &[(f64, f64)]) -> Vec<(f64, f64)> {
+            // Least squares (exact for two points).
+            let n = s.len() as f64;
+            let (sx, sy) = s.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+            let (mx, my) = (sx / n, sy / n);
+            let sxx: f64 = s.iter().map(|p| (p.0 - mx).powi(2)).sum();
+            if sxx < 1e-12 {
+                return vec![];
+            }
+            let sxy: f64 = s.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let a = sxy / sxx;
+            vec![(a, my - a * mx)]
+        }
+        fn residual(&self, m: &(f64, f64), d: &(f64, f64)) -> f64 {
+            (d.1 - m.0 * d.0 - m.1).powi(2)
+        }
+        fn is_valid(&self, d: &(f64, f64)) -> bool {
+            d.0.is_finite() && d.1.is_finite()
+        }
+    }
+
+    fn line_data() -> Vec<(f64, f64)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        (0..200)
+            .map(|i| {
+                let x = i as f64 * 0.1;
+                if i % 2 == 0 {
+                    (x, 2.0 * x - 1.0)
+                } else {
+                    (x, rng.random_range(-50.0..50.0))
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn recovers_line_with_half_outliers() {
+        let data = line_data();
+        let r = LoRansac::new(
+            Line,
+            RansacOptions {
+                max_error: 1e-6,
+                ..Default::default()
+            },
+        )
+        .run(&data)
+        .unwrap();
+        assert!((r.model.0 - 2.0).abs() < 1e-9 && (r.model.1 + 1.0).abs() < 1e-9);
+        // Exactly the even-indexed points are inliers (outliers are far off the line w.p. 1).
+        for (i, &b) in r.inliers.iter().enumerate() {
+            assert_eq!(b, i % 2 == 0, "datum {i}");
+        }
+        assert_eq!(r.num_inliers, 100);
+    }
+
+    #[test]
+    fn deterministic_for_a_seed() {
+        let data = line_data();
+        let opts = RansacOptions {
+            max_error: 1.0,
+            seed: 42,
+            ..Default::default()
+        };
+        let a = LoRansac::new(Line, opts.clone()).run(&data).unwrap();
+        let b = LoRansac::new(Line, opts).run(&data).unwrap();
+        assert_eq!(a.model, b.model);
+        assert_eq!(a.iterations, b.iterations);
+        assert_eq!(a.inliers, b.inliers);
+    }
+
+    #[test]
+    fn errors_not_panics() {
+        let l = LoRansac::new(Line, RansacOptions::default());
+        assert_eq!(
+            l.run(&[(0.0, 0.0)]).unwrap_err(),
+            RansacError::NotEnoughData { needed: 2, got: 1 }
+        );
+        assert_eq!(
+            l.run(&[(0.0, 0.0), (f64::NAN, 1.0)]).unwrap_err(),
+            RansacError::InvalidDatum { index: 1 }
+        );
+        // All points at the same x: every sample is degenerate.
+        assert_eq!(
+            l.run(&[(1.0, 0.0), (1.0, 1.0), (1.0, 2.0)]).unwrap_err(),
+            RansacError::NoModel
+        );
+        let bad = LoRansac::new(
+            Line,
+            RansacOptions {
+                confidence: 1.0,
+                ..Default::default()
+            },
+        );
+        assert!(matches!(
+            bad.run(&line_data()),
+            Err(RansacError::InvalidOptions(_))
+        ));
+    }
+
+    #[test]
+    fn iteration_bound() {
+        // 50% inliers, 5-point samples, 0.9999 confidence: log(1e-4)/log(1-1/32) = 290.1
+        assert_eq!(required_iterations(0.5, 5, 0.9999), 291);
+        assert_eq!(required_iterations(1.0, 5, 0.9999), 1);
+        assert_eq!(required_iterations(0.0, 5, 0.9999), usize::MAX);
+    }
+}

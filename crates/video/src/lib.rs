@@ -8,9 +8,10 @@
 //! - [`EndoscopeMask`]: the valid image region (black border, image circle or octagon, static
 //!   overlays), detected or read from a PNG.
 //! - [`specularity_weight`] / [`specular_pixels`]: the E-SuperPoint specularity mask.
-//! - [`resolve_camera`]: the camera of the delivered frames from user parameters, a COLMAP
+//! - [`VideoCamera::resolve`]: the camera of the delivered frames from user parameters, a COLMAP
 //!   cameras.txt or a default guess, following crop and resize.
 
+pub mod camera;
 pub mod error;
 pub mod folder;
 pub mod imgproc;
@@ -22,6 +23,7 @@ pub mod source;
 pub mod specular;
 pub mod tools;
 
+pub use camera::{camera_for_geometry, read_cameras_txt, CameraOrigin, CameraSpec, VideoCamera};
 pub use error::{Result, VideoError};
 pub use folder::natural_cmp;
 pub use mask::{

@@ -4,3 +4,6 @@ pub mod absolute_pose;
 pub mod correspondence;
 pub mod triangulation;
 pub mod bundle_adjustment;
+pub mod input;
+pub mod mapper;
+pub mod tube;

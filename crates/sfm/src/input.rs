@@ -1,0 +1,165 @@
+//! What the mapper reads: cameras, images with keypoints, and the correspondence graph of the
+//! verified image pairs, loaded from any COLMAP database (ours or COLMAP's own) or built in memory.
+
+use std::collections::BTreeMap;
+
+use endosfm_colmap::{Database, TwoViewConfig};
+use endosfm_geometry::Camera;
+use nalgebra::Vector2;
+
+use crate::correspondence::{CorrespondenceError, CorrespondenceGraph};
+
+/// Why a database cannot be mapped.
+#[derive(Debug, thiserror::Error)]
+pub enum InputError {
+    /// The database could not be read.
+    #[error("reading the database: {0}")]
+    Database(#[from] endosfm_colmap::Error),
+    /// An image names a camera that is not in the `cameras` table.
+    #[error("image {image_id} ('{name}') refers to camera {camera_id}, which is not in the cameras table")]
+    UnknownCamera {
+        image_id: u32,
+        name: String,
+        camera_id: u32,
+    },
+    /// A camera model without projection functions.
+    #[error("camera {camera_id}: model {model} is not supported by the mapper: {reason}")]
+    UnsupportedCamera {
+        camera_id: u32,
+        model: String,
+        reason: String,
+    },
+    /// A verified pair that contradicts the keypoints.
+    #[error("two_view_geometries: {0}")]
+    Correspondence(#[from] CorrespondenceError),
+}
+
+/// A camera and whether its intrinsics are trusted (calibration or prior focal length).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputCamera {
+    /// Intrinsics.
+    pub camera: Camera,
+    /// True: hold the intrinsics fixed in bundle adjustment.
+    pub calibrated: bool,
+}
+
+/// One image: its name, camera and keypoint positions (pixels, COLMAP convention).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputImage {
+    /// Name (usually the frame file name; frame order follows it).
+    pub name: String,
+    /// Camera id.
+    pub camera_id: u32,
+    /// Keypoint positions.
+    pub keypoints: Vec<Vector2<f64>>,
+}
+
+/// Everything the incremental mapper needs.
+#[derive(Debug, Clone, Default)]
+pub struct MapperInput {
+    /// Cameras by id.
+    pub cameras: BTreeMap<u32, InputCamera>,
+    /// Images by id.
+    pub images: BTreeMap<u32, InputImage>,
+    /// Verified correspondences.
+    pub graph: CorrespondenceGraph,
+    /// Number of two-view geometries read but not used (degenerate, watermark, too few inliers).
+    pub num_skipped_pairs: usize,
+}
+
+impl MapperInput {
+    /// An empty input.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a camera.
+    pub fn add_camera(&mut self, camera_id: u32, camera: Camera, calibrated: bool) {
+        self.cameras
+            .insert(camera_id, InputCamera { camera, calibrated });
+    }
+
+    /// Adds an image; its camera must have been added.
+    pub fn add_image(
+        &mut self,
+        image_id: u32,
+        name: &str,
+        camera_id: u32,
+        keypoints: Vec<Vector2<f64>>,
+    ) -> Result<(), InputError> {
+        if !self.cameras.contains_key(&camera_id) {
+            return Err(InputError::UnknownCamera {
+                image_id,
+                name: name.to_string(),
+                camera_id,
+            });
+        }
+        self.graph.add_image(image_id, keypoints.len() as u32);
+        self.images.insert(
+            image_id,
+            InputImage {
+                name: name.to_string(),
+                camera_id,
+                keypoints,
+            },
+        );
+        Ok(())
+    }
+
+    /// Adds the verified inlier matches of a pair.
+    pub fn add_pair(
+        &mut self,
+        image1: u32,
+        image2: u32,
+        matches: &[(u32, u32)],
+    ) -> Result<(), InputError> {
+        Ok(self.graph.add_pair(image1, image2, matches)?)
+    }
+
+    /// Loads cameras, images, keypoints and the verified two-view geometries with at least
+    /// `min_num_matches` inliers (degenerate and watermark pairs are left out, as in COLMAP).
+    pub fn from_database(db: &Database, min_num_matches: usize) -> Result<Self, InputError> {
+        let mut input = MapperInput::new();
+        for c in db.cameras()? {
+            if let Err(e) = c.camera.check_projection() {
+                return Err(InputError::UnsupportedCamera {
+                    camera_id: c.camera_id,
+                    model: c.camera.model.name().to_string(),
+                    reason: e.to_string(),
+                });
+            }
+            input.add_camera(c.camera_id, c.camera, c.has_prior_focal_length);
+        }
+        for im in db.images()? {
+            let keypoints = db
+                .keypoints(im.image_id)?
+                .map(|k| {
+                    k.iter_xy()
+                        .map(|[x, y]| Vector2::new(x as f64, y as f64))
+                        .collect()
+                })
+                .unwrap_or_default();
+            input.add_image(im.image_id, &im.name, im.camera_id, keypoints)?;
+        }
+        for ((id1, id2), tvg) in db.all_two_view_geometries()? {
+            let usable = !matches!(
+                tvg.config,
+                TwoViewConfig::Undefined | TwoViewConfig::Degenerate | TwoViewConfig::Watermark
+            ) && tvg.inlier_matches.len() >= min_num_matches
+                && input.images.contains_key(&id1)
+                && input.images.contains_key(&id2);
+            if !usable {
+                input.num_skipped_pairs += 1;
+                continue;
+            }
+            let m: Vec<(u32, u32)> = tvg.inlier_matches.iter().map(|&[a, b]| (a, b)).collect();
+            input.add_pair(id1, id2, &m)?;
+        }
+        Ok(input)
+    }
+
+    /// Number of image pairs with verified correspondences.
+    pub fn num_pairs(&self) -> usize {
+        self.graph.pairs().count()
+    }
+}

@@ -1,0 +1,1457 @@
+//! The incremental mapper: segments (sparse models) from verified correspondences.
+//!
+//! Per segment: choose an initial pair (inlier count, triangulation-angle distribution, essential
+//! versus homography evidence; forward motion allowed, which colonoscopy needs), register further
+//! images by P3P LO-RANSAC in the order of COLMAP's visibility-pyramid score, triangulate and
+//! continue tracks, run local BA after every registration and global BA whenever the model grew by
+//! a configurable ratio, filter by reprojection error and triangulation angle, retriangulate and
+//! merge tracks. When nothing more registers, the segment is closed and a new one starts from the
+//! remaining images; small segments are dropped, segments that share enough 3D structure are
+//! merged through a robust Sim3.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Instant;
+
+use endosfm_estimators::{
+    relative_pose_from_essential, BearingPair, EssentialEstimator, HomographyEstimator, LoRansac,
+    RansacOptions,
+};
+use endosfm_geometry::{Camera, Rigid3, Sim3};
+use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::absolute_pose::{estimate_absolute_pose, AbsolutePoseOptions};
+use crate::bundle_adjustment::{
+    solve, BaImage, BaObservation, BaOptions, BaProblem, BaSelection, BlockState, Gauge,
+    LossFunction, SolverOptions,
+};
+use crate::correspondence::Observation;
+use crate::input::MapperInput;
+use crate::triangulation::{
+    max_triangulation_angle, triangulate_checked, triangulation_angle, TriangulationChecks,
+};
+
+/// Mapper settings. Defaults follow COLMAP 4.x where it has an equivalent, except the
+/// initialisation, which accepts forward motion and smaller triangulation angles.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct MapperOptions {
+    /// Minimum verified matches for a pair to count.
+    pub min_num_matches: usize,
+    /// Minimum well-triangulated points of an initial pair.
+    pub init_min_num_inliers: usize,
+    /// Essential-matrix RANSAC threshold for the initial pair (pixels).
+    pub init_max_error: f64,
+    /// Minimum median triangulation angle of an initial pair (degrees). COLMAP's 16° rejects
+    /// colonoscopy; forward motion along the lumen gives a few degrees.
+    pub init_min_tri_angle: f64,
+    /// Reject an initial pair when the homography explains this fraction of the essential
+    /// inliers and its median angle is below twice `init_min_tri_angle` (rotation, plane).
+    pub init_max_homography_ratio: f64,
+    /// How many candidate pairs (most matches first) are scored for each initialisation.
+    pub init_num_candidates: usize,
+    /// How many initialisations may be tried for one segment before giving up.
+    pub init_max_trials: usize,
+    /// Absolute pose RANSAC threshold (pixels).
+    pub abs_pose_max_error: f64,
+    /// Minimum inliers for a registration.
+    pub abs_pose_min_num_inliers: usize,
+    /// Minimum inlier ratio for a registration.
+    pub abs_pose_min_inlier_ratio: f64,
+    /// Registration attempts per image and segment.
+    pub max_reg_trials: usize,
+    /// Reprojection error limit of new and continued observations (pixels).
+    pub tri_max_error: f64,
+    /// Minimum triangulation angle of a new point (degrees).
+    pub tri_min_angle: f64,
+    /// Observations with a larger reprojection error are removed (pixels).
+    pub filter_max_reproj_error: f64,
+    /// Points with a smaller largest triangulation angle are removed (degrees).
+    pub filter_min_tri_angle: f64,
+    /// Images refined in local BA (the new one plus the most connected).
+    pub ba_local_num_images: usize,
+    /// LM iterations of local BA.
+    pub ba_local_max_iterations: usize,
+    /// LM iterations of global BA.
+    pub ba_global_max_iterations: usize,
+    /// Global BA when registered images grew by this ratio since the last one.
+    pub ba_global_images_ratio: f64,
+    /// Global BA when points grew by this ratio since the last one.
+    pub ba_global_points_ratio: f64,
+    /// Refine intrinsics in global BA: None = only cameras that are not calibrated.
+    pub refine_intrinsics: Option<bool>,
+    /// Segments with fewer registered images are dropped.
+    pub min_model_size: usize,
+    /// Stop after this many kept segments.
+    pub max_num_models: usize,
+    /// Merge two segments when at least this many 3D point pairs agree on a Sim3.
+    pub merge_min_common_points: usize,
+    /// Seed of every random choice.
+    pub seed: u64,
+}
+
+impl Default for MapperOptions {
+    fn default() -> Self {
+        Self {
+            min_num_matches: 15,
+            init_min_num_inliers: 100,
+            init_max_error: 4.0,
+            init_min_tri_angle: 2.0,
+            init_max_homography_ratio: 0.9,
+            init_num_candidates: 30,
+            init_max_trials: 20,
+            abs_pose_max_error: 12.0,
+            abs_pose_min_num_inliers: 30,
+            abs_pose_min_inlier_ratio: 0.25,
+            max_reg_trials: 2,
+            tri_max_error: 4.0,
+            tri_min_angle: 1.5,
+            filter_max_reproj_error: 4.0,
+            filter_min_tri_angle: 1.5,
+            ba_local_num_images: 6,
+            ba_local_max_iterations: 25,
+            ba_global_max_iterations: 50,
+            ba_global_images_ratio: 1.1,
+            ba_global_points_ratio: 1.1,
+            refine_intrinsics: None,
+            min_model_size: 10,
+            max_num_models: 50,
+            merge_min_common_points: 30,
+            seed: 0,
+        }
+    }
+}
+
+/// A registered image of a segment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentImage {
+    /// cam_from_world.
+    pub cam_from_world: Rigid3,
+    /// Per keypoint: the 3D point it observes.
+    pub point3d_ids: Vec<Option<u64>>,
+}
+
+/// A 3D point of a segment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentPoint {
+    /// World position.
+    pub xyz: Vector3<f64>,
+    /// Observations (image id, keypoint index).
+    pub track: Vec<Observation>,
+    /// Mean reprojection error over the track (pixels).
+    pub error: f64,
+}
+
+/// One sparse model: registered images, 3D points and the (possibly refined) cameras.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Segment {
+    /// Cameras by id (refined copies when intrinsics were estimated).
+    pub cameras: BTreeMap<u32, Camera>,
+    /// Registered images by id.
+    pub images: BTreeMap<u32, SegmentImage>,
+    /// Points by id.
+    pub points: BTreeMap<u64, SegmentPoint>,
+    next_point_id: u64,
+}
+
+impl Segment {
+    /// Number of observations over all tracks.
+    pub fn num_observations(&self) -> usize {
+        self.points.values().map(|p| p.track.len()).sum()
+    }
+
+    /// Mean track length (0 without points).
+    pub fn mean_track_length(&self) -> f64 {
+        if self.points.is_empty() {
+            0.0
+        } else {
+            self.num_observations() as f64 / self.points.len() as f64
+        }
+    }
+
+    /// Mean reprojection error over all observations (pixels).
+    pub fn mean_reprojection_error(&self) -> f64 {
+        let n = self.num_observations();
+        if n == 0 {
+            return 0.0;
+        }
+        self.points
+            .values()
+            .map(|p| p.error * p.track.len() as f64)
+            .sum::<f64>()
+            / n as f64
+    }
+}
+
+/// What happened to one segment, for summaries and reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SegmentSummary {
+    /// Index in the output (sparse/N).
+    pub index: usize,
+    /// Registered images.
+    pub num_images: usize,
+    /// First and last registered image by name (frame order).
+    pub first_image: String,
+    pub last_image: String,
+    /// 3D points.
+    pub num_points: usize,
+    /// Observations.
+    pub num_observations: usize,
+    /// Mean track length.
+    pub mean_track_length: f64,
+    /// Mean reprojection error (pixels).
+    pub mean_reprojection_error: f64,
+    /// Initial pair (image ids).
+    pub initial_pair: (u32, u32),
+}
+
+/// Wall time per stage (seconds) and counters of a whole run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct MapperStats {
+    pub time_load_s: f64,
+    pub time_init_s: f64,
+    pub time_register_s: f64,
+    pub time_triangulate_s: f64,
+    pub time_local_ba_s: f64,
+    pub time_global_ba_s: f64,
+    pub time_filter_s: f64,
+    pub time_merge_s: f64,
+    pub time_total_s: f64,
+    pub num_local_ba: usize,
+    pub num_global_ba: usize,
+    pub num_registration_failures: usize,
+    pub num_dropped_segments: usize,
+    pub num_merged_segments: usize,
+}
+
+/// Why a run produced nothing (not an error of the input: the run still ends cleanly).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum EmptyReason {
+    /// Fewer than two images.
+    TooFewImages,
+    /// No pair with verified matches.
+    NoVerifiedPairs,
+    /// Pairs exist but none gave a usable initialisation (too few inliers, pure rotation, planar).
+    NoInitialPair,
+    /// Initialisations worked but every segment stayed below the minimum model size.
+    AllSegmentsTooSmall,
+}
+
+impl std::fmt::Display for EmptyReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            EmptyReason::TooFewImages => "fewer than two images in the database",
+            EmptyReason::NoVerifiedPairs => {
+                "the database has no verified image pairs (run 'endosfm match' first)"
+            }
+            EmptyReason::NoInitialPair => {
+                "no image pair gives a usable initialisation (too few inliers, or every pair is degenerate: pure rotation or a plane)"
+            }
+            EmptyReason::AllSegmentsTooSmall => {
+                "every segment stayed below the minimum model size"
+            }
+        })
+    }
+}
+
+/// The result of a run.
+#[derive(Debug, Clone, Default)]
+pub struct MapperOutput {
+    /// Kept segments, largest first.
+    pub segments: Vec<Segment>,
+    /// One per segment, same order.
+    pub summaries: Vec<SegmentSummary>,
+    /// Timings and counters.
+    pub stats: MapperStats,
+    /// Set when `segments` is empty.
+    pub empty_reason: Option<EmptyReason>,
+}
+
+/// Progress callbacks (e.g. a progress bar); every method has a no-op default.
+pub trait MapperProgress {
+    /// Total number of images to consider.
+    fn start(&self, _num_images: usize) {}
+    /// An image was registered (total registered over all segments so far).
+    fn registered(&self, _total: usize) {}
+    /// A segment was closed.
+    fn segment_done(&self, _num_images: usize, _kept: bool) {}
+}
+
+/// A progress sink that ignores everything.
+pub struct NoProgress;
+impl MapperProgress for NoProgress {}
+
+/// The incremental mapper.
+#[derive(Debug, Clone, Default)]
+pub struct IncrementalMapper {
+    /// Settings.
+    pub options: MapperOptions,
+}
+
+impl IncrementalMapper {
+    /// A mapper with the given options.
+    pub fn new(options: MapperOptions) -> Self {
+        Self { options }
+    }
+
+    /// Builds every segment the input supports. Never panics on degenerate input; an empty
+    /// result carries its reason.
+    pub fn run(&self, input: &MapperInput, progress: &dyn MapperProgress) -> MapperOutput {
+        let t0 = Instant::now();
+        let mut run = Run::new(input, &self.options);
+        progress.start(input.images.len());
+        let mut out = MapperOutput::default();
+        if input.images.len() < 2 {
+            out.empty_reason = Some(EmptyReason::TooFewImages);
+            out.stats.time_total_s = t0.elapsed().as_secs_f64();
+            return out;
+        }
+        if input.num_pairs() == 0 {
+            out.empty_reason = Some(EmptyReason::NoVerifiedPairs);
+            out.stats.time_total_s = t0.elapsed().as_secs_f64();
+            return out;
+        }
+        let mut kept: Vec<(Segment, (u32, u32))> = Vec::new();
+        let mut tried_pairs: BTreeSet<(u32, u32)> = BTreeSet::new();
+        let mut any_init = false;
+        let mut total_registered = 0usize;
+        while kept.len() < self.options.max_num_models {
+            let mut segment_result = None;
+            for _ in 0..self.options.init_max_trials {
+                let Some((pair, seg)) = run.initialize(&mut tried_pairs) else {
+                    break;
+                };
+                any_init = true;
+                let seg = run.grow(seg, progress, total_registered);
+                if seg.images.len() >= self.options.min_model_size {
+                    segment_result = Some((seg, pair));
+                    break;
+                }
+                run.stats.num_dropped_segments += 1;
+                progress.segment_done(seg.images.len(), false);
+            }
+            let Some((seg, pair)) = segment_result else {
+                break;
+            };
+            for &id in seg.images.keys() {
+                run.used.insert(id);
+            }
+            total_registered += seg.images.len();
+            progress.segment_done(seg.images.len(), true);
+            kept.push((seg, pair));
+            if run.used.len() + 2 > input.images.len() {
+                break;
+            }
+        }
+        let tm = Instant::now();
+        let kept = run.merge_segments(kept);
+        run.stats.time_merge_s += tm.elapsed().as_secs_f64();
+        let mut kept = kept;
+        kept.sort_by(|a, b| b.0.images.len().cmp(&a.0.images.len()));
+        for (i, (seg, pair)) in kept.into_iter().enumerate() {
+            out.summaries.push(summarize(i, &seg, pair, input));
+            out.segments.push(seg);
+        }
+        if out.segments.is_empty() {
+            out.empty_reason = Some(if any_init {
+                EmptyReason::AllSegmentsTooSmall
+            } else {
+                EmptyReason::NoInitialPair
+            });
+        }
+        run.stats.time_total_s = t0.elapsed().as_secs_f64();
+        out.stats = run.stats;
+        out
+    }
+}
+
+fn summarize(index: usize, seg: &Segment, pair: (u32, u32), input: &MapperInput) -> SegmentSummary {
+    let mut names: Vec<&str> = seg
+        .images
+        .keys()
+        .filter_map(|id| input.images.get(id).map(|i| i.name.as_str()))
+        .collect();
+    names.sort_unstable();
+    SegmentSummary {
+        index,
+        num_images: seg.images.len(),
+        first_image: names.first().map(|s| s.to_string()).unwrap_or_default(),
+        last_image: names.last().map(|s| s.to_string()).unwrap_or_default(),
+        num_points: seg.points.len(),
+        num_observations: seg.num_observations(),
+        mean_track_length: seg.mean_track_length(),
+        mean_reprojection_error: seg.mean_reprojection_error(),
+        initial_pair: pair,
+    }
+}
+
+fn iso(r: &Rigid3) -> Isometry3<f64> {
+    Isometry3::from_parts(Translation3::from(r.translation), r.rotation)
+}
+
+fn rigid(i: &Isometry3<f64>) -> Rigid3 {
+    Rigid3::new(i.rotation, i.translation.vector)
+}
+
+/// State shared by the segments of one run.
+struct Run<'a> {
+    input: &'a MapperInput,
+    opts: &'a MapperOptions,
+    cameras: BTreeMap<u32, Camera>,
+    /// Per image, per keypoint: unit bearing (None when the pixel has no ray).
+    bearings: BTreeMap<u32, Vec<Option<Vector3<f64>>>>,
+    /// Images in kept segments.
+    used: BTreeSet<u32>,
+    rng: ChaCha8Rng,
+    stats: MapperStats,
+    // Per-segment bookkeeping, reset by `initialize`.
+    /// Per image: for each keypoint, how many of its correspondences observe a 3D point.
+    visible: BTreeMap<u32, Vec<u32>>,
+    num_visible: BTreeMap<u32, usize>,
+    reg_trials: BTreeMap<u32, usize>,
+}
+
+struct InitCandidate {
+    score: f64,
+    pair: (u32, u32),
+    pose2: Isometry3<f64>,
+    points: Vec<(Vector3<f64>, (u32, u32))>,
+}
+
+impl<'a> Run<'a> {
+    fn new(input: &'a MapperInput, opts: &'a MapperOptions) -> Self {
+        let cameras: BTreeMap<u32, Camera> = input
+            .cameras
+            .iter()
+            .map(|(&id, c)| (id, c.camera.clone()))
+            .collect();
+        let mut run = Run {
+            input,
+            opts,
+            cameras,
+            bearings: BTreeMap::new(),
+            used: BTreeSet::new(),
+            rng: ChaCha8Rng::seed_from_u64(opts.seed),
+            stats: MapperStats::default(),
+            visible: BTreeMap::new(),
+            num_visible: BTreeMap::new(),
+            reg_trials: BTreeMap::new(),
+        };
+        let t = Instant::now();
+        let ids: Vec<u32> = input.images.keys().copied().collect();
+        for id in ids {
+            run.update_bearings(id);
+        }
+        run.stats.time_load_s = t.elapsed().as_secs_f64();
+        run
+    }
+
+    fn update_bearings(&mut self, image_id: u32) {
+        let im = &self.input.images[&image_id];
+        let cam = &self.cameras[&im.camera_id];
+        let b = im.keypoints.iter().map(|uv| cam.unproject(uv)).collect();
+        self.bearings.insert(image_id, b);
+    }
+
+    fn focal(&self, image_id: u32) -> f64 {
+        let cam_id = self.input.images[&image_id].camera_id;
+        self.cameras[&cam_id].mean_focal_length().max(1e-9)
+    }
+
+    fn bearing(&self, obs: Observation) -> Option<Vector3<f64>> {
+        self.bearings
+            .get(&obs.0)
+            .and_then(|v| v.get(obs.1 as usize).copied().flatten())
+    }
+
+    /// Pixel reprojection error of `xyz` at observation `obs` with pose `pose`.
+    fn reproj_error(&self, pose: &Isometry3<f64>, obs: Observation, xyz: &Vector3<f64>) -> f64 {
+        let im = &self.input.images[&obs.0];
+        let cam = &self.cameras[&im.camera_id];
+        let p = (pose * Point3::from(*xyz)).coords;
+        match cam.project(&p) {
+            Some(uv) => (uv - im.keypoints[obs.1 as usize]).norm(),
+            None => f64::INFINITY,
+        }
+    }
+
+    // ----- initialisation -------------------------------------------------------------------
+
+    fn initialize(&mut self, tried: &mut BTreeSet<(u32, u32)>) -> Option<((u32, u32), Segment)> {
+        let t = Instant::now();
+        let result = self.initialize_inner(tried);
+        self.stats.time_init_s += t.elapsed().as_secs_f64();
+        result
+    }
+
+    fn initialize_inner(
+        &mut self,
+        tried: &mut BTreeSet<(u32, u32)>,
+    ) -> Option<((u32, u32), Segment)> {
+        // Candidates: the pairs of the best-connected free images (COLMAP also starts from the
+        // images with the most correspondences). In a video the pairs of one image span several
+        // frame gaps, so wide-baseline pairs compete with the adjacent ones on score.
+        let min_matches = self.opts.init_min_num_inliers.max(8);
+        let mut images: Vec<(usize, u32)> = self
+            .input
+            .graph
+            .image_ids()
+            .filter(|id| !self.used.contains(id))
+            .map(|id| (self.input.graph.num_correspondences(id), id))
+            .collect();
+        images.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut candidates: Vec<(u32, u32)> = Vec::new();
+        for &(_, id) in &images {
+            if candidates.len() >= self.opts.init_num_candidates {
+                break;
+            }
+            let mut nb = self.input.graph.neighbors(id);
+            nb.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+            for (other, n) in nb {
+                let pair = (id.min(other), id.max(other));
+                if n >= min_matches
+                    && !self.used.contains(&other)
+                    && !tried.contains(&pair)
+                    && !candidates.contains(&pair)
+                    && candidates.len() < self.opts.init_num_candidates
+                {
+                    candidates.push(pair);
+                }
+            }
+        }
+        let mut best: Option<InitCandidate> = None;
+        for pair in candidates {
+            match self.evaluate_init_pair(pair) {
+                Some(c) => {
+                    if best.as_ref().is_none_or(|b| c.score > b.score) {
+                        best = Some(c);
+                    }
+                }
+                None => {
+                    tried.insert(pair);
+                }
+            }
+        }
+        let best = best?;
+        tried.insert(best.pair);
+        // Build the segment.
+        self.visible.clear();
+        self.num_visible.clear();
+        self.reg_trials.clear();
+        let mut seg = Segment {
+            cameras: self.cameras.clone(),
+            ..Default::default()
+        };
+        let (a, b) = best.pair;
+        self.add_image(&mut seg, a, Isometry3::identity());
+        self.add_image(&mut seg, b, best.pose2);
+        for (x, (pa, pb)) in &best.points {
+            self.create_point(&mut seg, *x, vec![(a, *pa), (b, *pb)]);
+        }
+        self.global_ba(&mut seg);
+        self.filter_points(&mut seg, None);
+        if seg.points.len() < self.opts.init_min_num_inliers / 2 {
+            return self.initialize_inner(tried);
+        }
+        Some((best.pair, seg))
+    }
+
+    fn evaluate_init_pair(&mut self, pair: (u32, u32)) -> Option<InitCandidate> {
+        let (a, b) = pair;
+        let matches = self.input.graph.matches_between(a, b);
+        let mut data = Vec::new();
+        let mut idx = Vec::new();
+        for &(pa, pb) in &matches {
+            if let (Some(x1), Some(x2)) = (self.bearing((a, pa)), self.bearing((b, pb))) {
+                data.push(BearingPair { x1, x2 });
+                idx.push((pa, pb));
+            }
+        }
+        if data.len() < self.opts.init_min_num_inliers.max(8) {
+            return None;
+        }
+        let f = 0.5 * (self.focal(a) + self.focal(b));
+        let ransac_opts = RansacOptions {
+            max_error: self.opts.init_max_error / f,
+            seed: self.rng.random(),
+            max_iterations: 2000,
+            ..Default::default()
+        };
+        let e = LoRansac::new(EssentialEstimator, ransac_opts.clone())
+            .run(&data)
+            .ok()?;
+        let inl: Vec<BearingPair> = data
+            .iter()
+            .zip(&e.inliers)
+            .filter(|(_, &f)| f)
+            .map(|(d, _)| *d)
+            .collect();
+        let (rel, _) = relative_pose_from_essential(&e.model, &inl)?;
+        let pose2 = Isometry3::from_parts(Translation3::from(rel.translation), rel.rotation);
+        let poses = [Isometry3::identity(), pose2];
+        let checks = TriangulationChecks {
+            min_angle: 0.0,
+            max_angular_error: self.opts.init_max_error / f,
+        };
+        let c1 = Vector3::zeros();
+        let c2 = pose2.inverse().translation.vector;
+        let mut points = Vec::new();
+        let mut angles = Vec::new();
+        for (k, d) in data.iter().enumerate() {
+            if !e.inliers[k] {
+                continue;
+            }
+            if let Some(x) = triangulate_checked(&poses, &[d.x1, d.x2], &checks) {
+                let ang = triangulation_angle(&c1, &c2, &x);
+                angles.push(ang);
+                if ang >= self.opts.tri_min_angle.to_radians() {
+                    points.push((x, idx[k]));
+                }
+            }
+        }
+        angles.sort_by(f64::total_cmp);
+        let median = angles.get(angles.len() / 2).copied().unwrap_or(0.0);
+        tracing::debug!(
+            "initial pair {pair:?}: {} matches, {} E inliers, {} points, median angle {:.2} deg",
+            data.len(),
+            e.num_inliers,
+            points.len(),
+            median.to_degrees()
+        );
+        if points.len() < self.opts.init_min_num_inliers {
+            return None;
+        }
+        let min_angle = self.opts.init_min_tri_angle.to_radians();
+        if median < min_angle {
+            return None;
+        }
+        // Homography evidence: a pair the homography explains as well is rotation or a plane.
+        let h = LoRansac::new(HomographyEstimator, ransac_opts).run(&data).ok();
+        let h_ratio = h.map_or(0.0, |h| h.num_inliers as f64 / e.num_inliers.max(1) as f64);
+        if h_ratio > self.opts.init_max_homography_ratio && median < 2.0 * min_angle {
+            return None;
+        }
+        // Many points, well triangulated: the score saturates the angle at 4x the minimum.
+        let score = points.len() as f64 * (median / min_angle).min(4.0) * (1.0 - 0.5 * h_ratio);
+        Some(InitCandidate {
+            score,
+            pair,
+            pose2,
+            points,
+        })
+    }
+
+    // ----- state edits ------------------------------------------------------------------------
+
+    fn add_image(&mut self, seg: &mut Segment, image_id: u32, pose: Isometry3<f64>) {
+        let n = self.input.images[&image_id].keypoints.len();
+        seg.images.insert(
+            image_id,
+            SegmentImage {
+                cam_from_world: rigid(&pose),
+                point3d_ids: vec![None; n],
+            },
+        );
+    }
+
+    fn bump_visible(&mut self, obs: Observation, delta: i64) {
+        for &(img, p) in self.input.graph.correspondences(obs.0, obs.1) {
+            let n = self.input.images[&img].keypoints.len();
+            let v = self.visible.entry(img).or_insert_with(|| vec![0; n]);
+            let c = &mut v[p as usize];
+            let before = *c;
+            *c = (*c as i64 + delta).max(0) as u32;
+            let nv = self.num_visible.entry(img).or_insert(0);
+            if before == 0 && *c > 0 {
+                *nv += 1;
+            } else if before > 0 && *c == 0 {
+                *nv = nv.saturating_sub(1);
+            }
+        }
+    }
+
+    fn create_point(&mut self, seg: &mut Segment, xyz: Vector3<f64>, track: Vec<Observation>) -> u64 {
+        let id = seg.next_point_id;
+        seg.next_point_id += 1;
+        for &o in &track {
+            seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize] = Some(id);
+            self.bump_visible(o, 1);
+        }
+        let mut p = SegmentPoint {
+            xyz,
+            track,
+            error: 0.0,
+        };
+        p.error = self.point_error(seg, &p);
+        seg.points.insert(id, p);
+        id
+    }
+
+    fn point_error(&self, seg: &Segment, p: &SegmentPoint) -> f64 {
+        if p.track.is_empty() {
+            return 0.0;
+        }
+        p.track
+            .iter()
+            .map(|&o| self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &p.xyz))
+            .sum::<f64>()
+            / p.track.len() as f64
+    }
+
+    fn add_observation(&mut self, seg: &mut Segment, point_id: u64, obs: Observation) {
+        let img = seg.images.get_mut(&obs.0).expect("registered");
+        if img.point3d_ids[obs.1 as usize].is_some() {
+            return;
+        }
+        img.point3d_ids[obs.1 as usize] = Some(point_id);
+        seg.points.get_mut(&point_id).expect("point").track.push(obs);
+        self.bump_visible(obs, 1);
+    }
+
+    fn delete_point(&mut self, seg: &mut Segment, point_id: u64) {
+        if let Some(p) = seg.points.remove(&point_id) {
+            for o in p.track {
+                if let Some(img) = seg.images.get_mut(&o.0) {
+                    img.point3d_ids[o.1 as usize] = None;
+                }
+                self.bump_visible(o, -1);
+            }
+        }
+    }
+
+    fn delete_observation(&mut self, seg: &mut Segment, point_id: u64, obs: Observation) {
+        let Some(p) = seg.points.get_mut(&point_id) else {
+            return;
+        };
+        if p.track.len() <= 2 {
+            self.delete_point(seg, point_id);
+            return;
+        }
+        p.track.retain(|&o| o != obs);
+        seg.images.get_mut(&obs.0).expect("registered").point3d_ids[obs.1 as usize] = None;
+        self.bump_visible(obs, -1);
+    }
+
+    // ----- growth -----------------------------------------------------------------------------
+
+    fn grow(&mut self, mut seg: Segment, progress: &dyn MapperProgress, base: usize) -> Segment {
+        let mut last_global_images = seg.images.len();
+        let mut last_global_points = seg.points.len();
+        loop {
+            let t = Instant::now();
+            let registered = self.register_next(&mut seg);
+            self.stats.time_register_s += t.elapsed().as_secs_f64();
+            let Some(image_id) = registered else {
+                break;
+            };
+            progress.registered(base + seg.images.len());
+            let t = Instant::now();
+            self.triangulate_image(&mut seg, image_id);
+            self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
+            self.local_ba(&mut seg, image_id);
+            if seg.images.len() as f64 >= self.opts.ba_global_images_ratio * last_global_images as f64
+                || seg.points.len() as f64
+                    >= self.opts.ba_global_points_ratio * last_global_points as f64
+            {
+                self.global_refinement(&mut seg);
+                last_global_images = seg.images.len();
+                last_global_points = seg.points.len();
+            }
+        }
+        if seg.images.len() > last_global_images || seg.images.len() <= 3 {
+            self.global_refinement(&mut seg);
+        }
+        seg
+    }
+
+    fn global_refinement(&mut self, seg: &mut Segment) {
+        for _ in 0..2 {
+            self.global_ba(seg);
+            let t = Instant::now();
+            let removed = self.filter_points(seg, None);
+            self.stats.time_filter_s += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let ids: Vec<u32> = seg.images.keys().copied().collect();
+            let mut changed = 0;
+            for id in ids {
+                changed += self.triangulate_image(seg, id);
+            }
+            changed += self.complete_and_merge(seg, None);
+            self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
+            if removed + changed < seg.num_observations() / 1000 + 1 {
+                break;
+            }
+        }
+    }
+
+    /// Registers the best next image of the pool; None when no candidate registers.
+    fn register_next(&mut self, seg: &mut Segment) -> Option<u32> {
+        let mut cands: Vec<(u64, u32)> = self
+            .num_visible
+            .iter()
+            .filter(|(id, &n)| {
+                n >= self.opts.abs_pose_min_num_inliers
+                    && !seg.images.contains_key(id)
+                    && !self.used.contains(id)
+                    && self.reg_trials.get(id).copied().unwrap_or(0) < self.opts.max_reg_trials
+            })
+            .map(|(&id, _)| (self.pyramid_score(id), id))
+            .collect();
+        cands.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        for (_, id) in cands {
+            if self.try_register(seg, id) {
+                return Some(id);
+            }
+            *self.reg_trials.entry(id).or_insert(0) += 1;
+            self.stats.num_registration_failures += 1;
+        }
+        None
+    }
+
+    /// COLMAP's visibility pyramid: occupied cells of the visible points on 6 levels, finer
+    /// levels weighted more, so that points spread over the image score higher.
+    fn pyramid_score(&self, image_id: u32) -> u64 {
+        let im = &self.input.images[&image_id];
+        let cam = &self.cameras[&im.camera_id];
+        let (w, h) = (cam.width.max(1) as f64, cam.height.max(1) as f64);
+        let Some(vis) = self.visible.get(&image_id) else {
+            return 0;
+        };
+        const LEVELS: u32 = 6;
+        let mut cells: Vec<BTreeSet<(u32, u32)>> = vec![BTreeSet::new(); LEVELS as usize];
+        for (p, &c) in vis.iter().enumerate() {
+            if c == 0 {
+                continue;
+            }
+            let uv = im.keypoints[p];
+            for (l, set) in cells.iter_mut().enumerate() {
+                let n = 2u32 << l;
+                let cx = ((uv.x / w * n as f64).floor().max(0.0) as u32).min(n - 1);
+                let cy = ((uv.y / h * n as f64).floor().max(0.0) as u32).min(n - 1);
+                set.insert((cx, cy));
+            }
+        }
+        cells
+            .iter()
+            .enumerate()
+            .map(|(l, s)| s.len() as u64 * (2u64 << l))
+            .sum()
+    }
+
+    fn try_register(&mut self, seg: &mut Segment, image_id: u32) -> bool {
+        // 2D-3D correspondences: one per keypoint (its first correspondence with a 3D point).
+        let n = self.input.images[&image_id].keypoints.len();
+        let mut bearings = Vec::new();
+        let mut points = Vec::new();
+        let mut refs: Vec<(u32, u64)> = Vec::new();
+        for p in 0..n as u32 {
+            let Some(b) = self.bearing((image_id, p)) else {
+                continue;
+            };
+            let mut seen = BTreeSet::new();
+            for &(img, q) in self.input.graph.correspondences(image_id, p) {
+                let Some(si) = seg.images.get(&img) else {
+                    continue;
+                };
+                if let Some(pid) = si.point3d_ids[q as usize] {
+                    if seen.insert(pid) {
+                        bearings.push(b);
+                        points.push(seg.points[&pid].xyz);
+                        refs.push((p, pid));
+                    }
+                }
+            }
+        }
+        if bearings.len() < self.opts.abs_pose_min_num_inliers {
+            return false;
+        }
+        let f = self.focal(image_id);
+        let opts = AbsolutePoseOptions {
+            max_angular_error: self.opts.abs_pose_max_error / f,
+            ..Default::default()
+        };
+        let Some(res) = estimate_absolute_pose(&bearings, &points, &opts, &mut self.rng) else {
+            return false;
+        };
+        if res.num_inliers < self.opts.abs_pose_min_num_inliers
+            || (res.num_inliers as f64) < self.opts.abs_pose_min_inlier_ratio * bearings.len() as f64
+        {
+            return false;
+        }
+        self.add_image(seg, image_id, res.pose);
+        // Inliers within the triangulation threshold join their tracks (one per keypoint).
+        for (k, &(p, pid)) in refs.iter().enumerate() {
+            if !res.inliers[k] || seg.images[&image_id].point3d_ids[p as usize].is_some() {
+                continue;
+            }
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            if pt.track.iter().any(|o| o.0 == image_id) {
+                continue;
+            }
+            if self.reproj_error(&res.pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
+                self.add_observation(seg, pid, (image_id, p));
+            }
+        }
+        true
+    }
+
+    fn tri_checks(&self, image_id: u32) -> TriangulationChecks {
+        TriangulationChecks {
+            min_angle: self.opts.tri_min_angle.to_radians(),
+            // Pixel errors are checked exactly afterwards; this only rejects gross failures.
+            max_angular_error: 4.0 * self.opts.tri_max_error / self.focal(image_id),
+        }
+    }
+
+    /// Continues tracks into `image_id` and triangulates its untriangulated correspondences.
+    /// Returns the number of observations added.
+    fn triangulate_image(&mut self, seg: &mut Segment, image_id: u32) -> usize {
+        let mut added = 0;
+        let n = self.input.images[&image_id].keypoints.len();
+        let pose = iso(&seg.images[&image_id].cam_from_world);
+        let checks = self.tri_checks(image_id);
+        for p in 0..n as u32 {
+            if seg.images[&image_id].point3d_ids[p as usize].is_some() {
+                continue;
+            }
+            if self.bearing((image_id, p)).is_none() {
+                continue;
+            }
+            let corrs = self.input.graph.correspondences(image_id, p);
+            if corrs.is_empty() {
+                continue;
+            }
+            // Continuation: join an existing point that reprojects well.
+            let mut joined = false;
+            for &(img, q) in corrs {
+                let Some(si) = seg.images.get(&img) else {
+                    continue;
+                };
+                let Some(pid) = si.point3d_ids[q as usize] else {
+                    continue;
+                };
+                let pt = &seg.points[&pid];
+                if pt.track.iter().any(|o| o.0 == image_id) {
+                    continue;
+                }
+                if self.reproj_error(&pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
+                    self.add_observation(seg, pid, (image_id, p));
+                    added += 1;
+                    joined = true;
+                    break;
+                }
+            }
+            if joined {
+                continue;
+            }
+            // New point from all untriangulated correspondences in registered images.
+            let mut track = vec![(image_id, p)];
+            for &(img, q) in corrs {
+                if let Some(si) = seg.images.get(&img) {
+                    if si.point3d_ids[q as usize].is_none()
+                        && !track.iter().any(|o| o.0 == img)
+                        && self.bearing((img, q)).is_some()
+                    {
+                        track.push((img, q));
+                    }
+                }
+            }
+            if track.len() < 2 {
+                continue;
+            }
+            if let Some(x) = self.triangulate_track(seg, &track, &checks) {
+                let good: Vec<Observation> = track
+                    .iter()
+                    .copied()
+                    .filter(|&o| {
+                        self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
+                            <= self.opts.tri_max_error
+                    })
+                    .collect();
+                if good.len() >= 2 && good[0] == (image_id, p) {
+                    added += good.len();
+                    self.create_point(seg, x, good);
+                }
+            }
+        }
+        added
+    }
+
+    fn triangulate_track(
+        &self,
+        seg: &Segment,
+        track: &[Observation],
+        checks: &TriangulationChecks,
+    ) -> Option<Vector3<f64>> {
+        let poses: Vec<Isometry3<f64>> = track
+            .iter()
+            .map(|o| iso(&seg.images[&o.0].cam_from_world))
+            .collect();
+        let bearings: Vec<Vector3<f64>> = track.iter().map(|&o| self.bearing(o).unwrap()).collect();
+        triangulate_checked(&poses, &bearings, checks)
+    }
+
+    /// Track completion (add untriangulated correspondences that reproject well) and merging of
+    /// points linked by correspondences. Returns the number of changes.
+    fn complete_and_merge(&mut self, seg: &mut Segment, only: Option<&BTreeSet<u64>>) -> usize {
+        let ids: Vec<u64> = match only {
+            Some(s) => s.iter().copied().collect(),
+            None => seg.points.keys().copied().collect(),
+        };
+        let mut changes = 0;
+        for pid in ids {
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            let track = pt.track.clone();
+            for o in track {
+                let corrs = self.input.graph.correspondences(o.0, o.1).to_vec();
+                for (img, q) in corrs {
+                    let Some(si) = seg.images.get(&img) else {
+                        continue;
+                    };
+                    let Some(pt) = seg.points.get(&pid) else {
+                        break;
+                    };
+                    match si.point3d_ids[q as usize] {
+                        None => {
+                            if pt.track.iter().any(|t| t.0 == img) || self.bearing((img, q)).is_none() {
+                                continue;
+                            }
+                            let pose = iso(&si.cam_from_world);
+                            if self.reproj_error(&pose, (img, q), &pt.xyz) <= self.opts.tri_max_error {
+                                self.add_observation(seg, pid, (img, q));
+                                changes += 1;
+                            }
+                        }
+                        Some(other) if other != pid => {
+                            if self.try_merge(seg, pid, other) {
+                                changes += 1;
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+            }
+        }
+        changes
+    }
+
+    fn try_merge(&mut self, seg: &mut Segment, a: u64, b: u64) -> bool {
+        let (Some(pa), Some(pb)) = (seg.points.get(&a), seg.points.get(&b)) else {
+            return false;
+        };
+        let imgs: BTreeSet<u32> = pa.track.iter().map(|o| o.0).collect();
+        if pb.track.iter().any(|o| imgs.contains(&o.0)) {
+            return false;
+        }
+        let (na, nb) = (pa.track.len() as f64, pb.track.len() as f64);
+        let x = (pa.xyz * na + pb.xyz * nb) / (na + nb);
+        let ok = pa.track.iter().chain(&pb.track).all(|&o| {
+            self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x) <= self.opts.tri_max_error
+        });
+        if !ok {
+            return false;
+        }
+        let pb = seg.points.remove(&b).expect("exists");
+        for &o in &pb.track {
+            seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize] = Some(a);
+        }
+        let pa = seg.points.get_mut(&a).expect("exists");
+        pa.xyz = x;
+        pa.track.extend(pb.track);
+        let p = pa.clone();
+        seg.points.get_mut(&a).expect("exists").error = self.point_error(seg, &p);
+        true
+    }
+
+    /// Removes observations over the reprojection limit and points under the angle limit, for
+    /// the given points or all. Returns the number of removed observations.
+    fn filter_points(&mut self, seg: &mut Segment, only: Option<&BTreeSet<u64>>) -> usize {
+        let ids: Vec<u64> = match only {
+            Some(s) => s.iter().copied().collect(),
+            None => seg.points.keys().copied().collect(),
+        };
+        let min_angle = self.opts.filter_min_tri_angle.to_radians();
+        let mut removed = 0;
+        for pid in ids {
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            let bad: Vec<Observation> = pt
+                .track
+                .iter()
+                .copied()
+                .filter(|&o| {
+                    self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &pt.xyz)
+                        > self.opts.filter_max_reproj_error
+                })
+                .collect();
+            for o in bad {
+                removed += 1;
+                self.delete_observation(seg, pid, o);
+            }
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            let centers: Vec<Vector3<f64>> = pt
+                .track
+                .iter()
+                .map(|o| seg.images[&o.0].cam_from_world.center())
+                .collect();
+            if max_triangulation_angle(&centers, &pt.xyz) < min_angle {
+                removed += pt.track.len();
+                self.delete_point(seg, pid);
+                continue;
+            }
+            let p = pt.clone();
+            let e = self.point_error(seg, &p);
+            seg.points.get_mut(&pid).expect("exists").error = e;
+        }
+        removed
+    }
+
+    // ----- bundle adjustment ------------------------------------------------------------------
+
+    fn refine_intrinsics_of(&self, camera_id: u32) -> bool {
+        match self.opts.refine_intrinsics {
+            Some(v) => v,
+            None => !self.input.cameras[&camera_id].calibrated,
+        }
+    }
+
+    /// Builds a BA problem over `images` (variable) plus, when `local`, the other images that see
+    /// their points (constant), and writes the result back.
+    fn run_ba(&mut self, seg: &mut Segment, variable: &[u32], local: bool) {
+        let var_set: BTreeSet<u32> = variable.iter().copied().collect();
+        let mut point_ids: BTreeSet<u64> = BTreeSet::new();
+        for id in variable {
+            for pid in seg.images[id].point3d_ids.iter().flatten() {
+                point_ids.insert(*pid);
+            }
+        }
+        let mut image_ids: BTreeSet<u32> = var_set.clone();
+        for pid in &point_ids {
+            for o in &seg.points[pid].track {
+                image_ids.insert(o.0);
+            }
+        }
+        let image_list: Vec<u32> = image_ids.iter().copied().collect();
+        let image_index: BTreeMap<u32, usize> =
+            image_list.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let camera_list: Vec<u32> = image_list
+            .iter()
+            .map(|id| self.input.images[id].camera_id)
+            .collect::<BTreeSet<u32>>()
+            .into_iter()
+            .collect();
+        let camera_index: BTreeMap<u32, usize> =
+            camera_list.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let point_list: Vec<u64> = point_ids.iter().copied().collect();
+        let mut problem = BaProblem {
+            cameras: camera_list.iter().map(|id| self.cameras[id].clone()).collect(),
+            images: image_list
+                .iter()
+                .map(|id| BaImage {
+                    camera: camera_index[&self.input.images[id].camera_id],
+                    cam_from_world: seg.images[id].cam_from_world.clone(),
+                })
+                .collect(),
+            points: point_list.iter().map(|pid| seg.points[pid].xyz).collect(),
+            observations: Vec::new(),
+        };
+        for (k, pid) in point_list.iter().enumerate() {
+            for &o in &seg.points[pid].track {
+                problem.observations.push(BaObservation {
+                    image: image_index[&o.0],
+                    point: k,
+                    uv: self.input.images[&o.0].keypoints[o.1 as usize],
+                });
+            }
+        }
+        let refine_cams: Vec<bool> = camera_list
+            .iter()
+            .map(|&id| !local && self.refine_intrinsics_of(id) && seg.images.len() >= 3)
+            .collect();
+        let selection = BaSelection {
+            images: image_list
+                .iter()
+                .map(|id| {
+                    if var_set.contains(id) {
+                        BlockState::Variable
+                    } else {
+                        BlockState::Constant
+                    }
+                })
+                .collect(),
+            points: vec![BlockState::Variable; point_list.len()],
+            constant_cameras: refine_cams.iter().map(|r| !r).collect(),
+        };
+        let options = BaOptions {
+            refine_focal_length: true,
+            refine_principal_point: false,
+            refine_extra_params: true,
+            refine_poses: true,
+            refine_points: true,
+            loss: LossFunction::SoftL1 { scale: 1.0 },
+            gauge: Gauge::TwoImages,
+            solver: SolverOptions {
+                max_num_iterations: if local {
+                    self.opts.ba_local_max_iterations
+                } else {
+                    self.opts.ba_global_max_iterations
+                },
+                ..Default::default()
+            },
+        };
+        match solve(&mut problem, &selection, &options) {
+            Ok(_) => {}
+            Err(e) => {
+                tracing::warn!("bundle adjustment failed: {e}");
+                return;
+            }
+        }
+        for (i, id) in image_list.iter().enumerate() {
+            if var_set.contains(id) {
+                seg.images.get_mut(id).expect("registered").cam_from_world =
+                    problem.images[i].cam_from_world.clone();
+            }
+        }
+        for (k, pid) in point_list.iter().enumerate() {
+            seg.points.get_mut(pid).expect("exists").xyz = problem.points[k];
+        }
+        let mut changed_cams = Vec::new();
+        for (i, id) in camera_list.iter().enumerate() {
+            if refine_cams[i] && self.cameras[id] != problem.cameras[i] {
+                self.cameras.insert(*id, problem.cameras[i].clone());
+                seg.cameras.insert(*id, problem.cameras[i].clone());
+                changed_cams.push(*id);
+            }
+        }
+        if !changed_cams.is_empty() {
+            let ids: Vec<u32> = self
+                .input
+                .images
+                .iter()
+                .filter(|(_, im)| changed_cams.contains(&im.camera_id))
+                .map(|(&id, _)| id)
+                .collect();
+            for id in ids {
+                self.update_bearings(id);
+            }
+        }
+    }
+
+    fn global_ba(&mut self, seg: &mut Segment) {
+        let t = Instant::now();
+        let ids: Vec<u32> = seg.images.keys().copied().collect();
+        self.run_ba(seg, &ids, false);
+        self.stats.num_global_ba += 1;
+        self.stats.time_global_ba_s += t.elapsed().as_secs_f64();
+    }
+
+    fn local_ba(&mut self, seg: &mut Segment, image_id: u32) {
+        let t = Instant::now();
+        // The new image and the images sharing the most points with it.
+        let mut shared: BTreeMap<u32, usize> = BTreeMap::new();
+        for pid in seg.images[&image_id].point3d_ids.iter().flatten() {
+            for o in &seg.points[pid].track {
+                if o.0 != image_id {
+                    *shared.entry(o.0).or_insert(0) += 1;
+                }
+            }
+        }
+        let mut order: Vec<(usize, u32)> = shared.into_iter().map(|(id, n)| (n, id)).collect();
+        order.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut variable = vec![image_id];
+        variable.extend(
+            order
+                .iter()
+                .take(self.opts.ba_local_num_images.saturating_sub(1))
+                .map(|x| x.1),
+        );
+        self.run_ba(seg, &variable, true);
+        self.stats.num_local_ba += 1;
+        self.stats.time_local_ba_s += t.elapsed().as_secs_f64();
+        // Filter and merge the points of the refined images.
+        let t = Instant::now();
+        let mut pids: BTreeSet<u64> = BTreeSet::new();
+        for id in &variable {
+            pids.extend(seg.images[id].point3d_ids.iter().flatten().copied());
+        }
+        self.complete_and_merge(seg, Some(&pids));
+        self.filter_points(seg, Some(&pids));
+        self.stats.time_filter_s += t.elapsed().as_secs_f64();
+    }
+
+    // ----- segment merging --------------------------------------------------------------------
+
+    /// Merges segments linked by correspondences between their 3D points, via a RANSAC Sim3 on
+    /// the linked point pairs. Greedy: larger segments absorb smaller ones.
+    fn merge_segments(&mut self, mut segs: Vec<(Segment, (u32, u32))>) -> Vec<(Segment, (u32, u32))> {
+        if segs.len() < 2 {
+            return segs;
+        }
+        segs.sort_by(|a, b| b.0.images.len().cmp(&a.0.images.len()));
+        let mut i = 0;
+        while i < segs.len() {
+            let mut j = i + 1;
+            while j < segs.len() {
+                if let Some(sim) = self.segment_sim3(&segs[i].0, &segs[j].0) {
+                    let (b, _) = segs.remove(j);
+                    let mut a = std::mem::take(&mut segs[i].0);
+                    self.absorb(&mut a, b, &sim);
+                    segs[i].0 = a;
+                    self.stats.num_merged_segments += 1;
+                    continue;
+                }
+                j += 1;
+            }
+            i += 1;
+        }
+        segs
+    }
+
+    /// Sim3 mapping `b`'s world into `a`'s, from points linked by correspondences.
+    fn segment_sim3(&mut self, a: &Segment, b: &Segment) -> Option<Sim3> {
+        let mut src = Vec::new();
+        let mut dst = Vec::new();
+        let mut seen = BTreeSet::new();
+        for (&img, si) in &b.images {
+            for (p, pid) in si.point3d_ids.iter().enumerate() {
+                let Some(pid) = pid else { continue };
+                for &(img2, q) in self.input.graph.correspondences(img, p as u32) {
+                    if let Some(sa) = a.images.get(&img2) {
+                        if let Some(pa) = sa.point3d_ids[q as usize] {
+                            if seen.insert((pa, *pid)) {
+                                src.push(b.points[pid].xyz);
+                                dst.push(a.points[&pa].xyz);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if src.len() < self.opts.merge_min_common_points {
+            return None;
+        }
+        // RANSAC over 3-point Umeyama; inliers within 5 % of the scene extent of `a`.
+        let centroid = dst.iter().sum::<Vector3<f64>>() / dst.len() as f64;
+        let extent = (dst.iter().map(|d| (d - centroid).norm_squared()).sum::<f64>()
+            / dst.len() as f64)
+            .sqrt();
+        let thr = 0.05 * extent.max(1e-9);
+        let mut best: Option<(usize, Sim3)> = None;
+        for _ in 0..200 {
+            let idx: Vec<usize> = (0..3).map(|_| self.rng.random_range(0..src.len())).collect();
+            if idx[0] == idx[1] || idx[1] == idx[2] || idx[0] == idx[2] {
+                continue;
+            }
+            let s: Vec<_> = idx.iter().map(|&k| src[k]).collect();
+            let d: Vec<_> = idx.iter().map(|&k| dst[k]).collect();
+            let Some(sim) = Sim3::umeyama(&s, &d, true) else {
+                continue;
+            };
+            let n = src
+                .iter()
+                .zip(&dst)
+                .filter(|(s, d)| (sim.transform_point(s) - **d).norm() < thr)
+                .count();
+            if best.as_ref().is_none_or(|b| n > b.0) {
+                best = Some((n, sim));
+            }
+        }
+        let (n, sim) = best?;
+        if n < self.opts.merge_min_common_points || (n as f64) < 0.5 * src.len() as f64 {
+            return None;
+        }
+        let (s, d): (Vec<_>, Vec<_>) = src
+            .iter()
+            .zip(&dst)
+            .filter(|(s, d)| (sim.transform_point(s) - **d).norm() < thr)
+            .map(|(s, d)| (*s, *d))
+            .unzip();
+        Sim3::umeyama(&s, &d, true)
+    }
+
+    fn absorb(&mut self, a: &mut Segment, b: Segment, sim: &Sim3) {
+        let mut pid_map = BTreeMap::new();
+        for (&img, si) in &b.images {
+            self.add_image(a, img, iso(&sim.transform_pose(&si.cam_from_world)));
+        }
+        for (pid, pt) in b.points {
+            let new_id = a.next_point_id;
+            a.next_point_id += 1;
+            for &o in &pt.track {
+                a.images.get_mut(&o.0).expect("added").point3d_ids[o.1 as usize] = Some(new_id);
+            }
+            a.points.insert(
+                new_id,
+                SegmentPoint {
+                    xyz: sim.transform_point(&pt.xyz),
+                    track: pt.track,
+                    error: pt.error,
+                },
+            );
+            pid_map.insert(pid, new_id);
+        }
+        // Join tracks across the seam, refine, clean.
+        self.visible.clear();
+        self.num_visible.clear();
+        self.complete_and_merge(a, None);
+        self.global_ba(a);
+        self.filter_points(a, None);
+    }
+}
+
+/// Rotation (radians) and position error helpers for evaluating segments against ground truth.
+pub mod eval {
+    use super::*;
+
+    /// Aligns the camera centres of `segment` to ground-truth centres (by image id) with Umeyama
+    /// and returns (median rotation error in degrees, RMS position error after alignment, path
+    /// length of the ground truth), or None with fewer than three common images.
+    pub fn align_to_ground_truth(
+        segment: &Segment,
+        truth: &BTreeMap<u32, Rigid3>,
+    ) -> Option<(f64, f64, f64)> {
+        let ids: Vec<u32> = segment
+            .images
+            .keys()
+            .copied()
+            .filter(|id| truth.contains_key(id))
+            .collect();
+        if ids.len() < 3 {
+            return None;
+        }
+        let src: Vec<Vector3<f64>> = ids.iter().map(|id| segment.images[id].cam_from_world.center()).collect();
+        let dst: Vec<Vector3<f64>> = ids.iter().map(|id| truth[id].center()).collect();
+        let sim = Sim3::umeyama(&src, &dst, true)?;
+        let mut rot_errors: Vec<f64> = ids
+            .iter()
+            .map(|id| {
+                let aligned = sim.transform_pose(&segment.images[id].cam_from_world);
+                aligned.rotation.angle_to(&truth[id].rotation).to_degrees()
+            })
+            .collect();
+        rot_errors.sort_by(f64::total_cmp);
+        let rms = (src
+            .iter()
+            .zip(&dst)
+            .map(|(s, d)| (sim.transform_point(s) - d).norm_squared())
+            .sum::<f64>()
+            / src.len() as f64)
+            .sqrt();
+        let mut sorted = ids.clone();
+        sorted.sort_unstable();
+        let path: f64 = sorted
+            .windows(2)
+            .map(|w| (truth[&w[1]].center() - truth[&w[0]].center()).norm())
+            .sum();
+        Some((rot_errors[rot_errors.len() / 2], rms, path))
+    }
+}

@@ -1,0 +1,74 @@
+//! End-to-end mapper runs on synthetic forward-moving tube problems with exact ground truth.
+
+use endosfm_sfm::mapper::{eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions, NoProgress};
+use endosfm_sfm::tube::{generate, TubeSpec};
+
+fn check(spec: &TubeSpec) {
+    let problem = generate(spec);
+    let input = problem.to_input();
+    let t = std::time::Instant::now();
+    let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    eprintln!("mapped in {:.2}s: {:?}", t.elapsed().as_secs_f64(), out.summaries);
+    eprintln!("{:?}", out.stats);
+    assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
+    let seg = &out.segments[0];
+    assert_eq!(seg.images.len(), spec.num_frames, "every frame registers");
+    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    eprintln!("median rotation error {rot:.4} deg, ATE {rms:.5} on path {path:.3}");
+    assert!(rot < 0.5, "rotation error {rot}");
+    assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
+    assert!(seg.mean_reprojection_error() < 1.5);
+    assert!(seg.mean_track_length() > 3.0);
+}
+
+#[test]
+fn forward_tube_pinhole() {
+    check(&TubeSpec::default());
+}
+
+#[test]
+fn forward_tube_fisheye() {
+    check(&TubeSpec {
+        fisheye: true,
+        num_frames: 30,
+        seed: 5,
+        ..Default::default()
+    });
+}
+
+#[test]
+fn same_seed_same_result() {
+    let spec = TubeSpec {
+        num_frames: 15,
+        num_points: 3000,
+        ..Default::default()
+    };
+    let input = generate(&spec).to_input();
+    let a = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    let b = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    assert_eq!(a.segments, b.segments);
+}
+
+#[test]
+fn degenerate_inputs_end_cleanly() {
+    let spec = TubeSpec {
+        num_frames: 1,
+        num_points: 2000,
+        ..Default::default()
+    };
+    let input = generate(&spec).to_input();
+    let out = IncrementalMapper::default().run(&input, &NoProgress);
+    assert!(out.segments.is_empty());
+    assert_eq!(out.empty_reason, Some(EmptyReason::TooFewImages));
+
+    // Images but no verified pairs.
+    let spec = TubeSpec {
+        num_frames: 5,
+        num_points: 2000,
+        ..Default::default()
+    };
+    let mut p = generate(&spec);
+    p.matches.clear();
+    let out = IncrementalMapper::default().run(&p.to_input(), &NoProgress);
+    assert_eq!(out.empty_reason, Some(EmptyReason::NoVerifiedPairs));
+}

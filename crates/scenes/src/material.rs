@@ -60,7 +60,7 @@ impl Material {
         let profile = (-z * z).exp();
         // Vessels come and go: a slow mask keeps the network from looking like a tiling.
         let (m, _, _) = noise::fbm2(c, layer.cell_mm * 3.0, 2, footprint, seed.wrapping_add(4));
-        let presence = (0.55 + 0.9 * m).clamp(0.0, 1.0);
+        let presence = (0.35 + 1.6 * m).clamp(0.0, 1.0);
         layer.strength * fade * profile * presence
     }
 

@@ -30,6 +30,13 @@ pub struct ImageStats {
     pub gradient_p99: f64,
 }
 
+/// Loads an image file (any bit depth, with or without alpha) as 8-bit RGB.
+pub fn load_rgb8(path: &std::path::Path) -> Result<RgbImage, crate::SceneError> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|source| crate::SceneError::Image { path: path.to_path_buf(), source })
+}
+
 fn luma(p: &[u8]) -> f64 {
     0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64
 }
@@ -97,11 +104,13 @@ pub struct SequenceStats {
     /// Fraction of frames whose image circle is at least half lit texture (surface seen and
     /// luminance >= 10).
     pub textured_frame_fraction: f64,
-    /// Mean ground-truth image motion between consecutive frames (px/frame), from depth + poses.
+    /// Ground-truth image motion between consecutive frames (px/frame, mean over frame pairs of
+    /// the median over a point grid), from depth + poses.
     pub gt_flow_px: f64,
-    /// Mean image motion measured by pyramidal Lucas-Kanade at the same points (px/frame).
+    /// The same statistic for the motion measured on the images by pyramidal Lucas-Kanade
+    /// (tracks passing a forward-backward check), at the same points.
     pub measured_flow_px: f64,
-    /// Median |measured − GT| flow error of the LK tracks that converged (px).
+    /// Median |measured − GT| flow error of those tracks (px).
     pub flow_error_median_px: f64,
     /// Mean intended camera speed (mm/frame) from the trajectory's speed profile.
     pub intended_speed_mm_per_frame: f64,
@@ -122,6 +131,11 @@ pub struct SequenceAccumulator {
     mask: Vec<bool>,
 }
 
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
 fn gray(img: &RgbImage) -> Vec<f32> {
     img.as_raw().chunks_exact(3).map(|p| luma(p) as f32).collect()
 }
@@ -136,7 +150,8 @@ impl Pyramid {
         for _ in 1..n {
             let (prev, pw, ph) = levels.last().unwrap();
             let (nw, nh) = (pw / 2, ph / 2);
-            if nw < 8 || nh < 8 {
+            // Stop while the coarsest level still holds a tracking window with margin.
+            if nw < 40 || nh < 40 {
                 break;
             }
             let mut out = vec![0f32; nw * nh];
@@ -249,7 +264,7 @@ impl SequenceAccumulator {
             let pa = Pyramid::new(pg, w, h, 4);
             let pb = Pyramid::new(&g, w, h, 4);
             let inv_prev = pf.cam_from_world.inverse();
-            let (mut gt_sum, mut meas_sum, mut cnt) = (0.0, 0.0, 0usize);
+            let (mut gts, mut meas) = (Vec::new(), Vec::new());
             let stepx = (w / 16).max(4);
             let stepy = (h / 16).max(4);
             for y in (stepy / 2..h).step_by(stepy) {
@@ -264,23 +279,23 @@ impl SequenceAccumulator {
                     let pc: Vector3<f64> = b * (z / b.z);
                     let pw = inv_prev.transform_point(&pc);
                     let Some(uv2) = scene.camera.project(&frame.cam_from_world.transform_point(&pw)) else { continue };
-                    let gt = (uv2 - uv).norm();
-                    // LK in pixel-index coordinates (centre of pixel x at x).
-                    if let Some(q) = lk_track(&pa, &pb, Vector2::new(x as f64, y as f64)) {
-                        let meas = q - Vector2::new(x as f64, y as f64);
-                        let err = (meas - (uv2 - uv)).norm();
-                        if err < 3.0 + 0.5 * gt {
-                            self.flow_errs.push(err);
-                        }
-                        gt_sum += gt;
-                        meas_sum += meas.norm();
-                        cnt += 1;
+                    // LK in pixel-index coordinates (centre of pixel x at x), kept only when the
+                    // backward track returns to the start (the usual forward-backward check).
+                    let p0 = Vector2::new(x as f64, y as f64);
+                    let Some(q) = lk_track(&pa, &pb, p0) else { continue };
+                    let Some(back) = lk_track(&pb, &pa, q) else { continue };
+                    if (back - p0).norm() > 0.5 {
+                        continue;
                     }
+                    let m = q - p0;
+                    self.flow_errs.push((m - (uv2 - uv)).norm());
+                    gts.push((uv2 - uv).norm());
+                    meas.push(m.norm());
                 }
             }
-            if cnt > 0 {
-                st.gt_flow_px += gt_sum / cnt as f64;
-                st.measured_flow_px += meas_sum / cnt as f64;
+            if !gts.is_empty() {
+                st.gt_flow_px += median(&mut gts);
+                st.measured_flow_px += median(&mut meas);
                 self.flow_pairs += 1;
             }
         }

@@ -305,12 +305,13 @@ impl<'a> Renderer<'a> {
                 }
             }
         });
-        // Auto-exposure on the in-circle luminance percentile, smoothed in log space.
+        // Auto-exposure on the in-circle percentile of the brightest channel, smoothed in log space.
         let mut lum: Vec<f32> = radiance
             .iter()
             .enumerate()
             .filter(|(idx, _)| depth[*idx] > 0.0)
-            .map(|(_, p)| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2])
+            // The brightest channel, so that the percentile is what clips.
+            .map(|(_, p)| p[0].max(p[1]).max(p[2]))
             .collect();
         let log_target = if lum.is_empty() {
             self.log_exposure.unwrap_or(0.0)

@@ -210,7 +210,7 @@ pub struct SensorSpec {
     /// Vignetting cos^k of the angle to the optical axis.
     #[serde(default = "d_2")]
     pub vignetting_k: f64,
-    /// Auto-exposure: linear value the chosen percentile is driven to.
+    /// Auto-exposure: linear value the chosen percentile (of the brightest channel) is driven to.
     #[serde(default = "d_ae_target")]
     pub ae_target: f64,
     /// Auto-exposure percentile (0-1) of the in-circle luminance.
@@ -354,9 +354,9 @@ fn d_spacing() -> [f64; 2] { [30.0, 50.0] }
 fn d_height() -> [f64; 2] { [0.2, 0.35] }
 fn d_width() -> [f64; 2] { [1.5, 3.0] }
 fn d_albedo() -> [f64; 3] { [0.75, 0.35, 0.30] }
-fn d_warp() -> f64 { 1.5 }
-fn d_vessels_large() -> VesselSpec { VesselSpec { cell_mm: 8.0, width_mm: 0.4, strength: 0.55, warp_mm: 2.5 } }
-fn d_vessels_small() -> VesselSpec { VesselSpec { cell_mm: 2.0, width_mm: 0.1, strength: 0.35, warp_mm: 0.8 } }
+fn d_warp() -> f64 { 2.0 }
+fn d_vessels_large() -> VesselSpec { VesselSpec { cell_mm: 8.0, width_mm: 0.35, strength: 0.6, warp_mm: 4.0 } }
+fn d_vessels_small() -> VesselSpec { VesselSpec { cell_mm: 2.5, width_mm: 0.1, strength: 0.35, warp_mm: 1.2 } }
 fn d_light_offset() -> [f64; 3] { [-0.06, -1.14, -3.61] }
 fn d_mu() -> f64 { 2.77 }
 fn d_exposure() -> f64 { 1.0 / 60.0 }

@@ -30,11 +30,6 @@ impl<'a> ByteReader<'a> {
         }
     }
 
-    pub(crate) fn with_base(mut self, base: u64) -> Self {
-        self.base = base;
-        self
-    }
-
     /// Sets the record that subsequent errors name (`index` is 0-based, printed 1-based).
     pub(crate) fn set_record(&mut self, kind: &'static str, index: u64, total: u64) {
         self.record_kind = kind;

@@ -15,6 +15,7 @@ pub mod database;
 pub mod error;
 pub mod features;
 pub mod model;
+pub mod ply;
 pub mod reconstruction;
 
 pub use database::{

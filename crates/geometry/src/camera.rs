@@ -215,7 +215,8 @@ impl Intrinsics {
                 let s = x * x + y * y;
                 let n = 1.0 + s * (c[0] + s * (c[1] + s * c[2]));
                 let d = 1.0 + s * (c[3] + s * (c[4] + s * c[5]));
-                let r = n / d;
+                // Same operation order as `distort_jac`, so both give bit-identical pixels.
+                let r = n * (1.0 / d);
                 let xy = x * y;
                 (
                     x * r + 2.0 * c[RT_P1] * xy + c[RT_P2] * (s + 2.0 * x * x),
@@ -260,7 +261,14 @@ impl Intrinsics {
                 let s3 = s2 * s;
                 let nd2 = n * inv_d * inv_d;
                 // dR / d(k1..k6)
-                let dr = [s * inv_d, s2 * inv_d, s3 * inv_d, -nd2 * s, -nd2 * s2, -nd2 * s3];
+                let dr = [
+                    s * inv_d,
+                    s2 * inv_d,
+                    s3 * inv_d,
+                    -nd2 * s,
+                    -nd2 * s2,
+                    -nd2 * s3,
+                ];
                 for (col, &slot) in self.map.iter().enumerate() {
                     let (a, b) = match slot {
                         RT_P1 => (2.0 * xy, s + 2.0 * y * y),
@@ -282,10 +290,11 @@ impl Intrinsics {
                 );
                 // d θd / d k_i = θ^(2i+1), so d xd / d k_i = x (θ/r) θ^(2i).
                 let mut tp = f.theta_over_r;
-                for col in 0..4 {
+                let [row0, row1] = &mut dk;
+                for (d0, d1) in row0.iter_mut().zip(row1.iter_mut()).take(4) {
                     tp *= f.t;
-                    dk[0][col] = x * tp;
-                    dk[1][col] = y * tp;
+                    *d0 = x * tp;
+                    *d1 = y * tp;
                 }
                 (f.scale * x, f.scale * y, j, dk)
             }
@@ -405,8 +414,7 @@ fn poly_roots_in(c: &[f64], lo: f64, hi: f64, out: &mut [f64; POLY_MAX]) -> usiz
     let nc = poly_roots_in(&d[..deg], lo, hi, &mut crit);
     let mut n = 0;
     let mut a = lo;
-    for i in 0..=nc {
-        let b = if i < nc { crit[i] } else { hi };
+    for &b in crit[..nc].iter().chain(std::iter::once(&hi)) {
         if let Some(r) = bisect_monotone(c, a, b) {
             if (n == 0 || r > out[n - 1]) && n < POLY_MAX {
                 out[n] = r;
@@ -506,7 +514,10 @@ const RADTAN_S_MAX: f64 = 1e8;
 /// The largest `s = r²` of the radial-tangential model's monotone region, if it is bounded.
 fn radtan_s_limit(c: &[f64; 8]) -> Option<f64> {
     let (g, d) = radtan_monotone_polys(c);
-    match (poly_first_root(&g, RADTAN_S_MAX), poly_first_root(&d, RADTAN_S_MAX)) {
+    match (
+        poly_first_root(&g, RADTAN_S_MAX),
+        poly_first_root(&d, RADTAN_S_MAX),
+    ) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     }
@@ -533,7 +544,7 @@ fn solve_increasing(
             lo = x;
         }
         let mut next = x - res / dfx;
-        if !(next > lo && next < hi) || !(dfx > 0.0) {
+        if !(next > lo && next < hi && dfx > 0.0) {
             next = 0.5 * (lo + hi);
         }
         if (next - x).abs() <= 4.0 * f64::EPSILON * x.abs().max(f64::MIN_POSITIVE) {
@@ -906,13 +917,18 @@ fn undistort_radtan(k: &Intrinsics, xd: f64, yd: f64) -> Option<Vector2<f64>> {
     };
     let tangential = c[RT_P1] != 0.0 || c[RT_P2] != 0.0;
     if tangential {
-        // 2-D Newton on the full map from the radial-only solution.
+        // 2-D Newton on the full map from the radial-only solution. It stops at machine
+        // precision of the distorted coordinates; a result whose pixel residual is still above
+        // 1e-8 px (a fold of the tangential terms) is rejected.
         let scale = k.fx.abs().max(k.fy.abs()).max(1.0);
+        let tiny = 2.0 * f64::EPSILON * xd.abs().max(yd.abs()).max(1.0);
         let mut converged = false;
+        let mut err = f64::INFINITY;
         for _ in 0..100 {
             let (fx, fy, j, _) = k.distort_jac(x, y);
             let (ex, ey) = (fx - xd, fy - yd);
-            if (ex.abs().max(ey.abs())) * scale < 1e-12 {
+            err = ex.abs().max(ey.abs());
+            if err <= tiny {
                 converged = true;
                 break;
             }
@@ -927,12 +943,13 @@ fn undistort_radtan(k: &Intrinsics, xd: f64, yd: f64) -> Option<Vector2<f64>> {
             if !(x.is_finite() && y.is_finite()) {
                 return None;
             }
-            if dx.abs().max(dy.abs()) <= 1e-17 * (1.0 + x.abs().max(y.abs())) {
+            if dx.abs().max(dy.abs()) <= 2.0 * f64::EPSILON * (1.0 + x.abs().max(y.abs())) {
                 let (fx, fy) = k.distort(x, y);
-                converged = (fx - xd).abs().max((fy - yd).abs()) * scale < 1e-9;
+                err = (fx - xd).abs().max((fy - yd).abs());
                 break;
             }
         }
+        converged |= err * scale < 1e-8;
         if !converged {
             return None;
         }
@@ -942,3 +959,7 @@ fn undistort_radtan(k: &Intrinsics, xd: f64, yd: f64) -> Option<Vector2<f64>> {
     }
     Some(Vector2::new(x, y))
 }
+
+#[cfg(test)]
+#[path = "camera_tests.rs"]
+mod tests;

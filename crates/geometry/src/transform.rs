@@ -185,7 +185,11 @@ impl Sim3 {
     /// (Umeyama 1991). `None` for mismatched lengths, fewer than 3 points, non-finite input, or
     /// degenerate configurations (all source points coincident or collinear) where the rotation is
     /// not determined.
-    pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], estimate_scale: bool) -> Option<Sim3> {
+    pub fn umeyama(
+        src: &[Vector3<f64>],
+        dst: &[Vector3<f64>],
+        estimate_scale: bool,
+    ) -> Option<Sim3> {
         let n = src.len();
         if n != dst.len() || n < 3 {
             return None;
@@ -223,7 +227,8 @@ impl Sim3 {
         // nalgebra does not promise an order; sort descending along with the vectors' roles below.
         let mut order = [0usize, 1, 2];
         order.sort_by(|&a, &b| sv[b].total_cmp(&sv[a]));
-        let u = Matrix3::from_columns(&[u.column(order[0]), u.column(order[1]), u.column(order[2])]);
+        let u =
+            Matrix3::from_columns(&[u.column(order[0]), u.column(order[1]), u.column(order[2])]);
         let v_t = Matrix3::from_rows(&[v_t.row(order[0]), v_t.row(order[1]), v_t.row(order[2])]);
         sv = Vector3::new(sv[order[0]], sv[order[1]], sv[order[2]]);
         // Collinear or coincident points leave the rotation about their line undetermined.
@@ -276,3 +281,7 @@ pub fn rotation_angle_between(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) 
     let q = (a.inverse() * b).into_inner();
     2.0 * q.imag().norm().atan2(q.w.abs())
 }
+
+#[cfg(test)]
+#[path = "transform_tests.rs"]
+mod tests;

@@ -1,10 +1,32 @@
-//! Evaluation of endosfm's outputs: robust Sim3 alignment of trajectories, ground-truth metrics
-//! (ATE, RTE, ROT as SimCol3D defines them; rotation-error percentiles as in the E-SuperPoint paper),
+//! Evaluation of endosfm's outputs: robust Sim3 alignment of trajectories, model-against-model
+//! comparison (e.g. endosfm against a COLMAP SIFT run), ground-truth metrics (ATE, RTE, ROT as
+//! SimCol3D defines them; rotation-error percentiles as in the E-SuperPoint paper), text reports,
 //! and robust statistics shared by every report.
 
 pub mod align;
+pub mod compare;
+pub mod ground_truth;
+pub mod nearest;
+pub mod report;
 pub mod stats;
 pub mod trajectory;
 
+use std::path::PathBuf;
+
 pub use align::{robust_sim3, AlignOptions, Alignment};
+pub use compare::{compare, load_segments, Comparison, ModelStats, Segment, SegmentComparison};
+pub use ground_truth::{evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport};
 pub use trajectory::{errors_given_alignment, trajectory_errors, PosePair, TrajectoryErrors};
+
+/// What can go wrong loading what is to be evaluated.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{}: no such file or folder", .0.display())]
+    NotFound(PathBuf),
+    #[error("{}: no COLMAP model here (expected cameras.bin/.txt, or sparse/N/ or N/ subfolders holding models)", .0.display())]
+    NoModel(PathBuf),
+    #[error(transparent)]
+    Colmap(#[from] endosfm_colmap::Error),
+    #[error("{0}")]
+    Invalid(String),
+}

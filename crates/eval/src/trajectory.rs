@@ -26,6 +26,9 @@ pub struct PosePair {
 /// Accuracy of an estimated trajectory.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct TrajectoryErrors {
+    /// The alignment `reference ≈ sim3(estimate)` the errors were measured under.
+    #[serde(skip)]
+    pub sim3: Sim3,
     pub frames: usize,
     /// Frames within the alignment's inlier threshold.
     pub alignment_inliers: usize,
@@ -85,6 +88,7 @@ pub fn errors_given_alignment(
         .sum();
     let ate_rmse = stats::rms(&position_errors).unwrap_or(0.0);
     TrajectoryErrors {
+        sim3: *sim3,
         frames: pairs.len(),
         alignment_inliers,
         alignment_scale: sim3.scale,

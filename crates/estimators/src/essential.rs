@@ -268,11 +268,11 @@ pub fn essential_linear(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Option<Matr
     let rows: Vec<[f64; 9]> = x1.iter().zip(x2).map(|(a, b)| epipolar_row(a, b)).collect();
     let v = right_singular_vectors_9(&rows)?;
     let e = mat3_from_row_major(&v[0]);
-    project_to_essential(&e)
+    project_to_essential_matrix(&e)
 }
 
 /// Closest essential matrix (Frobenius) up to scale: singular values (1, 1, 0).
-pub fn project_to_essential(e: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+pub fn project_to_essential_matrix(e: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     let svd = e.try_svd(true, true, f64::EPSILON, 200)?;
     let (u, v_t) = (svd.u?, svd.v_t?);
     let mut s = svd.singular_values;

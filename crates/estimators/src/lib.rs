@@ -20,7 +20,9 @@ mod linalg;
 pub mod pose;
 pub mod ransac;
 
-pub use essential::{essential_five_point, essential_linear, EssentialEstimator};
+pub use essential::{
+    essential_five_point, essential_linear, project_to_essential_matrix, EssentialEstimator,
+};
 pub use fundamental::{
     fundamental_eight_point, fundamental_eight_point_2d, fundamental_seven_point,
     FundamentalEstimator,

@@ -114,20 +114,27 @@ pub fn relative_pose_from_essential(
 }
 
 /// Refines a relative pose by Levenberg-Marquardt on the angular epipolar errors of `pairs`
-/// (rotation on SO(3), translation on the unit sphere). Returns the refined pose and its final
-/// sum of squared errors; the input pose when there are fewer than six pairs.
+/// (rotation on SO(3), translation on the unit sphere). With `loss_scale = Some(s)` the errors go
+/// through a Cauchy loss of scale `s` (radians), so that outliers that slipped under the RANSAC
+/// threshold barely pull; `None` is plain least squares. Returns the refined pose and its final
+/// cost; the input pose when there are fewer than six pairs.
 pub fn refine_relative_pose(
     pose: &RelativePose,
     pairs: &[BearingPair],
     iterations: usize,
+    loss_scale: Option<f64>,
 ) -> (RelativePose, f64) {
+    let rho = |r2: f64| match loss_scale {
+        Some(s) => s * s * (r2 / (s * s)).ln_1p(),
+        None => r2,
+    };
     use crate::essential::angular_epipolar_error_sq;
     use nalgebra::{SMatrix, SVector};
     let cost = |p: &RelativePose| -> f64 {
         let e = p.essential();
         pairs
             .iter()
-            .map(|d| angular_epipolar_error_sq(&e, &d.x1, &d.x2))
+            .map(|d| rho(angular_epipolar_error_sq(&e, &d.x1, &d.x2)))
             .sum()
     };
     let residuals = |p: &RelativePose, out: &mut Vec<f64>| {
@@ -181,8 +188,13 @@ pub fn refine_relative_pose(
         }
         for i in 0..pairs.len() {
             let j = SVector::<f64, 5>::from_row_slice(&jac[i]);
-            jtj += j * j.transpose();
-            jtr += j * r0[i];
+            // IRLS weight of the Cauchy loss: rho'(r²).
+            let w = match loss_scale {
+                Some(s) => 1.0 / (1.0 + r0[i] * r0[i] / (s * s)),
+                None => 1.0,
+            };
+            jtj += j * j.transpose() * w;
+            jtr += j * r0[i] * w;
         }
         let mut improved = false;
         for _ in 0..10 {
@@ -259,14 +271,14 @@ mod tests {
             rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.01, -0.02, 0.01)) * r,
             translation: (t + Vector3::new(0.05, 0.0, -0.03)).normalize(),
         };
-        let (refined, cost) = refine_relative_pose(&start, &noisy, 30);
+        let (refined, cost) = refine_relative_pose(&start, &noisy, 30, None);
         assert!(
             refined.rotation.angle_to(&r) < 2e-3,
             "{}",
             refined.rotation.angle_to(&r)
         );
         assert!(refined.translation.dot(&t) > 0.999);
-        let (exact, c0) = refine_relative_pose(&start, &pairs, 50);
+        let (exact, c0) = refine_relative_pose(&start, &pairs, 50, Some(1e-3));
         assert!(
             exact.rotation.angle_to(&r) < 1e-8 && c0 < 1e-20,
             "{}",

@@ -1,2 +1,24 @@
 //! endosfm-matching: pair selection for video, mutual-nearest-neighbour matching, geometric
-//! verification into COLMAP `two_view_geometries`, and the paper's matching metrics.
+//! verification into COLMAP `two_view_geometries`, guided matching and the paper's matching
+//! metrics.
+//!
+//! * [`pairs`]: sequential / quadratic / exhaustive / retrieval (VLAD) / match-list pairs.
+//! * [`matcher`]: MNN on L2-normalised descriptors as a blocked matrix product.
+//! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
+//! * [`guided`]: epipolar-guided re-matching.
+//! * [`pipeline`]: the whole `endosfm match` run on a database.
+//! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
+
+pub mod error;
+pub mod guided;
+pub mod matcher;
+pub mod pairs;
+pub mod pipeline;
+pub mod verify;
+
+pub use error::MatchError;
+pub use matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOptions};
+pub use pipeline::{
+    match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
+};
+pub use verify::{verify_pair, Verification, VerifyOptions};

@@ -1,0 +1,423 @@
+//! Mutual-nearest-neighbour matching of L2-normalised descriptors as a matrix product.
+//!
+//! Similarities `S = A Bᵀ` are computed block by block (`sgemm` from `matrixmultiply`), so memory
+//! stays at a few rows of `S`; each block updates the best and second-best match of its rows and
+//! the best row of every column. Blocks run on rayon; a match (i, j) is kept when j is i's best, i is
+//! j's best (the paper's bi-directional brute force), and the optional ratio and similarity tests
+//! pass. Ties go to the smaller index, so results do not depend on the thread count.
+
+use endosfm_colmap::{DescriptorType, Descriptors};
+use rayon::prelude::*;
+
+use crate::error::MatchError;
+
+/// How to read descriptor bytes from the database.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum DescriptorFormat {
+    /// SIFT → uint8; ALIKED → float32; undefined types: float32 when the bytes decode to finite,
+    /// roughly unit-length rows (learned descriptors are L2-normalised), else uint8.
+    #[default]
+    Auto,
+    /// Little-endian float32, 4 bytes per dimension.
+    Float32,
+    /// One byte per dimension (SIFT).
+    Uint8,
+}
+
+/// Row-major, L2-normalised descriptors of one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DescriptorSet {
+    dim: usize,
+    data: Vec<f32>,
+}
+
+impl DescriptorSet {
+    /// From `n x dim` row-major floats; rows are L2-normalised (zero rows stay zero).
+    pub fn from_f32(dim: usize, mut data: Vec<f32>) -> Result<Self, MatchError> {
+        if dim == 0 || data.len() % dim != 0 {
+            return Err(MatchError::Descriptors(format!(
+                "{} values are not a whole number of {dim}-dimensional rows",
+                data.len()
+            )));
+        }
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(MatchError::Descriptors(format!(
+                "descriptor {} has a non-finite value",
+                i / dim
+            )));
+        }
+        for row in data.chunks_exact_mut(dim) {
+            let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if n > 0.0 {
+                row.iter_mut().for_each(|v| *v /= n);
+            }
+        }
+        Ok(Self { dim, data })
+    }
+
+    /// From a database descriptors row (`image` names the image in errors).
+    pub fn from_db(
+        d: &Descriptors,
+        format: DescriptorFormat,
+        image: u32,
+    ) -> Result<Self, MatchError> {
+        let err = |m: String| MatchError::Descriptors(format!("image {image}: {m}"));
+        let as_u8 = || -> Result<Self, MatchError> {
+            let v: Vec<f32> = d.bytes().iter().map(|&b| b as f32).collect();
+            Self::from_f32(d.cols().max(1), v).map_err(|e| err(e.to_string()))
+        };
+        let as_f32 = || -> Result<Self, MatchError> {
+            let v = d
+                .to_f32()
+                .ok_or_else(|| err(format!("{} bytes per row is not a multiple of 4", d.cols())))?;
+            Self::from_f32((d.cols() / 4).max(1), v).map_err(|e| err(e.to_string()))
+        };
+        if d.rows() == 0 {
+            let dim = match format {
+                DescriptorFormat::Uint8 => d.cols().max(1),
+                _ => (d.cols() / 4).max(1),
+            };
+            return Ok(Self {
+                dim,
+                data: Vec::new(),
+            });
+        }
+        match format {
+            DescriptorFormat::Float32 => as_f32(),
+            DescriptorFormat::Uint8 => as_u8(),
+            DescriptorFormat::Auto => match d.kind {
+                DescriptorType::Sift => as_u8(),
+                _ if d.is_float() => as_f32(),
+                _ => {
+                    if looks_like_unit_f32(d) {
+                        as_f32()
+                    } else {
+                        as_u8()
+                    }
+                }
+            },
+        }
+    }
+
+    /// Number of descriptors.
+    pub fn len(&self) -> usize {
+        self.data.len() / self.dim
+    }
+
+    /// True when there are no descriptors.
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Descriptor `i`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// All rows, row-major.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+}
+
+fn looks_like_unit_f32(d: &Descriptors) -> bool {
+    let Some(v) = d.to_f32() else { return false };
+    let dim = d.cols() / 4;
+    if dim == 0 {
+        return false;
+    }
+    v.chunks_exact(dim).take(64).all(|row| {
+        let n2: f32 = row.iter().map(|x| x * x).sum();
+        row.iter().all(|x| x.is_finite()) && (0.25..=4.0).contains(&n2)
+    })
+}
+
+/// Matching settings. The default is the paper's plain mutual nearest neighbour.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MatchOptions {
+    /// Lowe's ratio test on descriptor distances (best / second best < ratio); None disables it.
+    pub max_ratio: Option<f32>,
+    /// Minimum cosine similarity of a match; None disables it.
+    pub min_similarity: Option<f32>,
+    /// Keep only mutual nearest neighbours (true) or every row's nearest neighbour (false).
+    pub mutual: bool,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        Self {
+            max_ratio: None,
+            min_similarity: None,
+            mutual: true,
+        }
+    }
+}
+
+/// Rows of `S` computed per block: small enough for the block of `S` to stay in L2 cache.
+const BLOCK_ROWS: usize = 64;
+
+#[derive(Clone)]
+struct ColumnBest {
+    sim: Vec<f32>,
+    row: Vec<u32>,
+}
+
+impl ColumnBest {
+    fn new(n: usize) -> Self {
+        Self {
+            sim: vec![f32::NEG_INFINITY; n],
+            row: vec![u32::MAX; n],
+        }
+    }
+    fn merge(mut self, other: Self) -> Self {
+        for j in 0..self.sim.len() {
+            let (s, r) = (other.sim[j], other.row[j]);
+            if s > self.sim[j] || (s == self.sim[j] && r < self.row[j]) {
+                self.sim[j] = s;
+                self.row[j] = r;
+            }
+        }
+        self
+    }
+}
+
+/// Per row of `a`: (best column, best similarity, second-best similarity).
+type RowBest = (u32, f32, f32);
+
+/// Matches between two descriptor sets of equal dimension, as (index in `a`, index in `b`) sorted by
+/// the index in `a`.
+pub fn match_descriptors(
+    a: &DescriptorSet,
+    b: &DescriptorSet,
+    options: &MatchOptions,
+) -> Result<Vec<[u32; 2]>, MatchError> {
+    if a.is_empty() || b.is_empty() {
+        return Ok(Vec::new());
+    }
+    if a.dim != b.dim {
+        return Err(MatchError::Descriptors(format!(
+            "descriptor dimensions differ: {} vs {}",
+            a.dim, b.dim
+        )));
+    }
+    let (n1, n2, d) = (a.len(), b.len(), a.dim);
+    let row_chunks: Vec<(usize, Vec<RowBest>, ColumnBest)> = a
+        .data
+        .par_chunks(BLOCK_ROWS * d)
+        .enumerate()
+        .map(|(block, rows)| {
+            let m = rows.len() / d;
+            let mut s = vec![0.0f32; m * n2];
+            // SAFETY: the pointers and strides describe the live buffers `rows` (m x d row-major),
+            // `b.data` read as Bᵀ (d x n2: row stride 1, column stride d) and `s` (m x n2).
+            unsafe {
+                matrixmultiply::sgemm(
+                    m,
+                    d,
+                    n2,
+                    1.0,
+                    rows.as_ptr(),
+                    d as isize,
+                    1,
+                    b.data.as_ptr(),
+                    1,
+                    d as isize,
+                    0.0,
+                    s.as_mut_ptr(),
+                    n2 as isize,
+                    1,
+                );
+            }
+            let mut cols = ColumnBest::new(n2);
+            let mut best = Vec::with_capacity(m);
+            let base = (block * BLOCK_ROWS) as u32;
+            for (r, srow) in s.chunks_exact(n2).enumerate() {
+                let (mut bj, mut b1, mut b2) = (0u32, f32::NEG_INFINITY, f32::NEG_INFINITY);
+                let i = base + r as u32;
+                for (j, &v) in srow.iter().enumerate() {
+                    if v > b1 {
+                        b2 = b1;
+                        b1 = v;
+                        bj = j as u32;
+                    } else if v > b2 {
+                        b2 = v;
+                    }
+                    // Rows arrive in increasing order: strict > keeps the smallest row on ties.
+                    if v > cols.sim[j] {
+                        cols.sim[j] = v;
+                        cols.row[j] = i;
+                    }
+                }
+                best.push((bj, b1, b2));
+            }
+            (block, best, cols)
+        })
+        .collect();
+    let mut cols = ColumnBest::new(n2);
+    let mut rows: Vec<RowBest> = Vec::with_capacity(n1);
+    for (_, best, c) in row_chunks {
+        rows.extend(best);
+        cols = cols.merge(c);
+    }
+    let mut out = Vec::new();
+    for (i, &(j, s1, s2)) in rows.iter().enumerate() {
+        if options.mutual && cols.row[j as usize] != i as u32 {
+            continue;
+        }
+        if let Some(t) = options.min_similarity {
+            if s1 < t {
+                continue;
+            }
+        }
+        if let Some(ratio) = options.max_ratio {
+            // Distances of unit vectors: ‖a − b‖² = 2 − 2 s.
+            let d1 = (2.0 - 2.0 * s1).max(0.0).sqrt();
+            let d2 = (2.0 - 2.0 * s2).max(0.0).sqrt();
+            if n2 > 1 && d1 >= ratio * d2 {
+                continue;
+            }
+        }
+        out.push([i as u32, j]);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_set(rng: &mut ChaCha8Rng, n: usize, d: usize) -> DescriptorSet {
+        let v: Vec<f32> = (0..n * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+        DescriptorSet::from_f32(d, v).unwrap()
+    }
+
+    /// Brute-force reference with explicit dot products.
+    fn reference(a: &DescriptorSet, b: &DescriptorSet, o: &MatchOptions) -> Vec<[u32; 2]> {
+        let dot = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>();
+        let mut out = Vec::new();
+        for i in 0..a.len() {
+            let sims: Vec<f32> = (0..b.len()).map(|j| dot(a.row(i), b.row(j))).collect();
+            let j = (0..b.len()).fold(0, |m, j| if sims[j] > sims[m] { j } else { m });
+            let ii = (0..a.len()).fold(0, |m, k| {
+                if dot(a.row(k), b.row(j)) > dot(a.row(m), b.row(j)) {
+                    k
+                } else {
+                    m
+                }
+            });
+            if o.mutual && ii != i {
+                continue;
+            }
+            if let Some(t) = o.min_similarity {
+                if sims[j] < t {
+                    continue;
+                }
+            }
+            if let Some(r) = o.max_ratio {
+                let mut s = sims.clone();
+                s.sort_by(|x, y| y.total_cmp(x));
+                let d1 = (2.0 - 2.0 * s[0]).max(0.0).sqrt();
+                let d2 = (2.0 - 2.0 * s[1]).max(0.0).sqrt();
+                if d1 >= r * d2 {
+                    continue;
+                }
+            }
+            out.push([i as u32, j as u32]);
+        }
+        out
+    }
+
+    #[test]
+    fn agrees_with_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let a = random_set(&mut rng, 300, 16);
+        let b = random_set(&mut rng, 217, 16);
+        for o in [
+            MatchOptions::default(),
+            MatchOptions {
+                max_ratio: Some(0.9),
+                ..Default::default()
+            },
+            MatchOptions {
+                min_similarity: Some(0.7),
+                mutual: false,
+                ..Default::default()
+            },
+        ] {
+            assert_eq!(
+                match_descriptors(&a, &b, &o).unwrap(),
+                reference(&a, &b, &o)
+            );
+        }
+    }
+
+    #[test]
+    fn recovers_a_permutation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let a = random_set(&mut rng, 200, 64);
+        // b = a permuted with small noise: every match must be found, exactly.
+        let perm: Vec<usize> = (0..200).map(|i| (i * 37 + 11) % 200).collect();
+        let mut v = Vec::new();
+        for &p in &perm {
+            v.extend(a.row(p).iter().map(|x| x + rng.random_range(-0.01..0.01)));
+        }
+        let b = DescriptorSet::from_f32(64, v).unwrap();
+        let m = match_descriptors(&a, &b, &MatchOptions::default()).unwrap();
+        assert_eq!(m.len(), 200);
+        for [i, j] in m {
+            assert_eq!(perm[j as usize], i as usize);
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        assert!(DescriptorSet::from_f32(3, vec![0.0; 4]).is_err());
+        assert!(DescriptorSet::from_f32(2, vec![0.0, f32::NAN]).is_err());
+        let a = DescriptorSet::from_f32(2, vec![1.0, 0.0]).unwrap();
+        let b = DescriptorSet::from_f32(3, vec![1.0, 0.0, 0.0]).unwrap();
+        assert!(match_descriptors(&a, &b, &MatchOptions::default()).is_err());
+        let empty = DescriptorSet::from_f32(2, vec![]).unwrap();
+        assert!(match_descriptors(&a, &empty, &MatchOptions::default())
+            .unwrap()
+            .is_empty());
+    }
+
+    #[test]
+    fn database_formats() {
+        let f = [0.6f32, 0.8, 0.0, 1.0];
+        let d = Descriptors::from_f32(DescriptorType::Undefined, 2, &f).unwrap();
+        let s = DescriptorSet::from_db(&d, DescriptorFormat::Auto, 1).unwrap();
+        assert_eq!((s.len(), s.dim()), (2, 2));
+        assert!((s.row(0)[1] - 0.8).abs() < 1e-6);
+        let sift =
+            Descriptors::from_u8(DescriptorType::Sift, 4, vec![3, 4, 0, 0, 0, 0, 0, 9]).unwrap();
+        let s = DescriptorSet::from_db(&sift, DescriptorFormat::Auto, 1).unwrap();
+        assert_eq!((s.len(), s.dim()), (2, 4));
+        assert!((s.row(0)[0] - 0.6).abs() < 1e-6 && (s.row(1)[3] - 1.0).abs() < 1e-6);
+        // Undefined type with SIFT-like bytes: uint8 bytes do not decode to unit floats.
+        let u = Descriptors::from_u8(
+            DescriptorType::Undefined,
+            8,
+            vec![10, 20, 30, 40, 50, 60, 70, 80],
+        )
+        .unwrap();
+        assert_eq!(
+            DescriptorSet::from_db(&u, DescriptorFormat::Auto, 1)
+                .unwrap()
+                .dim(),
+            8
+        );
+        let odd = Descriptors::from_u8(DescriptorType::Undefined, 3, vec![1, 2, 3]).unwrap();
+        assert!(DescriptorSet::from_db(&odd, DescriptorFormat::Float32, 5)
+            .unwrap_err()
+            .to_string()
+            .contains("image 5"));
+    }
+}

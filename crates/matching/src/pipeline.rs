@@ -1,0 +1,324 @@
+//! The `endosfm match` pipeline on a COLMAP database: select pairs, match, verify, optionally
+//! re-match guided by the verified geometry, and write `matches` and `two_view_geometries`.
+//!
+//! Pairs are processed in chunks: each chunk is matched and verified in parallel (rayon), then
+//! written in one transaction, so an interrupted run leaves complete pairs only.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use endosfm_colmap::{Database, DbCamera, DbImage, Keypoints};
+use rayon::prelude::*;
+
+use crate::error::MatchError;
+use crate::guided::guided_match;
+use crate::matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOptions};
+use crate::pairs::{
+    exhaustive_pairs, read_match_list, retrieval_pairs, sequential_pairs, Vocabulary,
+};
+use crate::verify::{keypoint_ray, verify_pair, VerifyOptions};
+
+/// How pairs are chosen.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum PairMode {
+    /// Each frame with the next `overlap` frames (plus quadratic offsets when enabled).
+    Sequential,
+    /// Every pair.
+    Exhaustive,
+    /// Sequential plus the `retrieval_top_k` most similar frames beyond the sequential window.
+    Retrieval,
+    /// COLMAP match-list file ("NAME1 NAME2" per line).
+    File(PathBuf),
+}
+
+/// Pair-selection settings.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PairOptions {
+    /// Strategy.
+    pub mode: PairMode,
+    /// Sequential window.
+    pub overlap: usize,
+    /// Also match at offsets 2^k (COLMAP's quadratic overlap).
+    pub quadratic: bool,
+    /// Retrieval neighbours per frame beyond the window.
+    pub retrieval_top_k: usize,
+    /// VLAD vocabulary size.
+    pub vocabulary_size: usize,
+}
+
+impl Default for PairOptions {
+    fn default() -> Self {
+        Self {
+            mode: PairMode::Sequential,
+            overlap: 10,
+            quadratic: false,
+            retrieval_top_k: 5,
+            vocabulary_size: 32,
+        }
+    }
+}
+
+/// Everything `endosfm match` needs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MatchingOptions {
+    /// Pair selection.
+    pub pairs: PairOptions,
+    /// Descriptor matching.
+    pub matcher: MatchOptions,
+    /// Geometric verification.
+    pub verify: VerifyOptions,
+    /// How descriptor bytes are read.
+    pub descriptor_format: DescriptorFormat,
+    /// Re-match with the epipolar constraint after verification.
+    pub guided: bool,
+    /// Seed of every RANSAC run (combined with the pair id).
+    pub seed: u64,
+    /// Pairs per write transaction.
+    pub chunk_size: usize,
+}
+
+impl Default for MatchingOptions {
+    fn default() -> Self {
+        Self {
+            pairs: PairOptions::default(),
+            matcher: MatchOptions::default(),
+            verify: VerifyOptions::default(),
+            descriptor_format: DescriptorFormat::Auto,
+            guided: false,
+            seed: 0,
+            chunk_size: 64,
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct MatchingSummary {
+    /// Images in the database.
+    pub num_images: usize,
+    /// Pairs matched.
+    pub num_pairs: usize,
+    /// Pairs with a geometry other than DEGENERATE/UNDEFINED.
+    pub num_verified_pairs: usize,
+    /// Raw (mutual nearest neighbour) matches over all pairs.
+    pub num_matches: usize,
+    /// Verified inlier matches over all pairs.
+    pub num_inliers: usize,
+    /// Pairs per configuration name.
+    pub configs: std::collections::BTreeMap<String, usize>,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// Per-image data loaded once.
+struct ImageData {
+    image: DbImage,
+    keypoints: Keypoints,
+    descriptors: DescriptorSet,
+}
+
+/// Images sorted by name (time order for extracted video frames).
+fn load_images(db: &Database, format: DescriptorFormat) -> Result<Vec<ImageData>, MatchError> {
+    let mut images = db.images()?;
+    images.sort_by(|a, b| a.name.cmp(&b.name));
+    images
+        .into_iter()
+        .map(|image| {
+            let keypoints = db
+                .keypoints(image.image_id)?
+                .unwrap_or_else(|| Keypoints::from_xy(&[]));
+            let descriptors = match db.descriptors(image.image_id)? {
+                Some(d) => DescriptorSet::from_db(&d, format, image.image_id)?,
+                None => DescriptorSet::from_f32(1, Vec::new())?,
+            };
+            if !descriptors.is_empty() && descriptors.len() != keypoints.len() {
+                return Err(MatchError::Invalid(format!(
+                    "image {} ({}): {} keypoints but {} descriptors",
+                    image.image_id,
+                    image.name,
+                    keypoints.len(),
+                    descriptors.len()
+                )));
+            }
+            Ok(ImageData {
+                image,
+                keypoints,
+                descriptors,
+            })
+        })
+        .collect()
+}
+
+/// Pairs of positions into the name-sorted image list.
+fn select_pairs_of(
+    images: &[ImageData],
+    options: &PairOptions,
+    seed: u64,
+) -> Result<Vec<(usize, usize)>, MatchError> {
+    let n = images.len();
+    Ok(match &options.mode {
+        PairMode::Sequential => sequential_pairs(n, options.overlap, options.quadratic),
+        PairMode::Exhaustive => exhaustive_pairs(n),
+        PairMode::Retrieval => {
+            let mut pairs = sequential_pairs(n, options.overlap, options.quadratic);
+            let sets: Vec<&DescriptorSet> = images.iter().map(|i| &i.descriptors).collect();
+            if let Some(voc) = Vocabulary::train(&sets, options.vocabulary_size, 50_000, 10, seed) {
+                let global: Vec<Vec<f32>> = sets.par_iter().map(|s| voc.vlad(s)).collect();
+                pairs.extend(retrieval_pairs(
+                    &global,
+                    options.retrieval_top_k,
+                    options.overlap,
+                ));
+                pairs.sort_unstable();
+                pairs.dedup();
+            }
+            pairs
+        }
+        PairMode::File(path) => {
+            let names: HashMap<String, usize> = images
+                .iter()
+                .enumerate()
+                .map(|(i, d)| (d.image.name.clone(), i))
+                .collect();
+            read_match_list(path, &names)?
+        }
+    })
+}
+
+/// The image-id pairs that `options` selects on `db` (for `--dry-run` style listings).
+pub fn select_pairs(
+    db: &Database,
+    options: &MatchingOptions,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    let images = load_images(db, options.descriptor_format)?;
+    Ok(select_pairs_of(&images, &options.pairs, options.seed)?
+        .into_iter()
+        .map(|(a, b)| (images[a].image.image_id, images[b].image.image_id))
+        .collect())
+}
+
+/// A reproducible per-pair seed.
+fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
+    let mut x = seed ^ (endosfm_colmap::pair_id(a, b) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    // splitmix64 finaliser
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// Runs matching and verification on `db`, replacing existing results of the selected pairs.
+/// `on_progress(done, total)` is called after each written chunk.
+pub fn match_database(
+    db: &mut Database,
+    options: &MatchingOptions,
+    mut on_progress: impl FnMut(usize, usize),
+) -> Result<MatchingSummary, MatchError> {
+    let start = Instant::now();
+    let images = load_images(db, options.descriptor_format)?;
+    let cameras: HashMap<u32, DbCamera> = db
+        .cameras()?
+        .into_iter()
+        .map(|c| (c.camera_id, c))
+        .collect();
+    for d in &images {
+        if !cameras.contains_key(&d.image.camera_id) {
+            return Err(MatchError::Invalid(format!(
+                "image {} ({}) refers to missing camera {}",
+                d.image.image_id, d.image.name, d.image.camera_id
+            )));
+        }
+    }
+    let pairs = select_pairs_of(&images, &options.pairs, options.seed)?;
+    tracing::info!("{} images, {} pairs", images.len(), pairs.len());
+    let mut summary = MatchingSummary {
+        num_images: images.len(),
+        num_pairs: pairs.len(),
+        ..Default::default()
+    };
+    let rays: Vec<Vec<Option<nalgebra::Vector3<f64>>>> = if options.guided {
+        images
+            .par_iter()
+            .map(|d| {
+                let cam = &cameras[&d.image.camera_id].camera;
+                (0..d.keypoints.len())
+                    .map(|i| keypoint_ray(cam, &d.keypoints, i))
+                    .collect()
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let t2 = |c1: &DbCamera, c2: &DbCamera| {
+        let f = 0.5 * (c1.camera.mean_focal_length() + c2.camera.mean_focal_length());
+        (options.verify.max_error_px / f).powi(2)
+    };
+    let mut done = 0;
+    for chunk in pairs.chunks(options.chunk_size.max(1)) {
+        let results: Vec<_> = chunk
+            .par_iter()
+            .map(|&(a, b)| -> Result<_, MatchError> {
+                let (da, db_) = (&images[a], &images[b]);
+                let (ia, ib) = (da.image.image_id, db_.image.image_id);
+                let raw = match_descriptors(&da.descriptors, &db_.descriptors, &options.matcher)
+                    .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?;
+                let (c1, c2) = (
+                    &cameras[&da.image.camera_id],
+                    &cameras[&db_.image.camera_id],
+                );
+                let seed = pair_seed(options.seed, ia, ib);
+                let mut v = verify_pair(
+                    c1,
+                    &da.keypoints,
+                    c2,
+                    &db_.keypoints,
+                    &raw,
+                    &options.verify,
+                    seed,
+                )?;
+                if options.guided {
+                    if let Some(m) = v.epipolar_on_rays {
+                        let guided = guided_match(
+                            &da.descriptors,
+                            &db_.descriptors,
+                            &rays[a],
+                            &rays[b],
+                            &m,
+                            t2(c1, c2),
+                            &options.matcher,
+                        );
+                        if guided.len() > v.geometry.inlier_matches.len() {
+                            v.geometry.inlier_matches = guided;
+                        }
+                    }
+                }
+                Ok((ia, ib, raw, v))
+            })
+            .collect();
+        let results: Vec<_> = results.into_iter().collect::<Result<_, _>>()?;
+        db.write(|w| {
+            for (ia, ib, raw, v) in &results {
+                w.write_matches(*ia, *ib, raw)?;
+                w.write_two_view_geometry(*ia, *ib, &v.geometry)?;
+            }
+            Ok(())
+        })?;
+        for (_, _, raw, v) in &results {
+            summary.num_matches += raw.len();
+            let c = v.geometry.config;
+            *summary.configs.entry(c.name()).or_default() += 1;
+            if !matches!(
+                c,
+                endosfm_colmap::TwoViewConfig::Degenerate
+                    | endosfm_colmap::TwoViewConfig::Undefined
+            ) {
+                summary.num_verified_pairs += 1;
+                summary.num_inliers += v.geometry.inlier_matches.len();
+            }
+        }
+        done += chunk.len();
+        on_progress(done, pairs.len());
+    }
+    summary.seconds = start.elapsed().as_secs_f64();
+    Ok(summary)
+}

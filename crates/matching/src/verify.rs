@@ -1,0 +1,518 @@
+//! Two-view geometric verification, COLMAP-style, on rays.
+//!
+//! Matched keypoints are unprojected with their camera models to unit rays, so the same code
+//! serves pinhole and fisheye lenses. The pixel threshold becomes an angle: `max_error_px / f`
+//! with `f` the mean focal length of the two cameras (one pixel at the image centre). E (five-point),
+//! F (seven-point, on rays: an unknown-focal camera) and H (four-point, on rays: pure rotation or a
+//! plane) are estimated with LO-RANSAC, then the model is chosen with COLMAP's rules:
+//! * E inliers / F inliers > `min_e_f_inlier_ratio` with enough E inliers: CALIBRATED, or
+//!   PLANAR_OR_PANORAMIC when H explains more than `max_h_inlier_ratio` of them;
+//! * otherwise enough F inliers: UNCALIBRATED (or PLANAR_OR_PANORAMIC by the same H test);
+//! * otherwise enough H inliers: PLANAR_OR_PANORAMIC; else DEGENERATE.
+//!
+//! A PLANAR_OR_PANORAMIC homography whose singular values are (nearly) equal is a rotation:
+//! the pair becomes PANORAMIC with `R` from H and zero translation; otherwise PLANAR with the
+//! pose from E. The relative pose (cam2_from_cam1) is refined by Levenberg-Marquardt on the
+//! inliers of the chosen epipolar model and the inliers are re-collected with the refined model.
+//! F and H are stored in pixel coordinates (`K2⁻ᵀ F K1⁻¹`, `K2 H K1⁻¹`) as COLMAP does; for
+//! distorted models they are the undistorted-pinhole equivalents.
+
+use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometry};
+use endosfm_estimators::{
+    essential::angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
+    relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
+    HomographyEstimator, LoRansac, RansacOptions, RelativePose,
+};
+use endosfm_geometry::{Camera, Rigid3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+
+use crate::error::MatchError;
+
+/// Verification settings; defaults are the paper's (confidence 0.9999, 3 px) and COLMAP's.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VerifyOptions {
+    /// Inlier threshold in pixels (at the image centre; converted to an angle).
+    pub max_error_px: f64,
+    /// RANSAC confidence.
+    pub confidence: f64,
+    /// RANSAC iteration bounds.
+    pub min_iterations: usize,
+    /// RANSAC iteration bounds.
+    pub max_iterations: usize,
+    /// Fewest inliers for a model to count.
+    pub min_num_inliers: usize,
+    /// E is preferred over F when it explains this fraction of F's inliers.
+    pub min_e_f_inlier_ratio: f64,
+    /// A pair is PLANAR_OR_PANORAMIC when H explains more than this fraction of the E/F inliers.
+    pub max_h_inlier_ratio: f64,
+    /// H counts as a rotation (PANORAMIC) when its smallest/largest singular value exceed this.
+    pub panoramic_singular_ratio: f64,
+    /// Refine the relative pose on the inliers (Levenberg-Marquardt).
+    pub refine: bool,
+}
+
+impl Default for VerifyOptions {
+    fn default() -> Self {
+        Self {
+            max_error_px: 3.0,
+            confidence: 0.9999,
+            min_iterations: 20,
+            max_iterations: 10_000,
+            min_num_inliers: 15,
+            min_e_f_inlier_ratio: 0.95,
+            max_h_inlier_ratio: 0.8,
+            panoramic_singular_ratio: 0.99,
+            refine: true,
+        }
+    }
+}
+
+/// The verified geometry plus the per-model inlier counts (for metrics and logs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verification {
+    /// What goes into `two_view_geometries`.
+    pub geometry: TwoViewGeometry,
+    /// E inliers (0 when E was not estimated).
+    pub num_e_inliers: usize,
+    /// F inliers.
+    pub num_f_inliers: usize,
+    /// H inliers.
+    pub num_h_inliers: usize,
+    /// The epipolar model on rays (`x2ᵀ M x1 = 0`) behind the inliers, for guided matching.
+    pub epipolar_on_rays: Option<Matrix3<f64>>,
+}
+
+/// Unprojects keypoint `i` of `kp` with `camera` (None if outside the model's domain).
+pub fn keypoint_ray(camera: &Camera, kp: &Keypoints, i: usize) -> Option<Vector3<f64>> {
+    let [x, y] = kp.xy(i);
+    let r = camera.unproject(&Vector2::new(x as f64, y as f64))?;
+    let n = r.norm();
+    (n > 0.0 && r.iter().all(|v| v.is_finite())).then(|| r / n)
+}
+
+/// Checks that every match indexes existing keypoints.
+pub fn check_matches(
+    matches: &[[u32; 2]],
+    n1: usize,
+    n2: usize,
+    what: &str,
+) -> Result<(), MatchError> {
+    if let Some((k, m)) = matches
+        .iter()
+        .enumerate()
+        .find(|(_, m)| m[0] as usize >= n1 || m[1] as usize >= n2)
+    {
+        return Err(MatchError::Invalid(format!(
+            "{what}: match {k} = ({}, {}) is out of range ({n1} and {n2} keypoints)",
+            m[0], m[1]
+        )));
+    }
+    Ok(())
+}
+
+fn pinhole_k(c: &Camera) -> Matrix3<f64> {
+    let (fx, fy) = c.focal_lengths();
+    let (cx, cy) = c.principal_point();
+    Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0)
+}
+
+fn count(mask: &[bool]) -> usize {
+    mask.iter().filter(|&&b| b).count()
+}
+
+/// Verifies one pair. `matches` are (index in image 1, index in image 2); `seed` makes the
+/// RANSAC runs reproducible (callers derive it from the global seed and the pair).
+pub fn verify_pair(
+    cam1: &DbCamera,
+    kp1: &Keypoints,
+    cam2: &DbCamera,
+    kp2: &Keypoints,
+    matches: &[[u32; 2]],
+    options: &VerifyOptions,
+    seed: u64,
+) -> Result<Verification, MatchError> {
+    check_matches(matches, kp1.len(), kp2.len(), "verification")?;
+    let mut data = Vec::with_capacity(matches.len());
+    let mut index = Vec::with_capacity(matches.len());
+    for (k, m) in matches.iter().enumerate() {
+        let (Some(a), Some(b)) = (
+            keypoint_ray(&cam1.camera, kp1, m[0] as usize),
+            keypoint_ray(&cam2.camera, kp2, m[1] as usize),
+        ) else {
+            continue;
+        };
+        data.push(BearingPair { x1: a, x2: b });
+        index.push(k);
+    }
+    let mut geometry = TwoViewGeometry::new(TwoViewConfig::Degenerate, Vec::new());
+    geometry.camera1 = Some(cam1.clone());
+    geometry.camera2 = Some(cam2.clone());
+    let mut out = Verification {
+        geometry,
+        num_e_inliers: 0,
+        num_f_inliers: 0,
+        num_h_inliers: 0,
+        epipolar_on_rays: None,
+    };
+    let min_inl = options.min_num_inliers.max(7);
+    if data.len() < min_inl {
+        return Ok(out);
+    }
+    let f = 0.5 * (cam1.camera.mean_focal_length() + cam2.camera.mean_focal_length());
+    if !(f > 0.0 && f.is_finite()) {
+        return Err(MatchError::Invalid(format!(
+            "cameras {} and {} have no positive focal length",
+            cam1.camera_id, cam2.camera_id
+        )));
+    }
+    let ropts = |salt: u64| RansacOptions {
+        max_error: options.max_error_px / f,
+        confidence: options.confidence,
+        min_iterations: options.min_iterations,
+        max_iterations: options.max_iterations,
+        local_iterations: 10,
+        seed: seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    };
+    let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
+    let e_rep = if calibrated {
+        LoRansac::new(EssentialEstimator, ropts(1)).run(&data).ok()
+    } else {
+        None
+    };
+    let f_rep = LoRansac::new(FundamentalEstimator, ropts(2))
+        .run(&data)
+        .ok();
+    let h_rep = LoRansac::new(HomographyEstimator, ropts(3)).run(&data).ok();
+    let ne = e_rep.as_ref().map_or(0, |r| r.num_inliers);
+    let nf = f_rep.as_ref().map_or(0, |r| r.num_inliers);
+    let nh = h_rep.as_ref().map_or(0, |r| r.num_inliers);
+    out.num_e_inliers = ne;
+    out.num_f_inliers = nf;
+    out.num_h_inliers = nh;
+
+    // Model selection (COLMAP's rules).
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    enum Choice {
+        E,
+        F,
+        H,
+    }
+    let (mut config, choice) = if ne >= min_inl && ratio(ne, nf) > options.min_e_f_inlier_ratio {
+        if ratio(nh, ne) > options.max_h_inlier_ratio {
+            (TwoViewConfig::PlanarOrPanoramic, Choice::E)
+        } else {
+            (TwoViewConfig::Calibrated, Choice::E)
+        }
+    } else if nf >= min_inl {
+        if ratio(nh, nf) > options.max_h_inlier_ratio {
+            (TwoViewConfig::PlanarOrPanoramic, Choice::F)
+        } else {
+            (TwoViewConfig::Uncalibrated, Choice::F)
+        }
+    } else if nh >= min_inl {
+        (TwoViewConfig::PlanarOrPanoramic, Choice::H)
+    } else {
+        return Ok(out);
+    };
+
+    let k1 = pinhole_k(&cam1.camera);
+    let k2 = pinhole_k(&cam2.camera);
+    let k1_inv = k1.try_inverse();
+    let k2_inv = k2.try_inverse();
+    let to_pixel_f = |fb: &Matrix3<f64>| -> Option<Matrix3<f64>> {
+        let fp = k2_inv?.transpose() * fb * k1_inv?;
+        let n = fp.norm();
+        (n > 0.0 && n.is_finite()).then(|| fp / n)
+    };
+    let to_pixel_h = |hb: &Matrix3<f64>| -> Option<Matrix3<f64>> {
+        let hp = k2 * hb * k1_inv?;
+        (hp[(2, 2)].abs() > 1e-300).then(|| hp / hp[(2, 2)])
+    };
+    let t2 = (options.max_error_px / f).powi(2);
+    let select = |mask: &[bool]| -> Vec<BearingPair> {
+        data.iter()
+            .zip(mask)
+            .filter(|(_, &b)| b)
+            .map(|(d, _)| *d)
+            .collect()
+    };
+
+    // The epipolar model used for the pose (E, or the closest essential matrix to F on rays).
+    let epipolar: Option<(Matrix3<f64>, Vec<bool>)> = match choice {
+        Choice::E => e_rep.as_ref().map(|r| (r.model, r.inliers.clone())),
+        Choice::F | Choice::H => f_rep.as_ref().and_then(|r| {
+            let e = project_to_essential_matrix(&r.model)?;
+            let mask: Vec<bool> = data
+                .iter()
+                .map(|d| angular_epipolar_error_sq(&e, &d.x1, &d.x2) <= t2)
+                .collect();
+            Some((e, mask))
+        }),
+    };
+
+    let mut inlier_mask: Vec<bool>;
+    let mut pose: Option<RelativePose> = None;
+    if config == TwoViewConfig::PlanarOrPanoramic {
+        let h = h_rep.as_ref().expect("nh >= min_inl implies an H report");
+        let sv = h.model.singular_values();
+        let (smax, smin) = (sv.max(), sv.min());
+        if smax > 0.0 && smin / smax > options.panoramic_singular_ratio {
+            // Pure rotation: H ∝ R on rays.
+            config = TwoViewConfig::Panoramic;
+            let hn = h.model / h.model.determinant().cbrt();
+            let r = UnitQuaternion::from_matrix(&hn);
+            pose = Some(RelativePose {
+                rotation: r,
+                translation: Vector3::zeros(),
+            });
+            inlier_mask = h.inliers.clone();
+        } else {
+            config = TwoViewConfig::Planar;
+            inlier_mask = h.inliers.clone();
+            if let Some((e, mask)) = &epipolar {
+                let inl = select(mask);
+                pose = relative_pose_from_essential(e, &inl).map(|(p, _)| p);
+            }
+        }
+        out.geometry.h = to_pixel_h(&h.model);
+    } else {
+        let (e, mask) = epipolar
+            .clone()
+            .ok_or_else(|| MatchError::Invalid("internal: no epipolar model".into()))?;
+        inlier_mask = match choice {
+            Choice::F => f_rep
+                .as_ref()
+                .map(|r| r.inliers.clone())
+                .unwrap_or(mask.clone()),
+            _ => mask.clone(),
+        };
+        let inl = select(&mask);
+        pose = relative_pose_from_essential(&e, &inl).map(|(p, _)| p);
+    }
+
+    // Refinement on the epipolar inliers, then re-collect them with the refined essential matrix.
+    if let (Some(p), true) = (pose, options.refine) {
+        if p.translation.norm() > 0.5 {
+            if let Some((_, mask)) = &epipolar {
+                let inl = select(mask);
+                // Cauchy scale: a third of the threshold.
+                let (refined, _) =
+                    refine_relative_pose(&p, &inl, 20, Some(options.max_error_px / f / 3.0));
+                let e = refined.essential();
+                let new_mask: Vec<bool> = data
+                    .iter()
+                    .map(|d| EssentialEstimator.residual(&e, d) <= t2)
+                    .collect();
+                if count(&new_mask) >= count(mask) {
+                    pose = Some(refined);
+                    if matches!(config, TwoViewConfig::Calibrated) {
+                        inlier_mask = new_mask;
+                    }
+                }
+            }
+        }
+    }
+
+    out.epipolar_on_rays = match (&pose, config) {
+        (Some(p), TwoViewConfig::Calibrated | TwoViewConfig::Planar)
+            if p.translation.norm() > 0.5 =>
+        {
+            Some(p.essential())
+        }
+        (_, TwoViewConfig::Uncalibrated) => f_rep.as_ref().map(|r| r.model),
+        _ => None,
+    };
+    if let Some(p) = &pose {
+        if p.translation.norm() > 0.5 {
+            let e = p.essential();
+            out.geometry.e = Some(e / e.norm());
+        }
+        out.geometry.cam2_from_cam1 = Some(Rigid3::new(p.rotation, p.translation));
+    }
+    out.geometry.f = match (&out.geometry.e, choice, &f_rep) {
+        (_, Choice::F, Some(r)) | (None, Choice::H, Some(r)) => to_pixel_f(&r.model),
+        (Some(e), _, _) => to_pixel_f(e),
+        _ => None,
+    };
+    if config != TwoViewConfig::Planar && config != TwoViewConfig::Panoramic {
+        out.geometry.h = h_rep.as_ref().and_then(|r| to_pixel_h(&r.model));
+    }
+    if !calibrated {
+        // COLMAP stores no E for uncalibrated pairs.
+        if config == TwoViewConfig::Uncalibrated {
+            out.geometry.e = None;
+        }
+    }
+    out.geometry.config = config;
+    out.geometry.inlier_matches = inlier_mask
+        .iter()
+        .zip(&index)
+        .filter(|(b, _)| **b)
+        .map(|(_, &k)| matches[k])
+        .collect::<Matches>();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use endosfm_geometry::CameraModelId;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    pub(crate) enum Kind {
+        General,
+        Rotation,
+        Plane,
+    }
+
+    pub(crate) fn fisheye() -> DbCamera {
+        DbCamera {
+            camera_id: 1,
+            camera: Camera::new(
+                CameraModelId::OpenCvFisheye,
+                640,
+                480,
+                vec![260.0, 262.0, 320.5, 240.5, 0.05, -0.01, 0.002, 0.0],
+            )
+            .unwrap(),
+            has_prior_focal_length: true,
+        }
+    }
+
+    pub(crate) fn pinhole() -> DbCamera {
+        DbCamera {
+            camera_id: 1,
+            camera: Camera::new(
+                CameraModelId::Pinhole,
+                640,
+                480,
+                vec![500.0, 500.0, 320.0, 240.0],
+            )
+            .unwrap(),
+            has_prior_focal_length: true,
+        }
+    }
+
+    /// Keypoints of `n` true correspondences (first) and `n_out` random ones, and the true pose.
+    pub(crate) fn scene(
+        kind: Kind,
+        cam: &Camera,
+        n: usize,
+        n_out: usize,
+        seed: u64,
+    ) -> (
+        Keypoints,
+        Keypoints,
+        Matches,
+        UnitQuaternion<f64>,
+        Vector3<f64>,
+    ) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let r = UnitQuaternion::from_euler_angles(0.05, -0.12, 0.08);
+        let t = match kind {
+            Kind::Rotation => Vector3::zeros(),
+            _ => Vector3::new(0.6, -0.2, 0.3).normalize(),
+        };
+        let (mut p1, mut p2) = (Vec::new(), Vec::new());
+        let inside = |p: &Vector2<f64>| p.x > 0.0 && p.y > 0.0 && p.x < 640.0 && p.y < 480.0;
+        while p1.len() < n {
+            let x = Vector3::new(
+                rng.random_range(-2.5..2.5),
+                rng.random_range(-2.0..2.0),
+                rng.random_range(1.0..6.0),
+            );
+            let x = match kind {
+                Kind::Plane => Vector3::new(x.x, x.y, 4.0 + 0.3 * x.x - 0.2 * x.y),
+                _ => x,
+            };
+            let y = r * x + t;
+            let (Some(a), Some(b)) = (cam.project(&x), cam.project(&y)) else {
+                continue;
+            };
+            if inside(&a) && inside(&b) {
+                p1.push([a.x as f32, a.y as f32]);
+                p2.push([b.x as f32, b.y as f32]);
+            }
+        }
+        for _ in 0..n_out {
+            p1.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+            p2.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+        }
+        let m: Matches = (0..(n + n_out) as u32).map(|i| [i, i]).collect();
+        (Keypoints::from_xy(&p1), Keypoints::from_xy(&p2), m, r, t)
+    }
+
+    #[test]
+    fn general_fisheye_and_pinhole_pairs_are_calibrated() {
+        for (cam, seed) in [(fisheye(), 1u64), (pinhole(), 2)] {
+            let (k1, k2, m, r, t) = scene(Kind::General, &cam.camera, 300, 300, seed);
+            let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 7).unwrap();
+            let g = &v.geometry;
+            assert_eq!(g.config, TwoViewConfig::Calibrated);
+            let pose = g.cam2_from_cam1.as_ref().unwrap();
+            let err = pose.rotation.angle_to(&r);
+            assert!(err < 1e-3, "rotation error {err}");
+            assert!(pose.translation.dot(&t) > 0.999);
+            let true_inl = g.inlier_matches.iter().filter(|m| m[0] < 300).count();
+            assert!(true_inl >= 295, "{true_inl}");
+            assert!(g.inlier_matches.len() - true_inl < 30);
+            // Stored F is the pixel-space equivalent of E for the pinhole camera.
+            if cam.camera.model == CameraModelId::Pinhole {
+                let f = g.f.unwrap();
+                for mm in g.inlier_matches.iter().filter(|m| m[0] < 300).take(20) {
+                    let a = k1.xy(mm[0] as usize);
+                    let b = k2.xy(mm[1] as usize);
+                    let s = endosfm_estimators::fundamental::sampson_error_sq(
+                        &f,
+                        &Vector2::new(a[0] as f64, a[1] as f64),
+                        &Vector2::new(b[0] as f64, b[1] as f64),
+                    );
+                    assert!(s < 0.01, "{s}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rotation_is_panoramic_and_plane_is_planar() {
+        let cam = pinhole();
+        let (k1, k2, m, r, _) = scene(Kind::Rotation, &cam.camera, 200, 100, 3);
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        assert_eq!(v.geometry.config, TwoViewConfig::Panoramic);
+        let pose = v.geometry.cam2_from_cam1.unwrap();
+        assert!(pose.rotation.angle_to(&r) < 1e-3);
+        assert!(pose.translation.norm() == 0.0);
+        let (k1, k2, m, r, _) = scene(Kind::Plane, &cam.camera, 200, 100, 4);
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        assert_eq!(v.geometry.config, TwoViewConfig::Planar);
+        assert!(v.geometry.h.is_some());
+        let _ = r;
+    }
+
+    #[test]
+    fn degenerate_and_bad_input() {
+        let cam = pinhole();
+        let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 10, 0, 5);
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        assert_eq!(v.geometry.config, TwoViewConfig::Degenerate);
+        assert!(v.geometry.inlier_matches.is_empty());
+        let bad = vec![[0u32, 99u32]];
+        let e = verify_pair(&cam, &k1, &cam, &k2, &bad, &VerifyOptions::default(), 1).unwrap_err();
+        assert!(e.to_string().contains("match 0 = (0, 99)"), "{e}");
+        // Only noise: no geometry. (With several hundred random matches an F with 7 degrees of
+        // freedom finds 15 chance inliers at 3 px, in COLMAP too; 80 stay below that.)
+        let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 0, 80, 6);
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        assert_eq!(v.geometry.config, TwoViewConfig::Degenerate);
+    }
+
+    #[test]
+    fn deterministic_for_a_seed() {
+        let cam = fisheye();
+        let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 200, 200, 8);
+        let a = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 3).unwrap();
+        let b = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 3).unwrap();
+        assert_eq!(a, b);
+    }
+}

@@ -5,6 +5,7 @@
 
 pub mod align;
 pub mod compare;
+pub mod figures;
 pub mod ground_truth;
 pub mod nearest;
 pub mod report;

@@ -1,16 +1,142 @@
-//! `endosfm extract`.
+//! `endosfm extract`: decode a video (or image folder), extract learned features, write them
+//! into a COLMAP database. Resumable: rerunning on the same database extracts only the frames
+//! whose images have no keypoints yet.
 
-use crate::commands::NotImplemented;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use endosfm_features::pipeline::{extract_to_database, ExtractJob};
+use endosfm_features::{resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL};
+use endosfm_video::{parse_time, CropRect, DecodeOptions};
+
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm extract clip.mp4 --database run1/database.db")]
+#[command(after_help = "Examples:\n  \
+endosfm extract clip.mp4 --database run1/database.db\n  \
+endosfm extract clip.mp4 --database db.db --camera OPENCV_FISHEYE --camera-params 717.2,717.5,735.4,552.8,-0.139,-0.0012,0.0009,-4e-5\n  \
+endosfm extract frames/ --database db.db --model superpoint.onnx --max-keypoints 4000 --drop-specular\n\n\
+ONNX Runtime is loaded from --ort-lib, $ORT_DYLIB_PATH, .endosfm/lib/ next to (or above) the executable,\n\
+or ~/.local/share/endosfm/lib; scripts/setup.sh installs it.")]
 pub struct Args {
-    /// Arguments (this subcommand is not implemented yet).
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// A video file (anything ffmpeg reads) or a folder of images.
+    pub input: PathBuf,
+    /// The COLMAP database to write (created when missing; an existing one is resumed).
+    #[arg(long, value_name = "DB")]
+    pub database: PathBuf,
+    /// Camera model (COLMAP name, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV, OPENCV_FISHEYE).
+    #[arg(long, value_name = "MODEL", default_value = "SIMPLE_RADIAL")]
+    pub camera: String,
+    /// Camera parameters in COLMAP order, comma-separated (default: f = 1.2 max(w, h), centred).
+    #[arg(long, value_name = "P", allow_hyphen_values = true)]
+    pub camera_params: Option<String>,
+    /// Feature model: a name (`endosfm model list`) or an .onnx file.
+    #[arg(long, value_name = "NAME|FILE", default_value = DEFAULT_MODEL)]
+    pub model: String,
+    /// Architecture of an .onnx file given to --model (default: detected from its outputs).
+    #[arg(long, value_name = "ARCH")]
+    pub arch: Option<Architecture>,
+    /// The ONNX Runtime library (libonnxruntime.so.1.31.1).
+    #[arg(long, value_name = "PATH")]
+    pub ort_lib: Option<PathBuf>,
+    /// Keypoints kept per frame, best first (default: 4096 XFeat, 10000 SuperPoint).
+    #[arg(long, value_name = "N")]
+    pub max_keypoints: Option<usize>,
+    /// Detection threshold (default: 0.05 XFeat, 0.015 SuperPoint).
+    #[arg(long, value_name = "T")]
+    pub threshold: Option<f32>,
+    /// Descriptor interpolation: bicubic (default) or bilinear.
+    #[arg(long, value_name = "MODE")]
+    pub interpolation: Option<Interpolation>,
+    /// Valid-region mask (PNG, non-zero = valid) of the delivered frame size.
+    #[arg(long, value_name = "PNG")]
+    pub mask: Option<PathBuf>,
+    /// Drop keypoints on specular pixels (gray > 0.7).
+    #[arg(long, conflicts_with = "max_gray")]
+    pub drop_specular: bool,
+    /// Drop keypoints on pixels brighter than this (0..1).
+    #[arg(long, value_name = "G")]
+    pub max_gray: Option<f32>,
+    /// Start time (seconds or HH:MM:SS.sss).
+    #[arg(long, value_name = "TIME")]
+    pub start: Option<String>,
+    /// End time (seconds or HH:MM:SS.sss).
+    #[arg(long, value_name = "TIME")]
+    pub end: Option<String>,
+    /// Keep every N-th frame.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub step: u32,
+    /// Resample to this many frames per second.
+    #[arg(long, value_name = "FPS")]
+    pub fps: Option<f64>,
+    /// Crop every frame first: X,Y,W,H in source pixels.
+    #[arg(long, value_name = "X,Y,W,H")]
+    pub crop: Option<CropRect>,
+    /// Downscale so that the longer side is at most this many pixels.
+    #[arg(long, value_name = "PX")]
+    pub max_side: Option<u32>,
 }
 
-pub fn run(_args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    Err(NotImplemented("extract").into())
+pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    let model = resolve_model(&args.model, args.arch)?;
+    let decode = DecodeOptions {
+        start_s: args.start.as_deref().map(parse_time).transpose()?,
+        end_s: args.end.as_deref().map(parse_time).transpose()?,
+        step: args.step,
+        target_fps: args.fps,
+        crop: args.crop,
+        max_side: args.max_side,
+        ..Default::default()
+    };
+    if let Some(g) = args.max_gray {
+        if !(0.0..=1.0).contains(&g) {
+            return Err(crate::commands::UsageError(format!("--max-gray {g} is outside 0..1")).into());
+        }
+    }
+    let job = ExtractJob {
+        input: args.input.clone(),
+        database: args.database.clone(),
+        decode,
+        camera_model: Some(args.camera.clone()),
+        camera_params: args.camera_params.clone(),
+        mask: args.mask.clone(),
+        max_gray: if args.drop_specular { Some(endosfm_features::SPECULAR_THRESHOLD) } else { args.max_gray },
+        model,
+        extractor: ExtractorOptions {
+            session: SessionOptions {
+                intra_threads: global.threads(),
+                ort_lib: args.ort_lib.clone(),
+            },
+            max_keypoints: args.max_keypoints,
+            threshold: args.threshold,
+            interpolation: args.interpolation,
+        },
+    };
+    tracing::info!(
+        "extracting {} with {} ({}) into {}",
+        args.input.display(),
+        args.model,
+        job.model.path.display(),
+        args.database.display()
+    );
+    let bar = crate::progress::spinner("extract");
+    let mut on_progress = |frames: u64, extracted: u64| {
+        bar.set_position(frames);
+        bar.set_message(format!("{extracted} extracted"));
+    };
+    let summary = extract_to_database(&job, Some(&mut on_progress))
+        .with_context(|| format!("extracting features from {}", args.input.display()))?;
+    bar.finish_and_clear();
+    let per_frame = if summary.extracted > 0 { summary.keypoints as f64 / summary.extracted as f64 } else { 0.0 };
+    tracing::info!(
+        "{} frames: {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
+        summary.frames,
+        summary.extracted,
+        summary.resumed,
+        per_frame,
+        100.0 * summary.specular_fraction(),
+        summary.seconds,
+        if summary.seconds > 0.0 { summary.extracted as f64 / summary.seconds } else { 0.0 }
+    );
+    Ok(())
 }

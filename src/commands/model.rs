@@ -1,16 +1,72 @@
-//! `endosfm model`.
+//! `endosfm model`: list the known feature models, inspect a model, import user checkpoints.
 
-use crate::commands::NotImplemented;
+use std::path::PathBuf;
+
+use endosfm_features::models::{find_model_file, known_model, model_dirs, KNOWN_MODELS};
+use endosfm_features::onnx::read_graph_io;
+use endosfm_features::resolve_model;
+
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm model list")]
+#[command(after_help = "Examples:\n  endosfm model list\n  endosfm model info xfeat\n  endosfm model info my-superpoint.onnx")]
 pub struct Args {
-    /// Arguments (this subcommand is not implemented yet).
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    #[command(subcommand)]
+    pub command: ModelCommand,
 }
 
-pub fn run(_args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    Err(NotImplemented("model").into())
+#[derive(Debug, clap::Subcommand)]
+pub enum ModelCommand {
+    /// The models endosfm knows, whether their files were found, licence and origin.
+    List,
+    /// A model's architecture, file, licence, origin, inputs, outputs and metadata.
+    Info {
+        /// A model name or an .onnx file.
+        model: String,
+    },
+}
+
+pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
+    match args.command {
+        ModelCommand::List => {
+            for m in KNOWN_MODELS {
+                let file = find_model_file(m.file_name)
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_else(|| {
+                        if m.shipped {
+                            "not found (run scripts/setup.sh or set ENDOSFM_MODEL_DIR)".into()
+                        } else {
+                            "not installed (bring your own weights: endosfm model import)".into()
+                        }
+                    });
+                println!("{:<14} {:<11} {}", m.name, m.architecture.name(), m.description);
+                println!("{:<14} file:    {file}", "");
+                println!("{:<14} licence: {}", "", m.licence);
+            }
+            println!(
+                "\nsearched: {}",
+                model_dirs().iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+            );
+            Ok(())
+        }
+        ModelCommand::Info { model } => {
+            let resolved = resolve_model(&model, None)?;
+            let info = resolved.info.or_else(|| known_model(&model));
+            let io = read_graph_io(&resolved.path)?;
+            println!("model:        {model}");
+            println!("file:         {}", PathBuf::from(&resolved.path).display());
+            println!("architecture: {}", resolved.architecture.name());
+            if let Some(i) = info {
+                println!("licence:      {}", i.licence);
+                println!("origin:       {}", i.origin);
+            }
+            println!("opset:        {}", io.opset.map(|o| o.to_string()).unwrap_or_else(|| "?".into()));
+            println!("inputs:       {}", io.inputs.join(", "));
+            println!("outputs:      {}", io.outputs.join(", "));
+            for (k, v) in &io.metadata {
+                println!("meta {k}: {v}");
+            }
+            Ok(())
+        }
+    }
 }

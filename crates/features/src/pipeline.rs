@@ -257,6 +257,8 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
     let source = FrameSource::open(&job.input, &job.decode)?;
     let geom = *source.geometry();
     let (w, h) = (geom.width, geom.height);
+    // The runtime and model are checked before the database is touched.
+    let mut extractor = open_extractor(&job.model.path, job.model.architecture, &job.extractor)?;
     let mut db = Database::create(&job.database)?;
     let stats = open_stats(&job.database)?;
     let model_label = job
@@ -277,7 +279,6 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
         Some(p) => Some(load_mask(p, w, h)?),
         None => None,
     };
-    let mut extractor = open_extractor(&job.model.path, job.model.architecture, &job.extractor)?;
     let dim = extractor.descriptor_dim();
     let kind = DescriptorType::from_id(extractor.colmap_descriptor_type());
 

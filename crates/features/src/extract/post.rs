@@ -171,6 +171,59 @@ pub fn sample_map(
     }
 }
 
+/// Transposes a (`channels`, `h`, `w`) map to pixel-major (`h`, `w`, `channels`) so that sampling
+/// many channels at a point reads contiguous memory.
+pub fn to_hwc(map: &[f32], channels: usize, h: usize, w: usize) -> Vec<f32> {
+    let plane = h * w;
+    let mut out = vec![0f32; map.len()];
+    for c in 0..channels {
+        for (i, v) in map[c * plane..(c + 1) * plane].iter().enumerate() {
+            out[i * channels + c] = *v;
+        }
+    }
+    out
+}
+
+/// As [`sample_map`], for a pixel-major (`h`, `w`, `channels`) map (see [`to_hwc`]).
+#[allow(clippy::too_many_arguments)]
+pub fn sample_map_hwc(
+    map: &[f32],
+    channels: usize,
+    h: usize,
+    w: usize,
+    u: f32,
+    v: f32,
+    mode: Interpolation,
+    out: &mut [f32],
+) {
+    debug_assert_eq!(map.len(), channels * h * w);
+    out.iter_mut().for_each(|o| *o = 0.0);
+    let (x0, y0) = (u.floor(), v.floor());
+    let (tx, ty) = (u - x0, v - y0);
+    let (x0, y0) = (x0 as i64, y0 as i64);
+    let (wx, wy, off, n): ([f32; 4], [f32; 4], i64, usize) = match mode {
+        Interpolation::Bilinear => ([1.0 - tx, tx, 0.0, 0.0], [1.0 - ty, ty, 0.0, 0.0], 0, 2),
+        Interpolation::Bicubic => (cubic_weights(tx), cubic_weights(ty), 1, 4),
+    };
+    for (dy, wyv) in wy.iter().enumerate().take(n) {
+        let yy = y0 - off + dy as i64;
+        if yy < 0 || yy as usize >= h {
+            continue;
+        }
+        for (dx, wxv) in wx.iter().enumerate().take(n) {
+            let xx = x0 - off + dx as i64;
+            if xx < 0 || xx as usize >= w {
+                continue;
+            }
+            let wt = wxv * wyv;
+            let base = (yy as usize * w + xx as usize) * channels;
+            for (o, m) in out.iter_mut().zip(&map[base..base + channels]) {
+                *o += wt * m;
+            }
+        }
+    }
+}
+
 /// Normalises every pixel's channel vector of a (`channels`, `h`, `w`) map to unit L2 norm in
 /// place (PyTorch's `F.normalize(dim=1)`, eps 1e-12).
 pub fn normalize_dense(map: &mut [f32], channels: usize, h: usize, w: usize) {
@@ -274,6 +327,24 @@ mod tests {
             assert!((s - 1.0).abs() < 1e-6);
         }
         assert_eq!(cubic_weights(0.0), [0.0, 1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn pixel_major_sampling_equals_channel_major() {
+        let (c, h, w) = (5, 4, 7);
+        let map: Vec<f32> = (0..c * h * w).map(|i| ((i * 7919) % 101) as f32 / 17.0 - 2.0).collect();
+        let hwc = to_hwc(&map, c, h, w);
+        assert_eq!(hwc[(2 * w + 3) * c + 4], map[4 * h * w + 2 * w + 3]);
+        let (mut a, mut b) = (vec![0f32; c], vec![0f32; c]);
+        for &(u, v) in &[(0.3f32, 0.7f32), (-0.6, 2.2), (6.4, 3.9), (3.0, 1.0)] {
+            for mode in [Interpolation::Bilinear, Interpolation::Bicubic] {
+                sample_map(&map, c, h, w, u, v, mode, &mut a);
+                sample_map_hwc(&hwc, c, h, w, u, v, mode, &mut b);
+                for (x, y) in a.iter().zip(&b) {
+                    assert!((x - y).abs() < 1e-5, "{mode:?} at {u},{v}: {x} vs {y}");
+                }
+            }
+        }
     }
 
     #[test]

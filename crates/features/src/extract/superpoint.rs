@@ -141,9 +141,10 @@ pub fn superpoint_postprocess(
         .collect();
     let kps = top_k(kps, config.max_keypoints);
     post::normalize_dense(desc, dim, hc, wc);
+    let desc = post::to_hwc(desc, dim, hc, wc);
     let mut descriptors = vec![0f32; kps.len() * dim];
     for (k, d) in kps.iter().zip(descriptors.chunks_exact_mut(dim)) {
-        post::sample_map(desc, dim, hc, wc, cell_coord(k.x), cell_coord(k.y), config.interpolation, d);
+        post::sample_map_hwc(&desc, dim, hc, wc, cell_coord(k.x), cell_coord(k.y), config.interpolation, d);
         post::l2_normalize(d);
     }
     let specular_keypoints = count_specular(frame, &kps);

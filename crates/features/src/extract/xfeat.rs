@@ -132,10 +132,11 @@ pub fn xfeat_postprocess(
     }
     let kps = top_k(kps, config.max_keypoints);
     post::normalize_dense(&mut raw.feats, XFEAT_DIM, hc, wc);
+    let feats = post::to_hwc(&raw.feats, XFEAT_DIM, hc, wc);
     let mut descriptors = vec![0f32; kps.len() * XFEAT_DIM];
     for (k, d) in kps.iter().zip(descriptors.chunks_exact_mut(XFEAT_DIM)) {
         let (u, v) = (xfeat_map_coord(k.x, w, wc), xfeat_map_coord(k.y, h, hc));
-        post::sample_map(&raw.feats, XFEAT_DIM, hc, wc, u, v, config.interpolation, d);
+        post::sample_map_hwc(&feats, XFEAT_DIM, hc, wc, u, v, config.interpolation, d);
         post::l2_normalize(d);
     }
     let specular_keypoints = count_specular(frame, &kps);

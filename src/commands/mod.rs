@@ -3,6 +3,7 @@
 pub mod compare;
 pub mod db;
 pub mod eval;
+pub mod eval_matches;
 pub mod export;
 pub mod extract;
 pub mod map;

@@ -265,14 +265,26 @@ impl Reconstruction {
     pub fn write_text(&self, dir: impl AsRef<Path>) -> Result<()> {
         let dir = dir.as_ref();
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        for (name, data) in self.to_text_files() {
+        for (name, data) in self.to_text_files()? {
             write_atomic(&dir.join(name), data.as_bytes())?;
         }
         Ok(())
     }
 
     /// The five text files, in memory.
-    pub fn to_text_files(&self) -> Vec<(&'static str, String)> {
+    /// Fails when an image name contains whitespace: COLMAP's text reader stops at the first
+    /// space, so such a model would not load back (the binary format has no such limit).
+    pub fn to_text_files(&self) -> Result<Vec<(&'static str, String)>> {
+        if let Some(i) = self
+            .images()
+            .values()
+            .find(|i| i.is_registered() && i.name.contains(char::is_whitespace))
+        {
+            return Err(Error::Invalid(format!(
+                "image {} is named '{}': COLMAP text models cannot hold names with whitespace (use the binary format)",
+                i.image_id, i.name
+            )));
+        }
         let g = format_g17;
         let pose = |s: &mut String, p: &Rigid3| {
             let q = p.qvec_wxyz();
@@ -372,16 +384,12 @@ impl Reconstruction {
             let _ = write!(s, "{} ", image.image_id);
             pose(&mut s, image.cam_from_world.as_ref().expect("registered"));
             let _ = writeln!(s, " {} {}", image.camera_id, image.name);
-            let mut first = true;
+            // COLMAP ends every (X, Y, POINT3D_ID) triple with a space.
             for p in &image.points2d {
-                if !first {
-                    s.push(' ');
-                }
-                first = false;
                 let id = p
                     .point3d_id
                     .map_or_else(|| "-1".to_string(), |v| v.to_string());
-                let _ = write!(s, "{} {} {}", g(p.xy.x), g(p.xy.y), id);
+                let _ = write!(s, "{} {} {} ", g(p.xy.x), g(p.xy.y), id);
             }
             s.push('\n');
         }
@@ -414,7 +422,7 @@ impl Reconstruction {
             s.push('\n');
         }
         out.push(("points3D.txt", s));
-        out
+        Ok(out)
     }
 }
 
@@ -934,16 +942,9 @@ fn parse_text(
         t.record = format!("image {id}");
         let pose = t.pose("QW QX QY QZ TX TY TZ")?;
         let camera_id: u32 = t.parse("CAMERA_ID")?;
-        // The name is the rest of the line (it may contain spaces).
-        let name = l.split_whitespace().nth(9).map(|_| {
-            let mut rest = l;
-            for _ in 0..9 {
-                rest = rest.trim_start();
-                rest = &rest[rest.find(char::is_whitespace).unwrap_or(rest.len())..];
-            }
-            rest.trim().to_string()
-        });
-        let name = name.ok_or_else(|| t.err("missing NAME"))?;
+        // COLMAP reads the name up to the first whitespace.
+        let name = t.next_str("NAME")?.to_string();
+
         if !rec.cameras.contains_key(&camera_id) {
             return Err(t.err(format!("camera {camera_id} is not in cameras.txt")));
         }

@@ -40,7 +40,7 @@ pub(crate) fn sample() -> Reconstruction {
         r.add_image(Image::new(
             id,
             if id == 4 { 3 } else { 1 },
-            format!("frame {id:04}.png"),
+            format!("frame_{id:04}.png"),
             pts,
         ))
         .unwrap();
@@ -133,7 +133,7 @@ fn binary_and_text_round_trip() {
 
 #[test]
 fn text_layout_is_colmaps() {
-    let files = sample().to_text_files();
+    let files = sample().to_text_files().unwrap();
     let get = |n: &str| files.iter().find(|(f, _)| *f == n).unwrap().1.clone();
     let cams = get("cameras.txt");
     assert!(cams.contains("\n1 OPENCV_FISHEYE 1440 1080 717.21000000000004 717.48000000000002 735.36000000000001 552.79999999999995 -0.13893 -0.0012396 0.00091257999999999997 -4.07e-05\n"), "{cams}");
@@ -144,7 +144,7 @@ fn text_layout_is_colmaps() {
         "{images}"
     );
     assert!(
-        images.contains(" 1 frame 0001.png\n10.642857142857142 0 1 110.64285714285714 20.25 -1 "),
+        images.contains(" 1 frame_0001.png\n10.642857142857142 0 1 110.64285714285714 20.25 -1 "),
         "{images}"
     );
     let points = get("points3D.txt");
@@ -263,5 +263,28 @@ fn dangling_links_are_found() {
         e.contains("images.bin: image 1 of 3 (image_id 1), byte offset 8")
             && e.contains("3D point 2"),
         "{e}"
+    );
+}
+
+#[test]
+fn text_models_refuse_names_with_spaces() {
+    let mut r = sample();
+    r.add_image(Image::new(9, 1, "has space.png", vec![]))
+        .unwrap();
+    r.register_image(9, Rigid3::identity()).unwrap();
+    assert!(r
+        .to_text_files()
+        .unwrap_err()
+        .to_string()
+        .contains("has space.png"));
+    let d = tempfile::tempdir().unwrap();
+    r.write_binary(d.path()).unwrap();
+    assert_eq!(
+        Reconstruction::read_binary(d.path())
+            .unwrap()
+            .image(9)
+            .unwrap()
+            .name,
+        "has space.png"
     );
 }

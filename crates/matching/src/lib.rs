@@ -8,16 +8,19 @@
 //! * [`guided`]: epipolar-guided re-matching.
 //! * [`pipeline`]: the whole `endosfm match` run on a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
+//! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 
 pub mod error;
 pub mod guided;
 pub mod matcher;
+pub mod metrics;
 pub mod pairs;
 pub mod pipeline;
 pub mod verify;
 
 pub use error::MatchError;
 pub use matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOptions};
+pub use metrics::{evaluate_matches, MatchMetrics, MetricsReport};
 pub use pipeline::{
     match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };

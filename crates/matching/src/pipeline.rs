@@ -199,7 +199,7 @@ pub fn select_pairs(
 }
 
 /// A reproducible per-pair seed.
-fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
+pub(crate) fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
     let mut x = seed ^ (endosfm_colmap::pair_id(a, b) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     // splitmix64 finaliser
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

@@ -29,7 +29,11 @@ impl LossFunction {
                 let b = scale * scale;
                 if s > b {
                     let r = s.sqrt();
-                    [2.0 * scale * r - b, (scale / r).max(f64::MIN_POSITIVE), -0.5 * scale / (s * r)]
+                    [
+                        2.0 * scale * r - b,
+                        (scale / r).max(f64::MIN_POSITIVE),
+                        -0.5 * scale / (s * r),
+                    ]
                 } else {
                     [s, 1.0, 0.0]
                 }
@@ -39,7 +43,11 @@ impl LossFunction {
                 let c = 1.0 / b;
                 let sum = 1.0 + s * c;
                 let tmp = sum.sqrt();
-                [2.0 * b * (tmp - 1.0), (1.0 / tmp).max(f64::MIN_POSITIVE), -(c * 0.5) / (sum * tmp)]
+                [
+                    2.0 * b * (tmp - 1.0),
+                    (1.0 / tmp).max(f64::MIN_POSITIVE),
+                    -(c * 0.5) / (sum * tmp),
+                ]
             }
             LossFunction::Cauchy { scale } => {
                 let b = scale * scale;
@@ -77,7 +85,11 @@ impl Corrector {
         // ρ'' ≤ 0 (all losses above outside their quadratic zone) or a zero residual: plain
         // √ρ' scaling keeps the model a valid (under-)approximation.
         if sq_norm == 0.0 || rho[2] <= 0.0 {
-            return Self { residual_scaling: sqrt_rho1, alpha_sq_norm: 0.0, sqrt_rho1 };
+            return Self {
+                residual_scaling: sqrt_rho1,
+                alpha_sq_norm: 0.0,
+                sqrt_rho1,
+            };
         }
         let d = 1.0 + 2.0 * sq_norm * rho[2] / rho[1];
         let alpha = 1.0 - d.max(0.0).sqrt();
@@ -140,8 +152,14 @@ mod tests {
             for s in [0.01, 0.5, 1.0, 3.0, 10.0, 400.0] {
                 let [_, d1, d2] = loss.evaluate(s);
                 let (n1, n2) = numeric_derivatives(loss, s);
-                assert!((d1 - n1).abs() < 1e-6 * (1.0 + n1.abs()), "{loss:?} s={s} d1 {d1} vs {n1}");
-                assert!((d2 - n2).abs() < 1e-5 * (1.0 + n2.abs()), "{loss:?} s={s} d2 {d2} vs {n2}");
+                assert!(
+                    (d1 - n1).abs() < 1e-6 * (1.0 + n1.abs()),
+                    "{loss:?} s={s} d1 {d1} vs {n1}"
+                );
+                assert!(
+                    (d2 - n2).abs() < 1e-5 * (1.0 + n2.abs()),
+                    "{loss:?} s={s} d2 {d2} vs {n2}"
+                );
             }
         }
     }
@@ -156,7 +174,11 @@ mod tests {
         // Soft-L1 with a = 1 at s = 3: 2(2 − 1) = 2.
         assert!((LossFunction::SoftL1 { scale: 1.0 }.evaluate(3.0)[0] - 2.0).abs() < 1e-12);
         // All behave like s near zero.
-        for l in [LossFunction::Huber { scale: 3.0 }, LossFunction::SoftL1 { scale: 3.0 }, LossFunction::Cauchy { scale: 3.0 }] {
+        for l in [
+            LossFunction::Huber { scale: 3.0 },
+            LossFunction::SoftL1 { scale: 3.0 },
+            LossFunction::Cauchy { scale: 3.0 },
+        ] {
             let v = l.evaluate(1e-6)[0];
             assert!((v - 1e-6).abs() < 1e-12, "{l:?}");
         }

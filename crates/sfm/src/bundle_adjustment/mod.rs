@@ -13,8 +13,10 @@
 //!   complement and the reduced camera system solved by dense Cholesky (small systems) or faer's
 //!   sparse Cholesky with one symbolic factorisation per solve. Residuals and Jacobians are
 //!   evaluated in parallel with rayon; reductions are deterministic.
-//! - [`global_bundle_adjustment`] and [`local_bundle_adjustment`] are the entry points for the
-//!   mapper; [`solve`] takes an explicit selection.
+//! - [`global_bundle_adjustment`] and [`local_bundle_adjustment`] are the entry points on a plain
+//!   problem; [`global_bundle_adjustment_reconstruction`] and
+//!   [`local_bundle_adjustment_reconstruction`] run them on a colmap `Reconstruction` in place
+//!   (through [`ReconstructionProblem`]); [`solve`] takes an explicit selection.
 //!
 //! [`synthetic`] generates problems with exact ground truth, [`bal`] reads and writes them in the
 //! Bundle Adjustment in the Large text layout (for the Ceres comparison benchmark).
@@ -22,6 +24,7 @@
 pub mod bal;
 mod loss;
 mod problem;
+mod reconstruction;
 mod solver;
 pub mod synthetic;
 
@@ -29,6 +32,10 @@ pub use loss::LossFunction;
 pub use problem::{
     refined_intrinsic_indices, BaError, BaImage, BaObservation, BaOptions, BaProblem, BaSelection,
     BaSummary, BlockState, Gauge, LinearSolverType, SolverOptions, Termination,
+};
+pub use reconstruction::{
+    global_bundle_adjustment_reconstruction, local_bundle_adjustment_reconstruction,
+    ReconstructionProblem,
 };
 pub use solver::solve;
 

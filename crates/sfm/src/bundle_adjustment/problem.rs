@@ -106,7 +106,11 @@ impl BaSelection {
                 constant_cameras[img.camera] = false;
             }
         }
-        Self { images, points, constant_cameras }
+        Self {
+            images,
+            points,
+            constant_cameras,
+        }
     }
 }
 
@@ -326,25 +330,46 @@ impl BaSummary {
 pub enum BaError {
     /// An observation names an image that does not exist.
     #[error("observation {index}: image index {image} out of range ({num_images} images)")]
-    ObservationImage { index: usize, image: usize, num_images: usize },
+    ObservationImage {
+        index: usize,
+        image: usize,
+        num_images: usize,
+    },
     /// An observation names a point that does not exist.
     #[error("observation {index}: point index {point} out of range ({num_points} points)")]
-    ObservationPoint { index: usize, point: usize, num_points: usize },
+    ObservationPoint {
+        index: usize,
+        point: usize,
+        num_points: usize,
+    },
     /// An image names a camera that does not exist.
     #[error("image {index}: camera index {camera} out of range ({num_cameras} cameras)")]
-    ImageCamera { index: usize, camera: usize, num_cameras: usize },
+    ImageCamera {
+        index: usize,
+        camera: usize,
+        num_cameras: usize,
+    },
     /// A parameter or measurement is NaN or infinite.
     #[error("{what} {index} has a non-finite value")]
     NonFinite { what: &'static str, index: usize },
     /// A camera's parameter vector does not match its model.
     #[error("camera {index}: {got} parameters, model {model} needs {expected}")]
-    CameraParams { index: usize, model: &'static str, got: usize, expected: usize },
+    CameraParams {
+        index: usize,
+        model: &'static str,
+        got: usize,
+        expected: usize,
+    },
     /// A camera model without projection (e.g. equirectangular) was used.
     #[error("camera {index}: model {model} cannot be used in bundle adjustment")]
     UnsupportedModel { index: usize, model: &'static str },
     /// Selection vectors do not match the problem sizes.
     #[error("selection has {got} {what} entries, problem has {expected}")]
-    SelectionSize { what: &'static str, got: usize, expected: usize },
+    SelectionSize {
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
     /// A loss scale is not finite and positive.
     #[error("invalid robust loss {0:?}")]
     InvalidLoss(LossFunction),
@@ -366,10 +391,16 @@ impl BaProblem {
                 });
             }
             if !cam.model.supports_projection() || cam.model.num_params() > 16 {
-                return Err(BaError::UnsupportedModel { index, model: cam.model.name() });
+                return Err(BaError::UnsupportedModel {
+                    index,
+                    model: cam.model.name(),
+                });
             }
             if cam.params.iter().any(|p| !p.is_finite()) {
-                return Err(BaError::NonFinite { what: "camera", index });
+                return Err(BaError::NonFinite {
+                    what: "camera",
+                    index,
+                });
             }
         }
         for (index, img) in self.images.iter().enumerate() {
@@ -384,12 +415,18 @@ impl BaProblem {
             if !(q.coords.iter().all(|v| v.is_finite())
                 && img.cam_from_world.translation.iter().all(|v| v.is_finite()))
             {
-                return Err(BaError::NonFinite { what: "image pose", index });
+                return Err(BaError::NonFinite {
+                    what: "image pose",
+                    index,
+                });
             }
         }
         for (index, p) in self.points.iter().enumerate() {
             if !p.iter().all(|v| v.is_finite()) {
-                return Err(BaError::NonFinite { what: "point", index });
+                return Err(BaError::NonFinite {
+                    what: "point",
+                    index,
+                });
             }
         }
         for (index, obs) in self.observations.iter().enumerate() {
@@ -408,7 +445,10 @@ impl BaProblem {
                 });
             }
             if !obs.uv.iter().all(|v| v.is_finite()) {
-                return Err(BaError::NonFinite { what: "observation", index });
+                return Err(BaError::NonFinite {
+                    what: "observation",
+                    index,
+                });
             }
         }
         Ok(())
@@ -439,7 +479,11 @@ impl BaSelection {
         ];
         for (what, got, expected) in checks {
             if got != expected {
-                return Err(BaError::SelectionSize { what, got, expected });
+                return Err(BaError::SelectionSize {
+                    what,
+                    got,
+                    expected,
+                });
             }
         }
         Ok(())

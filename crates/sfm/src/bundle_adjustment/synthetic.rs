@@ -112,7 +112,12 @@ pub fn example_camera(model: CameraModelId, width: u64, height: u64) -> Camera {
     if model == CameraModelId::OpenCvFisheye {
         params[4..8].copy_from_slice(&[0.02, -0.005, 0.001, -0.0002]);
     }
-    Camera { model, width, height, params }
+    Camera {
+        model,
+        width,
+        height,
+        params,
+    }
 }
 
 /// Generates a problem (deterministic for a given spec).
@@ -148,7 +153,10 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
         ));
         // cam_from_world: x_cam = R (x − C)
         let pose = Rigid3::new(rot, -(rot * centre));
-        images.push(BaImage { camera: if spec.shared_camera { 0 } else { i }, cam_from_world: pose });
+        images.push(BaImage {
+            camera: if spec.shared_camera { 0 } else { i },
+            cam_from_world: pose,
+        });
     }
     let mut points = Vec::with_capacity(spec.num_points);
     let mut observations = Vec::new();
@@ -167,15 +175,18 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
                 rng.random_range(0.15..0.85) * spec.height as f64,
             );
             let depth = rng.random_range(3.0..8.0);
-            let Some(ray) = cam.unproject(&uv) else { continue };
+            let Some(ray) = cam.unproject(&uv) else {
+                continue;
+            };
             let p_cam = ray * (depth / ray.z);
             let x = mid.cam_from_world.inverse().transform_point(&p_cam);
             let ok = (start..start + m).all(|i| {
                 let img = &images[i];
                 let c = &cameras[img.camera];
-                c.project(&img.cam_from_world.transform_point(&x)).is_some_and(|p| {
-                    p.x > 0.0 && p.y > 0.0 && p.x < c.width as f64 && p.y < c.height as f64
-                })
+                c.project(&img.cam_from_world.transform_point(&x))
+                    .is_some_and(|p| {
+                        p.x > 0.0 && p.y > 0.0 && p.x < c.width as f64 && p.y < c.height as f64
+                    })
             });
             if ok {
                 chosen = Some(x);
@@ -183,15 +194,22 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
             }
         }
         let x = chosen.unwrap_or_else(|| {
-            mid.cam_from_world.inverse().transform_point(&Vector3::new(0.0, 0.0, 5.0))
+            mid.cam_from_world
+                .inverse()
+                .transform_point(&Vector3::new(0.0, 0.0, 5.0))
         });
         for i in start..start + m {
             let img = &images[i];
-            let Some(uv) = cameras[img.camera].project(&img.cam_from_world.transform_point(&x)) else {
+            let Some(uv) = cameras[img.camera].project(&img.cam_from_world.transform_point(&x))
+            else {
                 continue;
             };
             let noisy = uv + Vector2::new(gauss(&mut rng), gauss(&mut rng)) * spec.noise_px;
-            observations.push(BaObservation { image: i, point: j, uv: noisy });
+            observations.push(BaObservation {
+                image: i,
+                point: j,
+                uv: noisy,
+            });
         }
         points.push(x);
     }
@@ -206,7 +224,12 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
             }
         }
     }
-    let truth = BaProblem { cameras, images, points, observations };
+    let truth = BaProblem {
+        cameras,
+        images,
+        points,
+        observations,
+    };
     let mut initial = truth.clone();
     let p = spec.perturbation;
     for x in initial.points.iter_mut() {
@@ -214,7 +237,8 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
     }
     for img in initial.images.iter_mut() {
         let c = img.cam_from_world.center() + gauss3(&mut rng) * (p * spacing);
-        let r = UnitQuaternion::from_scaled_axis(gauss3(&mut rng) * (p * 0.02)) * img.cam_from_world.rotation;
+        let r = UnitQuaternion::from_scaled_axis(gauss3(&mut rng) * (p * 0.02))
+            * img.cam_from_world.rotation;
         img.cam_from_world = Rigid3::new(r, -(r * c));
     }
     for cam in initial.cameras.iter_mut() {
@@ -230,5 +254,9 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
             }
         }
     }
-    SyntheticProblem { truth, initial, outliers }
+    SyntheticProblem {
+        truth,
+        initial,
+        outliers,
+    }
 }

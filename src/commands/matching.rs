@@ -1,16 +1,179 @@
-//! `endosfm match`.
+//! `endosfm match`: select image pairs, match descriptors (mutual nearest neighbour), verify
+//! them geometrically and write `matches` and `two_view_geometries` into the database.
 
-use crate::commands::NotImplemented;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use endosfm_colmap::Database;
+use endosfm_matching::{
+    match_database, select_pairs, DescriptorFormat, MatchOptions, MatchingOptions, PairMode,
+    PairOptions, VerifyOptions,
+};
+
+use crate::commands::UsageError;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm match --database run1/database.db --pairs sequential")]
+#[command(after_help = "Examples:\n  \
+endosfm match --database run1/database.db\n  \
+endosfm match --database db.db --pairs retrieval --overlap 10 --retrieval-top-k 5\n  \
+endosfm match --database db.db --pairs exhaustive --max-ratio 0.9 --guided\n  \
+endosfm match --database db.db --pairs match_list.txt --max-error 3\n\n\
+Pairs: sequential (each frame with the next N by name), exhaustive, retrieval (sequential plus\n\
+the most similar frames beyond the window, by VLAD of the local descriptors), or a COLMAP\n\
+match-list file (\"NAME1 NAME2\" per line).")]
 pub struct Args {
-    /// Arguments (this subcommand is not implemented yet).
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// The COLMAP database with keypoints and descriptors.
+    #[arg(long, value_name = "DB")]
+    pub database: PathBuf,
+    /// Pair selection: sequential, exhaustive, retrieval, or a match-list FILE.
+    #[arg(long, value_name = "MODE|FILE", default_value = "sequential")]
+    pub pairs: String,
+    /// Sequential window: each frame is matched with the next N.
+    #[arg(long, value_name = "N", default_value_t = 10)]
+    pub overlap: usize,
+    /// Also match frames at offsets 2^k (COLMAP's quadratic overlap).
+    #[arg(long)]
+    pub quadratic_overlap: bool,
+    /// Retrieval: most similar frames per frame beyond the sequential window.
+    #[arg(long, value_name = "K", default_value_t = 5)]
+    pub retrieval_top_k: usize,
+    /// Retrieval: VLAD vocabulary size.
+    #[arg(long, value_name = "K", default_value_t = 32)]
+    pub vocabulary_size: usize,
+    /// Ratio test on descriptor distances (e.g. 0.9); off by default (plain mutual NN).
+    #[arg(long, value_name = "R")]
+    pub max_ratio: Option<f32>,
+    /// Minimum cosine similarity of a match (e.g. 0.7); off by default.
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    pub min_similarity: Option<f32>,
+    /// Inlier threshold in pixels (angular error times focal length, valid for fisheye).
+    #[arg(long, value_name = "PX", default_value_t = 3.0)]
+    pub max_error: f64,
+    /// RANSAC confidence.
+    #[arg(long, value_name = "P", default_value_t = 0.9999)]
+    pub confidence: f64,
+    /// Fewest inliers for a verified pair.
+    #[arg(long, value_name = "N", default_value_t = 15)]
+    pub min_inliers: usize,
+    /// Re-match with the epipolar constraint after verification.
+    #[arg(long)]
+    pub guided: bool,
+    /// Descriptor bytes: auto, float32 or uint8.
+    #[arg(long, value_name = "FMT", default_value = "auto")]
+    pub descriptor_format: String,
+    /// Only print the selected pairs (image names), do not match.
+    #[arg(long)]
+    pub list_pairs: bool,
 }
 
-pub fn run(_args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    Err(NotImplemented("match").into())
+fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptions> {
+    let mode = match args.pairs.as_str() {
+        "sequential" => PairMode::Sequential,
+        "exhaustive" => PairMode::Exhaustive,
+        "retrieval" => PairMode::Retrieval,
+        file => {
+            let p = PathBuf::from(file);
+            if !p.is_file() {
+                return Err(UsageError(format!(
+                    "--pairs {file:?} is neither sequential, exhaustive, retrieval nor an existing file"
+                ))
+                .into());
+            }
+            PairMode::File(p)
+        }
+    };
+    let descriptor_format = match args.descriptor_format.as_str() {
+        "auto" => DescriptorFormat::Auto,
+        "float32" | "f32" => DescriptorFormat::Float32,
+        "uint8" | "u8" => DescriptorFormat::Uint8,
+        other => {
+            return Err(UsageError(format!(
+                "--descriptor-format {other:?}: expected auto, float32 or uint8"
+            ))
+            .into())
+        }
+    };
+    if !(args.max_error > 0.0 && args.max_error.is_finite()) {
+        return Err(UsageError(format!("--max-error {} must be positive", args.max_error)).into());
+    }
+    if !(args.confidence > 0.0 && args.confidence < 1.0) {
+        return Err(UsageError(format!(
+            "--confidence {} must be in (0, 1)",
+            args.confidence
+        ))
+        .into());
+    }
+    if let Some(r) = args.max_ratio {
+        if !(r > 0.0 && r <= 1.0) {
+            return Err(UsageError(format!("--max-ratio {r} must be in (0, 1]")).into());
+        }
+    }
+    if matches!(mode, PairMode::Sequential | PairMode::Retrieval) && args.overlap == 0 {
+        return Err(UsageError("--overlap must be at least 1".into()).into());
+    }
+    Ok(MatchingOptions {
+        pairs: PairOptions {
+            mode,
+            overlap: args.overlap,
+            quadratic: args.quadratic_overlap,
+            retrieval_top_k: args.retrieval_top_k,
+            vocabulary_size: args.vocabulary_size.max(1),
+        },
+        matcher: MatchOptions {
+            max_ratio: args.max_ratio,
+            min_similarity: args.min_similarity,
+            mutual: true,
+        },
+        verify: VerifyOptions {
+            max_error_px: args.max_error,
+            confidence: args.confidence,
+            min_num_inliers: args.min_inliers,
+            ..Default::default()
+        },
+        descriptor_format,
+        guided: args.guided,
+        seed: global.seed,
+        chunk_size: 64,
+    })
+}
+
+pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    let opts = options(&args, global)?;
+    let mut db = Database::open(&args.database)
+        .with_context(|| format!("opening database {}", args.database.display()))?;
+    if args.list_pairs {
+        let names: std::collections::HashMap<u32, String> = db
+            .images()?
+            .into_iter()
+            .map(|i| (i.image_id, i.name))
+            .collect();
+        for (a, b) in select_pairs(&db, &opts)? {
+            println!("{} {}", names[&a], names[&b]);
+        }
+        return Ok(());
+    }
+    let bar = crate::progress::bar(0, "match");
+    let summary = match_database(&mut db, &opts, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })
+    .with_context(|| format!("matching {}", args.database.display()))?;
+    bar.finish_and_clear();
+    let configs: Vec<String> = summary
+        .configs
+        .iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect();
+    tracing::info!(
+        "{} images, {} pairs: {} verified ({}); {:.1} matches and {:.1} inliers per pair; {:.1} s",
+        summary.num_images,
+        summary.num_pairs,
+        summary.num_verified_pairs,
+        configs.join(", "),
+        summary.num_matches as f64 / summary.num_pairs.max(1) as f64,
+        summary.num_inliers as f64 / summary.num_pairs.max(1) as f64,
+        summary.seconds
+    );
+    Ok(())
 }

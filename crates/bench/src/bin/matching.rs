@@ -1,0 +1,156 @@
+//! Matching and verification benchmark (issue 7).
+//!
+//! `cargo run --release -p endosfm-bench --bin matching [-- --threads N --runs R]`
+//!
+//! * mutual nearest neighbour of 4,096 x 4,096 unit descriptors, d = 256 and d = 64 (targets
+//!   40 ms and 15 ms on 2 threads);
+//! * verification of one pair with 1,000 tentative matches, 50% inliers (0.5 px noise, pinhole
+//!   640x480, f = 500; target ≤ 5 ms per pair).
+//!
+//! Prints the median and minimum over the runs.
+
+use std::time::Instant;
+
+use endosfm_colmap::{DbCamera, Keypoints};
+use endosfm_geometry::{Camera, CameraModelId};
+use endosfm_matching::{
+    match_descriptors, verify_pair, DescriptorSet, MatchOptions, VerifyOptions,
+};
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn arg(name: &str, default: usize) -> usize {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn stats(mut v: Vec<f64>) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    (v[v.len() / 2], v[0])
+}
+
+fn descriptors(rng: &mut ChaCha8Rng, n: usize, d: usize) -> (DescriptorSet, DescriptorSet) {
+    let a: Vec<f32> = (0..n * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    // Half of b are noisy copies of a (true matches), the rest random.
+    let mut b = Vec::with_capacity(n * d);
+    for i in 0..n {
+        if i % 2 == 0 {
+            b.extend(
+                a[i * d..(i + 1) * d]
+                    .iter()
+                    .map(|x| x + rng.random_range(-0.2f32..0.2)),
+            );
+        } else {
+            b.extend((0..d).map(|_| rng.random_range(-1.0f32..1.0)));
+        }
+    }
+    (
+        DescriptorSet::from_f32(d, a).unwrap(),
+        DescriptorSet::from_f32(d, b).unwrap(),
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    let threads = arg("--threads", 2);
+    let runs = arg("--runs", 15);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    println!("threads: {threads}, runs: {runs}");
+    for d in [256usize, 64] {
+        let (a, b) = descriptors(&mut rng, 4096, d);
+        let opts = MatchOptions::default();
+        let mut times = Vec::new();
+        let mut found = 0;
+        for _ in 0..runs {
+            let t = Instant::now();
+            let m = match_descriptors(&a, &b, &opts)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            found = m.len();
+        }
+        let (med, min) = stats(times);
+        println!("mnn 4096x4096 d={d}: median {med:.2} ms, min {min:.2} ms ({found} matches)");
+    }
+
+    // Verification: 500 true correspondences with 0.5 px noise + 500 random matches.
+    let cam = DbCamera {
+        camera_id: 1,
+        camera: Camera::new(
+            CameraModelId::Pinhole,
+            640,
+            480,
+            vec![500.0, 500.0, 320.0, 240.0],
+        )?,
+        has_prior_focal_length: true,
+    };
+    let mut times = Vec::new();
+    let mut inliers = Vec::new();
+    for run in 0..runs.max(20) {
+        let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
+        let t = Vector3::new(0.6, -0.2, 0.3).normalize();
+        let (mut p1, mut p2) = (Vec::new(), Vec::new());
+        while p1.len() < 500 {
+            let x = Vector3::new(
+                rng.random_range(-2.5..2.5),
+                rng.random_range(-2.0..2.0),
+                rng.random_range(2.0..8.0),
+            );
+            let (Some(a), Some(b)) = (cam.camera.project(&x), cam.camera.project(&(r * x + t)))
+            else {
+                continue;
+            };
+            if a.x < 0.0
+                || a.y < 0.0
+                || a.x > 640.0
+                || a.y > 480.0
+                || b.x < 0.0
+                || b.y < 0.0
+                || b.x > 640.0
+                || b.y > 480.0
+            {
+                continue;
+            }
+            let n = || rng.random_range(-0.5f64..0.5);
+            let _ = n;
+            p1.push([
+                (a.x + rng.random_range(-0.5..0.5)) as f32,
+                (a.y + rng.random_range(-0.5..0.5)) as f32,
+            ]);
+            p2.push([
+                (b.x + rng.random_range(-0.5..0.5)) as f32,
+                (b.y + rng.random_range(-0.5..0.5)) as f32,
+            ]);
+        }
+        for _ in 0..500 {
+            p1.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+            p2.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+        }
+        let m: Vec<[u32; 2]> = (0..1000u32).map(|i| [i, i]).collect();
+        let (k1, k2) = (Keypoints::from_xy(&p1), Keypoints::from_xy(&p2));
+        let t0 = Instant::now();
+        let v = verify_pair(
+            &cam,
+            &k1,
+            &cam,
+            &k2,
+            &m,
+            &VerifyOptions::default(),
+            run as u64,
+        )?;
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        inliers.push(v.geometry.inlier_matches.len());
+    }
+    let (med, min) = stats(times);
+    inliers.sort();
+    println!(
+        "verify 1000 matches, 50% inliers: median {med:.2} ms, min {min:.2} ms per pair (median inliers {})",
+        inliers[inliers.len() / 2]
+    );
+    Ok(())
+}

@@ -17,6 +17,7 @@ pub mod folder;
 pub mod imgproc;
 pub mod mask;
 pub mod options;
+pub mod output;
 pub mod probe;
 pub mod select;
 pub mod source;
@@ -31,6 +32,7 @@ pub use mask::{
     MaskShape,
 };
 pub use options::{parse_time, CropRect, DecodeOptions, FrameGeometry};
+pub use output::{combined_mask, MaskWriter};
 pub use probe::{probe, VideoInfo};
 pub use select::{
     csv_line, write_frames_csv, DropReason, FrameDecision, FrameSelector, FramesCsvWriter,
@@ -42,3 +44,6 @@ pub use specular::{
     weight_to_gray, SpecularityParams, WeightMap,
 };
 pub use tools::FfmpegTools;
+
+/// The `image` crate version this API uses (`GrayImage`, `RgbImage`).
+pub use image;

@@ -952,6 +952,81 @@ impl Writer<'_> {
     }
 }
 
+/// Fuzzing entry point (used by `fuzz/fuzz_targets/db_blobs.rs` and a unit test): stores rows
+/// with rows/cols/type/config and blobs taken from `data` in an in-memory database with the
+/// COLMAP schema, then reads them through every typed reader. Returns the first error; must
+/// never panic.
+#[doc(hidden)]
+pub fn fuzz_read_raw_rows(data: &[u8]) -> Result<()> {
+    let path = Path::new(":memory:");
+    let conn = Connection::open_in_memory().map_err(|e| Error::sqlite(path, e))?;
+    for sql in SCHEMA {
+        conn.execute(sql, []).map_err(|e| Error::sqlite(path, e))?;
+    }
+    let schema = detect_schema(&conn, path)?;
+    // Small signed values (rows, cols, model, type, config) from the first bytes.
+    let v = |i: usize| data.get(i).copied().unwrap_or(0) as i64 - 8;
+    let blob = data.get(8..).unwrap_or(&[]);
+    let head = |n: usize| blob[..n.min(blob.len())].to_vec();
+    let ins = |sql: &str, p: &[&dyn rusqlite::ToSql]| {
+        conn.execute(sql, p).map_err(|e| Error::sqlite(path, e))
+    };
+    ins(
+        "INSERT INTO cameras VALUES (1, ?1, 640, 480, ?2, 0)",
+        &[&v(0), &head(64)],
+    )?;
+    ins("INSERT INTO images VALUES (1, 'a', 1)", &[])?;
+    ins("INSERT INTO images VALUES (2, 'b', 1)", &[])?;
+    ins(
+        "INSERT INTO keypoints VALUES (1, ?1, ?2, ?3)",
+        &[&v(1), &v(2), &blob],
+    )?;
+    ins(
+        "INSERT INTO descriptors VALUES (1, ?1, ?2, ?3, ?4)",
+        &[&v(3), &v(1), &v(4), &blob],
+    )?;
+    ins(
+        "INSERT INTO matches VALUES (?1, ?2, ?3, ?4)",
+        &[&pair_id(1, 2), &v(5), &v(6), &blob],
+    )?;
+    ins(
+        "INSERT INTO two_view_geometries VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?6, ?6, ?7, ?8, ?9, ?10)",
+        &[
+            &pair_id(1, 2),
+            &v(5),
+            &v(6),
+            &blob,
+            &v(7),
+            &head(72),
+            &head(32),
+            &head(24),
+            &blob,
+            &blob.get(1..).unwrap_or(&[]),
+        ],
+    )?;
+    let db = Database {
+        conn,
+        path: path.to_path_buf(),
+        schema,
+        writable: false,
+    };
+    let results = [
+        db.cameras().map(|_| ()),
+        db.keypoints(1).map(|_| ()),
+        db.descriptors(1).map(|d| {
+            if let Some(d) = d {
+                let _ = d.to_f32();
+            }
+        }),
+        db.matches(2, 1).map(|_| ()),
+        db.all_matches().map(|_| ()),
+        db.two_view_geometry(2, 1).map(|_| ()),
+        db.all_two_view_geometries().map(|_| ()),
+        db.stats().map(|_| ()),
+    ];
+    results.into_iter().collect()
+}
+
 fn require_file(path: &Path) -> Result<()> {
     match std::fs::metadata(path) {
         Ok(m) if m.is_file() => Ok(()),

@@ -396,3 +396,20 @@ fn schema_columns_are_in_colmap_order() {
     assert_eq!(cols("frame_data"), "frame_id,data_id,sensor_id,sensor_type");
     assert_eq!(cols("pose_priors"), "pose_prior_id,corr_data_id,corr_sensor_id,corr_sensor_type,position,position_covariance,gravity,coordinate_system");
 }
+
+#[test]
+fn fuzz_entry_point_reports_errors_without_panicking() {
+    // Valid: 2-column keypoints of 1 row (8 bytes), matches of 1 row.
+    let mut ok = vec![8 + 2, 8 + 1, 8 + 2, 8, 8 + 8, 8 + 1, 8 + 2, 8 + 3];
+    ok.extend_from_slice(&[0u8; 8]);
+    assert!(
+        fuzz_read_raw_rows(&ok).is_err(),
+        "the 8-byte camera params blob is too short for SIMPLE_RADIAL"
+    );
+    for seed in 0u8..=255 {
+        let data: Vec<u8> = (0..seed as usize)
+            .map(|i| (i as u8).wrapping_mul(seed).wrapping_add(7))
+            .collect();
+        let _ = fuzz_read_raw_rows(&data);
+    }
+}

@@ -1,0 +1,10 @@
+//! Arbitrary bytes as database blobs: a keypoints/matches/descriptors/two-view row with fuzzed
+//! rows, cols and data is stored raw through SQLite, then read through the typed API, which must
+//! return Ok or Err, never panic.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    let _ = endosfm_colmap::database::fuzz_read_raw_rows(data);
+});

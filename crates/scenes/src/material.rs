@@ -49,8 +49,8 @@ impl Material {
             return 0.0;
         }
         // Domain warp: vessels meander instead of following straight cell borders.
-        let (wx, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 3, footprint, seed.wrapping_add(1));
-        let (wy, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 3, footprint, seed.wrapping_add(2));
+        let (wx, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 2, footprint, seed.wrapping_add(1));
+        let (wy, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 2, footprint, seed.wrapping_add(2));
         let warped = TubeCoords { u: c.u + layer.warp_mm * wx, v: c.v + layer.warp_mm * wy, circ: c.circ };
         let (_, _, border) = noise::worley(warped, layer.cell_mm, seed.wrapping_add(3));
         // Thin vessels below the footprint get wider and fainter (same integrated darkening).
@@ -59,7 +59,7 @@ impl Material {
         let z = border / w;
         let profile = (-z * z).exp();
         // Vessels come and go: a slow mask keeps the network from looking like a tiling.
-        let (m, _, _) = noise::fbm2(c, layer.cell_mm * 3.0, 2, footprint, seed.wrapping_add(4));
+        let (m, _, _) = noise::fbm2(c, layer.cell_mm * 3.0, 1, footprint, seed.wrapping_add(4));
         let presence = (0.35 + 1.6 * m).clamp(0.0, 1.0);
         layer.strength * fade * profile * presence
     }

@@ -4,19 +4,31 @@
 //! Everything is a pure function of (coordinates, seed): no global state, so rendering is
 //! deterministic and parallel-safe.
 
-/// A 32-bit integer hash (lowbias32 by Chris Wellons) of three integers and a seed.
+/// A 32-bit integer hash of three integers and a seed: a linear combination with odd
+/// constants, then one round of the lowbias32 finaliser (Chris Wellons).
 #[inline]
 pub fn hash3(x: i32, y: i32, z: u32, seed: u32) -> u32 {
-    let mut h = seed ^ 0x9e37_79b9;
-    for v in [x as u32, y as u32, z] {
-        h ^= v.wrapping_mul(0x85eb_ca6b);
-        h ^= h >> 16;
-        h = h.wrapping_mul(0x7feb_352d);
-        h ^= h >> 15;
-        h = h.wrapping_mul(0x846c_a68b);
-        h ^= h >> 16;
-    }
+    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
+        ^ (y as u32).wrapping_mul(0xd816_3841)
+        ^ z.wrapping_mul(0xcb1a_b31f)
+        ^ seed.wrapping_mul(0x9e37_79b9);
+    h ^= h >> 16;
+    h = h.wrapping_mul(0x7feb_352d);
+    h ^= h >> 15;
+    h = h.wrapping_mul(0x846c_a68b);
+    h ^= h >> 16;
     h
+}
+
+/// floor() without a libm call (baseline x86-64 has no rounding instruction).
+#[inline]
+pub fn fast_floor(x: f64) -> f64 {
+    let i = x as i64 as f64;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
 }
 
 /// Uniform in [0, 1) from a hash.
@@ -37,7 +49,7 @@ fn dfade(t: f64) -> f64 {
 
 /// 1D gradient noise in about [-0.5, 0.5], zero at integers.
 pub fn noise1(x: f64, seed: u32) -> f64 {
-    let i = x.floor();
+    let i = fast_floor(x);
     let f = x - i;
     let i = i as i32;
     let g0 = unit(hash3(i, 0, 7, seed)) * 2.0 - 1.0;
@@ -94,8 +106,8 @@ fn wrap(i: i32, period: i32) -> i32 {
 /// 2D gradient noise with analytic derivatives: returns (value, d/dx, d/dy), value in about
 /// [-0.7, 0.7]. With `period_y > 0` the lattice wraps in y with that many cells (seamless).
 pub fn noise2(x: f64, y: f64, period_y: i32, seed: u32) -> (f64, f64, f64) {
-    let xi = x.floor();
-    let yi = y.floor();
+    let xi = fast_floor(x);
+    let yi = fast_floor(y);
     let fx = x - xi;
     let fy = y - yi;
     let xi = xi as i32;
@@ -195,8 +207,8 @@ pub fn worley(c: TubeCoords, cell_target: f64, seed: u32) -> (f64, f64, f64) {
     let cell = c.circ / n as f64;
     let x = c.u / cell;
     let y = c.v / cell;
-    let xi = x.floor() as i32;
-    let yi = y.floor() as i32;
+    let xi = fast_floor(x) as i32;
+    let yi = fast_floor(y) as i32;
     let mut best = [(f64::INFINITY, 0.0, 0.0); 2];
     for dy in -1..=1 {
         for dx in -1..=1 {

@@ -73,13 +73,21 @@ impl Scene {
         let full = spec.camera_full()?;
         let s = spec.camera.scale * scale;
         if !(s > 0.0 && s.is_finite()) {
-            return Err(SceneError::Invalid { file: spec.name.clone(), field: "scale".into(), message: format!("{s} is not positive") });
+            return Err(SceneError::Invalid {
+                file: spec.name.clone(),
+                field: "scale".into(),
+                message: format!("{s} is not positive"),
+            });
         }
         let w = ((full.width as f64 * s).round() as u64).max(1);
         let h = ((full.height as f64 * s).round() as u64).max(1);
         let sx = w as f64 / full.width as f64;
         let sy = h as f64 / full.height as f64;
-        let camera = if w == full.width && h == full.height { full.clone() } else { full.rescaled(sx, sy, w, h) };
+        let camera = if w == full.width && h == full.height {
+            full.clone()
+        } else {
+            full.rescaled(sx, sy, w, h)
+        };
         let mask_radius = spec.camera.mask_radius_px.map(|r| r * sx);
         let tube = Tube::new(&spec.geometry, spec.deformation.clone(), spec.seed);
         let (curv, at) = tube.centerline.max_curvature();
@@ -112,7 +120,17 @@ impl Scene {
                 }
             })
             .collect();
-        Ok(Scene { spec, tube, material, trajectory, camera, mask_radius, static_mesh, rays, pixel_angle })
+        Ok(Scene {
+            spec,
+            tube,
+            material,
+            trajectory,
+            camera,
+            mask_radius,
+            static_mesh,
+            rays,
+            pixel_angle,
+        })
     }
 
     /// Frames in the whole trajectory.
@@ -150,7 +168,13 @@ impl Scene {
     }
 
     /// Radiance (linear RGB) and its specular part for a world ray; also the hit distance.
-    fn shade(&self, mesh: &Mesh, pose_wc: &(nalgebra::UnitQuaternion<f64>, Vector3<f64>), dir: &Vector3<f64>, footprint_angle: f64) -> Option<([f64; 3], f64, f64)> {
+    fn shade(
+        &self,
+        mesh: &Mesh,
+        pose_wc: &(nalgebra::UnitQuaternion<f64>, Vector3<f64>),
+        dir: &Vector3<f64>,
+        footprint_angle: f64,
+    ) -> Option<([f64; 3], f64, f64, f64)> {
         let (rot_wc, center) = pose_wc;
         let hit = mesh.intersect(center, dir, 1e-6)?;
         let p = center + dir * hit.t;
@@ -181,22 +205,28 @@ impl Scene {
             let e = light.intensity * (-light.mu * (1.0 - axis.dot(&l))).exp() / d2 * cos_in;
             diffuse += e;
             let h = (view - l).normalize();
-            let nh = n.dot(&h).max(0.0);
-            spec += e * ks * (shin + 8.0) / (8.0 * PI) * nh.powf(shin);
+            let nh = n.dot(&h);
+            // nh^N underflows far from the mirror direction; skip the pow there.
+            if nh > 0.8 {
+                spec += e * ks * (shin + 8.0) / (8.0 * PI) * nh.powf(shin);
+            }
         }
         let rgb = [
             diffuse * surf.albedo[0] / PI + spec,
             diffuse * surf.albedo[1] / PI + spec,
             diffuse * surf.albedo[2] / PI + spec,
         ];
-        Some((rgb, spec, hit.t))
+        Some((rgb, spec, hit.t, hit.s))
     }
 }
 
 fn r2(k: usize) -> (f64, f64) {
     // R2 low-discrepancy sequence for sub-pixel jitter.
     let g = 1.324_717_957_244_746;
-    (((k as f64 + 0.5) / g).fract(), ((k as f64 + 0.5) / (g * g)).fract())
+    (
+        ((k as f64 + 0.5) / g).fract(),
+        ((k as f64 + 0.5) / (g * g)).fract(),
+    )
 }
 
 fn normal_sample(rng: &mut ChaCha8Rng) -> f64 {
@@ -212,7 +242,9 @@ fn poisson(rng: &mut ChaCha8Rng, lambda: f64) -> f64 {
     }
     if lambda > 40.0 {
         // Normal approximation; exact enough well above 40 photons.
-        return (lambda + lambda.sqrt() * normal_sample(rng)).max(0.0).round();
+        return (lambda + lambda.sqrt() * normal_sample(rng))
+            .max(0.0)
+            .round();
     }
     let l = (-lambda).exp();
     let mut k = 0.0;
@@ -228,7 +260,10 @@ fn poisson(rng: &mut ChaCha8Rng, lambda: f64) -> f64 {
 
 impl<'a> Renderer<'a> {
     pub fn new(scene: &'a Scene) -> Renderer<'a> {
-        Renderer { scene, log_exposure: None }
+        Renderer {
+            scene,
+            log_exposure: None,
+        }
     }
 
     /// Renders frame `k`. Frames must be rendered in order for the auto-exposure history to match
@@ -240,60 +275,81 @@ impl<'a> Renderer<'a> {
         let t_mid = sc.frame_time(k);
         let sensor = &sc.spec.sensor;
         let m = sensor.blur_subframes.max(1);
-        let times: Vec<f64> = (0..m).map(|i| t_mid + sensor.exposure_s * ((i as f64 + 0.5) / m as f64 - 0.5)).collect();
+        let times: Vec<f64> = (0..m)
+            .map(|i| t_mid + sensor.exposure_s * ((i as f64 + 0.5) / m as f64 - 0.5))
+            .collect();
         let pose_mid = sc.pose(t_mid);
         let mid_mesh = sc.mesh_at(t_mid);
         // Ground-truth pass: pixel centres at mid-exposure.
         let gt_wc = (pose_mid.rotation.inverse(), pose_mid.center());
         let mut depth = vec![0f32; w * h];
         let mut surface_s = vec![f32::NAN; w * h];
-        depth
-            .par_chunks_mut(w)
-            .zip(surface_s.par_chunks_mut(w))
-            .enumerate()
-            .for_each(|(y, (drow, srow))| {
-                for x in 0..w {
-                    let idx = y * w + x;
-                    if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
-                        continue;
+        // With one sub-frame the radiance pass traces exactly these rays and fills depth itself.
+        if m > 1 {
+            depth
+                .par_chunks_mut(w)
+                .zip(surface_s.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(y, (drow, srow))| {
+                    for x in 0..w {
+                        let idx = y * w + x;
+                        if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
+                            continue;
+                        }
+                        let Some(b) = sc.rays[idx] else { continue };
+                        let dir = gt_wc.0 * b;
+                        if let Some(hit) = mid_mesh.intersect(&gt_wc.1, &dir, 1e-6) {
+                            drow[x] = (hit.t * b.z) as f32;
+                            srow[x] = hit.s as f32;
+                        }
                     }
-                    let Some(b) = sc.rays[idx] else { continue };
-                    let dir = gt_wc.0 * b;
-                    if let Some(hit) = mid_mesh.intersect(&gt_wc.1, &dir, 1e-6) {
-                        drow[x] = (hit.t * b.z) as f32;
-                        srow[x] = hit.s as f32;
-                    }
-                }
-            });
+                });
+        }
         // Radiance: average of the sub-frames (jittered within the pixel for anti-aliasing).
         let mut radiance = vec![[0f32; 4]; w * h]; // r, g, b, specular
         for (i, &ti) in times.iter().enumerate() {
             let pose = sc.pose(ti);
             let wc = (pose.rotation.inverse(), pose.center());
-            let mesh = if sc.tube.is_deforming() && (ti - t_mid).abs() > 0.0 { sc.mesh_at(ti) } else { Cow::Borrowed(mid_mesh.as_ref()) };
+            let mesh = if sc.tube.is_deforming() && (ti - t_mid).abs() > 0.0 {
+                sc.mesh_at(ti)
+            } else {
+                Cow::Borrowed(mid_mesh.as_ref())
+            };
             let (jx, jy) = if m == 1 { (0.5, 0.5) } else { r2(i) };
             let weight = 1.0 / m as f32;
-            radiance.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-                for (x, px) in row.iter_mut().enumerate() {
-                    let idx = y * w + x;
-                    if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
-                        continue;
+            radiance
+                .par_chunks_mut(w)
+                .zip(depth.par_chunks_mut(w))
+                .zip(surface_s.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(y, ((row, drow), srow))| {
+                    for (x, px) in row.iter_mut().enumerate() {
+                        let idx = y * w + x;
+                        if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
+                            continue;
+                        }
+                        let b = if m == 1 {
+                            sc.rays[idx]
+                        } else {
+                            cam.unproject(&Vector2::new(x as f64 + jx, y as f64 + jy))
+                                .filter(|b| b.z > 1e-6)
+                        };
+                        let Some(b) = b else { continue };
+                        let dir = wc.0 * b;
+                        if let Some((rgb, spec, t_hit, s_hit)) =
+                            sc.shade(&mesh, &wc, &dir, sc.pixel_angle[idx] as f64)
+                        {
+                            if m == 1 {
+                                drow[x] = (t_hit * b.z) as f32;
+                                srow[x] = s_hit as f32;
+                            }
+                            px[0] += rgb[0] as f32 * weight;
+                            px[1] += rgb[1] as f32 * weight;
+                            px[2] += rgb[2] as f32 * weight;
+                            px[3] += spec as f32 * weight;
+                        }
                     }
-                    let b = if m == 1 {
-                        sc.rays[idx]
-                    } else {
-                        cam.unproject(&Vector2::new(x as f64 + jx, y as f64 + jy)).filter(|b| b.z > 1e-6)
-                    };
-                    let Some(b) = b else { continue };
-                    let dir = wc.0 * b;
-                    if let Some((rgb, spec, _)) = sc.shade(&mesh, &wc, &dir, sc.pixel_angle[idx] as f64) {
-                        px[0] += rgb[0] as f32 * weight;
-                        px[1] += rgb[1] as f32 * weight;
-                        px[2] += rgb[2] as f32 * weight;
-                        px[3] += spec as f32 * weight;
-                    }
-                }
-            });
+                });
         }
         // Vignetting.
         let k_v = sensor.vignetting_k;
@@ -326,8 +382,14 @@ impl<'a> Renderer<'a> {
             Some(prev) => prev + sensor.ae_smoothing * (log_target - prev),
         };
         self.log_exposure = Some(log_e);
-        let mut frame_rng = ChaCha8Rng::seed_from_u64(sc.spec.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0xf11c);
-        let flicker = if sensor.flicker > 0.0 { (sensor.flicker * normal_sample(&mut frame_rng)).exp() } else { 1.0 };
+        let mut frame_rng = ChaCha8Rng::seed_from_u64(
+            sc.spec.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0xf11c,
+        );
+        let flicker = if sensor.flicker > 0.0 {
+            (sensor.flicker * normal_sample(&mut frame_rng)).exp()
+        } else {
+            1.0
+        };
         let exposure = log_e.exp() * flicker;
         // Sensor: Poisson-Gaussian noise, clip, gamma, 8 bits.
         let mut image = RgbImage::new(w as u32, h as u32);
@@ -341,7 +403,9 @@ impl<'a> Renderer<'a> {
             .zip(specular.par_chunks_mut(w))
             .enumerate()
             .for_each(|(y, (irow, srow))| {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((k as u64) << 32) ^ (y as u64).wrapping_mul(0x2545_f491_4f6c_dd1d));
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    seed ^ ((k as u64) << 32) ^ (y as u64).wrapping_mul(0x2545_f491_4f6c_dd1d),
+                );
                 for x in 0..w {
                     let idx = y * w + x;
                     if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
@@ -367,6 +431,15 @@ impl<'a> Renderer<'a> {
                     }
                 }
             });
-        Frame { index: k, time: t_mid, cam_from_world: pose_mid, image, depth, surface_s, specular, exposure }
+        Frame {
+            index: k,
+            time: t_mid,
+            cam_from_world: pose_mid,
+            image,
+            depth,
+            surface_s,
+            specular,
+            exposure,
+        }
     }
 }

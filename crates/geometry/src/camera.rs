@@ -433,13 +433,10 @@ fn poly_first_root(c: &[f64], hi: f64) -> Option<f64> {
     (n > 0).then(|| roots[0])
 }
 
-/// Whether the polynomial is strictly positive on `[0, t0]`.
+/// Sufficient test for positivity on `[0, t0]` (`t0 >= 0`): the negative terms are smallest at
+/// `t0`, so `c[0] + Σ_{c[i] < 0} c[i] t0^i > 0` implies the polynomial is positive there.
 #[inline]
-fn poly_positive_on(c: &[f64], t0: f64) -> bool {
-    if !(c[0] > 0.0) || !(t0 >= 0.0) {
-        return false;
-    }
-    // Fast sufficient test: the negative terms are smallest at t0.
+fn poly_positive_fast(c: &[f64], t0: f64) -> bool {
     let mut lower = c[0];
     let mut tp = 1.0;
     for &a in &c[1..] {
@@ -448,7 +445,55 @@ fn poly_positive_on(c: &[f64], t0: f64) -> bool {
             lower += a * tp;
         }
     }
-    if lower > 0.0 {
+    lower > 0.0
+}
+
+/// Per-thread memo of monotone limits for the last few distortion parameter sets: computing a
+/// limit isolates polynomial roots (hundreds of ns), while bundle adjustment asks about the same
+/// few cameras millions of times. `Camera` keeps public fields, so it cannot cache this itself.
+struct LimitCache {
+    entries: [(u8, [u64; 8], f64); 8],
+    len: usize,
+    next: usize,
+}
+
+thread_local! {
+    static LIMITS: std::cell::RefCell<LimitCache> = const {
+        std::cell::RefCell::new(LimitCache { entries: [(0, [0; 8], 0.0); 8], len: 0, next: 0 })
+    };
+}
+
+#[inline]
+fn cached_limit(tag: u8, c: &[f64; 8], compute: fn(&[f64; 8]) -> f64) -> f64 {
+    let key = c.map(f64::to_bits);
+    let hit = LIMITS.with(|cell| {
+        let cache = cell.borrow();
+        cache.entries[..cache.len]
+            .iter()
+            .find(|e| e.0 == tag && e.1 == key)
+            .map(|e| e.2)
+    });
+    if let Some(v) = hit {
+        return v;
+    }
+    let v = compute(c);
+    LIMITS.with(|cell| {
+        let mut cache = cell.borrow_mut();
+        let i = cache.next;
+        cache.entries[i] = (tag, key, v);
+        cache.next = (i + 1) % cache.entries.len();
+        cache.len = (cache.len + 1).min(cache.entries.len());
+    });
+    v
+}
+
+/// Whether the polynomial is strictly positive on `[0, t0]`.
+#[inline]
+fn poly_positive_on(c: &[f64], t0: f64) -> bool {
+    if !(c[0] > 0.0) || !(t0 >= 0.0) {
+        return false;
+    }
+    if poly_positive_fast(c, t0) {
         return true;
     }
     let mut roots = [0.0; POLY_MAX];
@@ -481,11 +526,32 @@ fn radtan_monotone_polys(c: &[f64; 8]) -> ([f64; 7], [f64; 4]) {
 /// positive) for all `s' ∈ [0, s]`.
 #[inline]
 fn radtan_monotone_up_to(c: &[f64; 8], s: f64) -> bool {
-    if c[0..6].iter().all(|&k| k == 0.0) {
-        return true;
+    if c[2..6].iter().all(|&k| k == 0.0) {
+        // Polynomial radial term (every model but FULL_OPENCV): g = 1 + 3 k1 s + 5 k2 s², D = 1.
+        if c[0] >= 0.0 && c[1] >= 0.0 {
+            return true;
+        }
+        return poly_positive_on(&[1.0, 3.0 * c[0], 5.0 * c[1]], s);
     }
     let (g, d) = radtan_monotone_polys(c);
-    poly_positive_on(&d, s) && poly_positive_on(&g, s)
+    if !(s >= 0.0) {
+        return false;
+    }
+    if poly_positive_fast(&d, s) && poly_positive_fast(&g, s) {
+        return true;
+    }
+    let limit = radtan_s_limit_cached(c);
+    if s <= RADTAN_S_MAX || limit.is_finite() {
+        s < limit
+    } else {
+        poly_positive_on(&d, s) && poly_positive_on(&g, s)
+    }
+}
+
+/// [`radtan_s_limit`] memoised; infinity when there is no turning point below `RADTAN_S_MAX`.
+#[inline]
+fn radtan_s_limit_cached(c: &[f64; 8]) -> f64 {
+    cached_limit(1, c, |c| radtan_s_limit(c).unwrap_or(f64::INFINITY))
 }
 
 #[inline]
@@ -496,7 +562,9 @@ fn fisheye_derivative_poly(k: &[f64; 8]) -> [f64; 5] {
 /// Whether `θ_d(θ')` is increasing for all `θ' ∈ [0, θ]` and `θ < π/2`.
 #[inline]
 fn fisheye_monotone_up_to(k: &[f64; 8], theta: f64) -> bool {
-    theta < FRAC_PI_2 && poly_positive_on(&fisheye_derivative_poly(k), theta * theta)
+    theta < FRAC_PI_2
+        && (poly_positive_fast(&fisheye_derivative_poly(k), theta * theta)
+            || theta < cached_limit(2, k, fisheye_theta_limit))
 }
 
 /// The largest angle from the optical axis (radians, at most π/2 exclusive) the fisheye can image.
@@ -845,7 +913,11 @@ impl Camera {
             return false;
         }
         match Intrinsics::from_camera(self) {
-            Some(k) => k.valid_normalized(p_cam.x / p_cam.z, p_cam.y / p_cam.z),
+            Some(k) => {
+                // Same arithmetic as `project`, so the two agree to the last bit at the edge.
+                let inv_z = 1.0 / p_cam.z;
+                k.valid_normalized(p_cam.x * inv_z, p_cam.y * inv_z)
+            }
             None => false,
         }
     }
@@ -857,10 +929,10 @@ impl Camera {
         let k = Intrinsics::from_camera(self)?;
         Some(match k.kind {
             Kind::None => FRAC_PI_2,
-            Kind::Fisheye => fisheye_theta_limit(&k.c),
-            Kind::RadTan => match radtan_s_limit(&k.c) {
-                Some(s) => s.sqrt().atan(),
-                None => FRAC_PI_2,
+            Kind::Fisheye => cached_limit(2, &k.c, fisheye_theta_limit),
+            Kind::RadTan => match radtan_s_limit_cached(&k.c) {
+                s if s.is_finite() => s.sqrt().atan(),
+                _ => FRAC_PI_2,
             },
         })
     }
@@ -878,7 +950,7 @@ fn undistort_fisheye(k: &Intrinsics, xd: f64, yd: f64) -> Option<Vector2<f64>> {
         let dpoly = 1.0 + t * (3.0 * c[0] + t * (5.0 * c[1] + t * (7.0 * c[2] + t * 9.0 * c[3])));
         (th * poly, dpoly)
     };
-    let limit = fisheye_theta_limit(c);
+    let limit = cached_limit(2, c, fisheye_theta_limit);
     if !(rd < theta_d(limit).0) {
         return None;
     }
@@ -905,9 +977,9 @@ fn undistort_radtan(k: &Intrinsics, xd: f64, yd: f64) -> Option<Vector2<f64>> {
     let (mut x, mut y) = if rd == 0.0 {
         (0.0, 0.0)
     } else {
-        let hi = match radtan_s_limit(c) {
-            Some(s) => s.sqrt(),
-            None => RADTAN_S_MAX.sqrt(),
+        let hi = match radtan_s_limit_cached(c) {
+            s if s.is_finite() => s.sqrt(),
+            _ => RADTAN_S_MAX.sqrt(),
         };
         if !(rd < radial(hi).0) {
             return None;

@@ -522,3 +522,43 @@ fn unsupported_or_malformed_cameras_do_not_project() {
         .project(&Vector3::new(f64::NAN, 0.0, 1.0))
         .is_none());
 }
+
+#[test]
+fn domain_limits_stay_correct_across_many_cameras() {
+    // More distinct calibrations than the per-thread limit memo holds, visited twice in turn:
+    // k1 alone puts the fisheye fold at θ = 1/√(3|k1|).
+    let cams: Vec<Camera> = (0..20)
+        .map(|i| {
+            let k1 = -0.2 - 0.01 * i as f64;
+            Camera::new(
+                CameraModelId::OpenCvFisheye,
+                640,
+                480,
+                vec![300.0, 300.0, 320.0, 240.0, k1, 0.0, 0.0, 0.0],
+            )
+            .unwrap()
+        })
+        .collect();
+    for _ in 0..2 {
+        for cam in &cams {
+            let lim = (1.0 / (3.0 * -cam.params[4])).sqrt();
+            assert!((cam.max_valid_angle().unwrap() - lim).abs() < 1e-12);
+            assert!(cam.project(&direction(lim - 1e-7, 0.5, 1.0)).is_some());
+            assert!(cam.project(&direction(lim + 1e-7, 0.5, 1.0)).is_none());
+        }
+    }
+    // FULL_OPENCV with a denominator root: D = 1 - 0.5 s vanishes at s = 2 (before g does).
+    let cam = Camera::new(
+        CameraModelId::FullOpenCv,
+        640,
+        480,
+        vec![
+            500.0, 500.0, 320.0, 240.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.5, 0.0, 0.0,
+        ],
+    )
+    .unwrap();
+    // r_d = r / (1 - 0.5 r²) is increasing while D > 0, so the limit is the pole at s = 2.
+    assert!((cam.max_valid_angle().unwrap() - 2f64.sqrt().atan()).abs() < 1e-12);
+    assert!(cam.project(&Vector3::new(1.41, 0.0, 1.0)).is_some());
+    assert!(cam.project(&Vector3::new(1.42, 0.0, 1.0)).is_none());
+}

@@ -22,6 +22,9 @@
 // `!(x > 0.0)` is used on purpose: unlike `x <= 0.0` it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+/// The nalgebra version the public API uses, for crates that do not depend on it directly.
+pub use nalgebra;
+
 pub mod camera;
 pub mod camera_model;
 pub mod transform;

@@ -7,7 +7,8 @@
 //! - `specular/frame_NNNNNN.png`: 255 where a specular highlight saturates the sensor.
 //! - `gt/poses.csv`: per frame cam_from_world (COLMAP qvec wxyz, tvec) and time;
 //!   `gt/camera.json`: model, size, parameters, mask radius, fps, depth unit.
-//! - `sparse/0/{cameras,images,points3D}.txt`: the ground-truth COLMAP model (text format).
+//! - `sparse/0/`: the ground-truth COLMAP model (binary, with rigs/frames as COLMAP 4 writes
+//!   them); `sparse/0_text/`: the same model in text format.
 //! - `mesh.ply`: the wall mesh at t = 0 (binary little-endian, normals, albedo colours).
 //! - `scene.toml`: the scene as rendered; `summary.json`: counts and realism statistics.
 
@@ -16,6 +17,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use endosfm_colmap::{Image, ModelFormat, Point2D, Point3D, Reconstruction, TrackElement};
+use endosfm_geometry::Rigid3;
 use image::{ImageBuffer, Luma};
 use rayon::prelude::*;
 
@@ -97,7 +100,7 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
     let scene = Scene::new(spec, opts.scale)?;
     let n = opts.frames.unwrap_or(usize::MAX).min(scene.frame_count()).max(1);
     let out = &opts.out;
-    for d in ["images", "depth", "specular", "gt", "sparse/0"] {
+    for d in ["images", "depth", "specular", "gt"] {
         mkdir(&out.join(d))?;
     }
     let (w, h) = (scene.camera.width as u32, scene.camera.height as u32);
@@ -150,7 +153,7 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
     });
     write_file(&out.join("gt/camera.json"), serde_json::to_string_pretty(&cam_json).unwrap_or_default().as_bytes())?;
     let truth = gt.finish(&scene);
-    write_colmap_text(&out.join("sparse/0"), &scene, &pose_list, &truth)?;
+    write_colmap_model(out, &scene, &pose_list, &truth)?;
     if opts.mesh {
         write_mesh_ply(&out.join("mesh.ply"), &scene)?;
     }
@@ -178,53 +181,42 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
     Ok(summary)
 }
 
-fn g17(x: f64) -> String {
-    endosfm_geometry::format_g17(x)
-}
-
-/// Writes the ground truth as a COLMAP text model (cameras.txt, images.txt, points3D.txt):
-/// camera 1 for every image, image ids = frame index + 1, point ids from 1.
-pub fn write_colmap_text(dir: &Path, scene: &Scene, poses: &[endosfm_geometry::Rigid3], truth: &GroundTruth) -> Result<(), SceneError> {
-    let cam = &scene.camera;
-    let mut cams = String::from("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n");
-    let params: Vec<String> = cam.params.iter().map(|&p| g17(p)).collect();
-    let _ = writeln!(cams, "1 {} {} {} {}", cam.model.name(), cam.width, cam.height, params.join(" "));
-    write_file(&dir.join("cameras.txt"), cams.as_bytes())?;
-    // points2D per image, in point order.
-    let mut per_image: Vec<Vec<(f64, f64, u64)>> = vec![Vec::new(); poses.len()];
-    let mut point_tracks: Vec<Vec<(usize, usize)>> = Vec::with_capacity(truth.points.len());
-    for (pid, p) in truth.points.iter().enumerate() {
+/// The ground truth as a COLMAP reconstruction: camera 1 for every image, image id = frame
+/// index + 1 (all registered at their true poses), point ids from 1 with their true tracks.
+pub fn ground_truth_reconstruction(scene: &Scene, poses: &[Rigid3], truth: &GroundTruth) -> Result<Reconstruction, String> {
+    let mut rec = Reconstruction::new();
+    rec.add_camera(1, scene.camera.clone());
+    let mut per_image: Vec<Vec<Point2D>> = vec![Vec::new(); poses.len()];
+    let mut tracks: Vec<Vec<TrackElement>> = Vec::with_capacity(truth.points.len());
+    for p in &truth.points {
         let mut tr = Vec::with_capacity(p.track.len());
         for o in &p.track {
             let list = &mut per_image[o.frame];
-            tr.push((o.frame, list.len()));
-            list.push((o.uv[0], o.uv[1], pid as u64 + 1));
+            tr.push(TrackElement { image_id: o.frame as u32 + 1, point2d_idx: list.len() as u32 });
+            list.push(Point2D::new(o.uv[0], o.uv[1]));
         }
-        point_tracks.push(tr);
+        tracks.push(tr);
     }
-    let total_obs: usize = per_image.iter().map(|l| l.len()).sum();
-    let mut images = String::new();
-    let _ = writeln!(images, "# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)");
-    let _ = writeln!(images, "# Number of images: {}, mean observations per image: {}", poses.len(), total_obs as f64 / poses.len().max(1) as f64);
-    for (k, pose) in poses.iter().enumerate() {
-        let q = pose.qvec_wxyz();
-        let t = pose.tvec();
-        let _ = writeln!(images, "{} {} {} {} {} {} {} {} 1 {}", k + 1, g17(q[0]), g17(q[1]), g17(q[2]), g17(q[3]), g17(t[0]), g17(t[1]), g17(t[2]), frame_name(k));
-        let line: Vec<String> = per_image[k].iter().map(|(x, y, id)| format!("{} {} {}", g17(*x), g17(*y), id)).collect();
-        let _ = writeln!(images, "{}", line.join(" "));
+    for (k, (pose, pts)) in poses.iter().zip(per_image).enumerate() {
+        let id = k as u32 + 1;
+        rec.add_image(Image::new(id, 1, frame_name(k), pts)).map_err(|e| e.to_string())?;
+        rec.register_image(id, *pose).map_err(|e| e.to_string())?;
     }
-    write_file(&dir.join("images.txt"), images.as_bytes())?;
-    let mut pts = String::new();
-    let _ = writeln!(pts, "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)");
-    let _ = writeln!(pts, "# Number of points: {}, mean track length: {}", truth.points.len(), total_obs as f64 / truth.points.len().max(1) as f64);
-    for (pid, p) in truth.points.iter().enumerate() {
-        let _ = write!(pts, "{} {} {} {} {} {} {} 0", pid + 1, g17(p.xyz.x), g17(p.xyz.y), g17(p.xyz.z), p.color[0], p.color[1], p.color[2]);
-        for (frame, idx) in &point_tracks[pid] {
-            let _ = write!(pts, " {} {}", frame + 1, idx);
-        }
-        pts.push('\n');
+    for (pid, (p, track)) in truth.points.iter().zip(tracks).enumerate() {
+        rec.insert_point3d(pid as u64 + 1, Point3D { xyz: p.xyz, color: p.color, error: 0.0, track })
+            .map_err(|e| e.to_string())?;
     }
-    write_file(&dir.join("points3D.txt"), pts.as_bytes())
+    rec.update_point_errors();
+    Ok(rec)
+}
+
+/// Writes the ground-truth model to `sparse/0` (binary) and `sparse/0_text` (text).
+pub fn write_colmap_model(out: &Path, scene: &Scene, poses: &[Rigid3], truth: &GroundTruth) -> Result<(), SceneError> {
+    let bin = out.join("sparse/0");
+    let rec = ground_truth_reconstruction(scene, poses, truth).map_err(|message| SceneError::Colmap { path: bin.clone(), message })?;
+    rec.write(&bin, ModelFormat::Binary).map_err(|e| SceneError::Colmap { path: bin.clone(), message: e.to_string() })?;
+    let txt = out.join("sparse/0_text");
+    rec.write(&txt, ModelFormat::Text).map_err(|e| SceneError::Colmap { path: txt.clone(), message: e.to_string() })
 }
 
 /// Writes the wall mesh at t = 0 as a binary little-endian PLY with normals and albedo colours.

@@ -13,7 +13,7 @@ fn render_in(threads: usize, dir: &std::path::Path, scale: f64) -> endosfm_scene
 
 fn files(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
-    for sub in ["images", "depth", "specular", "gt", "sparse/0"] {
+    for sub in ["images", "depth", "specular", "gt", "sparse/0", "sparse/0_text"] {
         let mut names: Vec<_> = std::fs::read_dir(dir.join(sub)).unwrap().map(|e| e.unwrap().path()).collect();
         names.sort();
         for p in names {

@@ -52,7 +52,11 @@ fn check_model(model: &str) {
     let opts = RenderOptions { out: dir.path().to_path_buf(), frames: None, scale: 1.0, video: false, mesh: false };
     let summary = render_scene(spec.clone(), &opts, &|_| {}).unwrap();
     assert_eq!(summary.frames, 6);
-    let m = read_model(&dir.path().join("sparse/0"));
+    let m = read_model(&dir.path().join("sparse/0_text"));
+    // The binary model (written by the colmap crate) holds the same observations and reprojects exactly.
+    let rec = endosfm_colmap::Reconstruction::read(dir.path().join("sparse/0")).unwrap();
+    assert_eq!(rec.points3d().len(), m.points.len());
+    assert!(rec.mean_reprojection_error() < 1e-6, "binary model reprojection {}", rec.mean_reprojection_error());
     assert!(m.points.len() > 100, "only {} GT points", m.points.len());
     let scene = Scene::new(spec, 1.0).unwrap();
     let mesh = scene.mesh_at(0.0);

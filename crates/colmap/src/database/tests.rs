@@ -413,3 +413,52 @@ fn fuzz_entry_point_reports_errors_without_panicking() {
         let _ = fuzz_read_raw_rows(&data);
     }
 }
+
+/// Child half of `a_crash_mid_batch_keeps_the_last_commit`: commits one image, then dies
+/// (abort, no unwinding, no destructors) in the middle of a second batch.
+#[test]
+fn crash_child() {
+    let Some(p) = std::env::var_os("ENDOSFM_DB_CRASH_CHILD") else {
+        return;
+    };
+    let mut db = Database::create(PathBuf::from(p)).unwrap();
+    db.write(|w| {
+        let c = w.add_camera(&cam(), false)?;
+        w.add_image("kept.png", c)?;
+        Ok(())
+    })
+    .unwrap();
+    let _ = db.write(|w| -> Result<()> {
+        for i in 0..100 {
+            let id = w.add_image(&format!("lost{i}.png"), 1)?;
+            w.write_keypoints(id, &Keypoints::from_xy(&[[1.0, 2.0]; 500]))?;
+        }
+        std::process::abort();
+    });
+}
+
+#[test]
+fn a_crash_mid_batch_keeps_the_last_commit() {
+    let (_d, p) = tmp();
+    let status = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "database::tests::crash_child",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env("ENDOSFM_DB_CRASH_CHILD", &p)
+        .status()
+        .unwrap();
+    assert!(!status.success(), "the child must have aborted");
+    // The WAL left behind by the dead process is recovered by SQLite on open.
+    let db = Database::open_read_only(&p).unwrap();
+    let images = db.images().unwrap();
+    assert_eq!(images.len(), 1);
+    assert_eq!(images[0].name, "kept.png");
+    assert_eq!(db.stats().unwrap().keypoints.count, 0);
+    assert_eq!(
+        db.rig_frame_state().unwrap(),
+        RigFrameState::CompleteTrivial
+    );
+}

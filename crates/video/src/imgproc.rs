@@ -6,37 +6,62 @@ use image::GrayImage;
 /// mask, only pixels whose whole 3x3 neighbourhood is valid (non-zero) count. Returns 0 when no
 /// pixel counts.
 pub fn laplacian_variance(gray: &GrayImage, mask: Option<&GrayImage>) -> f64 {
+    // The eroded mask ("whole neighbourhood valid") keeps the scope's border edge out of the sum.
+    let valid = mask.map(|m| to01(&erode3x3(m)));
+    laplacian_variance01(gray, valid.as_deref())
+}
+
+/// A mask as 0/1 bytes (non-zero = 1), the form the inner loops multiply with.
+pub(crate) fn to01(mask: &GrayImage) -> Vec<u8> {
+    mask.as_raw().iter().map(|&v| (v != 0) as u8).collect()
+}
+
+/// [`laplacian_variance`] with the (already eroded) validity as 0/1 bytes.
+pub(crate) fn laplacian_variance01(gray: &GrayImage, valid: Option<&[u8]>) -> f64 {
     let (w, h) = (gray.width() as usize, gray.height() as usize);
     if w < 3 || h < 3 {
         return 0.0;
     }
     let g = gray.as_raw();
-    // The eroded mask ("whole neighbourhood valid") keeps the scope's border edge out of the sum.
-    let eroded = mask.map(|m| erode3x3(m));
-    let (mut n, mut sum, mut sum2) = (0u64, 0i64, 0i64);
+    let (mut n, mut sum, mut sum2) = (0i64, 0i64, 0i64);
     for y in 1..h - 1 {
-        let (up, row, down) = (
-            &g[(y - 1) * w..y * w],
-            &g[y * w..(y + 1) * w],
-            &g[(y + 1) * w..(y + 2) * w],
-        );
-        let valid = eroded.as_ref().map(|m| &m.as_raw()[y * w..(y + 1) * w]);
-        let (mut rs, mut rs2, mut rn) = (0i64, 0i64, 0u64);
-        for x in 1..w - 1 {
-            if let Some(v) = valid {
-                if v[x] == 0 {
-                    continue;
+        let up = &g[(y - 1) * w + 1..y * w - 1];
+        let down = &g[(y + 1) * w + 1..(y + 2) * w - 1];
+        let left = &g[y * w..(y + 1) * w - 2];
+        let mid = &g[y * w + 1..(y + 1) * w - 1];
+        let right = &g[y * w + 2..(y + 1) * w];
+        // Branch-free (multiply by 0/1) so that the loop vectorises; i32 row sums cannot
+        // overflow for up to 2000 pixels (|l| <= 1020), so longer rows are summed in chunks.
+        for start in (0..w - 2).step_by(2000) {
+            let end = (start + 2000).min(w - 2);
+            let (mut rs, mut rs2, mut rn) = (0i32, 0i32, 0i32);
+            match valid {
+                None => {
+                    for x in start..end {
+                        let l = up[x] as i32 + down[x] as i32 + left[x] as i32 + right[x] as i32
+                            - 4 * mid[x] as i32;
+                        rs += l;
+                        rs2 += l * l;
+                    }
+                    rn = (end - start) as i32;
+                }
+                Some(v) => {
+                    let vrow = &v[y * w + 1..(y + 1) * w - 1];
+                    for x in start..end {
+                        let m = vrow[x] as i32;
+                        let l = (up[x] as i32 + down[x] as i32 + left[x] as i32 + right[x] as i32
+                            - 4 * mid[x] as i32)
+                            * m;
+                        rs += l;
+                        rs2 += l * l;
+                        rn += m;
+                    }
                 }
             }
-            let l = up[x] as i32 + down[x] as i32 + row[x - 1] as i32 + row[x + 1] as i32
-                - 4 * row[x] as i32;
-            rs += l as i64;
-            rs2 += (l * l) as i64;
-            rn += 1;
+            sum += rs as i64;
+            sum2 += rs2 as i64;
+            n += rn as i64;
         }
-        sum += rs;
-        sum2 += rs2;
-        n += rn;
     }
     if n == 0 {
         return 0.0;
@@ -58,35 +83,45 @@ pub fn dilate3x3(mask: &GrayImage) -> GrayImage {
 
 fn morph3x3(mask: &GrayImage, dilate: bool) -> GrayImage {
     let (w, h) = (mask.width() as usize, mask.height() as usize);
-    let m = mask.as_raw();
+    let src: Vec<u8> = mask
+        .as_raw()
+        .iter()
+        .map(|&v| if v != 0 { 255 } else { 0 })
+        .collect();
+    if w == 0 || h == 0 {
+        return mask.clone();
+    }
+    // Separable max (dilation) or min (erosion) over 0/255 bytes; written on slices so that it
+    // vectorises. The outside value is the operation's neutral element.
+    let op = |a: u8, b: u8| if dilate { a.max(b) } else { a.min(b) };
     let mut horiz = vec![0u8; w * h];
     for y in 0..h {
-        let row = &m[y * w..(y + 1) * w];
+        let row = &src[y * w..(y + 1) * w];
         let out = &mut horiz[y * w..(y + 1) * w];
-        for x in 0..w {
-            let l = if x > 0 { row[x - 1] != 0 } else { !dilate };
-            let r = if x + 1 < w { row[x + 1] != 0 } else { !dilate };
-            let c = row[x] != 0;
-            let v = if dilate { l || c || r } else { l && c && r };
-            out[x] = v as u8;
+        if w == 1 {
+            out[0] = row[0];
+            continue;
+        }
+        out[0] = op(row[0], row[1]);
+        out[w - 1] = op(row[w - 2], row[w - 1]);
+        for (x, o) in out[1..w - 1].iter_mut().enumerate() {
+            *o = op(op(row[x], row[x + 1]), row[x + 2]);
         }
     }
     let mut out = vec![0u8; w * h];
     for y in 0..h {
-        for x in 0..w {
-            let u = if y > 0 {
-                horiz[(y - 1) * w + x] != 0
-            } else {
-                !dilate
-            };
-            let d = if y + 1 < h {
-                horiz[(y + 1) * w + x] != 0
-            } else {
-                !dilate
-            };
-            let c = horiz[y * w + x] != 0;
-            let v = if dilate { u || c || d } else { u && c && d };
-            out[y * w + x] = if v { 255 } else { 0 };
+        let c = &horiz[y * w..(y + 1) * w];
+        let o = &mut out[y * w..(y + 1) * w];
+        o.copy_from_slice(c);
+        if y > 0 {
+            for (ov, &u) in o.iter_mut().zip(&horiz[(y - 1) * w..y * w]) {
+                *ov = op(*ov, u);
+            }
+        }
+        if y + 1 < h {
+            for (ov, &d) in o.iter_mut().zip(&horiz[(y + 1) * w..(y + 2) * w]) {
+                *ov = op(*ov, d);
+            }
         }
     }
     GrayImage::from_raw(w as u32, h as u32, out).expect("size")
@@ -172,33 +207,47 @@ pub fn separable_blur(src: &[f32], w: usize, h: usize, k: &[f32]) -> Vec<f32> {
 /// of the valid pixels and a cell weight (fraction valid). Partial cells at the right and
 /// bottom edges are dropped.
 pub fn thumbnail(gray: &GrayImage, mask: Option<&GrayImage>, f: usize) -> Thumbnail {
+    let m01 = mask.map(to01);
+    thumbnail01(gray, m01.as_deref(), f)
+}
+
+/// [`thumbnail`] with the mask as 0/1 bytes.
+pub(crate) fn thumbnail01(gray: &GrayImage, mask: Option<&[u8]>, f: usize) -> Thumbnail {
     let (w, h) = (gray.width() as usize, gray.height() as usize);
+    let f = f.max(1);
     let (tw, th) = ((w / f).max(1), (h / f).max(1));
     let (fx, fy) = (f.min(w), f.min(h));
     let mut sums = vec![0u32; tw * th];
     let mut counts = vec![0u32; tw * th];
     let g = gray.as_raw();
-    let m = mask.map(|m| m.as_raw());
     for y in 0..th * fy {
         let ty = y / fy;
         let row = &g[y * w..y * w + tw * fx];
-        match m {
+        let (s, c) = (
+            &mut sums[ty * tw..(ty + 1) * tw],
+            &mut counts[ty * tw..(ty + 1) * tw],
+        );
+        match mask {
             None => {
-                for (tx, cell) in row.chunks_exact(fx).enumerate() {
-                    sums[ty * tw + tx] += cell.iter().map(|&v| v as u32).sum::<u32>();
-                    counts[ty * tw + tx] += fx as u32;
+                for ((cell, sv), cv) in row.chunks_exact(fx).zip(s.iter_mut()).zip(c.iter_mut()) {
+                    *sv += cell.iter().map(|&v| v as u32).sum::<u32>();
+                    *cv += fx as u32;
                 }
             }
             Some(m) => {
                 let mrow = &m[y * w..y * w + tw * fx];
-                for (tx, (cell, mc)) in row.chunks_exact(fx).zip(mrow.chunks_exact(fx)).enumerate()
+                for (((cell, mc), sv), cv) in row
+                    .chunks_exact(fx)
+                    .zip(mrow.chunks_exact(fx))
+                    .zip(s.iter_mut())
+                    .zip(c.iter_mut())
                 {
-                    for (&v, &mv) in cell.iter().zip(mc) {
-                        if mv != 0 {
-                            sums[ty * tw + tx] += v as u32;
-                            counts[ty * tw + tx] += 1;
-                        }
-                    }
+                    *sv += cell
+                        .iter()
+                        .zip(mc)
+                        .map(|(&v, &mv)| v as u32 * mv as u32)
+                        .sum::<u32>();
+                    *cv += mc.iter().map(|&mv| mv as u32).sum::<u32>();
                 }
             }
         }
@@ -268,6 +317,35 @@ mod tests {
         // Masking out everything leaves nothing to measure.
         let none = GrayImage::new(5, 5);
         assert_eq!(laplacian_variance(&img, Some(&none)), 0.0);
+    }
+
+    #[test]
+    fn laplacian_variance_matches_naive_sum_with_mask_and_long_rows() {
+        let (w, h) = (2103u32, 5u32);
+        let img = GrayImage::from_fn(w, h, |x, y| {
+            image::Luma([((x * 7919 + y * 104_729) % 251) as u8])
+        });
+        let mask = GrayImage::from_fn(w, h, |x, y| image::Luma([((x + y) % 7 != 0) as u8 * 255]));
+        for m in [None, Some(&mask)] {
+            let valid = m.map(|m| erode3x3(m));
+            let (mut vals, mut n) = (Vec::new(), 0);
+            for y in 1..h - 1 {
+                for x in 1..w - 1 {
+                    if valid.as_ref().is_some_and(|v| v.get_pixel(x, y)[0] == 0) {
+                        continue;
+                    }
+                    let p = |dx: i32, dy: i32| {
+                        img.get_pixel((x as i32 + dx) as u32, (y as i32 + dy) as u32)[0] as f64
+                    };
+                    vals.push(p(0, -1) + p(0, 1) + p(-1, 0) + p(1, 0) - 4.0 * p(0, 0));
+                    n += 1;
+                }
+            }
+            let mean = vals.iter().sum::<f64>() / n as f64;
+            let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+            let got = laplacian_variance(&img, m);
+            assert!((got - var).abs() < 1e-6 * var, "{got} vs {var}");
+        }
     }
 
     #[test]

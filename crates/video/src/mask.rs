@@ -179,6 +179,30 @@ impl EndoscopeMask {
         acc.finish(opts)
     }
 
+    /// Detects the mask from the first `n` frames of `src` without a second decoding pass; returns
+    /// the mask and those frames, which the caller processes before continuing with `src`. Static
+    /// overlays are found only when the camera moves during these frames.
+    pub fn detect_from_first(
+        src: &mut FrameSource,
+        n: usize,
+        opts: &MaskOptions,
+    ) -> Result<(Self, Vec<crate::source::Frame>)> {
+        let g = *src.geometry();
+        let mut acc = MaskAccumulator::new(g.width, g.height);
+        let mut frames = Vec::with_capacity(n);
+        for f in src.by_ref().take(n.max(1)) {
+            let f = f?;
+            acc.add(&f.gray)?;
+            frames.push(f);
+        }
+        if frames.is_empty() {
+            return Err(VideoError::InvalidOption(
+                "mask detection: the source has no frames".into(),
+            ));
+        }
+        Ok((acc.finish(opts)?, frames))
+    }
+
     /// Reads a user's mask PNG (non-zero = valid). It may have the source size (it is then cropped
     /// and resized like the frames, nearest neighbour) or the delivered size.
     pub fn from_png(path: &Path, geometry: &FrameGeometry) -> Result<Self> {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use image::GrayImage;
 
 use crate::error::{Result, VideoError};
-use crate::imgproc::{laplacian_variance, thumbnail, Thumbnail};
+use crate::imgproc::{erode3x3, laplacian_variance01, thumbnail01, to01, Thumbnail};
 use crate::source::Frame;
 
 /// Thresholds of the selection policy.
@@ -129,11 +129,20 @@ impl FrameDecision {
     }
 }
 
+/// The mask in the forms the measurements use, computed once.
+#[derive(Debug, Clone)]
+struct MaskCache {
+    width: u32,
+    height: u32,
+    valid01: Vec<u8>,
+    eroded01: Vec<u8>,
+}
+
 /// Decides, frame by frame in decoding order, which frames to keep.
 #[derive(Debug, Clone)]
 pub struct FrameSelector {
     opts: SelectionOptions,
-    mask: Option<GrayImage>,
+    mask: Option<MaskCache>,
     history: VecDeque<f64>,
     last_kept: Option<Thumbnail>,
     static_run: usize,
@@ -153,7 +162,12 @@ impl FrameSelector {
 
     /// Measures only where `mask` is non-zero (it must have the frames' size).
     pub fn with_mask(mut self, mask: GrayImage) -> Self {
-        self.mask = Some(mask);
+        self.mask = Some(MaskCache {
+            width: mask.width(),
+            height: mask.height(),
+            valid01: to01(&mask),
+            eroded01: to01(&erode3x3(&mask)),
+        });
         self
     }
 
@@ -167,9 +181,9 @@ impl FrameSelector {
         let mask = self
             .mask
             .as_ref()
-            .filter(|m| m.dimensions() == gray.dimensions());
-        let (mean, saturated_fraction) = exposure(gray, mask);
-        let sharpness = laplacian_variance(gray, mask);
+            .filter(|m| (m.width, m.height) == gray.dimensions());
+        let (mean, saturated_fraction) = exposure(gray, mask.map(|m| m.valid01.as_slice()));
+        let sharpness = laplacian_variance01(gray, mask.map(|m| m.eroded01.as_slice()));
         let mut d = FrameDecision {
             index,
             timestamp_s,
@@ -202,7 +216,7 @@ impl FrameSelector {
             d.dropped = Some(DropReason::Blurred);
             return d;
         }
-        let thumb = thumbnail(gray, mask, 8);
+        let thumb = thumbnail01(gray, mask.map(|m| m.valid01.as_slice()), 8);
         if let Some(last) = &self.last_kept {
             d.motion = thumb.mean_abs_diff(last);
             let forced = o.max_static_run > 0 && self.static_run >= o.max_static_run;
@@ -218,26 +232,31 @@ impl FrameSelector {
     }
 }
 
-fn exposure(gray: &GrayImage, mask: Option<&GrayImage>) -> (f64, f64) {
-    let (mut sum, mut sat, mut n) = (0u64, 0u64, 0u64);
-    match mask {
-        None => {
-            for &v in gray.as_raw() {
-                sum += v as u64;
-                sat += (v >= 250) as u64;
-            }
-            n = gray.as_raw().len() as u64;
-        }
+fn exposure(gray: &GrayImage, valid01: Option<&[u8]>) -> (f64, f64) {
+    let g = gray.as_raw();
+    let (sum, sat, n) = match valid01 {
+        None => (
+            g.iter().map(|&v| v as u64).sum::<u64>(),
+            g.iter().filter(|&&v| v >= 250).count() as u64,
+            g.len() as u64,
+        ),
         Some(m) => {
-            for (&v, &mv) in gray.as_raw().iter().zip(m.as_raw()) {
-                if mv != 0 {
-                    sum += v as u64;
-                    sat += (v >= 250) as u64;
-                    n += 1;
+            let (mut sum, mut sat, mut n) = (0u64, 0u64, 0u64);
+            // Row chunks keep the u32 partial sums from overflowing while the loop vectorises.
+            for (gc, mc) in g.chunks(1 << 16).zip(m.chunks(1 << 16)) {
+                let (mut s, mut t, mut k) = (0u32, 0u32, 0u32);
+                for (&v, &mv) in gc.iter().zip(mc) {
+                    s += v as u32 * mv as u32;
+                    t += (v >= 250) as u32 * mv as u32;
+                    k += mv as u32;
                 }
+                sum += s as u64;
+                sat += t as u64;
+                n += k as u64;
             }
+            (sum, sat, n)
         }
-    }
+    };
     if n == 0 {
         return (0.0, 0.0);
     }

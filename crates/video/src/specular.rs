@@ -77,6 +77,9 @@ pub fn specularity_weight(gray: &GrayImage) -> WeightMap {
 pub fn specularity_weight_with(gray: &GrayImage, p: &SpecularityParams) -> WeightMap {
     let (w, h) = (gray.width() as usize, gray.height() as usize);
     let spec = specular_pixels_with(gray, p);
+    if spec.as_raw().iter().all(|&v| v == 0) {
+        return WeightMap::new(w as u32, h as u32);
+    }
     let src: Vec<f32> = spec
         .as_raw()
         .iter()

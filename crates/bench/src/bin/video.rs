@@ -5,9 +5,9 @@
 //! Draws a synthetic endoscopy-like clip (moving texture, shading, moving specular highlights,
 //! black border outside an image circle), encodes it with ffmpeg/libx264 at two source sizes
 //! (640x512, and 1350x1080 as a C3VD-sized recording resized to 640 px), then times the
-//! ingestion pass the pipeline runs: mask detection on 30 sampled frames, then for every frame
-//! decode, selection (exposure, Laplacian blur, motion) and the specularity weight map of each
-//! kept frame.
+//! ingestion pass the pipeline runs, in one decoding pass: the endoscope mask from the first 30
+//! frames ("mask" column, includes decoding them), then for every frame decode, selection
+//! (exposure, Laplacian blur, motion) and the specularity weight map of each kept frame.
 
 use std::io::Write;
 use std::path::Path;
@@ -105,16 +105,18 @@ struct Run {
     decode_only_s: f64,
 }
 
+/// One pass: the mask from the first 30 frames (buffered), then every frame.
 fn run(path: &Path, opts: &DecodeOptions) -> Run {
     let t0 = Instant::now();
-    let mask = EndoscopeMask::detect_in_source(path, opts, &MaskOptions::default(), 30).unwrap();
+    let mut src = FrameSource::open(path, opts).unwrap();
+    let (mask, first) =
+        EndoscopeMask::detect_from_first(&mut src, 30, &MaskOptions::default()).unwrap();
     let mask_s = t0.elapsed().as_secs_f64();
-    let t1 = Instant::now();
     let mut sel = FrameSelector::new(SelectionOptions::default()).with_mask(mask.mask.clone());
     let (mut frames, mut kept) = (0u64, 0u64);
     let mut checksum = 0f64;
-    for f in FrameSource::open(path, opts).unwrap() {
-        let f = f.unwrap();
+    for f in first.into_iter().map(Ok).chain(&mut src) {
+        let f: endosfm_video::Frame = f.unwrap();
         frames += 1;
         if sel.decide(&f).kept() {
             kept += 1;
@@ -122,7 +124,7 @@ fn run(path: &Path, opts: &DecodeOptions) -> Run {
             checksum += w.as_raw()[w.as_raw().len() / 2] as f64;
         }
     }
-    let pass_s = t1.elapsed().as_secs_f64();
+    let pass_s = t0.elapsed().as_secs_f64() - mask_s;
     std::hint::black_box(checksum);
     let t2 = Instant::now();
     let n = FrameSource::open(path, opts).unwrap().count();

@@ -205,6 +205,20 @@ impl Intrinsics {
         }
     }
 
+    /// Distorted normalized coordinates, `None` outside the valid domain. The fisheye shares its
+    /// `atan` between the check and the mapping.
+    #[inline]
+    fn distort_checked(&self, x: f64, y: f64) -> Option<(f64, f64)> {
+        if self.kind == Kind::Fisheye {
+            if !(x.is_finite() && y.is_finite()) {
+                return None;
+            }
+            let f = fisheye_factor(&self.c, x * x + y * y);
+            return fisheye_monotone_up_to(&self.c, f.theta).then(|| (f.scale * x, f.scale * y));
+        }
+        self.valid_normalized(x, y).then(|| self.distort(x, y))
+    }
+
     /// Distorted normalized coordinates (no validity check).
     #[inline]
     fn distort(&self, x: f64, y: f64) -> (f64, f64) {
@@ -312,6 +326,8 @@ struct FisheyeFactor {
     theta_over_r: f64,
     /// `θ²`.
     t: f64,
+    /// `θ`, the angle from the optical axis.
+    theta: f64,
 }
 
 #[inline]
@@ -329,6 +345,7 @@ fn fisheye_factor(k: &[f64; 8], s: f64) -> FisheyeFactor {
             q: 2.0 * c1,
             theta_over_r: 1.0 - s / 3.0,
             t,
+            theta,
         };
     }
     let theta_over_r = theta / r;
@@ -341,6 +358,7 @@ fn fisheye_factor(k: &[f64; 8], s: f64) -> FisheyeFactor {
         q: dscale_dr / r,
         theta_over_r,
         t,
+        theta,
     }
 }
 
@@ -824,10 +842,7 @@ impl Camera {
     #[inline]
     pub fn img_from_cam(&self, xy: &Vector2<f64>) -> Option<Vector2<f64>> {
         let k = Intrinsics::from_camera(self)?;
-        if !k.valid_normalized(xy.x, xy.y) {
-            return None;
-        }
-        let (xd, yd) = k.distort(xy.x, xy.y);
+        let (xd, yd) = k.distort_checked(xy.x, xy.y)?;
         Some(Vector2::new(k.fx * xd + k.cx, k.fy * yd + k.cy))
     }
 

@@ -1,16 +1,236 @@
-//! `endosfm map`.
+//! `endosfm map`: sparse models (one per trackable segment) from a COLMAP database.
 
-use crate::commands::NotImplemented;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use endosfm_colmap::Database;
+use endosfm_sfm::input::MapperInput;
+use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperOutput, MapperProgress, Segment};
+
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm map --database run1/database.db --out run1")]
+#[command(after_help = "Examples:\n  endosfm map --database run1/database.db --out run1\n  \
+endosfm map --database colmap.db --out out --refine-intrinsics yes --min-model-size 5\n\n\
+Writes OUT/sparse/N/ (COLMAP binary model) and OUT/sparse/N/points.ply per segment, largest first,\n\
+and OUT/summary.json (frames per segment, first/last frame, points, track length, reprojection error,\n\
+time per stage).")]
 pub struct Args {
-    /// Arguments (this subcommand is not implemented yet).
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// COLMAP database with keypoints and verified two-view geometries.
+    #[arg(long, value_name = "DB")]
+    pub database: PathBuf,
+    /// Output folder (created).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Segments with fewer registered frames are dropped.
+    #[arg(long, value_name = "N", default_value_t = 10)]
+    pub min_model_size: usize,
+    /// Refine focal length and distortion: auto = only cameras without a prior focal length.
+    #[arg(long, value_enum, default_value_t = Refine::Auto)]
+    pub refine_intrinsics: Refine,
+    /// Minimum median triangulation angle of the initial pair (degrees).
+    #[arg(long, value_name = "DEG", default_value_t = 2.0)]
+    pub init_min_tri_angle: f64,
+    /// Minimum triangulated points of the initial pair.
+    #[arg(long, value_name = "N", default_value_t = 100)]
+    pub init_min_num_inliers: usize,
+    /// Global BA when the model grew by this ratio.
+    #[arg(long, value_name = "R", default_value_t = 1.1)]
+    pub ba_global_ratio: f64,
+    /// Mapper options as JSON (a MapperOptions object; given fields override the flags).
+    #[arg(long, value_name = "FILE")]
+    pub options: Option<PathBuf>,
 }
 
-pub fn run(_args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    Err(NotImplemented("map").into())
+/// Whether intrinsics are refined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Refine {
+    Auto,
+    Yes,
+    No,
+}
+
+struct Bar(indicatif::ProgressBar);
+
+impl MapperProgress for Bar {
+    fn start(&self, n: usize) {
+        self.0.set_length(n as u64);
+    }
+    fn registered(&self, total: usize) {
+        self.0.set_position(total as u64);
+    }
+    fn segment_done(&self, n: usize, kept: bool) {
+        self.0.set_message(if kept {
+            format!("segment of {n} frames kept")
+        } else {
+            format!("segment of {n} frames dropped")
+        });
+    }
+}
+
+/// No model could be built; summary.json was still written.
+#[derive(Debug, thiserror::Error)]
+#[error("no model: {0}")]
+pub struct NoModel(pub String);
+
+pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let mut options = MapperOptions {
+        min_model_size: args.min_model_size.max(2),
+        refine_intrinsics: match args.refine_intrinsics {
+            Refine::Auto => None,
+            Refine::Yes => Some(true),
+            Refine::No => Some(false),
+        },
+        init_min_tri_angle: args.init_min_tri_angle,
+        init_min_num_inliers: args.init_min_num_inliers,
+        ba_global_images_ratio: args.ba_global_ratio,
+        ba_global_points_ratio: args.ba_global_ratio,
+        seed: global.seed,
+        ..Default::default()
+    };
+    if let Some(path) = &args.options {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading mapper options {}", path.display()))?;
+        let mut value = serde_json::to_value(&options)?;
+        let over: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("parsing mapper options {}", path.display()))?;
+        if let (Some(base), Some(over)) = (value.as_object_mut(), over.as_object()) {
+            for (k, v) in over {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+        options = serde_json::from_value(value)
+            .with_context(|| format!("mapper options {}", path.display()))?;
+    }
+    if !args.database.is_file() {
+        anyhow::bail!("database {} does not exist", args.database.display());
+    }
+    let db = Database::open_read_only(&args.database)
+        .with_context(|| format!("opening database {}", args.database.display()))?;
+    let input = MapperInput::from_database(&db, options.min_num_matches)
+        .with_context(|| format!("loading {}", args.database.display()))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        "{}: {} images, {} cameras, {} verified pairs ({} skipped)",
+        args.database.display(),
+        input.images.len(),
+        input.cameras.len(),
+        input.num_pairs(),
+        input.num_skipped_pairs
+    );
+    let bar = Bar(crate::progress::bar(input.images.len() as u64, "map"));
+    let mut output = IncrementalMapper::new(options.clone()).run(&input, &bar);
+    bar.0.finish_and_clear();
+    output.stats.time_load_s += load_s;
+
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let sparse = args.out.join("sparse");
+    let tw = Instant::now();
+    for (i, seg) in output.segments.iter().enumerate() {
+        let dir = sparse.join(i.to_string());
+        let rec = seg
+            .to_reconstruction(&input)
+            .with_context(|| format!("segment {i}"))?;
+        rec.write_binary(&dir)
+            .with_context(|| format!("writing {}", dir.display()))?;
+        write_ply(&dir.join("points.ply"), seg)
+            .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
+    }
+    let write_s = tw.elapsed().as_secs_f64();
+    write_summary(&args, &input, &output, &options, write_s, t0.elapsed().as_secs_f64())?;
+    print_summary(&output, &args.out);
+    if let Some(reason) = &output.empty_reason {
+        return Err(NoModel(reason.to_string()).into());
+    }
+    Ok(())
+}
+
+fn write_summary(
+    args: &Args,
+    input: &MapperInput,
+    output: &MapperOutput,
+    options: &MapperOptions,
+    write_s: f64,
+    total_s: f64,
+) -> anyhow::Result<()> {
+    let registered: usize = output.segments.iter().map(|s| s.images.len()).sum();
+    let json = serde_json::json!({
+        "database": args.database,
+        "num_images": input.images.len(),
+        "num_verified_pairs": input.num_pairs(),
+        "num_registered_images": registered,
+        "segments": output.summaries,
+        "empty_reason": output.empty_reason.as_ref().map(|r| r.to_string()),
+        "stats": output.stats,
+        "time_write_s": write_s,
+        "time_total_s": total_s,
+        "options": options,
+    });
+    let path = args.out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+fn print_summary(output: &MapperOutput, out: &Path) {
+    let s = &output.stats;
+    if output.segments.is_empty() {
+        println!(
+            "No model: {}",
+            output
+                .empty_reason
+                .as_ref()
+                .map_or("nothing registered".to_string(), |r| r.to_string())
+        );
+    }
+    for seg in &output.summaries {
+        println!(
+            "segment {}: {} frames ({} .. {}), {} points, mean track length {:.2}, mean reprojection error {:.3} px -> {}",
+            seg.index,
+            seg.num_images,
+            seg.first_image,
+            seg.last_image,
+            seg.num_points,
+            seg.mean_track_length,
+            seg.mean_reprojection_error,
+            out.join("sparse").join(seg.index.to_string()).display()
+        );
+    }
+    println!(
+        "time: total {:.2}s (load {:.2}, init {:.2}, register {:.2}, triangulate {:.2}, local BA {:.2}, global BA {:.2}, filter {:.2}, merge {:.2}); {} segments dropped, {} merged",
+        s.time_total_s + s.time_load_s,
+        s.time_load_s,
+        s.time_init_s,
+        s.time_register_s,
+        s.time_triangulate_s,
+        s.time_local_ba_s,
+        s.time_global_ba_s,
+        s.time_filter_s,
+        s.time_merge_s,
+        s.num_dropped_segments,
+        s.num_merged_segments
+    );
+}
+
+/// COLMAP's PLY layout: binary little-endian, float x y z, uchar red green blue.
+fn write_ply(path: &Path, seg: &Segment) -> std::io::Result<()> {
+    let mut buf = Vec::with_capacity(64 + seg.points.len() * 15);
+    write!(
+        buf,
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
+        seg.points.len()
+    )?;
+    for p in seg.points.values() {
+        for c in p.xyz.iter() {
+            buf.extend_from_slice(&(*c as f32).to_le_bytes());
+        }
+        buf.extend_from_slice(&[128, 128, 128]);
+    }
+    let tmp = path.with_extension("ply.tmp");
+    std::fs::write(&tmp, &buf)?;
+    std::fs::rename(&tmp, path)
 }

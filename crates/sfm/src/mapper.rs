@@ -185,6 +185,60 @@ impl Segment {
     }
 }
 
+impl Segment {
+    /// The segment as a COLMAP [`Reconstruction`](endosfm_colmap::Reconstruction): its cameras,
+    /// registered images (all keypoints as 2D points) and 3D points (ids from 1, grey colour).
+    pub fn to_reconstruction(
+        &self,
+        input: &MapperInput,
+    ) -> Result<endosfm_colmap::Reconstruction, endosfm_colmap::Error> {
+        use endosfm_colmap::{Image, Point2D, Point3D, Reconstruction, TrackElement};
+        let mut rec = Reconstruction::new();
+        let used: BTreeSet<u32> = self
+            .images
+            .keys()
+            .filter_map(|id| input.images.get(id).map(|i| i.camera_id))
+            .collect();
+        for cam_id in used {
+            let cam = self
+                .cameras
+                .get(&cam_id)
+                .cloned()
+                .unwrap_or_else(|| input.cameras[&cam_id].camera.clone());
+            rec.add_camera(cam_id, cam);
+        }
+        for (&id, si) in &self.images {
+            let im = &input.images[&id];
+            let pts = im
+                .keypoints
+                .iter()
+                .map(|k| Point2D::new(k.x, k.y))
+                .collect();
+            rec.add_image(Image::new(id, im.camera_id, im.name.clone(), pts))?;
+            rec.register_image(id, si.cam_from_world)?;
+        }
+        for (&pid, p) in &self.points {
+            rec.insert_point3d(
+                pid + 1,
+                Point3D {
+                    xyz: p.xyz,
+                    color: [128, 128, 128],
+                    error: p.error,
+                    track: p
+                        .track
+                        .iter()
+                        .map(|&(image_id, point2d_idx)| TrackElement {
+                            image_id,
+                            point2d_idx,
+                        })
+                        .collect(),
+                },
+            )?;
+        }
+        Ok(rec)
+    }
+}
+
 /// What happened to one segment, for summaries and reports.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SegmentSummary {
@@ -1412,9 +1466,9 @@ impl<'a> Run<'a> {
 pub mod eval {
     use super::*;
 
-    /// Aligns the camera centres of `segment` to ground-truth centres (by image id) with Umeyama
-    /// and returns (median rotation error in degrees, RMS position error after alignment, path
-    /// length of the ground truth), or None with fewer than three common images.
+    /// Compares `segment` with ground-truth poses (by image id): (median rotation error in
+    /// degrees after the best world rotation, RMS camera-centre error after a Umeyama Sim3 (ATE),
+    /// ground-truth path length), or None with fewer than three common images.
     pub fn align_to_ground_truth(
         segment: &Segment,
         truth: &BTreeMap<u32, Rigid3>,
@@ -1431,11 +1485,21 @@ pub mod eval {
         let src: Vec<Vector3<f64>> = ids.iter().map(|id| segment.images[id].cam_from_world.center()).collect();
         let dst: Vec<Vector3<f64>> = ids.iter().map(|id| truth[id].center()).collect();
         let sim = Sim3::umeyama(&src, &dst, true)?;
+        // Rotations are aligned on their own (chordal mean of G_i^-1 R_i): camera centres of a
+        // nearly straight path leave the roll about the path axis undetermined.
+        let q0 = truth[&ids[0]].rotation.inverse() * segment.images[&ids[0]].cam_from_world.rotation;
+        let mut acc = nalgebra::Vector4::<f64>::zeros();
+        for id in &ids {
+            let q = truth[id].rotation.inverse() * segment.images[id].cam_from_world.rotation;
+            let v = q.into_inner().coords;
+            acc += if v.dot(&q0.into_inner().coords) < 0.0 { -v } else { v };
+        }
+        let world = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(acc));
         let mut rot_errors: Vec<f64> = ids
             .iter()
             .map(|id| {
-                let aligned = sim.transform_pose(&segment.images[id].cam_from_world);
-                aligned.rotation.angle_to(&truth[id].rotation).to_degrees()
+                let r = segment.images[id].cam_from_world.rotation * world.inverse();
+                r.angle_to(&truth[id].rotation).to_degrees()
             })
             .collect();
         rot_errors.sort_by(f64::total_cmp);

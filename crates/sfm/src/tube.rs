@@ -195,3 +195,34 @@ impl TubeProblem {
         input
     }
 }
+
+impl TubeProblem {
+    /// Writes the problem as a COLMAP database (cameras with prior focal length, images
+    /// frame_000001.png..., keypoints, matches and CALIBRATED two-view geometries with E and the
+    /// relative pose, trivial rigs and frames), which COLMAP's mapper reads as well.
+    pub fn write_database(&self, path: &std::path::Path) -> Result<(), endosfm_colmap::Error> {
+        use endosfm_colmap::{Database, Keypoints, TwoViewConfig, TwoViewGeometry};
+        let mut db = Database::create(path)?;
+        db.write(|w| {
+            let cam = w.add_camera(&self.camera, true)?;
+            for (&id, kps) in &self.keypoints {
+                w.add_image_with_id(id, &format!("frame_{id:06}.png"), cam)?;
+                let xy: Vec<[f32; 2]> = kps.iter().map(|k| [k.0.x as f32, k.0.y as f32]).collect();
+                w.write_keypoints(id, &Keypoints::from_xy(&xy))?;
+            }
+            w.write_trivial_rigs_and_frames()?;
+            for (&(a, b), m) in &self.matches {
+                let mm: Vec<[u32; 2]> = m.iter().map(|&(x, y)| [x, y]).collect();
+                w.write_matches(a, b, &mm)?;
+                let rel = self.poses[&b].compose(&self.poses[&a].inverse());
+                let t = rel.translation.normalize();
+                let tx = nalgebra::Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
+                let mut g = TwoViewGeometry::new(TwoViewConfig::Calibrated, mm);
+                g.e = Some(tx * rel.rotation.to_rotation_matrix().into_inner());
+                g.cam2_from_cam1 = Some(Rigid3::new(rel.rotation, t));
+                w.write_two_view_geometry(a, b, &g)?;
+            }
+            Ok(())
+        })
+    }
+}

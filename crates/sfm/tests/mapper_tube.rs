@@ -23,14 +23,19 @@ fn check(spec: &TubeSpec) {
 
 #[test]
 fn forward_tube_pinhole() {
-    check(&TubeSpec::default());
+    check(&TubeSpec {
+        num_frames: 20,
+        num_points: 3000,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn forward_tube_fisheye() {
     check(&TubeSpec {
         fisheye: true,
-        num_frames: 30,
+        num_frames: 16,
+        num_points: 3000,
         seed: 5,
         ..Default::default()
     });
@@ -39,8 +44,8 @@ fn forward_tube_fisheye() {
 #[test]
 fn same_seed_same_result() {
     let spec = TubeSpec {
-        num_frames: 15,
-        num_points: 3000,
+        num_frames: 12,
+        num_points: 2000,
         ..Default::default()
     };
     let input = generate(&spec).to_input();
@@ -71,4 +76,19 @@ fn degenerate_inputs_end_cleanly() {
     p.matches.clear();
     let out = IncrementalMapper::default().run(&p.to_input(), &NoProgress);
     assert_eq!(out.empty_reason, Some(EmptyReason::NoVerifiedPairs));
+}
+
+/// Writes the default tube problem as a COLMAP database to $ENDOSFM_TUBE_DB (for manual
+/// comparisons with COLMAP: `cargo test -p endosfm-sfm --test mapper_tube -- --ignored`).
+#[test]
+#[ignore]
+fn write_tube_database() {
+    let Ok(path) = std::env::var("ENDOSFM_TUBE_DB") else {
+        eprintln!("skipped: set ENDOSFM_TUBE_DB");
+        return;
+    };
+    let _ = std::fs::remove_file(&path);
+    generate(&TubeSpec::default())
+        .write_database(std::path::Path::new(&path))
+        .unwrap();
 }

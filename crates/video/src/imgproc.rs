@@ -327,7 +327,7 @@ mod tests {
         });
         let mask = GrayImage::from_fn(w, h, |x, y| image::Luma([((x + y) % 7 != 0) as u8 * 255]));
         for m in [None, Some(&mask)] {
-            let valid = m.map(|m| erode3x3(m));
+            let valid = m.map(erode3x3);
             let (mut vals, mut n) = (Vec::new(), 0);
             for y in 1..h - 1 {
                 for x in 1..w - 1 {

@@ -586,7 +586,7 @@ fn fit_border_circle(region: &[bool], w: usize, h: usize) -> Option<(Circle, f64
     let sol = solve3(a, b)?;
     let (cu, cv) = (-sol[0] / 2.0, -sol[1] / 2.0);
     let r2 = cu * cu + cv * cv - sol[2];
-    if !(r2 > 0.0) {
+    if r2.is_nan() || r2 <= 0.0 {
         return None;
     }
     let c = Circle {

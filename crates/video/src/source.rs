@@ -690,7 +690,7 @@ impl FolderJob {
                 break;
             }
             decoded += 1;
-            if i as u64 % self.opts.step as u64 != 0 || !thinner.keep(t) {
+            if !(i as u64).is_multiple_of(self.opts.step as u64) || !thinner.keep(t) {
                 continue;
             }
             let item = self.load(path).map(|(gray, rgb)| Frame {

@@ -159,7 +159,7 @@ fn burnt_in_overlay_is_masked_out() {
     // A white label with dark "text" inside the image circle, identical in every frame.
     let block = |x: u32, y: u32| (70..110).contains(&x) && (100..112).contains(&y);
     let text = |x: u32, y: u32| {
-        (73..107).contains(&x) && (103..109).contains(&y) && (x / 2 + y / 3) % 2 == 0
+        (73..107).contains(&x) && (103..109).contains(&y) && (x / 2 + y / 3).is_multiple_of(2)
     };
     let frames: Vec<GrayImage> = (0..24)
         .map(|i| {

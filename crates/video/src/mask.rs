@@ -145,22 +145,46 @@ impl EndoscopeMask {
         .finish(opts)
     }
 
-    /// Detects the mask from up to `max_frames` frames spread evenly over a video or image folder,
-    /// decoded with `decode` (so crop and resize match the frames the pipeline will see). This is
-    /// an extra decoding pass over the requested range.
+    /// Detects the mask from frames spread over a video or image folder, decoded with `decode` (so
+    /// crop and resize match the frames the pipeline will see). For videos it first decodes only
+    /// the key frames of the requested range (fast; up to `4 * max_frames` of them); when there
+    /// are fewer than 8 it samples up to `max_frames` frames evenly with a full decoding pass.
     pub fn detect_in_source(
         path: &Path,
         decode: &DecodeOptions,
         opts: &MaskOptions,
         max_frames: usize,
     ) -> Result<Self> {
+        let max_frames = max_frames.max(1);
         let probe_src = FrameSource::open(path, decode)?;
+        let g = *probe_src.geometry();
         let total = match probe_src.kind() {
             SourceKind::Video(info) => info.expected_frames().unwrap_or(max_frames as u64),
             SourceKind::Folder { files, .. } => files.len() as u64,
         };
+        let is_video = matches!(probe_src.kind(), SourceKind::Video(_));
         drop(probe_src);
-        let step = (total / (decode.step.max(1) as u64 * max_frames.max(1) as u64)).max(1);
+        if is_video && total > max_frames as u64 {
+            let keys = DecodeOptions {
+                keyframes_only: true,
+                step: 1,
+                target_fps: None,
+                rgb: false,
+                ..decode.clone()
+            };
+            let mut acc = MaskAccumulator::new(g.width, g.height);
+            for f in FrameSource::open(path, &keys)?.take(4 * max_frames) {
+                match f {
+                    Ok(f) => acc.add(&f.gray)?,
+                    Err(VideoError::NoFrames { .. }) => break,
+                    Err(e) => return Err(e),
+                }
+            }
+            if acc.frames() >= 8.min(max_frames) {
+                return acc.finish(opts);
+            }
+        }
+        let step = (total / (decode.step.max(1) as u64 * max_frames as u64)).max(1);
         let sampled = DecodeOptions {
             step: decode
                 .step
@@ -171,9 +195,8 @@ impl EndoscopeMask {
             ..decode.clone()
         };
         let mut src = FrameSource::open(path, &sampled)?;
-        let g = *src.geometry();
         let mut acc = MaskAccumulator::new(g.width, g.height);
-        for f in (&mut src).take(max_frames.max(1)) {
+        for f in (&mut src).take(max_frames) {
             acc.add(&f?.gray)?;
         }
         acc.finish(opts)

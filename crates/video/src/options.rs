@@ -96,6 +96,10 @@ pub struct DecodeOptions {
     pub queue_len: usize,
     /// Frame rate assigned to image folders (their time stamps are `index / folder_fps`).
     pub folder_fps: f64,
+    /// Decode only key frames (ffmpeg `-skip_frame nokey`): a fast sample of a long video, e.g. for
+    /// mask detection. Indices are then derived from the time stamps and the frame rate; `step`
+    /// counts key frames. Ignored for image folders.
+    pub keyframes_only: bool,
 }
 
 impl Default for DecodeOptions {
@@ -110,6 +114,7 @@ impl Default for DecodeOptions {
             rgb: false,
             queue_len: 8,
             folder_fps: 25.0,
+            keyframes_only: false,
         }
     }
 }

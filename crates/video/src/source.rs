@@ -340,6 +340,9 @@ fn spawn_ffmpeg(
     if let Some(s) = opts.start_s.filter(|&s| s > 0.0) {
         cmd.arg("-ss").arg(format!("{s:.6}"));
     }
+    if opts.keyframes_only {
+        cmd.args(["-skip_frame", "nokey"]);
+    }
     cmd.arg("-i").arg(&info.path);
     cmd.args([
         "-map",
@@ -527,7 +530,7 @@ impl VideoJob {
                 (None, None) => start,
             };
             let offset = *index_offset.get_or_insert_with(|| {
-                if start > 0.0 {
+                if start > 0.0 && !self.opts.keyframes_only {
                     fps.map(|f| (t * f).round() as i64 - stamp.n as i64)
                         .unwrap_or(0)
                 } else {
@@ -544,7 +547,11 @@ impl VideoJob {
             }
             let frame = match make_frame(buf, w as u32, h as u32, self.opts.rgb) {
                 Some(mut f) => {
-                    f.index = (stamp.n as i64 + offset).max(0) as u64;
+                    f.index = match (self.opts.keyframes_only, fps) {
+                        // Key frames are counted alone: the time stamp says where they are.
+                        (true, Some(fps)) => (t * fps).round().max(0.0) as u64,
+                        _ => (stamp.n as i64 + offset).max(0) as u64,
+                    };
                     f.timestamp_s = t;
                     f
                 }
@@ -583,7 +590,10 @@ impl VideoJob {
                 warnings.push(format!(
                     "{path}: the stream broke after {decoded} decoded frames; keeping them ({why})"
                 ));
-            } else if self.opts.start_s.is_none() && self.opts.end_s.is_none() {
+            } else if self.opts.start_s.is_none()
+                && self.opts.end_s.is_none()
+                && !self.opts.keyframes_only
+            {
                 if let Some(exp) = self.info.expected_frames() {
                     // Containers round durations; only a clear shortfall is worth a warning.
                     if decoded + 2 < exp * 95 / 100 {

@@ -443,3 +443,53 @@ fn image_folder_in_natural_order() {
         "{e}"
     );
 }
+
+#[test]
+fn keyframes_only_sampling() {
+    let Some(t) = tools("keyframes_only_sampling") else {
+        return;
+    };
+    let d = tempfile::tempdir().unwrap();
+    let mut frames = drawn_frames(100, 64, 48);
+    for f in &mut frames {
+        apply_scope_circle(f, 32.0, 24.0, 22.0);
+    }
+    let path = d.path().join("gop10.mp4");
+    let codec = [
+        "-c:v",
+        "libx264",
+        "-preset",
+        "ultrafast",
+        "-g",
+        "10",
+        "-keyint_min",
+        "10",
+        "-sc_threshold",
+        "0",
+        "-pix_fmt",
+        "yuv420p",
+    ];
+    encode_gray(&t, &frames, "25", &codec, &path);
+    let opts = DecodeOptions {
+        keyframes_only: true,
+        ..Default::default()
+    };
+    let (got, report) = decode_all(&t, &path, &opts);
+    assert_eq!(
+        got.iter().map(|f| f.index).collect::<Vec<_>>(),
+        (0..10).map(|k| 10 * k).collect::<Vec<_>>()
+    );
+    for f in &got {
+        assert!((f.timestamp_s - f.index as f64 / 25.0).abs() < 1e-9);
+    }
+    assert!(report.warnings.is_empty(), "{report:?}");
+    // Mask detection samples the key frames (10 of them), not a full decoding pass.
+    let m = endosfm_video::EndoscopeMask::detect_in_source(
+        &path,
+        &DecodeOptions::default(),
+        &endosfm_video::MaskOptions::default(),
+        5,
+    )
+    .unwrap();
+    assert_eq!(m.frames_used, 10);
+}

@@ -9,7 +9,7 @@
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
-use crate::linalg::{epipolar_row, mat3_from_row_major, right_singular_vectors_9};
+use crate::linalg::{epipolar_row, least_squares_null_vector_9, mat3_from_row_major, null_space_9};
 use crate::ransac::Estimator;
 use crate::BearingPair;
 
@@ -123,7 +123,7 @@ fn add_assign<const N: usize>(a: &mut [f64; N], b: &[f64; N], s: f64) {
 /// Returns an empty vector for degenerate configurations (e.g. repeated or collinear samples).
 pub fn essential_five_point(x1: &[Vector3<f64>; 5], x2: &[Vector3<f64>; 5]) -> Vec<Matrix3<f64>> {
     let rows: Vec<[f64; 9]> = (0..5).map(|i| epipolar_row(&x1[i], &x2[i])).collect();
-    let Some(v) = right_singular_vectors_9(&rows) else {
+    let Some(v) = null_space_9(&rows) else {
         return Vec::new();
     };
     let basis = [v[0], v[1], v[2], v[3]];
@@ -266,8 +266,8 @@ pub fn essential_linear(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Option<Matr
         return None;
     }
     let rows: Vec<[f64; 9]> = x1.iter().zip(x2).map(|(a, b)| epipolar_row(a, b)).collect();
-    let v = right_singular_vectors_9(&rows)?;
-    let e = mat3_from_row_major(&v[0]);
+    let v = least_squares_null_vector_9(&rows)?;
+    let e = mat3_from_row_major(&v);
     project_to_essential_matrix(&e)
 }
 

@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 
 use crate::essential::angular_epipolar_error_sq;
 use crate::linalg::{
-    epipolar_row, mat3_from_row_major, real_cubic_roots, right_singular_vectors_9,
+    epipolar_row, least_squares_null_vector_9, mat3_from_row_major, null_space_9, real_cubic_roots,
 };
 use crate::ransac::Estimator;
 use crate::BearingPair;
@@ -19,7 +19,7 @@ pub fn fundamental_seven_point(
     x2: &[Vector3<f64>; 7],
 ) -> Vec<Matrix3<f64>> {
     let rows: Vec<[f64; 9]> = (0..7).map(|i| epipolar_row(&x1[i], &x2[i])).collect();
-    let Some(v) = right_singular_vectors_9(&rows) else {
+    let Some(v) = null_space_9(&rows) else {
         return Vec::new();
     };
     let f1 = mat3_from_row_major(&v[0]);
@@ -50,8 +50,8 @@ pub fn fundamental_eight_point(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Opti
         return None;
     }
     let rows: Vec<[f64; 9]> = x1.iter().zip(x2).map(|(a, b)| epipolar_row(a, b)).collect();
-    let v = right_singular_vectors_9(&rows)?;
-    enforce_rank2(&mat3_from_row_major(&v[0]))
+    let v = least_squares_null_vector_9(&rows)?;
+    enforce_rank2(&mat3_from_row_major(&v))
 }
 
 fn enforce_rank2(f: &Matrix3<f64>) -> Option<Matrix3<f64>> {

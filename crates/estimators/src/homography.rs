@@ -3,9 +3,10 @@
 //! [`HomographyEstimator`] works on rays, where a pure rotation is exactly `H = R` and a plane
 //! gives `R + t nᵀ / d`, so it is valid for fisheye rays with z <= 0 too.
 
-use nalgebra::{DMatrix, Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
 
 use crate::fundamental::hartley_normalization;
+use crate::linalg::{least_squares_null_vector_9, mat3_from_row_major, null_space_9};
 use crate::ransac::Estimator;
 use crate::BearingPair;
 
@@ -16,34 +17,27 @@ pub fn homography_dlt(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Option<Matrix
     if n < 4 || n != x2.len() || !x1.iter().chain(x2).flatten().all(|v| v.is_finite()) {
         return None;
     }
-    // Two independent rows of x2 × (H x1) = 0 per point; padded to at least 9 rows.
-    let rows = (2 * n).max(9);
-    let mut a = DMatrix::<f64>::zeros(rows, 9);
-    for (i, (p, q)) in x1.iter().zip(x2).enumerate() {
-        // Use the two rows that do not involve the smallest |q| component's own equation badly:
-        // the cross product rows for indices (k+1, k+2) with k = argmax |q|.
+    // Two independent rows of x2 × (H x1) = 0 per point: those of the two components other than
+    // the largest |x2| component k (best conditioned).
+    let mut rows: Vec<[f64; 9]> = Vec::with_capacity(2 * n);
+    for (p, q) in x1.iter().zip(x2) {
         let (k, _) = q.iamax_full();
-        let (i0, i1) = ((k + 1) % 3, (k + 2) % 3);
-        for (r, (u, v)) in [(i0, k), (i1, k)].into_iter().enumerate() {
-            // Row of q_v (H x1)_u - q_u (H x1)_v = 0.
-            let row = 2 * i + r;
+        for u in [(k + 1) % 3, (k + 2) % 3] {
+            // Row of q_k (H x1)_u - q_u (H x1)_k = 0.
+            let mut row = [0.0; 9];
             for j in 0..3 {
-                a[(row, 3 * u + j)] += q[v] * p[j];
-                a[(row, 3 * v + j)] -= q[u] * p[j];
+                row[3 * u + j] += q[k] * p[j];
+                row[3 * k + j] -= q[u] * p[j];
             }
+            rows.push(row);
         }
     }
-    let svd = a.try_svd(false, true, f64::EPSILON, 500)?;
-    let v_t = svd.v_t?;
-    let (imin, smin) = svd.singular_values.argmin();
-    let mut sorted: Vec<f64> = svd.singular_values.iter().copied().collect();
-    sorted.sort_by(f64::total_cmp);
-    // A second (near-)zero singular value means the points do not determine H.
-    if sorted.len() >= 2 && sorted[1] <= 1e-10 * sorted[sorted.len() - 1].max(1e-300) {
-        return None;
-    }
-    let _ = smin;
-    let h = Matrix3::from_iterator((0..9).map(|j| v_t[(imin, j)])).transpose();
+    let v = if n == 4 {
+        null_space_9(&rows)?.into_iter().next()?
+    } else {
+        least_squares_null_vector_9(&rows)?
+    };
+    let h = mat3_from_row_major(&v);
     let norm = h.norm();
     (norm > 0.0 && h.iter().all(|v| v.is_finite())).then(|| h / norm)
 }

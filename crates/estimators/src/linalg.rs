@@ -1,34 +1,95 @@
 //! Small dense helpers shared by the solvers.
 
-use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
+use nalgebra::{Matrix3, SMatrix, Vector3};
 
-/// Right singular vectors of an `n x 9` system (rows `a`), sorted by ascending singular value.
-///
-/// Systems with fewer than nine rows are padded with zero rows so that the full 9x9 right basis
-/// (null space included) is available.
-pub(crate) fn right_singular_vectors_9(rows: &[[f64; 9]]) -> Option<[SMatrix<f64, 9, 1>; 9]> {
-    if !rows.iter().flatten().all(|v| v.is_finite()) {
+/// Basis of the right null space of an underdetermined `m x 9` system (`m < 9`), by Gauss-Jordan
+/// elimination with full pivoting: one vector per free column. Minimal solvers call this in their
+/// inner loop, where an SVD would dominate the cost. `None` if the rows are rank deficient or
+/// not finite.
+pub(crate) fn null_space_9(rows: &[[f64; 9]]) -> Option<Vec<SMatrix<f64, 9, 1>>> {
+    let m = rows.len();
+    if m >= 9 || !rows.iter().flatten().all(|v| v.is_finite()) {
         return None;
     }
-    let n = rows.len().max(9);
-    let mut a = DMatrix::<f64>::zeros(n, 9);
-    for (i, r) in rows.iter().enumerate() {
-        for j in 0..9 {
-            a[(i, j)] = r[j];
+    let mut a: Vec<[f64; 9]> = rows.to_vec();
+    let scale = a.iter().flatten().fold(0.0f64, |s, v| s.max(v.abs()));
+    if scale == 0.0 {
+        return None;
+    }
+    let mut col_of_row = [0usize; 9];
+    let mut is_pivot = [false; 9];
+    for r in 0..m {
+        // Full pivoting: the largest remaining entry.
+        let (mut br, mut bc, mut bv) = (r, 0, -1.0);
+        for (i, row) in a.iter().enumerate().skip(r) {
+            for (c, v) in row.iter().enumerate() {
+                if !is_pivot[c] && v.abs() > bv {
+                    (br, bc, bv) = (i, c, v.abs());
+                }
+            }
+        }
+        if bv <= 1e-12 * scale {
+            return None;
+        }
+        a.swap(r, br);
+        is_pivot[bc] = true;
+        col_of_row[r] = bc;
+        let p = a[r][bc];
+        for v in a[r].iter_mut() {
+            *v /= p;
+        }
+        let pivot_row = a[r];
+        for (i, row) in a.iter_mut().enumerate() {
+            if i != r {
+                let f = row[bc];
+                if f != 0.0 {
+                    for (v, pv) in row.iter_mut().zip(pivot_row.iter()) {
+                        *v -= f * pv;
+                    }
+                }
+            }
         }
     }
-    // The normal matrix squares the condition number; a (thin) SVD of the rows keeps precision.
-    let svd = a.try_svd(false, true, f64::EPSILON, 500)?;
-    let v_t = svd.v_t?;
-    let mut order: Vec<usize> = (0..9).collect();
-    order.sort_by(|&i, &j| svd.singular_values[i].total_cmp(&svd.singular_values[j]));
-    let mut out = [SMatrix::<f64, 9, 1>::zeros(); 9];
-    for (k, &i) in order.iter().enumerate() {
-        for j in 0..9 {
-            out[k][j] = v_t[(i, j)];
+    let mut out = Vec::with_capacity(9 - m);
+    for free in (0..9).filter(|&c| !is_pivot[c]) {
+        let mut v = SMatrix::<f64, 9, 1>::zeros();
+        v[free] = 1.0;
+        for r in 0..m {
+            v[col_of_row[r]] = -a[r][free];
         }
+        out.push(v.normalize());
     }
     Some(out)
+}
+
+/// Least-squares solution (unit norm) of an overdetermined `n x 9` homogeneous system: the
+/// eigenvector of the smallest eigenvalue of `AᵀA`. The rows of our systems are products of unit
+/// vectors (or Hartley-normalised points), so squaring the condition number costs little
+/// precision, and the 9x9 eigenproblem is much cheaper than an SVD of the n rows.
+pub(crate) fn least_squares_null_vector_9(rows: &[[f64; 9]]) -> Option<SMatrix<f64, 9, 1>> {
+    if rows.len() < 8 || !rows.iter().flatten().all(|v| v.is_finite()) {
+        return None;
+    }
+    let mut ata = SMatrix::<f64, 9, 9>::zeros();
+    for r in rows {
+        for i in 0..9 {
+            if r[i] == 0.0 {
+                continue;
+            }
+            for j in i..9 {
+                ata[(i, j)] += r[i] * r[j];
+            }
+        }
+    }
+    for i in 0..9 {
+        for j in 0..i {
+            ata[(i, j)] = ata[(j, i)];
+        }
+    }
+    let eig = nalgebra::SymmetricEigen::try_new(ata, f64::EPSILON, 1000)?;
+    let (imin, _) = eig.eigenvalues.argmin();
+    let v: SMatrix<f64, 9, 1> = eig.eigenvectors.column(imin).into_owned();
+    Some(v)
 }
 
 /// Reshapes a row-major 9-vector into a 3x3 matrix.
@@ -114,6 +175,27 @@ pub(crate) fn real_cubic_roots(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn null_spaces() {
+        let rows = [
+            [1.0, 2.0, 0.0, 0.0, 1.0, 0.0, 0.0, 3.0, 1.0],
+            [0.0, 1.0, 1.0, 4.0, 0.0, 0.0, 2.0, 0.0, 0.0],
+            [2.0, 0.0, 0.0, 1.0, 1.0, 5.0, 0.0, 0.0, 1.0],
+        ];
+        let ns = null_space_9(&rows).unwrap();
+        assert_eq!(ns.len(), 6);
+        for v in &ns {
+            for r in &rows {
+                let d: f64 = r.iter().zip(v.iter()).map(|(a, b)| a * b).sum();
+                assert!(d.abs() < 1e-14);
+            }
+        }
+        // Rank deficient (repeated row) and non-finite input.
+        assert!(null_space_9(&[rows[0], rows[0]]).is_none());
+        assert!(null_space_9(&[[f64::NAN; 9]]).is_none());
+        assert!(least_squares_null_vector_9(&[[f64::INFINITY; 9]; 9]).is_none());
+    }
 
     #[test]
     fn cubic_roots_exact() {

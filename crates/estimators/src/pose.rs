@@ -212,7 +212,7 @@ pub fn refine_relative_pose(
                 current = cand;
                 c = cc;
                 lambda = (lambda * 0.3).max(1e-12);
-                improved = rel > 1e-12;
+                improved = rel > 1e-10;
                 break;
             }
             lambda *= 10.0;

@@ -5,6 +5,11 @@
 //! appears, local optimisation re-estimates it from all its inliers (non-minimal solver) until the
 //! score stops improving (Chum et al., "Locally optimized RANSAC"). The number of iterations follows
 //! the usual confidence bound `log(1 - p) / log(1 - wᵐ)` on the best inlier ratio `w`.
+//! Hypotheses are evaluated with Wald's sequential probability ratio test (Matas and Chum,
+//! "Randomized RANSAC with sequential probability ratio test"): a model stops being evaluated as
+//! soon as the likelihood ratio of "bad model" over "good model" exceeds a threshold, so bad
+//! hypotheses cost a few residuals instead of all of them; the iteration bound accounts for the
+//! small chance of rejecting a good model.
 //! Sampling uses ChaCha8 seeded by [`RansacOptions::seed`], so results are reproducible.
 
 use rand::SeedableRng;
@@ -53,6 +58,8 @@ pub struct RansacOptions {
     pub local_iterations: usize,
     /// Seed of the sampler.
     pub seed: u64,
+    /// Sequential probability ratio test of hypotheses (faster; exact scores for good models).
+    pub sprt: bool,
 }
 
 impl Default for RansacOptions {
@@ -62,8 +69,9 @@ impl Default for RansacOptions {
             confidence: 0.9999,
             min_iterations: 20,
             max_iterations: 10_000,
-            local_iterations: 10,
+            local_iterations: 4,
             seed: 0,
+            sprt: true,
         }
     }
 }
@@ -138,7 +146,77 @@ pub fn required_iterations(inlier_ratio: f64, min_samples: usize, confidence: f6
     }
 }
 
+/// State of the sequential probability ratio test.
+#[derive(Debug, Clone, Copy)]
+struct Sprt {
+    /// Probability that a datum is consistent with a good model (inlier ratio estimate).
+    epsilon: f64,
+    /// Probability that a datum is consistent with a bad model.
+    delta: f64,
+    /// Decision threshold on the likelihood ratio.
+    threshold: f64,
+    /// Rejections so far (a good model is rejected with probability about 1 / threshold).
+    rejections: usize,
+}
+
+impl Sprt {
+    fn new(epsilon: f64, delta: f64, models_per_sample: f64) -> Self {
+        let mut s = Self {
+            epsilon,
+            delta,
+            threshold: 0.0,
+            rejections: 0,
+        };
+        s.update_threshold(models_per_sample);
+        s
+    }
+
+    /// Optimal threshold A from Matas and Chum's recursion A = K1/K2 + 1 + ln A, with the cost of
+    /// a hypothesis taken as 200 residual evaluations per model.
+    fn update_threshold(&mut self, models_per_sample: f64) {
+        let (e, d) = (self.epsilon, self.delta);
+        let c = (1.0 - d) * ((1.0 - d) / (1.0 - e)).ln() + d * (d / e).ln();
+        let k = 200.0 * c / models_per_sample.max(1.0) + 1.0;
+        let mut a = k;
+        for _ in 0..10 {
+            a = k + a.ln();
+        }
+        self.threshold = a.max(1.5);
+    }
+}
+
 impl<E: Estimator> LoRansac<E> {
+    /// SPRT-evaluated MSAC score: `None` when the test rejects the model early.
+    /// `order` is a random permutation of the data: the test assumes that inliers and outliers
+    /// arrive in random order, which the input order (e.g. sorted matches) need not satisfy.
+    fn score_sprt(
+        &self,
+        model: &E::Model,
+        data: &[E::Datum],
+        order: &[u32],
+        t2: f64,
+        sprt: &Sprt,
+    ) -> Option<f64> {
+        let up = sprt.delta / sprt.epsilon;
+        let down = (1.0 - sprt.delta) / (1.0 - sprt.epsilon);
+        let mut lambda = 1.0;
+        let mut s = 0.0;
+        for &i in order {
+            let r = self.estimator.residual(model, &data[i as usize]);
+            if r < t2 {
+                s += r;
+                lambda *= up;
+            } else {
+                s += t2;
+                lambda *= down;
+                if lambda > sprt.threshold {
+                    return None;
+                }
+            }
+        }
+        Some(s)
+    }
+
     /// A RANSAC with the given estimator and options.
     pub fn new(estimator: E, options: RansacOptions) -> Self {
         Self { estimator, options }
@@ -237,6 +315,16 @@ impl<E: Estimator> LoRansac<E> {
         let mut best: Option<(E::Model, f64)> = None;
         let mut max_iter = o.max_iterations;
         let mut iterations = 0;
+        // SPRT starts pessimistic (10% inliers) and learns the inlier ratio from the best model.
+        let mut sprt = Sprt::new(0.1, 0.05, 1.0);
+        let order: Vec<u32> = if o.sprt {
+            let mut v: Vec<u32> = (0..n as u32).collect();
+            rand::seq::SliceRandom::shuffle(v.as_mut_slice(), &mut rng);
+            v
+        } else {
+            Vec::new()
+        };
+        let mut models_seen = 0usize;
         while iterations < max_iter.max(o.min_iterations) && iterations < o.max_iterations {
             iterations += 1;
             sample.clear();
@@ -246,14 +334,38 @@ impl<E: Estimator> LoRansac<E> {
                     .map(|i| data[i].clone()),
             );
             for model in self.estimator.estimate(&sample) {
+                models_seen += 1;
                 let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
-                let s = self.score(&model, data, t2, bound);
+                // The first model is scored in full so that a best model (and an iteration
+                // bound) exists even when no model would pass the test.
+                let s = if o.sprt && best.is_some() {
+                    match self.score_sprt(&model, data, &order, t2, &sprt) {
+                        Some(s) => s,
+                        None => {
+                            sprt.rejections += 1;
+                            continue;
+                        }
+                    }
+                } else {
+                    self.score(&model, data, t2, bound)
+                };
                 if s < bound {
                     let (model, s) = self.local_optimize(model, s, data, t2, &mut buffer);
                     let (_, count) = self.inliers(&model, data, t2);
                     best = Some((model, s));
                     let w = count as f64 / n as f64;
-                    max_iter = required_iterations(w, m, o.confidence).min(o.max_iterations);
+                    if o.sprt && w > sprt.epsilon {
+                        sprt.epsilon = w.clamp(1e-3, 0.999);
+                        sprt.delta = sprt.delta.min(sprt.epsilon * 0.5);
+                        sprt.update_threshold(models_seen as f64 / iterations as f64);
+                    }
+                    // With SPRT a good sample's model survives with probability 1 - 1/A.
+                    let w_eff = if o.sprt {
+                        w * (1.0 - 1.0 / sprt.threshold).powf(1.0 / m as f64)
+                    } else {
+                        w
+                    };
+                    max_iter = required_iterations(w_eff, m, o.confidence).min(o.max_iterations);
                 }
             }
         }
@@ -338,6 +450,27 @@ mod tests {
             assert_eq!(b, i % 2 == 0, "datum {i}");
         }
         assert_eq!(r.num_inliers, 100);
+    }
+
+    #[test]
+    fn sprt_is_insensitive_to_data_order() {
+        // All outliers first: a test that evaluated data in input order would reject the true
+        // line after a few outliers every time.
+        let mut data = line_data();
+        data.sort_by_key(|&(x, y)| ((y - (2.0 * x - 1.0)).abs() < 1e-9) as u8);
+        for sprt in [true, false] {
+            let r = LoRansac::new(
+                Line,
+                RansacOptions {
+                    max_error: 1e-6,
+                    sprt,
+                    ..Default::default()
+                },
+            )
+            .run(&data)
+            .unwrap();
+            assert_eq!(r.num_inliers, 100, "sprt {sprt}");
+        }
     }
 
     #[test]

@@ -170,7 +170,8 @@ pub fn verify_pair(
         confidence: options.confidence,
         min_iterations: options.min_iterations,
         max_iterations: options.max_iterations,
-        local_iterations: 10,
+        local_iterations: 4,
+        sprt: true,
         seed: seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15),
     };
     let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
@@ -179,10 +180,26 @@ pub fn verify_pair(
     } else {
         None
     };
-    let f_rep = LoRansac::new(FundamentalEstimator, ropts(2))
-        .run(&data)
-        .ok();
-    let h_rep = LoRansac::new(HomographyEstimator, ropts(3)).run(&data).ok();
+    // F and H only decide the model selection: F must beat E's inliers by 1/min_e_f_inlier_ratio
+    // and H must reach max_h_inlier_ratio of them. Iterations beyond what finds such a model with
+    // the requested confidence cannot change the decision, so they are capped accordingly.
+    let n = data.len() as f64;
+    let ne0 = e_rep.as_ref().map_or(0, |r| r.num_inliers) as f64;
+    let cap = |ratio: f64, m: usize, salt: u64| {
+        let mut o = ropts(salt);
+        if ne0 > 0.0 {
+            let w = (ne0 * ratio / n).min(1.0);
+            let it = endosfm_estimators::ransac::required_iterations(w, m, options.confidence);
+            o.max_iterations = it.clamp(o.min_iterations.max(1), options.max_iterations);
+        }
+        o
+    };
+    let f_opts = cap(1.0 / options.min_e_f_inlier_ratio.max(1e-6), 7, 2);
+    let h_opts = cap(options.max_h_inlier_ratio, 4, 3);
+    let (f_rep, h_rep) = rayon::join(
+        || LoRansac::new(FundamentalEstimator, f_opts).run(&data).ok(),
+        || LoRansac::new(HomographyEstimator, h_opts).run(&data).ok(),
+    );
     let ne = e_rep.as_ref().map_or(0, |r| r.num_inliers);
     let nf = f_rep.as_ref().map_or(0, |r| r.num_inliers);
     let nh = h_rep.as_ref().map_or(0, |r| r.num_inliers);
@@ -297,7 +314,7 @@ pub fn verify_pair(
                 let inl = select(mask);
                 // Cauchy scale: a third of the threshold.
                 let (refined, _) =
-                    refine_relative_pose(&p, &inl, 20, Some(options.max_error_px / f / 3.0));
+                    refine_relative_pose(&p, &inl, 10, Some(options.max_error_px / f / 3.0));
                 let e = refined.essential();
                 let new_mask: Vec<bool> = data
                     .iter()

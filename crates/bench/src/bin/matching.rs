@@ -29,6 +29,16 @@ fn arg(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
+/// CPU time of this process (user + system, seconds) from /proc/self/stat (Linux; 100 ticks/s),
+/// to report costs independently of other load on a shared machine.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn stats(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
     (v[v.len() / 2], v[0])
@@ -68,14 +78,18 @@ fn main() -> anyhow::Result<()> {
         let opts = MatchOptions::default();
         let mut times = Vec::new();
         let mut found = 0;
+        let c0 = cpu_seconds();
         for _ in 0..runs {
             let t = Instant::now();
             let m = match_descriptors(&a, &b, &opts)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
             found = m.len();
         }
+        let cpu = (cpu_seconds() - c0) * 1e3 / runs as f64;
         let (med, min) = stats(times);
-        println!("mnn 4096x4096 d={d}: median {med:.2} ms, min {min:.2} ms ({found} matches)");
+        println!(
+            "mnn 4096x4096 d={d}: median {med:.2} ms, min {min:.2} ms wall; {cpu:.1} ms CPU per run ({found} matches)"
+        );
     }
 
     // Verification: 500 true correspondences with 0.5 px noise + 500 random matches.
@@ -91,6 +105,7 @@ fn main() -> anyhow::Result<()> {
     };
     let mut times = Vec::new();
     let mut inliers = Vec::new();
+    let mut jobs = Vec::new();
     for run in 0..runs.max(20) {
         let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
         let t = Vector3::new(0.6, -0.2, 0.3).normalize();
@@ -133,6 +148,9 @@ fn main() -> anyhow::Result<()> {
         }
         let m: Vec<[u32; 2]> = (0..1000u32).map(|i| [i, i]).collect();
         let (k1, k2) = (Keypoints::from_xy(&p1), Keypoints::from_xy(&p2));
+        if run == 0 {
+            breakdown(&cam, &p1, &p2);
+        }
         let t0 = Instant::now();
         let v = verify_pair(
             &cam,
@@ -145,7 +163,31 @@ fn main() -> anyhow::Result<()> {
         )?;
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         inliers.push(v.geometry.inlier_matches.len());
+        jobs.push((k1, k2, m));
     }
+    // Throughput as in `endosfm match`: pairs verified in parallel on the thread pool.
+    let t0 = Instant::now();
+    let c0 = cpu_seconds();
+    let reps = 3;
+    for _ in 0..reps {
+        use rayon::prelude::*;
+        let n: usize = jobs
+            .par_iter()
+            .enumerate()
+            .map(|(i, (k1, k2, m))| {
+                verify_pair(&cam, k1, &cam, k2, m, &VerifyOptions::default(), i as u64)
+                    .map(|v| v.geometry.inlier_matches.len())
+                    .unwrap_or(0)
+            })
+            .sum();
+        std::hint::black_box(n);
+    }
+    let per_pair = t0.elapsed().as_secs_f64() * 1e3 / (reps * jobs.len()) as f64;
+    let cpu = (cpu_seconds() - c0) * 1e3 / (reps * jobs.len()) as f64;
+    println!(
+        "verify throughput ({} pairs in parallel): {per_pair:.2} ms wall per pair, {cpu:.2} ms CPU per pair",
+        jobs.len()
+    );
     let (med, min) = stats(times);
     inliers.sort();
     println!(
@@ -153,4 +195,64 @@ fn main() -> anyhow::Result<()> {
         inliers[inliers.len() / 2]
     );
     Ok(())
+}
+
+/// Time of each stage of one verification, to see where the time goes.
+fn breakdown(cam: &DbCamera, p1: &[[f32; 2]], p2: &[[f32; 2]]) {
+    use endosfm_estimators::{
+        BearingPair, EssentialEstimator, FundamentalEstimator, HomographyEstimator, LoRansac,
+        RansacOptions,
+    };
+    let ray = |p: &[f32; 2]| {
+        cam.camera
+            .unproject(&nalgebra::Vector2::new(p[0] as f64, p[1] as f64))
+            .unwrap()
+    };
+    let data: Vec<BearingPair> = p1
+        .iter()
+        .zip(p2)
+        .map(|(a, b)| BearingPair::new(ray(a), ray(b)))
+        .collect();
+    let opts = RansacOptions {
+        max_error: 3.0 / 500.0,
+        ..Default::default()
+    };
+    let time = |name: &str, f: &dyn Fn() -> usize| {
+        let mut t = Vec::new();
+        let mut it = 0;
+        for _ in 0..10 {
+            let t0 = Instant::now();
+            it = f();
+            t.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        let (med, _) = stats(t);
+        println!("  {name}: median {med:.2} ms ({it} iterations)");
+    };
+    time("E ransac", &|| {
+        LoRansac::new(EssentialEstimator, opts.clone())
+            .run(&data)
+            .unwrap()
+            .iterations
+    });
+    time("F ransac", &|| {
+        LoRansac::new(FundamentalEstimator, opts.clone())
+            .run(&data)
+            .unwrap()
+            .iterations
+    });
+    time("H ransac", &|| {
+        LoRansac::new(HomographyEstimator, opts.clone())
+            .run(&data)
+            .map_or(0, |r| r.iterations)
+    });
+    let x1: [nalgebra::Vector3<f64>; 5] = std::array::from_fn(|i| data[2 * i].x1);
+    let x2: [nalgebra::Vector3<f64>; 5] = std::array::from_fn(|i| data[2 * i].x2);
+    let t0 = Instant::now();
+    for _ in 0..1000 {
+        std::hint::black_box(endosfm_estimators::essential_five_point(&x1, &x2));
+    }
+    println!(
+        "  five-point solver: {:.2} us",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
 }

@@ -52,7 +52,8 @@ fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         args.file.display(),
         info.header_len
     );
-    for (name, count, props) in &info.elements {
+    for e in &info.elements {
+        let (name, count, props) = (&e.name, e.count, &e.properties);
         let p: Vec<String> = props.iter().map(|(n, t)| format!("{t} {n}")).collect();
         println!("element {name}: {count} ({})", p.join(", "));
     }

@@ -396,7 +396,8 @@ impl Database {
             return Ok(None);
         };
         let record = format!("table keypoints, image_id {image_id} (rows {rows}, cols {cols})");
-        if !matches!(cols, 2 | 4 | 6) && !(rows == 0 && cols >= 0) {
+        // An empty row set may carry any width; otherwise COLMAP accepts only 2, 4 or 6 columns.
+        if !(matches!(cols, 2 | 4 | 6) || rows == 0 && cols >= 0) {
             return Err(Error::corrupt(
                 &self.path,
                 record,

@@ -32,7 +32,7 @@ impl Keypoints {
                 "keypoints must have 2, 4 or 6 columns, not {cols}"
             )));
         }
-        if data.len() % cols != 0 {
+        if !data.len().is_multiple_of(cols) {
             return Err(Error::Invalid(format!(
                 "keypoint data has {} values, not a multiple of {cols} columns",
                 data.len()
@@ -158,7 +158,7 @@ pub struct Descriptors {
 impl Descriptors {
     /// uint8 descriptors of dimension `dim` (row-major, `data.len() == rows * dim`).
     pub fn from_u8(kind: DescriptorType, dim: usize, data: Vec<u8>) -> Result<Self> {
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(Error::Invalid(format!(
                 "descriptor data of {} bytes is not a whole number of {dim}-byte rows",
                 data.len()
@@ -174,7 +174,7 @@ impl Descriptors {
 
     /// float32 descriptors of dimension `dim`, stored as raw bytes (cols = 4 * dim).
     pub fn from_f32(kind: DescriptorType, dim: usize, data: &[f32]) -> Result<Self> {
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(Error::Invalid(format!(
                 "descriptor data of {} floats is not a whole number of {dim}-float rows",
                 data.len()
@@ -218,7 +218,7 @@ impl Descriptors {
     }
     /// The bytes reinterpreted as little-endian f32 (None when cols is not a multiple of 4).
     pub fn to_f32(&self) -> Option<Vec<f32>> {
-        if self.cols % 4 != 0 {
+        if !self.cols.is_multiple_of(4) {
             return None;
         }
         Some(

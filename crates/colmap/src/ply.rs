@@ -94,12 +94,21 @@ impl Default for PlyWriteOptions {
     }
 }
 
+/// One element declared in a PLY header.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlyElementInfo {
+    pub name: String,
+    pub count: usize,
+    /// (property name, type as written in the header, e.g. "float" or "list uchar int").
+    pub properties: Vec<(String, String)>,
+}
+
 /// What the header of a PLY file declared.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlyInfo {
     pub encoding: PlyEncoding,
-    /// Elements in file order: (name, count, [(property, type)]).
-    pub elements: Vec<(String, usize, Vec<(String, String)>)>,
+    /// Elements in file order.
+    pub elements: Vec<PlyElementInfo>,
     pub comments: Vec<String>,
     /// Bytes of header, up to and including `end_header\n`.
     pub header_len: usize,
@@ -280,15 +289,14 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
         elements: header
             .elements
             .values()
-            .map(|e| {
-                (
-                    e.name.clone(),
-                    e.count,
-                    e.properties
-                        .values()
-                        .map(|p| (p.name.clone(), type_name(&p.data_type)))
-                        .collect(),
-                )
+            .map(|e| PlyElementInfo {
+                name: e.name.clone(),
+                count: e.count,
+                properties: e
+                    .properties
+                    .values()
+                    .map(|p| (p.name.clone(), type_name(&p.data_type)))
+                    .collect(),
             })
             .collect(),
         comments: header.comments.clone(),

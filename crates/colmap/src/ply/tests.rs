@@ -38,7 +38,7 @@ fn round_trips_in_every_encoding_and_precision() {
             let (back, info) = parse_ply(p, &bytes).unwrap();
             assert_eq!(back, cloud(), "{encoding:?} {precision:?}");
             assert_eq!(info.encoding, encoding);
-            assert_eq!(info.elements[0].1, 4);
+            assert_eq!(info.elements[0].count, 4);
         }
     }
     let mut c = cloud();

@@ -214,7 +214,7 @@ impl Intrinsics {
                 return None;
             }
             let f = fisheye_factor(&self.c, x * x + y * y);
-            return fisheye_monotone_up_to(&self.c, f.theta).then(|| (f.scale * x, f.scale * y));
+            return fisheye_monotone_up_to(&self.c, f.theta).then_some((f.scale * x, f.scale * y));
         }
         self.valid_normalized(x, y).then(|| self.distort(x, y))
     }

@@ -171,15 +171,22 @@ fn truncated_and_corrupt_binary_files_are_errors_with_offsets() {
         .1
         .clone();
     // Every truncation of images.bin is an error naming the file (never a panic).
+    let get = |n: &str| files.iter().find(|(f, _)| *f == n).unwrap().1.clone();
+    let (cameras, points3d, rigs, frames) = (
+        get("cameras.bin"),
+        get("points3D.bin"),
+        get("rigs.bin"),
+        get("frames.bin"),
+    );
     for cut in 0..images.len() {
-        let mut f = files.clone();
-        f.iter_mut()
-            .find(|(n, _)| *n == "images.bin")
-            .unwrap()
-            .1
-            .truncate(cut);
-        write_bytes(&f, d.path());
-        let e = Reconstruction::read_binary(d.path())
+        let bytes = BinaryModelBytes {
+            cameras: &cameras,
+            images: &images[..cut],
+            points3d: &points3d,
+            rigs: Some(&rigs),
+            frames: Some(&frames),
+        };
+        let e = Reconstruction::from_binary_bytes(d.path(), &bytes)
             .unwrap_err()
             .to_string();
         assert!(

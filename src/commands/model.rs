@@ -4,12 +4,12 @@ use std::path::PathBuf;
 
 use endosfm_features::models::{find_model_file, known_model, model_dirs, KNOWN_MODELS};
 use endosfm_features::onnx::read_graph_io;
-use endosfm_features::resolve_model;
+use endosfm_features::{resolve_model, Architecture};
 
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm model list\n  endosfm model info xfeat\n  endosfm model info my-superpoint.onnx")]
+#[command(after_help = "Examples:\n  endosfm model list\n  endosfm model info xfeat\n  endosfm model import superpoint_v1.pth --arch superpoint --out ~/.local/share/endosfm/models/superpoint.onnx\n  endosfm model import superPointNet_170000_checkpoint.pth.tar --arch superpoint --out e-superpoint.onnx")]
 pub struct Args {
     #[command(subcommand)]
     pub command: ModelCommand,
@@ -23,6 +23,18 @@ pub enum ModelCommand {
     Info {
         /// A model name or an .onnx file.
         model: String,
+    },
+    /// Convert a PyTorch checkpoint to ONNX (no PyTorch needed): Magic Leap's superpoint_v1.pth
+    /// or a pytorch-superpoint / E-SuperPoint *.pth.tar (batch norm folded).
+    Import {
+        /// The checkpoint (.pth / .pth.tar, zip or legacy torch.save format).
+        checkpoint: PathBuf,
+        /// The network architecture.
+        #[arg(long, value_name = "ARCH")]
+        arch: Architecture,
+        /// The ONNX file to write (e.g. ~/.local/share/endosfm/models/e-superpoint.onnx to use it by name).
+        #[arg(long, value_name = "MODEL.onnx")]
+        out: PathBuf,
     },
 }
 
@@ -65,6 +77,26 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
             println!("outputs:      {}", io.outputs.join(", "));
             for (k, v) in &io.metadata {
                 println!("meta {k}: {v}");
+            }
+            Ok(())
+        }
+        ModelCommand::Import { checkpoint, arch, out } => {
+            match arch {
+                Architecture::SuperPoint => {
+                    let layout = endosfm_features::import::import_superpoint(&checkpoint, &out)?;
+                    println!(
+                        "wrote {} from {} ({layout:?} layout); use it with --model {}",
+                        out.display(),
+                        checkpoint.display(),
+                        out.display()
+                    );
+                }
+                Architecture::XFeat => {
+                    return Err(crate::commands::UsageError(
+                        "XFeat ships as models/xfeat.onnx (scripts/models/export_xfeat.sh rebuilds it); import supports --arch superpoint".into(),
+                    )
+                    .into())
+                }
             }
             Ok(())
         }

@@ -11,6 +11,7 @@
 //! Matching and geometric verification live in their own modules (issue 7).
 
 pub mod extract;
+pub mod import;
 pub mod models;
 pub mod onnx;
 pub mod pipeline;

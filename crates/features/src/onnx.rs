@@ -227,12 +227,12 @@ fn encode_value_info(name: &str, dims: &[Dim]) -> Vec<u8> {
 #[derive(Debug, thiserror::Error)]
 pub enum OnnxError {
     /// The file could not be read.
-    #[error("cannot read '{path}': {source}")]
+    #[error("cannot read '{path}': {cause}")]
     Io {
         /// The file.
         path: String,
         /// The cause.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The bytes are not a valid protobuf of the expected message.
     #[error("'{path}' is not a valid ONNX model: {what} at byte {offset}")]
@@ -411,9 +411,9 @@ pub fn parse_graph_io(bytes: &[u8]) -> Result<GraphIo, (String, usize)> {
 
 /// Reads a model file's graph inputs/outputs (see [`parse_graph_io`]).
 pub fn read_graph_io(path: &Path) -> Result<GraphIo, OnnxError> {
-    let bytes = std::fs::read(path).map_err(|source| OnnxError::Io {
+    let bytes = std::fs::read(path).map_err(|cause| OnnxError::Io {
         path: path.display().to_string(),
-        source,
+        cause,
     })?;
     parse_graph_io(&bytes).map_err(|(what, offset)| OnnxError::Malformed {
         path: path.display().to_string(),

@@ -12,10 +12,14 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use endosfm_features::pipeline::{extract_to_database, ExtractJob};
-use endosfm_features::{open_extractor, resolve_model, ExtractorOptions, GrayFrame, MaskOptions, SessionOptions};
+use endosfm_features::{
+    open_extractor, resolve_model, ExtractorOptions, GrayFrame, MaskOptions, SessionOptions,
+};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
 }
 
 /// A textured synthetic clip: ffmpeg's moving test pattern with temporal noise, an endoscope-like
@@ -28,8 +32,20 @@ fn make_video(path: &Path, w: u32, h: u32, frames: u32) -> Result<()> {
         cy = h / 2
     );
     let st = Command::new("ffmpeg")
-        .args(["-v", "error", "-y", "-f", "lavfi", "-i", &filter, "-frames:v", &frames.to_string()])
-        .args(["-c:v", "libx264", "-preset", "veryfast", "-crf", "18", "-pix_fmt", "yuv420p"])
+        .args([
+            "-v",
+            "error",
+            "-y",
+            "-f",
+            "lavfi",
+            "-i",
+            &filter,
+            "-frames:v",
+            &frames.to_string(),
+        ])
+        .args([
+            "-c:v", "libx264", "-preset", "veryfast", "-crf", "18", "-pix_fmt", "yuv420p",
+        ])
         .arg(path)
         .status()
         .context("running ffmpeg")?;
@@ -49,9 +65,16 @@ fn python() -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-fn colmap_sift_seconds(frames_dir: &Path, work: &Path, threads: usize) -> Result<Option<(f64, f64)>> {
+fn colmap_sift_seconds(
+    frames_dir: &Path,
+    work: &Path,
+    threads: usize,
+) -> Result<Option<(f64, f64)>> {
     let Some(py) = python() else { return Ok(None) };
-    let db = work.join(format!("sift_{}.db", frames_dir.file_name().unwrap().to_string_lossy()));
+    let db = work.join(format!(
+        "sift_{}.db",
+        frames_dir.file_name().unwrap().to_string_lossy()
+    ));
     let script = format!(
         "import pycolmap, time, sqlite3\n\
          o = pycolmap.FeatureExtractionOptions(); o.num_threads = {threads}; o.use_gpu = False\n\
@@ -69,8 +92,58 @@ fn colmap_sift_seconds(frames_dir: &Path, work: &Path, threads: usize) -> Result
         return Ok(None);
     }
     let s = String::from_utf8_lossy(&out.stdout);
-    let v: Vec<f64> = s.split_whitespace().filter_map(|x| x.parse().ok()).collect();
+    let v: Vec<f64> = s
+        .split_whitespace()
+        .filter_map(|x| x.parse().ok())
+        .collect();
     Ok(v.get(0).copied().zip(v.get(1).copied()))
+}
+
+/// Time of each XFeat post-processing step on one frame's raw outputs (to stderr).
+fn post_breakdown(model: &Path, frame: &GrayFrame<'_>, session: &SessionOptions) -> Result<()> {
+    use endosfm_features::extract::post;
+    use endosfm_features::extract::xfeat::{xfeat_postprocess, XFeatExtractor};
+    let mut x = XFeatExtractor::open(model, Default::default(), session)?;
+    let raw = x.run_raw(frame)?;
+    let (w, h) = (raw.width, raw.height);
+    let (wc, hc) = (w / 8, h / 8);
+    let reps = 20;
+    let time = |f: &mut dyn FnMut()| {
+        f();
+        let t = Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        t.elapsed().as_secs_f64() * 1e3 / reps as f64
+    };
+    let heat = post::cell_softmax_to_heatmap(&raw.keypoints, hc, wc);
+    let t_soft = time(&mut || {
+        std::hint::black_box(post::cell_softmax_to_heatmap(&raw.keypoints, hc, wc));
+    });
+    let cands = post::nms(&heat, w, h, 2, 0.05, w, h);
+    let t_nms = time(&mut || {
+        std::hint::black_box(post::nms(&heat, w, h, 2, 0.05, w, h));
+    });
+    let t_all = time(&mut || {
+        let mut r = endosfm_features::extract::xfeat::XFeatRaw {
+            width: w,
+            height: h,
+            feats: raw.feats.clone(),
+            keypoints: raw.keypoints.clone(),
+            heatmap: raw.heatmap.clone(),
+        };
+        std::hint::black_box(xfeat_postprocess(
+            &mut r,
+            frame,
+            &MaskOptions::default(),
+            &Default::default(),
+        ));
+    });
+    eprintln!(
+        "  {w}x{h} post-processing: softmax+depth-to-space {t_soft:.2} ms, NMS {t_nms:.2} ms ({} candidates), whole {t_all:.2} ms",
+        cands.len()
+    );
+    Ok(())
 }
 
 /// A scratch directory removed at exit.
@@ -90,17 +163,30 @@ impl Drop for Work {
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let threads: usize = arg(&args, "--threads").map(|s| s.parse()).transpose()?.unwrap_or(2);
-    let nframes: u32 = arg(&args, "--frames").map(|s| s.parse()).transpose()?.unwrap_or(100);
+    let threads: usize = arg(&args, "--threads")
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(2);
+    let nframes: u32 = arg(&args, "--frames")
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(100);
     let model_name = arg(&args, "--model").unwrap_or_else(|| "xfeat".into());
     let model = resolve_model(&model_name, None)?;
-    let work = Work(std::env::temp_dir().join(format!("endosfm-bench-extract-{}", std::process::id())));
+    let work =
+        Work(std::env::temp_dir().join(format!("endosfm-bench-extract-{}", std::process::id())));
     std::fs::create_dir_all(work.path())?;
     let opts = ExtractorOptions {
-        session: SessionOptions { intra_threads: threads, ort_lib: None },
+        session: SessionOptions {
+            intra_threads: threads,
+            ort_lib: None,
+        },
         ..Default::default()
     };
-    println!("model {model_name} ({}), {threads} intra-op threads, {nframes} frames", model.path.display());
+    println!(
+        "model {model_name} ({}), {threads} intra-op threads, {nframes} frames",
+        model.path.display()
+    );
     println!("| size | network ms/frame | post-processing ms/frame | keypoints/frame | pipeline frames/s (decode+extract+db) | COLMAP SIFT s/frame | ratio |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     for &(w, h) in &[(640u32, 480u32), (960, 544)] {
@@ -136,7 +222,11 @@ fn main() -> Result<()> {
         // Network alone, through the same session type.
         let net_ms = match model.architecture {
             endosfm_features::Architecture::XFeat => {
-                let mut x = endosfm_features::extract::XFeatExtractor::open(&model.path, Default::default(), &opts.session)?;
+                let mut x = endosfm_features::extract::XFeatExtractor::open(
+                    &model.path,
+                    Default::default(),
+                    &opts.session,
+                )?;
                 x.run_raw(&frame)?;
                 let t = Instant::now();
                 for _ in 0..reps {
@@ -145,8 +235,11 @@ fn main() -> Result<()> {
                 t.elapsed().as_secs_f64() * 1e3 / reps as f64
             }
             endosfm_features::Architecture::SuperPoint => {
-                let mut x =
-                    endosfm_features::extract::SuperPointExtractor::open(&model.path, Default::default(), &opts.session)?;
+                let mut x = endosfm_features::extract::SuperPointExtractor::open(
+                    &model.path,
+                    Default::default(),
+                    &opts.session,
+                )?;
                 x.run_raw(&frame)?;
                 let t = Instant::now();
                 for _ in 0..reps {
@@ -155,6 +248,9 @@ fn main() -> Result<()> {
                 t.elapsed().as_secs_f64() * 1e3 / reps as f64
             }
         };
+        if model.architecture == endosfm_features::Architecture::XFeat {
+            post_breakdown(&model.path, &frame, &opts.session)?;
+        }
         // The pipeline on the clip.
         let db = work.path().join(format!("db_{w}x{h}.db"));
         let job = ExtractJob {
@@ -174,7 +270,10 @@ fn main() -> Result<()> {
         let (sift_s, ratio) = match sift {
             Some((secs, kp)) => {
                 let per = secs / nframes as f64;
-                (format!("{per:.3} ({kp:.0} kpts)"), format!("{:.1}x faster", per * fps))
+                (
+                    format!("{per:.3} ({kp:.0} kpts)"),
+                    format!("{:.1}x faster", per * fps),
+                )
             }
             None => ("n/a (no pycolmap)".into(), "n/a".into()),
         };

@@ -562,3 +562,56 @@ fn domain_limits_stay_correct_across_many_cameras() {
     assert!(cam.project(&Vector3::new(1.41, 0.0, 1.0)).is_some());
     assert!(cam.project(&Vector3::new(1.42, 0.0, 1.0)).is_none());
 }
+
+#[test]
+fn endomapper_jacobians_at_wide_angles() {
+    let cam = endomapper();
+    for deg in [75.0f64, 80.0, 85.0, 88.0] {
+        for phi in [0.3f64, 2.0, 4.5] {
+            let p = direction(deg.to_radians(), phi, 1.5);
+            let jac = cam.project_with_jacobians(&p).unwrap();
+            for i in 0..3 {
+                let h = 1e-4 * p.norm();
+                let num = derivative(
+                    |t| {
+                        let mut q = p;
+                        q[i] += t;
+                        cam.project(&q).unwrap()
+                    },
+                    0.0,
+                    h,
+                );
+                let what = format!("{deg}° d/dp{i}");
+                assert_col_close(
+                    jac.d_point.column(i).into_owned(),
+                    num,
+                    jac.d_point.amax(),
+                    &what,
+                );
+            }
+            for j in 0..8 {
+                let h = if j < 4 {
+                    1e-3 * cam.params[j].abs()
+                } else {
+                    1e-4
+                };
+                let num = derivative(
+                    |t| {
+                        let mut c = cam.clone();
+                        c.params[j] += t;
+                        c.project(&p).unwrap()
+                    },
+                    0.0,
+                    h,
+                );
+                let what = format!("{deg}° d/dparam{j}");
+                assert_col_close(
+                    jac.d_params.column(j).into_owned(),
+                    num,
+                    jac.d_params.amax(),
+                    &what,
+                );
+            }
+        }
+    }
+}

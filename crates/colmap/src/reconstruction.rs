@@ -199,6 +199,32 @@ impl Reconstruction {
         Self::default()
     }
 
+    /// The starting point of mapping: every camera of `db`, and every image with its keypoints as
+    /// untriangulated 2D points (same indices as the keypoint rows; images without keypoints get
+    /// none), all unregistered.
+    pub fn from_database(db: &crate::Database) -> Result<Self> {
+        let mut rec = Reconstruction::new();
+        for c in db.cameras()? {
+            rec.add_camera(c.camera_id, c.camera);
+        }
+        for image in db.images()? {
+            let points2d = match db.keypoints(image.image_id)? {
+                Some(k) => k
+                    .iter_xy()
+                    .map(|[x, y]| Point2D::new(x as f64, y as f64))
+                    .collect(),
+                None => Vec::new(),
+            };
+            rec.add_image(Image::new(
+                image.image_id,
+                image.camera_id,
+                image.name,
+                points2d,
+            ))?;
+        }
+        Ok(rec)
+    }
+
     /// Images by id.
     pub fn images(&self) -> &BTreeMap<u32, Image> {
         &self.images
@@ -839,6 +865,30 @@ mod tests {
         assert!((r.mean_reprojection_error() - 5.0 / 3.0).abs() < 1e-9);
         r.update_point_errors();
         assert!((r.point3d(p).unwrap().error - 5.0 / 3.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn starts_from_a_database() {
+        let d = tempfile::tempdir().unwrap();
+        let mut db = crate::Database::create(d.path().join("db.db")).unwrap();
+        db.write(|w| {
+            let c = w.add_camera(
+                &Camera::default_guess(CameraModelId::Pinhole, 640, 480),
+                false,
+            )?;
+            let a = w.add_image("a.png", c)?;
+            w.add_image("b.png", c)?;
+            w.write_keypoints(a, &crate::Keypoints::from_xy(&[[1.5, 2.5], [3.25, 4.0]]))
+        })
+        .unwrap();
+        let r = Reconstruction::from_database(&db).unwrap();
+        assert_eq!(r.cameras.len(), 1);
+        assert_eq!(
+            r.image(1).unwrap().points2d,
+            vec![Point2D::new(1.5, 2.5), Point2D::new(3.25, 4.0)]
+        );
+        assert!(r.image(2).unwrap().points2d.is_empty());
+        assert_eq!(r.num_registered_images(), 0);
     }
 
     #[test]

@@ -493,3 +493,44 @@ fn keyframes_only_sampling() {
     .unwrap();
     assert_eq!(m.frames_used, 10);
 }
+
+#[test]
+fn variable_frame_rate_time_stamps_are_the_container_ones() {
+    let Some(t) = tools("variable_frame_rate_time_stamps_are_the_container_ones") else {
+        return;
+    };
+    let d = tempfile::tempdir().unwrap();
+    let path = d.path().join("vfr.mkv");
+    // Frame n at n * 40 ms, odd frames 10 ms late: irregular intervals of 50 and 30 ms.
+    ffmpeg(
+        &t,
+        &[
+            "-f",
+            "lavfi",
+            "-i",
+            "testsrc2=size=48x32:rate=25",
+            "-frames:v",
+            "20",
+            "-vf",
+            "settb=1/1000,setpts=(N*0.04+mod(N\\,2)*0.01)/TB",
+            "-fps_mode",
+            "passthrough",
+            "-enc_time_base",
+            "1/1000",
+            "-c:v",
+            "ffv1",
+            path.to_str().unwrap(),
+        ],
+    );
+    let (got, report) = decode_all(&t, &path, &DecodeOptions::default());
+    assert_eq!(got.len(), 20, "{report:?}");
+    for (n, f) in got.iter().enumerate() {
+        let expected = n as f64 * 0.04 + (n % 2) as f64 * 0.01;
+        assert_eq!(f.index, n as u64);
+        assert!(
+            (f.timestamp_s - expected).abs() < 1e-9,
+            "{n}: {} vs {expected}",
+            f.timestamp_s
+        );
+    }
+}

@@ -16,7 +16,7 @@ use endosfm_geometry::{Camera, CameraModelId};
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
-use crate::extract::{open_extractor, ExtractorOptions, FeatureError, Features, GrayFrame, MaskOptions};
+use crate::extract::{check_mask, open_extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions, RawOutputs};
 use crate::models::ResolvedModel;
 
 /// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
@@ -108,7 +108,7 @@ pub struct ExtractSummary {
     pub specular_keypoints: u64,
     /// Wall time of the run in seconds.
     pub seconds: f64,
-    /// Time spent in extraction (inference + post-processing) in seconds.
+    /// Time spent in inference plus post-processing (on two threads, so it can exceed `seconds`).
     pub extract_seconds: f64,
     /// The camera id used.
     pub camera_id: u32,
@@ -244,11 +244,15 @@ fn choose_camera(db: &mut Database, job: &ExtractJob, w: u32, h: u32) -> Result<
     Ok(db.write(|wr| wr.add_camera(&camera, prior))?)
 }
 
+/// One inferred frame on its way to post-processing and storage.
 struct Produced {
     name: String,
     frame_index: u64,
     timestamp_s: f64,
-    features: Features,
+    width: usize,
+    height: usize,
+    gray: Vec<u8>,
+    raw: RawOutputs,
 }
 
 /// Runs an extraction job.
@@ -282,16 +286,36 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
     let dim = extractor.descriptor_dim();
     let kind = DescriptorType::from_id(extractor.colmap_descriptor_type());
 
-    // The writer thread: one stats row, then one COLMAP transaction (image, keypoints,
-    // descriptors) per frame, in the order produced.
+    // The writer thread post-processes each inferred frame (overlapping the next inference) and
+    // writes one stats row, then one COLMAP transaction (image, keypoints, descriptors), in order.
     let (tx, rx) = mpsc::sync_channel::<Produced>(4);
     let db_path = job.database.clone();
     let label = model_label.clone();
+    let post = extractor.postprocessor();
+    let mask_w = mask.clone();
+    let max_gray = job.max_gray;
     let writer = std::thread::Builder::new()
         .name("endosfm-db-writer".into())
-        .spawn(move || -> Result<(), PipelineError> {
-            for p in rx {
-                let scores: Vec<u8> = p.features.keypoints.iter().flat_map(|k| k.score.to_le_bytes()).collect();
+        .spawn(move || -> Result<(u64, u64, f64), PipelineError> {
+            let (mut nk, mut ns, mut secs) = (0u64, 0u64, 0f64);
+            for mut p in rx {
+                let t = Instant::now();
+                let frame = GrayFrame::new(p.width, p.height, &p.gray)?;
+                let opts = MaskOptions {
+                    valid: mask_w.as_deref(),
+                    max_gray,
+                };
+                let features = post(&mut p.raw, &frame, &opts);
+                secs += t.elapsed().as_secs_f64();
+                nk += features.len() as u64;
+                ns += features.specular_keypoints as u64;
+                tracing::debug!(
+                    "{}: {} keypoints, {:.1}% specular",
+                    p.name,
+                    features.len(),
+                    100.0 * features.specular_fraction()
+                );
+                let scores: Vec<u8> = features.keypoints.iter().flat_map(|k| k.score.to_le_bytes()).collect();
                 stats
                     .execute(
                         &format!("INSERT OR REPLACE INTO {STATS_TABLE} (name, model, frame_index, timestamp_s, num_keypoints, num_specular, specular_fraction, scores) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)"),
@@ -300,15 +324,15 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
                             label,
                             p.frame_index as i64,
                             p.timestamp_s,
-                            p.features.len() as i64,
-                            p.features.specular_keypoints as i64,
-                            p.features.specular_fraction(),
+                            features.len() as i64,
+                            features.specular_keypoints as i64,
+                            features.specular_fraction(),
                             scores
                         ],
                     )
                     .map_err(sql_err(&db_path, "writing feature statistics"))?;
-                let kps = Keypoints::from_xy(&p.features.colmap_keypoints());
-                let desc = Descriptors::from_f32(kind, dim, &p.features.descriptors)?;
+                let kps = Keypoints::from_xy(&features.colmap_keypoints());
+                let desc = Descriptors::from_f32(kind, dim, &features.descriptors)?;
                 // An image row without keypoints (added by another tool) is reused.
                 let existing = db.image_by_name(&p.name)?.map(|i| i.image_id);
                 db.write(|wr| {
@@ -320,7 +344,7 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
                     wr.write_descriptors(id, &desc)
                 })?;
             }
-            Ok(())
+            Ok((nk, ns, secs))
         })
         .map_err(|e| PipelineError::Camera(format!("cannot start the writer thread: {e}")))?;
 
@@ -345,15 +369,19 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
             continue;
         }
         let t = Instant::now();
-        let gf = GrayFrame::new(frame.gray.width() as usize, frame.gray.height() as usize, frame.gray.as_raw())?;
-        let features = match extractor.extract(
-            &gf,
-            &MaskOptions {
-                valid: mask.as_deref(),
-                max_gray: job.max_gray,
-            },
-        ) {
-            Ok(f) => f,
+        let (fw, fh) = (frame.gray.width() as usize, frame.gray.height() as usize);
+        let gray = frame.gray.into_raw();
+        let gf = GrayFrame::new(fw, fh, &gray)?;
+        let opts = MaskOptions {
+            valid: mask.as_deref(),
+            max_gray: job.max_gray,
+        };
+        if let Err(e) = check_mask(&gf, &opts) {
+            failure = Some(e.into());
+            break;
+        }
+        let raw = match extractor.run_network(&gf) {
+            Ok(r) => r,
             Err(e) => {
                 failure = Some(e.into());
                 break;
@@ -361,19 +389,15 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
         };
         summary.extract_seconds += t.elapsed().as_secs_f64();
         summary.extracted += 1;
-        summary.keypoints += features.len() as u64;
-        summary.specular_keypoints += features.specular_keypoints as u64;
-        tracing::debug!(
-            "{name}: {} keypoints, {:.1}% specular",
-            features.len(),
-            100.0 * features.specular_fraction()
-        );
         if tx
             .send(Produced {
                 name,
                 frame_index: frame.index,
                 timestamp_s: frame.timestamp_s,
-                features,
+                width: fw,
+                height: fh,
+                gray,
+                raw,
             })
             .is_err()
         {
@@ -384,8 +408,10 @@ pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> 
         }
     }
     drop(tx);
-    let written = writer.join().map_err(|_| PipelineError::WriterGone)?;
-    written?;
+    let (nk, ns, post_secs) = writer.join().map_err(|_| PipelineError::WriterGone)??;
+    summary.keypoints = nk;
+    summary.specular_keypoints = ns;
+    summary.extract_seconds += post_secs;
     if let Some(e) = failure {
         return Err(e);
     }

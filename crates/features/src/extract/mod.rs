@@ -190,9 +190,35 @@ pub trait Extractor: Send {
     fn colmap_descriptor_type(&self) -> i64 {
         -1
     }
+    /// Runs the network only (the part that needs the session), for pipelines that post-process
+    /// on another thread while the next frame is inferred.
+    fn run_network(&mut self, frame: &GrayFrame<'_>) -> Result<RawOutputs, FeatureError>;
+    /// The post-processing of [`Extractor::run_network`]'s outputs, independent of the session.
+    fn postprocessor(&self) -> Postprocessor;
     /// Detects and describes the keypoints of one frame.
-    fn extract(&mut self, frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<Features, FeatureError>;
+    fn extract(&mut self, frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<Features, FeatureError> {
+        check_mask(frame, mask)?;
+        let mut raw = self.run_network(frame)?;
+        Ok((self.postprocessor())(&mut raw, frame, mask))
+    }
 }
+
+/// Raw network outputs of one frame: the padded input size and each output's data, in the order
+/// the extractor defines.
+#[derive(Debug, Clone)]
+pub struct RawOutputs {
+    /// Padded input width.
+    pub width: usize,
+    /// Padded input height.
+    pub height: usize,
+    /// Output tensors, (1, C, H/8, W/8) each, row-major.
+    pub outputs: Vec<Vec<f32>>,
+}
+
+/// Post-processing as a thread-safe function (the frame and mask must be the ones inferred; the
+/// mask must have been checked with the frame's size).
+pub type Postprocessor =
+    Box<dyn Fn(&mut RawOutputs, &GrayFrame<'_>, &MaskOptions<'_>) -> Features + Send + Sync>;
 
 /// The network input: the frame as f32 in [0, 1], padded on the right and bottom to multiples of
 /// `stride` by repeating the last column / row (zero padding would add a strong edge that the
@@ -233,7 +259,8 @@ pub(crate) fn keep_pixel(frame: &GrayFrame<'_>, mask: &MaskOptions<'_>, x: usize
     true
 }
 
-pub(crate) fn check_mask(frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<(), FeatureError> {
+/// Checks that a mask fits the frame.
+pub fn check_mask(frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<(), FeatureError> {
     if let Some(v) = mask.valid {
         if v.len() != frame.width * frame.height {
             return Err(FeatureError::BadMask {

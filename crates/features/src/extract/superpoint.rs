@@ -15,8 +15,8 @@ use std::path::Path;
 use super::net::{Network, OutputSpec};
 use super::post::{self, Interpolation};
 use super::{
-    check_mask, count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
-    GrayFrame, Keypoint, MaskOptions,
+    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
+    GrayFrame, Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
 use crate::onnx::{AttrValue, Dim, Graph, Initializer};
 use crate::runtime::SessionOptions;
@@ -165,10 +165,24 @@ impl Extractor for SuperPointExtractor {
         self.dim
     }
 
-    fn extract(&mut self, frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<Features, FeatureError> {
-        check_mask(frame, mask)?;
-        let (w, h, semi, mut desc) = self.run_raw(frame)?;
-        Ok(superpoint_postprocess(w, h, &semi, &mut desc, self.dim, frame, mask, &self.config))
+    fn run_network(&mut self, frame: &GrayFrame<'_>) -> Result<RawOutputs, FeatureError> {
+        let (width, height, semi, desc) = self.run_raw(frame)?;
+        Ok(RawOutputs {
+            width,
+            height,
+            outputs: vec![semi, desc],
+        })
+    }
+
+    fn postprocessor(&self) -> Postprocessor {
+        let (config, dim) = (self.config.clone(), self.dim);
+        Box::new(move |raw, frame, mask| {
+            let (w, h) = (raw.width, raw.height);
+            let mut outs = std::mem::take(&mut raw.outputs).into_iter();
+            let semi = outs.next().unwrap_or_default();
+            let mut desc = outs.next().unwrap_or_default();
+            superpoint_postprocess(w, h, &semi, &mut desc, dim, frame, mask, &config)
+        })
     }
 }
 

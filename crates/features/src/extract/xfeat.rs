@@ -9,8 +9,8 @@ use std::path::Path;
 use super::net::{Network, OutputSpec};
 use super::post::{self, Interpolation};
 use super::{
-    check_mask, count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
-    GrayFrame, Keypoint, MaskOptions,
+    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
+    GrayFrame, Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
 use crate::runtime::SessionOptions;
 
@@ -157,10 +157,28 @@ impl Extractor for XFeatExtractor {
         XFEAT_DIM
     }
 
-    fn extract(&mut self, frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<Features, FeatureError> {
-        check_mask(frame, mask)?;
-        let mut raw = self.run_raw(frame)?;
-        Ok(xfeat_postprocess(&mut raw, frame, mask, &self.config))
+    fn run_network(&mut self, frame: &GrayFrame<'_>) -> Result<RawOutputs, FeatureError> {
+        let r = self.run_raw(frame)?;
+        Ok(RawOutputs {
+            width: r.width,
+            height: r.height,
+            outputs: vec![r.feats, r.keypoints, r.heatmap],
+        })
+    }
+
+    fn postprocessor(&self) -> Postprocessor {
+        let config = self.config.clone();
+        Box::new(move |raw, frame, mask| {
+            let mut outs = std::mem::take(&mut raw.outputs).into_iter();
+            let mut r = XFeatRaw {
+                width: raw.width,
+                height: raw.height,
+                feats: outs.next().unwrap_or_default(),
+                keypoints: outs.next().unwrap_or_default(),
+                heatmap: outs.next().unwrap_or_default(),
+            };
+            xfeat_postprocess(&mut r, frame, mask, &config)
+        })
     }
 }
 

@@ -2,9 +2,7 @@
 
 use endosfm_geometry::{CameraModelId, Sim3};
 use endosfm_sfm::bundle_adjustment::synthetic::{generate, SyntheticSpec};
-use endosfm_sfm::bundle_adjustment::{
-    global_bundle_adjustment, BaOptions, BaProblem, LinearSolverType, LossFunction,
-};
+use endosfm_sfm::bundle_adjustment::{global_bundle_adjustment, BaOptions, BaProblem};
 use nalgebra::Vector3;
 
 const MODELS: [CameraModelId; 7] = [

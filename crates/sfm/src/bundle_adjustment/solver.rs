@@ -9,6 +9,9 @@
 //! Reductions are done over a fixed number of contiguous point chunks, summed in chunk order, so
 //! results do not depend on the thread count or on rayon's scheduling.
 
+// Small fixed-size kernels index several arrays with one loop variable; iterators would obscure them.
+#![allow(clippy::needless_range_loop)]
+
 use std::time::Instant;
 
 use endosfm_geometry::{Camera, Rigid3};
@@ -162,7 +165,14 @@ fn eval_jac(
         jint[2 * c] = pj.d_params[(0, i)];
         jint[2 * c + 1] = pj.d_params[(1, i)];
     }
-    Some(r.norm_squared())
+    let finite = out
+        .jpose
+        .iter()
+        .chain(out.jpt.iter())
+        .flatten()
+        .all(|v| v.is_finite())
+        && jint.iter().all(|v| v.is_finite());
+    finite.then(|| r.norm_squared())
 }
 
 fn residual_sq(cam: &Camera, pose: &Rigid3, x: &Vector3<f64>, uv: &Vector2<f64>) -> Option<f64> {
@@ -593,7 +603,6 @@ impl<'a> Solver<'a> {
     fn linearize(&mut self, st: &State) -> Option<f64> {
         let s = self.setup;
         let loss = self.loss;
-        let nint = s.nint.max(1);
         let stride = 2 * s.nint;
         let jint_chunks: Vec<&mut [f64]> = if stride == 0 {
             (0..s.res.len().div_ceil(RES_CHUNK))
@@ -650,11 +659,7 @@ impl<'a> Solver<'a> {
                             j.jpose[c] = [0.0; 2];
                         }
                     }
-                    if r.pose_block == NONE {
-                        continue;
-                    }
                 }
-                let _ = nint;
                 Some(cost)
             })
             .collect();
@@ -664,12 +669,6 @@ impl<'a> Solver<'a> {
         }
         self.gradient();
         Some(total)
-    }
-
-    #[inline]
-    fn jint_of(&self, k: usize) -> &[f64] {
-        let stride = 2 * self.setup.nint;
-        &self.jint[k * stride..(k + 1) * stride]
     }
 
     /// Gradient Jᵀr and diag(JᵀJ) on both sides; the undamped point blocks V.
@@ -1189,11 +1188,7 @@ pub fn solve(
     let opts = &options.solver;
     let setup = Setup::new(problem, selection, options)?;
     let mut state = State {
-        poses: problem
-            .images
-            .iter()
-            .map(|i| i.cam_from_world.clone())
-            .collect(),
+        poses: problem.images.iter().map(|i| i.cam_from_world).collect(),
         points: problem.points.clone(),
         cameras: problem.cameras.clone(),
     };
@@ -1243,7 +1238,7 @@ pub fn solve(
         }
         summary.iterations += 1;
         let step = solver.solve_step(radius, opts);
-        let mut reject = |radius: &mut f64, decrease_factor: &mut f64| {
+        let reject = |radius: &mut f64, decrease_factor: &mut f64| {
             *radius /= *decrease_factor;
             *decrease_factor *= 2.0;
         };
@@ -1288,7 +1283,14 @@ pub fn solve(
         if rho > opts.min_relative_decrease {
             state = candidate;
             summary.successful_steps += 1;
-            cost = solver.linearize(&state).unwrap_or(new_cost);
+            match solver.linearize(&state) {
+                Some(c) => cost = c,
+                None => {
+                    // cost() accepted the point, so this only happens if a Jacobian is not finite.
+                    cost = new_cost;
+                    break Termination::TooManyInvalidSteps;
+                }
+            }
             radius = (radius / (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3)))
                 .min(opts.max_trust_region_radius);
             decrease_factor = 2.0;
@@ -1306,7 +1308,7 @@ pub fn solve(
         0.0
     };
     for (i, img) in problem.images.iter_mut().enumerate() {
-        img.cam_from_world = state.poses[i].clone();
+        img.cam_from_world = state.poses[i];
     }
     problem.points = state.points;
     problem.cameras = state.cameras;

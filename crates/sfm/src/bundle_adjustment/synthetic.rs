@@ -198,8 +198,7 @@ pub fn generate(spec: &SyntheticSpec) -> SyntheticProblem {
                 .inverse()
                 .transform_point(&Vector3::new(0.0, 0.0, 5.0))
         });
-        for i in start..start + m {
-            let img = &images[i];
+        for (i, img) in images.iter().enumerate().skip(start).take(m) {
             let Some(uv) = cameras[img.camera].project(&img.cam_from_world.transform_point(&x))
             else {
                 continue;

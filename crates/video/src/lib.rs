@@ -10,6 +10,39 @@
 //! - [`specularity_weight`] / [`specular_pixels`]: the E-SuperPoint specularity mask.
 //! - [`VideoCamera::resolve`]: the camera of the delivered frames from user parameters, a COLMAP
 //!   cameras.txt or a default guess, following crop and resize.
+//! - [`MaskWriter`]: `--save-masks` output (endoscope mask, specularity pictures, COLMAP masks).
+//!
+//! One ingestion pass, as `endosfm extract` runs it:
+//!
+//! ```no_run
+//! use endosfm_video::*;
+//! # fn main() -> Result<()> {
+//! let decode = DecodeOptions { max_side: Some(640), ..Default::default() };
+//! let mut src = FrameSource::open("clip.mp4".as_ref(), &decode)?;
+//! let camera = VideoCamera::resolve(&CameraSpec::Guess, src.geometry())?; // warns: a guess
+//! // The mask from the first 30 frames, which come back for processing.
+//! let (mask, first) = EndoscopeMask::detect_from_first(&mut src, 30, &MaskOptions::default())?;
+//! let mut selector = FrameSelector::new(SelectionOptions::default()).with_mask(mask.mask.clone());
+//! let mut log = FramesCsvWriter::create("out/frames.csv".as_ref())?;
+//! let masks = MaskWriter::new("out/masks".as_ref())?;
+//! masks.write_endoscope(&mask)?;
+//! for frame in first.into_iter().map(Ok).chain(&mut src) {
+//!     let frame = frame?;
+//!     let decision = selector.decide(&frame);
+//!     log.write(&decision)?;
+//!     if !decision.kept() {
+//!         continue;
+//!     }
+//!     let weights = specularity_weight(&frame.gray); // drop keypoints where weight is high
+//!     masks.write_frame(&frame.image_name(), &mask, &specular_pixels(&frame.gray), &weights)?;
+//!     // ... extract features on frame.gray where mask.contains(x, y), with `camera.camera` ...
+//! }
+//! log.finish()?;
+//! if src.report().truncated {
+//!     eprintln!("the video broke off; kept what was decoded");
+//! }
+//! # let _ = camera; Ok(()) }
+//! ```
 
 pub mod camera;
 pub mod error;

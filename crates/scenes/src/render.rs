@@ -55,7 +55,8 @@ pub struct Frame {
     pub depth: Vec<f32>,
     /// Arc length s (mm) of the surface seen at each pixel centre; NaN where none.
     pub surface_s: Vec<f32>,
-    /// 255 where a specular highlight saturates the sensor.
+    /// 255 where a specular highlight saturates the sensor (the specular term alone reaches half
+    /// of full scale and some channel clips).
     pub specular: GrayImage,
     /// Exposure gain applied (after auto-exposure and flicker).
     pub exposure: f64,
@@ -425,8 +426,9 @@ impl<'a> Renderer<'a> {
                         let enc = v.clamp(0.0, 1.0).powf(inv_gamma);
                         irow[3 * x + c] = (enc * 255.0 + 0.5) as u8;
                     }
-                    let diffuse_part = (px[1] - px[3]).max(0.0);
-                    if sat && px[3] > diffuse_part {
+                    // A highlight: the specular reflection alone reaches half of full scale and
+                    // the pixel clips (these are the pixels E-SuperPoint-style masks target).
+                    if sat && exposure * px[3] as f64 >= 0.5 {
                         srow[x] = 255;
                     }
                 }

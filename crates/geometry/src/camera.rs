@@ -29,23 +29,30 @@ pub const MAX_CAMERA_PARAMS: usize = 16;
 /// in COLMAP's order (see [`CameraModelId::param_names`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Camera {
+    /// COLMAP camera model.
     pub model: CameraModelId,
+    /// Image width in pixels.
     pub width: u64,
+    /// Image height in pixels.
     pub height: u64,
+    /// `model.num_params()` values in COLMAP's order; a wrong length makes projection return `None`.
     pub params: Vec<f64>,
 }
 
 /// Why a camera could not be built or parsed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CameraError {
+    /// The model name is not one of COLMAP's.
     #[error(transparent)]
     UnknownModel(#[from] UnknownCameraModel),
+    /// The parameter list has the wrong length for the model.
     #[error("camera model {model} takes {expected} parameters ({}), got {got}", .model.param_names().join(","))]
     WrongParamCount {
         model: CameraModelId,
         expected: usize,
         got: usize,
     },
+    /// A parameter string entry does not parse as a number.
     #[error("camera parameter {index} ('{name}') of {model} is not a number: '{text}'")]
     BadParam {
         model: CameraModelId,
@@ -53,6 +60,7 @@ pub enum CameraError {
         name: &'static str,
         text: String,
     },
+    /// A parameter is NaN or infinite.
     #[error("camera parameter {index} ('{name}') of {model} is not finite: {value}")]
     NonFiniteParam {
         model: CameraModelId,
@@ -60,6 +68,7 @@ pub enum CameraError {
         name: &'static str,
         value: f64,
     },
+    /// The model can be stored but not projected with.
     #[error("camera model {0} has no projection implemented (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, OPENCV_FISHEYE, FULL_OPENCV)")]
     UnsupportedModel(CameraModelId),
 }

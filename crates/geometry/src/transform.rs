@@ -10,7 +10,9 @@ use std::ops::Mul;
 /// A rigid transform `x' = R x + t`. As a camera pose it is `cam_from_world` (COLMAP's convention).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rigid3 {
+    /// `R`.
     pub rotation: UnitQuaternion<f64>,
+    /// `t`.
     pub translation: Vector3<f64>,
 }
 
@@ -112,8 +114,11 @@ impl Mul<&Rigid3> for &Rigid3 {
 /// A similarity transform `x' = s R x + t` with `s > 0`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sim3 {
+    /// `s`.
     pub scale: f64,
+    /// `R`.
     pub rotation: UnitQuaternion<f64>,
+    /// `t`.
     pub translation: Vector3<f64>,
 }
 

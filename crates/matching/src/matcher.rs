@@ -186,6 +186,32 @@ impl ColumnBest {
     }
 }
 
+/// `s = rows · bᵀ` for `rows` (m x d) and `b` (n x d), both row-major; `s` is m x n row-major.
+/// (The `gemm` crate's AVX-512 kernels measured no faster here than `matrixmultiply`.)
+fn similarity_block(rows: &[f32], b: &[f32], m: usize, n: usize, d: usize, s: &mut [f32]) {
+    assert!(rows.len() >= m * d && b.len() >= n * d && s.len() >= m * n);
+    // SAFETY: the assert bounds every access: `rows` is m x d (row stride d), `b` read as bᵀ is
+    // d x n (row stride 1, column stride d), `s` is m x n (row stride n) and only written (beta 0).
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            d,
+            n,
+            1.0,
+            rows.as_ptr(),
+            d as isize,
+            1,
+            b.as_ptr(),
+            1,
+            d as isize,
+            0.0,
+            s.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
 /// Per row of `a`: (best column, best similarity, second-best similarity).
 type RowBest = (u32, f32, f32);
 
@@ -206,6 +232,7 @@ pub fn match_descriptors(
         )));
     }
     let (n1, n2, d) = (a.len(), b.len(), a.dim);
+    let need_second = options.max_ratio.is_some();
     let row_chunks: Vec<(usize, Vec<RowBest>, ColumnBest)> = a
         .data
         .par_chunks(BLOCK_ROWS * d)
@@ -213,47 +240,34 @@ pub fn match_descriptors(
         .map(|(block, rows)| {
             let m = rows.len() / d;
             let mut s = vec![0.0f32; m * n2];
-            // SAFETY: the pointers and strides describe the live buffers `rows` (m x d row-major),
-            // `b.data` read as Bᵀ (d x n2: row stride 1, column stride d) and `s` (m x n2).
-            unsafe {
-                matrixmultiply::sgemm(
-                    m,
-                    d,
-                    n2,
-                    1.0,
-                    rows.as_ptr(),
-                    d as isize,
-                    1,
-                    b.data.as_ptr(),
-                    1,
-                    d as isize,
-                    0.0,
-                    s.as_mut_ptr(),
-                    n2 as isize,
-                    1,
-                );
-            }
+            similarity_block(rows, &b.data, m, n2, d, &mut s);
             let mut cols = ColumnBest::new(n2);
             let mut best = Vec::with_capacity(m);
             let base = (block * BLOCK_ROWS) as u32;
             for (r, srow) in s.chunks_exact(n2).enumerate() {
-                let (mut bj, mut b1, mut b2) = (0u32, f32::NEG_INFINITY, f32::NEG_INFINITY);
                 let i = base + r as u32;
-                for (j, &v) in srow.iter().enumerate() {
-                    if v > b1 {
-                        b2 = b1;
-                        b1 = v;
-                        bj = j as u32;
-                    } else if v > b2 {
-                        b2 = v;
-                    }
-                    // Rows arrive in increasing order: strict > keeps the smallest row on ties.
-                    if v > cols.sim[j] {
-                        cols.sim[j] = v;
-                        cols.row[j] = i;
-                    }
+                // Separate simple passes vectorise; the fused loop with branches did not.
+                let b1 = srow
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+                let bj = srow.iter().position(|&v| v == b1).unwrap_or(0);
+                let b2 = if need_second {
+                    srow.iter()
+                        .enumerate()
+                        .fold(
+                            f32::NEG_INFINITY,
+                            |a, (j, &v)| if j != bj && v > a { v } else { a },
+                        )
+                } else {
+                    f32::NEG_INFINITY
+                };
+                // Rows arrive in increasing order: strict > keeps the smallest row on ties.
+                for ((cs, cr), &v) in cols.sim.iter_mut().zip(cols.row.iter_mut()).zip(srow) {
+                    let better = v > *cs;
+                    *cs = if better { v } else { *cs };
+                    *cr = if better { i } else { *cr };
                 }
-                best.push((bj, b1, b2));
+                best.push((bj as u32, b1, b2));
             }
             (block, best, cols)
         })

@@ -14,6 +14,7 @@ use endosfm_geometry::{rotation_angle_between, Rigid3, Sim3};
 use nalgebra::Vector3;
 
 use crate::align::{robust_sim3, AlignOptions, Alignment};
+
 use crate::stats;
 
 /// One frame present in both trajectories.
@@ -48,15 +49,73 @@ pub struct TrajectoryErrors {
 }
 
 /// Aligns `pairs`' estimates onto their references and measures the errors. `None` when fewer than
-/// three frames are shared or their centres are degenerate (see [`robust_sim3`]).
+/// two frames are shared or the estimated centres all coincide.
+///
+/// Positions (ATE, RTE) are measured under the robust Sim3 of the camera centres, as SimCol3D does.
+/// Orientations are measured under a whole-pose alignment of the same inlier frames: the chordal
+/// mean of their orientation offsets, with scale and translation fitted to the centres under that
+/// rotation. Centres alone leave the roll about a straight path undetermined (and are degenerate
+/// when collinear, where the pose alignment serves for positions too), which would show up as a
+/// spurious rotation error of every frame.
 pub fn trajectory_errors(pairs: &[PosePair], options: &AlignOptions) -> Option<TrajectoryErrors> {
+    if pairs.len() < 2 {
+        return None;
+    }
     let reference: Vec<Vector3<f64>> = pairs.iter().map(|p| p.reference.center()).collect();
     let estimate: Vec<Vector3<f64>> = pairs.iter().map(|p| p.estimate.center()).collect();
-    let Alignment { sim3, inliers, .. } = robust_sim3(&estimate, &reference, options)?;
+    let inliers = match robust_sim3(&estimate, &reference, options) {
+        Some(Alignment { inliers, .. }) if inliers.iter().filter(|&&b| b).count() >= 2 => inliers,
+        _ => vec![true; pairs.len()],
+    };
+    let sim3 = pose_alignment(pairs, &inliers)?;
     Some(errors_given_alignment(
         pairs,
         &sim3,
         inliers.iter().filter(|&&b| b).count(),
+    ))
+}
+
+/// The Sim3 `reference ≈ S(estimate)` from the selected pairs' orientations (rotation) and centres
+/// (scale, translation). `None` when the selected estimated centres coincide.
+pub fn pose_alignment(pairs: &[PosePair], selected: &[bool]) -> Option<Sim3> {
+    // transform_pose turns R_est into R_est * R_s^T, so R_s ≈ R_ref^T R_est for every frame.
+    let mut sum = nalgebra::Matrix3::zeros();
+    let (mut n, mut mean_est, mut mean_ref) = (0usize, Vector3::zeros(), Vector3::zeros());
+    for (p, _) in pairs.iter().zip(selected).filter(|(_, &s)| s) {
+        let offset = p.reference.rotation.inverse() * p.estimate.rotation;
+        sum += offset.to_rotation_matrix().into_inner();
+        mean_est += p.estimate.center();
+        mean_ref += p.reference.center();
+        n += 1;
+    }
+    if n < 2 {
+        return None;
+    }
+    let (mean_est, mean_ref) = (mean_est / n as f64, mean_ref / n as f64);
+    let svd = sum.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut d = nalgebra::Matrix3::identity();
+    if (u * v_t).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = u * d * v_t;
+    let rotation = nalgebra::UnitQuaternion::from_rotation_matrix(
+        &nalgebra::Rotation3::from_matrix_unchecked(r),
+    );
+    let (mut num, mut den) = (0.0, 0.0);
+    for (p, _) in pairs.iter().zip(selected).filter(|(_, &s)| s) {
+        let e = rotation * (p.estimate.center() - mean_est);
+        num += e.dot(&(p.reference.center() - mean_ref));
+        den += e.norm_squared();
+    }
+    if !(den > 0.0) || !(num > 0.0) {
+        return None;
+    }
+    let scale = num / den;
+    Some(Sim3::new(
+        scale,
+        rotation,
+        mean_ref - scale * (rotation * mean_est),
     ))
 }
 
@@ -156,6 +215,39 @@ mod tests {
             "{e:?}"
         );
         assert!(e.rotation_errors_deg.iter().all(|&r| r < 1e-6));
+    }
+
+    #[test]
+    fn a_straight_trajectory_with_roll_is_aligned_by_orientations() {
+        // Collinear centres (forward motion down a straight lumen) with a varying roll: centres alone
+        // cannot fix the rotation about the line, orientations can.
+        let reference: Vec<Rigid3> = (0..20)
+            .map(|i| {
+                let world_from_cam = Rigid3::new(
+                    UnitQuaternion::from_euler_angles(0.0, 0.0, 0.05 * i as f64),
+                    Vector3::new(0.0, 0.0, i as f64),
+                );
+                world_from_cam.inverse()
+            })
+            .collect();
+        let s = Sim3::new(
+            1.7,
+            UnitQuaternion::from_euler_angles(0.3, 0.8, -0.2),
+            Vector3::new(0.5, 0.0, 2.0),
+        );
+        let pairs: Vec<_> = reference
+            .iter()
+            .map(|r| PosePair {
+                reference: *r,
+                estimate: s.inverse().transform_pose(r),
+            })
+            .collect();
+        let e = trajectory_errors(&pairs, &AlignOptions::default()).unwrap();
+        assert!(
+            e.ate_rmse < 1e-9 && e.rotation_errors_deg.iter().all(|&r| r < 1e-6),
+            "{e:?}"
+        );
+        assert!((e.alignment_scale - 1.7).abs() < 1e-9);
     }
 
     #[test]

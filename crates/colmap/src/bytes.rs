@@ -170,9 +170,93 @@ impl PutLe for Vec<u8> {
     }
 }
 
+/// Appends `x` formatted like C's `%.17g` (identical to `endosfm_geometry::format_g17`) without
+/// allocating: one exact 17-digit formatting into `scratch`, then the digits are laid out in
+/// fixed or exponent form. Text models print millions of numbers, so this matters.
+pub(crate) fn push_g17(out: &mut String, x: f64, scratch: &mut String) {
+    use std::fmt::Write as _;
+    if !x.is_finite() || x == 0.0 {
+        out.push_str(&endosfm_geometry::format_g17(x));
+        return;
+    }
+    scratch.clear();
+    let _ = write!(scratch, "{:.16e}", x);
+    let (mantissa, exp) = scratch.split_once('e').expect("exponent present");
+    let exp: i32 = exp.parse().expect("integer exponent");
+    let (neg, mantissa) = match mantissa.strip_prefix('-') {
+        Some(m) => (true, m),
+        None => (false, mantissa),
+    };
+    let mut digits = [0u8; 17];
+    let mut n = 0;
+    for b in mantissa.bytes().filter(|b| b.is_ascii_digit()) {
+        if n < 17 {
+            digits[n] = b;
+            n += 1;
+        }
+    }
+    while n > 1 && digits[n - 1] == b'0' {
+        n -= 1;
+    }
+    let d = |i: usize| digits[i] as char;
+    if neg {
+        out.push('-');
+    }
+    if !(-4..17).contains(&exp) {
+        out.push(d(0));
+        if n > 1 {
+            out.push('.');
+            (1..n).for_each(|i| out.push(d(i)));
+        }
+        let _ = write!(out, "e{}{:02}", if exp < 0 { '-' } else { '+' }, exp.abs());
+    } else if exp >= 0 {
+        let int_len = exp as usize + 1;
+        (0..int_len).for_each(|i| out.push(if i < n { d(i) } else { '0' }));
+        if n > int_len {
+            out.push('.');
+            (int_len..n).for_each(|i| out.push(d(i)));
+        }
+    } else {
+        out.push_str("0.");
+        (0..(-exp - 1)).for_each(|_| out.push('0'));
+        (0..n).for_each(|i| out.push(d(i)));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn push_g17_equals_format_g17() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (mut out, mut scratch) = (String::new(), String::new());
+        let mut values = vec![
+            0.0,
+            -0.0,
+            1.0,
+            1280.0,
+            0.05,
+            1e-4,
+            9.99999e-5,
+            1e16,
+            1e17,
+            123456789012345678.0,
+            -2.5e-300,
+            f64::MAX,
+        ];
+        for _ in 0..20000 {
+            let m: f64 = rng.random_range(-10.0..10.0);
+            values.push(m * 10f64.powi(rng.random_range(-25..25)));
+            values.push(rng.random_range(-5000i32..5000) as f64 / 4.0);
+        }
+        for x in values {
+            out.clear();
+            push_g17(&mut out, x, &mut scratch);
+            assert_eq!(out, endosfm_geometry::format_g17(x), "{x:e}");
+        }
+    }
 
     #[test]
     fn short_reads_name_the_offset() {

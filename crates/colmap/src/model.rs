@@ -17,7 +17,7 @@ use nalgebra::{Vector2, Vector3};
 
 use endosfm_geometry::{format_g17, Camera, CameraModelId, Rigid3};
 
-use crate::bytes::{ByteReader, PutLe};
+use crate::bytes::{push_g17, ByteReader, PutLe};
 use crate::error::{Error, Result};
 use crate::reconstruction::{
     Frame, Image, Point2D, Point3D, Reconstruction, Rig, SensorId, SensorType, TrackElement,
@@ -286,6 +286,7 @@ impl Reconstruction {
             )));
         }
         let g = format_g17;
+        let mut scratch = String::new();
         let pose = |s: &mut String, p: &Rigid3| {
             let q = p.qvec_wxyz();
             let t = p.tvec();
@@ -386,10 +387,15 @@ impl Reconstruction {
             let _ = writeln!(s, " {} {}", image.camera_id, image.name);
             // COLMAP ends every (X, Y, POINT3D_ID) triple with a space.
             for p in &image.points2d {
-                let id = p
-                    .point3d_id
-                    .map_or_else(|| "-1".to_string(), |v| v.to_string());
-                let _ = write!(s, "{} {} {} ", g(p.xy.x), g(p.xy.y), id);
+                push_g17(&mut s, p.xy.x, &mut scratch);
+                s.push(' ');
+                push_g17(&mut s, p.xy.y, &mut scratch);
+                match p.point3d_id {
+                    Some(id) => {
+                        let _ = write!(s, " {id} ");
+                    }
+                    None => s.push_str(" -1 "),
+                }
             }
             s.push('\n');
         }
@@ -405,17 +411,13 @@ impl Reconstruction {
             g(self.mean_track_length())
         );
         for (id, p) in self.points3d() {
-            let _ = write!(
-                s,
-                "{id} {} {} {} {} {} {} {}",
-                g(p.xyz.x),
-                g(p.xyz.y),
-                g(p.xyz.z),
-                p.color[0],
-                p.color[1],
-                p.color[2],
-                g(p.error)
-            );
+            let _ = write!(s, "{id}");
+            for v in [p.xyz.x, p.xyz.y, p.xyz.z] {
+                s.push(' ');
+                push_g17(&mut s, v, &mut scratch);
+            }
+            let _ = write!(s, " {} {} {} ", p.color[0], p.color[1], p.color[2]);
+            push_g17(&mut s, p.error, &mut scratch);
             for el in &p.track {
                 let _ = write!(s, " {} {}", el.image_id, el.point2d_idx);
             }

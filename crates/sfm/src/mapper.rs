@@ -30,7 +30,7 @@ use crate::bundle_adjustment::{
 use crate::correspondence::Observation;
 use crate::input::MapperInput;
 use crate::triangulation::{
-    max_triangulation_angle, triangulate_checked, triangulation_angle, TriangulationChecks,
+    triangulate_checked, triangulation_angle, TriangulationChecks,
 };
 
 /// Mapper settings. Defaults follow COLMAP 4.x where it has an equivalent, except the
@@ -52,6 +52,8 @@ pub struct MapperOptions {
     pub init_max_homography_ratio: f64,
     /// How many candidate pairs (most matches first) are scored for each initialisation.
     pub init_num_candidates: usize,
+    /// Scoring stops after this many acceptable candidate pairs.
+    pub init_num_valid: usize,
     /// How many initialisations may be tried for one segment before giving up.
     pub init_max_trials: usize,
     /// Absolute pose RANSAC threshold (pixels).
@@ -72,13 +74,16 @@ pub struct MapperOptions {
     pub filter_min_tri_angle: f64,
     /// Images refined in local BA (the new one plus the most connected).
     pub ba_local_num_images: usize,
-    /// LM iterations of local BA.
+    /// LM iterations of local BA (COLMAP: 25; global BA corrects what is left).
     pub ba_local_max_iterations: usize,
+    /// Per point, at most this many observations from images outside the local set.
+    pub ba_local_max_constant_views: usize,
     /// LM iterations of global BA.
     pub ba_global_max_iterations: usize,
     /// Global BA when registered images grew by this ratio since the last one.
     pub ba_global_images_ratio: f64,
-    /// Global BA when points grew by this ratio since the last one.
+    /// Global BA when points grew by this ratio since the last one (COLMAP: 1.1; new points of
+    /// forward motion grow fast, and the images ratio already keeps the model consistent).
     pub ba_global_points_ratio: f64,
     /// Refine intrinsics in global BA: None = only cameras that are not calibrated.
     pub refine_intrinsics: Option<bool>,
@@ -101,6 +106,7 @@ impl Default for MapperOptions {
             init_min_tri_angle: 2.0,
             init_max_homography_ratio: 0.9,
             init_num_candidates: 30,
+            init_num_valid: 6,
             init_max_trials: 20,
             abs_pose_max_error: 12.0,
             abs_pose_min_num_inliers: 30,
@@ -111,10 +117,11 @@ impl Default for MapperOptions {
             filter_max_reproj_error: 4.0,
             filter_min_tri_angle: 1.5,
             ba_local_num_images: 6,
-            ba_local_max_iterations: 25,
+            ba_local_max_iterations: 15,
+            ba_local_max_constant_views: 4,
             ba_global_max_iterations: 50,
             ba_global_images_ratio: 1.1,
-            ba_global_points_ratio: 1.1,
+            ba_global_points_ratio: 1.3,
             refine_intrinsics: None,
             min_model_size: 10,
             max_num_models: 50,
@@ -441,6 +448,18 @@ fn summarize(index: usize, seg: &Segment, pair: (u32, u32), input: &MapperInput)
     }
 }
 
+/// Whether some pair of camera centres sees `point` under at least `min_angle`.
+fn any_angle_at_least(centers: &[Vector3<f64>], point: &Vector3<f64>, min_angle: f64) -> bool {
+    for i in 0..centers.len() {
+        for j in i + 1..centers.len() {
+            if triangulation_angle(&centers[i], &centers[j], point) >= min_angle {
+                return true;
+            }
+        }
+    }
+    false
+}
+
 fn iso(r: &Rigid3) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(r.translation), r.rotation)
 }
@@ -576,9 +595,15 @@ impl<'a> Run<'a> {
             }
         }
         let mut best: Option<InitCandidate> = None;
+        let mut num_valid = 0;
         for pair in candidates {
+            // A handful of valid pairs is enough to choose from; evaluating is the expensive part.
+            if num_valid >= self.opts.init_num_valid {
+                break;
+            }
             match self.evaluate_init_pair(pair) {
                 Some(c) => {
+                    num_valid += 1;
                     if best.as_ref().is_none_or(|b| c.score > b.score) {
                         best = Some(c);
                     }
@@ -834,7 +859,8 @@ impl<'a> Run<'a> {
             }
             changed += self.complete_and_merge(seg, None);
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
-            if removed + changed < seg.num_observations() / 1000 + 1 {
+            // Another pass only when filtering and retriangulation changed more than 1 %.
+            if removed + changed < seg.num_observations() / 100 + 1 {
                 break;
             }
         }
@@ -1131,40 +1157,43 @@ impl<'a> Run<'a> {
             None => seg.points.keys().copied().collect(),
         };
         let min_angle = self.opts.filter_min_tri_angle.to_radians();
+        let max_error = self.opts.filter_max_reproj_error;
         let mut removed = 0;
+        let mut bad = Vec::new();
+        let mut centers = Vec::new();
         for pid in ids {
             let Some(pt) = seg.points.get(&pid) else {
                 continue;
             };
-            let bad: Vec<Observation> = pt
-                .track
-                .iter()
-                .copied()
-                .filter(|&o| {
-                    self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &pt.xyz)
-                        > self.opts.filter_max_reproj_error
-                })
-                .collect();
-            for o in bad {
-                removed += 1;
-                self.delete_observation(seg, pid, o);
+            bad.clear();
+            centers.clear();
+            let mut sum = 0.0;
+            for &o in &pt.track {
+                let pose = &seg.images[&o.0].cam_from_world;
+                let e = self.reproj_error(&iso(pose), o, &pt.xyz);
+                if e > max_error {
+                    bad.push(o);
+                } else {
+                    sum += e;
+                    centers.push(pose.center());
+                }
             }
-            let Some(pt) = seg.points.get(&pid) else {
-                continue;
-            };
-            let centers: Vec<Vector3<f64>> = pt
-                .track
-                .iter()
-                .map(|o| seg.images[&o.0].cam_from_world.center())
-                .collect();
-            if max_triangulation_angle(&centers, &pt.xyz) < min_angle {
+            let good = pt.track.len() - bad.len();
+            // Early exit on the first pair of rays that is wide enough (all pairs only for the
+            // points that fail).
+            let wide = good >= 2 && any_angle_at_least(&centers, &pt.xyz, min_angle);
+            if good < 2 || !wide {
                 removed += pt.track.len();
                 self.delete_point(seg, pid);
                 continue;
             }
-            let p = pt.clone();
-            let e = self.point_error(seg, &p);
-            seg.points.get_mut(&pid).expect("exists").error = e;
+            for &o in &bad {
+                removed += 1;
+                self.delete_observation(seg, pid, o);
+            }
+            if let Some(p) = seg.points.get_mut(&pid) {
+                p.error = sum / good as f64;
+            }
         }
         removed
     }
@@ -1190,7 +1219,14 @@ impl<'a> Run<'a> {
         }
         let mut image_ids: BTreeSet<u32> = var_set.clone();
         for pid in &point_ids {
+            let mut constant_obs = 0;
             for o in &seg.points[pid].track {
+                if local && !var_set.contains(&o.0) {
+                    if constant_obs >= self.opts.ba_local_max_constant_views {
+                        continue;
+                    }
+                    constant_obs += 1;
+                }
                 image_ids.insert(o.0);
             }
         }
@@ -1219,7 +1255,16 @@ impl<'a> Run<'a> {
             observations: Vec::new(),
         };
         for (k, pid) in point_list.iter().enumerate() {
+            let mut constant_obs = 0;
             for &o in &seg.points[pid].track {
+                // Local BA: long tracks contribute a few constant views, enough to hold the
+                // point; the rest only slows the solve (global BA uses every observation).
+                if local && !var_set.contains(&o.0) {
+                    if constant_obs >= self.opts.ba_local_max_constant_views {
+                        continue;
+                    }
+                    constant_obs += 1;
+                }
                 problem.observations.push(BaObservation {
                     image: image_index[&o.0],
                     point: k,

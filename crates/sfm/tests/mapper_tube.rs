@@ -92,3 +92,17 @@ fn write_tube_database() {
         .write_database(std::path::Path::new(&path))
         .unwrap();
 }
+
+/// Timing breakdown on a larger tube (`cargo test --release -p endosfm-sfm --test mapper_tube --
+/// --ignored profile --nocapture`); ENDOSFM_TUBE_FISHEYE=1 for the fisheye camera.
+#[test]
+#[ignore]
+fn profile_tube() {
+    let spec = TubeSpec {
+        num_frames: 40,
+        fisheye: std::env::var("ENDOSFM_TUBE_FISHEYE").is_ok_and(|v| v == "1"),
+        seed: 3,
+        ..Default::default()
+    };
+    check(&spec);
+}

@@ -77,6 +77,7 @@ fn main() -> Result<()> {
         "| problem | obs | solver | initial cost | final cost | iterations (succ.) | time/iter s | total s | termination |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
+    let mut breakdown = Vec::new();
     for &(ni, np) in &args.sizes {
         let spec = SyntheticSpec {
             num_images: ni,
@@ -109,6 +110,14 @@ fn main() -> Result<()> {
         opts.solver.linear_solver = LinearSolverType::SparseSchur;
         let s = global_bundle_adjustment(&mut problem, &opts)?;
         let name = format!("{ni} cams / {np} pts");
+        breakdown.push(format!(
+            "| {name} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            s.num_camera_parameters,
+            s.total_time_s,
+            s.time_evaluation_s,
+            s.time_schur_s,
+            s.time_factorization_s
+        ));
         println!(
             "| {name} | {nobs} | endosfm | {:.6e} | {:.6e} | {} ({}) | {:.4} | {:.3} | {:?} |",
             s.initial_cost,
@@ -175,6 +184,16 @@ fn main() -> Result<()> {
             s.time_per_iteration_s / f("time_per_iteration_s"),
             s.total_time_s / f("wall_time_s")
         );
+    }
+    println!();
+    println!("endosfm time breakdown (seconds, whole solve):");
+    println!();
+    println!(
+        "| problem | camera params | total | evaluation | Schur + back-substitution | Cholesky |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for line in breakdown {
+        println!("{line}");
     }
     Ok(())
 }

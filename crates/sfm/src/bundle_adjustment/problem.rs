@@ -312,6 +312,12 @@ pub struct BaSummary {
     pub num_underconstrained_points: usize,
     /// Linear solver used.
     pub linear_solver: LinearSolverType,
+    /// Seconds spent evaluating residuals, Jacobians and gradients (all iterations).
+    pub time_evaluation_s: f64,
+    /// Seconds spent in Schur elimination and back-substitution.
+    pub time_schur_s: f64,
+    /// Seconds spent factorising and solving the reduced camera system.
+    pub time_factorization_s: f64,
 }
 
 impl BaSummary {

@@ -546,6 +546,9 @@ struct Solver<'a> {
     scale_c: Vec<f64>,
     scale_p: Vec<[f64; 3]>,
     dense: Mat<f64>,
+    t_eval: f64,
+    t_schur: f64,
+    t_factor: f64,
 }
 
 impl<'a> Solver<'a> {
@@ -567,6 +570,9 @@ impl<'a> Solver<'a> {
             scale_c: vec![1.0; setup.nc],
             scale_p: vec![[1.0; 3]; setup.pts.len()],
             dense,
+            t_eval: 0.0,
+            t_schur: 0.0,
+            t_factor: 0.0,
         }
     }
 
@@ -787,6 +793,7 @@ impl<'a> Solver<'a> {
         let jint = &self.jint;
         let stride = 2 * s.nint;
         let scale_p = &self.scale_p;
+        let t_schur = Instant::now();
 
         // 1. Eliminate points chunk by chunk.
         let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = self
@@ -979,6 +986,8 @@ impl<'a> Solver<'a> {
             rhs[m] = 0.0;
         }
         // 3. Reduced camera system.
+        let t_factor = Instant::now();
+        self.t_schur += t_schur.elapsed().as_secs_f64();
         let mut dc = rhs;
         if nc > 0 {
             match &s.factor {
@@ -1014,6 +1023,8 @@ impl<'a> Solver<'a> {
                 return None;
             }
         }
+        self.t_factor += t_factor.elapsed().as_secs_f64();
+        let t_back = Instant::now();
         // 4. Back-substitute points and accumulate the model decrease −(Jδ)·r − ½|Jδ|².
         let mut dp = vec![0.0; 3 * s.n_var_pts];
         let dc_ref = &dc;
@@ -1076,6 +1087,7 @@ impl<'a> Solver<'a> {
         }
         let mut delta = dc;
         delta.extend_from_slice(&dp);
+        self.t_schur += t_back.elapsed().as_secs_f64();
         Some((delta, model))
     }
 
@@ -1208,9 +1220,15 @@ pub fn solve(
         num_camera_parameters: setup.nc - setup.masked.len(),
         num_underconstrained_points: setup.underconstrained,
         linear_solver: setup.linear_solver,
+        time_evaluation_s: 0.0,
+        time_schur_s: 0.0,
+        time_factorization_s: 0.0,
     };
     // Initial projections were checked in Setup, so linearisation succeeds.
-    let Some(mut cost) = solver.linearize(&state) else {
+    let t_eval = Instant::now();
+    let lin0 = solver.linearize(&state);
+    solver.t_eval += t_eval.elapsed().as_secs_f64();
+    let Some(mut cost) = lin0 else {
         summary.total_time_s = t0.elapsed().as_secs_f64();
         summary.termination = Termination::TooManyInvalidSteps;
         return Ok(summary);
@@ -1258,7 +1276,10 @@ pub fn solve(
             break Termination::ParameterTolerance;
         }
         let candidate = setup.apply(&state, &delta);
-        let Some(new_cost) = solver.cost(&candidate) else {
+        let t_eval = Instant::now();
+        let new_cost = solver.cost(&candidate);
+        solver.t_eval += t_eval.elapsed().as_secs_f64();
+        let Some(new_cost) = new_cost else {
             invalid += 1;
             summary.unsuccessful_steps += 1;
             if invalid > opts.max_num_consecutive_invalid_steps {
@@ -1283,7 +1304,10 @@ pub fn solve(
         if rho > opts.min_relative_decrease {
             state = candidate;
             summary.successful_steps += 1;
-            match solver.linearize(&state) {
+            let t_eval = Instant::now();
+            let lin = solver.linearize(&state);
+            solver.t_eval += t_eval.elapsed().as_secs_f64();
+            match lin {
                 Some(c) => cost = c,
                 None => {
                     // cost() accepted the point, so this only happens if a Jacobian is not finite.
@@ -1312,6 +1336,9 @@ pub fn solve(
     }
     problem.points = state.points;
     problem.cameras = state.cameras;
+    summary.time_evaluation_s = solver.t_eval;
+    summary.time_schur_s = solver.t_schur;
+    summary.time_factorization_s = solver.t_factor;
     summary.total_time_s = t0.elapsed().as_secs_f64();
     Ok(summary)
 }

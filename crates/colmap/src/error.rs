@@ -9,13 +9,10 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 /// Everything that can go wrong reading or writing COLMAP databases, models and PLY files.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// The file could not be opened, read or written.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The file could not be opened, read or written. (The I/O error is part of the message, not
+    /// a separate `source`, so the CLI prints it once.)
+    #[error("{}: {error}", path.display())]
+    Io { path: PathBuf, error: IoError },
     /// Binary data (a model file, a PLY payload or a database blob) does not parse.
     #[error("{}: {record}, byte offset {offset}: {message}", path.display())]
     Corrupt {
@@ -39,23 +36,39 @@ pub enum Error {
     #[error("{}: not a COLMAP database: {reason}", path.display())]
     NotColmapDatabase { path: PathBuf, reason: String },
     /// SQLite reported an error.
-    #[error("{}: SQLite: {source}", path.display())]
-    Sqlite {
-        path: PathBuf,
-        #[source]
-        source: rusqlite::Error,
-    },
+    #[error("{}: SQLite: {error}", path.display())]
+    Sqlite { path: PathBuf, error: SqliteError },
     /// The caller asked for something the data cannot represent (e.g. a camera whose parameter
     /// count does not match its model, an image id out of COLMAP's range, a dangling reference).
     #[error("{0}")]
     Invalid(String),
 }
 
+/// An I/O error carried in [`Error::Io`] (a wrapper so thiserror does not chain it as a source).
+#[derive(Debug)]
+pub struct IoError(pub std::io::Error);
+
+impl std::fmt::Display for IoError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+/// An SQLite error carried in [`Error::Sqlite`].
+#[derive(Debug)]
+pub struct SqliteError(pub rusqlite::Error);
+
+impl std::fmt::Display for SqliteError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
 impl Error {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         Error::Io {
             path: path.to_path_buf(),
-            source,
+            error: IoError(source),
         }
     }
     pub(crate) fn corrupt(
@@ -87,7 +100,7 @@ impl Error {
     pub(crate) fn sqlite(path: &Path, source: rusqlite::Error) -> Self {
         Error::Sqlite {
             path: path.to_path_buf(),
-            source,
+            error: SqliteError(source),
         }
     }
 }

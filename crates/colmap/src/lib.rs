@@ -22,7 +22,7 @@ pub use database::{
     image_ids_from_pair_id, pair_id, CountStats, Database, DbImage, DbStats, RigFrameState,
     SchemaInfo, SchemaLayout, Writer, MAX_NUM_IMAGES,
 };
-pub use error::{Error, Result};
+pub use error::{Error, IoError, Result, SqliteError};
 pub use features::{
     DbCamera, DescriptorType, Descriptors, Keypoints, Matches, TwoViewConfig, TwoViewGeometry,
     PIXEL_CENTER_OFFSET,

@@ -141,8 +141,8 @@ pub fn essential_five_point(x1: &[Vector3<f64>; 5], x2: &[Vector3<f64>; 5]) -> V
     for i in 0..3 {
         for j in i..3 {
             let mut q = [0.0; 10];
-            for k in 0..3 {
-                add_assign(&mut q, &mul_ll(&e[i][k], &e[j][k]), 1.0);
+            for (a, b) in e[i].iter().zip(&e[j]) {
+                add_assign(&mut q, &mul_ll(a, b), 1.0);
             }
             eet[i][j] = q;
             eet[j][i] = q;

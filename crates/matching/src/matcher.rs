@@ -212,6 +212,91 @@ fn similarity_block(rows: &[f32], b: &[f32], m: usize, n: usize, d: usize, s: &m
     }
 }
 
+/// Updates row bests (appended to `best`) and column bests from a block of similarities whose
+/// first row is row `base` of `a`. Dispatches to AVX-512 or AVX2 builds of the same loops when the
+/// CPU has them (the default x86-64 target only has SSE2), which makes the scans 2-4x faster.
+fn scan_block(
+    s: &[f32],
+    n2: usize,
+    base: u32,
+    need_second: bool,
+    cols: &mut ColumnBest,
+    best: &mut Vec<RowBest>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { scan_block_avx512(s, n2, base, need_second, cols, best) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { scan_block_avx2(s, n2, base, need_second, cols, best) };
+        }
+    }
+    scan_block_generic(s, n2, base, need_second, cols, best)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn scan_block_avx512(
+    s: &[f32],
+    n2: usize,
+    base: u32,
+    need_second: bool,
+    cols: &mut ColumnBest,
+    best: &mut Vec<RowBest>,
+) {
+    scan_block_generic(s, n2, base, need_second, cols, best)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn scan_block_avx2(
+    s: &[f32],
+    n2: usize,
+    base: u32,
+    need_second: bool,
+    cols: &mut ColumnBest,
+    best: &mut Vec<RowBest>,
+) {
+    scan_block_generic(s, n2, base, need_second, cols, best)
+}
+
+#[inline(always)]
+fn scan_block_generic(
+    s: &[f32],
+    n2: usize,
+    base: u32,
+    need_second: bool,
+    cols: &mut ColumnBest,
+    best: &mut Vec<RowBest>,
+) {
+    for (r, srow) in s.chunks_exact(n2).enumerate() {
+        let i = base + r as u32;
+        // Separate simple passes vectorise; a fused loop with branches does not.
+        let b1 = srow
+            .iter()
+            .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+        let bj = srow.iter().position(|&v| v == b1).unwrap_or(0);
+        let b2 = if need_second {
+            srow.iter().enumerate().fold(
+                f32::NEG_INFINITY,
+                |a, (j, &v)| if j != bj && v > a { v } else { a },
+            )
+        } else {
+            f32::NEG_INFINITY
+        };
+        // Rows arrive in increasing order: strict > keeps the smallest row on ties.
+        for ((cs, cr), &v) in cols.sim.iter_mut().zip(cols.row.iter_mut()).zip(srow) {
+            let better = v > *cs;
+            *cs = if better { v } else { *cs };
+            *cr = if better { i } else { *cr };
+        }
+        best.push((bj as u32, b1, b2));
+    }
+}
+
 /// Per row of `a`: (best column, best similarity, second-best similarity).
 type RowBest = (u32, f32, f32);
 
@@ -244,31 +329,7 @@ pub fn match_descriptors(
             let mut cols = ColumnBest::new(n2);
             let mut best = Vec::with_capacity(m);
             let base = (block * BLOCK_ROWS) as u32;
-            for (r, srow) in s.chunks_exact(n2).enumerate() {
-                let i = base + r as u32;
-                // Separate simple passes vectorise; the fused loop with branches did not.
-                let b1 = srow
-                    .iter()
-                    .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
-                let bj = srow.iter().position(|&v| v == b1).unwrap_or(0);
-                let b2 = if need_second {
-                    srow.iter()
-                        .enumerate()
-                        .fold(
-                            f32::NEG_INFINITY,
-                            |a, (j, &v)| if j != bj && v > a { v } else { a },
-                        )
-                } else {
-                    f32::NEG_INFINITY
-                };
-                // Rows arrive in increasing order: strict > keeps the smallest row on ties.
-                for ((cs, cr), &v) in cols.sim.iter_mut().zip(cols.row.iter_mut()).zip(srow) {
-                    let better = v > *cs;
-                    *cs = if better { v } else { *cs };
-                    *cr = if better { i } else { *cr };
-                }
-                best.push((bj as u32, b1, b2));
-            }
+            scan_block(&s, n2, base, need_second, &mut cols, &mut best);
             (block, best, cols)
         })
         .collect();

@@ -32,8 +32,9 @@ pub struct SelectionOptions {
     pub max_mean: f64,
     /// Over-exposed when more than this fraction of valid pixels is saturated (>= 250).
     pub max_saturated_fraction: f64,
-    /// Too little motion when the mean absolute difference (gray levels) of 8x8-block thumbnails
-    /// against the last kept frame is below this (0 disables).
+    /// Too little motion when the mean absolute difference (gray levels) of block-averaged
+    /// thumbnails (blocks of longest side / 80 pixels, 2 to 8) against the last kept frame is
+    /// below this (0 disables).
     pub min_motion: f64,
     /// Keep a frame anyway after this many consecutive "too little motion" drops (0 = never), so
     /// that slow stretches still get a frame now and then.
@@ -216,7 +217,10 @@ impl FrameSelector {
             d.dropped = Some(DropReason::Blurred);
             return d;
         }
-        let thumb = thumbnail01(gray, mask.map(|m| m.valid01.as_slice()), 8);
+        // Cells of about 1/80 of the frame: coarse enough to average out noise, fine enough
+        // that a pixel of motion at small sizes still shows.
+        let cell = (gray.width().max(gray.height()) as usize / 80).clamp(2, 8);
+        let thumb = thumbnail01(gray, mask.map(|m| m.valid01.as_slice()), cell);
         if let Some(last) = &self.last_kept {
             d.motion = thumb.mean_abs_diff(last);
             let forced = o.max_static_run > 0 && self.static_run >= o.max_static_run;

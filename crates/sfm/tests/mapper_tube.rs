@@ -106,3 +106,37 @@ fn profile_tube() {
     };
     check(&spec);
 }
+
+/// A video whose frames 1..=14 and 15..=30 share no verified match (e.g. a blurred stretch):
+/// two segments, each complete and accurate. With a minimum model size above 16, only none
+/// would remain, and the run says why.
+#[test]
+fn broken_sequence_gives_two_segments() {
+    let spec = TubeSpec {
+        num_frames: 30,
+        num_points: 4000,
+        seed: 9,
+        ..Default::default()
+    };
+    let mut problem = generate(&spec);
+    problem.matches.retain(|&(a, b), _| (a <= 14) == (b <= 14));
+    let input = problem.to_input();
+    let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    let sizes: Vec<usize> = out.segments.iter().map(|s| s.images.len()).collect();
+    assert_eq!(sizes, vec![16, 14]);
+    assert_eq!(out.summaries[1].first_image, "frame_000001.png");
+    assert_eq!(out.summaries[1].last_image, "frame_000014.png");
+    for seg in &out.segments {
+        let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+        assert!(rot < 0.5 && ate < 0.01 * path, "rot {rot} ate {ate} path {path}");
+    }
+    let out = IncrementalMapper::new(MapperOptions {
+        min_model_size: 17,
+        init_max_trials: 3,
+        ..Default::default()
+    })
+    .run(&input, &NoProgress);
+    assert!(out.segments.is_empty());
+    assert_eq!(out.empty_reason, Some(EmptyReason::AllSegmentsTooSmall));
+    assert!(out.stats.num_dropped_segments >= 2);
+}

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use endosfm_features::pipeline::{extract_to_database, ExtractJob};
-use endosfm_features::{resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL};
+use endosfm_features::{
+    resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL,
+};
 use endosfm_video::{parse_time, CropRect, DecodeOptions};
 
 use crate::GlobalArgs;
@@ -90,7 +92,9 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     };
     if let Some(g) = args.max_gray {
         if !(0.0..=1.0).contains(&g) {
-            return Err(crate::commands::UsageError(format!("--max-gray {g} is outside 0..1")).into());
+            return Err(
+                crate::commands::UsageError(format!("--max-gray {g} is outside 0..1")).into(),
+            );
         }
     }
     let job = ExtractJob {
@@ -100,7 +104,11 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         camera_model: Some(args.camera.clone()),
         camera_params: args.camera_params.clone(),
         mask: args.mask.clone(),
-        max_gray: if args.drop_specular { Some(endosfm_features::SPECULAR_THRESHOLD) } else { args.max_gray },
+        max_gray: if args.drop_specular {
+            Some(endosfm_features::SPECULAR_THRESHOLD)
+        } else {
+            args.max_gray
+        },
         model,
         extractor: ExtractorOptions {
             session: SessionOptions {
@@ -127,7 +135,11 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let summary = extract_to_database(&job, Some(&mut on_progress))
         .with_context(|| format!("extracting features from {}", args.input.display()))?;
     bar.finish_and_clear();
-    let per_frame = if summary.extracted > 0 { summary.keypoints as f64 / summary.extracted as f64 } else { 0.0 };
+    let per_frame = if summary.extracted > 0 {
+        summary.keypoints as f64 / summary.extracted as f64
+    } else {
+        0.0
+    };
     tracing::info!(
         "{} frames: {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
         summary.frames,

@@ -9,7 +9,9 @@ use endosfm_features::{resolve_model, Architecture};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm model list\n  endosfm model info xfeat\n  endosfm model import superpoint_v1.pth --arch superpoint --out ~/.local/share/endosfm/models/superpoint.onnx\n  endosfm model import superPointNet_170000_checkpoint.pth.tar --arch superpoint --out e-superpoint.onnx")]
+#[command(
+    after_help = "Examples:\n  endosfm model list\n  endosfm model info xfeat\n  endosfm model import superpoint_v1.pth --arch superpoint --out ~/.local/share/endosfm/models/superpoint.onnx\n  endosfm model import superPointNet_170000_checkpoint.pth.tar --arch superpoint --out e-superpoint.onnx"
+)]
 pub struct Args {
     #[command(subcommand)]
     pub command: ModelCommand,
@@ -51,13 +53,22 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
                             "not installed (bring your own weights: endosfm model import)".into()
                         }
                     });
-                println!("{:<14} {:<11} {}", m.name, m.architecture.name(), m.description);
+                println!(
+                    "{:<14} {:<11} {}",
+                    m.name,
+                    m.architecture.name(),
+                    m.description
+                );
                 println!("{:<14} file:    {file}", "");
                 println!("{:<14} licence: {}", "", m.licence);
             }
             println!(
                 "\nsearched: {}",
-                model_dirs().iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+                model_dirs()
+                    .iter()
+                    .map(|d| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
             Ok(())
         }
@@ -72,7 +83,12 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
                 println!("licence:      {}", i.licence);
                 println!("origin:       {}", i.origin);
             }
-            println!("opset:        {}", io.opset.map(|o| o.to_string()).unwrap_or_else(|| "?".into()));
+            println!(
+                "opset:        {}",
+                io.opset
+                    .map(|o| o.to_string())
+                    .unwrap_or_else(|| "?".into())
+            );
             println!("inputs:       {}", io.inputs.join(", "));
             println!("outputs:      {}", io.outputs.join(", "));
             for (k, v) in &io.metadata {
@@ -80,7 +96,11 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Import { checkpoint, arch, out } => {
+        ModelCommand::Import {
+            checkpoint,
+            arch,
+            out,
+        } => {
             match arch {
                 Architecture::SuperPoint => {
                     let layout = endosfm_features::import::import_superpoint(&checkpoint, &out)?;

@@ -69,8 +69,17 @@ enum Val {
     List(Vec<Val>),
     Dict(Vec<(Val, Val)>),
     Global(String, String),
-    Storage { dtype: String, key: String },
-    Tensor { dtype: String, key: String, offset: usize, size: Vec<usize>, stride: Vec<usize> },
+    Storage {
+        dtype: String,
+        key: String,
+    },
+    Tensor {
+        dtype: String,
+        key: String,
+        offset: usize,
+        size: Vec<usize>,
+        stride: Vec<usize>,
+    },
     Object(Box<Val>, Box<Val>),
     Mark,
 }
@@ -86,7 +95,12 @@ type PResult<T> = Result<T, (String, usize)>;
 
 impl<'a> Unpickler<'a> {
     fn new(b: &'a [u8]) -> Self {
-        Unpickler { b, pos: 0, stack: Vec::new(), memo: HashMap::new() }
+        Unpickler {
+            b,
+            pos: 0,
+            stack: Vec::new(),
+            memo: HashMap::new(),
+        }
     }
 
     fn take(&mut self, n: usize) -> PResult<&'a [u8]> {
@@ -117,7 +131,9 @@ impl<'a> Unpickler<'a> {
     }
 
     fn pop(&mut self) -> PResult<Val> {
-        self.stack.pop().ok_or_else(|| ("pickle stack underflow".to_string(), self.pos))
+        self.stack
+            .pop()
+            .ok_or_else(|| ("pickle stack underflow".to_string(), self.pos))
     }
 
     fn pop_mark(&mut self) -> PResult<Vec<Val>> {
@@ -133,7 +149,9 @@ impl<'a> Unpickler<'a> {
 
     fn top_mut(&mut self) -> PResult<&mut Val> {
         let pos = self.pos;
-        self.stack.last_mut().ok_or_else(|| ("pickle stack underflow".to_string(), pos))
+        self.stack
+            .last_mut()
+            .ok_or_else(|| ("pickle stack underflow".to_string(), pos))
     }
 
     fn str_val(&mut self, n: usize) -> PResult<Val> {
@@ -144,14 +162,19 @@ impl<'a> Unpickler<'a> {
     fn persistent(&self, pid: Val) -> PResult<Val> {
         // ('storage', storage_type, key, location, numel[, view_metadata])
         if let Val::Tuple(t) = &pid {
-            if let (Some(Val::Str(tag)), Some(Val::Global(_, ty)), Some(key)) = (t.first(), t.get(1), t.get(2)) {
+            if let (Some(Val::Str(tag)), Some(Val::Global(_, ty)), Some(key)) =
+                (t.first(), t.get(1), t.get(2))
+            {
                 if tag == "storage" {
                     let key = match key {
                         Val::Str(s) => s.clone(),
                         Val::Int(i) => i.to_string(),
                         _ => return Err(("storage key is not a string".into(), self.pos)),
                     };
-                    return Ok(Val::Storage { dtype: ty.clone(), key });
+                    return Ok(Val::Storage {
+                        dtype: ty.clone(),
+                        key,
+                    });
                 }
             }
         }
@@ -163,7 +186,13 @@ impl<'a> Unpickler<'a> {
             match v {
                 Val::Tuple(t) | Val::List(t) => t
                     .iter()
-                    .map(|x| if let Val::Int(i) = x { usize::try_from(*i).ok() } else { None })
+                    .map(|x| {
+                        if let Val::Int(i) = x {
+                            usize::try_from(*i).ok()
+                        } else {
+                            None
+                        }
+                    })
                     .collect(),
                 _ => None,
             }
@@ -173,9 +202,17 @@ impl<'a> Unpickler<'a> {
                 ("collections", "OrderedDict") => return Ok(Val::Dict(Vec::new())),
                 ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
                     if let Val::Tuple(a) = &args {
-                        if let (Some(Val::Storage { dtype, key }), Some(Val::Int(off)), Some(size), Some(stride)) =
-                            (a.first(), a.get(1), a.get(2).and_then(ints), a.get(3).and_then(ints))
-                        {
+                        if let (
+                            Some(Val::Storage { dtype, key }),
+                            Some(Val::Int(off)),
+                            Some(size),
+                            Some(stride),
+                        ) = (
+                            a.first(),
+                            a.get(1),
+                            a.get(2).and_then(ints),
+                            a.get(3).and_then(ints),
+                        ) {
                             return Ok(Val::Tensor {
                                 dtype: dtype.clone(),
                                 key: key.clone(),
@@ -187,7 +224,8 @@ impl<'a> Unpickler<'a> {
                     }
                     return Err(("malformed _rebuild_tensor_v2 arguments".into(), self.pos));
                 }
-                ("torch._utils", "_rebuild_parameter") | ("torch._utils", "_rebuild_parameter_with_state") => {
+                ("torch._utils", "_rebuild_parameter")
+                | ("torch._utils", "_rebuild_parameter_with_state") => {
                     if let Val::Tuple(a) = &args {
                         if let Some(t @ Val::Tensor { .. }) = a.first() {
                             return Ok(t.clone());
@@ -227,7 +265,8 @@ impl<'a> Unpickler<'a> {
                 }
                 b'M' => {
                     let s = self.take(2)?;
-                    self.stack.push(Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64));
+                    self.stack
+                        .push(Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64));
                 }
                 0x8a => {
                     let n = self.take(1)?[0] as usize;
@@ -299,8 +338,16 @@ impl<'a> Unpickler<'a> {
                     self.memo.insert(k, v);
                 }
                 b'h' | b'j' => {
-                    let k = if op == b'h' { self.take(1)?[0] as u64 } else { self.u32le()? as u64 };
-                    let v = self.memo.get(&k).cloned().ok_or_else(|| (format!("memo key {k} missing"), self.pos))?;
+                    let k = if op == b'h' {
+                        self.take(1)?[0] as u64
+                    } else {
+                        self.u32le()? as u64
+                    };
+                    let v = self
+                        .memo
+                        .get(&k)
+                        .cloned()
+                        .ok_or_else(|| (format!("memo key {k} missing"), self.pos))?;
                     self.stack.push(v);
                 }
                 b'c' => {
@@ -360,9 +407,8 @@ impl<'a> Unpickler<'a> {
                 b's' => {
                     let v = self.pop()?;
                     let k = self.pop()?;
-                    match self.top_mut()? {
-                        Val::Dict(d) => d.push((k, v)),
-                        _ => {}
+                    if let Val::Dict(d) = self.top_mut()? {
+                        d.push((k, v));
                     }
                 }
                 b'u' => {
@@ -400,7 +446,12 @@ impl<'a> Unpickler<'a> {
                     }
                 }
                 b'.' => return self.pop(),
-                _ => return Err((format!("unsupported pickle opcode 0x{op:02x}"), self.pos - 1)),
+                _ => {
+                    return Err((
+                        format!("unsupported pickle opcode 0x{op:02x}"),
+                        self.pos - 1,
+                    ))
+                }
             }
         }
     }
@@ -408,23 +459,39 @@ impl<'a> Unpickler<'a> {
 
 /// Entries of a zip archive that are stored uncompressed (as torch.save writes them).
 fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usize)> {
-    let u16at = |i: usize| -> Option<usize> { b.get(i..i + 2).map(|s| u16::from_le_bytes([s[0], s[1]]) as usize) };
-    let u32at = |i: usize| -> Option<usize> { b.get(i..i + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize) };
+    let u16at = |i: usize| -> Option<usize> {
+        b.get(i..i + 2)
+            .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
+    };
+    let u32at = |i: usize| -> Option<usize> {
+        b.get(i..i + 4)
+            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+    };
     let eocd = (0..b.len().saturating_sub(21))
         .rev()
         .take(70_000)
         .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])
-        .ok_or_else(|| ("zip end-of-central-directory record not found".to_string(), b.len()))?;
+        .ok_or_else(|| {
+            (
+                "zip end-of-central-directory record not found".to_string(),
+                b.len(),
+            )
+        })?;
     let mut n = u16at(eocd + 10).unwrap_or(0);
     let mut cd = u32at(eocd + 16).unwrap_or(0);
     // ZIP64: torch writes it for large files; the counts are then in the ZIP64 record.
     if n == 0xffff || cd == 0xffff_ffff {
-        let loc = eocd.checked_sub(20).filter(|&l| b[l..l + 4] == [0x50, 0x4b, 0x06, 0x07]);
+        let loc = eocd
+            .checked_sub(20)
+            .filter(|&l| b[l..l + 4] == [0x50, 0x4b, 0x06, 0x07]);
         let rec = loc
             .and_then(|l| b.get(l + 8..l + 16))
             .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize)
             .ok_or_else(|| ("zip64 locator missing".to_string(), eocd))?;
-        let r64 = |i: usize| b.get(rec + i..rec + i + 8).map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize);
+        let r64 = |i: usize| {
+            b.get(rec + i..rec + i + 8)
+                .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize)
+        };
         n = r64(32).ok_or_else(|| ("zip64 record truncated".to_string(), rec))?;
         cd = r64(48).ok_or_else(|| ("zip64 record truncated".to_string(), rec))?;
     }
@@ -442,7 +509,8 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usi
         let xlen = u16at(p + 30).ok_or_else(bad)?;
         let clen = u16at(p + 32).ok_or_else(bad)?;
         let mut local = u32at(p + 42).ok_or_else(bad)?;
-        let name = String::from_utf8_lossy(b.get(p + 46..p + 46 + nlen).ok_or_else(bad)?).into_owned();
+        let name =
+            String::from_utf8_lossy(b.get(p + 46..p + 46 + nlen).ok_or_else(bad)?).into_owned();
         // ZIP64 extra field (id 1): 8-byte sizes / offset replace the 0xffffffff markers, in order.
         let extra = b.get(p + 46 + nlen..p + 46 + nlen + xlen).ok_or_else(bad)?;
         let mut e = 0;
@@ -452,7 +520,9 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usi
             if id == 1 {
                 let mut q = e + 4;
                 let mut next = || {
-                    let v = extra.get(q..q + 8).map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize);
+                    let v = extra
+                        .get(q..q + 8)
+                        .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize);
                     q += 8;
                     v
                 };
@@ -471,11 +541,16 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usi
         if method != 0 {
             return Err((format!("zip entry '{name}' is compressed (method {method}); torch.save stores entries uncompressed"), p));
         }
-        let lh_n = u16at(local + 26).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
-        let lh_x = u16at(local + 28).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
+        let lh_n =
+            u16at(local + 26).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
+        let lh_x =
+            u16at(local + 28).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
         let start = local + 30 + lh_n + lh_x;
         if start + csize > b.len() {
-            return Err((format!("zip entry '{name}' runs past the end of the file"), start));
+            return Err((
+                format!("zip entry '{name}' runs past the end of the file"),
+                start,
+            ));
         }
         out.insert(name, (start, csize));
         p += 46 + nlen + xlen + clen;
@@ -501,10 +576,20 @@ fn f16_to_f32(h: u16) -> f32 {
     let m = (h & 0x3ff) as f32;
     let v = match e {
         0 => m * 2f32.powi(-24),
-        31 => if m == 0.0 { f32::INFINITY } else { f32::NAN },
+        31 => {
+            if m == 0.0 {
+                f32::INFINITY
+            } else {
+                f32::NAN
+            }
+        }
         _ => (1.0 + m / 1024.0) * 2f32.powi(e - 15),
     };
-    if s == 1 { -v } else { v }
+    if s == 1 {
+        -v
+    } else {
+        v
+    }
 }
 
 fn decode_elem(dtype: &str, s: &[u8]) -> f32 {
@@ -525,8 +610,15 @@ fn decode_elem(dtype: &str, s: &[u8]) -> f32 {
 /// prefix (DataParallel) is removed.
 pub fn read_state_dict(path: &Path) -> Result<Vec<(String, TorchTensor)>, ImportError> {
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|cause| ImportError::Io { path: p.clone(), cause })?;
-    let fmt = |(what, offset): (String, usize)| ImportError::Format { path: p.clone(), what, offset };
+    let bytes = std::fs::read(path).map_err(|cause| ImportError::Io {
+        path: p.clone(),
+        cause,
+    })?;
+    let fmt = |(what, offset): (String, usize)| ImportError::Format {
+        path: p.clone(),
+        what,
+        offset,
+    };
     let is_zip = bytes.starts_with(b"PK\x03\x04");
     let (root, storages): (Val, HashMap<String, (usize, usize)>) = if is_zip {
         let entries = zip_entries(&bytes).map_err(fmt)?;
@@ -535,10 +627,15 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, TorchTensor)>, Import
             .find(|(k, _)| k.ends_with("/data.pkl") || k.as_str() == "data.pkl")
             .ok_or_else(|| fmt(("no data.pkl in the archive".into(), 0)))?;
         let prefix = pkl_name.trim_end_matches("data.pkl").to_string();
-        let root = Unpickler::new(&bytes[s..s + n]).run().map_err(|(w, o)| fmt((w, s + o)))?;
+        let root = Unpickler::new(&bytes[s..s + n])
+            .run()
+            .map_err(|(w, o)| fmt((w, s + o)))?;
         let st = entries
             .iter()
-            .filter_map(|(k, v)| k.strip_prefix(&format!("{prefix}data/")).map(|key| (key.to_string(), *v)))
+            .filter_map(|(k, v)| {
+                k.strip_prefix(&format!("{prefix}data/"))
+                    .map(|key| (key.to_string(), *v))
+            })
             .collect();
         (root, st)
     } else {
@@ -546,7 +643,9 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, TorchTensor)>, Import
         let mut pos = 0;
         let mut next = |what: &str| -> Result<Val, ImportError> {
             let mut u = Unpickler::new(&bytes[pos..]);
-            let v = u.run().map_err(|(w, o)| fmt((format!("{what}: {w}"), pos + o)))?;
+            let v = u
+                .run()
+                .map_err(|(w, o)| fmt((format!("{what}: {w}"), pos + o)))?;
             pos += u.pos;
             Ok(v)
         };
@@ -575,10 +674,16 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, TorchTensor)>, Import
                 .get(pos..pos + 8)
                 .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize)
                 .ok_or_else(|| fmt((format!("storage '{key}' header truncated"), pos)))?;
-            let es = sizes.get(&key).and_then(|d: &String| elem_size(d)).unwrap_or(4);
+            let es = sizes
+                .get(&key)
+                .and_then(|d: &String| elem_size(d))
+                .unwrap_or(4);
             let len = n * es;
             if pos + 8 + len > bytes.len() {
-                return Err(fmt((format!("storage '{key}' ({n} elements) runs past the end of the file"), pos)));
+                return Err(fmt((
+                    format!("storage '{key}' ({n} elements) runs past the end of the file"),
+                    pos,
+                )));
             }
             st.insert(key, (pos + 8, len));
             pos += 8 + len;
@@ -591,7 +696,19 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, TorchTensor)>, Import
     })?;
     let mut out = Vec::new();
     for (k, v) in dict {
-        let (Val::Str(name), Val::Tensor { dtype, key, offset, size, stride }) = (k, v) else { continue };
+        let (
+            Val::Str(name),
+            Val::Tensor {
+                dtype,
+                key,
+                offset,
+                size,
+                stride,
+            },
+        ) = (k, v)
+        else {
+            continue;
+        };
         let es = elem_size(&dtype).ok_or_else(|| ImportError::Tensors {
             path: p.clone(),
             detail: format!("tensor '{name}' has unsupported storage type {dtype}"),
@@ -648,13 +765,13 @@ fn collect_storage_types(v: &Val, out: &mut HashMap<String, String>) {
 fn pick_state_dict(root: Val) -> Option<Vec<(Val, Val)>> {
     let Val::Dict(d) = root else { return None };
     for key in ["model_state_dict", "state_dict", "model"] {
-        if let Some((_, v)) = d.iter().find(|(k, _)| *k == Val::Str(key.into())) {
-            if let Val::Dict(inner) = v {
-                return Some(inner.clone());
-            }
+        if let Some((_, Val::Dict(inner))) = d.iter().find(|(k, _)| *k == Val::Str(key.into())) {
+            return Some(inner.clone());
         }
     }
-    d.iter().any(|(_, v)| matches!(v, Val::Tensor { .. })).then_some(d)
+    d.iter()
+        .any(|(_, v)| matches!(v, Val::Tensor { .. }))
+        .then_some(d)
 }
 
 /// Which SuperPoint checkpoint layout the tensors follow.
@@ -710,7 +827,10 @@ pub fn superpoint_convs(
         if t.shape != shape {
             return Err(ImportError::Tensors {
                 path: path.into(),
-                detail: format!("tensor '{name}' has shape {:?}, expected {shape:?}", t.shape),
+                detail: format!(
+                    "tensor '{name}' has shape {:?}, expected {shape:?}",
+                    t.shape
+                ),
             });
         }
         Ok(t)
@@ -733,23 +853,38 @@ pub fn superpoint_convs(
             let beta = get(&format!("{bn}.bias"), &[o])?;
             let mean = get(&format!("{bn}.running_mean"), &[o])?;
             let var = get(&format!("{bn}.running_var"), &[o])?;
-            for s in ["weight", "bias", "running_mean", "running_var", "num_batches_tracked"] {
+            for s in [
+                "weight",
+                "bias",
+                "running_mean",
+                "running_var",
+                "num_batches_tracked",
+            ] {
                 used.insert(format!("{bn}.{s}"));
             }
             let per = i * k * k;
             for c in 0..o {
                 let scale = g.data[c] / (var.data[c] + 1e-5).sqrt();
-                weight[c * per..(c + 1) * per].iter_mut().for_each(|v| *v *= scale);
+                weight[c * per..(c + 1) * per]
+                    .iter_mut()
+                    .for_each(|v| *v *= scale);
                 bias[c] = (bias[c] - mean.data[c]) * scale + beta.data[c];
             }
         }
         out.push(ConvParams { weight, bias });
     }
-    let unexpected: Vec<&str> = tensors.iter().map(|(k, _)| k.as_str()).filter(|k| !used.contains(*k)).collect();
+    let unexpected: Vec<&str> = tensors
+        .iter()
+        .map(|(k, _)| k.as_str())
+        .filter(|k| !used.contains(*k))
+        .collect();
     if !unexpected.is_empty() {
         return Err(ImportError::Tensors {
             path: path.into(),
-            detail: format!("unexpected tensors for a SuperPoint checkpoint: {}", unexpected.join(", ")),
+            detail: format!(
+                "unexpected tensors for a SuperPoint checkpoint: {}",
+                unexpected.join(", ")
+            ),
         });
     }
     Ok((layout, out))
@@ -760,10 +895,23 @@ pub fn import_superpoint(checkpoint: &Path, out: &Path) -> Result<SuperPointLayo
     let p = checkpoint.display().to_string();
     let tensors = read_state_dict(checkpoint)?;
     let (layout, convs) = superpoint_convs(&tensors, &p)?;
-    let origin = format!("endosfm model import {} ({layout:?} layout)", checkpoint.display());
-    let bytes = superpoint_graph(&convs, "endosfm model import", &[("endosfm.arch", "superpoint"), ("endosfm.origin", &origin)])
-        .map_err(|detail| ImportError::Tensors { path: p.clone(), detail })?;
-    std::fs::write(out, bytes).map_err(|cause| ImportError::Io { path: out.display().to_string(), cause })?;
+    let origin = format!(
+        "endosfm model import {} ({layout:?} layout)",
+        checkpoint.display()
+    );
+    let bytes = superpoint_graph(
+        &convs,
+        "endosfm model import",
+        &[("endosfm.arch", "superpoint"), ("endosfm.origin", &origin)],
+    )
+    .map_err(|detail| ImportError::Tensors {
+        path: p.clone(),
+        detail,
+    })?;
+    std::fs::write(out, bytes).map_err(|cause| ImportError::Io {
+        path: out.display().to_string(),
+        cause,
+    })?;
     Ok(layout)
 }
 
@@ -810,8 +958,17 @@ mod tests {
         let d = pick_state_dict(root).unwrap();
         assert_eq!(d.len(), 2);
         match &d[0].1 {
-            Val::Tensor { dtype, key, offset, size, stride } => {
-                assert_eq!((dtype.as_str(), key.as_str(), *offset), ("FloatStorage", "0", 0));
+            Val::Tensor {
+                dtype,
+                key,
+                offset,
+                size,
+                stride,
+            } => {
+                assert_eq!(
+                    (dtype.as_str(), key.as_str(), *offset),
+                    ("FloatStorage", "0", 0)
+                );
                 assert_eq!((size.clone(), stride.clone()), (vec![3, 2], vec![1, 3]));
             }
             other => panic!("{other:?}"),

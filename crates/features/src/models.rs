@@ -73,7 +73,10 @@ pub fn model_dirs() -> Vec<PathBuf> {
     if let Some(d) = std::env::var_os("ENDOSFM_MODEL_DIR").filter(|d| !d.is_empty()) {
         dirs.push(PathBuf::from(d));
     }
-    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
         for anc in exe_dir.ancestors() {
             dirs.push(anc.join("models"));
         }
@@ -86,12 +89,17 @@ pub fn model_dirs() -> Vec<PathBuf> {
 
 /// Looks a name up among [`KNOWN_MODELS`].
 pub fn known_model(name: &str) -> Option<&'static ModelInfo> {
-    KNOWN_MODELS.iter().find(|m| m.name.eq_ignore_ascii_case(name))
+    KNOWN_MODELS
+        .iter()
+        .find(|m| m.name.eq_ignore_ascii_case(name))
 }
 
 /// The first existing `file_name` in [`model_dirs`].
 pub fn find_model_file(file_name: &str) -> Option<PathBuf> {
-    model_dirs().into_iter().map(|d| d.join(file_name)).find(|p| p.is_file())
+    model_dirs()
+        .into_iter()
+        .map(|d| d.join(file_name))
+        .find(|p| p.is_file())
 }
 
 /// A model resolved to a file and an architecture.
@@ -107,14 +115,22 @@ pub struct ResolvedModel {
 
 /// Resolves `--model NAME|FILE`. A file's architecture comes from `arch` when given, else from
 /// its output names (read from the ONNX protobuf, no runtime needed).
-pub fn resolve_model(spec: &str, arch: Option<Architecture>) -> Result<ResolvedModel, FeatureError> {
-    let looks_like_path = spec.contains('/') || spec.ends_with(".onnx") || Path::new(spec).is_file();
+pub fn resolve_model(
+    spec: &str,
+    arch: Option<Architecture>,
+) -> Result<ResolvedModel, FeatureError> {
+    let looks_like_path =
+        spec.contains('/') || spec.ends_with(".onnx") || Path::new(spec).is_file();
     if !looks_like_path {
         let info = known_model(spec).ok_or_else(|| FeatureError::Model {
             name: spec.to_string(),
             detail: format!(
                 "unknown model name (known: {}); pass a path to an .onnx file instead",
-                KNOWN_MODELS.iter().map(|m| m.name).collect::<Vec<_>>().join(", ")
+                KNOWN_MODELS
+                    .iter()
+                    .map(|m| m.name)
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
         })?;
         let path = find_model_file(info.file_name).ok_or_else(|| FeatureError::Model {
@@ -186,15 +202,29 @@ mod tests {
 
     #[test]
     fn names_and_detection() {
-        assert_eq!(known_model("XFeat").unwrap().architecture, Architecture::XFeat);
+        assert_eq!(
+            known_model("XFeat").unwrap().architecture,
+            Architecture::XFeat
+        );
         assert!(known_model("sift").is_none());
         let e = resolve_model("nosuchmodel", None).unwrap_err().to_string();
-        assert!(e.contains("unknown model name") && e.contains("xfeat"), "{e}");
-        let e = resolve_model("/nonexistent/m.onnx", None).unwrap_err().to_string();
+        assert!(
+            e.contains("unknown model name") && e.contains("xfeat"),
+            "{e}"
+        );
+        let e = resolve_model("/nonexistent/m.onnx", None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("no such file"), "{e}");
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-        assert_eq!(detect_architecture(&s(&["semi", "desc"])), Some(Architecture::SuperPoint));
-        assert_eq!(detect_architecture(&s(&["heatmap", "feats", "keypoints"])), Some(Architecture::XFeat));
+        assert_eq!(
+            detect_architecture(&s(&["semi", "desc"])),
+            Some(Architecture::SuperPoint)
+        );
+        assert_eq!(
+            detect_architecture(&s(&["heatmap", "feats", "keypoints"])),
+            Some(Architecture::XFeat)
+        );
         assert_eq!(detect_architecture(&s(&["out"])), None);
     }
 }

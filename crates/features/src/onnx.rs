@@ -76,13 +76,22 @@ pub struct Graph {
 
 impl Graph {
     /// Adds a node; returns its first output name.
-    pub fn node(&mut self, op: &str, inputs: &[&str], output: &str, attributes: Vec<(&str, AttrValue)>) -> String {
+    pub fn node(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        output: &str,
+        attributes: Vec<(&str, AttrValue)>,
+    ) -> String {
         self.nodes.push(Node {
             op_type: op.to_string(),
             name: format!("{op}_{}", self.nodes.len()),
             inputs: inputs.iter().map(|s| s.to_string()).collect(),
             outputs: vec![output.to_string()],
-            attributes: attributes.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+            attributes: attributes
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
         });
         output.to_string()
     }
@@ -304,7 +313,10 @@ impl<'a> Reader<'a> {
             1 | 5 => {
                 let n = if wire == 1 { 8 } else { 4 };
                 if self.pos + n > self.end {
-                    return Err((format!("truncated fixed field {field} in {what}"), self.base + self.pos));
+                    return Err((
+                        format!("truncated fixed field {field} in {what}"),
+                        self.base + self.pos,
+                    ));
                 }
                 self.pos += n;
                 Field::Other
@@ -313,7 +325,10 @@ impl<'a> Reader<'a> {
                 let len = self.varint(what)? as usize;
                 if len > self.end - self.pos {
                     return Err((
-                        format!("field {field} of {what} claims {len} bytes, only {} remain", self.end - self.pos),
+                        format!(
+                            "field {field} of {what} claims {len} bytes, only {} remain",
+                            self.end - self.pos
+                        ),
                         self.base + self.pos,
                     ));
                 }
@@ -321,14 +336,24 @@ impl<'a> Reader<'a> {
                 self.pos += len;
                 Field::Bytes(&self.buf[start..start + len], self.base + start)
             }
-            _ => return Err((format!("unsupported wire type {wire} for field {field} in {what}"), self.base + self.pos)),
+            _ => {
+                return Err((
+                    format!("unsupported wire type {wire} for field {field} in {what}"),
+                    self.base + self.pos,
+                ))
+            }
         };
         Ok(Some((field, f)))
     }
 }
 
 fn reader(buf: &[u8], base: usize) -> Reader<'_> {
-    Reader { buf, pos: 0, end: buf.len(), base }
+    Reader {
+        buf,
+        pos: 0,
+        end: buf.len(),
+        base,
+    }
 }
 
 fn string_field(bytes: &[u8], off: usize, what: &str) -> Result<String, (String, usize)> {
@@ -359,7 +384,9 @@ pub fn parse_graph_io(bytes: &[u8]) -> Result<GraphIo, (String, usize)> {
                 let (mut domain, mut version) = (String::new(), None);
                 while let Some((f, v)) = o.next("OperatorSetIdProto")? {
                     match (f, v) {
-                        (1, Field::Bytes(b, off)) => domain = string_field(b, off, "opset_import.domain")?,
+                        (1, Field::Bytes(b, off)) => {
+                            domain = string_field(b, off, "opset_import.domain")?
+                        }
                         (2, Field::Varint(x)) => version = Some(x as i64),
                         _ => {}
                     }
@@ -383,7 +410,8 @@ pub fn parse_graph_io(bytes: &[u8]) -> Result<GraphIo, (String, usize)> {
             _ => {}
         }
     }
-    let (g, goff) = graph.ok_or_else(|| ("no ModelProto.graph (field 7)".to_string(), bytes.len()))?;
+    let (g, goff) =
+        graph.ok_or_else(|| ("no ModelProto.graph (field 7)".to_string(), bytes.len()))?;
     let mut r = reader(g, goff);
     let mut inits = Vec::new();
     let mut inputs = Vec::new();
@@ -431,14 +459,16 @@ mod tests {
             name: "t".into(),
             ..Default::default()
         };
-        g.inputs.push(("x".into(), vec![Dim::Fixed(1), Dim::Named("n".into())]));
+        g.inputs
+            .push(("x".into(), vec![Dim::Fixed(1), Dim::Named("n".into())]));
         g.initializers.push(Initializer {
             name: "w".into(),
             dims: vec![1],
             data: vec![2.0],
         });
         g.node("Mul", &["x", "w"], "y", vec![]);
-        g.outputs.push(("y".into(), vec![Dim::Fixed(1), Dim::Named("n".into())]));
+        g.outputs
+            .push(("y".into(), vec![Dim::Fixed(1), Dim::Named("n".into())]));
         g
     }
 
@@ -449,7 +479,10 @@ mod tests {
         assert_eq!(io.inputs, vec!["x".to_string()]);
         assert_eq!(io.outputs, vec!["y".to_string()]);
         assert_eq!(io.opset, Some(17));
-        assert_eq!(io.metadata, vec![("endosfm.arch".to_string(), "x".to_string())]);
+        assert_eq!(
+            io.metadata,
+            vec![("endosfm.arch".to_string(), "x".to_string())]
+        );
     }
 
     #[test]
@@ -457,7 +490,10 @@ mod tests {
         let bytes = tiny().to_model_bytes(17, "test", &[]);
         let cut = &bytes[..bytes.len() - 20];
         let (what, off) = parse_graph_io(cut).unwrap_err();
-        assert!(what.contains("claims") || what.contains("truncated"), "{what}");
+        assert!(
+            what.contains("claims") || what.contains("truncated"),
+            "{what}"
+        );
         assert!(off <= cut.len());
         let (what, _) = parse_graph_io(b"not a model at all").unwrap_err();
         assert!(!what.is_empty());

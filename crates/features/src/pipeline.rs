@@ -16,7 +16,9 @@ use endosfm_geometry::{Camera, CameraModelId};
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
-use crate::extract::{check_mask, open_extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions, RawOutputs};
+use crate::extract::{
+    check_mask, open_extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions, RawOutputs,
+};
 use crate::models::ResolvedModel;
 
 /// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
@@ -168,9 +170,14 @@ fn open_stats(path: &Path) -> Result<Connection, PipelineError> {
 }
 
 /// Image names whose keypoints are already stored.
-fn done_images(conn: &Connection, path: &Path) -> Result<std::collections::HashSet<String>, PipelineError> {
+fn done_images(
+    conn: &Connection,
+    path: &Path,
+) -> Result<std::collections::HashSet<String>, PipelineError> {
     let mut st = conn
-        .prepare("SELECT images.name FROM images JOIN keypoints ON keypoints.image_id = images.image_id")
+        .prepare(
+            "SELECT images.name FROM images JOIN keypoints ON keypoints.image_id = images.image_id",
+        )
         .map_err(sql_err(path, "listing extracted images"))?;
     let rows = st
         .query_map([], |r| r.get::<_, String>(0))
@@ -211,13 +218,23 @@ fn load_mask(path: &Path, w: u32, h: u32) -> Result<Vec<u8>, PipelineError> {
 
 /// The camera for a run: the one the database's images use when it has images (it must have the
 /// frames' size), else a new one from the job's model and parameters.
-fn choose_camera(db: &mut Database, job: &ExtractJob, w: u32, h: u32) -> Result<u32, PipelineError> {
+fn choose_camera(
+    db: &mut Database,
+    job: &ExtractJob,
+    w: u32,
+    h: u32,
+) -> Result<u32, PipelineError> {
     let images = db.images()?;
     if let Some(first) = images.first() {
-        let cam = db.camera(first.camera_id)?.ok_or_else(|| PipelineError::Incompatible {
-            path: job.database.clone(),
-            detail: format!("image '{}' refers to missing camera {}", first.name, first.camera_id),
-        })?;
+        let cam = db
+            .camera(first.camera_id)?
+            .ok_or_else(|| PipelineError::Incompatible {
+                path: job.database.clone(),
+                detail: format!(
+                    "image '{}' refers to missing camera {}",
+                    first.name, first.camera_id
+                ),
+            })?;
         if (cam.camera.width, cam.camera.height) != (w as u64, h as u64) {
             return Err(PipelineError::Incompatible {
                 path: job.database.clone(),
@@ -234,9 +251,12 @@ fn choose_camera(db: &mut Database, job: &ExtractJob, w: u32, h: u32) -> Result<
         Some(p) => Camera::from_params_str(model_name, w as u64, h as u64, p)
             .map_err(|e| PipelineError::Camera(e.to_string()))?,
         None => {
-            let model: CameraModelId = model_name
-                .parse()
-                .map_err(|e: endosfm_geometry::UnknownCameraModel| PipelineError::Camera(e.to_string()))?;
+            let model: CameraModelId =
+                model_name
+                    .parse()
+                    .map_err(|e: endosfm_geometry::UnknownCameraModel| {
+                        PipelineError::Camera(e.to_string())
+                    })?;
             Camera::default_guess(model, w as u64, h as u64)
         }
     };
@@ -256,7 +276,10 @@ struct Produced {
 }
 
 /// Runs an extraction job.
-pub fn extract_to_database(job: &ExtractJob, progress: Option<Progress<'_>>) -> Result<ExtractSummary, PipelineError> {
+pub fn extract_to_database(
+    job: &ExtractJob,
+    progress: Option<Progress<'_>>,
+) -> Result<ExtractSummary, PipelineError> {
     let start = Instant::now();
     let source = FrameSource::open(&job.input, &job.decode)?;
     let geom = *source.geometry();
@@ -455,7 +478,12 @@ pub fn read_stats(database: &Path) -> Result<Vec<(String, String, u64, u64)>, Pi
         .map_err(sql_err(database, "reading feature statistics"))?;
     let rows = st
         .query_map([], |r| {
-            Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as u64, r.get::<_, i64>(3)? as u64))
+            Ok((
+                r.get(0)?,
+                r.get(1)?,
+                r.get::<_, i64>(2)? as u64,
+                r.get::<_, i64>(3)? as u64,
+            ))
         })
         .map_err(sql_err(database, "reading feature statistics"))?;
     rows.collect::<rusqlite::Result<_>>()

@@ -76,7 +76,10 @@ pub fn search_locations(explicit: Option<&Path>) -> Vec<(String, PathBuf)> {
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         out.push(("ORT_DYLIB_PATH".to_string(), PathBuf::from(p)));
     }
-    if let Some(dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
         for anc in dir.ancestors() {
             out.push((
                 "executable's ancestors".to_string(),
@@ -151,7 +154,9 @@ static RUNTIME: OnceLock<Mutex<Option<Loaded>>> = OnceLock::new();
 
 /// The process-wide ONNX Runtime environment, loading the library on first call.
 /// Later calls return the same environment; asking for a different explicit library then fails.
-pub fn environment(explicit: Option<&Path>) -> Result<(ort::environment::Environment, PathBuf), RuntimeError> {
+pub fn environment(
+    explicit: Option<&Path>,
+) -> Result<(ort::environment::Environment, PathBuf), RuntimeError> {
     let cell = RUNTIME.get_or_init(|| Mutex::new(None));
     let mut guard = cell.lock().unwrap_or_else(|p| p.into_inner());
     if let Some(loaded) = guard.as_ref() {
@@ -236,7 +241,9 @@ pub fn create_session_from_memory(
             .with_intra_threads(options.intra_threads)
             .map_err(|e| err(e.to_string()))?;
     }
-    builder.commit_from_memory(bytes).map_err(|e| err(e.to_string()))
+    builder
+        .commit_from_memory(bytes)
+        .map_err(|e| err(e.to_string()))
 }
 
 #[cfg(test)]
@@ -249,7 +256,10 @@ mod tests {
         let msg = e.to_string();
         assert!(matches!(e, RuntimeError::MissingExplicit { .. }));
         assert!(msg.contains("/nonexistent/libonnxruntime.so.9"), "{msg}");
-        assert!(msg.contains("scripts/setup.sh") && msg.contains("ORT_DYLIB_PATH"), "{msg}");
+        assert!(
+            msg.contains("scripts/setup.sh") && msg.contains("ORT_DYLIB_PATH"),
+            "{msg}"
+        );
     }
 
     #[test]

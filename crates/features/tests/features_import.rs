@@ -79,7 +79,11 @@ fn torch_python() -> Option<PathBuf> {
 }
 
 fn read_f32(p: &Path) -> Vec<f32> {
-    std::fs::read(p).unwrap().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    std::fs::read(p)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
 }
 
 #[test]
@@ -88,13 +92,24 @@ fn imported_checkpoints_match_pytorch() {
         return;
     }
     let Some(py) = torch_python() else {
-        eprintln!("skipped: model import test needs torch (.endosfm/venv-export or ENDOSFM_TORCH_PYTHON)");
+        eprintln!(
+            "skipped: model import test needs torch (.endosfm/venv-export or ENDOSFM_TORCH_PYTHON)"
+        );
         return;
     };
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let out = std::process::Command::new(py).arg("-c").arg(SCRIPT).arg(d).output().unwrap();
-    assert!(out.status.success(), "torch script failed: {}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(py)
+        .arg("-c")
+        .arg(SCRIPT)
+        .arg(d)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "torch script failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let img = read_f32(&d.join("img.f32"));
     let pixels: Vec<u8> = img.iter().map(|v| (v * 255.0).round() as u8).collect();
     let frame = GrayFrame::new(48, 40, &pixels).unwrap();
@@ -106,27 +121,44 @@ fn imported_checkpoints_match_pytorch() {
         ("ml_half.pth", "ml", SuperPointLayout::MagicLeap, 1e-3),
     ] {
         let onnx = d.join(format!("{file}.onnx"));
-        assert_eq!(import_superpoint(&d.join(file), &onnx).unwrap(), layout, "{file}");
-        let mut ex = SuperPointExtractor::open(&onnx, SuperPointConfig::default(), &SessionOptions::default()).unwrap();
+        assert_eq!(
+            import_superpoint(&d.join(file), &onnx).unwrap(),
+            layout,
+            "{file}"
+        );
+        let mut ex = SuperPointExtractor::open(
+            &onnx,
+            SuperPointConfig::default(),
+            &SessionOptions::default(),
+        )
+        .unwrap();
         let (w, h, semi, desc) = ex.run_raw(&frame).unwrap();
         assert_eq!((w, h), (48, 40));
         let rs = read_f32(&d.join(format!("{reference}_semi.f32")));
         let rd = read_f32(&d.join(format!("{reference}_desc.f32")));
         let diff = |a: &[f32], b: &[f32]| {
             assert_eq!(a.len(), b.len());
-            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
         };
         let (ds, dd) = (diff(&semi, &rs), diff(&desc, &rd));
         eprintln!("{file}: semi max diff {ds:e}, desc max diff {dd:e}");
         assert!(ds < tol && dd < tol, "{file}: semi {ds}, desc {dd}");
     }
     // Bad input: a missing tensor is named; a truncated file is a format error.
-    let e = import_superpoint(&d.join("ml_missing.pth"), &d.join("x.onnx")).unwrap_err().to_string();
+    let e = import_superpoint(&d.join("ml_missing.pth"), &d.join("x.onnx"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing tensor 'convDb.bias'"), "{e}");
     let full = std::fs::read(d.join("ml_zip.pth")).unwrap();
     std::fs::write(d.join("cut.pth"), &full[..full.len() / 3]).unwrap();
     let e = read_state_dict(&d.join("cut.pth")).unwrap_err().to_string();
-    assert!(e.contains("cut.pth") && e.contains("not a readable PyTorch checkpoint"), "{e}");
+    assert!(
+        e.contains("cut.pth") && e.contains("not a readable PyTorch checkpoint"),
+        "{e}"
+    );
     let e = read_state_dict(&d.join("img.f32")).unwrap_err().to_string();
     assert!(e.contains("img.f32"), "{e}");
 }

@@ -11,12 +11,15 @@ use endosfm_features::{resolve_model, Architecture, ExtractorOptions, SessionOpt
 
 /// Writes `n` frames (the fixture image shifted right by 3 px per frame) into `dir`.
 fn write_frames(dir: &Path, range: std::ops::Range<usize>) {
-    let src = image::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/xfeat_fixture.png"))
-        .unwrap()
-        .to_luma8();
+    let src =
+        image::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/xfeat_fixture.png"))
+            .unwrap()
+            .to_luma8();
     let (w, h) = src.dimensions();
     for i in range {
-        let img = image::GrayImage::from_fn(w, h, |x, y| *src.get_pixel(x.saturating_sub(3 * i as u32), y));
+        let img = image::GrayImage::from_fn(w, h, |x, y| {
+            *src.get_pixel(x.saturating_sub(3 * i as u32), y)
+        });
         img.save(dir.join(format!("img{i:03}.png"))).unwrap();
     }
 }
@@ -32,7 +35,10 @@ fn job(frames: &Path, db: &Path) -> ExtractJob {
         max_gray: None,
         model: resolve_model(common::xfeat_model().to_str().unwrap(), None).unwrap(),
         extractor: ExtractorOptions {
-            session: SessionOptions { intra_threads: 2, ort_lib: None },
+            session: SessionOptions {
+                intra_threads: 2,
+                ort_lib: None,
+            },
             ..Default::default()
         },
     }
@@ -69,13 +75,17 @@ fn extract_resume_and_read_back() {
     // Read back with our COLMAP reader: keypoints are the extractor's + 0.5, descriptors f32.
     let db = Database::open_read_only(&db_path).unwrap();
     let images = db.images().unwrap();
-    assert_eq!(images.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), ["img000.png", "img001.png", "img002.png"]);
+    assert_eq!(
+        images.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(),
+        ["img000.png", "img001.png", "img002.png"]
+    );
     let cams = db.cameras().unwrap();
     assert_eq!(cams.len(), 1);
     assert_eq!(cams[0].camera.params, vec![200.0, 200.0, 80.0, 64.0]);
     let img = image::open(frames.join("img002.png")).unwrap().to_luma8();
     let frame = endosfm_features::GrayFrame::new(160, 128, img.as_raw()).unwrap();
-    let mut ex = endosfm_features::open_extractor(&j.model.path, Architecture::XFeat, &j.extractor).unwrap();
+    let mut ex =
+        endosfm_features::open_extractor(&j.model.path, Architecture::XFeat, &j.extractor).unwrap();
     let f = ex.extract(&frame, &Default::default()).unwrap();
     let kp = db.keypoints(images[2].image_id).unwrap().unwrap();
     assert_eq!(kp.len(), f.len());
@@ -116,8 +126,16 @@ fn extract_resume_and_read_back() {
          print(len(ims), k.shape[0], k.shape[1], repr(float(k[0,0])), repr(float(k[0,1])), d.data.shape[0], d.data.shape[1], d.data.dtype)\n",
         db = db_path.to_str().unwrap()
     );
-    let out = std::process::Command::new(py).arg("-c").arg(&script).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(py)
+        .arg("-c")
+        .arg(&script)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let s = String::from_utf8(out.stdout).unwrap();
     let v: Vec<&str> = s.split_whitespace().collect();
     assert_eq!(v[0], "3");

@@ -6,7 +6,8 @@
 mod common;
 
 use endosfm_features::extract::superpoint::{
-    superpoint_graph, superpoint_postprocess, ConvParams, SuperPointConfig, SuperPointExtractor, SUPERPOINT_LAYERS,
+    superpoint_graph, superpoint_postprocess, ConvParams, SuperPointConfig, SuperPointExtractor,
+    SUPERPOINT_LAYERS,
 };
 use endosfm_features::{Extractor, GrayFrame, Interpolation, MaskOptions, SessionOptions};
 use rand::{Rng, SeedableRng};
@@ -19,7 +20,9 @@ fn random_layers(seed: u64) -> Vec<ConvParams> {
             // He-uniform keeps activations O(1) through the ReLU stack.
             let a = (6.0 / (i * k * k) as f32).sqrt();
             ConvParams {
-                weight: (0..o * i * k * k).map(|_| rng.random_range(-a..a)).collect(),
+                weight: (0..o * i * k * k)
+                    .map(|_| rng.random_range(-a..a))
+                    .collect(),
                 bias: (0..o).map(|_| rng.random_range(-0.1..0.1)).collect(),
             }
         })
@@ -62,7 +65,12 @@ fn conv(x: &Map, p: &ConvParams, out_c: usize, k: usize, relu: bool) -> Map {
             }
         }
     }
-    Map { c: out_c, h: x.h, w: x.w, v }
+    Map {
+        c: out_c,
+        h: x.h,
+        w: x.w,
+        v,
+    }
 }
 
 fn pool(x: &Map) -> Map {
@@ -89,7 +97,12 @@ fn reference(layers: &[ConvParams], img: &[f32], w: usize, h: usize) -> (Map, Ma
         let (p, o, k) = l(n);
         conv(x, p, o, k, relu)
     };
-    let mut x = Map { c: 1, h, w, v: img.to_vec() };
+    let mut x = Map {
+        c: 1,
+        h,
+        w,
+        v: img.to_vec(),
+    };
     x = c(&x, "conv1a", true);
     x = pool(&c(&x, "conv1b", true));
     x = c(&x, "conv2a", true);
@@ -114,7 +127,8 @@ fn onnx_runtime_matches_reference_forward_pass() {
         return;
     }
     let layers = random_layers(42);
-    let bytes = superpoint_graph(&layers, "endosfm test", &[("endosfm.arch", "superpoint")]).unwrap();
+    let bytes =
+        superpoint_graph(&layers, "endosfm test", &[("endosfm.arch", "superpoint")]).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("sp.onnx");
     std::fs::write(&path, &bytes).unwrap();
@@ -122,8 +136,15 @@ fn onnx_runtime_matches_reference_forward_pass() {
     let (w, h) = (44usize, 36usize);
     let pixels = test_frame(w, h);
     let frame = GrayFrame::new(w, h, &pixels).unwrap();
-    let mut ex = SuperPointExtractor::open(&path, SuperPointConfig::default(), &SessionOptions { intra_threads: 2, ort_lib: None })
-        .unwrap();
+    let mut ex = SuperPointExtractor::open(
+        &path,
+        SuperPointConfig::default(),
+        &SessionOptions {
+            intra_threads: 2,
+            ort_lib: None,
+        },
+    )
+    .unwrap();
     let (pw, ph, semi, desc) = ex.run_raw(&frame).unwrap();
     assert_eq!((pw, ph), (48, 40));
     // The same padded input, built independently: edge replication.
@@ -134,19 +155,48 @@ fn onnx_runtime_matches_reference_forward_pass() {
     let (rs, rd) = reference(&layers, &img, pw, ph);
     assert_eq!((rs.c, rs.h, rs.w), (65, 5, 6));
     assert_eq!((rd.c, rd.h, rd.w), (256, 5, 6));
-    let maxdiff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let maxdiff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
     let scale = |a: &[f32]| a.iter().map(|x| x.abs()).fold(0f32, f32::max);
     let (ds, dd) = (maxdiff(&semi, &rs.v), maxdiff(&desc, &rd.v));
-    eprintln!("semi max {} diff {ds:e}; desc max {} diff {dd:e}", scale(&rs.v), scale(&rd.v));
-    assert!(scale(&rs.v) > 0.1 && scale(&rd.v) > 0.1, "degenerate random network");
-    assert!(ds < 1e-4 && dd < 1e-4, "ONNX Runtime differs from the reference: semi {ds}, desc {dd}");
+    eprintln!(
+        "semi max {} diff {ds:e}; desc max {} diff {dd:e}",
+        scale(&rs.v),
+        scale(&rd.v)
+    );
+    assert!(
+        scale(&rs.v) > 0.1 && scale(&rd.v) > 0.1,
+        "degenerate random network"
+    );
+    assert!(
+        ds < 1e-4 && dd < 1e-4,
+        "ONNX Runtime differs from the reference: semi {ds}, desc {dd}"
+    );
 
     // The extractor's features are the post-processing of those outputs.
-    let cfg = SuperPointConfig { threshold: 0.0, border: 2, ..Default::default() };
-    let mut ex2 = SuperPointExtractor::open(&path, cfg.clone(), &SessionOptions::default()).unwrap();
+    let cfg = SuperPointConfig {
+        threshold: 0.0,
+        border: 2,
+        ..Default::default()
+    };
+    let mut ex2 =
+        SuperPointExtractor::open(&path, cfg.clone(), &SessionOptions::default()).unwrap();
     let f = ex2.extract(&frame, &MaskOptions::default()).unwrap();
     let mut rdv = rd.v.clone();
-    let expect = superpoint_postprocess(pw, ph, &rs.v, &mut rdv, 256, &frame, &MaskOptions::default(), &cfg);
+    let expect = superpoint_postprocess(
+        pw,
+        ph,
+        &rs.v,
+        &mut rdv,
+        256,
+        &frame,
+        &MaskOptions::default(),
+        &cfg,
+    );
     assert!(!f.is_empty());
     assert_eq!(f.len(), expect.len());
     assert_eq!(f.descriptor_dim, 256);
@@ -156,7 +206,10 @@ fn onnx_runtime_matches_reference_forward_pass() {
     }
     assert!(maxdiff(&f.descriptors, &expect.descriptors) < 1e-4);
     // Border and frame limits hold.
-    assert!(f.keypoints.iter().all(|k| k.x >= 2.0 && k.y >= 2.0 && k.x < (w - 2) as f32 && k.y < (h - 2) as f32));
+    assert!(f
+        .keypoints
+        .iter()
+        .all(|k| k.x >= 2.0 && k.y >= 2.0 && k.x < (w - 2) as f32 && k.y < (h - 2) as f32));
 }
 
 #[test]
@@ -169,19 +222,31 @@ fn defaults_bilinear_option_and_masks() {
     let path = dir.path().join("sp.onnx");
     std::fs::write(&path, &bytes).unwrap();
     assert_eq!(
-        endosfm_features::resolve_model(path.to_str().unwrap(), None).unwrap().architecture,
+        endosfm_features::resolve_model(path.to_str().unwrap(), None)
+            .unwrap()
+            .architecture,
         endosfm_features::Architecture::SuperPoint
     );
     let d = SuperPointConfig::default();
-    assert_eq!((d.threshold, d.nms_radius, d.max_keypoints, d.border), (0.015, 1, 10_000, 4));
+    assert_eq!(
+        (d.threshold, d.nms_radius, d.max_keypoints, d.border),
+        (0.015, 1, 10_000, 4)
+    );
     let (w, h) = (64usize, 48usize);
     let pixels = test_frame(w, h);
     let frame = GrayFrame::new(w, h, &pixels).unwrap();
-    let low = SuperPointConfig { threshold: 0.0, ..Default::default() };
-    let mut bic = SuperPointExtractor::open(&path, low.clone(), &SessionOptions::default()).unwrap();
+    let low = SuperPointConfig {
+        threshold: 0.0,
+        ..Default::default()
+    };
+    let mut bic =
+        SuperPointExtractor::open(&path, low.clone(), &SessionOptions::default()).unwrap();
     let mut bil = SuperPointExtractor::open(
         &path,
-        SuperPointConfig { interpolation: Interpolation::Bilinear, ..low },
+        SuperPointConfig {
+            interpolation: Interpolation::Bilinear,
+            ..low
+        },
         &SessionOptions::default(),
     )
     .unwrap();
@@ -190,8 +255,19 @@ fn defaults_bilinear_option_and_masks() {
     assert_eq!(a.keypoints, b.keypoints);
     assert_ne!(a.descriptors, b.descriptors);
     // Specular pixels (> 0.7) dropped when asked; the count is reported otherwise.
-    let spec = bic.extract(&frame, &MaskOptions { valid: None, max_gray: Some(0.7) }).unwrap();
+    let spec = bic
+        .extract(
+            &frame,
+            &MaskOptions {
+                valid: None,
+                max_gray: Some(0.7),
+            },
+        )
+        .unwrap();
     assert!(a.specular_keypoints > 0);
     assert_eq!(spec.len(), a.len() - a.specular_keypoints);
-    assert!(spec.keypoints.iter().all(|k| pixels[k.y as usize * w + k.x as usize] as f32 / 255.0 <= 0.7));
+    assert!(spec
+        .keypoints
+        .iter()
+        .all(|k| pixels[k.y as usize * w + k.x as usize] as f32 / 255.0 <= 0.7));
 }

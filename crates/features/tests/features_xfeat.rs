@@ -9,9 +9,12 @@ use endosfm_features::{Extractor, GrayFrame, MaskOptions, SessionOptions};
 
 fn fixture() -> (image::GrayImage, serde_json::Value) {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
-    let img = image::open(dir.join("xfeat_fixture.png")).unwrap().to_luma8();
+    let img = image::open(dir.join("xfeat_fixture.png"))
+        .unwrap()
+        .to_luma8();
     let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("xfeat_fixture.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("xfeat_fixture.json")).unwrap())
+            .unwrap();
     (img, json)
 }
 
@@ -19,7 +22,10 @@ fn open() -> XFeatExtractor {
     XFeatExtractor::open(
         &common::xfeat_model(),
         XFeatConfig::default(),
-        &SessionOptions { intra_threads: 2, ort_lib: None },
+        &SessionOptions {
+            intra_threads: 2,
+            ort_lib: None,
+        },
     )
     .unwrap()
 }
@@ -38,12 +44,19 @@ fn matches_reference_detect_and_compute() {
     let ref_sc = json["scores"].as_array().unwrap();
     let ref_de = json["descriptors"].as_array().unwrap();
     assert!(ref_kp.len() > 100, "fixture too small");
-    assert_eq!(f.len(), ref_kp.len(), "keypoint count differs from the reference");
+    assert_eq!(
+        f.len(),
+        ref_kp.len(),
+        "keypoint count differs from the reference"
+    );
     assert_eq!(f.descriptor_dim, 64);
     let mut max_score = 0f32;
     let mut max_desc = 0f32;
     for i in 0..ref_kp.len() {
-        let (x, y) = (ref_kp[i][0].as_f64().unwrap() as f32, ref_kp[i][1].as_f64().unwrap() as f32);
+        let (x, y) = (
+            ref_kp[i][0].as_f64().unwrap() as f32,
+            ref_kp[i][1].as_f64().unwrap() as f32,
+        );
         let j = f
             .keypoints
             .iter()
@@ -78,39 +91,77 @@ fn mask_top_k_and_padding() {
     let mut ex = open();
     let all = ex.extract(&frame, &MaskOptions::default()).unwrap();
     // Left half masked out: exactly the keypoints of the right half survive, same scores.
-    let valid: Vec<u8> = (0..h).flat_map(|_| (0..w).map(|x| (x >= w / 2) as u8)).collect();
+    let valid: Vec<u8> = (0..h)
+        .flat_map(|_| (0..w).map(|x| (x >= w / 2) as u8))
+        .collect();
     let half = ex
-        .extract(&frame, &MaskOptions { valid: Some(&valid), max_gray: None })
+        .extract(
+            &frame,
+            &MaskOptions {
+                valid: Some(&valid),
+                max_gray: None,
+            },
+        )
         .unwrap();
-    let expect: Vec<_> = all.keypoints.iter().filter(|k| k.x as usize >= w / 2).copied().collect();
+    let expect: Vec<_> = all
+        .keypoints
+        .iter()
+        .filter(|k| k.x as usize >= w / 2)
+        .copied()
+        .collect();
     assert_eq!(half.keypoints, expect);
     // Specular filter: nothing above 0.7 survives, and the statistic counts them.
     let nospec = ex
-        .extract(&frame, &MaskOptions { valid: None, max_gray: Some(0.7) })
+        .extract(
+            &frame,
+            &MaskOptions {
+                valid: None,
+                max_gray: Some(0.7),
+            },
+        )
         .unwrap();
     assert_eq!(nospec.specular_keypoints, 0);
     assert_eq!(nospec.len(), all.len() - all.specular_keypoints);
     // Top-k keeps the best.
     let mut ex5 = XFeatExtractor::open(
         &common::xfeat_model(),
-        XFeatConfig { max_keypoints: 5, ..Default::default() },
-        &SessionOptions { intra_threads: 1, ort_lib: None },
+        XFeatConfig {
+            max_keypoints: 5,
+            ..Default::default()
+        },
+        &SessionOptions {
+            intra_threads: 1,
+            ort_lib: None,
+        },
     )
     .unwrap();
     let top = ex5.extract(&frame, &MaskOptions::default()).unwrap();
     assert_eq!(top.keypoints, all.keypoints[..5].to_vec());
     // A size that is not a multiple of 32 is padded; keypoints stay inside the frame.
     let (cw, ch) = (150usize, 100usize);
-    let crop: Vec<u8> = (0..ch).flat_map(|y| img.as_raw()[y * w..y * w + cw].to_vec()).collect();
+    let crop: Vec<u8> = (0..ch)
+        .flat_map(|y| img.as_raw()[y * w..y * w + cw].to_vec())
+        .collect();
     let cf = GrayFrame::new(cw, ch, &crop).unwrap();
     let c = ex.extract(&cf, &MaskOptions::default()).unwrap();
     assert!(!c.is_empty());
-    assert!(c.keypoints.iter().all(|k| (k.x as usize) < cw && (k.y as usize) < ch));
+    assert!(c
+        .keypoints
+        .iter()
+        .all(|k| (k.x as usize) < cw && (k.y as usize) < ch));
     // Deterministic.
     assert_eq!(ex.extract(&frame, &MaskOptions::default()).unwrap(), all);
     // Wrong mask size is an error, not a panic.
     let short = vec![1u8; 10];
-    assert!(ex.extract(&frame, &MaskOptions { valid: Some(&short), max_gray: None }).is_err());
+    assert!(ex
+        .extract(
+            &frame,
+            &MaskOptions {
+                valid: Some(&short),
+                max_gray: None
+            }
+        )
+        .is_err());
 }
 
 #[test]

@@ -105,7 +105,10 @@ impl Features {
 
     /// Keypoints as COLMAP stores them: (x + 0.5, y + 0.5) per row.
     pub fn colmap_keypoints(&self) -> Vec<[f32; 2]> {
-        self.keypoints.iter().map(|k| [k.x + 0.5, k.y + 0.5]).collect()
+        self.keypoints
+            .iter()
+            .map(|k| [k.x + 0.5, k.y + 0.5])
+            .collect()
     }
 }
 
@@ -196,7 +199,11 @@ pub trait Extractor: Send {
     /// The post-processing of [`Extractor::run_network`]'s outputs, independent of the session.
     fn postprocessor(&self) -> Postprocessor;
     /// Detects and describes the keypoints of one frame.
-    fn extract(&mut self, frame: &GrayFrame<'_>, mask: &MaskOptions<'_>) -> Result<Features, FeatureError> {
+    fn extract(
+        &mut self,
+        frame: &GrayFrame<'_>,
+        mask: &MaskOptions<'_>,
+    ) -> Result<Features, FeatureError> {
         check_mask(frame, mask)?;
         let mut raw = self.run_network(frame)?;
         Ok((self.postprocessor())(&mut raw, frame, mask))
@@ -245,7 +252,12 @@ pub(crate) fn padded_input(frame: &GrayFrame<'_>, stride: usize) -> (Vec<f32>, u
 }
 
 /// True when the keypoint at integer pixel (x, y) survives the mask options.
-pub(crate) fn keep_pixel(frame: &GrayFrame<'_>, mask: &MaskOptions<'_>, x: usize, y: usize) -> bool {
+pub(crate) fn keep_pixel(
+    frame: &GrayFrame<'_>,
+    mask: &MaskOptions<'_>,
+    x: usize,
+    y: usize,
+) -> bool {
     if let Some(valid) = mask.valid {
         if valid[y * frame.width + x] == 0 {
             return false;
@@ -317,7 +329,9 @@ impl std::str::FromStr for Architecture {
         match s.to_ascii_lowercase().as_str() {
             "xfeat" => Ok(Architecture::XFeat),
             "superpoint" | "e-superpoint" | "esuperpoint" => Ok(Architecture::SuperPoint),
-            _ => Err(format!("unknown architecture '{s}' (expected xfeat or superpoint)")),
+            _ => Err(format!(
+                "unknown architecture '{s}' (expected xfeat or superpoint)"
+            )),
         }
     }
 }
@@ -366,7 +380,11 @@ pub fn open_extractor(
             if let Some(i) = options.interpolation {
                 c.interpolation = i;
             }
-            Ok(Box::new(SuperPointExtractor::open(model, c, &options.session)?))
+            Ok(Box::new(SuperPointExtractor::open(
+                model,
+                c,
+                &options.session,
+            )?))
         }
     }
 }
@@ -395,9 +413,17 @@ mod tests {
     #[test]
     fn top_k_is_deterministic() {
         let k = |x, y, s| Keypoint { x, y, score: s };
-        let v = vec![k(5.0, 1.0, 0.5), k(1.0, 1.0, 0.5), k(0.0, 0.0, 0.9), k(3.0, 0.0, 0.1)];
+        let v = vec![
+            k(5.0, 1.0, 0.5),
+            k(1.0, 1.0, 0.5),
+            k(0.0, 0.0, 0.9),
+            k(3.0, 0.0, 0.1),
+        ];
         let t = top_k(v, 3);
-        assert_eq!(t, vec![k(0.0, 0.0, 0.9), k(1.0, 1.0, 0.5), k(5.0, 1.0, 0.5)]);
+        assert_eq!(
+            t,
+            vec![k(0.0, 0.0, 0.9), k(1.0, 1.0, 0.5), k(5.0, 1.0, 0.5)]
+        );
     }
 
     #[test]
@@ -413,12 +439,26 @@ mod tests {
         assert!(!keep_pixel(&f, &m, 1, 0)); // 200/255 = 0.78 > 0.7
         assert!(!keep_pixel(&f, &m, 0, 1)); // masked out
         let kps = [
-            Keypoint { x: 1.0, y: 0.0, score: 1.0 },
-            Keypoint { x: 0.0, y: 0.0, score: 1.0 },
+            Keypoint {
+                x: 1.0,
+                y: 0.0,
+                score: 1.0,
+            },
+            Keypoint {
+                x: 0.0,
+                y: 0.0,
+                score: 1.0,
+            },
         ];
         assert_eq!(count_specular(&f, &kps), 1);
         let bad = [1u8; 3];
-        let m2 = MaskOptions { valid: Some(&bad), max_gray: None };
-        assert!(matches!(check_mask(&f, &m2), Err(FeatureError::BadMask { .. })));
+        let m2 = MaskOptions {
+            valid: Some(&bad),
+            max_gray: None,
+        };
+        assert!(matches!(
+            check_mask(&f, &m2),
+            Err(FeatureError::BadMask { .. })
+        ));
     }
 }

@@ -65,16 +65,24 @@ impl Network {
             return Err(bad(format!(
                 "expected exactly one input (a gray image [1, 1, H, W]), found {}: {}",
                 inputs.len(),
-                inputs.iter().map(|i| i.name().to_string()).collect::<Vec<_>>().join(", ")
+                inputs
+                    .iter()
+                    .map(|i| i.name().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             )));
         }
         let inp = &inputs[0];
         let (ty, shape) = dims(inp.dtype())
             .ok_or_else(|| bad(format!("input '{}' is not a tensor", inp.name())))?;
         if ty != TensorElementType::Float32 {
-            return Err(bad(format!("input '{}' has type {ty:?}, expected float32", inp.name())));
+            return Err(bad(format!(
+                "input '{}' has type {ty:?}, expected float32",
+                inp.name()
+            )));
         }
-        if shape.len() != 4 || !(shape[0] == 1 || shape[0] < 0) || !(shape[1] == 1 || shape[1] < 0) {
+        if shape.len() != 4 || !(shape[0] == 1 || shape[0] < 0) || !(shape[1] == 1 || shape[1] < 0)
+        {
             return Err(bad(format!(
                 "input '{}' has shape {shape:?}, expected [1, 1, H, W]",
                 inp.name()
@@ -87,13 +95,19 @@ impl Network {
                 bad(format!(
                     "missing output '{}' (outputs are: {})",
                     spec.name,
-                    outs.iter().map(|o| o.name().to_string()).collect::<Vec<_>>().join(", ")
+                    outs.iter()
+                        .map(|o| o.name().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ))
             })?;
             let (ty, shape) = dims(o.dtype())
                 .ok_or_else(|| bad(format!("output '{}' is not a tensor", spec.name)))?;
             if ty != TensorElementType::Float32 {
-                return Err(bad(format!("output '{}' has type {ty:?}, expected float32", spec.name)));
+                return Err(bad(format!(
+                    "output '{}' has type {ty:?}, expected float32",
+                    spec.name
+                )));
             }
             if shape.len() != 4 || (shape[1] >= 0 && shape[1] != spec.channels) {
                 return Err(bad(format!(
@@ -119,7 +133,8 @@ impl Network {
             height: h,
             message,
         };
-        let tensor = Tensor::from_array(([1usize, 1, h, w], data)).map_err(|e| err(e.to_string()))?;
+        let tensor =
+            Tensor::from_array(([1usize, 1, h, w], data)).map_err(|e| err(e.to_string()))?;
         let input = self.input.clone();
         let names = self.outputs.clone();
         let model = self.model.clone();
@@ -140,22 +155,30 @@ impl Network {
                 height: h,
                 message: format!("output '{name}' missing from the results"),
             })?;
-            let (shape, data) = v.try_extract_tensor::<f32>().map_err(|e| FeatureError::Inference {
-                model: model.clone(),
-                width: w,
-                height: h,
-                message: format!("output '{name}': {e}"),
-            })?;
+            let (shape, data) =
+                v.try_extract_tensor::<f32>()
+                    .map_err(|e| FeatureError::Inference {
+                        model: model.clone(),
+                        width: w,
+                        height: h,
+                        message: format!("output '{name}': {e}"),
+                    })?;
             let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
             if shape.len() != 4 || shape[0] != 1 || shape[2] * 8 != h || shape[3] * 8 != w {
                 return Err(FeatureError::Inference {
                     model: model.clone(),
                     width: w,
                     height: h,
-                    message: format!("output '{name}' has shape {shape:?}, expected [1, C, {}, {}]", h / 8, w / 8),
+                    message: format!(
+                        "output '{name}' has shape {shape:?}, expected [1, C, {}, {}]",
+                        h / 8,
+                        w / 8
+                    ),
                 });
             }
-            out.push(Output { data: data.to_vec() });
+            out.push(Output {
+                data: data.to_vec(),
+            });
         }
         Ok(out)
     }

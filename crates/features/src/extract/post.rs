@@ -98,7 +98,9 @@ impl std::str::FromStr for Interpolation {
         match s.to_ascii_lowercase().as_str() {
             "bilinear" => Ok(Interpolation::Bilinear),
             "bicubic" => Ok(Interpolation::Bicubic),
-            _ => Err(format!("unknown interpolation '{s}' (expected bilinear or bicubic)")),
+            _ => Err(format!(
+                "unknown interpolation '{s}' (expected bilinear or bicubic)"
+            )),
         }
     }
 }
@@ -114,6 +116,7 @@ fn cubic_weights(t: f32) -> [f32; 4] {
 /// Samples every channel of `map` (`channels`, `h`, `w`, row-major) at the continuous map
 /// coordinate `(u, v)` (pixel centres at integers) and writes the channels to `out`. Taps
 /// outside the map count as zero (PyTorch's `padding_mode='zeros'`).
+#[allow(clippy::too_many_arguments)]
 pub fn sample_map(
     map: &[f32],
     channels: usize,
@@ -294,7 +297,10 @@ mod tests {
         assert_eq!(nms(&heat, w, h, 1, 0.05, 6, h), vec![(2, 2)]);
         // Ties both survive.
         heat[2 * w + 3] = 0.5;
-        assert_eq!(nms(&heat, w, h, 1, 0.05, w, h), vec![(2, 2), (3, 2), (6, 2)]);
+        assert_eq!(
+            nms(&heat, w, h, 1, 0.05, w, h),
+            vec![(2, 2), (3, 2), (6, 2)]
+        );
     }
 
     #[test]
@@ -317,9 +323,17 @@ mod tests {
         let mut out = [0f32];
         for &(u, v, bicubic, bilinear) in &cases {
             sample_map(&map, 1, h, w, u, v, Interpolation::Bicubic, &mut out);
-            assert!((out[0] - bicubic).abs() < 1e-4, "bicubic {u},{v}: {}", out[0]);
+            assert!(
+                (out[0] - bicubic).abs() < 1e-4,
+                "bicubic {u},{v}: {}",
+                out[0]
+            );
             sample_map(&map, 1, h, w, u, v, Interpolation::Bilinear, &mut out);
-            assert!((out[0] - bilinear).abs() < 1e-4, "bilinear {u},{v}: {}", out[0]);
+            assert!(
+                (out[0] - bilinear).abs() < 1e-4,
+                "bilinear {u},{v}: {}",
+                out[0]
+            );
         }
         // Cubic weights sum to one and interpolate at the nodes.
         for t in [0.0f32, 0.3, 0.5, 0.99] {
@@ -332,7 +346,9 @@ mod tests {
     #[test]
     fn pixel_major_sampling_equals_channel_major() {
         let (c, h, w) = (5, 4, 7);
-        let map: Vec<f32> = (0..c * h * w).map(|i| ((i * 7919) % 101) as f32 / 17.0 - 2.0).collect();
+        let map: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 7919) % 101) as f32 / 17.0 - 2.0)
+            .collect();
         let hwc = to_hwc(&map, c, h, w);
         assert_eq!(hwc[(2 * w + 3) * c + 4], map[4 * h * w + 2 * w + 3]);
         let (mut a, mut b) = (vec![0f32; c], vec![0f32; c]);

@@ -15,8 +15,8 @@ use std::path::Path;
 use super::net::{Network, OutputSpec};
 use super::post::{self, Interpolation};
 use super::{
-    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
-    GrayFrame, Keypoint, MaskOptions, Postprocessor, RawOutputs,
+    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features, GrayFrame,
+    Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
 use crate::onnx::{AttrValue, Dim, Graph, Initializer};
 use crate::runtime::SessionOptions;
@@ -78,16 +78,28 @@ pub struct SuperPointExtractor {
 
 impl SuperPointExtractor {
     /// Opens a SuperPoint-shaped ONNX model and checks its I/O.
-    pub fn open(model: &Path, config: SuperPointConfig, session: &SessionOptions) -> Result<Self, FeatureError> {
+    pub fn open(
+        model: &Path,
+        config: SuperPointConfig,
+        session: &SessionOptions,
+    ) -> Result<Self, FeatureError> {
         if config.max_keypoints == 0 {
-            return Err(FeatureError::Config("max_keypoints must be at least 1".into()));
+            return Err(FeatureError::Config(
+                "max_keypoints must be at least 1".into(),
+            ));
         }
         let net = Network::open(
             model,
             "SuperPoint",
             &[
-                OutputSpec { name: "semi", channels: 65 },
-                OutputSpec { name: "desc", channels: SUPERPOINT_DIM as i64 },
+                OutputSpec {
+                    name: "semi",
+                    channels: 65,
+                },
+                OutputSpec {
+                    name: "desc",
+                    channels: SUPERPOINT_DIM as i64,
+                },
             ],
             session,
         )?;
@@ -99,7 +111,10 @@ impl SuperPointExtractor {
     }
 
     /// Runs the network and returns (padded width, padded height, semi, desc).
-    pub fn run_raw(&mut self, frame: &GrayFrame<'_>) -> Result<(usize, usize, Vec<f32>, Vec<f32>), FeatureError> {
+    pub fn run_raw(
+        &mut self,
+        frame: &GrayFrame<'_>,
+    ) -> Result<(usize, usize, Vec<f32>, Vec<f32>), FeatureError> {
         let (input, w, h) = padded_input(frame, SUPERPOINT_STRIDE);
         let mut outs = self.net.run(input, w, h)?.into_iter();
         let semi = outs.next().map(|o| o.data).unwrap_or_default();
@@ -127,7 +142,15 @@ pub fn superpoint_postprocess(
 ) -> Features {
     let (wc, hc) = (w / 8, h / 8);
     let heat = post::cell_softmax_to_heatmap(semi, hc, wc);
-    let cands = post::nms(&heat, w, h, config.nms_radius, config.threshold, frame.width, frame.height);
+    let cands = post::nms(
+        &heat,
+        w,
+        h,
+        config.nms_radius,
+        config.threshold,
+        frame.width,
+        frame.height,
+    );
     let b = config.border;
     let kps: Vec<Keypoint> = cands
         .into_iter()
@@ -144,7 +167,16 @@ pub fn superpoint_postprocess(
     let desc = post::to_hwc(desc, dim, hc, wc);
     let mut descriptors = vec![0f32; kps.len() * dim];
     for (k, d) in kps.iter().zip(descriptors.chunks_exact_mut(dim)) {
-        post::sample_map_hwc(&desc, dim, hc, wc, cell_coord(k.x), cell_coord(k.y), config.interpolation, d);
+        post::sample_map_hwc(
+            &desc,
+            dim,
+            hc,
+            wc,
+            cell_coord(k.x),
+            cell_coord(k.y),
+            config.interpolation,
+            d,
+        );
         post::l2_normalize(d);
     }
     let specular_keypoints = count_specular(frame, &kps);
@@ -197,9 +229,17 @@ pub struct ConvParams {
 
 /// Builds SuperPoint's ONNX graph (opset 17) from the 12 convolutions of [`SUPERPOINT_LAYERS`],
 /// in that order. Fails naming the layer whose sizes are wrong.
-pub fn superpoint_graph(layers: &[ConvParams], producer: &str, metadata: &[(&str, &str)]) -> Result<Vec<u8>, String> {
+pub fn superpoint_graph(
+    layers: &[ConvParams],
+    producer: &str,
+    metadata: &[(&str, &str)],
+) -> Result<Vec<u8>, String> {
     if layers.len() != SUPERPOINT_LAYERS.len() {
-        return Err(format!("expected {} convolutions, got {}", SUPERPOINT_LAYERS.len(), layers.len()));
+        return Err(format!(
+            "expected {} convolutions, got {}",
+            SUPERPOINT_LAYERS.len(),
+            layers.len()
+        ));
     }
     let mut g = Graph {
         name: "superpoint".into(),
@@ -207,10 +247,16 @@ pub fn superpoint_graph(layers: &[ConvParams], producer: &str, metadata: &[(&str
     };
     for ((name, o, i, k), p) in SUPERPOINT_LAYERS.iter().zip(layers) {
         if p.weight.len() != o * i * k * k {
-            return Err(format!("{name}.weight has {} values, expected {o}x{i}x{k}x{k}", p.weight.len()));
+            return Err(format!(
+                "{name}.weight has {} values, expected {o}x{i}x{k}x{k}",
+                p.weight.len()
+            ));
         }
         if p.bias.len() != *o {
-            return Err(format!("{name}.bias has {} values, expected {o}", p.bias.len()));
+            return Err(format!(
+                "{name}.bias has {} values, expected {o}",
+                p.bias.len()
+            ));
         }
         g.initializers.push(Initializer {
             name: format!("{name}.weight"),
@@ -223,8 +269,16 @@ pub fn superpoint_graph(layers: &[ConvParams], producer: &str, metadata: &[(&str
             data: p.bias.clone(),
         });
     }
-    let dyn_dims = |c: i64, h: &str, w: &str| vec![Dim::Fixed(1), Dim::Fixed(c), Dim::Named(h.into()), Dim::Named(w.into())];
-    g.inputs.push(("image".into(), dyn_dims(1, "height", "width")));
+    let dyn_dims = |c: i64, h: &str, w: &str| {
+        vec![
+            Dim::Fixed(1),
+            Dim::Fixed(c),
+            Dim::Named(h.into()),
+            Dim::Named(w.into()),
+        ]
+    };
+    g.inputs
+        .push(("image".into(), dyn_dims(1, "height", "width")));
     let conv = |g: &mut Graph, x: &str, name: &str, k: usize, relu: bool| -> String {
         let pad = (k / 2) as i64;
         let y = g.node(
@@ -272,8 +326,12 @@ pub fn superpoint_graph(layers: &[ConvParams], producer: &str, metadata: &[(&str
     let desc = conv(&mut g, &d, "convDb", 1, false);
     g.node("Identity", &[&semi], "semi", vec![]);
     g.node("Identity", &[&desc], "desc", vec![]);
-    g.outputs.push(("semi".into(), dyn_dims(65, "height_8", "width_8")));
-    g.outputs.push(("desc".into(), dyn_dims(SUPERPOINT_DIM as i64, "height_8", "width_8")));
+    g.outputs
+        .push(("semi".into(), dyn_dims(65, "height_8", "width_8")));
+    g.outputs.push((
+        "desc".into(),
+        dyn_dims(SUPERPOINT_DIM as i64, "height_8", "width_8"),
+    ));
     Ok(g.to_model_bytes(17, producer, metadata))
 }
 

@@ -9,8 +9,8 @@ use std::path::Path;
 use super::net::{Network, OutputSpec};
 use super::post::{self, Interpolation};
 use super::{
-    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features,
-    GrayFrame, Keypoint, MaskOptions, Postprocessor, RawOutputs,
+    count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features, GrayFrame,
+    Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
 use crate::runtime::SessionOptions;
 
@@ -65,17 +65,32 @@ pub struct XFeatRaw {
 
 impl XFeatExtractor {
     /// Opens an XFeat ONNX model and checks its inputs and outputs.
-    pub fn open(model: &Path, config: XFeatConfig, session: &SessionOptions) -> Result<Self, FeatureError> {
+    pub fn open(
+        model: &Path,
+        config: XFeatConfig,
+        session: &SessionOptions,
+    ) -> Result<Self, FeatureError> {
         if config.max_keypoints == 0 {
-            return Err(FeatureError::Config("max_keypoints must be at least 1".into()));
+            return Err(FeatureError::Config(
+                "max_keypoints must be at least 1".into(),
+            ));
         }
         let net = Network::open(
             model,
             "XFeat",
             &[
-                OutputSpec { name: "feats", channels: XFEAT_DIM as i64 },
-                OutputSpec { name: "keypoints", channels: 65 },
-                OutputSpec { name: "heatmap", channels: 1 },
+                OutputSpec {
+                    name: "feats",
+                    channels: XFEAT_DIM as i64,
+                },
+                OutputSpec {
+                    name: "keypoints",
+                    channels: 65,
+                },
+                OutputSpec {
+                    name: "heatmap",
+                    channels: 1,
+                },
             ],
             session,
         )?;
@@ -95,7 +110,13 @@ impl XFeatExtractor {
         let feats = next();
         let keypoints = next();
         let heatmap = next();
-        Ok(XFeatRaw { width: w, height: h, feats, keypoints, heatmap })
+        Ok(XFeatRaw {
+            width: w,
+            height: h,
+            feats,
+            keypoints,
+            heatmap,
+        })
     }
 }
 
@@ -115,19 +136,43 @@ pub fn xfeat_postprocess(
     let (w, h) = (raw.width, raw.height);
     let (wc, hc) = (w / 8, h / 8);
     let heat = post::cell_softmax_to_heatmap(&raw.keypoints, hc, wc);
-    let cands = post::nms(&heat, w, h, config.nms_radius, config.threshold, frame.width, frame.height);
+    let cands = post::nms(
+        &heat,
+        w,
+        h,
+        config.nms_radius,
+        config.threshold,
+        frame.width,
+        frame.height,
+    );
     let mut rel = [0f32];
     let mut kps = Vec::with_capacity(cands.len());
     for (x, y) in cands {
         if !keep_pixel(frame, mask, x, y) {
             continue;
         }
-        let (u, v) = (xfeat_map_coord(x as f32, w, wc), xfeat_map_coord(y as f32, h, hc));
-        post::sample_map(&raw.heatmap, 1, hc, wc, u, v, Interpolation::Bilinear, &mut rel);
+        let (u, v) = (
+            xfeat_map_coord(x as f32, w, wc),
+            xfeat_map_coord(y as f32, h, hc),
+        );
+        post::sample_map(
+            &raw.heatmap,
+            1,
+            hc,
+            wc,
+            u,
+            v,
+            Interpolation::Bilinear,
+            &mut rel,
+        );
         let score = heat[y * w + x] * rel[0];
         // The reference keeps only positive scores.
         if score > 0.0 {
-            kps.push(Keypoint { x: x as f32, y: y as f32, score });
+            kps.push(Keypoint {
+                x: x as f32,
+                y: y as f32,
+                score,
+            });
         }
     }
     let kps = top_k(kps, config.max_keypoints);

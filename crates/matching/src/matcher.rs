@@ -158,8 +158,9 @@ impl Default for MatchOptions {
     }
 }
 
-/// Rows of `S` computed per block: small enough for the block of `S` to stay in L2 cache.
-const BLOCK_ROWS: usize = 64;
+/// Rows of `S` computed per block. `sgemm` repacks B on every call, so larger blocks cut that
+/// traffic (4 MB of S per block at 4,096 columns; measured best among 64/256/512).
+const BLOCK_ROWS: usize = 256;
 
 #[derive(Clone)]
 struct ColumnBest {

@@ -108,6 +108,7 @@ pub struct DecodeReport {
 /// ```
 pub struct FrameSource {
     kind: SourceKind,
+    folder_fps: f64,
     geometry: FrameGeometry,
     rx: Option<Receiver<Result<Frame>>>,
     report: Arc<Mutex<DecodeReport>>,
@@ -170,6 +171,7 @@ impl FrameSource {
             .map_err(|e| VideoError::io(path, e))?;
         Ok(FrameSource {
             kind: SourceKind::Video(info),
+            folder_fps: opts.folder_fps,
             geometry,
             rx: Some(rx),
             report,
@@ -202,6 +204,7 @@ impl FrameSource {
             .spawn(move || job.run())
             .map_err(|e| VideoError::io(dir, e))?;
         Ok(FrameSource {
+            folder_fps: opts.folder_fps,
             kind: SourceKind::Folder {
                 path: dir.to_path_buf(),
                 files,
@@ -224,11 +227,11 @@ impl FrameSource {
         &self.geometry
     }
 
-    /// Nominal frame rate of the source (image folders: [`DecodeOptions::folder_fps`]).
-    pub fn fps(&self, opts: &DecodeOptions) -> Option<f64> {
+    /// Frame rate of the source (average, else nominal; image folders: [`DecodeOptions::folder_fps`]).
+    pub fn fps(&self) -> Option<f64> {
         match &self.kind {
             SourceKind::Video(i) => i.fps(),
-            SourceKind::Folder { .. } => Some(opts.folder_fps),
+            SourceKind::Folder { .. } => Some(self.folder_fps),
         }
     }
 

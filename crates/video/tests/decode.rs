@@ -158,6 +158,7 @@ fn ntsc_rate_time_stamps_and_audio_is_ignored() {
     match src.kind() {
         SourceKind::Video(info) => {
             assert!(info.has_audio);
+            assert!((src.fps().unwrap() - 30000.0 / 1001.0).abs() < 1e-9);
             assert_eq!(info.nb_frames, Some(45));
         }
         k => panic!("{k:?}"),
@@ -419,6 +420,7 @@ fn image_folder_in_natural_order() {
         ..Default::default()
     };
     let mut src = FrameSource::open(d.path(), &opts).unwrap();
+    assert_eq!(src.fps(), Some(10.0));
     let got: Vec<Frame> = (&mut src).map(|f| f.unwrap()).collect();
     assert_eq!(got.len(), 6);
     for (k, f) in got.iter().enumerate() {

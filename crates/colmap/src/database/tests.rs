@@ -462,3 +462,31 @@ fn a_crash_mid_batch_keeps_the_last_commit() {
         RigFrameState::CompleteTrivial
     );
 }
+
+#[test]
+fn databases_from_before_4_2_have_no_camera_blobs() {
+    let (_d, p) = tmp();
+    drop(Database::create(&p).unwrap());
+    let c = Connection::open(&p).unwrap();
+    c.execute_batch("ALTER TABLE two_view_geometries DROP COLUMN camera1; ALTER TABLE two_view_geometries DROP COLUMN camera2; PRAGMA user_version = 0").unwrap();
+    drop(c);
+    let mut db = Database::open(&p).unwrap();
+    assert!(!db.schema().has_two_view_cameras);
+    assert!(
+        db.schema().to_string().contains("before 4.2"),
+        "{}",
+        db.schema()
+    );
+    db.write(|w| {
+        let c = w.add_camera(&cam(), false)?;
+        w.add_image("a", c)?;
+        w.add_image("b", c)?;
+        w.write_two_view_geometry(2, 1, &full_geometry())
+    })
+    .unwrap();
+    let g = db.two_view_geometry(2, 1).unwrap().unwrap();
+    assert_eq!(
+        (g.inlier_matches, g.f, g.camera1),
+        (full_geometry().inlier_matches, full_geometry().f, None)
+    );
+}

@@ -136,7 +136,7 @@ pub fn observe_point(scene: &Scene, mesh: &Mesh, frame: &Frame, s: f64, theta: f
     }
     let uv = scene.camera.project(&pc)?;
     let (w, h) = (scene.camera.width as f64, scene.camera.height as f64);
-    if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x < w && uv.y < h) || !scene.in_mask(uv.x, uv.y) {
+    if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x < w && uv.y < h && scene.in_mask(uv.x, uv.y)) {
         return None;
     }
     let c = pose.center();

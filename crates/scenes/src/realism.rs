@@ -46,7 +46,7 @@ pub fn image_stats(img: &RgbImage, mask: Option<&[bool]>) -> ImageStats {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let raw = img.as_raw();
     let lum: Vec<f64> = raw.chunks_exact(3).map(luma).collect();
-    let inside = |i: usize| mask.map_or(true, |m| m[i]);
+    let inside = |i: usize| mask.is_none_or(|m| m[i]);
     let mut st = ImageStats::default();
     let mut grads = Vec::new();
     for y in 0..h {

@@ -3,6 +3,9 @@
 //!
 //! Units: millimetres, seconds, degrees (where a field name says `_deg`). See docs/SCENES.md.
 
+// `!(x > a)` is used on purpose: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use serde::{Deserialize, Serialize};
 
 use crate::SceneError;
@@ -275,6 +278,10 @@ pub struct ExcursionSpec {
     /// Direction of the turn in the image plane (0 = +x, 90 = +y).
     #[serde(default)]
     pub direction_deg: f64,
+    /// The camera also moves toward that wall by this fraction of the radius (clamped 4 mm
+    /// inside the wall), e.g. to film the wall at close range.
+    #[serde(default)]
+    pub approach_frac: f64,
 }
 
 /// A burst of fast angular oscillation (motion blur, tracking loss).

@@ -46,6 +46,16 @@ fn bump(x: f64) -> f64 {
     }
 }
 
+/// Image x and y axes (world) for a view direction z, x aligned with the centerline normal.
+fn base_axes(f: &crate::centerline::Frame, z: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let mut xa = f.normal - z * f.normal.dot(z);
+    if xa.norm() < 1e-6 {
+        xa = f.binormal - z * f.binormal.dot(z);
+    }
+    let xa = xa.normalize();
+    (xa, z.cross(&xa))
+}
+
 impl Trajectory {
     pub fn new(spec: &TrajectorySpec, seed: u64) -> Trajectory {
         let mut s_at_key = vec![spec.start_mm];
@@ -93,6 +103,20 @@ impl Trajectory {
             sp.offset_frac * r * noise::fbm1(x, 3, self.seed.wrapping_add(1)),
             sp.offset_frac * r * noise::fbm1(x, 3, self.seed.wrapping_add(2)),
         ];
+        let roll = (lerp_keys(&sp.roll_deg, t) + sp.roll_wobble_deg * noise::fbm1(t / 3.0, 2, self.seed.wrapping_add(3)))
+            .to_radians();
+        // Excursions that approach the wall push the camera toward the side it turns to (the
+        // turn direction is in the rolled image, hence + roll).
+        let (xb, yb) = base_axes(&f, &(cl.frame(s + sp.look_ahead_mm).pos - f.pos).normalize());
+        for e in &sp.excursions {
+            let w = e.approach_frac * r * bump((t - e.t_s) / e.duration_s);
+            if w != 0.0 {
+                let phi = e.direction_deg.to_radians() + roll;
+                let d = xb * phi.cos() + yb * phi.sin();
+                off[0] += w * d.dot(&f.normal);
+                off[1] += w * d.dot(&f.binormal);
+            }
+        }
         let lim = (tube.min_radius_near(s) - 4.0).max(0.0);
         let mag = (off[0] * off[0] + off[1] * off[1]).sqrt();
         if mag > lim {
@@ -101,16 +125,9 @@ impl Trajectory {
         let center = f.pos + f.normal * off[0] + f.binormal * off[1];
         let target = cl.frame(s + sp.look_ahead_mm).pos;
         let z = (target - center).normalize();
-        let mut xa = f.normal - z * f.normal.dot(&z);
-        if xa.norm() < 1e-6 {
-            xa = f.binormal - z * f.binormal.dot(&z);
-        }
-        let xa = xa.normalize();
-        let ya = z.cross(&xa);
+        let (xa, ya) = base_axes(&f, &z);
         let base = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[xa, ya, z]));
         // Rotations in the camera frame: roll about z, then excursion, then shake.
-        let roll = (lerp_keys(&sp.roll_deg, t) + sp.roll_wobble_deg * noise::fbm1(t / 3.0, 2, self.seed.wrapping_add(3)))
-            .to_radians();
         let q_roll = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
         let mut q_local = q_roll;
         for e in &sp.excursions {
@@ -201,10 +218,24 @@ mod tests {
     fn excursion_turns_the_view_by_its_angle() {
         let tube = tube();
         let mut s = spec();
-        s.excursions = vec![ExcursionSpec { t_s: 0.0, duration_s: 2.0, angle_deg: 60.0, direction_deg: 0.0 }];
+        s.excursions = vec![ExcursionSpec { t_s: 0.0, duration_s: 2.0, angle_deg: 60.0, direction_deg: 0.0, approach_frac: 0.0 }];
         let tr = Trajectory::new(&s, 0);
         let pose = tr.pose(&tube, 1.0); // bump peak
         let z_world = pose.rotation.inverse() * Vector3::z();
         assert!((z_world.dot(&Vector3::z()).acos().to_degrees() - 60.0).abs() < 1e-6);
+        // Turned toward image +x, which is the centerline normal (world +x here).
+        assert!(z_world.x > 0.8);
+    }
+
+    #[test]
+    fn approaching_excursion_moves_camera_to_that_wall_but_stays_inside() {
+        let tube = tube();
+        let mut s = spec();
+        s.excursions = vec![ExcursionSpec { t_s: 0.0, duration_s: 2.0, angle_deg: 80.0, direction_deg: 0.0, approach_frac: 0.9 }];
+        let tr = Trajectory::new(&s, 0);
+        let c = tr.pose(&tube, 1.0).center();
+        let lateral = (c.x * c.x + c.y * c.y).sqrt();
+        assert!((lateral - 16.0).abs() < 1e-6, "clamped 4 mm inside the 20 mm wall: {lateral}");
+        assert!(c.x > 15.9, "toward image +x = world +x: {c:?}");
     }
 }

@@ -366,9 +366,7 @@ impl Mesh {
         let mut best: Option<(usize, usize, u8, f64, f64)> = None;
         let mut stack = [0u32; 96];
         let mut sp = 0usize;
-        if Self::box_entry(&self.nodes[0], origin, &inv, best_t).is_none() {
-            return None;
-        }
+        Self::box_entry(&self.nodes[0], origin, &inv, best_t)?;
         stack[sp] = 0;
         sp += 1;
         while sp > 0 {

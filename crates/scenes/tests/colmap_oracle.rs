@@ -53,7 +53,7 @@ print("ply", ply["vertex"].count, ply["face"].count)
         let err: f64 = t[4].parse().unwrap();
         assert!(err < 1e-6, "pycolmap reprojection error {err}");
     }
-    assert!(lines.iter().any(|l| *l == "camera OPENCV_FISHEYE 96 80"), "{text}");
+    assert!(lines.contains(&"camera OPENCV_FISHEYE 96 80"), "{text}");
     let ply: Vec<&str> = lines.iter().find(|l| l.starts_with("ply")).unwrap().split_whitespace().collect();
     let (nv, nf): (usize, usize) = (ply[1].parse().unwrap(), ply[2].parse().unwrap());
     assert_eq!(nf, 2 * (nv - 120), "faces of a 120-column tube grid");

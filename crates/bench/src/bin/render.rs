@@ -5,6 +5,7 @@
 //!   hard scene's 5-sub-frame motion blur at 640x640), plus scene set-up (mesh + BVH) time.
 //! - `realism [FRAMES]`: renders the first FRAMES (default 60) frames of every bundled scene into a
 //!   temporary directory and prints their statistics (saturation, textured frames, flow vs speed).
+//! - `window NAME START COUNT`: the same statistics for a stretch of one scene.
 //! - `real DIR...`: image statistics of real or reference frames (PNG/JPEG) for docs/SCENES.md.
 
 use std::time::Instant;
@@ -82,6 +83,25 @@ fn realism(frames: usize) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Statistics of frames START..START+COUNT of one scene (fresh auto-exposure at START), to show
+/// where tracking should break (e.g. the long scene's wall-facing and blur stretches).
+fn window(name: &str, start: usize, count: usize) -> anyhow::Result<()> {
+    let scene = Scene::new(SceneSpec::load(name)?, 1.0)?;
+    let mut r = Renderer::new(&scene);
+    let mut acc = endosfm_scenes::realism::SequenceAccumulator::new(&scene);
+    for k in start..start + count {
+        let f = r.render(k);
+        acc.add(&scene, &f);
+    }
+    let st = acc.finish();
+    println!(
+        "{name} frames {start}..{}: saturated {:.2}%, highlight mask {:.2}%, textured frames {:.0}%, GT flow {:.2} px/frame, LK flow {:.2} px/frame (median error {:.2} px), mean luma {:.1}, gradient p50 {:.2} p90 {:.2}",
+        start + count, 100.0 * st.saturated_fraction, 100.0 * st.specular_mask_fraction, 100.0 * st.textured_frame_fraction,
+        st.gt_flow_px, st.measured_flow_px, st.flow_error_median_px, st.mean_luma, st.gradient_p50, st.gradient_p90
+    );
+    Ok(())
+}
+
 fn print_stats(label: &str, v: &[ImageStats]) {
     let n = v.len().max(1) as f64;
     let mean = |f: &dyn Fn(&ImageStats) -> f64| v.iter().map(f).sum::<f64>() / n;
@@ -124,6 +144,7 @@ fn main() -> anyhow::Result<()> {
         None | Some("speed") => speed(),
         Some("realism") => realism(args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(60)),
         Some("real") => real(&args[1..]),
+        Some("window") if args.len() == 4 => window(&args[1], args[2].parse()?, args[3].parse()?),
         Some(other) => {
             anyhow::bail!("unknown mode '{other}' (speed | realism [FRAMES] | real DIR...)")
         }

@@ -34,7 +34,7 @@ pub struct DescriptorSet {
 impl DescriptorSet {
     /// From `n x dim` row-major floats; rows are L2-normalised (zero rows stay zero).
     pub fn from_f32(dim: usize, mut data: Vec<f32>) -> Result<Self, MatchError> {
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(MatchError::Descriptors(format!(
                 "{} values are not a whole number of {dim}-dimensional rows",
                 data.len()

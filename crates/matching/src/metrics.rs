@@ -60,11 +60,7 @@ pub fn reference_poses(model: &Reconstruction) -> HashMap<String, Rigid3> {
     model
         .images()
         .values()
-        .filter_map(|im| {
-            im.cam_from_world
-                .as_ref()
-                .map(|p| (im.name.clone(), p.clone()))
-        })
+        .filter_map(|im| im.cam_from_world.as_ref().map(|p| (im.name.clone(), *p)))
         .collect()
 }
 

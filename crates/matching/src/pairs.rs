@@ -82,7 +82,7 @@ impl Vocabulary {
         let mut g = 0usize;
         for s in sets {
             for i in 0..s.len() {
-                if g % stride == 0 {
+                if g.is_multiple_of(stride) {
                     samples.push(s.row(i));
                 }
                 g += 1;

@@ -1,0 +1,190 @@
+//! `endosfm reconstruct` end to end on a rendered synthetic colonoscopy video with exact ground
+//! truth: every frame registered in one segment, poses accurate after Sim3 alignment, the output
+//! readable by pycolmap (the reference client), and a rerun resuming instead of recomputing.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn endosfm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_endosfm"))
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("endosfm runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed ({}):\n{stderr}",
+        out.status
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn python() -> Option<PathBuf> {
+    let p = std::env::var_os("ENDOSFM_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or(root().join(".endosfm/venv/bin/python"));
+    p.is_file().then_some(p)
+}
+
+fn ort_available() -> bool {
+    std::env::var_os("ORT_DYLIB_PATH").is_some()
+        || root().join(".endosfm/lib/libonnxruntime.so").exists()
+}
+
+fn require(what: &str, ok: bool) -> bool {
+    if !ok {
+        assert!(
+            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
+            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
+        );
+        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
+    }
+    ok
+}
+
+#[test]
+fn reconstructs_a_rendered_colonoscopy_video_accurately() {
+    if !require("ONNX Runtime", ort_available())
+        || !require(
+            "ffmpeg",
+            Command::new("ffmpeg").arg("-version").output().is_ok(),
+        )
+    {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    let run = tmp.path().join("run");
+    run_ok(
+        endosfm()
+            .args(["-q", "scene", "render"])
+            .arg(root().join("scenes/easy_pinhole.toml"))
+            .arg("--out")
+            .arg(&scene)
+            .args(["--frames", "48", "--scale", "0.5"]),
+    );
+    let cameras = std::fs::read_to_string(scene.join("sparse/0_text/cameras.txt")).unwrap();
+    let line = cameras
+        .lines()
+        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .unwrap();
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    let (model, params) = (fields[1], fields[4..].join(","));
+
+    let reconstruct = |extra: &[&str]| {
+        let mut cmd = endosfm();
+        cmd.args(["-q", "--seed", "7", "reconstruct"])
+            .arg(scene.join("video.mp4"))
+            .arg("--out")
+            .arg(&run)
+            .args([
+                "--camera",
+                model,
+                "--camera-params",
+                &params,
+                "--overlap",
+                "6",
+                "--step",
+                "2",
+            ])
+            .args(extra);
+        run_ok(&mut cmd)
+    };
+    reconstruct(&[]);
+    assert!(run.join("database.db").is_file() && run.join("sparse/0/cameras.bin").is_file());
+    assert!(run.join("sparse/0/points.ply").is_file());
+
+    let json = tmp.path().join("gt.json");
+    run_ok(
+        endosfm()
+            .args(["eval", "gt"])
+            .arg(&run)
+            .arg("--scene-gt")
+            .arg(&scene)
+            .arg("--json")
+            .arg(&json),
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // Every second frame goes in (--step 2); every one of them must register, in one segment.
+    assert_eq!(report["ground_truth_frames"], 48);
+    assert_eq!(report["registered_frames"], 24, "{report:#}");
+    assert_eq!(report["largest_segment_frames"], 24);
+    let seg = &report["segments"][0];
+    let ate = seg["trajectory"]["ate_fraction_of_path"].as_f64().unwrap();
+    let rot_median = seg["rotation_error_percentiles_deg"][4].as_f64().unwrap();
+    assert!(
+        ate < 0.01,
+        "ATE {:.3}% of the path (target < 1%)",
+        100.0 * ate
+    );
+    assert!(
+        rot_median < 0.5,
+        "median rotation error {rot_median:.3} deg (target < 0.5)"
+    );
+
+    // The summary records the time of every stage.
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    for stage in ["extract_s", "match_s", "map_s"] {
+        assert!(
+            summary["stages"][stage].as_f64().is_some(),
+            "summary.json lacks stages.{stage}: {summary:#}"
+        );
+    }
+
+    // A rerun with the same options skips every stage: the model files stay untouched.
+    let modified = |p: &Path| std::fs::metadata(p).unwrap().modified().unwrap();
+    let before = modified(&run.join("sparse/0/points3D.bin"));
+    reconstruct(&[]);
+    assert_eq!(
+        before,
+        modified(&run.join("sparse/0/points3D.bin")),
+        "the rerun recomputed the model"
+    );
+
+    if require("pycolmap", python().is_some()) {
+        let script = format!(
+            "import pycolmap\nr = pycolmap.Reconstruction({:?})\nprint(r.num_reg_images(), r.num_points3D())\n",
+            run.join("sparse/0").display().to_string()
+        );
+        let out = run_ok(Command::new(python().unwrap()).arg("-c").arg(script));
+        let counts: Vec<usize> = out.split_whitespace().map(|v| v.parse().unwrap()).collect();
+        assert_eq!(counts[0], 24, "pycolmap reads {out}");
+        assert!(counts[1] > 500, "pycolmap reads {out}");
+    }
+}
+
+#[test]
+fn bad_reconstruct_input_is_a_clear_error() {
+    let out = endosfm()
+        .args(["reconstruct", "/nonexistent/clip_404.mp4", "--out"])
+        .arg(std::env::temp_dir().join("endosfm_never"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("clip_404.mp4"));
+    let tmp = tempfile::tempdir().unwrap();
+    let video = tmp.path().join("v.mp4");
+    std::fs::write(&video, b"not a video").unwrap();
+    let out = endosfm()
+        .arg("reconstruct")
+        .arg(&video)
+        .arg("--out")
+        .arg(tmp.path().join("o"))
+        .args(["--set", "extract.no-such-flag=1"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-flag"));
+}

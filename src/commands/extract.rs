@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use endosfm_features::pipeline::{extract_to_database, ExtractJob};
+use endosfm_features::pipeline::{extract_to_database, ExtractJob, MaskSource};
 use endosfm_features::{
     resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL,
 };
@@ -50,9 +50,10 @@ pub struct Args {
     /// Descriptor interpolation: bicubic (default) or bilinear.
     #[arg(long, value_name = "MODE")]
     pub interpolation: Option<Interpolation>,
-    /// Valid-region mask (PNG, non-zero = valid) of the delivered frame size.
-    #[arg(long, value_name = "PNG")]
-    pub mask: Option<PathBuf>,
+    /// Valid-region mask: `auto` (detect the endoscope's image circle and overlays), `none`, or a
+    /// PNG (non-zero = valid) of the source or delivered frame size.
+    #[arg(long, value_name = "auto|none|PNG", default_value = "auto")]
+    pub mask: String,
     /// Drop keypoints on specular pixels (gray > 0.7).
     #[arg(long, conflicts_with = "max_gray")]
     pub drop_specular: bool,
@@ -103,7 +104,11 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         decode,
         camera_model: Some(args.camera.clone()),
         camera_params: args.camera_params.clone(),
-        mask: args.mask.clone(),
+        mask: match args.mask.as_str() {
+            "auto" => MaskSource::Detect,
+            "none" => MaskSource::None,
+            p => MaskSource::File(PathBuf::from(p)),
+        },
         max_gray: if args.drop_specular {
             Some(endosfm_features::SPECULAR_THRESHOLD)
         } else {

@@ -85,14 +85,27 @@ pub struct ExtractJob {
     pub camera_model: Option<String>,
     /// Camera parameters as "p1,p2,..."; default: COLMAP-like guess from the frame size.
     pub camera_params: Option<String>,
-    /// Valid-region mask image (non-zero = valid), the size of the delivered frames.
-    pub mask: Option<PathBuf>,
+    /// Where the valid-region mask (the endoscope's image circle) comes from.
+    pub mask: MaskSource,
     /// Drop keypoints on pixels brighter than this (0..1; e.g. 0.7 for specularities).
     pub max_gray: Option<f32>,
     /// The model to run.
     pub model: ResolvedModel,
     /// Extractor settings.
     pub extractor: ExtractorOptions,
+}
+
+/// The valid-region mask of a run.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum MaskSource {
+    /// Every pixel is valid.
+    #[default]
+    None,
+    /// A PNG (non-zero = valid), of the source or the delivered frame size (the video crate's
+    /// `EndoscopeMask::from_png`).
+    File(PathBuf),
+    /// Detected from up to 32 frames spread over the input (`EndoscopeMask::detect_in_source`).
+    Detect,
 }
 
 /// What a run did.
@@ -197,23 +210,13 @@ fn stored_models(conn: &Connection, path: &Path) -> Result<Vec<String>, Pipeline
         .map_err(sql_err(path, "reading stored models"))
 }
 
-fn load_mask(path: &Path, w: u32, h: u32) -> Result<Vec<u8>, PipelineError> {
-    let img = image::open(path).map_err(|e| PipelineError::Mask {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })?;
-    let g = img.to_luma8();
-    if g.dimensions() != (w, h) {
-        return Err(PipelineError::Mask {
+fn load_mask(path: &Path, geom: &endosfm_video::FrameGeometry) -> Result<Vec<u8>, PipelineError> {
+    let m =
+        endosfm_video::EndoscopeMask::from_png(path, geom).map_err(|e| PipelineError::Mask {
             path: path.to_path_buf(),
-            detail: format!(
-                "is {}x{}, the delivered frames are {w}x{h}",
-                g.width(),
-                g.height()
-            ),
-        });
-    }
-    Ok(g.into_raw())
+            detail: e.to_string(),
+        })?;
+    Ok(m.mask.into_raw())
 }
 
 /// The camera for a run: the one the database's images use when it has images (it must have the
@@ -303,9 +306,35 @@ pub fn extract_to_database(
     let done = done_images(&stats, &job.database)?;
     let camera_id = choose_camera(&mut db, job, w, h)?;
     let mask = match &job.mask {
-        Some(p) => Some(load_mask(p, w, h)?),
-        None => None,
+        MaskSource::None => None,
+        MaskSource::File(p) => Some(load_mask(p, &geom)?),
+        MaskSource::Detect => {
+            let m = endosfm_video::EndoscopeMask::detect_in_source(
+                &job.input,
+                &job.decode,
+                &endosfm_video::mask::MaskOptions::default(),
+                32,
+            )?;
+            tracing::info!(
+                "endoscope mask detected from {} frames: {:.1}% of the image valid",
+                m.frames_used,
+                100.0 * m.valid_fraction()
+            );
+            Some(m.mask.into_raw())
+        }
     };
+    if let Some(m) = &mask {
+        if m.len() != (w * h) as usize {
+            return Err(PipelineError::Mask {
+                path: job.input.clone(),
+                detail: format!(
+                    "mask has {} pixels, the {w}x{h} frames need {}",
+                    m.len(),
+                    w * h
+                ),
+            });
+        }
+    }
     let dim = extractor.descriptor_dim();
     let kind = DescriptorType::from_id(extractor.colmap_descriptor_type());
 

@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use endosfm_colmap::Database;
-use endosfm_features::pipeline::{extract_to_database, read_stats, ExtractJob};
+use endosfm_features::pipeline::{extract_to_database, read_stats, ExtractJob, MaskSource};
 use endosfm_features::{resolve_model, Architecture, ExtractorOptions, SessionOptions};
 
 /// Writes `n` frames (the fixture image shifted right by 3 px per frame) into `dir`.
@@ -31,7 +31,7 @@ fn job(frames: &Path, db: &Path) -> ExtractJob {
         decode: Default::default(),
         camera_model: Some("PINHOLE".into()),
         camera_params: Some("200,200,80,64".into()),
-        mask: None,
+        mask: MaskSource::None,
         max_gray: None,
         model: resolve_model(common::xfeat_model().to_str().unwrap(), None).unwrap(),
         extractor: ExtractorOptions {
@@ -144,4 +144,42 @@ fn extract_resume_and_read_back() {
     assert_eq!(v[4].parse::<f32>().unwrap(), f.keypoints[0].y + 0.5);
     assert_eq!(v[5].parse::<usize>().unwrap(), f.len());
     eprintln!("pycolmap: {s}");
+}
+
+#[test]
+fn detected_mask_drops_border_keypoints() {
+    if !common::runtime_available("pipeline mask") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    write_frames(&frames, 0..3);
+    let mut j = job(&frames, &tmp.path().join("a.db"));
+    let all = extract_to_database(&j, None).unwrap();
+    j.database = tmp.path().join("b.db");
+    j.mask = MaskSource::Detect;
+    let masked = extract_to_database(&j, None).unwrap();
+    assert_eq!(masked.extracted, 3);
+    assert!(masked.keypoints <= all.keypoints);
+    // Every stored keypoint lies on a non-black pixel inside the fixture's image circle
+    // (radius 0.48 * 128 around the centre, shifted with the frame content).
+    let db = Database::open_read_only(&j.database).unwrap();
+    let img = db.images().unwrap();
+    let kp = db.keypoints(img[0].image_id).unwrap().unwrap();
+    for [x, y] in kp.iter_xy() {
+        let (dx, dy) = (x as f64 - 80.0, y as f64 - 64.0);
+        assert!(
+            (dx * dx + dy * dy).sqrt() < 0.48 * 128.0 + 2.0,
+            "keypoint ({x}, {y}) outside the image circle"
+        );
+    }
+    // A mask PNG of the wrong size is a clear error.
+    image::GrayImage::new(10, 10)
+        .save(tmp.path().join("m.png"))
+        .unwrap();
+    j.database = tmp.path().join("c.db");
+    j.mask = MaskSource::File(tmp.path().join("m.png"));
+    let e = extract_to_database(&j, None).unwrap_err().to_string();
+    assert!(e.contains("m.png"), "{e}");
 }

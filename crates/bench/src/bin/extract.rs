@@ -259,7 +259,7 @@ fn main() -> Result<()> {
             decode: Default::default(),
             camera_model: None,
             camera_params: None,
-            mask: None,
+            mask: endosfm_features::pipeline::MaskSource::None,
             max_gray: None,
             model: model.clone(),
             extractor: opts.clone(),

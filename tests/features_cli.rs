@@ -1,0 +1,147 @@
+//! `endosfm extract` and `endosfm model` through the binary.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn endosfm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_endosfm"))
+}
+
+fn have_runtime() -> bool {
+    match endosfm_features::runtime::find_library(None) {
+        Ok(_) => true,
+        Err(e) => {
+            if std::env::var("ENDOSFM_REQUIRE_ORACLES").as_deref() == Ok("1") {
+                panic!("ONNX Runtime required: {e}");
+            }
+            eprintln!("skipped: {e}");
+            false
+        }
+    }
+}
+
+#[test]
+fn model_list_and_info() {
+    let out = endosfm().args(["model", "list"]).output().unwrap();
+    assert!(out.status.success());
+    let s = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        s.contains("xfeat") && s.contains("Apache-2.0") && s.contains("e-superpoint"),
+        "{s}"
+    );
+    assert!(
+        s.contains(&workspace().join("models/xfeat.onnx").display().to_string()),
+        "{s}"
+    );
+    let out = endosfm().args(["model", "info", "xfeat"]).output().unwrap();
+    assert!(out.status.success());
+    let s = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        s.contains("outputs:      feats, keypoints, heatmap") && s.contains("opset:        17"),
+        "{s}"
+    );
+    let out = endosfm()
+        .args(["model", "info", "nosuch"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown model name"));
+    let out = endosfm()
+        .args([
+            "model",
+            "import",
+            "/nonexistent.pth",
+            "--arch",
+            "superpoint",
+            "--out",
+            "/tmp/x.onnx",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.pth"));
+}
+
+fn write_frames(dir: &Path) {
+    let src = workspace().join("crates/features/tests/data/xfeat_fixture.png");
+    for i in 0..2 {
+        std::fs::copy(&src, dir.join(format!("f{i}.png"))).unwrap();
+    }
+}
+
+#[test]
+fn extract_into_database_and_runtime_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    write_frames(&frames);
+    let db = tmp.path().join("db.db");
+    // A missing runtime library: exit 1, the fix named, no database created.
+    let out = endosfm()
+        .arg("extract")
+        .arg(&frames)
+        .arg("--database")
+        .arg(&db)
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so.1.31.1")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("scripts/setup.sh") && err.contains("ORT_DYLIB_PATH"),
+        "{err}"
+    );
+    assert!(!db.exists());
+    if !have_runtime() {
+        return;
+    }
+    let out = endosfm()
+        .args(["--threads", "2", "extract"])
+        .arg(&frames)
+        .arg("--database")
+        .arg(&db)
+        .args([
+            "--camera",
+            "SIMPLE_PINHOLE",
+            "--camera-params",
+            "180,80,64",
+            "--mask",
+            "none",
+            "--max-keypoints",
+            "100",
+        ])
+        .env_remove("ORT_DYLIB_PATH")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let d = endosfm_colmap::Database::open_read_only(&db).unwrap();
+    let images = d.images().unwrap();
+    assert_eq!(images.len(), 2);
+    for im in &images {
+        let k = d.keypoints(im.image_id).unwrap().unwrap();
+        assert_eq!(k.len(), 100);
+        assert_eq!(d.descriptors(im.image_id).unwrap().unwrap().cols(), 256);
+    }
+    assert_eq!(
+        d.cameras().unwrap()[0].camera.params,
+        vec![180.0, 80.0, 64.0]
+    );
+    // Usage error: bad --max-gray.
+    let out = endosfm()
+        .arg("extract")
+        .arg(&frames)
+        .arg("--database")
+        .arg(&db)
+        .args(["--max-gray", "3"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+}

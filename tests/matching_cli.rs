@@ -319,3 +319,75 @@ fn bad_arguments_are_usage_errors() {
     let out = endosfm(&["eval", "matches", db_s, "--format", "xml"]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+#[test]
+fn pair_listings() {
+    let dir = tempfile::tempdir().unwrap();
+    let db_path = dir.path().join("database.db");
+    build(&db_path, &dir.path().join("gt"));
+    let db_s = db_path.to_str().unwrap();
+    let lines = |args: &[&str]| -> Vec<String> {
+        let out = endosfm(args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .map(String::from)
+            .collect()
+    };
+    let ex = lines(&[
+        "match",
+        "--database",
+        db_s,
+        "--pairs",
+        "exhaustive",
+        "--list-pairs",
+    ]);
+    assert_eq!(ex.len(), 10);
+    let seq = lines(&[
+        "match",
+        "--database",
+        db_s,
+        "--overlap",
+        "1",
+        "--list-pairs",
+    ]);
+    assert_eq!(
+        seq,
+        (0..4)
+            .map(|k| format!("frame_{k:04}.png frame_{:04}.png", k + 1))
+            .collect::<Vec<_>>()
+    );
+    // Retrieval adds the top-1 frame beyond the window of 1 for each frame: the sequential pairs
+    // plus pairs at distance >= 2, all distinct and valid.
+    let ret = lines(&[
+        "match",
+        "--database",
+        db_s,
+        "--pairs",
+        "retrieval",
+        "--overlap",
+        "1",
+        "--retrieval-top-k",
+        "1",
+        "--vocabulary-size",
+        "8",
+        "--list-pairs",
+    ]);
+    assert!(ret.len() > seq.len() && ret.len() <= 10, "{ret:?}");
+    assert!(seq.iter().all(|p| ret.contains(p)));
+    let list = dir.path().join("pairs.txt");
+    std::fs::write(&list, "# loop\nframe_0004.png frame_0000.png\n").unwrap();
+    let f = lines(&[
+        "match",
+        "--database",
+        db_s,
+        "--pairs",
+        list.to_str().unwrap(),
+        "--list-pairs",
+    ]);
+    assert_eq!(f, vec!["frame_0004.png frame_0000.png".to_string()]);
+}

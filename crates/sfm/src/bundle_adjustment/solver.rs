@@ -804,11 +804,16 @@ impl<'a> Solver<'a> {
                 let mut sv = vec![0.0; nv];
                 let mut rhs = vec![0.0; nc];
                 // Per point: distinct blocks and their W = Σ Jbᵀ Jp (size × 3, row-major).
-                let mut wb: Vec<(u32, [[f64; 3]; 16])> = Vec::with_capacity(32);
+                // Ids and values apart: the id search stays in one cache line.
+                let mut wb_ids: Vec<u32> = Vec::with_capacity(32);
+                let mut wb_vals: Vec<[[f64; 3]; 16]> = Vec::with_capacity(32);
+                let mut order: Vec<usize> = Vec::with_capacity(32);
+                let mut z: Vec<[[f64; 3]; 16]> = Vec::with_capacity(32);
                 for (jj, p) in pd.iter_mut().enumerate() {
                     let j = ci * cl + jj;
                     let var = s.pt_var[j] != NONE;
-                    wb.clear();
+                    wb_ids.clear();
+                    wb_vals.clear();
                     for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
                         let r = &s.res[k];
                         let jk = &jac[k];
@@ -867,14 +872,15 @@ impl<'a> Solver<'a> {
                             if blk == NONE {
                                 continue;
                             }
-                            let pos = match wb.iter().position(|(b, _)| *b == blk) {
+                            let pos = match wb_ids.iter().position(|b| *b == blk) {
                                 Some(x) => x,
                                 None => {
-                                    wb.push((blk, [[0.0; 3]; 16]));
-                                    wb.len() - 1
+                                    wb_ids.push(blk);
+                                    wb_vals.push([[0.0; 3]; 16]);
+                                    wb_ids.len() - 1
                                 }
                             };
-                            let w = &mut wb[pos].1;
+                            let w = &mut wb_vals[pos];
                             if is_pose {
                                 for a in 0..6 {
                                     for c in 0..3 {
@@ -908,11 +914,15 @@ impl<'a> Solver<'a> {
                             p.vinv[a][b] = vinv[(a, b)];
                         }
                     }
-                    wb.sort_unstable_by_key(|(b, _)| *b);
+                    order.clear();
+                    order.extend(0..wb_ids.len());
+                    order.sort_unstable_by_key(|&x| wb_ids[x]);
                     // Z_a = W_a V⁻¹; S_ab −= Z_a W_bᵀ (a ≥ b); rhs_a += Z_a g_p.
-                    let mut z: Vec<[[f64; 3]; 16]> = Vec::with_capacity(wb.len());
-                    for (blk, w) in wb.iter() {
-                        let n = s.blocks[*blk as usize].size;
+                    z.clear();
+                    for &x in order.iter() {
+                        let blk = wb_ids[x];
+                        let w = &wb_vals[x];
+                        let n = s.blocks[blk as usize].size;
                         let mut za = [[0.0; 3]; 16];
                         for a in 0..n {
                             for c in 0..3 {
@@ -921,19 +931,23 @@ impl<'a> Solver<'a> {
                                     + w[a][2] * vinv[(2, c)];
                             }
                         }
-                        let o = s.blocks[*blk as usize].offset;
+                        let o = s.blocks[blk as usize].offset;
                         for a in 0..n {
                             rhs[o + a] +=
                                 za[a][0] * p.gp[0] + za[a][1] * p.gp[1] + za[a][2] * p.gp[2];
                         }
                         z.push(za);
                     }
-                    for (x, (ba, _)) in wb.iter().enumerate() {
-                        let na = s.blocks[*ba as usize].size;
+                    for (x, &ox) in order.iter().enumerate() {
+                        let ba = wb_ids[ox];
+                        let na = s.blocks[ba as usize].size;
                         let za = &z[x];
-                        for (bb, wbv) in wb[..=x].iter() {
-                            let nb = s.blocks[*bb as usize].size;
-                            let off = s.pattern.offset(*ba, *bb);
+                        let col_search = &s.pattern;
+                        for &oy in order[..=x].iter() {
+                            let bb = wb_ids[oy];
+                            let wbv = &wb_vals[oy];
+                            let nb = s.blocks[bb as usize].size;
+                            let off = col_search.offset(ba, bb);
                             for a in 0..na {
                                 let row = &mut sv[off + a * nb..off + (a + 1) * nb];
                                 for (b, dst) in row.iter_mut().enumerate() {

@@ -179,10 +179,22 @@ impl FrameSelector {
 
     /// Decides about a gray image with the given index and time stamp.
     pub fn decide_gray(&mut self, index: u64, timestamp_s: f64, gray: &GrayImage) -> FrameDecision {
-        let mask = self
+        if let Some(m) = self
             .mask
             .as_ref()
-            .filter(|m| (m.width, m.height) == gray.dimensions());
+            .filter(|m| (m.width, m.height) != gray.dimensions())
+        {
+            // A mask of another size cannot be applied: measure the whole frame, say so once.
+            tracing::warn!(
+                "frame selection: the {}x{} mask does not fit {}x{} frames; measuring whole frames",
+                m.width,
+                m.height,
+                gray.width(),
+                gray.height()
+            );
+            self.mask = None;
+        }
+        let mask = self.mask.as_ref();
         let (mean, saturated_fraction) = exposure(gray, mask.map(|m| m.valid01.as_slice()));
         let sharpness = laplacian_variance01(gray, mask.map(|m| m.eroded01.as_slice()));
         let mut d = FrameDecision {

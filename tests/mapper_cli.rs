@@ -86,10 +86,16 @@ fn map_tube_database_and_compare_with_pycolmap() {
     }
     let (rot, ate, path) =
         endosfm_sfm::mapper::eval::align_to_ground_truth(&seg, &problem.poses).unwrap();
-    assert!(rot < 0.5 && ate < 0.01 * path, "rot {rot} ate {ate} path {path}");
+    assert!(
+        rot < 0.5 && ate < 0.01 * path,
+        "rot {rot} ate {ate} path {path}"
+    );
 
     let Some(py) = python() else {
-        assert!(!require_oracles(), "ENDOSFM_REQUIRE_ORACLES=1 but no Python oracle");
+        assert!(
+            !require_oracles(),
+            "ENDOSFM_REQUIRE_ORACLES=1 but no Python oracle"
+        );
         eprintln!("skipped: pycolmap comparison (no Python oracle)");
         return;
     };

@@ -78,7 +78,10 @@ fn registers_at_least_as_many_as_pycolmap_on_synthesized_databases() {
         eprintln!("{}", String::from_utf8_lossy(&o.stdout));
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let ours = Reconstruction::read_binary(out.join("sparse/0")).unwrap();
-        eprintln!("frames {frames}: ours {}, pycolmap {theirs} ({v})", ours.num_registered_images());
+        eprintln!(
+            "frames {frames}: ours {}, pycolmap {theirs} ({v})",
+            ours.num_registered_images()
+        );
         assert!(ours.num_registered_images() >= theirs);
 
         let gt = Reconstruction::read_binary(dir.path().join("gt")).unwrap();

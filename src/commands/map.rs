@@ -7,16 +7,20 @@ use std::time::Instant;
 use anyhow::Context;
 use endosfm_colmap::Database;
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperOutput, MapperProgress, Segment};
+use endosfm_sfm::mapper::{
+    IncrementalMapper, MapperOptions, MapperOutput, MapperProgress, Segment,
+};
 
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  endosfm map --database run1/database.db --out run1\n  \
+#[command(
+    after_help = "Examples:\n  endosfm map --database run1/database.db --out run1\n  \
 endosfm map --database colmap.db --out out --refine-intrinsics yes --min-model-size 5\n\n\
 Writes OUT/sparse/N/ (COLMAP binary model) and OUT/sparse/N/points.ply per segment, largest first,\n\
 and OUT/summary.json (frames per segment, first/last frame, points, track length, reprojection error,\n\
-time per stage).")]
+time per stage)."
+)]
 pub struct Args {
     /// COLMAP database with keypoints and verified two-view geometries.
     #[arg(long, value_name = "DB")]
@@ -141,7 +145,14 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
     }
     let write_s = tw.elapsed().as_secs_f64();
-    write_summary(&args, &input, &output, &options, write_s, t0.elapsed().as_secs_f64())?;
+    write_summary(
+        &args,
+        &input,
+        &output,
+        &options,
+        write_s,
+        t0.elapsed().as_secs_f64(),
+    )?;
     print_summary(&output, &args.out);
     if let Some(reason) = &output.empty_reason {
         return Err(NoModel(reason.to_string()).into());

@@ -17,6 +17,7 @@ pub mod essential;
 pub mod fundamental;
 pub mod homography;
 mod linalg;
+pub mod p3p;
 pub mod pose;
 pub mod ransac;
 

@@ -29,9 +29,7 @@ use crate::bundle_adjustment::{
 };
 use crate::correspondence::Observation;
 use crate::input::MapperInput;
-use crate::triangulation::{
-    triangulate_checked, triangulation_angle, TriangulationChecks,
-};
+use crate::triangulation::{triangulate_checked, triangulation_angle, TriangulationChecks};
 
 /// Mapper settings. Defaults follow COLMAP 4.x where it has an equivalent, except the
 /// initialisation, which accepts forward motion and smaller triangulation angles.
@@ -707,7 +705,9 @@ impl<'a> Run<'a> {
             return None;
         }
         // Homography evidence: a pair the homography explains as well is rotation or a plane.
-        let h = LoRansac::new(HomographyEstimator, ransac_opts).run(&data).ok();
+        let h = LoRansac::new(HomographyEstimator, ransac_opts)
+            .run(&data)
+            .ok();
         let h_ratio = h.map_or(0.0, |h| h.num_inliers as f64 / e.num_inliers.max(1) as f64);
         if h_ratio > self.opts.init_max_homography_ratio && median < 2.0 * min_angle {
             return None;
@@ -751,7 +751,12 @@ impl<'a> Run<'a> {
         }
     }
 
-    fn create_point(&mut self, seg: &mut Segment, xyz: Vector3<f64>, track: Vec<Observation>) -> u64 {
+    fn create_point(
+        &mut self,
+        seg: &mut Segment,
+        xyz: Vector3<f64>,
+        track: Vec<Observation>,
+    ) -> u64 {
         let id = seg.next_point_id;
         seg.next_point_id += 1;
         for &o in &track {
@@ -785,7 +790,11 @@ impl<'a> Run<'a> {
             return;
         }
         img.point3d_ids[obs.1 as usize] = Some(point_id);
-        seg.points.get_mut(&point_id).expect("point").track.push(obs);
+        seg.points
+            .get_mut(&point_id)
+            .expect("point")
+            .track
+            .push(obs);
         self.bump_visible(obs, 1);
     }
 
@@ -830,7 +839,8 @@ impl<'a> Run<'a> {
             self.triangulate_image(&mut seg, image_id);
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
             self.local_ba(&mut seg, image_id);
-            if seg.images.len() as f64 >= self.opts.ba_global_images_ratio * last_global_images as f64
+            if seg.images.len() as f64
+                >= self.opts.ba_global_images_ratio * last_global_images as f64
                 || seg.points.len() as f64
                     >= self.opts.ba_global_points_ratio * last_global_points as f64
             {
@@ -956,7 +966,8 @@ impl<'a> Run<'a> {
             return false;
         };
         if res.num_inliers < self.opts.abs_pose_min_num_inliers
-            || (res.num_inliers as f64) < self.opts.abs_pose_min_inlier_ratio * bearings.len() as f64
+            || (res.num_inliers as f64)
+                < self.opts.abs_pose_min_inlier_ratio * bearings.len() as f64
         {
             return false;
         }
@@ -1099,11 +1110,15 @@ impl<'a> Run<'a> {
                     };
                     match si.point3d_ids[q as usize] {
                         None => {
-                            if pt.track.iter().any(|t| t.0 == img) || self.bearing((img, q)).is_none() {
+                            if pt.track.iter().any(|t| t.0 == img)
+                                || self.bearing((img, q)).is_none()
+                            {
                                 continue;
                             }
                             let pose = iso(&si.cam_from_world);
-                            if self.reproj_error(&pose, (img, q), &pt.xyz) <= self.opts.tri_max_error {
+                            if self.reproj_error(&pose, (img, q), &pt.xyz)
+                                <= self.opts.tri_max_error
+                            {
                                 self.add_observation(seg, pid, (img, q));
                                 changes += 1;
                             }
@@ -1132,7 +1147,8 @@ impl<'a> Run<'a> {
         let (na, nb) = (pa.track.len() as f64, pb.track.len() as f64);
         let x = (pa.xyz * na + pb.xyz * nb) / (na + nb);
         let ok = pa.track.iter().chain(&pb.track).all(|&o| {
-            self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x) <= self.opts.tri_max_error
+            self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
+                <= self.opts.tri_max_error
         });
         if !ok {
             return false;
@@ -1231,19 +1247,28 @@ impl<'a> Run<'a> {
             }
         }
         let image_list: Vec<u32> = image_ids.iter().copied().collect();
-        let image_index: BTreeMap<u32, usize> =
-            image_list.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let image_index: BTreeMap<u32, usize> = image_list
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| (id, i))
+            .collect();
         let camera_list: Vec<u32> = image_list
             .iter()
             .map(|id| self.input.images[id].camera_id)
             .collect::<BTreeSet<u32>>()
             .into_iter()
             .collect();
-        let camera_index: BTreeMap<u32, usize> =
-            camera_list.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let camera_index: BTreeMap<u32, usize> = camera_list
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| (id, i))
+            .collect();
         let point_list: Vec<u64> = point_ids.iter().copied().collect();
         let mut problem = BaProblem {
-            cameras: camera_list.iter().map(|id| self.cameras[id].clone()).collect(),
+            cameras: camera_list
+                .iter()
+                .map(|id| self.cameras[id].clone())
+                .collect(),
             images: image_list
                 .iter()
                 .map(|id| BaImage {
@@ -1391,7 +1416,10 @@ impl<'a> Run<'a> {
 
     /// Merges segments linked by correspondences between their 3D points, via a RANSAC Sim3 on
     /// the linked point pairs. Greedy: larger segments absorb smaller ones.
-    fn merge_segments(&mut self, mut segs: Vec<(Segment, (u32, u32))>) -> Vec<(Segment, (u32, u32))> {
+    fn merge_segments(
+        &mut self,
+        mut segs: Vec<(Segment, (u32, u32))>,
+    ) -> Vec<(Segment, (u32, u32))> {
         if segs.len() < 2 {
             return segs;
         }
@@ -1440,13 +1468,18 @@ impl<'a> Run<'a> {
         }
         // RANSAC over 3-point Umeyama; inliers within 5 % of the scene extent of `a`.
         let centroid = dst.iter().sum::<Vector3<f64>>() / dst.len() as f64;
-        let extent = (dst.iter().map(|d| (d - centroid).norm_squared()).sum::<f64>()
+        let extent = (dst
+            .iter()
+            .map(|d| (d - centroid).norm_squared())
+            .sum::<f64>()
             / dst.len() as f64)
             .sqrt();
         let thr = 0.05 * extent.max(1e-9);
         let mut best: Option<(usize, Sim3)> = None;
         for _ in 0..200 {
-            let idx: Vec<usize> = (0..3).map(|_| self.rng.random_range(0..src.len())).collect();
+            let idx: Vec<usize> = (0..3)
+                .map(|_| self.rng.random_range(0..src.len()))
+                .collect();
             if idx[0] == idx[1] || idx[1] == idx[2] || idx[0] == idx[2] {
                 continue;
             }
@@ -1527,17 +1560,25 @@ pub mod eval {
         if ids.len() < 3 {
             return None;
         }
-        let src: Vec<Vector3<f64>> = ids.iter().map(|id| segment.images[id].cam_from_world.center()).collect();
+        let src: Vec<Vector3<f64>> = ids
+            .iter()
+            .map(|id| segment.images[id].cam_from_world.center())
+            .collect();
         let dst: Vec<Vector3<f64>> = ids.iter().map(|id| truth[id].center()).collect();
         let sim = Sim3::umeyama(&src, &dst, true)?;
         // Rotations are aligned on their own (chordal mean of G_i^-1 R_i): camera centres of a
         // nearly straight path leave the roll about the path axis undetermined.
-        let q0 = truth[&ids[0]].rotation.inverse() * segment.images[&ids[0]].cam_from_world.rotation;
+        let q0 =
+            truth[&ids[0]].rotation.inverse() * segment.images[&ids[0]].cam_from_world.rotation;
         let mut acc = nalgebra::Vector4::<f64>::zeros();
         for id in &ids {
             let q = truth[id].rotation.inverse() * segment.images[id].cam_from_world.rotation;
             let v = q.into_inner().coords;
-            acc += if v.dot(&q0.into_inner().coords) < 0.0 { -v } else { v };
+            acc += if v.dot(&q0.into_inner().coords) < 0.0 {
+                -v
+            } else {
+                v
+            };
         }
         let world = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(acc));
         let mut rot_errors: Vec<f64> = ids

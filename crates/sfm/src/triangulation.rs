@@ -261,6 +261,11 @@ mod tests {
         assert!((refined - x).norm() < 0.1);
         let r = tangent_residual(&Vector3::z(), &Vector3::new(0.1, 0.0, 1.0)).unwrap();
         assert!((r.norm() - 0.1).abs() < 1e-12);
-        assert!((angular_error(&Vector3::z(), &Vector3::new(1.0, 0.0, 1.0)) - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+        assert!(
+            (angular_error(&Vector3::z(), &Vector3::new(1.0, 0.0, 1.0))
+                - std::f64::consts::FRAC_PI_4)
+                .abs()
+                < 1e-12
+        );
     }
 }

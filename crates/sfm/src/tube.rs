@@ -80,7 +80,13 @@ pub fn generate(spec: &TubeSpec) -> TubeProblem {
         )
         .expect("valid fisheye")
     } else {
-        Camera::new(CameraModelId::Pinhole, w, h, vec![400.0, 400.0, 320.0, 240.0]).expect("valid")
+        Camera::new(
+            CameraModelId::Pinhole,
+            w,
+            h,
+            vec![400.0, 400.0, 320.0, 240.0],
+        )
+        .expect("valid")
     };
     let length = spec.step * spec.num_frames as f64;
     let mut points = Vec::with_capacity(spec.num_points);
@@ -124,7 +130,9 @@ pub fn generate(spec: &TubeSpec) -> TubeProblem {
                     continue;
                 }
             }
-            let Some(uv) = camera.project(&pc) else { continue };
+            let Some(uv) = camera.project(&pc) else {
+                continue;
+            };
             if uv.x < 1.0 || uv.y < 1.0 || uv.x > w as f64 - 1.0 || uv.y > h as f64 - 1.0 {
                 continue;
             }
@@ -138,7 +146,10 @@ pub fn generate(spec: &TubeSpec) -> TubeProblem {
         // Clutter keypoints without a true point.
         for _ in 0..kps.len() / 10 {
             kps.push((
-                Vector2::new(rng.random_range(0.5..w as f64), rng.random_range(0.5..h as f64)),
+                Vector2::new(
+                    rng.random_range(0.5..w as f64),
+                    rng.random_range(0.5..h as f64),
+                ),
                 None,
             ));
         }
@@ -186,7 +197,12 @@ impl TubeProblem {
         input.add_camera(1, self.camera.clone(), true);
         for (&id, kps) in &self.keypoints {
             input
-                .add_image(id, &format!("frame_{id:06}.png"), 1, kps.iter().map(|k| k.0).collect())
+                .add_image(
+                    id,
+                    &format!("frame_{id:06}.png"),
+                    1,
+                    kps.iter().map(|k| k.0).collect(),
+                )
                 .expect("camera exists");
         }
         for (&(a, b), m) in &self.matches {

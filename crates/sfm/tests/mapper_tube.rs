@@ -1,6 +1,8 @@
 //! End-to-end mapper runs on synthetic forward-moving tube problems with exact ground truth.
 
-use endosfm_sfm::mapper::{eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions, NoProgress};
+use endosfm_sfm::mapper::{
+    eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions, NoProgress,
+};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 fn check(spec: &TubeSpec) {
@@ -8,7 +10,11 @@ fn check(spec: &TubeSpec) {
     let input = problem.to_input();
     let t = std::time::Instant::now();
     let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
-    eprintln!("mapped in {:.2}s: {:?}", t.elapsed().as_secs_f64(), out.summaries);
+    eprintln!(
+        "mapped in {:.2}s: {:?}",
+        t.elapsed().as_secs_f64(),
+        out.summaries
+    );
     eprintln!("{:?}", out.stats);
     assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
     let seg = &out.segments[0];
@@ -128,7 +134,10 @@ fn broken_sequence_gives_two_segments() {
     assert_eq!(out.summaries[1].last_image, "frame_000014.png");
     for seg in &out.segments {
         let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
-        assert!(rot < 0.5 && ate < 0.01 * path, "rot {rot} ate {ate} path {path}");
+        assert!(
+            rot < 0.5 && ate < 0.01 * path,
+            "rot {rot} ate {ate} path {path}"
+        );
     }
     let out = IncrementalMapper::new(MapperOptions {
         min_model_size: 17,

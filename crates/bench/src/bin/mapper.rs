@@ -15,7 +15,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use endosfm_colmap::Database;
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress};
+use endosfm_sfm::mapper::{
+    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress,
+};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 const PYCOLMAP_MAP: &str = r#"
@@ -47,7 +49,10 @@ fn main() -> Result<()> {
                 i += 1;
             }
             "--frames" => {
-                frames = args.get(i + 1).and_then(|s| s.parse().ok()).context("--frames N")?;
+                frames = args
+                    .get(i + 1)
+                    .and_then(|s| s.parse().ok())
+                    .context("--frames N")?;
                 i += 1;
             }
             other => anyhow::bail!("unknown argument {other}"),
@@ -96,10 +101,13 @@ fn main() -> Result<()> {
                     .arg(work.join(format!("{name}-pycolmap")))
                     .output()?;
                 let text = String::from_utf8_lossy(&o.stdout);
-                let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or("{}"))
-                    .unwrap_or(serde_json::Value::Null);
+                let v: serde_json::Value =
+                    serde_json::from_str(text.lines().last().unwrap_or("{}"))
+                        .unwrap_or(serde_json::Value::Null);
                 (
-                    v["registered"][0].as_u64().map_or("-".into(), |n| n.to_string()),
+                    v["registered"][0]
+                        .as_u64()
+                        .map_or("-".into(), |n| n.to_string()),
                     v["time_s"].as_f64().unwrap_or(f64::NAN),
                 )
             }

@@ -1,0 +1,629 @@
+//! Absolute camera pose from 2D-3D correspondences on unit bearing vectors (fisheye-safe):
+//! Lambda Twist P3P (Persson & Nordberg, ECCV 2018) as minimal solver, LO-RANSAC with an MSAC
+//! score on angular errors, and Gauss-Newton refinement with a Cauchy-weighted tangent-plane cost.
+
+use nalgebra::{
+    Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane).
+fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if b.x.abs() < 0.6 {
+        Vector3::x()
+    } else if b.y.abs() < 0.6 {
+        Vector3::y()
+    } else {
+        Vector3::z()
+    };
+    let u = b.cross(&helper).normalize();
+    let v = b.cross(&u);
+    (u, v)
+}
+
+/// The angle (radians) between a unit bearing and the ray to `p_cam`.
+pub fn angular_error(b: &Vector3<f64>, p_cam: &Vector3<f64>) -> f64 {
+    b.cross(p_cam).norm().atan2(b.dot(p_cam))
+}
+
+/// All real roots of `c3 x³ + c2 x² + c1 x + c0` (or of the lower-degree polynomial).
+fn real_cubic_roots(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
+    let scale = c3.abs().max(c2.abs()).max(c1.abs()).max(c0.abs());
+    if scale == 0.0 {
+        return Vec::new();
+    }
+    if c3.abs() < 1e-14 * scale {
+        return real_quadratic_roots(c2, c1, c0);
+    }
+    let (a, b, c) = (c2 / c3, c1 / c3, c0 / c3);
+    // Depressed cubic t³ + p t + q with x = t - a/3.
+    let p = b - a * a / 3.0;
+    let q = 2.0 * a * a * a / 27.0 - a * b / 3.0 + c;
+    let disc = q * q / 4.0 + p * p * p / 27.0;
+    let mut roots = if disc > 0.0 {
+        let s = disc.sqrt();
+        vec![(-q / 2.0 + s).cbrt() + (-q / 2.0 - s).cbrt()]
+    } else {
+        let r = (-p / 3.0).max(0.0).sqrt();
+        if r == 0.0 {
+            vec![0.0]
+        } else {
+            let phi = (-q / (2.0 * r * r * r)).clamp(-1.0, 1.0).acos();
+            (0..3)
+                .map(|k| 2.0 * r * ((phi + 2.0 * std::f64::consts::PI * k as f64) / 3.0).cos())
+                .collect()
+        }
+    };
+    for t in &mut roots {
+        *t -= a / 3.0;
+        // Two Newton polishing steps.
+        for _ in 0..2 {
+            let f = ((*t + a) * *t + b) * *t + c;
+            let df = (3.0 * *t + 2.0 * a) * *t + b;
+            if df.abs() > 1e-300 {
+                *t -= f / df;
+            }
+        }
+    }
+    roots
+}
+
+fn real_quadratic_roots(a: f64, b: f64, c: f64) -> Vec<f64> {
+    if a == 0.0 {
+        return if b == 0.0 { Vec::new() } else { vec![-c / b] };
+    }
+    let d = b * b - 4.0 * a * c;
+    if d < 0.0 {
+        return Vec::new();
+    }
+    let s = d.sqrt();
+    // Numerically stable pair.
+    let q = -0.5 * (b + b.signum() * s);
+    if q == 0.0 {
+        return vec![0.0];
+    }
+    vec![q / a, c / q]
+}
+
+/// Lambda Twist P3P: all camera poses (cam_from_world) such that the world points lie on the three
+/// bearing rays. Bearings need not be normalised. Returns up to four poses.
+pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Isometry3<f64>> {
+    let y = bearings.map(|b| b.normalize());
+    let x = points;
+    let b12 = -2.0 * y[0].dot(&y[1]);
+    let b13 = -2.0 * y[0].dot(&y[2]);
+    let b23 = -2.0 * y[1].dot(&y[2]);
+    let a12 = (x[0] - x[1]).norm_squared();
+    let a13 = (x[0] - x[2]).norm_squared();
+    let a23 = (x[1] - x[2]).norm_squared();
+    if a12 < 1e-18 || a13 < 1e-18 || a23 < 1e-18 {
+        return Vec::new();
+    }
+    // λᵀ M λ = a for each pair.
+    let m12 = Matrix3::new(1.0, b12 / 2.0, 0.0, b12 / 2.0, 1.0, 0.0, 0.0, 0.0, 0.0);
+    let m13 = Matrix3::new(1.0, 0.0, b13 / 2.0, 0.0, 0.0, 0.0, b13 / 2.0, 0.0, 1.0);
+    let m23 = Matrix3::new(0.0, 0.0, 0.0, 0.0, 1.0, b23 / 2.0, 0.0, b23 / 2.0, 1.0);
+    let d1 = m12 * a23 - m23 * a12;
+    let d2 = m13 * a23 - m23 * a13;
+    // det(D1 + γ D2) is a cubic in γ: interpolate it exactly from four samples.
+    let f = |g: f64| (d1 + d2 * g).determinant();
+    let (f0, f1, fm1, f2) = (f(0.0), f(1.0), f(-1.0), f(2.0));
+    let c0 = f0;
+    let c2 = (f1 + fm1) / 2.0 - f0;
+    let s = (f1 - fm1) / 2.0; // c1 + c3
+    let c3 = (f2 - f0 - 4.0 * c2 - 2.0 * s) / 6.0;
+    let c1 = s - c3;
+    let mut gammas = real_cubic_roots(c3, c2, c1, c0);
+    if gammas.is_empty() {
+        return Vec::new();
+    }
+    // The largest root is the best conditioned in practice; others are fallbacks.
+    gammas.sort_by(|a, b| b.abs().total_cmp(&a.abs()));
+    let mut lambdas: Vec<Vector3<f64>> = Vec::new();
+    for &gamma in &gammas {
+        let d0 = d1 + d2 * gamma;
+        let eig = d0.symmetric_eigen();
+        let mut idx = [0usize, 1, 2];
+        idx.sort_by(|&i, &j| {
+            eig.eigenvalues[i]
+                .abs()
+                .total_cmp(&eig.eigenvalues[j].abs())
+        });
+        // idx[0] is the (near-)null direction of the degenerate conic.
+        let (ia, ib) = (idx[1], idx[2]);
+        let (mut sa, mut sb) = (eig.eigenvalues[ia], eig.eigenvalues[ib]);
+        let (mut va, mut vb) = (
+            eig.eigenvectors.column(ia).into_owned(),
+            eig.eigenvectors.column(ib).into_owned(),
+        );
+        if sa < 0.0 {
+            std::mem::swap(&mut sa, &mut sb);
+            std::mem::swap(&mut va, &mut vb);
+        }
+        if !(sa > 0.0 && sb < 0.0) {
+            continue;
+        }
+        let s = (-sb / sa).sqrt();
+        // Restricted quadratic form: use whichever of D1, D2 does not vanish on the planes.
+        let dq = if gamma.abs() < 1.0 { d1 } else { d2 };
+        for sign in [1.0, -1.0] {
+            let n = va - vb * (sign * s);
+            // Basis of the plane n·λ = 0.
+            let (u, v) = tangent_basis(&n.normalize());
+            // λ = α u + β v; quadratic form in (α, β).
+            let quu = u.dot(&(dq * u));
+            let quv = u.dot(&(dq * v));
+            let qvv = v.dot(&(dq * v));
+            let mut dirs = Vec::new();
+            // quu t² + 2 quv t + qvv = 0 with t = α/β; plus β = 0 when quu = 0.
+            for t in real_quadratic_roots(quu, 2.0 * quv, qvv) {
+                dirs.push(u * t + v);
+            }
+            if quu.abs() < 1e-14 * (quv.abs() + qvv.abs()) {
+                dirs.push(u);
+            }
+            for d in dirs {
+                let q12 = d.dot(&(m12 * d));
+                if q12 <= 0.0 {
+                    continue;
+                }
+                let mut l = d * (a12 / q12).sqrt();
+                if l.x < 0.0 {
+                    l = -l;
+                }
+                if l.iter().any(|&c| c <= 0.0) {
+                    continue;
+                }
+                lambdas.push(l);
+            }
+        }
+    }
+    let mut poses: Vec<Isometry3<f64>> = Vec::new();
+    for mut l in lambdas {
+        // Newton steps on the three original equations.
+        for _ in 0..5 {
+            let r = Vector3::new(
+                l.x * l.x + l.y * l.y + b12 * l.x * l.y - a12,
+                l.x * l.x + l.z * l.z + b13 * l.x * l.z - a13,
+                l.y * l.y + l.z * l.z + b23 * l.y * l.z - a23,
+            );
+            let j = Matrix3::new(
+                2.0 * l.x + b12 * l.y,
+                2.0 * l.y + b12 * l.x,
+                0.0,
+                2.0 * l.x + b13 * l.z,
+                0.0,
+                2.0 * l.z + b13 * l.x,
+                0.0,
+                2.0 * l.y + b23 * l.z,
+                2.0 * l.z + b23 * l.y,
+            );
+            match j.try_inverse() {
+                Some(ji) => l -= ji * r,
+                None => break,
+            }
+        }
+        if l.iter().any(|&c| !(c > 0.0) || !c.is_finite()) {
+            continue;
+        }
+        // Spurious roots (from an ill-conditioned γ) do not satisfy the original equations.
+        let res = (l.x * l.x + l.y * l.y + b12 * l.x * l.y - a12).abs() / a12
+            + (l.x * l.x + l.z * l.z + b13 * l.x * l.z - a13).abs() / a13
+            + (l.y * l.y + l.z * l.z + b23 * l.y * l.z - a23).abs() / a23;
+        if res > 1e-6 {
+            continue;
+        }
+        let c = [y[0] * l.x, y[1] * l.y, y[2] * l.z];
+        let yc = Matrix3::from_columns(&[
+            c[0] - c[1],
+            c[0] - c[2],
+            (c[0] - c[1]).cross(&(c[0] - c[2])),
+        ]);
+        let xw = Matrix3::from_columns(&[
+            x[0] - x[1],
+            x[0] - x[2],
+            (x[0] - x[1]).cross(&(x[0] - x[2])),
+        ]);
+        let Some(xi) = xw.try_inverse() else { continue };
+        let r = yc * xi;
+        // Project onto SO(3).
+        let svd = r.svd(true, true);
+        let (Some(uu), Some(vt)) = (svd.u, svd.v_t) else {
+            continue;
+        };
+        let rot = uu * vt;
+        if rot.determinant() < 0.0 {
+            continue;
+        }
+        if !rot.iter().all(|v| v.is_finite()) {
+            continue;
+        }
+        let q = UnitQuaternion::from_matrix(&rot);
+        let t = c[0] - q * x[0];
+        let pose = Isometry3::from_parts(Translation3::from(t), q);
+        let dup = poses.iter().any(|p| {
+            p.rotation.angle_to(&pose.rotation) < 1e-9
+                && (p.translation.vector - pose.translation.vector).norm() < 1e-9 * (1.0 + t.norm())
+        });
+        if !dup {
+            poses.push(pose);
+        }
+    }
+    poses
+}
+
+/// Options of [`estimate_absolute_pose`].
+#[derive(Debug, Clone, Copy)]
+pub struct AbsolutePoseOptions {
+    /// Inlier threshold on the angular error (radians), e.g. 12 px / focal length.
+    pub max_angular_error: f64,
+    /// RANSAC stops once this confidence of having seen an all-inlier sample is reached.
+    pub confidence: f64,
+    /// Iteration bounds.
+    pub min_iterations: usize,
+    pub max_iterations: usize,
+}
+
+impl Default for AbsolutePoseOptions {
+    fn default() -> Self {
+        Self {
+            max_angular_error: 12.0 / 500.0,
+            confidence: 0.9999,
+            min_iterations: 30,
+            max_iterations: 2000,
+        }
+    }
+}
+
+/// A pose and its inliers.
+#[derive(Debug, Clone)]
+pub struct AbsolutePoseResult {
+    /// cam_from_world.
+    pub pose: Isometry3<f64>,
+    /// One flag per correspondence.
+    pub inliers: Vec<bool>,
+    /// Number of `true` flags.
+    pub num_inliers: usize,
+}
+
+fn msac_score(
+    pose: &Isometry3<f64>,
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    thr: f64,
+) -> (f64, usize) {
+    let thr2 = thr * thr;
+    let mut cost = 0.0;
+    let mut n = 0;
+    for (b, x) in bearings.iter().zip(points) {
+        let p = (pose * Point3::from(*x)).coords;
+        let e = angular_error(b, &p);
+        let e2 = e * e;
+        if e2 < thr2 {
+            cost += e2;
+            n += 1;
+        } else {
+            cost += thr2;
+        }
+    }
+    (cost, n)
+}
+
+fn inlier_flags(
+    pose: &Isometry3<f64>,
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    thr: f64,
+) -> Vec<bool> {
+    bearings
+        .iter()
+        .zip(points)
+        .map(|(b, x)| angular_error(b, &(pose * Point3::from(*x)).coords) < thr)
+        .collect()
+}
+
+/// LO-RANSAC over P3P: returns the best pose (refined on its inliers) or None when fewer than four
+/// correspondences or no hypothesis exists. Bearings must be unit vectors.
+pub fn estimate_absolute_pose(
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    options: &AbsolutePoseOptions,
+    rng: &mut ChaCha8Rng,
+) -> Option<AbsolutePoseResult> {
+    let n = bearings.len();
+    if n < 4 || points.len() != n {
+        return None;
+    }
+    let thr = options.max_angular_error;
+    let mut best: Option<(f64, usize, Isometry3<f64>)> = None;
+    let mut max_iter = options.max_iterations;
+    let mut it = 0;
+    while it < max_iter.max(options.min_iterations) && it < options.max_iterations {
+        it += 1;
+        let mut idx = [0usize; 3];
+        idx[0] = rng.random_range(0..n);
+        loop {
+            idx[1] = rng.random_range(0..n);
+            if idx[1] != idx[0] {
+                break;
+            }
+        }
+        loop {
+            idx[2] = rng.random_range(0..n);
+            if idx[2] != idx[0] && idx[2] != idx[1] {
+                break;
+            }
+        }
+        let bs = idx.map(|i| bearings[i]);
+        let xs = idx.map(|i| points[i]);
+        for pose in p3p(&bs, &xs) {
+            let (cost, num) = msac_score(&pose, bearings, points, thr);
+            if best.as_ref().is_none_or(|b| cost < b.0) {
+                // Local optimisation: refine on the inliers, keep the better of both.
+                let mut cand = (cost, num, pose);
+                if num >= 6 {
+                    let flags = inlier_flags(&pose, bearings, points, thr);
+                    let (ib, ip) = select(bearings, points, &flags);
+                    let refined = refine_pose(&pose, &ib, &ip, thr, 10);
+                    let (c2, n2) = msac_score(&refined, bearings, points, thr);
+                    if c2 < cand.0 {
+                        cand = (c2, n2, refined);
+                    }
+                }
+                let ratio = cand.1 as f64 / n as f64;
+                max_iter = required_iterations(ratio, 3, options.confidence)
+                    .clamp(options.min_iterations, options.max_iterations);
+                best = Some(cand);
+            }
+        }
+    }
+    let (_, _, pose) = best?;
+    let flags = inlier_flags(&pose, bearings, points, thr);
+    let (ib, ip) = select(bearings, points, &flags);
+    let pose = if ib.len() >= 4 {
+        refine_pose(&pose, &ib, &ip, thr, 20)
+    } else {
+        pose
+    };
+    let inliers = inlier_flags(&pose, bearings, points, thr);
+    let num_inliers = inliers.iter().filter(|&&f| f).count();
+    Some(AbsolutePoseResult {
+        pose,
+        inliers,
+        num_inliers,
+    })
+}
+
+fn select(
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    flags: &[bool],
+) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+    let mut b = Vec::new();
+    let mut p = Vec::new();
+    for ((bb, pp), &f) in bearings.iter().zip(points).zip(flags) {
+        if f {
+            b.push(*bb);
+            p.push(*pp);
+        }
+    }
+    (b, p)
+}
+
+/// Number of RANSAC iterations for the given inlier ratio, sample size and confidence.
+pub fn required_iterations(inlier_ratio: f64, sample_size: i32, confidence: f64) -> usize {
+    let good = inlier_ratio.powi(sample_size);
+    if good >= 1.0 - 1e-12 {
+        return 1;
+    }
+    if good <= 1e-12 {
+        return usize::MAX;
+    }
+    let n = (1.0 - confidence).ln() / (1.0 - good).ln();
+    if n.is_finite() {
+        n.ceil().max(1.0) as usize
+    } else {
+        usize::MAX
+    }
+}
+
+/// Levenberg-Marquardt refinement of a pose on tangent-plane residuals with a Cauchy loss of scale
+/// `loss_scale` (radians). Returns the input pose when no step improves the cost.
+pub fn refine_pose(
+    pose: &Isometry3<f64>,
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    loss_scale: f64,
+    iterations: usize,
+) -> Isometry3<f64> {
+    let s2 = loss_scale * loss_scale;
+    let cost = |p: &Isometry3<f64>| -> f64 {
+        bearings
+            .iter()
+            .zip(points)
+            .map(|(b, x)| {
+                let e = angular_error(b, &(p * Point3::from(*x)).coords);
+                s2 * (1.0 + e * e / s2).ln()
+            })
+            .sum()
+    };
+    let mut current = *pose;
+    let mut current_cost = cost(&current);
+    let mut mu = 1e-4;
+    for _ in 0..iterations {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        for (b, x) in bearings.iter().zip(points) {
+            let rx = current.rotation * x;
+            let p = rx + current.translation.vector;
+            let d = b.dot(&p);
+            if d <= 0.0 {
+                continue;
+            }
+            let (u, v) = tangent_basis(b);
+            let r = nalgebra::Vector2::new(u.dot(&p) / d, v.dot(&p) / d);
+            let jp = nalgebra::Matrix2x3::from_rows(&[
+                (u.transpose() - b.transpose() * r.x) / d,
+                (v.transpose() - b.transpose() * r.y) / d,
+            ]);
+            // Left perturbation: p = exp(ω) R x + t + δt → dp/dω = -[Rx]×, dp/dδt = I.
+            let mut j = nalgebra::Matrix2x6::<f64>::zeros();
+            j.fixed_view_mut::<2, 3>(0, 0)
+                .copy_from(&(jp * -rx.cross_matrix()));
+            j.fixed_view_mut::<2, 3>(0, 3).copy_from(&jp);
+            let w = 1.0 / (1.0 + r.norm_squared() / s2); // IRLS weight of the Cauchy loss
+            h += j.transpose() * j * w;
+            g += j.transpose() * r * w;
+        }
+        let mut improved = false;
+        for _ in 0..6 {
+            let mut hd = h;
+            for k in 0..6 {
+                hd[(k, k)] += mu * (1.0 + h[(k, k)]);
+            }
+            let Some(ch) = hd.cholesky() else {
+                mu *= 10.0;
+                continue;
+            };
+            let step = ch.solve(&(-g));
+            let w = Vector3::new(step[0], step[1], step[2]);
+            let dt = Vector3::new(step[3], step[4], step[5]);
+            let dq = UnitQuaternion::from_scaled_axis(w);
+            let cand = Isometry3::from_parts(
+                Translation3::from(current.translation.vector + dt),
+                dq * current.rotation,
+            );
+            let c = cost(&cand);
+            if c < current_cost {
+                let small = step.norm() < 1e-12;
+                current = cand;
+                current_cost = c;
+                mu = (mu * 0.3).max(1e-12);
+                improved = !small;
+                break;
+            }
+            mu *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    current
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn random_problem(
+        rng: &mut ChaCha8Rng,
+        n: usize,
+    ) -> (Isometry3<f64>, Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        let pose = Isometry3::from_parts(
+            Translation3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            ),
+            UnitQuaternion::from_euler_angles(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-3.0..3.0),
+            ),
+        );
+        let mut bs = Vec::new();
+        let mut xs = Vec::new();
+        while bs.len() < n {
+            // Points in camera frame in a wide (fisheye) cone, including beyond 90°.
+            let dir = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.3..1.0),
+            );
+            if dir.norm() < 0.1 {
+                continue;
+            }
+            let depth = rng.random_range(1.0..8.0);
+            let pc = dir.normalize() * depth;
+            bs.push(pc.normalize());
+            xs.push((pose.inverse() * Point3::from(pc)).coords);
+        }
+        (pose, bs, xs)
+    }
+
+    #[test]
+    fn p3p_recovers_exact_pose() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut worst: f64 = 0.0;
+        for _ in 0..200 {
+            let (pose, bs, xs) = random_problem(&mut rng, 3);
+            let sols = p3p(&[bs[0], bs[1], bs[2]], &[xs[0], xs[1], xs[2]]);
+            assert!(!sols.is_empty() && sols.len() <= 4);
+            let err = sols
+                .iter()
+                .map(|s| {
+                    s.rotation.angle_to(&pose.rotation)
+                        + (s.translation.vector - pose.translation.vector).norm()
+                })
+                .fold(f64::INFINITY, f64::min);
+            worst = worst.max(err);
+        }
+        assert!(worst < 1e-6, "worst error {worst}");
+    }
+
+    #[test]
+    fn ransac_with_outliers_and_refinement() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (pose, mut bs, xs) = random_problem(&mut rng, 200);
+        // 40 % outliers: random bearings.
+        for b in bs.iter_mut().take(80) {
+            *b = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                1.0,
+            )
+            .normalize();
+        }
+        let opts = AbsolutePoseOptions {
+            max_angular_error: 1e-3,
+            ..Default::default()
+        };
+        let mut rng2 = ChaCha8Rng::seed_from_u64(3);
+        let res = estimate_absolute_pose(&bs, &xs, &opts, &mut rng2).unwrap();
+        assert!(res.pose.rotation.angle_to(&pose.rotation) < 1e-8);
+        assert!((res.pose.translation.vector - pose.translation.vector).norm() < 1e-8);
+        assert!(res.num_inliers >= 120);
+        assert!(res.inliers[80..].iter().all(|&f| f));
+        // Deterministic: same seed, same pose.
+        let mut rng3 = ChaCha8Rng::seed_from_u64(3);
+        let res2 = estimate_absolute_pose(&bs, &xs, &opts, &mut rng3).unwrap();
+        assert_eq!(res.pose, res2.pose);
+    }
+
+    #[test]
+    fn refinement_converges_from_a_perturbed_pose() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (pose, bs, xs) = random_problem(&mut rng, 50);
+        let start = Isometry3::from_parts(
+            Translation3::from(pose.translation.vector + Vector3::new(0.05, -0.03, 0.02)),
+            UnitQuaternion::from_euler_angles(0.02, -0.01, 0.03) * pose.rotation,
+        );
+        let r = refine_pose(&start, &bs, &xs, 0.01, 50);
+        assert!(r.rotation.angle_to(&pose.rotation) < 1e-9);
+        assert!((r.translation.vector - pose.translation.vector).norm() < 1e-9);
+    }
+
+    #[test]
+    fn cubic_roots() {
+        let mut r = real_cubic_roots(1.0, -6.0, 11.0, -6.0);
+        r.sort_by(f64::total_cmp);
+        for (a, b) in r.iter().zip([1.0, 2.0, 3.0]) {
+            assert!((a - b).abs() < 1e-12);
+        }
+        assert_eq!(real_cubic_roots(1.0, 0.0, 1.0, 0.0).len(), 1);
+        assert_eq!(required_iterations(1.0, 3, 0.99), 1);
+        assert!(required_iterations(0.5, 3, 0.99) == 35);
+    }
+}

@@ -46,9 +46,15 @@ fn scene_list_shows_the_four_bundled_scenes() {
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
     for name in ["easy_pinhole", "c3vd_fisheye", "hard", "long"] {
-        assert!(text.lines().any(|l| l.starts_with(name)), "{name} missing:\n{text}");
+        assert!(
+            text.lines().any(|l| l.starts_with(name)),
+            "{name} missing:\n{text}"
+        );
     }
-    assert!(text.contains("OPENCV_FISHEYE") && text.contains("675x540"), "{text}");
+    assert!(
+        text.contains("OPENCV_FISHEYE") && text.contains("675x540"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -68,14 +74,31 @@ fn scene_render_writes_frames_video_ground_truth_and_mesh() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for k in 0..3 {
         let name = format!("frame_{k:06}.png");
-        assert_eq!(png_header(&out.join("images").join(&name)), (90, 71, 8, 2), "8-bit RGB");
-        assert_eq!(png_header(&out.join("depth").join(&name)), (90, 71, 16, 0), "16-bit gray");
-        assert_eq!(png_header(&out.join("specular").join(&name)), (90, 71, 8, 0), "8-bit gray");
+        assert_eq!(
+            png_header(&out.join("images").join(&name)),
+            (90, 71, 8, 2),
+            "8-bit RGB"
+        );
+        assert_eq!(
+            png_header(&out.join("depth").join(&name)),
+            (90, 71, 16, 0),
+            "16-bit gray"
+        );
+        assert_eq!(
+            png_header(&out.join("specular").join(&name)),
+            (90, 71, 8, 0),
+            "8-bit gray"
+        );
     }
-    assert!(!out.join("images/frame_000003.png").exists(), "--frames 3 renders 3 frames");
+    assert!(
+        !out.join("images/frame_000003.png").exists(),
+        "--frames 3 renders 3 frames"
+    );
     let poses = std::fs::read_to_string(out.join("gt/poses.csv")).unwrap();
     assert_eq!(poses.lines().filter(|l| !l.starts_with('#')).count(), 3);
-    let cam: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("gt/camera.json")).unwrap()).unwrap();
+    let cam: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("gt/camera.json")).unwrap())
+            .unwrap();
     assert_eq!(cam["model"], "OPENCV_FISHEYE");
     assert_eq!(cam["depth_unit_mm"], 0.01);
     let rec = endosfm_colmap::Reconstruction::read(out.join("sparse/0")).unwrap();
@@ -86,7 +109,16 @@ fn scene_render_writes_frames_video_ground_truth_and_mesh() {
     assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
     // The video: H.264, yuv420p, padded to even size.
     let probe = Command::new("ffprobe")
-        .args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=codec_name,pix_fmt,width,height,nb_frames", "-of", "csv=p=0"])
+        .args([
+            "-v",
+            "error",
+            "-select_streams",
+            "v:0",
+            "-show_entries",
+            "stream=codec_name,pix_fmt,width,height,nb_frames",
+            "-of",
+            "csv=p=0",
+        ])
         .arg(out.join("video.mp4"))
         .output();
     match probe {
@@ -103,12 +135,25 @@ fn scene_render_reports_bad_scene_files() {
     let dir = tempfile::tempdir().unwrap();
     let scene = dir.path().join("bad.toml");
     std::fs::write(&scene, TINY.replace("fps = 10", "fps = \"ten\"")).unwrap();
-    let o = endosfm().args(["scene", "render"]).arg(&scene).arg("--out").arg(dir.path().join("o")).output().unwrap();
+    let o = endosfm()
+        .args(["scene", "render"])
+        .arg(&scene)
+        .arg("--out")
+        .arg(dir.path().join("o"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     // File, line and column of the bad value (the fps line of TINY), and what was expected.
-    assert!(err.contains("bad.toml:18:7:") && err.contains("expected f64"), "{err}");
-    let o = endosfm().args(["scene", "render", "no_such_scene", "--out"]).arg(dir.path().join("o")).output().unwrap();
+    assert!(
+        err.contains("bad.toml:18:7:") && err.contains("expected f64"),
+        "{err}"
+    );
+    let o = endosfm()
+        .args(["scene", "render", "no_such_scene", "--out"])
+        .arg(dir.path().join("o"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no_such_scene"));
 }

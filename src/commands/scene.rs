@@ -52,7 +52,10 @@ pub struct RenderArgs {
 pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
     match args.command {
         SceneCommand::List => {
-            println!("{:<14} {:>6} {:>5}  {:<16} {:>9}  description", "name", "frames", "fps", "camera", "size");
+            println!(
+                "{:<14} {:>6} {:>5}  {:<16} {:>9}  description",
+                "name", "frames", "fps", "camera", "size"
+            );
             for b in BUNDLED {
                 let s = SceneSpec::from_toml_str(b.toml, b.name)?;
                 let w = (s.camera.width as f64 * s.camera.scale).round();
@@ -82,8 +85,15 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
             }
             let total = a.frames.unwrap_or(usize::MAX).min(spec.frame_count());
             let bar = crate::progress::bar(total as u64, "render");
-            let opts = RenderOptions { out: a.out.clone(), frames: a.frames, scale: a.scale, video: !a.no_video, mesh: !a.no_mesh };
-            let summary = render_scene(spec, &opts, &|_| bar.inc(1)).with_context(|| format!("rendering {}", a.scene))?;
+            let opts = RenderOptions {
+                out: a.out.clone(),
+                frames: a.frames,
+                scale: a.scale,
+                video: !a.no_video,
+                mesh: !a.no_mesh,
+            };
+            let summary = render_scene(spec, &opts, &|_| bar.inc(1))
+                .with_context(|| format!("rendering {}", a.scene))?;
             bar.finish_and_clear();
             tracing::info!(
                 "{}: {} frames {}x{} ({:.3} s/frame), {} GT points, {} observations, saturated {:.2}%, textured frames {:.0}%, flow GT {:.2} px / measured {:.2} px",

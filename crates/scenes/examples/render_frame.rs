@@ -12,9 +12,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for f in &args[3..] {
         let k: usize = f.parse()?;
         let frame = endosfm_scenes::Renderer::new(&scene).render(k);
-        frame.image.save(std::path::Path::new(&args[2]).join(format!("frame_{k:06}.png")))?;
+        frame
+            .image
+            .save(std::path::Path::new(&args[2]).join(format!("frame_{k:06}.png")))?;
         let c = frame.cam_from_world.center();
-        println!("frame {k}: t = {:.2} s, centre ({:.1}, {:.1}, {:.1}), exposure {:.3e}", frame.time, c.x, c.y, c.z, frame.exposure);
+        println!(
+            "frame {k}: t = {:.2} s, centre ({:.1}, {:.1}, {:.1}), exposure {:.3e}",
+            frame.time, c.x, c.y, c.z, frame.exposure
+        );
     }
     Ok(())
 }

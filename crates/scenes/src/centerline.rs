@@ -64,7 +64,11 @@ fn generated_points(spec: &CenterlineSpec, seed: u64) -> Vec<Vector3<f64>> {
         pts.push(p);
         p += dir * spec.control_spacing_mm;
         bend_axis_angle += rng.random_range(-0.8..0.8);
-        let perp = if dir.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let perp = if dir.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
         let e1 = dir.cross(&perp).normalize();
         let e2 = dir.cross(&e1);
         let axis = e1 * bend_axis_angle.cos() + e2 * bend_axis_angle.sin();
@@ -79,7 +83,10 @@ impl Centerline {
     /// Builds the centerline of `spec`, sampled every `step` mm.
     pub fn build(spec: &CenterlineSpec, step: f64, seed: u64) -> Centerline {
         let ctrl: Vec<Vector3<f64>> = if spec.points.len() >= 2 {
-            spec.points.iter().map(|p| Vector3::new(p[0], p[1], p[2])).collect()
+            spec.points
+                .iter()
+                .map(|p| Vector3::new(p[0], p[1], p[2]))
+                .collect()
         } else {
             generated_points(spec, seed)
         };
@@ -127,7 +134,11 @@ impl Centerline {
         }
         // Double reflection: transport the normal from sample to sample.
         let t0 = tangent[0];
-        let perp = if t0.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let perp = if t0.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
         let mut r = (perp - t0 * perp.dot(&t0)).normalize();
         let mut normal = Vec::with_capacity(count);
         normal.push(r);
@@ -138,7 +149,11 @@ impl Centerline {
             let t_l = tangent[k] - v1 * (2.0 / c1 * v1.dot(&tangent[k]));
             let v2 = tangent[k + 1] - t_l;
             let c2 = v2.dot(&v2);
-            r = if c2 > 1e-24 { r_l - v2 * (2.0 / c2 * v2.dot(&r_l)) } else { r_l };
+            r = if c2 > 1e-24 {
+                r_l - v2 * (2.0 / c2 * v2.dot(&r_l))
+            } else {
+                r_l
+            };
             // Re-orthonormalise against round-off drift.
             r = (r - tangent[k + 1] * r.dot(&tangent[k + 1])).normalize();
             normal.push(r);
@@ -156,7 +171,14 @@ impl Centerline {
                 }
             })
             .collect();
-        Centerline { step, pos, tangent, normal, binormal, curvature }
+        Centerline {
+            step,
+            pos,
+            tangent,
+            normal,
+            binormal,
+            curvature,
+        }
     }
 
     /// Arc length of the last sample (mm).
@@ -172,18 +194,31 @@ impl Centerline {
         let k = (x.floor() as usize).min(n.saturating_sub(2));
         let t = x - k as f64;
         if n < 2 {
-            return Frame { pos: self.pos[0], tangent: self.tangent[0], normal: self.normal[0], binormal: self.binormal[0] };
+            return Frame {
+                pos: self.pos[0],
+                tangent: self.tangent[0],
+                normal: self.normal[0],
+                binormal: self.binormal[0],
+            };
         }
         let (p0, p1) = (self.pos[k], self.pos[k + 1]);
         let (m0, m1) = (self.tangent[k] * self.step, self.tangent[k + 1] * self.step);
         let t2 = t * t;
         let t3 = t2 * t;
-        let pos = p0 * (2.0 * t3 - 3.0 * t2 + 1.0) + m0 * (t3 - 2.0 * t2 + t) + p1 * (-2.0 * t3 + 3.0 * t2) + m1 * (t3 - t2);
+        let pos = p0 * (2.0 * t3 - 3.0 * t2 + 1.0)
+            + m0 * (t3 - 2.0 * t2 + t)
+            + p1 * (-2.0 * t3 + 3.0 * t2)
+            + m1 * (t3 - t2);
         let tangent = (self.tangent[k] * (1.0 - t) + self.tangent[k + 1] * t).normalize();
         let nrm = self.normal[k] * (1.0 - t) + self.normal[k + 1] * t;
         let normal = (nrm - tangent * nrm.dot(&tangent)).normalize();
         let binormal = tangent.cross(&normal);
-        Frame { pos, tangent, normal, binormal }
+        Frame {
+            pos,
+            tangent,
+            normal,
+            binormal,
+        }
     }
 
     /// Largest curvature (1/mm) over the samples.
@@ -203,7 +238,12 @@ mod tests {
     use super::*;
 
     fn spec(points: Vec<[f64; 3]>) -> CenterlineSpec {
-        CenterlineSpec { points, length_mm: 300.0, bend_deg_per_100mm: 40.0, control_spacing_mm: 40.0 }
+        CenterlineSpec {
+            points,
+            length_mm: 300.0,
+            bend_deg_per_100mm: 40.0,
+            control_spacing_mm: 40.0,
+        }
     }
 
     #[test]

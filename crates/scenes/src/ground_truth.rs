@@ -78,7 +78,11 @@ impl GroundTruthBuilder {
         }
         candidates.sort_by(|x, y| x.0.total_cmp(&y.0));
         let n = candidates.len();
-        GroundTruthBuilder { candidates, tracks: vec![Vec::new(); n], max_depth: gt.max_depth_mm }
+        GroundTruthBuilder {
+            candidates,
+            tracks: vec![Vec::new(); n],
+            max_depth: gt.max_depth_mm,
+        }
     }
 
     /// Records the candidates visible in a rendered frame.
@@ -102,7 +106,10 @@ impl GroundTruthBuilder {
             })
             .collect();
         for (i, uv) in obs {
-            self.tracks[i].push(Observation { frame: frame.index, uv });
+            self.tracks[i].push(Observation {
+                frame: frame.index,
+                uv,
+            });
         }
     }
 
@@ -119,7 +126,13 @@ impl GroundTruthBuilder {
                 let xyz = mesh0.point_at(s, theta)?;
                 let a = scene.material.sample(s, theta, 0.3).albedo;
                 let enc = |x: f64| (x.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8;
-                Some(TrackedPoint { xyz, s, theta, color: [enc(a[0]), enc(a[1]), enc(a[2])], track })
+                Some(TrackedPoint {
+                    xyz,
+                    s,
+                    theta,
+                    color: [enc(a[0]), enc(a[1]), enc(a[2])],
+                    track,
+                })
             })
             .collect();
         GroundTruth { points }
@@ -127,7 +140,14 @@ impl GroundTruthBuilder {
 }
 
 /// Where the tissue point (s, θ) is seen in `frame`, if it is.
-pub fn observe_point(scene: &Scene, mesh: &Mesh, frame: &Frame, s: f64, theta: f64, max_depth: f64) -> Option<[f64; 2]> {
+pub fn observe_point(
+    scene: &Scene,
+    mesh: &Mesh,
+    frame: &Frame,
+    s: f64,
+    theta: f64,
+    max_depth: f64,
+) -> Option<[f64; 2]> {
     let x = mesh.point_at(s, theta)?;
     let pose = &frame.cam_from_world;
     let pc = pose.transform_point(&x);

@@ -33,16 +33,31 @@ pub use spec::{SceneSpec, BUNDLED};
 pub enum SceneError {
     /// The TOML does not parse or does not match the schema.
     #[error("{file}:{line}:{column}: {message}")]
-    Parse { file: String, line: usize, column: usize, message: String },
+    Parse {
+        file: String,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     /// A field has a value the renderer cannot use.
     #[error("{file}: field '{field}': {message}")]
-    Invalid { file: String, field: String, message: String },
+    Invalid {
+        file: String,
+        field: String,
+        message: String,
+    },
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// Encoding an image failed.
     #[error("{path}: {source}")]
-    Image { path: PathBuf, source: image::ImageError },
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
     /// The ffmpeg CLI failed or is missing.
     #[error("ffmpeg: {0}")]
     Ffmpeg(String),

@@ -31,7 +31,12 @@ pub struct SurfaceSample {
 
 impl Material {
     pub fn new(spec: &MaterialSpec, r0: f64, seed: u64) -> Material {
-        Material { spec: spec.clone(), circ: TAU * r0, r0, seed: (seed as u32).wrapping_mul(2_654_435_761) ^ 0x51 }
+        Material {
+            spec: spec.clone(),
+            circ: TAU * r0,
+            r0,
+            seed: (seed as u32).wrapping_mul(2_654_435_761) ^ 0x51,
+        }
     }
 
     /// Specular reflectance k_s.
@@ -51,7 +56,11 @@ impl Material {
         // Domain warp: vessels meander instead of following straight cell borders.
         let (wx, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 2, footprint, seed.wrapping_add(1));
         let (wy, _, _) = noise::fbm2(c, layer.cell_mm * 1.3, 2, footprint, seed.wrapping_add(2));
-        let warped = TubeCoords { u: c.u + layer.warp_mm * wx, v: c.v + layer.warp_mm * wy, circ: c.circ };
+        let warped = TubeCoords {
+            u: c.u + layer.warp_mm * wx,
+            v: c.v + layer.warp_mm * wy,
+            circ: c.circ,
+        };
         let (_, _, border) = noise::worley(warped, layer.cell_mm, seed.wrapping_add(3));
         // Thin vessels below the footprint get wider and fainter (same integrated darkening).
         let w = layer.width_mm.max(footprint);
@@ -66,11 +75,19 @@ impl Material {
 
     /// Samples the material at grid coordinates (s mm, θ rad) for a pixel footprint (mm).
     pub fn sample(&self, s: f64, theta: f64, footprint: f64) -> SurfaceSample {
-        let c = TubeCoords { u: s, v: theta * self.r0, circ: self.circ };
+        let c = TubeCoords {
+            u: s,
+            v: theta * self.r0,
+            circ: self.circ,
+        };
         let sp = &self.spec;
         let (a, _, _) = noise::fbm2(c, sp.albedo_scale_mm, 6, footprint, self.seed);
         let gain = 1.0 + sp.albedo_variation * a;
-        let mut albedo = [sp.albedo[0] * gain, sp.albedo[1] * gain, sp.albedo[2] * gain];
+        let mut albedo = [
+            sp.albedo[0] * gain,
+            sp.albedo[1] * gain,
+            sp.albedo[2] * gain,
+        ];
         let v1 = self.vessels(c, &sp.vessels_large, footprint, self.seed.wrapping_add(100));
         let v2 = self.vessels(c, &sp.vessels_small, footprint, self.seed.wrapping_add(200));
         let v = (v1 + v2).min(0.95);
@@ -79,11 +96,21 @@ impl Material {
         }
         let (mut bump_du, mut bump_dv) = (0.0, 0.0);
         if sp.relief_mm > 0.0 {
-            let (_, du, dv) = noise::fbm2(c, sp.relief_wavelength_mm * 2.0, 3, footprint, self.seed.wrapping_add(300));
+            let (_, du, dv) = noise::fbm2(
+                c,
+                sp.relief_wavelength_mm * 2.0,
+                3,
+                footprint,
+                self.seed.wrapping_add(300),
+            );
             bump_du = sp.relief_mm * du;
             bump_dv = sp.relief_mm * dv;
         }
-        SurfaceSample { albedo, bump_du, bump_dv }
+        SurfaceSample {
+            albedo,
+            bump_du,
+            bump_dv,
+        }
     }
 }
 
@@ -115,7 +142,9 @@ mod tests {
     fn coarse_footprint_smooths_texture() {
         let m = Material::new(&MaterialSpec::default(), 20.0, 3);
         let std = |fp: f64| {
-            let v: Vec<f64> = (0..300).map(|k| m.sample(5.0 + 0.07 * k as f64, 0.5, fp).albedo[2]).collect();
+            let v: Vec<f64> = (0..300)
+                .map(|k| m.sample(5.0 + 0.07 * k as f64, 0.5, fp).albedo[2])
+                .collect();
             let mean = v.iter().sum::<f64>() / v.len() as f64;
             (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
         };

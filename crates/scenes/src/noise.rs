@@ -77,19 +77,31 @@ const GRADS: [(f64, f64); 16] = {
     [
         (1.0, 0.0),
         (0.923_879_532_511_286_7, 0.382_683_432_365_089_8),
-        (std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2),
+        (
+            std::f64::consts::FRAC_1_SQRT_2,
+            std::f64::consts::FRAC_1_SQRT_2,
+        ),
         (0.382_683_432_365_089_8, 0.923_879_532_511_286_7),
         (0.0, 1.0),
         (-0.382_683_432_365_089_8, 0.923_879_532_511_286_7),
-        (-std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2),
+        (
+            -std::f64::consts::FRAC_1_SQRT_2,
+            std::f64::consts::FRAC_1_SQRT_2,
+        ),
         (-0.923_879_532_511_286_7, 0.382_683_432_365_089_8),
         (-1.0, 0.0),
         (-0.923_879_532_511_286_7, -0.382_683_432_365_089_8),
-        (-std::f64::consts::FRAC_1_SQRT_2, -std::f64::consts::FRAC_1_SQRT_2),
+        (
+            -std::f64::consts::FRAC_1_SQRT_2,
+            -std::f64::consts::FRAC_1_SQRT_2,
+        ),
         (-0.382_683_432_365_089_8, -0.923_879_532_511_286_7),
         (0.0, -1.0),
         (0.382_683_432_365_089_8, -0.923_879_532_511_286_7),
-        (std::f64::consts::FRAC_1_SQRT_2, -std::f64::consts::FRAC_1_SQRT_2),
+        (
+            std::f64::consts::FRAC_1_SQRT_2,
+            -std::f64::consts::FRAC_1_SQRT_2,
+        ),
         (0.923_879_532_511_286_7, -0.382_683_432_365_089_8),
     ]
 };
@@ -174,7 +186,13 @@ pub fn cells_around(circ: f64, cell: f64) -> i32 {
 /// Band-limited fBm of 2D gradient noise on the tube: `octaves` octaves starting at wavelength
 /// `lambda0` mm, halving each octave; octaves finer than the pixel footprint fade out.
 /// Returns (value, d/du, d/dv) with value in about [-1, 1].
-pub fn fbm2(c: TubeCoords, lambda0: f64, octaves: u32, footprint: f64, seed: u32) -> (f64, f64, f64) {
+pub fn fbm2(
+    c: TubeCoords,
+    lambda0: f64,
+    octaves: u32,
+    footprint: f64,
+    seed: u32,
+) -> (f64, f64, f64) {
     let mut sum = 0.0;
     let mut du = 0.0;
     let mut dv = 0.0;
@@ -260,8 +278,16 @@ mod tests {
             let b = noise2(x, y + 9.0, 9, 1).0;
             assert!((a - b).abs() < 1e-12);
         }
-        let c0 = TubeCoords { u: 3.0, v: 1.0, circ: 140.0 };
-        let c1 = TubeCoords { u: 3.0, v: 141.0, circ: 140.0 };
+        let c0 = TubeCoords {
+            u: 3.0,
+            v: 1.0,
+            circ: 140.0,
+        };
+        let c1 = TubeCoords {
+            u: 3.0,
+            v: 141.0,
+            circ: 140.0,
+        };
         assert!((worley(c0, 7.0, 3).2 - worley(c1, 7.0, 3).2).abs() < 1e-9);
         assert!((fbm2(c0, 8.0, 6, 0.01, 2).0 - fbm2(c1, 8.0, 6, 0.01, 2).0).abs() < 1e-9);
     }
@@ -277,7 +303,11 @@ mod tests {
     #[test]
     fn worley_f1_le_f2_and_border_nonnegative() {
         for k in 0..100 {
-            let c = TubeCoords { u: 0.13 * k as f64, v: 0.71 * k as f64, circ: 150.0 };
+            let c = TubeCoords {
+                u: 0.13 * k as f64,
+                v: 0.71 * k as f64,
+                circ: 150.0,
+            };
             let (f1, f2, b) = worley(c, 5.0, 9);
             assert!(f1 <= f2 + 1e-12);
             assert!(b >= -1e-9);

@@ -63,7 +63,10 @@ pub struct RenderSummary {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SceneError + '_ {
-    move |source| SceneError::Io { path: path.to_path_buf(), source }
+    move |source| SceneError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn mkdir(path: &Path) -> Result<(), SceneError> {
@@ -96,9 +99,17 @@ pub fn depth_png(frame: &Frame, width: u32, height: u32) -> ImageBuffer<Luma<u16
 }
 
 /// Renders a scene and writes all outputs; `progress` is called after each frame.
-pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(usize) + Sync)) -> Result<RenderSummary, SceneError> {
+pub fn render_scene(
+    spec: SceneSpec,
+    opts: &RenderOptions,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<RenderSummary, SceneError> {
     let scene = Scene::new(spec, opts.scale)?;
-    let n = opts.frames.unwrap_or(usize::MAX).min(scene.frame_count()).max(1);
+    let n = opts
+        .frames
+        .unwrap_or(usize::MAX)
+        .min(scene.frame_count())
+        .max(1);
     let out = &opts.out;
     for d in ["images", "depth", "specular", "gt"] {
         mkdir(&out.join(d))?;
@@ -107,7 +118,9 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
     let mut renderer = Renderer::new(&scene);
     let mut gt = GroundTruthBuilder::new(&scene);
     let mut stats = realism::SequenceAccumulator::new(&scene);
-    let mut poses = String::from("# frame,name,time_s,qw,qx,qy,qz,tx,ty,tz (cam_from_world, COLMAP convention)\n");
+    let mut poses = String::from(
+        "# frame,name,time_s,qw,qx,qy,qz,tx,ty,tz (cam_from_world, COLMAP convention)\n",
+    );
     let mut pose_list = Vec::with_capacity(n);
     let t0 = std::time::Instant::now();
     for k in 0..n {
@@ -118,11 +131,34 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
         let spec_path = out.join("specular").join(&name);
         // Encode the three PNGs in parallel with the ground-truth pass.
         let (r1, (r2, r3)) = rayon::join(
-            || frame.image.save(&img_path).map_err(|source| SceneError::Image { path: img_path.clone(), source }),
+            || {
+                frame
+                    .image
+                    .save(&img_path)
+                    .map_err(|source| SceneError::Image {
+                        path: img_path.clone(),
+                        source,
+                    })
+            },
             || {
                 rayon::join(
-                    || depth_png(&frame, w, h).save(&depth_path).map_err(|source| SceneError::Image { path: depth_path.clone(), source }),
-                    || frame.specular.save(&spec_path).map_err(|source| SceneError::Image { path: spec_path.clone(), source }),
+                    || {
+                        depth_png(&frame, w, h).save(&depth_path).map_err(|source| {
+                            SceneError::Image {
+                                path: depth_path.clone(),
+                                source,
+                            }
+                        })
+                    },
+                    || {
+                        frame
+                            .specular
+                            .save(&spec_path)
+                            .map_err(|source| SceneError::Image {
+                                path: spec_path.clone(),
+                                source,
+                            })
+                    },
                 )
             },
         );
@@ -133,7 +169,11 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
         stats.add(&scene, &frame);
         let q = frame.cam_from_world.qvec_wxyz();
         let t = frame.cam_from_world.tvec();
-        let _ = writeln!(poses, "{k},{name},{},{},{},{},{},{},{},{}", frame.time, q[0], q[1], q[2], q[3], t[0], t[1], t[2]);
+        let _ = writeln!(
+            poses,
+            "{k},{name},{},{},{},{},{},{},{},{}",
+            frame.time, q[0], q[1], q[2], q[3], t[0], t[1], t[2]
+        );
         pose_list.push(frame.cam_from_world);
         progress(k);
     }
@@ -151,7 +191,12 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
         "pose_convention": "cam_from_world, x_cam = R x_world + t, qvec = (w, x, y, z)",
         "units": "mm",
     });
-    write_file(&out.join("gt/camera.json"), serde_json::to_string_pretty(&cam_json).unwrap_or_default().as_bytes())?;
+    write_file(
+        &out.join("gt/camera.json"),
+        serde_json::to_string_pretty(&cam_json)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
     let truth = gt.finish(&scene);
     write_colmap_model(out, &scene, &pose_list, &truth)?;
     if opts.mesh {
@@ -172,18 +217,31 @@ pub fn render_scene(spec: SceneSpec, opts: &RenderOptions, progress: &(dyn Fn(us
         camera_params: scene.camera.params.clone(),
         points3d: truth.points.len(),
         observations,
-        mean_track_length: if truth.points.is_empty() { 0.0 } else { observations as f64 / truth.points.len() as f64 },
+        mean_track_length: if truth.points.is_empty() {
+            0.0
+        } else {
+            observations as f64 / truth.points.len() as f64
+        },
         depth_unit_mm: DEPTH_UNIT_MM,
         stats: stats.finish(),
         seconds_per_frame,
     };
-    write_file(&out.join("summary.json"), serde_json::to_string_pretty(&summary).unwrap_or_default().as_bytes())?;
+    write_file(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
     Ok(summary)
 }
 
 /// The ground truth as a COLMAP reconstruction: camera 1 for every image, image id = frame
 /// index + 1 (all registered at their true poses), point ids from 1 with their true tracks.
-pub fn ground_truth_reconstruction(scene: &Scene, poses: &[Rigid3], truth: &GroundTruth) -> Result<Reconstruction, String> {
+pub fn ground_truth_reconstruction(
+    scene: &Scene,
+    poses: &[Rigid3],
+    truth: &GroundTruth,
+) -> Result<Reconstruction, String> {
     let mut rec = Reconstruction::new();
     rec.add_camera(1, scene.camera.clone());
     let mut per_image: Vec<Vec<Point2D>> = vec![Vec::new(); poses.len()];
@@ -192,31 +250,60 @@ pub fn ground_truth_reconstruction(scene: &Scene, poses: &[Rigid3], truth: &Grou
         let mut tr = Vec::with_capacity(p.track.len());
         for o in &p.track {
             let list = &mut per_image[o.frame];
-            tr.push(TrackElement { image_id: o.frame as u32 + 1, point2d_idx: list.len() as u32 });
+            tr.push(TrackElement {
+                image_id: o.frame as u32 + 1,
+                point2d_idx: list.len() as u32,
+            });
             list.push(Point2D::new(o.uv[0], o.uv[1]));
         }
         tracks.push(tr);
     }
     for (k, (pose, pts)) in poses.iter().zip(per_image).enumerate() {
         let id = k as u32 + 1;
-        rec.add_image(Image::new(id, 1, frame_name(k), pts)).map_err(|e| e.to_string())?;
+        rec.add_image(Image::new(id, 1, frame_name(k), pts))
+            .map_err(|e| e.to_string())?;
         rec.register_image(id, *pose).map_err(|e| e.to_string())?;
     }
     for (pid, (p, track)) in truth.points.iter().zip(tracks).enumerate() {
-        rec.insert_point3d(pid as u64 + 1, Point3D { xyz: p.xyz, color: p.color, error: 0.0, track })
-            .map_err(|e| e.to_string())?;
+        rec.insert_point3d(
+            pid as u64 + 1,
+            Point3D {
+                xyz: p.xyz,
+                color: p.color,
+                error: 0.0,
+                track,
+            },
+        )
+        .map_err(|e| e.to_string())?;
     }
     rec.update_point_errors();
     Ok(rec)
 }
 
 /// Writes the ground-truth model to `sparse/0` (binary) and `sparse/0_text` (text).
-pub fn write_colmap_model(out: &Path, scene: &Scene, poses: &[Rigid3], truth: &GroundTruth) -> Result<(), SceneError> {
+pub fn write_colmap_model(
+    out: &Path,
+    scene: &Scene,
+    poses: &[Rigid3],
+    truth: &GroundTruth,
+) -> Result<(), SceneError> {
     let bin = out.join("sparse/0");
-    let rec = ground_truth_reconstruction(scene, poses, truth).map_err(|message| SceneError::Colmap { path: bin.clone(), message })?;
-    rec.write(&bin, ModelFormat::Binary).map_err(|e| SceneError::Colmap { path: bin.clone(), message: e.to_string() })?;
+    let rec =
+        ground_truth_reconstruction(scene, poses, truth).map_err(|message| SceneError::Colmap {
+            path: bin.clone(),
+            message,
+        })?;
+    rec.write(&bin, ModelFormat::Binary)
+        .map_err(|e| SceneError::Colmap {
+            path: bin.clone(),
+            message: e.to_string(),
+        })?;
     let txt = out.join("sparse/0_text");
-    rec.write(&txt, ModelFormat::Text).map_err(|e| SceneError::Colmap { path: txt.clone(), message: e.to_string() })
+    rec.write(&txt, ModelFormat::Text)
+        .map_err(|e| SceneError::Colmap {
+            path: txt.clone(),
+            message: e.to_string(),
+        })
 }
 
 /// Writes the wall mesh at t = 0 as a binary little-endian PLY with normals and albedo colours.
@@ -236,7 +323,10 @@ pub fn write_mesh_ply(path: &Path, scene: &Scene) -> Result<(), SceneError> {
             let (i, j) = (k / n, k % n);
             let p = mesh.verts[k];
             let nn = mesh.normals[k];
-            let a = scene.material.sample(i as f64 * step, scene.tube.theta(j), 0.5).albedo;
+            let a = scene
+                .material
+                .sample(i as f64 * step, scene.tube.theta(j), 0.5)
+                .albedo;
             let enc = |x: f64| (x.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8;
             let mut b = Vec::with_capacity(27);
             for v in [p.x, p.y, p.z, nn.x, nn.y, nn.z] {
@@ -277,12 +367,29 @@ pub fn encode_video(out: &Path, fps: f64) -> Result<(), SceneError> {
         .arg(format!("{fps}"))
         .arg("-i")
         .arg(out.join("images").join("frame_%06d.png"))
-        .args(["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18"])
+        .args([
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+            "-c:v",
+            "libx264",
+            "-pix_fmt",
+            "yuv420p",
+            "-crf",
+            "18",
+        ])
         .arg(out.join("video.mp4"))
         .output()
-        .map_err(|e| SceneError::Ffmpeg(format!("cannot run ffmpeg (is it installed and on PATH?): {e}")))?;
+        .map_err(|e| {
+            SceneError::Ffmpeg(format!(
+                "cannot run ffmpeg (is it installed and on PATH?): {e}"
+            ))
+        })?;
     if !status.status.success() {
-        return Err(SceneError::Ffmpeg(format!("{}: {}", status.status, String::from_utf8_lossy(&status.stderr).trim())));
+        return Err(SceneError::Ffmpeg(format!(
+            "{}: {}",
+            status.status,
+            String::from_utf8_lossy(&status.stderr).trim()
+        )));
     }
     Ok(())
 }

@@ -34,7 +34,10 @@ pub struct ImageStats {
 pub fn load_rgb8(path: &std::path::Path) -> Result<RgbImage, crate::SceneError> {
     image::open(path)
         .map(|i| i.to_rgb8())
-        .map_err(|source| crate::SceneError::Image { path: path.to_path_buf(), source })
+        .map_err(|source| crate::SceneError::Image {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 fn luma(p: &[u8]) -> f64 {
@@ -68,11 +71,16 @@ pub fn image_stats(img: &RgbImage, mask: Option<&[bool]>) -> ImageStats {
                 st.specular_fraction += 1.0;
             }
             if x > 0 && y > 0 && x + 1 < w && y + 1 < h {
-                let all_in = [i - w - 1, i - w + 1, i + w - 1, i + w + 1].iter().all(|&j| inside(j));
+                let all_in = [i - w - 1, i - w + 1, i + w - 1, i + w + 1]
+                    .iter()
+                    .all(|&j| inside(j));
                 if all_in {
-                    let l_ = |dx: isize, dy: isize| lum[(i as isize + dy * w as isize + dx) as usize];
-                    let gx = (l_(1, -1) + 2.0 * l_(1, 0) + l_(1, 1)) - (l_(-1, -1) + 2.0 * l_(-1, 0) + l_(-1, 1));
-                    let gy = (l_(-1, 1) + 2.0 * l_(0, 1) + l_(1, 1)) - (l_(-1, -1) + 2.0 * l_(0, -1) + l_(1, -1));
+                    let l_ =
+                        |dx: isize, dy: isize| lum[(i as isize + dy * w as isize + dx) as usize];
+                    let gx = (l_(1, -1) + 2.0 * l_(1, 0) + l_(1, 1))
+                        - (l_(-1, -1) + 2.0 * l_(-1, 0) + l_(-1, 1));
+                    let gy = (l_(-1, 1) + 2.0 * l_(0, 1) + l_(1, 1))
+                        - (l_(-1, -1) + 2.0 * l_(0, -1) + l_(1, -1));
                     grads.push((gx * gx + gy * gy).sqrt() / 8.0);
                 }
             }
@@ -86,7 +94,13 @@ pub fn image_stats(img: &RgbImage, mask: Option<&[bool]>) -> ImageStats {
     st.saturated_fraction /= n;
     st.specular_fraction /= n;
     grads.sort_by(|a, b| a.total_cmp(b));
-    let pct = |q: f64| if grads.is_empty() { 0.0 } else { grads[((grads.len() - 1) as f64 * q).round() as usize] };
+    let pct = |q: f64| {
+        if grads.is_empty() {
+            0.0
+        } else {
+            grads[((grads.len() - 1) as f64 * q).round() as usize]
+        }
+    };
     st.gradient_p50 = pct(0.5);
     st.gradient_p90 = pct(0.9);
     st.gradient_p99 = pct(0.99);
@@ -137,7 +151,10 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn gray(img: &RgbImage) -> Vec<f32> {
-    img.as_raw().chunks_exact(3).map(|p| luma(p) as f32).collect()
+    img.as_raw()
+        .chunks_exact(3)
+        .map(|p| luma(p) as f32)
+        .collect()
 }
 
 struct Pyramid {
@@ -158,7 +175,8 @@ impl Pyramid {
             for y in 0..nh {
                 for x in 0..nw {
                     let i = 2 * y * pw + 2 * x;
-                    out[y * nw + x] = 0.25 * (prev[i] + prev[i + 1] + prev[i + pw] + prev[i + pw + 1]);
+                    out[y * nw + x] =
+                        0.25 * (prev[i] + prev[i + 1] + prev[i + pw] + prev[i + pw + 1]);
                 }
             }
             levels.push((out, nw, nh));
@@ -234,8 +252,16 @@ fn lk_track(a: &Pyramid, b: &Pyramid, p: Vector2<f64>) -> Option<Vector2<f64>> {
 impl SequenceAccumulator {
     pub fn new(scene: &Scene) -> SequenceAccumulator {
         let (w, h) = (scene.camera.width as usize, scene.camera.height as usize);
-        let mask = (0..w * h).map(|i| scene.in_mask((i % w) as f64 + 0.5, (i / w) as f64 + 0.5)).collect();
-        SequenceAccumulator { st: SequenceStats::default(), prev: None, flow_pairs: 0, flow_errs: Vec::new(), mask }
+        let mask = (0..w * h)
+            .map(|i| scene.in_mask((i % w) as f64 + 0.5, (i / w) as f64 + 0.5))
+            .collect();
+        SequenceAccumulator {
+            st: SequenceStats::default(),
+            prev: None,
+            flow_pairs: 0,
+            flow_errs: Vec::new(),
+            mask,
+        }
     }
 
     /// Adds a frame (frames in order).
@@ -249,9 +275,14 @@ impl SequenceAccumulator {
         st.gradient_p50 += ist.gradient_p50;
         st.gradient_p90 += ist.gradient_p90;
         let in_circle = self.mask.iter().filter(|&&m| m).count().max(1);
-        st.specular_mask_fraction += frame.specular.as_raw().iter().filter(|&&v| v > 0).count() as f64 / in_circle as f64;
+        st.specular_mask_fraction +=
+            frame.specular.as_raw().iter().filter(|&&v| v > 0).count() as f64 / in_circle as f64;
         let lit = (0..w * h)
-            .filter(|&i| self.mask[i] && frame.depth[i] > 0.0 && luma(&frame.image.as_raw()[3 * i..3 * i + 3]) >= 10.0)
+            .filter(|&i| {
+                self.mask[i]
+                    && frame.depth[i] > 0.0
+                    && luma(&frame.image.as_raw()[3 * i..3 * i + 3]) >= 10.0
+            })
             .count();
         if lit as f64 >= 0.5 * in_circle as f64 {
             st.textured_frame_fraction += 1.0;
@@ -260,7 +291,8 @@ impl SequenceAccumulator {
         st.intended_speed_mm_per_frame += scene.trajectory.speed(frame.time).abs() * dt;
         let g = gray(&frame.image);
         if let Some((pg, pf)) = &self.prev {
-            st.actual_speed_mm_per_frame += (frame.cam_from_world.center() - pf.cam_from_world.center()).norm();
+            st.actual_speed_mm_per_frame +=
+                (frame.cam_from_world.center() - pf.cam_from_world.center()).norm();
             let pa = Pyramid::new(pg, w, h, 4);
             let pb = Pyramid::new(&g, w, h, 4);
             let inv_prev = pf.cam_from_world.inverse();
@@ -275,15 +307,26 @@ impl SequenceAccumulator {
                         continue;
                     }
                     let uv = Vector2::new(x as f64 + 0.5, y as f64 + 0.5);
-                    let Some(b) = scene.camera.unproject(&uv) else { continue };
+                    let Some(b) = scene.camera.unproject(&uv) else {
+                        continue;
+                    };
                     let pc: Vector3<f64> = b * (z / b.z);
                     let pw = inv_prev.transform_point(&pc);
-                    let Some(uv2) = scene.camera.project(&frame.cam_from_world.transform_point(&pw)) else { continue };
+                    let Some(uv2) = scene
+                        .camera
+                        .project(&frame.cam_from_world.transform_point(&pw))
+                    else {
+                        continue;
+                    };
                     // LK in pixel-index coordinates (centre of pixel x at x), kept only when the
                     // backward track returns to the start (the usual forward-backward check).
                     let p0 = Vector2::new(x as f64, y as f64);
-                    let Some(q) = lk_track(&pa, &pb, p0) else { continue };
-                    let Some(back) = lk_track(&pb, &pa, q) else { continue };
+                    let Some(q) = lk_track(&pa, &pb, p0) else {
+                        continue;
+                    };
+                    let Some(back) = lk_track(&pb, &pa, q) else {
+                        continue;
+                    };
                     if (back - p0).norm() > 0.5 {
                         continue;
                     }
@@ -317,7 +360,11 @@ impl SequenceAccumulator {
         self.st.gt_flow_px /= p;
         self.st.measured_flow_px /= p;
         self.flow_errs.sort_by(|a, b| a.total_cmp(b));
-        self.st.flow_error_median_px = if self.flow_errs.is_empty() { f64::NAN } else { self.flow_errs[self.flow_errs.len() / 2] };
+        self.st.flow_error_median_px = if self.flow_errs.is_empty() {
+            f64::NAN
+        } else {
+            self.flow_errs[self.flow_errs.len() / 2]
+        };
         self.st
     }
 }

@@ -320,7 +320,11 @@ pub struct GroundTruthSpec {
 
 impl Default for GroundTruthSpec {
     fn default() -> Self {
-        GroundTruthSpec { point_spacing_mm: 2.0, min_track_length: 2, max_depth_mm: 100.0 }
+        GroundTruthSpec {
+            point_spacing_mm: 2.0,
+            min_track_length: 2,
+            max_depth_mm: 100.0,
+        }
     }
 }
 
@@ -337,42 +341,124 @@ impl Default for SensorSpec {
 }
 
 fn default_lights() -> Vec<LightSpec> {
-    vec![LightSpec { offset_mm: d_light_offset(), intensity: 1.0, mu: d_mu() }]
+    vec![LightSpec {
+        offset_mm: d_light_offset(),
+        intensity: 1.0,
+        mu: d_mu(),
+    }]
 }
-fn d_0_1() -> f64 { 0.1 }
-fn d_0_15() -> f64 { 0.15 }
-fn d_0_02() -> f64 { 0.02 }
-fn d_0_3() -> f64 { 0.3 }
-fn d_0_5() -> f64 { 0.5 }
-fn d_1() -> f64 { 1.0 }
-fn d_2() -> f64 { 2.0 }
-fn d_8() -> f64 { 8.0 }
-fn d_10() -> f64 { 10.0 }
-fn d_20() -> f64 { 20.0 }
-fn d_30() -> f64 { 30.0 }
-fn d_40() -> f64 { 40.0 }
-fn d_300() -> f64 { 300.0 }
-fn d_100() -> f64 { 100.0 }
-fn d_360() -> usize { 360 }
-fn d_800() -> f64 { 800.0 }
-fn d_1u() -> usize { 1 }
-fn d_2u() -> usize { 2 }
-fn d_spacing() -> [f64; 2] { [30.0, 50.0] }
-fn d_height() -> [f64; 2] { [0.2, 0.35] }
-fn d_width() -> [f64; 2] { [1.5, 3.0] }
-fn d_albedo() -> [f64; 3] { [0.75, 0.35, 0.30] }
-fn d_warp() -> f64 { 2.0 }
-fn d_vessels_large() -> VesselSpec { VesselSpec { cell_mm: 8.0, width_mm: 0.35, strength: 0.6, warp_mm: 4.0 } }
-fn d_vessels_small() -> VesselSpec { VesselSpec { cell_mm: 2.5, width_mm: 0.1, strength: 0.35, warp_mm: 1.2 } }
-fn d_light_offset() -> [f64; 3] { [-0.06, -1.14, -3.61] }
-fn d_mu() -> f64 { 2.77 }
-fn d_exposure() -> f64 { 1.0 / 60.0 }
-fn d_ae_target() -> f64 { 0.8 }
-fn d_ae_pct() -> f64 { 0.95 }
-fn d_ae_beta() -> f64 { 0.2 }
-fn d_gain() -> f64 { 2000.0 }
-fn d_read() -> f64 { 0.004 }
-fn d_gamma() -> f64 { 2.2 }
+fn d_0_1() -> f64 {
+    0.1
+}
+fn d_0_15() -> f64 {
+    0.15
+}
+fn d_0_02() -> f64 {
+    0.02
+}
+fn d_0_3() -> f64 {
+    0.3
+}
+fn d_0_5() -> f64 {
+    0.5
+}
+fn d_1() -> f64 {
+    1.0
+}
+fn d_2() -> f64 {
+    2.0
+}
+fn d_8() -> f64 {
+    8.0
+}
+fn d_10() -> f64 {
+    10.0
+}
+fn d_20() -> f64 {
+    20.0
+}
+fn d_30() -> f64 {
+    30.0
+}
+fn d_40() -> f64 {
+    40.0
+}
+fn d_300() -> f64 {
+    300.0
+}
+fn d_100() -> f64 {
+    100.0
+}
+fn d_360() -> usize {
+    360
+}
+fn d_800() -> f64 {
+    800.0
+}
+fn d_1u() -> usize {
+    1
+}
+fn d_2u() -> usize {
+    2
+}
+fn d_spacing() -> [f64; 2] {
+    [30.0, 50.0]
+}
+fn d_height() -> [f64; 2] {
+    [0.2, 0.35]
+}
+fn d_width() -> [f64; 2] {
+    [1.5, 3.0]
+}
+fn d_albedo() -> [f64; 3] {
+    [0.75, 0.35, 0.30]
+}
+fn d_warp() -> f64 {
+    2.0
+}
+fn d_vessels_large() -> VesselSpec {
+    VesselSpec {
+        cell_mm: 8.0,
+        width_mm: 0.35,
+        strength: 0.6,
+        warp_mm: 4.0,
+    }
+}
+fn d_vessels_small() -> VesselSpec {
+    VesselSpec {
+        cell_mm: 2.5,
+        width_mm: 0.1,
+        strength: 0.35,
+        warp_mm: 1.2,
+    }
+}
+fn d_light_offset() -> [f64; 3] {
+    [-0.06, -1.14, -3.61]
+}
+fn d_mu() -> f64 {
+    2.77
+}
+fn d_exposure() -> f64 {
+    1.0 / 60.0
+}
+fn d_ae_target() -> f64 {
+    0.8
+}
+fn d_ae_pct() -> f64 {
+    0.95
+}
+fn d_ae_beta() -> f64 {
+    0.2
+}
+fn d_gain() -> f64 {
+    2000.0
+}
+fn d_read() -> f64 {
+    0.004
+}
+fn d_gamma() -> f64 {
+    2.2
+}
 
 /// A scene bundled into the binary.
 #[derive(Debug, Clone, Copy)]
@@ -385,10 +471,22 @@ pub struct BundledScene {
 
 /// The scenes shipped in `scenes/*.toml`, embedded so the binary works from any directory.
 pub const BUNDLED: &[BundledScene] = &[
-    BundledScene { name: "easy_pinhole", toml: include_str!("../../../scenes/easy_pinhole.toml") },
-    BundledScene { name: "c3vd_fisheye", toml: include_str!("../../../scenes/c3vd_fisheye.toml") },
-    BundledScene { name: "hard", toml: include_str!("../../../scenes/hard.toml") },
-    BundledScene { name: "long", toml: include_str!("../../../scenes/long.toml") },
+    BundledScene {
+        name: "easy_pinhole",
+        toml: include_str!("../../../scenes/easy_pinhole.toml"),
+    },
+    BundledScene {
+        name: "c3vd_fisheye",
+        toml: include_str!("../../../scenes/c3vd_fisheye.toml"),
+    },
+    BundledScene {
+        name: "hard",
+        toml: include_str!("../../../scenes/hard.toml"),
+    },
+    BundledScene {
+        name: "long",
+        toml: include_str!("../../../scenes/long.toml"),
+    },
 ];
 
 impl SceneSpec {
@@ -424,7 +522,9 @@ impl SceneSpec {
 
     /// Number of frames of the whole trajectory.
     pub fn frame_count(&self) -> usize {
-        (self.trajectory.duration_s * self.camera.fps).floor().max(1.0) as usize
+        (self.trajectory.duration_s * self.camera.fps)
+            .floor()
+            .max(1.0) as usize
     }
 
     fn validate(&self, file: &str) -> Result<(), SceneError> {
@@ -435,28 +535,52 @@ impl SceneSpec {
         };
         let g = &self.geometry;
         if !(g.radius_mm > 1.0 && g.radius_mm < 200.0) {
-            return Err(bad("geometry.radius_mm", format!("{} is not in (1, 200) mm", g.radius_mm)));
+            return Err(bad(
+                "geometry.radius_mm",
+                format!("{} is not in (1, 200) mm", g.radius_mm),
+            ));
         }
         if !(g.step_mm > 0.01 && g.step_mm <= 5.0) {
-            return Err(bad("geometry.step_mm", format!("{} is not in (0.01, 5] mm", g.step_mm)));
+            return Err(bad(
+                "geometry.step_mm",
+                format!("{} is not in (0.01, 5] mm", g.step_mm),
+            ));
         }
         if !(8..=4096).contains(&g.segments_around) {
-            return Err(bad("geometry.segments_around", format!("{} is not in 8..=4096", g.segments_around)));
+            return Err(bad(
+                "geometry.segments_around",
+                format!("{} is not in 8..=4096", g.segments_around),
+            ));
         }
         if g.centerline.points.len() < 2 && !(g.centerline.length_mm > 10.0) {
-            return Err(bad("geometry.centerline.length_mm", "must be > 10 mm".into()));
+            return Err(bad(
+                "geometry.centerline.length_mm",
+                "must be > 10 mm".into(),
+            ));
         }
         for (k, p) in g.radius_profile.iter().enumerate() {
             if !(p[1] > 1.0) {
-                return Err(bad(&format!("geometry.radius_profile[{k}]"), format!("radius {} <= 1 mm", p[1])));
+                return Err(bad(
+                    &format!("geometry.radius_profile[{k}]"),
+                    format!("radius {} <= 1 mm", p[1]),
+                ));
             }
         }
         if let Some(f) = &g.folds {
             if !(f.spacing_mm[0] > 1.0 && f.spacing_mm[1] >= f.spacing_mm[0]) {
-                return Err(bad("geometry.folds.spacing_mm", "need 1 < min <= max".into()));
+                return Err(bad(
+                    "geometry.folds.spacing_mm",
+                    "need 1 < min <= max".into(),
+                ));
             }
-            if !(f.height_frac[0] >= 0.0 && f.height_frac[1] >= f.height_frac[0] && f.height_frac[1] < 0.8) {
-                return Err(bad("geometry.folds.height_frac", "need 0 <= min <= max < 0.8".into()));
+            if !(f.height_frac[0] >= 0.0
+                && f.height_frac[1] >= f.height_frac[0]
+                && f.height_frac[1] < 0.8)
+            {
+                return Err(bad(
+                    "geometry.folds.height_frac",
+                    "need 0 <= min <= max < 0.8".into(),
+                ));
             }
             if !(f.width_mm[0] > 0.0 && f.width_mm[1] >= f.width_mm[0]) {
                 return Err(bad("geometry.folds.width_mm", "need 0 < min <= max".into()));
@@ -467,7 +591,10 @@ impl SceneSpec {
         }
         let c = &self.camera;
         if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 {
-            return Err(bad("camera.width/height", format!("{}x{} is not in 1..=8192", c.width, c.height)));
+            return Err(bad(
+                "camera.width/height",
+                format!("{}x{} is not in 1..=8192", c.width, c.height),
+            ));
         }
         if !(c.scale > 0.0 && c.scale <= 4.0) {
             return Err(bad("camera.scale", format!("{} is not in (0, 4]", c.scale)));
@@ -475,10 +602,14 @@ impl SceneSpec {
         if !(c.fps > 0.0 && c.fps <= 1000.0) {
             return Err(bad("camera.fps", format!("{} is not in (0, 1000]", c.fps)));
         }
-        self.camera_full().map_err(|e| bad("camera", e.to_string()))?;
+        self.camera_full()
+            .map_err(|e| bad("camera", e.to_string()))?;
         let s = &self.sensor;
         if !(1..=64).contains(&s.blur_subframes) {
-            return Err(bad("sensor.blur_subframes", format!("{} is not in 1..=64", s.blur_subframes)));
+            return Err(bad(
+                "sensor.blur_subframes",
+                format!("{} is not in 1..=64", s.blur_subframes),
+            ));
         }
         if !(s.ae_percentile > 0.0 && s.ae_percentile <= 1.0) {
             return Err(bad("sensor.ae_percentile", "must be in (0, 1]".into()));
@@ -488,16 +619,28 @@ impl SceneSpec {
         }
         let t = &self.trajectory;
         if !(t.duration_s > 0.0 && t.duration_s < 36_000.0) {
-            return Err(bad("trajectory.duration_s", "must be in (0, 36000) s".into()));
+            return Err(bad(
+                "trajectory.duration_s",
+                "must be in (0, 36000) s".into(),
+            ));
         }
         if t.speed.is_empty() {
-            return Err(bad("trajectory.speed", "needs at least one [t_s, mm_per_s] keyframe".into()));
+            return Err(bad(
+                "trajectory.speed",
+                "needs at least one [t_s, mm_per_s] keyframe".into(),
+            ));
         }
         if t.speed.windows(2).any(|w| w[1][0] < w[0][0]) {
-            return Err(bad("trajectory.speed", "keyframe times must not decrease".into()));
+            return Err(bad(
+                "trajectory.speed",
+                "keyframe times must not decrease".into(),
+            ));
         }
         if t.roll_deg.windows(2).any(|w| w[1][0] < w[0][0]) {
-            return Err(bad("trajectory.roll_deg", "keyframe times must not decrease".into()));
+            return Err(bad(
+                "trajectory.roll_deg",
+                "keyframe times must not decrease".into(),
+            ));
         }
         if !(t.offset_frac >= 0.0 && t.offset_frac <= 0.6) {
             return Err(bad("trajectory.offset_frac", "must be in [0, 0.6]".into()));
@@ -506,7 +649,10 @@ impl SceneSpec {
             return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
         }
         if !(self.ground_truth.point_spacing_mm > 0.05) {
-            return Err(bad("ground_truth.point_spacing_mm", "must be > 0.05 mm".into()));
+            return Err(bad(
+                "ground_truth.point_spacing_mm",
+                "must be > 0.05 mm".into(),
+            ));
         }
         Ok(())
     }
@@ -523,8 +669,13 @@ impl SceneSpec {
             .model
             .parse()
             .map_err(|e| bad("camera.model", format!("{e}")))?;
-        endosfm_geometry::Camera::new(model, self.camera.width, self.camera.height, self.camera.params.clone())
-            .map_err(|e| bad("camera.params", e.to_string()))
+        endosfm_geometry::Camera::new(
+            model,
+            self.camera.width,
+            self.camera.height,
+            self.camera.params.clone(),
+        )
+        .map_err(|e| bad("camera.params", e.to_string()))
     }
 }
 

@@ -30,7 +30,11 @@ fn lerp_keys(keys: &[[f64; 2]], t: f64) -> f64 {
     for w in keys.windows(2) {
         if t <= w[1][0] {
             let span = w[1][0] - w[0][0];
-            let a = if span > 0.0 { (t - w[0][0]) / span } else { 1.0 };
+            let a = if span > 0.0 {
+                (t - w[0][0]) / span
+            } else {
+                1.0
+            };
             return w[0][1] + (w[1][1] - w[0][1]) * a;
         }
     }
@@ -63,7 +67,11 @@ impl Trajectory {
             let ds = 0.5 * (w[0][1] + w[1][1]) * (w[1][0] - w[0][0]);
             s_at_key.push(s_at_key.last().unwrap() + ds);
         }
-        Trajectory { spec: spec.clone(), seed: (seed as u32) ^ 0x7a11, s_at_key }
+        Trajectory {
+            spec: spec.clone(),
+            seed: (seed as u32) ^ 0x7a11,
+            s_at_key,
+        }
     }
 
     /// Arc length of the camera along the centerline at time t (exact integral of the speed).
@@ -76,7 +84,11 @@ impl Trajectory {
             if t <= w[1][0] {
                 let dt = t - w[0][0];
                 let span = w[1][0] - w[0][0];
-                let v_t = if span > 0.0 { w[0][1] + (w[1][1] - w[0][1]) * dt / span } else { w[0][1] };
+                let v_t = if span > 0.0 {
+                    w[0][1] + (w[1][1] - w[0][1]) * dt / span
+                } else {
+                    w[0][1]
+                };
                 return self.s_at_key[i] + 0.5 * (w[0][1] + v_t) * dt;
             }
         }
@@ -94,7 +106,9 @@ impl Trajectory {
         let sp = &self.spec;
         let cl = &tube.centerline;
         let margin = sp.look_ahead_mm.max(5.0) + 5.0;
-        let s = self.arc_length(t).clamp(0.0, (cl.length() - margin).max(0.0));
+        let s = self
+            .arc_length(t)
+            .clamp(0.0, (cl.length() - margin).max(0.0));
         let f = cl.frame(s);
         // Lateral drift, kept well inside the wall.
         let x = t / sp.drift_time_s;
@@ -103,11 +117,15 @@ impl Trajectory {
             sp.offset_frac * r * noise::fbm1(x, 3, self.seed.wrapping_add(1)),
             sp.offset_frac * r * noise::fbm1(x, 3, self.seed.wrapping_add(2)),
         ];
-        let roll = (lerp_keys(&sp.roll_deg, t) + sp.roll_wobble_deg * noise::fbm1(t / 3.0, 2, self.seed.wrapping_add(3)))
-            .to_radians();
+        let roll = (lerp_keys(&sp.roll_deg, t)
+            + sp.roll_wobble_deg * noise::fbm1(t / 3.0, 2, self.seed.wrapping_add(3)))
+        .to_radians();
         // Excursions that approach the wall push the camera toward the side it turns to (the
         // turn direction is in the rolled image, hence + roll).
-        let (xb, yb) = base_axes(&f, &(cl.frame(s + sp.look_ahead_mm).pos - f.pos).normalize());
+        let (xb, yb) = base_axes(
+            &f,
+            &(cl.frame(s + sp.look_ahead_mm).pos - f.pos).normalize(),
+        );
         for e in &sp.excursions {
             let w = e.approach_frac * r * bump((t - e.t_s) / e.duration_s);
             if w != 0.0 {
@@ -161,7 +179,12 @@ mod tests {
 
     fn tube() -> Tube {
         let g = GeometrySpec {
-            centerline: CenterlineSpec { points: vec![[0.0, 0.0, 0.0], [0.0, 0.0, 300.0]], length_mm: 0.0, bend_deg_per_100mm: 0.0, control_spacing_mm: 40.0 },
+            centerline: CenterlineSpec {
+                points: vec![[0.0, 0.0, 0.0], [0.0, 0.0, 300.0]],
+                length_mm: 0.0,
+                bend_deg_per_100mm: 0.0,
+                control_spacing_mm: 40.0,
+            },
             radius_mm: 20.0,
             radius_profile: vec![],
             radius_variation: 0.0,
@@ -177,7 +200,13 @@ mod tests {
         TrajectorySpec {
             duration_s: 10.0,
             start_mm: 20.0,
-            speed: vec![[0.0, 10.0], [2.0, 10.0], [3.0, 0.0], [4.0, 0.0], [5.0, -10.0]],
+            speed: vec![
+                [0.0, 10.0],
+                [2.0, 10.0],
+                [3.0, 0.0],
+                [4.0, 0.0],
+                [5.0, -10.0],
+            ],
             look_ahead_mm: 40.0,
             offset_frac: 0.0,
             drift_time_s: 2.0,
@@ -218,7 +247,13 @@ mod tests {
     fn excursion_turns_the_view_by_its_angle() {
         let tube = tube();
         let mut s = spec();
-        s.excursions = vec![ExcursionSpec { t_s: 0.0, duration_s: 2.0, angle_deg: 60.0, direction_deg: 0.0, approach_frac: 0.0 }];
+        s.excursions = vec![ExcursionSpec {
+            t_s: 0.0,
+            duration_s: 2.0,
+            angle_deg: 60.0,
+            direction_deg: 0.0,
+            approach_frac: 0.0,
+        }];
         let tr = Trajectory::new(&s, 0);
         let pose = tr.pose(&tube, 1.0); // bump peak
         let z_world = pose.rotation.inverse() * Vector3::z();
@@ -231,11 +266,20 @@ mod tests {
     fn approaching_excursion_moves_camera_to_that_wall_but_stays_inside() {
         let tube = tube();
         let mut s = spec();
-        s.excursions = vec![ExcursionSpec { t_s: 0.0, duration_s: 2.0, angle_deg: 80.0, direction_deg: 0.0, approach_frac: 0.9 }];
+        s.excursions = vec![ExcursionSpec {
+            t_s: 0.0,
+            duration_s: 2.0,
+            angle_deg: 80.0,
+            direction_deg: 0.0,
+            approach_frac: 0.9,
+        }];
         let tr = Trajectory::new(&s, 0);
         let c = tr.pose(&tube, 1.0).center();
         let lateral = (c.x * c.x + c.y * c.y).sqrt();
-        assert!((lateral - 16.0).abs() < 1e-6, "clamped 4 mm inside the 20 mm wall: {lateral}");
+        assert!(
+            (lateral - 16.0).abs() < 1e-6,
+            "clamped 4 mm inside the 20 mm wall: {lateral}"
+        );
         assert!(c.x > 15.9, "toward image +x = world +x: {c:?}");
     }
 }

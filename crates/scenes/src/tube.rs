@@ -57,7 +57,11 @@ impl Tube {
                 s += rng.random_range(f.spacing_mm[0]..=f.spacing_mm[1]);
             }
         }
-        let theta0 = spec.taeniae.as_ref().map(|t| t.angle0_deg.to_radians()).unwrap_or(0.0);
+        let theta0 = spec
+            .taeniae
+            .as_ref()
+            .map(|t| t.angle0_deg.to_radians())
+            .unwrap_or(0.0);
         let mut tube = Tube {
             r0: spec.radius_mm,
             segments: spec.segments_around,
@@ -103,9 +107,16 @@ impl Tube {
         } else if s >= p[p.len() - 1][0] {
             p[p.len() - 1][1]
         } else {
-            let k = p.windows(2).position(|w| s >= w[0][0] && s <= w[1][0]).unwrap_or(0);
+            let k = p
+                .windows(2)
+                .position(|w| s >= w[0][0] && s <= w[1][0])
+                .unwrap_or(0);
             let (a, b) = (p[k], p[k + 1]);
-            let t = if b[0] > a[0] { (s - a[0]) / (b[0] - a[0]) } else { 0.0 };
+            let t = if b[0] > a[0] {
+                (s - a[0]) / (b[0] - a[0])
+            } else {
+                0.0
+            };
             a[1] + (b[1] - a[1]) * t
         };
         base * (1.0 + self.spec.radius_variation * noise::fbm1(s / 60.0, 3, self.seed))
@@ -173,7 +184,9 @@ impl Tube {
 
     /// Whether the wall moves over time.
     pub fn is_deforming(&self) -> bool {
-        self.deformation.as_ref().is_some_and(|d| d.amplitude_mm != 0.0)
+        self.deformation
+            .as_ref()
+            .is_some_and(|d| d.amplitude_mm != 0.0)
     }
 
     /// Smallest static radius of a ring (mm), for keeping the camera inside the tube.
@@ -188,7 +201,11 @@ impl Tube {
                 m = m.min(self.radii[ii * n + j]);
             }
         }
-        m - self.deformation.as_ref().map(|d| d.amplitude_mm.abs()).unwrap_or(0.0)
+        m - self
+            .deformation
+            .as_ref()
+            .map(|d| d.amplitude_mm.abs())
+            .unwrap_or(0.0)
     }
 
     /// The triangle mesh of the wall at time `t`, with its BVH.
@@ -196,7 +213,9 @@ impl Tube {
         let rings = self.rings();
         let n = self.segments;
         let cl = &self.centerline;
-        let (cos, sin): (Vec<f64>, Vec<f64>) = (0..n).map(|j| (self.theta(j).cos(), self.theta(j).sin())).unzip();
+        let (cos, sin): (Vec<f64>, Vec<f64>) = (0..n)
+            .map(|j| (self.theta(j).cos(), self.theta(j).sin()))
+            .unzip();
         let mut verts = Vec::with_capacity(rings * n);
         for i in 0..rings {
             let s = i as f64 * cl.step;
@@ -267,8 +286,21 @@ const LEAF_RINGS: u32 = 2;
 const LEAF_COLS: u16 = 2;
 
 impl Mesh {
-    fn new(verts: Vec<Vector3<f64>>, normals: Vec<Vector3<f64>>, rings: usize, segments: usize, step: f64) -> Mesh {
-        let mut mesh = Mesh { verts, normals, rings, segments, step, nodes: Vec::new() };
+    fn new(
+        verts: Vec<Vector3<f64>>,
+        normals: Vec<Vector3<f64>>,
+        rings: usize,
+        segments: usize,
+        step: f64,
+    ) -> Mesh {
+        let mut mesh = Mesh {
+            verts,
+            normals,
+            rings,
+            segments,
+            step,
+            nodes: Vec::new(),
+        };
         let arc = TAU * mesh.mean_radius() / segments as f64;
         mesh.build(0, (rings - 1) as u32, 0, segments as u16, arc);
         mesh
@@ -278,15 +310,27 @@ impl Mesh {
         // Rough cross-section size for balancing splits along s against splits around.
         let n = self.segments;
         let i = self.rings / 2;
-        let c: Vector3<f64> = (0..n).map(|j| self.verts[i * n + j]).sum::<Vector3<f64>>() / n as f64;
-        (0..n).map(|j| (self.verts[i * n + j] - c).norm()).sum::<f64>() / n as f64
+        let c: Vector3<f64> =
+            (0..n).map(|j| self.verts[i * n + j]).sum::<Vector3<f64>>() / n as f64;
+        (0..n)
+            .map(|j| (self.verts[i * n + j] - c).norm())
+            .sum::<f64>()
+            / n as f64
     }
 
     /// Cells [i0, i1) × [j0, j1): splits the physically longer side first, so that a ray along
     /// the lumen crosses few boxes.
     fn build(&mut self, i0: u32, i1: u32, j0: u16, j1: u16, arc: f64) -> usize {
         let idx = self.nodes.len();
-        self.nodes.push(Node { bmin: [0.0; 3], bmax: [0.0; 3], right: u32::MAX, i0, i1, j0, j1 });
+        self.nodes.push(Node {
+            bmin: [0.0; 3],
+            bmax: [0.0; 3],
+            right: u32::MAX,
+            i0,
+            i1,
+            j0,
+            j1,
+        });
         let ni = i1 - i0;
         let nj = (j1 - j0) as u32;
         if ni <= LEAF_RINGS && nj <= LEAF_COLS as u32 {
@@ -295,13 +339,20 @@ impl Mesh {
             self.nodes[idx].bmax = bmax;
             return idx;
         }
-        let split_s = (ni as f64 * self.step >= nj as f64 * arc && ni > LEAF_RINGS) || nj <= LEAF_COLS as u32;
+        let split_s =
+            (ni as f64 * self.step >= nj as f64 * arc && ni > LEAF_RINGS) || nj <= LEAF_COLS as u32;
         let (a, b) = if split_s {
             let m = i0 + ni / 2;
-            (self.build(i0, m, j0, j1, arc), self.build(m, i1, j0, j1, arc))
+            (
+                self.build(i0, m, j0, j1, arc),
+                self.build(m, i1, j0, j1, arc),
+            )
         } else {
             let m = j0 + (nj / 2) as u16;
-            (self.build(i0, i1, j0, m, arc), self.build(i0, i1, m, j1, arc))
+            (
+                self.build(i0, i1, j0, m, arc),
+                self.build(i0, i1, m, j1, arc),
+            )
         };
         let (na, nb) = (self.nodes[a], self.nodes[b]);
         let node = &mut self.nodes[idx];
@@ -433,14 +484,21 @@ impl Mesh {
             (u, u + v, idx(i, j), idx(i + 1, j + 1), idx(i, j + 1))
         };
         let w = 1.0 - u - v;
-        let normal = (self.normals[ia] * w + self.normals[ib] * u + self.normals[ic] * v).normalize();
+        let normal =
+            (self.normals[ia] * w + self.normals[ib] * u + self.normals[ic] * v).normalize();
         let (pa, pb, pc) = (self.verts[ia], self.verts[ib], self.verts[ic]);
         let mut face_normal = (pb - pa).cross(&(pc - pa)).normalize();
         if face_normal.dot(&normal) < 0.0 {
             face_normal = -face_normal;
         }
         let theta = ((j as f64 + dj) * TAU / n as f64).rem_euclid(TAU);
-        Hit { t, s: (i as f64 + di) * self.step, theta, normal, face_normal }
+        Hit {
+            t,
+            s: (i as f64 + di) * self.step,
+            theta,
+            normal,
+            face_normal,
+        }
     }
 
     /// The surface point at grid coordinates (s, θ): the same bilinear-split triangles that
@@ -472,7 +530,13 @@ impl Mesh {
 
 /// Möller–Trumbore ray/triangle intersection: (t, u, v) with the hit at a + u(b−a) + v(c−a).
 #[inline]
-fn tri_hit(o: &Vector3<f64>, d: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>, c: &Vector3<f64>) -> Option<(f64, f64, f64)> {
+fn tri_hit(
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    a: &Vector3<f64>,
+    b: &Vector3<f64>,
+    c: &Vector3<f64>,
+) -> Option<(f64, f64, f64)> {
     let e1 = b - a;
     let e2 = c - a;
     let p = d.cross(&e2);
@@ -501,7 +565,12 @@ mod tests {
 
     fn geometry(folds: bool) -> GeometrySpec {
         GeometrySpec {
-            centerline: CenterlineSpec { points: vec![], length_mm: 120.0, bend_deg_per_100mm: 30.0, control_spacing_mm: 40.0 },
+            centerline: CenterlineSpec {
+                points: vec![],
+                length_mm: 120.0,
+                bend_deg_per_100mm: 30.0,
+                control_spacing_mm: 40.0,
+            },
             radius_mm: 20.0,
             radius_profile: vec![],
             radius_variation: if folds { 0.1 } else { 0.0 },
@@ -515,7 +584,11 @@ mod tests {
                 bulge: 0.15,
                 start_mm: 15.0,
             }),
-            taeniae: folds.then(|| TaeniaeSpec { width_mm: 10.0, depth_mm: 2.0, angle0_deg: 30.0 }),
+            taeniae: folds.then(|| TaeniaeSpec {
+                width_mm: 10.0,
+                depth_mm: 2.0,
+                angle0_deg: 30.0,
+            }),
         }
     }
 
@@ -527,15 +600,28 @@ mod tests {
         let origin = f.pos + f.normal * 4.0;
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         for _ in 0..40 {
-            let d = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)).normalize();
+            let d = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            )
+            .normalize();
             let hit = mesh.intersect(&origin, &d, 0.0);
             // Brute force over every triangle.
             let mut best = f64::INFINITY;
             for i in 0..mesh.rings - 1 {
                 for j in 0..mesh.segments {
                     for (a, b, c) in [
-                        (mesh.vertex(i, j), mesh.vertex(i + 1, j), mesh.vertex(i + 1, j + 1)),
-                        (mesh.vertex(i, j), mesh.vertex(i + 1, j + 1), mesh.vertex(i, j + 1)),
+                        (
+                            mesh.vertex(i, j),
+                            mesh.vertex(i + 1, j),
+                            mesh.vertex(i + 1, j + 1),
+                        ),
+                        (
+                            mesh.vertex(i, j),
+                            mesh.vertex(i + 1, j + 1),
+                            mesh.vertex(i, j + 1),
+                        ),
                     ] {
                         if let Some((t, _, _)) = tri_hit(&origin, &d, &a, &b, &c) {
                             if t > 0.0 && t < best {
@@ -579,14 +665,21 @@ mod tests {
         let offset = -0.25 * 8.0;
         let crest = tube.radius_static(f.s + offset, theta_mid);
         let plain = tube.base_radius(f.s + offset);
-        assert!(crest < plain * (1.0 - 0.15), "fold crest {crest} vs base {plain}");
+        assert!(
+            crest < plain * (1.0 - 0.15),
+            "fold crest {crest} vs base {plain}"
+        );
         let at_band = tube.radius_static(f.s + offset, tube.theta0);
         assert!((at_band - (tube.base_radius(f.s + offset) - 2.0)).abs() < 0.05);
     }
 
     #[test]
     fn deformation_moves_the_wall() {
-        let dspec = DeformationSpec { amplitude_mm: 2.0, wavelength_mm: 60.0, speed_mm_s: 10.0 };
+        let dspec = DeformationSpec {
+            amplitude_mm: 2.0,
+            wavelength_mm: 60.0,
+            speed_mm_s: 10.0,
+        };
         let tube = Tube::new(&geometry(false), Some(dspec), 1);
         let a = tube.mesh(0.0);
         let b = tube.mesh(1.5);

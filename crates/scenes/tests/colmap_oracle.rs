@@ -27,7 +27,13 @@ fn pycolmap_reads_ground_truth_model_and_plyfile_reads_mesh() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    let opts = RenderOptions { out: dir.path().to_path_buf(), frames: Some(4), scale: 1.0, video: false, mesh: true };
+    let opts = RenderOptions {
+        out: dir.path().to_path_buf(),
+        frames: Some(4),
+        scale: 1.0,
+        video: false,
+        mesh: true,
+    };
     let s = render_scene(common::tiny("OPENCV_FISHEYE"), &opts, &|_| {}).unwrap();
     let script = r#"
 import sys, pycolmap, plyfile, numpy as np
@@ -41,9 +47,19 @@ for sub in ("sparse/0", "sparse/0_text"):
 ply = plyfile.PlyData.read(out + "/mesh.ply")
 print("ply", ply["vertex"].count, ply["face"].count)
 "#;
-    let o = Command::new(&py).arg("-c").arg(script).arg(dir.path()).output().unwrap();
+    let o = Command::new(&py)
+        .arg("-c")
+        .arg(script)
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success(), "python failed: {}\n{}", text, String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "python failed: {}\n{}",
+        text,
+        String::from_utf8_lossy(&o.stderr)
+    );
     let lines: Vec<&str> = text.lines().collect();
     for l in lines.iter().filter(|l| l.starts_with("sparse")) {
         let t: Vec<&str> = l.split_whitespace().collect();
@@ -54,7 +70,12 @@ print("ply", ply["vertex"].count, ply["face"].count)
         assert!(err < 1e-6, "pycolmap reprojection error {err}");
     }
     assert!(lines.contains(&"camera OPENCV_FISHEYE 96 80"), "{text}");
-    let ply: Vec<&str> = lines.iter().find(|l| l.starts_with("ply")).unwrap().split_whitespace().collect();
+    let ply: Vec<&str> = lines
+        .iter()
+        .find(|l| l.starts_with("ply"))
+        .unwrap()
+        .split_whitespace()
+        .collect();
     let (nv, nf): (usize, usize) = (ply[1].parse().unwrap(), ply[2].parse().unwrap());
     assert_eq!(nf, 2 * (nv - 120), "faces of a 120-column tube grid");
 }

@@ -149,3 +149,70 @@ fn broken_sequence_gives_two_segments() {
     assert_eq!(out.empty_reason, Some(EmptyReason::AllSegmentsTooSmall));
     assert!(out.stats.num_dropped_segments >= 2);
 }
+
+/// A camera that only rotates (no baseline): every pair is degenerate, the run ends cleanly
+/// with `NoInitialPair`.
+#[test]
+fn pure_rotation_gives_no_initial_pair() {
+    use endosfm_geometry::{Camera, CameraModelId, Rigid3};
+    use endosfm_sfm::input::MapperInput;
+    use nalgebra::{UnitQuaternion, Vector3};
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let cam = Camera::new(
+        CameraModelId::Pinhole,
+        640,
+        480,
+        vec![400.0, 400.0, 320.0, 240.0],
+    )
+    .unwrap();
+    let points: Vec<Vector3<f64>> = (0..1500)
+        .map(|_| {
+            Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                1.0,
+            )
+            .normalize()
+                * rng.random_range(2.0..6.0)
+        })
+        .collect();
+    let mut input = MapperInput::new();
+    input.add_camera(1, cam.clone(), true);
+    let mut index: Vec<Vec<Option<u32>>> = Vec::new();
+    for f in 0..6u32 {
+        let pose = Rigid3::new(
+            UnitQuaternion::from_euler_angles(0.0, 0.03 * f as f64, 0.0),
+            Vector3::zeros(),
+        );
+        let mut kps = Vec::new();
+        let mut idx = vec![None; points.len()];
+        for (k, p) in points.iter().enumerate() {
+            if let Some(uv) = cam.project(&pose.transform_point(p)) {
+                if uv.x > 0.0 && uv.y > 0.0 && uv.x < 640.0 && uv.y < 480.0 {
+                    idx[k] = Some(kps.len() as u32);
+                    kps.push(uv);
+                }
+            }
+        }
+        input
+            .add_image(f + 1, &format!("r{f}.png"), 1, kps)
+            .unwrap();
+        index.push(idx);
+    }
+    for a in 0..6 {
+        for b in a + 1..6 {
+            let m: Vec<(u32, u32)> = (0..points.len())
+                .filter_map(|k| Some((index[a][k]?, index[b][k]?)))
+                .collect();
+            input.add_pair(a as u32 + 1, b as u32 + 1, &m).unwrap();
+        }
+    }
+    let out = IncrementalMapper::new(MapperOptions {
+        min_model_size: 3,
+        ..Default::default()
+    })
+    .run(&input, &NoProgress);
+    assert!(out.segments.is_empty());
+    assert_eq!(out.empty_reason, Some(EmptyReason::NoInitialPair));
+}

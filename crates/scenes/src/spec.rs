@@ -552,11 +552,34 @@ impl SceneSpec {
                 format!("{} is not in 8..=4096", g.segments_around),
             ));
         }
-        if g.centerline.points.len() < 2 && !(g.centerline.length_mm > 10.0) {
+        if g.centerline.points.len() < 2
+            && !(g.centerline.length_mm > 10.0 && g.centerline.length_mm < 100_000.0)
+        {
             return Err(bad(
                 "geometry.centerline.length_mm",
-                "must be > 10 mm".into(),
+                "must be in (10, 100000) mm".into(),
             ));
+        }
+        if g.centerline.points.len() >= 2 {
+            let pts = &g.centerline.points;
+            if pts.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(bad(
+                    "geometry.centerline.points",
+                    "coordinates must be finite".into(),
+                ));
+            }
+            for (k, w) in pts.windows(2).enumerate() {
+                let d = ((w[1][0] - w[0][0]).powi(2)
+                    + (w[1][1] - w[0][1]).powi(2)
+                    + (w[1][2] - w[0][2]).powi(2))
+                .sqrt();
+                if !(d > 1.0) {
+                    return Err(bad(
+                        &format!("geometry.centerline.points[{}]", k + 1),
+                        format!("only {d} mm from the previous point (need > 1 mm)"),
+                    ));
+                }
+            }
         }
         for (k, p) in g.radius_profile.iter().enumerate() {
             if !(p[1] > 1.0) {
@@ -706,6 +729,19 @@ mod tests {
             Err(SceneError::Parse { file, line, .. }) => {
                 assert_eq!(file, "bad.toml");
                 assert_eq!(line, 3);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+
+    #[test]
+    fn degenerate_centerline_is_rejected() {
+        let text = BUNDLED[0]
+            .toml
+            .replace("[0.0, 0.0, 260.0]", "[0.0, 0.0, 0.5]");
+        match SceneSpec::from_toml_str(&text, "x.toml") {
+            Err(SceneError::Invalid { field, .. }) => {
+                assert_eq!(field, "geometry.centerline.points[1]")
             }
             other => panic!("unexpected {other:?}"),
         }

@@ -1273,7 +1273,7 @@ impl<'a> Run<'a> {
                 .iter()
                 .map(|id| BaImage {
                     camera: camera_index[&self.input.images[id].camera_id],
-                    cam_from_world: seg.images[id].cam_from_world.clone(),
+                    cam_from_world: seg.images[id].cam_from_world,
                 })
                 .collect(),
             points: point_list.iter().map(|pid| seg.points[pid].xyz).collect(),
@@ -1342,7 +1342,7 @@ impl<'a> Run<'a> {
         for (i, id) in image_list.iter().enumerate() {
             if var_set.contains(id) {
                 seg.images.get_mut(id).expect("registered").cam_from_world =
-                    problem.images[i].cam_from_world.clone();
+                    problem.images[i].cam_from_world;
             }
         }
         for (k, pid) in point_list.iter().enumerate() {

@@ -48,7 +48,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
                     .map(|p| p.display().to_string())
                     .unwrap_or_else(|| {
                         if m.shipped {
-                            "not found (run scripts/setup.sh or set ENDOSFM_MODEL_DIR)".into()
+                            "not found (copy the repository's models/ to ~/.local/share/endosfm/models or set ENDOSFM_MODEL_DIR)".into()
                         } else {
                             "not installed (bring your own weights: endosfm model import)".into()
                         }

@@ -5,8 +5,8 @@
 //! `NAME.onnx` in, in order: the directory in env `ENDOSFM_MODEL_DIR`; `models/` in the
 //! executable's directory or any of its parents (a source checkout, where the shipped
 //! `models/xfeat.onnx` lives, or an install that copies `models/` next to `bin/`); and
-//! `~/.local/share/endosfm/models` (where `scripts/setup.sh` installs them and where
-//! `endosfm model import` suggests putting user models). A value with a `/` or ending in
+//! `~/.local/share/endosfm/models` (user models from `endosfm model import`, or a copy of the
+//! shipped ones for installs without a checkout). A value with a `/` or ending in
 //! `.onnx` is taken as a file path.
 
 use std::path::{Path, PathBuf};
@@ -140,7 +140,7 @@ pub fn resolve_model(
                 info.file_name,
                 model_dirs().iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
                 if info.shipped {
-                    "it ships in the repository's models/ (run scripts/setup.sh to install it, or set ENDOSFM_MODEL_DIR)"
+                    "it ships in the repository's models/ (copy it to ~/.local/share/endosfm/models or set ENDOSFM_MODEL_DIR)"
                 } else {
                     "its weights cannot be redistributed: convert yours with 'endosfm model import'"
                 }

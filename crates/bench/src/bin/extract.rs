@@ -146,6 +146,29 @@ fn post_breakdown(model: &Path, frame: &GrayFrame<'_>, session: &SessionOptions)
     Ok(())
 }
 
+/// SuperPoint's graph with deterministic pseudo-random weights (an LCG; He-scaled).
+fn random_superpoint() -> Result<Vec<u8>> {
+    use endosfm_features::extract::superpoint::{superpoint_graph, ConvParams, SUPERPOINT_LAYERS};
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    let layers: Vec<ConvParams> = SUPERPOINT_LAYERS
+        .iter()
+        .map(|&(_, o, i, k)| {
+            let a = (6.0 / (i * k * k) as f32).sqrt();
+            ConvParams {
+                weight: (0..o * i * k * k).map(|_| a * next()).collect(),
+                bias: (0..o).map(|_| 0.01 * next()).collect(),
+            }
+        })
+        .collect();
+    superpoint_graph(&layers, "endosfm bench", &[]).map_err(anyhow::Error::msg)
+}
+
 /// A scratch directory removed at exit.
 struct Work(PathBuf);
 
@@ -172,7 +195,18 @@ fn main() -> Result<()> {
         .transpose()?
         .unwrap_or(100);
     let model_name = arg(&args, "--model").unwrap_or_else(|| "xfeat".into());
-    let model = resolve_model(&model_name, None)?;
+    let work0 =
+        std::env::temp_dir().join(format!("endosfm-bench-extract-sp-{}", std::process::id()));
+    // `--model superpoint-random`: a SuperPoint-shaped network with seeded random weights (speed
+    // only; real SuperPoint weights cannot be shipped).
+    let model = if model_name == "superpoint-random" {
+        std::fs::create_dir_all(&work0)?;
+        let p = work0.join("superpoint_random.onnx");
+        std::fs::write(&p, random_superpoint()?)?;
+        resolve_model(p.to_str().unwrap(), None)?
+    } else {
+        resolve_model(&model_name, None)?
+    };
     let work =
         Work(std::env::temp_dir().join(format!("endosfm-bench-extract-{}", std::process::id())));
     std::fs::create_dir_all(work.path())?;
@@ -282,5 +316,6 @@ fn main() -> Result<()> {
             (total_ms - net_ms).max(0.0)
         );
     }
+    let _ = std::fs::remove_dir_all(&work0);
     Ok(())
 }

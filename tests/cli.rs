@@ -6,8 +6,19 @@ fn endosfm() -> Command {
     Command::new(env!("CARGO_BIN_EXE_endosfm"))
 }
 
-const SUBCOMMANDS: [&str; 11] =
-    ["reconstruct", "extract", "match", "map", "export", "compare", "eval", "scene", "db", "ply", "model"];
+const SUBCOMMANDS: [&str; 11] = [
+    "reconstruct",
+    "extract",
+    "match",
+    "map",
+    "export",
+    "compare",
+    "eval",
+    "scene",
+    "db",
+    "ply",
+    "model",
+];
 
 #[test]
 fn help_lists_every_subcommand_with_a_line_each() {
@@ -16,12 +27,16 @@ fn help_lists_every_subcommand_with_a_line_each() {
     let text = String::from_utf8(out.stdout).unwrap();
     for sub in SUBCOMMANDS {
         assert!(
-            text.lines().any(|l| l.trim_start().starts_with(sub) && l.trim().len() > sub.len() + 5),
+            text.lines()
+                .any(|l| l.trim_start().starts_with(sub) && l.trim().len() > sub.len() + 5),
             "`endosfm --help` does not describe '{sub}':\n{text}"
         );
     }
     for flag in ["--verbose", "--quiet", "--threads", "--seed"] {
-        assert!(text.contains(flag), "global flag {flag} missing from --help");
+        assert!(
+            text.contains(flag),
+            "global flag {flag} missing from --help"
+        );
     }
 }
 
@@ -31,8 +46,14 @@ fn every_subcommand_has_help_with_examples() {
         let out = endosfm().args([sub, "--help"]).output().unwrap();
         assert!(out.status.success(), "endosfm {sub} --help failed");
         let text = String::from_utf8(out.stdout).unwrap();
-        assert!(text.contains("Examples:"), "endosfm {sub} --help has no examples:\n{text}");
-        assert!(text.contains(&format!("endosfm {sub}")), "examples of {sub} do not show the command:\n{text}");
+        assert!(
+            text.contains("Examples:"),
+            "endosfm {sub} --help has no examples:\n{text}"
+        );
+        assert!(
+            text.contains(&format!("endosfm {sub}")),
+            "examples of {sub} do not show the command:\n{text}"
+        );
     }
 }
 
@@ -45,18 +66,27 @@ fn unknown_subcommand_is_a_usage_error() {
 
 #[test]
 fn bad_flag_value_is_a_usage_error() {
-    let out = endosfm().args(["--threads", "many", "scene", "list"]).output().unwrap();
+    let out = endosfm()
+        .args(["--threads", "many", "scene", "list"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
 }
 
 #[test]
 fn missing_input_file_exits_1_and_names_the_file() {
     let missing = "/nonexistent/dir/missing_input.db";
-    for args in [vec!["db", "info", missing], vec!["ply", "inspect", "/nonexistent/dir/missing_input.ply"]] {
+    for args in [
+        vec!["db", "info", missing],
+        vec!["ply", "inspect", "/nonexistent/dir/missing_input.ply"],
+    ] {
         let out = endosfm().args(&args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
-        assert!(stderr.contains("missing_input"), "{args:?}: error does not name the file: {stderr}");
+        assert!(
+            stderr.contains("missing_input"),
+            "{args:?}: error does not name the file: {stderr}"
+        );
         assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
     }
 }

@@ -113,6 +113,8 @@ fn extract_into_database_and_runtime_errors() {
             "none",
             "--max-keypoints",
             "100",
+            // Two test frames: the motion check would drop the second one.
+            "--keep-all-frames",
         ])
         .env_remove("ORT_DYLIB_PATH")
         .output()

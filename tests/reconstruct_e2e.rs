@@ -98,6 +98,10 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
     reconstruct(&[]);
     assert!(run.join("database.db").is_file() && run.join("sparse/0/cameras.bin").is_file());
     assert!(run.join("sparse/0/points.ply").is_file());
+    // Frame selection logged its decision for every decoded frame.
+    let csv = std::fs::read_to_string(run.join("frames.csv")).unwrap();
+    assert!(csv.starts_with("index,timestamp_s,kept,reason"), "{csv}");
+    assert_eq!(csv.lines().count(), 1 + 24, "{csv}");
 
     let json = tmp.path().join("gt.json");
     run_ok(

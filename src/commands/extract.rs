@@ -26,12 +26,23 @@ pub struct Args {
     /// The COLMAP database to write (created when missing; an existing one is resumed).
     #[arg(long, value_name = "DB")]
     pub database: PathBuf,
-    /// Camera model (COLMAP name, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV, OPENCV_FISHEYE).
-    #[arg(long, value_name = "MODEL", default_value = "SIMPLE_RADIAL")]
-    pub camera: String,
-    /// Camera parameters in COLMAP order, comma-separated (default: f = 1.2 max(w, h), centred).
+    /// Camera model (COLMAP name, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV, OPENCV_FISHEYE; default
+    /// SIMPLE_RADIAL, guessed, with a warning).
+    #[arg(long, value_name = "MODEL")]
+    pub camera: Option<String>,
+    /// Camera parameters in COLMAP order, comma-separated, for the source resolution (scaled with
+    /// --crop/--max-side; default: f = 1.2 max(w, h), centred).
     #[arg(long, value_name = "P", allow_hyphen_values = true)]
     pub camera_params: Option<String>,
+    /// The calibration as a COLMAP cameras.txt (one camera) instead of --camera/--camera-params.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["camera", "camera_params"])]
+    pub camera_file: Option<PathBuf>,
+    /// Keep every decoded frame (frame selection off: no blur, exposure or motion checks).
+    #[arg(long)]
+    pub keep_all_frames: bool,
+    /// Where the per-frame kept/dropped decisions are written (default: frames.csv beside the database).
+    #[arg(long, value_name = "CSV")]
+    pub frames_csv: Option<PathBuf>,
     /// Feature model: a name (`endosfm model list`) or an .onnx file.
     #[arg(long, value_name = "NAME|FILE", default_value = DEFAULT_MODEL)]
     pub model: String,
@@ -102,8 +113,16 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         input: args.input.clone(),
         database: args.database.clone(),
         decode,
-        camera_model: Some(args.camera.clone()),
+        camera_model: args.camera.clone(),
         camera_params: args.camera_params.clone(),
+        camera_file: args.camera_file.clone(),
+        selection: (!args.keep_all_frames).then(endosfm_video::SelectionOptions::default),
+        frames_csv: Some(args.frames_csv.clone().unwrap_or_else(|| {
+            args.database
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .join("frames.csv")
+        })),
         mask: match args.mask.as_str() {
             "auto" => MaskSource::Detect,
             "none" => MaskSource::None,
@@ -146,8 +165,9 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         0.0
     };
     tracing::info!(
-        "{} frames: {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
+        "{} frames ({} dropped by selection, see frames.csv): {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
         summary.frames,
+        summary.dropped,
         summary.extracted,
         summary.resumed,
         per_frame,

@@ -12,7 +12,6 @@ use std::sync::mpsc;
 use std::time::Instant;
 
 use endosfm_colmap::{Database, DescriptorType, Descriptors, Keypoints};
-use endosfm_geometry::{Camera, CameraModelId};
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
@@ -83,8 +82,15 @@ pub struct ExtractJob {
     pub decode: DecodeOptions,
     /// Camera model name (COLMAP's, e.g. SIMPLE_RADIAL, OPENCV_FISHEYE); default SIMPLE_RADIAL.
     pub camera_model: Option<String>,
-    /// Camera parameters as "p1,p2,..."; default: COLMAP-like guess from the frame size.
+    /// Camera parameters as "p1,p2,..." at the source resolution (scaled with crop and resize);
+    /// default: COLMAP-like guess from the frame size.
     pub camera_params: Option<String>,
+    /// A COLMAP cameras.txt holding the calibration (instead of model and parameters).
+    pub camera_file: Option<PathBuf>,
+    /// Frame selection (blur, exposure, too little motion); `None` keeps every frame.
+    pub selection: Option<endosfm_video::SelectionOptions>,
+    /// Where the per-frame kept/dropped decisions go (frames.csv).
+    pub frames_csv: Option<PathBuf>,
     /// Where the valid-region mask (the endoscope's image circle) comes from.
     pub mask: MaskSource,
     /// Drop keypoints on pixels brighter than this (0..1; e.g. 0.7 for specularities).
@@ -115,6 +121,8 @@ pub struct ExtractSummary {
     pub frames: u64,
     /// Frames extracted in this run.
     pub extracted: u64,
+    /// Frames dropped by frame selection (blurred, badly exposed, too little motion).
+    pub dropped: u64,
     /// Frames skipped because the database already had their keypoints.
     pub resumed: u64,
     /// Keypoints written in this run.
@@ -224,9 +232,9 @@ fn load_mask(path: &Path, geom: &endosfm_video::FrameGeometry) -> Result<Vec<u8>
 fn choose_camera(
     db: &mut Database,
     job: &ExtractJob,
-    w: u32,
-    h: u32,
+    geom: &endosfm_video::FrameGeometry,
 ) -> Result<u32, PipelineError> {
+    let (w, h) = (geom.width, geom.height);
     let images = db.images()?;
     if let Some(first) = images.first() {
         let cam = db
@@ -249,21 +257,20 @@ fn choose_camera(
         }
         return Ok(cam.camera_id);
     }
-    let model_name = job.camera_model.as_deref().unwrap_or("SIMPLE_RADIAL");
-    let camera = match &job.camera_params {
-        Some(p) => Camera::from_params_str(model_name, w as u64, h as u64, p)
-            .map_err(|e| PipelineError::Camera(e.to_string()))?,
-        None => {
-            let model: CameraModelId =
-                model_name
-                    .parse()
-                    .map_err(|e: endosfm_geometry::UnknownCameraModel| {
-                        PipelineError::Camera(e.to_string())
-                    })?;
-            Camera::default_guess(model, w as u64, h as u64)
-        }
-    };
-    let prior = job.camera_params.is_some();
+    let spec = endosfm_video::CameraSpec::from_args(
+        job.camera_model.as_deref(),
+        job.camera_params.as_deref(),
+        job.camera_file.as_deref(),
+        None,
+    )?;
+    // Calibrations refer to the source frames; the camera is cropped and rescaled with them.
+    let resolved = endosfm_video::VideoCamera::resolve(&spec, geom)?;
+    debug_assert_eq!(
+        (resolved.camera.width, resolved.camera.height),
+        (w as u64, h as u64)
+    );
+    let camera = resolved.camera;
+    let prior = !matches!(resolved.origin, endosfm_video::CameraOrigin::Guess);
     Ok(db.write(|wr| wr.add_camera(&camera, prior))?)
 }
 
@@ -304,7 +311,7 @@ pub fn extract_to_database(
         });
     }
     let done = done_images(&stats, &job.database)?;
-    let camera_id = choose_camera(&mut db, job, w, h)?;
+    let camera_id = choose_camera(&mut db, job, &geom)?;
     let mask = match &job.mask {
         MaskSource::None => None,
         MaskSource::File(p) => Some(load_mask(p, &geom)?),
@@ -406,6 +413,21 @@ pub fn extract_to_database(
     };
     let mut progress = progress;
     let mut failure = None;
+    // Selection runs on every frame, resumed ones too, so that a rerun decides exactly as before.
+    let mut selector = job.selection.clone().map(|opts| {
+        let selector = endosfm_video::FrameSelector::new(opts);
+        match &mask {
+            Some(m) => match image::GrayImage::from_raw(w, h, m.clone()) {
+                Some(img) => selector.with_mask(img),
+                None => selector,
+            },
+            None => selector,
+        }
+    });
+    let mut frames_csv = match &job.frames_csv {
+        Some(path) => Some(endosfm_video::FramesCsvWriter::create(path)?),
+        None => None,
+    };
     for frame in source {
         let frame = match frame {
             Ok(f) => f,
@@ -415,6 +437,16 @@ pub fn extract_to_database(
             }
         };
         summary.frames += 1;
+        if let Some(selector) = selector.as_mut() {
+            let decision = selector.decide(&frame);
+            if let Some(csv) = frames_csv.as_mut() {
+                csv.write(&decision)?;
+            }
+            if !decision.kept() {
+                summary.dropped += 1;
+                continue;
+            }
+        }
         let name = frame.image_name();
         if done.contains(&name) {
             summary.resumed += 1;
@@ -460,6 +492,9 @@ pub fn extract_to_database(
         }
     }
     drop(tx);
+    if let Some(csv) = frames_csv {
+        csv.finish()?;
+    }
     let (nk, ns, post_secs) = writer.join().map_err(|_| PipelineError::WriterGone)??;
     summary.keypoints = nk;
     summary.specular_keypoints = ns;

@@ -1,15 +1,12 @@
 //! `endosfm map`: sparse models (one per trackable segment) from a COLMAP database.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
 use endosfm_colmap::Database;
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{
-    IncrementalMapper, MapperOptions, MapperOutput, MapperProgress, Segment,
-};
+use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperOutput, MapperProgress};
 
 use crate::GlobalArgs;
 
@@ -141,7 +138,8 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("segment {i}"))?;
         rec.write_binary(&dir)
             .with_context(|| format!("writing {}", dir.display()))?;
-        write_ply(&dir.join("points.ply"), seg)
+        let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(&rec);
+        endosfm_colmap::ply::write_ply(dir.join("points.ply"), &cloud, Default::default())
             .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
     }
     let write_s = tw.elapsed().as_secs_f64();
@@ -225,23 +223,4 @@ fn print_summary(output: &MapperOutput, out: &Path) {
         s.num_dropped_segments,
         s.num_merged_segments
     );
-}
-
-/// COLMAP's PLY layout: binary little-endian, float x y z, uchar red green blue.
-fn write_ply(path: &Path, seg: &Segment) -> std::io::Result<()> {
-    let mut buf = Vec::with_capacity(64 + seg.points.len() * 15);
-    write!(
-        buf,
-        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-        seg.points.len()
-    )?;
-    for p in seg.points.values() {
-        for c in p.xyz.iter() {
-            buf.extend_from_slice(&(*c as f32).to_le_bytes());
-        }
-        buf.extend_from_slice(&[128, 128, 128]);
-    }
-    let tmp = path.with_extension("ply.tmp");
-    std::fs::write(&tmp, &buf)?;
-    std::fs::rename(&tmp, path)
 }

@@ -8,8 +8,9 @@ use nalgebra::{
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-/// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane).
-fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+/// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane), as used by
+/// tangent-plane residuals on bearing vectors.
+pub fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     let helper = if b.x.abs() < 0.6 {
         Vector3::x()
     } else if b.y.abs() < 0.6 {

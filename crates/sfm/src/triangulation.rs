@@ -7,19 +7,7 @@
 
 use nalgebra::{Isometry3, Matrix3, Matrix4, Vector2, Vector3};
 
-/// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane).
-pub fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if b.x.abs() < 0.6 {
-        Vector3::x()
-    } else if b.y.abs() < 0.6 {
-        Vector3::y()
-    } else {
-        Vector3::z()
-    };
-    let u = b.cross(&helper).normalize();
-    let v = b.cross(&u);
-    (u, v)
-}
+pub use endosfm_estimators::p3p::tangent_basis;
 
 /// Tangent-plane residual of point `p_cam` (camera frame) against unit bearing `b`:
 /// (u·p, v·p) / (b·p), the tangent of the angular error along u and v. None when behind the ray.

@@ -337,7 +337,7 @@ impl Estimator for EssentialEstimator {
     }
 
     fn is_valid(&self, d: &BearingPair) -> bool {
-        d.x1.iter().chain(d.x2.iter()).all(|v| v.is_finite())
+        d.is_finite()
     }
 }
 

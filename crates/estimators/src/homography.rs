@@ -92,7 +92,7 @@ impl Estimator for HomographyEstimator {
     }
 
     fn is_valid(&self, d: &BearingPair) -> bool {
-        d.x1.iter().chain(d.x2.iter()).all(|v| v.is_finite())
+        d.is_finite()
     }
 }
 

@@ -50,6 +50,11 @@ pub struct BearingPair {
 }
 
 impl BearingPair {
+    /// Whether both rays are finite (what every two-view estimator requires of a datum).
+    pub fn is_finite(&self) -> bool {
+        self.x1.iter().chain(self.x2.iter()).all(|v| v.is_finite())
+    }
+
     /// Normalises both rays to unit length.
     pub fn new(x1: Vector3<f64>, x2: Vector3<f64>) -> Self {
         Self {

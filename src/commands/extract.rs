@@ -40,6 +40,19 @@ pub struct Args {
     /// Keep every decoded frame (frame selection off: no blur, exposure or motion checks).
     #[arg(long)]
     pub keep_all_frames: bool,
+    /// Frame selection: a frame is blurred when its sharpness (variance of the Laplacian) is
+    /// below this fraction of the median over the last 31 frames [default: 0.5].
+    #[arg(long, value_name = "R")]
+    pub blur_ratio: Option<f64>,
+    /// Frame selection: a frame is dropped for too little motion when its mean absolute
+    /// difference to the last kept frame (block-averaged, gray levels 0..255) is below this
+    /// (0 disables) [default: 1.0].
+    #[arg(long, value_name = "D")]
+    pub min_motion: Option<f64>,
+    /// Frame selection: keep a frame anyway after this many consecutive "too little motion"
+    /// drops (0 = never) [default: 25].
+    #[arg(long, value_name = "N")]
+    pub max_static_run: Option<usize>,
     /// Where the per-frame kept/dropped decisions are written (default: frames.csv beside the database).
     #[arg(long, value_name = "CSV")]
     pub frames_csv: Option<PathBuf>,
@@ -91,6 +104,33 @@ pub struct Args {
     pub max_side: Option<u32>,
 }
 
+/// The frame-selection policy: the tuned defaults (docs/BENCHMARKS.md, "Frame selection") with
+/// the user's overrides.
+fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOptions> {
+    let mut opts = endosfm_video::SelectionOptions::default();
+    if let Some(r) = args.blur_ratio {
+        if !(0.0..=1.0).contains(&r) {
+            return Err(
+                crate::commands::UsageError(format!("--blur-ratio {r} is outside 0..1")).into(),
+            );
+        }
+        opts.blur_ratio = r;
+    }
+    if let Some(d) = args.min_motion {
+        if !(d >= 0.0 && d.is_finite()) {
+            return Err(crate::commands::UsageError(format!(
+                "--min-motion {d} must be a finite number >= 0"
+            ))
+            .into());
+        }
+        opts.min_motion = d;
+    }
+    if let Some(n) = args.max_static_run {
+        opts.max_static_run = n;
+    }
+    Ok(opts)
+}
+
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let model = resolve_model(&args.model, args.arch)?;
     let decode = DecodeOptions {
@@ -116,7 +156,9 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         camera_model: args.camera.clone(),
         camera_params: args.camera_params.clone(),
         camera_file: args.camera_file.clone(),
-        selection: (!args.keep_all_frames).then(endosfm_video::SelectionOptions::default),
+        selection: (!args.keep_all_frames)
+            .then(|| selection_options(&args))
+            .transpose()?,
         frames_csv: Some(args.frames_csv.clone().unwrap_or_else(|| {
             args.database
                 .parent()

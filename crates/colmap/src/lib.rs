@@ -4,6 +4,7 @@
 //!   reads COLMAP 3.x databases too.
 //! - [`Reconstruction`]: the in-memory sparse model (cameras, images with 2D points, 3D points with
 //!   tracks, rigs and frames) that the mapper edits, with COLMAP binary/text reading and writing.
+//! - [`colors`]: point colours from the images (COLMAP's bilinear mean over observations).
 //! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
 //!   inspection statistics and a rendered preview.
 //!
@@ -11,6 +12,7 @@
 //! coordinates put the centre of the top-left pixel at (0.5, 0.5).
 
 mod bytes;
+pub mod colors;
 pub mod database;
 pub mod error;
 pub mod features;
@@ -18,6 +20,7 @@ pub mod model;
 pub mod ply;
 pub mod reconstruction;
 
+pub use colors::{sample_bilinear, ColorAccumulator};
 pub use database::{
     image_ids_from_pair_id, pair_id, CountStats, Database, DbImage, DbStats, RigFrameState,
     SchemaInfo, SchemaLayout, Writer, MAX_NUM_IMAGES,

@@ -181,6 +181,13 @@ impl CorrespondenceGraph {
         }
     }
 
+    /// The stored matches of a pair `image1 < image2` (empty otherwise), without a copy.
+    pub fn pair_matches(&self, image1: u32, image2: u32) -> &[(u32, u32)] {
+        self.pairs
+            .get(&(image1, image2))
+            .map_or(&[], |m| m.as_slice())
+    }
+
     /// Number of verified matches between two images.
     pub fn num_matches_between(&self, image1: u32, image2: u32) -> usize {
         let key = (image1.min(image2), image1.max(image2));

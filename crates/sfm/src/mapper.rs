@@ -78,6 +78,10 @@ pub struct MapperOptions {
     pub ba_local_max_constant_views: usize,
     /// LM iterations of global BA.
     pub ba_global_max_iterations: usize,
+    /// Relative cost decrease that ends the global BAs during growth. Later registrations and
+    /// refinements correct what they leave; the last global BA of each segment uses the
+    /// solver's tight default (1e-6).
+    pub ba_global_function_tolerance: f64,
     /// Global BA when registered images grew by this ratio since the last one.
     pub ba_global_images_ratio: f64,
     /// Global BA when points grew by this ratio since the last one (COLMAP: 1.1; new points of
@@ -118,6 +122,7 @@ impl Default for MapperOptions {
             ba_local_max_iterations: 15,
             ba_local_max_constant_views: 4,
             ba_global_max_iterations: 50,
+            ba_global_function_tolerance: 1e-4,
             ba_global_images_ratio: 1.1,
             ba_global_points_ratio: 1.3,
             refine_intrinsics: None,
@@ -280,6 +285,9 @@ pub struct MapperStats {
     pub time_total_s: f64,
     pub num_local_ba: usize,
     pub num_global_ba: usize,
+    /// LM iterations summed over all local / global BAs.
+    pub num_local_ba_iterations: usize,
+    pub num_global_ba_iterations: usize,
     pub num_registration_failures: usize,
     pub num_dropped_segments: usize,
     pub num_merged_segments: usize,
@@ -482,7 +490,15 @@ struct Run<'a> {
     visible: BTreeMap<u32, Vec<u32>>,
     num_visible: BTreeMap<u32, usize>,
     reg_trials: BTreeMap<u32, usize>,
+    /// Image pairs already retriangulated in this segment.
+    retriangulated: BTreeSet<(u32, u32)>,
+    /// Global BAs use the solver's tight tolerance (each segment's last refinement, merges).
+    final_ba: bool,
 }
+
+/// Pairs with a smaller fraction of triangulated correspondences are retriangulated (COLMAP's
+/// `re_min_ratio`).
+const RETRI_MIN_RATIO: f64 = 0.2;
 
 struct InitCandidate {
     score: f64,
@@ -509,6 +525,8 @@ impl<'a> Run<'a> {
             visible: BTreeMap::new(),
             num_visible: BTreeMap::new(),
             reg_trials: BTreeMap::new(),
+            retriangulated: BTreeSet::new(),
+            final_ba: false,
         };
         let t = Instant::now();
         let ids: Vec<u32> = input.images.keys().copied().collect();
@@ -617,6 +635,7 @@ impl<'a> Run<'a> {
         self.visible.clear();
         self.num_visible.clear();
         self.reg_trials.clear();
+        self.retriangulated.clear();
         let mut seg = Segment {
             cameras: self.cameras.clone(),
             ..Default::default()
@@ -849,9 +868,10 @@ impl<'a> Run<'a> {
                 last_global_points = seg.points.len();
             }
         }
-        if seg.images.len() > last_global_images || seg.images.len() <= 3 {
-            self.global_refinement(&mut seg);
-        }
+        // Always end with a tight refinement: the ones during growth stopped early.
+        self.final_ba = true;
+        self.global_refinement(&mut seg);
+        self.final_ba = false;
         seg
     }
 
@@ -862,11 +882,7 @@ impl<'a> Run<'a> {
             let removed = self.filter_points(seg, None);
             self.stats.time_filter_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let ids: Vec<u32> = seg.images.keys().copied().collect();
-            let mut changed = 0;
-            for id in ids {
-                changed += self.triangulate_image(seg, id);
-            }
+            let mut changed = self.retriangulate(seg);
             changed += self.complete_and_merge(seg, None);
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
             // Another pass only when filtering and retriangulation changed more than 1 %.
@@ -909,24 +925,33 @@ impl<'a> Run<'a> {
         let Some(vis) = self.visible.get(&image_id) else {
             return 0;
         };
-        const LEVELS: u32 = 6;
-        let mut cells: Vec<BTreeSet<(u32, u32)>> = vec![BTreeSet::new(); LEVELS as usize];
+        const LEVELS: usize = 6;
+        // Occupancy grids (n x n cells on level l, n = 2^(l+1)) and their occupied counts; this
+        // runs for every candidate before every registration, so no sets.
+        let mut grids: Vec<Vec<bool>> = (0..LEVELS)
+            .map(|l| vec![false; (2usize << l) * (2usize << l)])
+            .collect();
+        let mut occupied = [0u64; LEVELS];
         for (p, &c) in vis.iter().enumerate() {
             if c == 0 {
                 continue;
             }
             let uv = im.keypoints[p];
-            for (l, set) in cells.iter_mut().enumerate() {
-                let n = 2u32 << l;
-                let cx = ((uv.x / w * n as f64).floor().max(0.0) as u32).min(n - 1);
-                let cy = ((uv.y / h * n as f64).floor().max(0.0) as u32).min(n - 1);
-                set.insert((cx, cy));
+            for (l, grid) in grids.iter_mut().enumerate() {
+                let n = 2usize << l;
+                let cx = ((uv.x / w * n as f64).floor().max(0.0) as usize).min(n - 1);
+                let cy = ((uv.y / h * n as f64).floor().max(0.0) as usize).min(n - 1);
+                let cell = &mut grid[cy * n + cx];
+                if !*cell {
+                    *cell = true;
+                    occupied[l] += 1;
+                }
             }
         }
-        cells
+        occupied
             .iter()
             .enumerate()
-            .map(|(l, s)| s.len() as u64 * (2u64 << l))
+            .map(|(l, &k)| k * (2u64 << l))
             .sum()
     }
 
@@ -1001,11 +1026,21 @@ impl<'a> Run<'a> {
     /// Continues tracks into `image_id` and triangulates its untriangulated correspondences.
     /// Returns the number of observations added.
     fn triangulate_image(&mut self, seg: &mut Segment, image_id: u32) -> usize {
+        let n = self.input.images[&image_id].keypoints.len() as u32;
+        self.triangulate_keypoints(seg, image_id, 0..n)
+    }
+
+    /// [`Self::triangulate_image`] for some keypoints of the image only.
+    fn triangulate_keypoints(
+        &mut self,
+        seg: &mut Segment,
+        image_id: u32,
+        keypoints: impl IntoIterator<Item = u32>,
+    ) -> usize {
         let mut added = 0;
-        let n = self.input.images[&image_id].keypoints.len();
         let pose = iso(&seg.images[&image_id].cam_from_world);
         let checks = self.tri_checks(image_id);
-        for p in 0..n as u32 {
+        for p in keypoints {
             if seg.images[&image_id].point3d_ids[p as usize].is_some() {
                 continue;
             }
@@ -1072,6 +1107,53 @@ impl<'a> Run<'a> {
         added
     }
 
+    /// COLMAP's retriangulation after global BA: only pairs of registered images whose
+    /// correspondences are mostly not triangulated (ratio below [`RETRI_MIN_RATIO`]), each pair
+    /// once per segment. Retriangulating every keypoint of every image instead made each global
+    /// refinement O(all keypoints x correspondences), mostly retrying the same failures.
+    fn retriangulate(&mut self, seg: &mut Segment) -> usize {
+        let pairs: Vec<(u32, u32)> = self
+            .input
+            .graph
+            .pairs()
+            .map(|(k, _)| k)
+            .filter(|(a, b)| {
+                seg.images.contains_key(a)
+                    && seg.images.contains_key(b)
+                    && !self.retriangulated.contains(&(*a, *b))
+            })
+            .collect();
+        let input = self.input;
+        let mut changed = 0;
+        for (a, b) in pairs {
+            let m = input.graph.pair_matches(a, b);
+            let (ia, ib) = (&seg.images[&a].point3d_ids, &seg.images[&b].point3d_ids);
+            let tri = m
+                .iter()
+                .filter(|&&(pa, pb)| {
+                    matches!((ia[pa as usize], ib[pb as usize]), (Some(x), Some(y)) if x == y)
+                })
+                .count();
+            if tri as f64 >= RETRI_MIN_RATIO * m.len() as f64 {
+                continue;
+            }
+            self.retriangulated.insert((a, b));
+            let ka: Vec<u32> = m
+                .iter()
+                .filter(|&&(pa, _)| ia[pa as usize].is_none())
+                .map(|&(pa, _)| pa)
+                .collect();
+            let kb: Vec<u32> = m
+                .iter()
+                .filter(|&&(_, pb)| ib[pb as usize].is_none())
+                .map(|&(_, pb)| pb)
+                .collect();
+            changed += self.triangulate_keypoints(seg, a, ka);
+            changed += self.triangulate_keypoints(seg, b, kb);
+        }
+        changed
+    }
+
     fn triangulate_track(
         &self,
         seg: &Segment,
@@ -1093,22 +1175,30 @@ impl<'a> Run<'a> {
             Some(s) => s.iter().copied().collect(),
             None => seg.points.keys().copied().collect(),
         };
+        let input = self.input;
         let mut changes = 0;
+        let mut track = Vec::new();
         for pid in ids {
             let Some(pt) = seg.points.get(&pid) else {
                 continue;
             };
-            let track = pt.track.clone();
-            for o in track {
-                let corrs = self.input.graph.correspondences(o.0, o.1).to_vec();
-                for (img, q) in corrs {
+            track.clear();
+            track.extend_from_slice(&pt.track);
+            for &o in &track {
+                for &(img, q) in input.graph.correspondences(o.0, o.1) {
                     let Some(si) = seg.images.get(&img) else {
                         continue;
                     };
+                    // Most correspondences already observe this point: decide on the image's
+                    // entry before looking the point up.
+                    let slot = si.point3d_ids[q as usize];
+                    if slot == Some(pid) {
+                        continue;
+                    }
                     let Some(pt) = seg.points.get(&pid) else {
                         break;
                     };
-                    match si.point3d_ids[q as usize] {
+                    match slot {
                         None => {
                             if pt.track.iter().any(|t| t.0 == img)
                                 || self.bearing((img, q)).is_none()
@@ -1140,8 +1230,7 @@ impl<'a> Run<'a> {
         let (Some(pa), Some(pb)) = (seg.points.get(&a), seg.points.get(&b)) else {
             return false;
         };
-        let imgs: BTreeSet<u32> = pa.track.iter().map(|o| o.0).collect();
-        if pb.track.iter().any(|o| imgs.contains(&o.0)) {
+        if pb.track.iter().any(|o| pa.track.iter().any(|t| t.0 == o.0)) {
             return false;
         }
         let (na, nb) = (pa.track.len() as f64, pb.track.len() as f64);
@@ -1329,11 +1418,32 @@ impl<'a> Run<'a> {
                 } else {
                     self.opts.ba_global_max_iterations
                 },
+                function_tolerance: if local || self.final_ba {
+                    SolverOptions::default().function_tolerance
+                } else {
+                    self.opts.ba_global_function_tolerance
+                },
                 ..Default::default()
             },
         };
         match solve(&mut problem, &selection, &options) {
-            Ok(_) => {}
+            Ok(summary) => {
+                if local {
+                    self.stats.num_local_ba_iterations += summary.iterations;
+                } else {
+                    self.stats.num_global_ba_iterations += summary.iterations;
+                }
+                tracing::debug!(
+                    "{} BA: {} images, {} points, {} observations, {} iterations, {:.3} s ({:?})",
+                    if local { "local" } else { "global" },
+                    problem.images.len(),
+                    problem.points.len(),
+                    problem.observations.len(),
+                    summary.iterations,
+                    summary.total_time_s,
+                    summary.termination
+                )
+            }
             Err(e) => {
                 tracing::warn!("bundle adjustment failed: {e}");
                 return;
@@ -1535,7 +1645,9 @@ impl<'a> Run<'a> {
         self.visible.clear();
         self.num_visible.clear();
         self.complete_and_merge(a, None);
+        self.final_ba = true;
         self.global_ba(a);
+        self.final_ba = false;
         self.filter_points(a, None);
     }
 }

@@ -1,19 +1,28 @@
 //! Mapper benchmark: endosfm's incremental mapper against pycolmap 4.2.1's on the same databases.
 //!
 //! `cargo run --release -p endosfm-bench --bin mapper [-- --python PATH] [--frames N]`
+//! `cargo run --release -p endosfm-bench --bin mapper -- db DATABASE [--gt SCENE_DIR] [--python PATH]`
 //!
-//! For each synthetic forward-moving tube (pinhole and fisheye, exact ground truth), the problem
-//! is written as a COLMAP database, mapped by endosfm (load + map) and by
+//! Tubes (default): for each synthetic forward-moving tube (pinhole and fisheye, exact ground
+//! truth), the problem is written as a COLMAP database, mapped by endosfm (load + map) and by
 //! `pycolmap.incremental_mapping` (init_max_forward_motion 1.0, init_min_tri_angle 8, fixed
 //! intrinsics) on a copy, side by side. Prints registered frames, accuracy after alignment
 //! (median rotation error, ATE as % of the path) and wall times with their ratio.
+//!
+//! `db`: the same side-by-side run on copies of an existing database (e.g. one written by
+//! `endosfm reconstruct`); with `--gt`, a rendered scene's directory, every segment is evaluated
+//! against the scene's ground-truth model (`SCENE_DIR/sparse/0`, matched by image name). Also
+//! prints endosfm's per-stage times and BA counters.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
+use std::collections::BTreeMap;
+
 use anyhow::{Context, Result};
-use endosfm_colmap::Database;
+use endosfm_colmap::{Database, Reconstruction};
+use endosfm_geometry::Rigid3;
 use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{
     eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress,
@@ -37,10 +46,44 @@ dt = time.time() - t
 print(json.dumps({"time_s": dt, "registered": sorted([r.num_reg_images() for r in recs.values()], reverse=True)}))
 "#;
 
+/// pycolmap's mapper on `db` (a copy: pycolmap writes to it); registered images per model
+/// (largest first) and its wall time, or None without a Python.
+fn run_pycolmap(python: Option<&Path>, db: &Path, out: &Path) -> Result<Option<(Vec<u64>, f64)>> {
+    let Some(py) = python else {
+        return Ok(None);
+    };
+    let o = Command::new(py)
+        .arg("-c")
+        .arg(PYCOLMAP_MAP)
+        .arg(db)
+        .arg(out)
+        .output()?;
+    let text = String::from_utf8_lossy(&o.stdout);
+    let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or("{}"))
+        .unwrap_or(serde_json::Value::Null);
+    let Some(t) = v["time_s"].as_f64() else {
+        anyhow::bail!(
+            "pycolmap failed on {}: {}",
+            db.display(),
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        );
+    };
+    let regs = v["registered"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+        .unwrap_or_default();
+    Ok(Some((regs, t)))
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let mut python: Option<PathBuf> = None;
     let mut frames = 40usize;
+    let mut db_mode: Option<PathBuf> = None;
+    let mut gt: Option<PathBuf> = None;
     let mut i = 1;
     while i < args.len() {
         match args[i].as_str() {
@@ -55,6 +98,18 @@ fn main() -> Result<()> {
                     .context("--frames N")?;
                 i += 1;
             }
+            "db" => {
+                db_mode = Some(args.get(i + 1).map(PathBuf::from).context("db DATABASE")?);
+                i += 1;
+            }
+            "--gt" => {
+                gt = Some(
+                    args.get(i + 1)
+                        .map(PathBuf::from)
+                        .context("--gt SCENE_DIR")?,
+                );
+                i += 1;
+            }
             other => anyhow::bail!("unknown argument {other}"),
         }
         i += 1;
@@ -63,8 +118,110 @@ fn main() -> Result<()> {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.endosfm/venv/bin/python");
         p.exists().then_some(p)
     });
+    // `--python none`: endosfm only (profiling).
+    let python = python.filter(|p| p.as_os_str() != "none");
     let work = std::env::temp_dir().join(format!("endosfm-bench-mapper-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
+    let result = match db_mode {
+        Some(db) => bench_database(&db, gt.as_deref(), python.as_deref(), &work),
+        None => bench_tubes(frames, python.as_deref(), &work),
+    };
+    let _ = std::fs::remove_dir_all(&work);
+    result
+}
+
+/// Ground-truth poses by image id of `input`, from the scene's model, matched by image name.
+fn ground_truth(scene: &Path, input: &MapperInput) -> Result<BTreeMap<u32, Rigid3>> {
+    let dir = scene.join("sparse/0");
+    let model = Reconstruction::read(&dir)
+        .with_context(|| format!("reading the ground-truth model {}", dir.display()))?;
+    let by_name: BTreeMap<&str, Rigid3> = model
+        .images()
+        .values()
+        .filter_map(|im| im.cam_from_world.map(|p| (im.name.as_str(), p)))
+        .collect();
+    Ok(input
+        .images
+        .iter()
+        .filter_map(|(&id, im)| by_name.get(im.name.as_str()).map(|&p| (id, p)))
+        .collect())
+}
+
+fn bench_database(
+    db_path: &Path,
+    gt: Option<&Path>,
+    python: Option<&Path>,
+    work: &Path,
+) -> Result<()> {
+    // Both mappers read private copies, so the given database is never modified.
+    let ours_db = work.join("endosfm.db");
+    let theirs_db = work.join("pycolmap.db");
+    std::fs::copy(db_path, &ours_db).with_context(|| format!("copying {}", db_path.display()))?;
+    std::fs::copy(db_path, &theirs_db)?;
+    let t = Instant::now();
+    let db = Database::open_read_only(&ours_db)?;
+    let input = MapperInput::from_database(&db, 15)?;
+    // The options of `endosfm map` (its --ba-global-ratio sets both global-BA ratios).
+    let defaults = MapperOptions::default();
+    let options = MapperOptions {
+        ba_global_points_ratio: defaults.ba_global_images_ratio,
+        ..defaults
+    };
+    let out = IncrementalMapper::new(options).run(&input, &NoProgress);
+    let ours_s = t.elapsed().as_secs_f64();
+    let ours_cpu = cpu_seconds();
+    let theirs = run_pycolmap(python, &theirs_db, &work.join("pycolmap"))?;
+    let regs: Vec<usize> = out.segments.iter().map(|s| s.images.len()).collect();
+    println!("database: {}", db_path.display());
+    println!("endosfm stats: {}", serde_json::to_string(&out.stats)?);
+    println!(
+        "endosfm: {ours_s:.2} s wall ({ours_cpu:.2} CPU-s incl. start-up), registered per segment {regs:?}, points {:?}, observations {:?}",
+        out.segments.iter().map(|s| s.points.len()).collect::<Vec<_>>(),
+        out.segments.iter().map(|s| s.num_observations()).collect::<Vec<_>>()
+    );
+    if let Some(scene) = gt {
+        let truth = ground_truth(scene, &input)?;
+        for (k, s) in out.segments.iter().enumerate() {
+            match align_to_ground_truth(s, &truth) {
+                Some((rot, ate, path)) => println!(
+                    "segment {k}: {} images, median rot err {rot:.4} deg, ATE {:.4} % of path",
+                    s.images.len(),
+                    100.0 * ate / path
+                ),
+                None => println!("segment {k}: fewer than 3 images with ground truth"),
+            }
+        }
+    }
+    match theirs {
+        Some((r, ts)) => println!(
+            "pycolmap: {ts:.2} s wall, registered per model {r:?}; ratio endosfm/pycolmap {:.3}",
+            ours_s / ts
+        ),
+        None => println!("pycolmap: not run (no Python with pycolmap)"),
+    }
+    Ok(())
+}
+
+/// CPU seconds (user + system) of this process so far, from /proc (NaN elsewhere).
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = stat.rsplit(')').next() else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|s| s.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    // SC_CLK_TCK is 100 on Linux.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+fn bench_tubes(frames: usize, python: Option<&Path>, work: &Path) -> Result<()> {
     println!("| scene | frames | endosfm registered | pycolmap registered | median rot err (deg) | ATE (% path) | endosfm s | pycolmap s | ratio |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for (name, fisheye) in [("tube-pinhole", false), ("tube-fisheye", true)] {
@@ -90,34 +247,17 @@ fn main() -> Result<()> {
             .first()
             .and_then(|s| align_to_ground_truth(s, &problem.poses))
             .map_or((f64::NAN, f64::NAN), |(r, a, p)| (r, 100.0 * a / p));
-        let (theirs, theirs_s) = match &python {
-            Some(py) => {
-                let copy = work.join(format!("{name}-pycolmap.db"));
-                std::fs::copy(&db_path, &copy)?;
-                let o = Command::new(py)
-                    .arg("-c")
-                    .arg(PYCOLMAP_MAP)
-                    .arg(&copy)
-                    .arg(work.join(format!("{name}-pycolmap")))
-                    .output()?;
-                let text = String::from_utf8_lossy(&o.stdout);
-                let v: serde_json::Value =
-                    serde_json::from_str(text.lines().last().unwrap_or("{}"))
-                        .unwrap_or(serde_json::Value::Null);
-                (
-                    v["registered"][0]
-                        .as_u64()
-                        .map_or("-".into(), |n| n.to_string()),
-                    v["time_s"].as_f64().unwrap_or(f64::NAN),
-                )
-            }
-            None => ("-".to_string(), f64::NAN),
-        };
+        let copy = work.join(format!("{name}-pycolmap.db"));
+        std::fs::copy(&db_path, &copy)?;
+        let (theirs, theirs_s) =
+            match run_pycolmap(python, &copy, &work.join(format!("{name}-pycolmap")))? {
+                Some((r, t)) => (r.first().map_or("-".into(), |n| n.to_string()), t),
+                None => ("-".to_string(), f64::NAN),
+            };
         println!(
             "| {name} | {frames} | {ours} | {theirs} | {rot:.4} | {ate_pct:.4} | {ours_s:.2} | {theirs_s:.2} | {:.2} |",
             ours_s / theirs_s
         );
     }
-    let _ = std::fs::remove_dir_all(&work);
     Ok(())
 }

@@ -948,6 +948,20 @@ impl<'a> Solver<'a> {
                             let wbv = &wb_vals[oy];
                             let nb = s.blocks[bb as usize].size;
                             let off = col_search.offset(ba, bb);
+                            if na == 6 && nb == 6 {
+                                // Pose-pose blocks (the usual case): fixed bounds let the compiler
+                                // unroll and drop the bounds checks; same arithmetic, same result.
+                                let dst = &mut sv[off..off + 36];
+                                for a in 0..6 {
+                                    let zr = za[a];
+                                    for b in 0..6 {
+                                        dst[a * 6 + b] -= zr[0] * wbv[b][0]
+                                            + zr[1] * wbv[b][1]
+                                            + zr[2] * wbv[b][2];
+                                    }
+                                }
+                                continue;
+                            }
                             for a in 0..na {
                                 let row = &mut sv[off + a * nb..off + (a + 1) * nb];
                                 for (b, dst) in row.iter_mut().enumerate() {

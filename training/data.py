@@ -250,8 +250,12 @@ def gt_pair(rng, pool, index, size=256, max_gap=3):
     if not digits:
         return None
     k = int(rng.integers(1, max_gap + 1)) * (1 if rng.random() < 0.5 else -1)
-    name_b = f"{prefix}{int(digits) + k:0{len(digits)}d}{os.path.splitext(name_a)[1]}"
-    j = pool.index_in_scene.get((s_i, name_b))
+    # The other direction when the first runs off either end of the sequence.
+    for kk in (k, -k):
+        name_b = f"{prefix}{int(digits) + kk:0{len(digits)}d}{os.path.splitext(name_a)[1]}"
+        j = pool.index_in_scene.get((s_i, name_b))
+        if j is not None:
+            break
     if j is None or name_b not in truth.poses or name_a not in truth.poses:
         return None
     ga, gb = pool.frames[index], pool.frames[j]

@@ -5,6 +5,7 @@ pixels). Writes OUT/<dataset>/<model>/{database.db, metrics.json} and OUT/summar
 
     python -m training.evaluate --out DIR --model before=models/xfeat.onnx --model after=RUN/model.onnx \\
         --dataset hard=SCENE_DIR --dataset lap=../shared/data/laparoscopy_rvimlab/frames_320x240
+    python -m training.evaluate --table OUT/summary.json [OTHER/summary.json ...]
 """
 import argparse
 import json
@@ -40,6 +41,24 @@ def specular_fraction(db):
     return {"keypoints": int(n or 0), "on_specular": int(s or 0), "fraction_on_specular": (s or 0) / n if n else None}
 
 
+def table(summary):
+    """Markdown rows: the paper's metrics per dataset and model (rotation errors need a reference)."""
+    f = lambda v, d=1: "–" if v is None else f"{v:.{d}f}"  # noqa: E731
+    rows = ["| data | model | features/img | outside S % | inliers/pair | inliers w/o S | grid % | pGT inliers |"
+            " rot. err. p50 ° | rot. < 30° % | keypoints on specular % |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for ds, models in summary.items():
+        for m, r in models.items():
+            a, w, sp = r["all"], r["without_specular"], r["specular"]
+            keep = 100 * w["features_per_image"] / a["features_per_image"] if a["features_per_image"] else None
+            rot = a["rotation_error_deg"][4] if a["rotation_error_deg"] else None
+            frac = 100 * sp["fraction_on_specular"] if sp["fraction_on_specular"] is not None else None
+            rows.append(f"| {ds} | {m} | {f(a['features_per_image'], 0)} | {f(keep)} | {f(a['inliers_per_pair'], 0)} | "
+                        f"{f(w['inliers_per_pair'], 0)} | {f(a['grid_coverage_pct'])} | {f(a['pgt_inliers_per_pair'], 0)} | "
+                        f"{f(rot, 3)} | {f(a['rotation_under_30_pct'])} | {f(frac, 2)} |")
+    return "\n".join(rows)
+
+
 def run(cmd, log):
     t = time.time()
     r = subprocess.run(cmd, capture_output=True, text=True)
@@ -58,6 +77,16 @@ def main(argv=None):
     ap.add_argument("--endosfm", default=os.path.join(ROOT, "target", "release", "endosfm"))
     ap.add_argument("--threads", default="2")
     ap.add_argument("--overlap", default="5")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--table"]:
+        # python -m training.evaluate --table SUMMARY.json ...: the markdown table of earlier runs.
+        merged = {}
+        for path in argv[1:]:
+            with open(path) as f:
+                for ds, models in json.load(f).items():
+                    merged.setdefault(ds, {}).update(models)
+        print(table(merged))
+        return 0
     a = ap.parse_args(argv)
     summary = {}
     os.makedirs(a.out, exist_ok=True)

@@ -7,4 +7,6 @@ scripts/setup.sh --test
 # Oracle-backed tests fail instead of skipping when their tools are missing.
 export ENDOSFM_REQUIRE_ORACLES=1
 export ENDOSFM_PYTHON="$PWD/.endosfm/venv/bin/python"
+# The training package's venv (torch), for tests/training_smoke.rs.
+export ENDOSFM_TRAIN_PYTHON="$PWD/.endosfm/venv-export/bin/python"
 cargo test --workspace --locked "$@"

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use endosfm_colmap::Database;
+use endosfm_colmap::{ColorAccumulator, Database, Reconstruction};
 use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperOutput, MapperProgress};
 
@@ -13,7 +13,8 @@ use crate::GlobalArgs;
 #[derive(Debug, clap::Args)]
 #[command(
     after_help = "Examples:\n  endosfm map --database run1/database.db --out run1\n  \
-endosfm map --database colmap.db --out out --refine-intrinsics yes --min-model-size 5\n\n\
+endosfm map --database colmap.db --out out --refine-intrinsics yes --min-model-size 5\n  \
+endosfm map --database run1/database.db --out run1 --image-path run1/images\n\n\
 Writes OUT/sparse/N/ (COLMAP binary model) and OUT/sparse/N/points.ply per segment, largest first,\n\
 and OUT/summary.json (frames per segment, first/last frame, points, track length, reprojection error,\n\
 time per stage)."
@@ -43,6 +44,14 @@ pub struct Args {
     /// Mapper options as JSON (a MapperOptions object; given fields override the flags).
     #[arg(long, value_name = "FILE")]
     pub options: Option<PathBuf>,
+    /// Folder with the images under their database names (COLMAP's --image_path): each point gets
+    /// the mean colour of its observations. Without it (and outside `reconstruct`) points are grey.
+    #[arg(long, value_name = "DIR")]
+    pub image_path: Option<PathBuf>,
+    /// Set by `reconstruct`: colours from a second decode of the input extraction read, with the
+    /// same decode options, so that names and pixel geometry match the database.
+    #[arg(skip)]
+    pub decode_colors: Option<(PathBuf, endosfm_video::DecodeOptions)>,
 }
 
 /// Whether intrinsics are refined.
@@ -130,15 +139,22 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let sparse = args.out.join("sparse");
-    let tw = Instant::now();
+    let mut recs = Vec::with_capacity(output.segments.len());
     for (i, seg) in output.segments.iter().enumerate() {
+        recs.push(
+            seg.to_reconstruction(&input)
+                .with_context(|| format!("segment {i}"))?,
+        );
+    }
+    let tc = Instant::now();
+    let colors = color_models(&args, &mut recs)?;
+    let color_s = tc.elapsed().as_secs_f64();
+    let tw = Instant::now();
+    for (i, rec) in recs.iter().enumerate() {
         let dir = sparse.join(i.to_string());
-        let rec = seg
-            .to_reconstruction(&input)
-            .with_context(|| format!("segment {i}"))?;
         rec.write_binary(&dir)
             .with_context(|| format!("writing {}", dir.display()))?;
-        let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(&rec);
+        let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(rec);
         endosfm_colmap::ply::write_ply(dir.join("points.ply"), &cloud, Default::default())
             .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
     }
@@ -148,7 +164,8 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         &input,
         &output,
         &options,
-        write_s,
+        &colors,
+        (color_s, write_s),
         t0.elapsed().as_secs_f64(),
     )?;
     print_summary(&output, &args.out);
@@ -163,7 +180,8 @@ fn write_summary(
     input: &MapperInput,
     output: &MapperOutput,
     options: &MapperOptions,
-    write_s: f64,
+    colors: &ColorReport,
+    (color_s, write_s): (f64, f64),
     total_s: f64,
 ) -> anyhow::Result<()> {
     let registered: usize = output.segments.iter().map(|s| s.images.len()).sum();
@@ -175,6 +193,8 @@ fn write_summary(
         "segments": output.summaries,
         "empty_reason": output.empty_reason.as_ref().map(|r| r.to_string()),
         "stats": output.stats,
+        "colors": colors,
+        "time_colors_s": color_s,
         "time_write_s": write_s,
         "time_total_s": total_s,
         "options": options,
@@ -183,6 +203,113 @@ fn write_summary(
     std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+/// What the colour pass did (summary.json's "colors").
+#[derive(Debug, Default, serde::Serialize)]
+struct ColorReport {
+    /// "none", "image-path" or "decode".
+    source: &'static str,
+    /// Registered images whose pixels were sampled.
+    images_read: usize,
+    /// Registered images that were not found (their observations give no colour).
+    images_missing: usize,
+    /// Points that got a colour (the others stay grey).
+    points_colored: usize,
+}
+
+/// Colours every model's points from the images: COLMAP's mean of bilinear samples over each
+/// point's observations. Images are read one at a time (a folder by name, or a streamed decode).
+fn color_models(args: &Args, recs: &mut [Reconstruction]) -> anyhow::Result<ColorReport> {
+    let mut report = ColorReport {
+        source: "none",
+        ..Default::default()
+    };
+    if args.image_path.is_none() && args.decode_colors.is_none() {
+        return Ok(report);
+    }
+    if let Some(dir) = &args.image_path {
+        if !dir.is_dir() {
+            anyhow::bail!("--image-path {}: not a folder", dir.display());
+        }
+    }
+    // Image name -> (model, image id); segments are disjoint in images.
+    let mut wanted: std::collections::BTreeMap<String, (usize, u32)> = Default::default();
+    for (m, rec) in recs.iter().enumerate() {
+        for (&id, image) in rec.images() {
+            if image.is_registered() {
+                wanted.insert(image.name.clone(), (m, id));
+            }
+        }
+    }
+    if wanted.is_empty() {
+        return Ok(report);
+    }
+    let mut accs = vec![ColorAccumulator::new(); recs.len()];
+    let total = wanted.len();
+    if let Some(dir) = &args.image_path {
+        report.source = "image-path";
+        for (name, &(m, id)) in &wanted {
+            let path = dir.join(name);
+            if !path.is_file() {
+                report.images_missing += 1;
+                continue;
+            }
+            let rgb = endosfm_video::image::open(&path)
+                .with_context(|| format!("reading {} for point colours", path.display()))?
+                .to_rgb8();
+            accs[m]
+                .add_image(&recs[m], id, &rgb)
+                .with_context(|| format!("colours from {}", path.display()))?;
+            report.images_read += 1;
+        }
+        if report.images_read == 0 {
+            let example = wanted.keys().next().expect("non-empty");
+            anyhow::bail!(
+                "--image-path {}: none of the {total} registered images is there (e.g. {})",
+                dir.display(),
+                dir.join(example).display()
+            );
+        }
+    } else if let Some((input, decode)) = &args.decode_colors {
+        report.source = "decode";
+        let opts = endosfm_video::DecodeOptions {
+            rgb: true,
+            ..decode.clone()
+        };
+        let frames = endosfm_video::FrameSource::open(input, &opts)
+            .with_context(|| format!("decoding {} for point colours", input.display()))?;
+        for frame in frames {
+            let frame =
+                frame.with_context(|| format!("decoding {} for point colours", input.display()))?;
+            let Some(&(m, id)) = wanted.get(&frame.image_name()) else {
+                continue;
+            };
+            let rgb = frame
+                .rgb
+                .as_ref()
+                .context("the decoder delivered no colour frame")?;
+            accs[m].add_image(&recs[m], id, rgb).with_context(|| {
+                format!("colours from {} of {}", frame.image_name(), input.display())
+            })?;
+            report.images_read += 1;
+            // Every model image is coloured: the rest of the video is not needed.
+            if report.images_read == total {
+                break;
+            }
+        }
+        report.images_missing = total - report.images_read;
+    }
+    if report.images_missing > 0 {
+        tracing::warn!(
+            "point colours: {} of {total} registered images not found; points seen only there stay grey",
+            report.images_missing
+        );
+    }
+    for (acc, rec) in accs.iter().zip(recs.iter_mut()) {
+        report.points_colored += acc.apply(rec);
+    }
+    Ok(report)
 }
 
 fn print_summary(output: &MapperOutput, out: &Path) {

@@ -7,7 +7,8 @@
 //! are the stage's long flag names), this command's own flags, and `--set STAGE.FLAG=VALUE`.
 //! Resumable: `OUT/stages.json` records each finished stage with the arguments it ran with, and a
 //! rerun skips every stage whose arguments (and those of the stages before it) are unchanged;
-//! extraction itself resumes at the first frame without features.
+//! extraction itself resumes at the first frame without features. Point colours come from a second,
+//! streamed decode of the input during the map stage (or from `map.image-path` when given).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -295,7 +296,13 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     // Parse every stage's arguments before running anything, so a typo fails at once.
     let extract_args: extract::Args = parse_stage("extract", &argv["extract"])?;
     let match_args: matching::Args = parse_stage("match", &argv["match"])?;
-    let map_args: map::Args = parse_stage("map", &argv["map"])?;
+    let mut map_args: map::Args = parse_stage("map", &argv["map"])?;
+    if map_args.image_path.is_none() {
+        // Point colours from a second decode of the input: extraction keeps no frames on disk,
+        // and decoding again (streamed, only up to the last registered frame) costs far less
+        // than storing every frame, while giving exactly the frames the keypoints came from.
+        map_args.decode_colors = Some((args.input.clone(), decode_options(&extract_args)?));
+    }
 
     let log_path = args.out.join("stages.json");
     let mut log = if args.force {
@@ -349,6 +356,27 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         args.out.join("sparse").display()
     );
     Ok(())
+}
+
+/// The decode options `extract` uses for these arguments (the same frames, names and geometry).
+fn decode_options(a: &extract::Args) -> anyhow::Result<endosfm_video::DecodeOptions> {
+    Ok(endosfm_video::DecodeOptions {
+        start_s: a
+            .start
+            .as_deref()
+            .map(endosfm_video::parse_time)
+            .transpose()?,
+        end_s: a
+            .end
+            .as_deref()
+            .map(endosfm_video::parse_time)
+            .transpose()?,
+        step: a.step,
+        target_fps: a.fps,
+        crop: a.crop,
+        max_side: a.max_side,
+        ..Default::default()
+    })
 }
 
 fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Result<()> {

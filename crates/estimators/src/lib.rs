@@ -18,6 +18,7 @@ pub mod fundamental;
 pub mod homography;
 mod linalg;
 pub mod p3p;
+mod poly;
 pub mod pose;
 pub mod ransac;
 

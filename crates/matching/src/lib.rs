@@ -14,12 +14,15 @@ pub mod error;
 pub mod guided;
 pub mod matcher;
 pub mod metrics;
+mod mnn_int8;
 pub mod pairs;
 pub mod pipeline;
 pub mod verify;
 
 pub use error::MatchError;
-pub use matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOptions};
+pub use matcher::{
+    match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
+};
 pub use metrics::{evaluate_matches, MatchMetrics, MetricsReport};
 pub use pipeline::{
     match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,

@@ -317,6 +317,36 @@ pub fn match_descriptors(
             a.dim, b.dim
         )));
     }
+    // The ratio test needs second-best similarities, which the int8 pass does not keep.
+    if options.max_ratio.is_none() {
+        if let Some(bests) = crate::mnn_int8::row_col_bests(a, b) {
+            let rows = bests
+                .row_best
+                .iter()
+                .map(|&(j, s)| (j, s as f32, f32::NEG_INFINITY));
+            return Ok(select(rows.collect(), &bests.col_best, b.len(), options));
+        }
+    }
+    match_descriptors_f32(a, b, options)
+}
+
+/// [`match_descriptors`] on the portable f32 path only (blocked `sgemm` and scans), whatever
+/// the CPU: the reference the int8 kernel is checked against. Same results up to ties within
+/// f32 rounding.
+pub fn match_descriptors_f32(
+    a: &DescriptorSet,
+    b: &DescriptorSet,
+    options: &MatchOptions,
+) -> Result<Vec<[u32; 2]>, MatchError> {
+    if a.is_empty() || b.is_empty() {
+        return Ok(Vec::new());
+    }
+    if a.dim != b.dim {
+        return Err(MatchError::Descriptors(format!(
+            "descriptor dimensions differ: {} vs {}",
+            a.dim, b.dim
+        )));
+    }
     let (n1, n2, d) = (a.len(), b.len(), a.dim);
     let need_second = options.max_ratio.is_some();
     let row_chunks: Vec<(usize, Vec<RowBest>, ColumnBest)> = a
@@ -340,9 +370,14 @@ pub fn match_descriptors(
         rows.extend(best);
         cols = cols.merge(c);
     }
+    Ok(select(rows, &cols.row, n2, options))
+}
+
+/// The mutual, similarity and ratio tests on per-row bests and per-column best rows.
+fn select(rows: Vec<RowBest>, col_row: &[u32], n2: usize, options: &MatchOptions) -> Vec<[u32; 2]> {
     let mut out = Vec::new();
     for (i, &(j, s1, s2)) in rows.iter().enumerate() {
-        if options.mutual && cols.row[j as usize] != i as u32 {
+        if options.mutual && col_row[j as usize] != i as u32 {
             continue;
         }
         if let Some(t) = options.min_similarity {
@@ -360,7 +395,7 @@ pub fn match_descriptors(
         }
         out.push([i as u32, j]);
     }
-    Ok(out)
+    out
 }
 
 #[cfg(test)]

@@ -10,9 +10,13 @@
 //! * otherwise enough F inliers: UNCALIBRATED (or PLANAR_OR_PANORAMIC by the same H test);
 //! * otherwise enough H inliers: PLANAR_OR_PANORAMIC; else DEGENERATE.
 //!
-//! A PLANAR_OR_PANORAMIC homography whose singular values are (nearly) equal is a rotation:
-//! the pair becomes PANORAMIC with `R` from H and zero translation; otherwise PLANAR with the
-//! pose from E. The relative pose (cam2_from_cam1) is refined by Levenberg-Marquardt on the
+//! PLANAR_OR_PANORAMIC is split as COLMAP splits it (its homography decomposition): with H on
+//! rays scaled to a unit middle singular value, the pair is PANORAMIC when every entry of
+//! `HᵀH − I` is below `panoramic_max_deviation` (1e-3, H is then a rotation: `R` from H, zero
+//! translation), otherwise PLANAR. The inliers are COLMAP's too: those of E (or of F when it
+//! has more), replaced by H's when H has strictly more. Unlike COLMAP, a PLANAR pair's pose comes
+//! from E (or F) rather than from decomposing H: the tube is not a plane, and H only wins the
+//! selection because short baselines make it fit within the threshold. The relative pose (cam2_from_cam1) is refined by Levenberg-Marquardt on the
 //! inliers of the chosen epipolar model and the inliers are re-collected with the refined model.
 //! F and H are stored in pixel coordinates (`K2⁻ᵀ F K1⁻¹`, `K2 H K1⁻¹`) as COLMAP does; for
 //! distorted models they are the undistorted-pinhole equivalents.
@@ -45,8 +49,9 @@ pub struct VerifyOptions {
     pub min_e_f_inlier_ratio: f64,
     /// A pair is PLANAR_OR_PANORAMIC when H explains more than this fraction of the E/F inliers.
     pub max_h_inlier_ratio: f64,
-    /// H counts as a rotation (PANORAMIC) when its smallest/largest singular value exceed this.
-    pub panoramic_singular_ratio: f64,
+    /// H counts as a rotation (PANORAMIC) when `HᵀH − I` (H on rays, unit middle singular value)
+    /// has no entry above this (COLMAP's test in its homography decomposition).
+    pub panoramic_max_deviation: f64,
     /// Refine the relative pose on the inliers (Levenberg-Marquardt).
     pub refine: bool,
 }
@@ -61,7 +66,7 @@ impl Default for VerifyOptions {
             min_num_inliers: 15,
             min_e_f_inlier_ratio: 0.95,
             max_h_inlier_ratio: 0.8,
-            panoramic_singular_ratio: 0.99,
+            panoramic_max_deviation: 1e-3,
             refine: true,
         }
     }
@@ -118,6 +123,23 @@ fn pinhole_k(c: &Camera) -> Matrix3<f64> {
 
 fn count(mask: &[bool]) -> usize {
     mask.iter().filter(|&&b| b).count()
+}
+
+/// The rotation of a homography on rays when it is one (COLMAP's test in its homography
+/// decomposition): scaled to a unit middle singular value and a positive determinant, `HᵀH − I`
+/// has no entry above `max_deviation`.
+pub fn homography_rotation(h: &Matrix3<f64>, max_deviation: f64) -> Option<UnitQuaternion<f64>> {
+    let mut sv: Vec<f64> = h.singular_values().iter().copied().collect();
+    sv.sort_by(f64::total_cmp);
+    if !(sv[1] > 0.0 && sv[1].is_finite()) {
+        return None;
+    }
+    let mut hn = h / sv[1];
+    if hn.determinant() < 0.0 {
+        hn = -hn;
+    }
+    let s = hn.transpose() * hn - Matrix3::identity();
+    (s.amax() < max_deviation).then(|| UnitQuaternion::from_matrix(&hn))
 }
 
 /// Verifies one pair. `matches` are (index in image 1, index in image 2); `seed` makes the
@@ -271,21 +293,26 @@ pub fn verify_pair(
     let mut pose: Option<RelativePose> = None;
     if config == TwoViewConfig::PlanarOrPanoramic {
         let h = h_rep.as_ref().expect("nh >= min_inl implies an H report");
-        let sv = h.model.singular_values();
-        let (smax, smin) = (sv.max(), sv.min());
-        if smax > 0.0 && smin / smax > options.panoramic_singular_ratio {
-            // Pure rotation: H ∝ R on rays.
+        // COLMAP's inliers: the epipolar model's with the most (E, or F when it has more),
+        // H's when it has strictly more than that.
+        let epi = match choice {
+            Choice::E if nf > ne => f_rep.as_ref().map(|r| &r.inliers),
+            Choice::E => e_rep.as_ref().map(|r| &r.inliers),
+            Choice::F => f_rep.as_ref().map(|r| &r.inliers),
+            Choice::H => None,
+        };
+        inlier_mask = match epi {
+            Some(m) if count(m) >= nh => m.clone(),
+            _ => h.inliers.clone(),
+        };
+        if let Some(rotation) = homography_rotation(&h.model, options.panoramic_max_deviation) {
             config = TwoViewConfig::Panoramic;
-            let hn = h.model / h.model.determinant().cbrt();
-            let r = UnitQuaternion::from_matrix(&hn);
             pose = Some(RelativePose {
-                rotation: r,
+                rotation,
                 translation: Vector3::zeros(),
             });
-            inlier_mask = h.inliers.clone();
         } else {
             config = TwoViewConfig::Planar;
-            inlier_mask = h.inliers.clone();
             if let Some((e, mask)) = &epipolar {
                 let inl = select(mask);
                 pose = relative_pose_from_essential(e, &inl).map(|(p, _)| p);
@@ -505,6 +532,23 @@ mod tests {
         assert_eq!(v.geometry.config, TwoViewConfig::Planar);
         assert!(v.geometry.h.is_some());
         let _ = r;
+    }
+
+    #[test]
+    fn panoramic_test_is_colmaps() {
+        let r = UnitQuaternion::from_euler_angles(0.2, -0.1, 0.3);
+        // Any scale and sign of a rotation is a rotation.
+        let h = r.to_rotation_matrix().into_inner() * -2.5;
+        let got = homography_rotation(&h, 1e-3).unwrap();
+        assert!(got.angle_to(&r) < 1e-12);
+        // A plane 1 m away seen after a 5 mm translation: HᵀH − I has entries of about 5e-3.
+        let n = Vector3::new(0.0, 0.0, 1.0);
+        let t = Vector3::new(0.005, 0.0, 0.0);
+        let planar = r.to_rotation_matrix().into_inner() + t * n.transpose();
+        assert!(homography_rotation(&planar, 1e-3).is_none());
+        // 0.1 mm: within COLMAP's 1e-3, so PANORAMIC there and here.
+        let near = r.to_rotation_matrix().into_inner() + t * 0.02 * n.transpose();
+        assert!(homography_rotation(&near, 1e-3).is_some());
     }
 
     #[test]

@@ -583,52 +583,61 @@ impl<'a> Run<'a> {
         // images with the most correspondences). In a video the pairs of one image span several
         // frame gaps, so wide-baseline pairs compete with the adjacent ones on score.
         let min_matches = self.opts.init_min_num_inliers.max(8);
-        let mut images: Vec<(usize, u32)> = self
-            .input
-            .graph
-            .image_ids()
-            .filter(|id| !self.used.contains(id))
-            .map(|id| (self.input.graph.num_correspondences(id), id))
-            .collect();
-        images.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-        let mut candidates: Vec<(u32, u32)> = Vec::new();
-        for &(_, id) in &images {
-            if candidates.len() >= self.opts.init_num_candidates {
-                break;
-            }
-            let mut nb = self.input.graph.neighbors(id);
-            nb.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
-            for (other, n) in nb {
-                let pair = (id.min(other), id.max(other));
-                if n >= min_matches
-                    && !self.used.contains(&other)
-                    && !tried.contains(&pair)
-                    && !candidates.contains(&pair)
-                    && candidates.len() < self.opts.init_num_candidates
-                {
-                    candidates.push(pair);
+        // Batches of candidates until one is acceptable: every rejected candidate joins
+        // `tried`, so each batch is new, and the loop ends when the pairs run out (a first batch
+        // of only degenerate pairs, e.g. near-pure rotation of a fisheye, must not end the run).
+        let best = loop {
+            let mut images: Vec<(usize, u32)> = self
+                .input
+                .graph
+                .image_ids()
+                .filter(|id| !self.used.contains(id))
+                .map(|id| (self.input.graph.num_correspondences(id), id))
+                .collect();
+            images.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+            let mut candidates: Vec<(u32, u32)> = Vec::new();
+            for &(_, id) in &images {
+                if candidates.len() >= self.opts.init_num_candidates {
+                    break;
                 }
-            }
-        }
-        let mut best: Option<InitCandidate> = None;
-        let mut num_valid = 0;
-        for pair in candidates {
-            // A handful of valid pairs is enough to choose from; evaluating is the expensive part.
-            if num_valid >= self.opts.init_num_valid {
-                break;
-            }
-            match self.evaluate_init_pair(pair) {
-                Some(c) => {
-                    num_valid += 1;
-                    if best.as_ref().is_none_or(|b| c.score > b.score) {
-                        best = Some(c);
+                let mut nb = self.input.graph.neighbors(id);
+                nb.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+                for (other, n) in nb {
+                    let pair = (id.min(other), id.max(other));
+                    if n >= min_matches
+                        && !self.used.contains(&other)
+                        && !tried.contains(&pair)
+                        && !candidates.contains(&pair)
+                        && candidates.len() < self.opts.init_num_candidates
+                    {
+                        candidates.push(pair);
                     }
                 }
-                None => {
-                    tried.insert(pair);
+            }
+            let candidates_empty = candidates.is_empty();
+            let mut best: Option<InitCandidate> = None;
+            let mut num_valid = 0;
+            for pair in candidates {
+                // A handful of valid pairs is enough to choose from; evaluating is the expensive part.
+                if num_valid >= self.opts.init_num_valid {
+                    break;
+                }
+                match self.evaluate_init_pair(pair) {
+                    Some(c) => {
+                        num_valid += 1;
+                        if best.as_ref().is_none_or(|b| c.score > b.score) {
+                            best = Some(c);
+                        }
+                    }
+                    None => {
+                        tried.insert(pair);
+                    }
                 }
             }
-        }
+            if best.is_some() || candidates_empty {
+                break best;
+            }
+        };
         let best = best?;
         tried.insert(best.pair);
         // Build the segment.

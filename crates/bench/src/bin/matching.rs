@@ -3,7 +3,7 @@
 //! `cargo run --release -p endosfm-bench --bin matching [-- --threads N --runs R]`
 //!
 //! * mutual nearest neighbour of 4,096 x 4,096 unit descriptors, d = 256 and d = 64 (targets
-//!   40 ms and 15 ms on 2 threads);
+//!   40 ms and 15 ms on 2 threads), the default path against the portable f32 path;
 //! * verification of one pair with 1,000 tentative matches, 50% inliers (0.5 px noise, pinhole
 //!   640x480, f = 500; target ≤ 5 ms per pair).
 //!
@@ -14,7 +14,8 @@ use std::time::Instant;
 use endosfm_colmap::{DbCamera, Keypoints};
 use endosfm_geometry::{Camera, CameraModelId};
 use endosfm_matching::{
-    match_descriptors, verify_pair, DescriptorSet, MatchOptions, VerifyOptions,
+    match_descriptors, match_descriptors_f32, verify_pair, DescriptorSet, MatchError, MatchOptions,
+    VerifyOptions,
 };
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -76,19 +77,44 @@ fn main() -> anyhow::Result<()> {
     for d in [256usize, 64] {
         let (a, b) = descriptors(&mut rng, 4096, d);
         let opts = MatchOptions::default();
-        let mut times = Vec::new();
-        let mut found = 0;
-        let c0 = cpu_seconds();
-        for _ in 0..runs {
-            let t = Instant::now();
-            let m = match_descriptors(&a, &b, &opts)?;
-            times.push(t.elapsed().as_secs_f64() * 1e3);
-            found = m.len();
+        // The default path (int8 AVX-512 VNNI with exact re-scoring where the CPU has it) and the
+        // portable f32 path side by side; their matches must agree.
+        type Matcher =
+            fn(&DescriptorSet, &DescriptorSet, &MatchOptions) -> Result<Vec<[u32; 2]>, MatchError>;
+        let mut results = Vec::new();
+        for (name, f) in [
+            ("default", match_descriptors as Matcher),
+            ("f32", match_descriptors_f32 as Matcher),
+        ] {
+            let mut times = Vec::new();
+            let mut found = Vec::new();
+            let c0 = cpu_seconds();
+            for _ in 0..runs {
+                let t = Instant::now();
+                found = f(&a, &b, &opts)?;
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            let cpu = (cpu_seconds() - c0) * 1e3 / runs as f64;
+            let (med, min) = stats(times);
+            println!(
+                "mnn 4096x4096 d={d} {name}: median {med:.2} ms, min {min:.2} ms wall; {cpu:.1} ms CPU per run ({} matches)",
+                found.len()
+            );
+            results.push((med, found));
         }
-        let cpu = (cpu_seconds() - c0) * 1e3 / runs as f64;
-        let (med, min) = stats(times);
+        let differ = results[0]
+            .1
+            .iter()
+            .filter(|m| !results[1].1.contains(m))
+            .count()
+            + results[1]
+                .1
+                .iter()
+                .filter(|m| !results[0].1.contains(m))
+                .count();
         println!(
-            "mnn 4096x4096 d={d}: median {med:.2} ms, min {min:.2} ms wall; {cpu:.1} ms CPU per run ({found} matches)"
+            "  default / f32 median time ratio {:.3}; matches differing between the paths: {differ}",
+            results[0].0 / results[1].0
         );
     }
 

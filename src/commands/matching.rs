@@ -29,9 +29,9 @@ pub struct Args {
     /// Pair selection: sequential, exhaustive, retrieval, or a match-list FILE.
     #[arg(long, value_name = "MODE|FILE", default_value = "sequential")]
     pub pairs: String,
-    /// Sequential window: each frame is matched with the next N (8: tuned on the rendered
+    /// Sequential window: each frame is matched with the next N (10: tuned on the rendered
     /// scenes, see docs/BENCHMARKS.md "Matching and verification").
-    #[arg(long, value_name = "N", default_value_t = 8)]
+    #[arg(long, value_name = "N", default_value_t = 10)]
     pub overlap: usize,
     /// Also match frames at offsets 2^k (COLMAP's quadratic overlap).
     #[arg(long)]

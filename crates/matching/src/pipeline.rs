@@ -51,7 +51,7 @@ impl Default for PairOptions {
     fn default() -> Self {
         Self {
             mode: PairMode::Sequential,
-            overlap: 8,
+            overlap: 10,
             quadratic: false,
             retrieval_top_k: 5,
             vocabulary_size: 32,

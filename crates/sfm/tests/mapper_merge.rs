@@ -68,7 +68,6 @@ fn check_accuracy(seg: &endosfm_sfm::mapper::Segment, problem: &TubeProblem) {
 }
 
 #[test]
-#[ignore = "not yet run: written at the end of a session whose build queue never reached it; run with --ignored and drop this"]
 fn segments_linked_by_shared_points_merge_into_one_accurate_model() {
     let problem = seam_problem();
     let input = problem.to_input();

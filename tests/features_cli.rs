@@ -116,6 +116,8 @@ fn extract_into_database_and_runtime_errors() {
             // Two test frames: the motion check would drop the second one.
             "--keep-all-frames",
         ])
+        .arg("--save-masks")
+        .arg(tmp.path().join("masks"))
         .env_remove("ORT_DYLIB_PATH")
         .output()
         .unwrap();
@@ -136,6 +138,47 @@ fn extract_into_database_and_runtime_errors() {
         d.cameras().unwrap()[0].camera.params,
         vec![180.0, 80.0, 64.0]
     );
+    // --save-masks: the endoscope mask, and per frame the specularity picture and COLMAP's mask
+    // (named <image name>.png), all of the frame's size.
+    let masks = tmp.path().join("masks");
+    // A PNG's IHDR holds width and height, big-endian, at bytes 16..24.
+    let size = |p: &Path| {
+        let b = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        let be = |i: usize| u32::from_be_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
+        (be(16), be(20))
+    };
+    let frame_size = size(&frames.join("f0.png"));
+    assert_eq!(size(&masks.join("endoscope_mask.png")), frame_size);
+    for i in 0..2 {
+        for sub in ["specular", "colmap"] {
+            assert_eq!(
+                size(&masks.join(sub).join(format!("f{i}.png.png"))),
+                frame_size
+            );
+        }
+    }
+    // Selection off still measures and logs every frame: the identical second frame shows zero
+    // motion, and both are kept.
+    let csv = std::fs::read_to_string(tmp.path().join("frames.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert!(rows.iter().all(|r| r[2] == "1" && r[3] == "kept"), "{csv}");
+    assert_eq!(rows[1][8], "0.000", "{csv}");
+    // Usage error: a selection threshold out of range.
+    let out = endosfm()
+        .arg("extract")
+        .arg(&frames)
+        .arg("--database")
+        .arg(&db)
+        .args(["--blur-ratio", "2"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--blur-ratio"));
     // Usage error: bad --max-gray.
     let out = endosfm()
         .arg("extract")

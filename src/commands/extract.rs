@@ -56,6 +56,11 @@ pub struct Args {
     /// Where the per-frame kept/dropped decisions are written (default: frames.csv beside the database).
     #[arg(long, value_name = "CSV")]
     pub frames_csv: Option<PathBuf>,
+    /// Write the masks for inspection into DIR: endoscope_mask.png, specular/<image>.png (the
+    /// paper's specularity weight, 255 = 1) and colmap/<image>.png (valid and not specular, the
+    /// layout of COLMAP's ImageReader.mask_path).
+    #[arg(long, value_name = "DIR")]
+    pub save_masks: Option<PathBuf>,
     /// Feature model: a name (`endosfm model list`) or an .onnx file.
     #[arg(long, value_name = "NAME|FILE", default_value = DEFAULT_MODEL)]
     pub model: String,
@@ -132,6 +137,10 @@ fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOpti
 }
 
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    if let Some(dir) = args.database.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the database's folder {}", dir.display()))?;
+    }
     let model = resolve_model(&args.model, args.arch)?;
     let decode = DecodeOptions {
         start_s: args.start.as_deref().map(parse_time).transpose()?,
@@ -156,9 +165,13 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         camera_model: args.camera.clone(),
         camera_params: args.camera_params.clone(),
         camera_file: args.camera_file.clone(),
-        selection: (!args.keep_all_frames)
-            .then(|| selection_options(&args))
-            .transpose()?,
+        // Keeping every frame still measures each one, so frames.csv shows what a policy
+        // would have dropped.
+        selection: Some(if args.keep_all_frames {
+            endosfm_video::SelectionOptions::keep_all()
+        } else {
+            selection_options(&args)?
+        }),
         frames_csv: Some(args.frames_csv.clone().unwrap_or_else(|| {
             args.database
                 .parent()
@@ -170,6 +183,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             "none" => MaskSource::None,
             p => MaskSource::File(PathBuf::from(p)),
         },
+        save_masks: args.save_masks.clone(),
         max_gray: if args.drop_specular {
             Some(endosfm_features::SPECULAR_THRESHOLD)
         } else {

@@ -95,6 +95,9 @@ pub struct ExtractJob {
     pub mask: MaskSource,
     /// Drop keypoints on pixels brighter than this (0..1; e.g. 0.7 for specularities).
     pub max_gray: Option<f32>,
+    /// Write the masks for inspection into this folder (`endosfm_video::MaskWriter`'s layout:
+    /// the endoscope mask, each extracted frame's specularity weight and its COLMAP mask).
+    pub save_masks: Option<PathBuf>,
     /// The model to run.
     pub model: ResolvedModel,
     /// Extractor settings.
@@ -424,6 +427,21 @@ pub fn extract_to_database(
             None => selector,
         }
     });
+    let mask_writer = match &job.save_masks {
+        Some(dir) => {
+            let writer = endosfm_video::MaskWriter::new(dir)?;
+            let mut endoscope = endosfm_video::EndoscopeMask::full(w, h);
+            if let Some(img) = mask
+                .as_ref()
+                .and_then(|m| image::GrayImage::from_raw(w, h, m.clone()))
+            {
+                endoscope.mask = img;
+            }
+            writer.write_endoscope(&endoscope)?;
+            Some((writer, endoscope))
+        }
+        None => None,
+    };
     let mut frames_csv = match &job.frames_csv {
         Some(path) => Some(endosfm_video::FramesCsvWriter::create(path)?),
         None => None,
@@ -451,6 +469,11 @@ pub fn extract_to_database(
         if done.contains(&name) {
             summary.resumed += 1;
             continue;
+        }
+        if let Some((writer, endoscope)) = &mask_writer {
+            let specular = endosfm_video::specular_pixels(&frame.gray);
+            let weights = endosfm_video::specularity_weight(&frame.gray);
+            writer.write_frame(&name, endoscope, &specular, &weights)?;
         }
         let t = Instant::now();
         let (fw, fh) = (frame.gray.width() as usize, frame.gray.height() as usize);

@@ -35,6 +35,7 @@ fn job(frames: &Path, db: &Path) -> ExtractJob {
         selection: None,
         frames_csv: None,
         mask: MaskSource::None,
+        save_masks: None,
         max_gray: None,
         model: resolve_model(common::xfeat_model().to_str().unwrap(), None).unwrap(),
         extractor: ExtractorOptions {

@@ -297,6 +297,7 @@ fn main() -> Result<()> {
             selection: None,
             frames_csv: None,
             mask: endosfm_features::pipeline::MaskSource::None,
+            save_masks: None,
             max_gray: None,
             model: model.clone(),
             extractor: opts.clone(),

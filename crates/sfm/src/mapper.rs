@@ -387,7 +387,7 @@ impl IncrementalMapper {
         while kept.len() < self.options.max_num_models {
             let mut segment_result = None;
             for _ in 0..self.options.init_max_trials {
-                let Some((pair, seg)) = run.initialize(&mut tried_pairs) else {
+                let Some((pair, seg)) = run.initialize(&mut tried_pairs, kept.is_empty()) else {
                     break;
                 };
                 any_init = true;
@@ -494,6 +494,8 @@ struct Run<'a> {
     retriangulated: BTreeSet<(u32, u32)>,
     /// Global BAs use the solver's tight tolerance (each segment's last refinement, merges).
     final_ba: bool,
+    /// How often the initialisation thresholds were halved because no model could start.
+    init_relaxations: u32,
 }
 
 /// Pairs with a smaller fraction of triangulated correspondences are retriangulated (COLMAP's
@@ -527,6 +529,7 @@ impl<'a> Run<'a> {
             reg_trials: BTreeMap::new(),
             retriangulated: BTreeSet::new(),
             final_ba: false,
+            init_relaxations: 0,
         };
         let t = Instant::now();
         let ids: Vec<u32> = input.images.keys().copied().collect();
@@ -568,9 +571,38 @@ impl<'a> Run<'a> {
 
     // ----- initialisation -------------------------------------------------------------------
 
-    fn initialize(&mut self, tried: &mut BTreeSet<(u32, u32)>) -> Option<((u32, u32), Segment)> {
+    /// The initial pair's minimum well-triangulated points, after relaxations.
+    fn init_min_num_inliers(&self) -> usize {
+        self.opts.init_min_num_inliers >> self.init_relaxations
+    }
+
+    /// The initial pair's minimum median triangulation angle (degrees), after relaxations.
+    fn init_min_tri_angle(&self) -> f64 {
+        self.opts.init_min_tri_angle / f64::from(1u32 << self.init_relaxations)
+    }
+
+    /// Starts a segment. When no pair passes and no segment exists yet (`may_relax`), the
+    /// minimum inliers and angle are halved, at most twice, as COLMAP's incremental pipeline
+    /// does: a slowly moving scope matched over a short sequential window gives only small
+    /// angles, and a model from them beats no model.
+    fn initialize(
+        &mut self,
+        tried: &mut BTreeSet<(u32, u32)>,
+        may_relax: bool,
+    ) -> Option<((u32, u32), Segment)> {
         let t = Instant::now();
-        let result = self.initialize_inner(tried);
+        let mut result = self.initialize_inner(tried);
+        while result.is_none() && may_relax && self.init_relaxations < 2 {
+            self.init_relaxations += 1;
+            tracing::warn!(
+                "no initial pair passes; relaxing the initialisation to {} points and a median angle of {}° (init_min_num_inliers, init_min_tri_angle halved, as COLMAP does)",
+                self.init_min_num_inliers(),
+                self.init_min_tri_angle()
+            );
+            // Pairs rejected under the stricter thresholds are candidates again.
+            tried.clear();
+            result = self.initialize_inner(tried);
+        }
         self.stats.time_init_s += t.elapsed().as_secs_f64();
         result
     }
@@ -582,7 +614,7 @@ impl<'a> Run<'a> {
         // Candidates: the pairs of the best-connected free images (COLMAP also starts from the
         // images with the most correspondences). In a video the pairs of one image span several
         // frame gaps, so wide-baseline pairs compete with the adjacent ones on score.
-        let min_matches = self.opts.init_min_num_inliers.max(8);
+        let min_matches = self.init_min_num_inliers().max(8);
         // Batches of candidates until one is acceptable: every rejected candidate joins
         // `tried`, so each batch is new, and the loop ends when the pairs run out (a first batch
         // of only degenerate pairs, e.g. near-pure rotation of a fisheye, must not end the run).
@@ -657,7 +689,7 @@ impl<'a> Run<'a> {
         }
         self.global_ba(&mut seg);
         self.filter_points(&mut seg, None);
-        if seg.points.len() < self.opts.init_min_num_inliers / 2 {
+        if seg.points.len() < self.init_min_num_inliers() / 2 {
             return self.initialize_inner(tried);
         }
         Some((best.pair, seg))
@@ -674,7 +706,7 @@ impl<'a> Run<'a> {
                 idx.push((pa, pb));
             }
         }
-        if data.len() < self.opts.init_min_num_inliers.max(8) {
+        if data.len() < self.init_min_num_inliers().max(8) {
             return None;
         }
         let f = 0.5 * (self.focal(a) + self.focal(b));
@@ -725,10 +757,10 @@ impl<'a> Run<'a> {
             points.len(),
             median.to_degrees()
         );
-        if points.len() < self.opts.init_min_num_inliers {
+        if points.len() < self.init_min_num_inliers() {
             return None;
         }
-        let min_angle = self.opts.init_min_tri_angle.to_radians();
+        let min_angle = self.init_min_tri_angle().to_radians();
         if median < min_angle {
             return None;
         }

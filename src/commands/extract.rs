@@ -109,6 +109,20 @@ pub struct Args {
     pub max_side: Option<u32>,
 }
 
+/// The decoding options of these flags; `reconstruct` decodes its input again with the same ones
+/// to colour the points, so both read them here.
+pub fn decode_options(args: &Args) -> anyhow::Result<DecodeOptions> {
+    Ok(DecodeOptions {
+        start_s: args.start.as_deref().map(parse_time).transpose()?,
+        end_s: args.end.as_deref().map(parse_time).transpose()?,
+        step: args.step,
+        target_fps: args.fps,
+        crop: args.crop,
+        max_side: args.max_side,
+        ..Default::default()
+    })
+}
+
 /// The frame-selection policy: the tuned defaults (docs/BENCHMARKS.md, "Frame selection") with
 /// the user's overrides.
 fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOptions> {
@@ -142,15 +156,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("creating the database's folder {}", dir.display()))?;
     }
     let model = resolve_model(&args.model, args.arch)?;
-    let decode = DecodeOptions {
-        start_s: args.start.as_deref().map(parse_time).transpose()?,
-        end_s: args.end.as_deref().map(parse_time).transpose()?,
-        step: args.step,
-        target_fps: args.fps,
-        crop: args.crop,
-        max_side: args.max_side,
-        ..Default::default()
-    };
+    let decode = decode_options(&args)?;
     if let Some(g) = args.max_gray {
         if !(0.0..=1.0).contains(&g) {
             return Err(

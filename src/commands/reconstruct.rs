@@ -301,7 +301,8 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         // Point colours from a second decode of the input: extraction keeps no frames on disk,
         // and decoding again (streamed, only up to the last registered frame) costs far less
         // than storing every frame, while giving exactly the frames the keypoints came from.
-        map_args.decode_colors = Some((args.input.clone(), decode_options(&extract_args)?));
+        map_args.decode_colors =
+            Some((args.input.clone(), extract::decode_options(&extract_args)?));
     }
 
     let log_path = args.out.join("stages.json");
@@ -359,26 +360,6 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
 }
 
 /// The decode options `extract` uses for these arguments (the same frames, names and geometry).
-fn decode_options(a: &extract::Args) -> anyhow::Result<endosfm_video::DecodeOptions> {
-    Ok(endosfm_video::DecodeOptions {
-        start_s: a
-            .start
-            .as_deref()
-            .map(endosfm_video::parse_time)
-            .transpose()?,
-        end_s: a
-            .end
-            .as_deref()
-            .map(endosfm_video::parse_time)
-            .transpose()?,
-        step: a.step,
-        target_fps: a.fps,
-        crop: a.crop,
-        max_side: a.max_side,
-        ..Default::default()
-    })
-}
-
 fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Result<()> {
     let mut value: serde_json::Value = match std::fs::read_to_string(summary) {
         Ok(text) => serde_json::from_str(&text).unwrap_or_else(|_| serde_json::json!({})),

@@ -384,6 +384,104 @@ impl<E: Estimator> LoRansac<E> {
     }
 }
 
+impl<E> LoRansac<E>
+where
+    E: Estimator + Sync,
+    E::Datum: Sync,
+    E::Model: Send,
+{
+    /// Runs `chains` independent RANSAC chains and returns the best of their models (lowest MSAC
+    /// score; the first chain wins ties), so that one problem uses several threads.
+    ///
+    /// Chain `c` samples with its own seed (derived from [`RansacOptions::seed`] and `c`) and stops
+    /// at confidence `1 - (1 - p)^(1/chains)`, so that the probability that no chain drew an
+    /// all-inlier sample is still `1 - p`: together they draw as many samples as one chain would.
+    /// The iteration bounds are shared out the same way. The chains run on rayon's pool; the result
+    /// depends on `chains` and the seed, never on the number of threads. `chains <= 1` is
+    /// [`LoRansac::run`].
+    pub fn run_chains(
+        &self,
+        data: &[E::Datum],
+        chains: usize,
+    ) -> Result<RansacReport<E::Model>, RansacError> {
+        if chains <= 1 {
+            return self.run(data);
+        }
+        let o = &self.options;
+        if !(o.confidence > 0.0 && o.confidence < 1.0) {
+            return Err(RansacError::InvalidOptions("confidence must be in (0, 1)"));
+        }
+        let k = chains as f64;
+        let confidence = 1.0 - (1.0 - o.confidence).powf(1.0 / k);
+        let share = |n: usize| n.div_ceil(chains).max(1);
+        let chain = |c: usize| {
+            let options = RansacOptions {
+                confidence,
+                min_iterations: share(o.min_iterations),
+                max_iterations: share(o.max_iterations),
+                seed: o
+                    .seed
+                    .wrapping_add((c as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03)),
+                ..o.clone()
+            };
+            LoRansac {
+                estimator: &self.estimator,
+                options,
+            }
+            .run(data)
+        };
+        use rayon::prelude::*;
+        let reports: Vec<Result<RansacReport<E::Model>, RansacError>> =
+            (0..chains).into_par_iter().map(chain).collect();
+        let iterations: usize = reports
+            .iter()
+            .map(|r| r.as_ref().map_or(0, |r| r.iterations))
+            .sum();
+        let mut best: Option<RansacReport<E::Model>> = None;
+        let mut first_error = None;
+        for r in reports {
+            match r {
+                Ok(r) => {
+                    if best.as_ref().is_none_or(|b| r.score < b.score) {
+                        best = Some(r);
+                    }
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        match best {
+            Some(mut b) => {
+                b.iterations = iterations;
+                Ok(b)
+            }
+            None => Err(first_error.unwrap_or(RansacError::NoModel)),
+        }
+    }
+}
+
+/// A borrowed estimator is an estimator (lets chains share one without cloning it).
+impl<E: Estimator> Estimator for &E {
+    type Datum = E::Datum;
+    type Model = E::Model;
+    fn min_samples(&self) -> usize {
+        (**self).min_samples()
+    }
+    fn estimate(&self, samples: &[Self::Datum]) -> Vec<Self::Model> {
+        (**self).estimate(samples)
+    }
+    fn residual(&self, model: &Self::Model, datum: &Self::Datum) -> f64 {
+        (**self).residual(model, datum)
+    }
+    fn is_valid(&self, datum: &Self::Datum) -> bool {
+        (**self).is_valid(datum)
+    }
+    fn min_nonminimal_samples(&self) -> usize {
+        (**self).min_nonminimal_samples()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -486,6 +584,60 @@ mod tests {
         assert_eq!(a.model, b.model);
         assert_eq!(a.iterations, b.iterations);
         assert_eq!(a.inliers, b.inliers);
+    }
+
+    #[test]
+    fn chains_recover_the_line_and_do_not_depend_on_the_thread_count() {
+        let data = line_data();
+        let ransac = LoRansac::new(
+            Line,
+            RansacOptions {
+                max_error: 1e-6,
+                seed: 7,
+                ..Default::default()
+            },
+        );
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| ransac.run_chains(&data, 2).unwrap())
+        };
+        let (one, two) = (on(1), on(2));
+        assert!((two.model.0 - 2.0).abs() < 1e-9 && (two.model.1 + 1.0).abs() < 1e-9);
+        assert_eq!(two.num_inliers, 100);
+        assert_eq!(one.model, two.model);
+        assert_eq!(one.inliers, two.inliers);
+        assert_eq!(one.iterations, two.iterations);
+        // One chain is plain `run`.
+        let single = ransac.run_chains(&data, 1).unwrap();
+        let plain = ransac.run(&data).unwrap();
+        assert_eq!(
+            (single.model, single.iterations),
+            (plain.model, plain.iterations)
+        );
+    }
+
+    #[test]
+    fn chains_share_the_confidence() {
+        // Two chains at 1 - sqrt(1 - p) need half the samples of one chain at p each.
+        let p: f64 = 0.9999;
+        let per_chain = 1.0 - (1.0 - p).sqrt();
+        let one = required_iterations(0.5, 5, p);
+        let each = required_iterations(0.5, 5, per_chain);
+        assert!(each.abs_diff(one.div_ceil(2)) <= 1, "{one} vs 2 x {each}");
+        let bad = LoRansac::new(
+            Line,
+            RansacOptions {
+                confidence: 1.0,
+                ..Default::default()
+            },
+        );
+        assert!(matches!(
+            bad.run_chains(&line_data(), 2),
+            Err(RansacError::InvalidOptions(_))
+        ));
     }
 
     #[test]

@@ -54,6 +54,11 @@ pub struct VerifyOptions {
     pub panoramic_max_deviation: f64,
     /// Refine the relative pose on the inliers (Levenberg-Marquardt).
     pub refine: bool,
+    /// Independent RANSAC chains per model, run in parallel and sharing the confidence (see
+    /// `LoRansac::run_chains`). 2 lets one pair use two threads (lower latency for a single
+    /// pair, about 15% more CPU); 1, the default, suits `endosfm match`, which already verifies
+    /// pairs in parallel. Results depend on this number, never on the thread count.
+    pub ransac_chains: usize,
 }
 
 impl Default for VerifyOptions {
@@ -68,6 +73,7 @@ impl Default for VerifyOptions {
             max_h_inlier_ratio: 0.8,
             panoramic_max_deviation: 1e-3,
             refine: true,
+            ransac_chains: 1,
         }
     }
 }
@@ -198,7 +204,9 @@ pub fn verify_pair(
     };
     let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
     let e_rep = if calibrated {
-        LoRansac::new(EssentialEstimator, ropts(1)).run(&data).ok()
+        LoRansac::new(EssentialEstimator, ropts(1))
+            .run_chains(&data, options.ransac_chains)
+            .ok()
     } else {
         None
     };
@@ -219,8 +227,16 @@ pub fn verify_pair(
     let f_opts = cap(1.0 / options.min_e_f_inlier_ratio.max(1e-6), 7, 2);
     let h_opts = cap(options.max_h_inlier_ratio, 4, 3);
     let (f_rep, h_rep) = rayon::join(
-        || LoRansac::new(FundamentalEstimator, f_opts).run(&data).ok(),
-        || LoRansac::new(HomographyEstimator, h_opts).run(&data).ok(),
+        || {
+            LoRansac::new(FundamentalEstimator, f_opts)
+                .run_chains(&data, options.ransac_chains)
+                .ok()
+        },
+        || {
+            LoRansac::new(HomographyEstimator, h_opts)
+                .run_chains(&data, options.ransac_chains)
+                .ok()
+        },
     );
     let ne = e_rep.as_ref().map_or(0, |r| r.num_inliers);
     let nf = f_rep.as_ref().map_or(0, |r| r.num_inliers);

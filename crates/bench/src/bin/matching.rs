@@ -5,7 +5,9 @@
 //! * mutual nearest neighbour of 4,096 x 4,096 unit descriptors, d = 256 and d = 64 (targets
 //!   40 ms and 15 ms on 2 threads), the default path against the portable f32 path;
 //! * verification of one pair with 1,000 tentative matches, 50% inliers (0.5 px noise, pinhole
-//!   640x480, f = 500; target ≤ 5 ms per pair).
+//!   640x480, f = 500; target ≤ 5 ms per pair): one pair on its own (two RANSAC chains per
+//!   model, the latency setting, beside the default single chain), then 20 pairs in parallel as
+//!   `endosfm match` runs them (throughput), and the time of each stage of one verification.
 //!
 //! Prints the median and minimum over the runs.
 
@@ -131,6 +133,8 @@ fn main() -> anyhow::Result<()> {
     };
     let mut times = Vec::new();
     let mut inliers = Vec::new();
+    let mut times_one_chain = Vec::new();
+    let mut inliers_one_chain = Vec::new();
     let mut jobs = Vec::new();
     for run in 0..runs.max(20) {
         let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
@@ -177,49 +181,66 @@ fn main() -> anyhow::Result<()> {
         if run == 0 {
             breakdown(&cam, &p1, &p2);
         }
+        // One pair on its own: two RANSAC chains per model use both threads.
+        let two_chains = VerifyOptions {
+            ransac_chains: 2,
+            ..Default::default()
+        };
         let t0 = Instant::now();
-        let v = verify_pair(
-            &cam,
-            &k1,
-            &cam,
-            &k2,
-            &m,
-            &VerifyOptions::default(),
-            run as u64,
-        )?;
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &two_chains, run as u64)?;
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         inliers.push(v.geometry.inlier_matches.len());
+        // The same pair with the default, one chain per model (one thread but F || H).
+        let one_chain = VerifyOptions {
+            ransac_chains: 1,
+            ..Default::default()
+        };
+        let t0 = Instant::now();
+        let v1 = verify_pair(&cam, &k1, &cam, &k2, &m, &one_chain, run as u64)?;
+        times_one_chain.push(t0.elapsed().as_secs_f64() * 1e3);
+        inliers_one_chain.push(v1.geometry.inlier_matches.len());
         jobs.push((k1, k2, m));
     }
     // Throughput as in `endosfm match`: pairs verified in parallel on the thread pool.
-    let t0 = Instant::now();
-    let c0 = cpu_seconds();
-    let reps = 3;
-    for _ in 0..reps {
-        use rayon::prelude::*;
-        let n: usize = jobs
-            .par_iter()
-            .enumerate()
-            .map(|(i, (k1, k2, m))| {
-                verify_pair(&cam, k1, &cam, k2, m, &VerifyOptions::default(), i as u64)
-                    .map(|v| v.geometry.inlier_matches.len())
-                    .unwrap_or(0)
-            })
-            .sum();
-        std::hint::black_box(n);
+    for chains in [2usize, 1] {
+        let options = VerifyOptions {
+            ransac_chains: chains,
+            ..Default::default()
+        };
+        let t0 = Instant::now();
+        let c0 = cpu_seconds();
+        let reps = 3;
+        for _ in 0..reps {
+            use rayon::prelude::*;
+            let n: usize = jobs
+                .par_iter()
+                .enumerate()
+                .map(|(i, (k1, k2, m))| {
+                    verify_pair(&cam, k1, &cam, k2, m, &options, i as u64)
+                        .map(|v| v.geometry.inlier_matches.len())
+                        .unwrap_or(0)
+                })
+                .sum();
+            std::hint::black_box(n);
+        }
+        let per_pair = t0.elapsed().as_secs_f64() * 1e3 / (reps * jobs.len()) as f64;
+        let cpu = (cpu_seconds() - c0) * 1e3 / (reps * jobs.len()) as f64;
+        println!(
+            "verify throughput ({} pairs in parallel) [ransac_chains {chains}]: {per_pair:.2} ms wall per pair, {cpu:.2} ms CPU per pair",
+            jobs.len()
+        );
     }
-    let per_pair = t0.elapsed().as_secs_f64() * 1e3 / (reps * jobs.len()) as f64;
-    let cpu = (cpu_seconds() - c0) * 1e3 / (reps * jobs.len()) as f64;
-    println!(
-        "verify throughput ({} pairs in parallel): {per_pair:.2} ms wall per pair, {cpu:.2} ms CPU per pair",
-        jobs.len()
-    );
-    let (med, min) = stats(times);
-    inliers.sort();
-    println!(
-        "verify 1000 matches, 50% inliers: median {med:.2} ms, min {min:.2} ms per pair (median inliers {})",
-        inliers[inliers.len() / 2]
-    );
+    for (label, times, mut inliers) in [
+        (" [ransac_chains 2]", times, inliers),
+        (" [ransac_chains 1]", times_one_chain, inliers_one_chain),
+    ] {
+        let (med, min) = stats(times);
+        inliers.sort();
+        println!(
+            "verify 1000 matches, 50% inliers{label}: median {med:.2} ms, min {min:.2} ms per pair (median inliers {})",
+            inliers[inliers.len() / 2]
+        );
+    }
     Ok(())
 }
 
@@ -270,6 +291,66 @@ fn breakdown(cam: &DbCamera, p1: &[[f32; 2]], p2: &[[f32; 2]]) {
         LoRansac::new(HomographyEstimator, opts.clone())
             .run(&data)
             .map_or(0, |r| r.iterations)
+    });
+    // The stages of `verify_pair` with its own options: E, then F and H capped by E's count
+    // (they only decide the model selection), then the pose and its refinement.
+    let vo = VerifyOptions::default();
+    let vopts = RansacOptions {
+        max_error: vo.max_error_px / 500.0,
+        confidence: vo.confidence,
+        min_iterations: vo.min_iterations,
+        max_iterations: vo.max_iterations,
+        ..Default::default()
+    };
+    let e_rep = LoRansac::new(EssentialEstimator, vopts.clone())
+        .run(&data)
+        .unwrap();
+    let capped = |ratio: f64, m: usize| {
+        let w = (e_rep.num_inliers as f64 * ratio / data.len() as f64).min(1.0);
+        RansacOptions {
+            max_iterations: endosfm_estimators::ransac::required_iterations(w, m, vo.confidence)
+                .clamp(vo.min_iterations, vo.max_iterations),
+            ..vopts.clone()
+        }
+    };
+    let f_opts = capped(1.0 / vo.min_e_f_inlier_ratio, 7);
+    let h_opts = capped(vo.max_h_inlier_ratio, 4);
+    time("E ransac, 2 chains", &|| {
+        LoRansac::new(EssentialEstimator, vopts.clone())
+            .run_chains(&data, 2)
+            .unwrap()
+            .iterations
+    });
+    time("F ransac, capped as in verify_pair, 2 chains", &|| {
+        LoRansac::new(FundamentalEstimator, f_opts.clone())
+            .run_chains(&data, 2)
+            .map_or(0, |r| r.iterations)
+    });
+    time("F ransac, capped as in verify_pair", &|| {
+        LoRansac::new(FundamentalEstimator, f_opts.clone())
+            .run(&data)
+            .map_or(0, |r| r.iterations)
+    });
+    time("H ransac, capped as in verify_pair", &|| {
+        LoRansac::new(HomographyEstimator, h_opts.clone())
+            .run(&data)
+            .map_or(0, |r| r.iterations)
+    });
+    let inl: Vec<BearingPair> = data
+        .iter()
+        .zip(&e_rep.inliers)
+        .filter(|(_, &b)| b)
+        .map(|(d, _)| *d)
+        .collect();
+    time("relative pose from E (cheirality)", &|| {
+        endosfm_estimators::relative_pose_from_essential(&e_rep.model, &inl).map_or(0, |_| 1)
+    });
+    let pose = endosfm_estimators::relative_pose_from_essential(&e_rep.model, &inl)
+        .unwrap()
+        .0;
+    time("pose refinement (10 LM iterations)", &|| {
+        endosfm_estimators::refine_relative_pose(&pose, &inl, 10, Some(vopts.max_error / 3.0));
+        10
     });
     let x1: [nalgebra::Vector3<f64>; 5] = std::array::from_fn(|i| data[2 * i].x1);
     let x2: [nalgebra::Vector3<f64>; 5] = std::array::from_fn(|i| data[2 * i].x2);

@@ -117,59 +117,66 @@ pub(crate) fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0)
 }
 
-/// Real roots of `c3 x³ + c2 x² + c1 x + c0` (degree drops gracefully when leading terms vanish).
+/// All real roots of `c3 x³ + c2 x² + c1 x + c0` (or of the lower-degree polynomial), in closed
+/// form (Cardano, or the trigonometric form for three real roots) polished by two Newton steps:
+/// the seven-point and P3P solvers call it once per sample.
 pub(crate) fn real_cubic_roots(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
     let scale = c3.abs().max(c2.abs()).max(c1.abs()).max(c0.abs());
     if scale == 0.0 || !scale.is_finite() {
         return Vec::new();
     }
-    if c3.abs() <= 1e-12 * scale {
-        if c2.abs() <= 1e-12 * scale {
-            if c1.abs() <= 1e-12 * scale {
-                return Vec::new();
-            }
-            return vec![-c0 / c1];
-        }
-        let disc = c1 * c1 - 4.0 * c2 * c0;
-        if disc < 0.0 {
-            return Vec::new();
-        }
-        let s = disc.sqrt();
-        // Numerically stable pair of quadratic roots.
-        let q = -0.5 * (c1 + c1.signum() * s);
-        let mut r = Vec::with_capacity(2);
-        if q != 0.0 {
-            r.push(q / c2);
-            r.push(c0 / q);
-        } else {
-            r.push(0.0);
-        }
-        return r;
+    if c3.abs() < 1e-14 * scale {
+        return real_quadratic_roots(c2, c1, c0);
     }
-    // Companion matrix eigenvalues are robust and cheap for a cubic.
     let (a, b, c) = (c2 / c3, c1 / c3, c0 / c3);
-    let m = Matrix3::new(-a, -b, -c, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
-    if !m.iter().all(|v| v.is_finite()) {
-        return Vec::new();
-    }
-    let Some(schur) = nalgebra::linalg::Schur::try_new(m, f64::EPSILON, 1000) else {
-        return Vec::new();
+    // Depressed cubic t³ + p t + q with x = t - a/3.
+    let p = b - a * a / 3.0;
+    let q = 2.0 * a * a * a / 27.0 - a * b / 3.0 + c;
+    let disc = q * q / 4.0 + p * p * p / 27.0;
+    let mut roots = if disc > 0.0 {
+        let s = disc.sqrt();
+        vec![(-q / 2.0 + s).cbrt() + (-q / 2.0 - s).cbrt()]
+    } else {
+        let r = (-p / 3.0).max(0.0).sqrt();
+        if r == 0.0 {
+            vec![0.0]
+        } else {
+            let phi = (-q / (2.0 * r * r * r)).clamp(-1.0, 1.0).acos();
+            (0..3)
+                .map(|k| 2.0 * r * ((phi + 2.0 * std::f64::consts::PI * k as f64) / 3.0).cos())
+                .collect()
+        }
     };
-    let mut roots: Vec<f64> = schur
-        .complex_eigenvalues()
-        .iter()
-        .filter(|z| z.im.abs() <= 1e-8 * (1.0 + z.re.abs()))
-        .map(|z| z.re)
-        .collect();
-    // One Newton step polishes each root on the original polynomial.
-    for x in roots.iter_mut() {
-        let f = ((c3 * *x + c2) * *x + c1) * *x + c0;
-        let df = (3.0 * c3 * *x + 2.0 * c2) * *x + c1;
-        if df != 0.0 {
-            *x -= f / df;
+    for t in &mut roots {
+        *t -= a / 3.0;
+        // Two Newton polishing steps.
+        for _ in 0..2 {
+            let f = ((*t + a) * *t + b) * *t + c;
+            let df = (3.0 * *t + 2.0 * a) * *t + b;
+            if df.abs() > 1e-300 {
+                *t -= f / df;
+            }
         }
     }
     roots
+}
+
+/// Real roots of `a x² + b x + c` (the linear root when `a = 0`), in the stable pairing.
+pub(crate) fn real_quadratic_roots(a: f64, b: f64, c: f64) -> Vec<f64> {
+    if a == 0.0 {
+        return if b == 0.0 { Vec::new() } else { vec![-c / b] };
+    }
+    let d = b * b - 4.0 * a * c;
+    if d < 0.0 {
+        return Vec::new();
+    }
+    let s = d.sqrt();
+    // Numerically stable pair.
+    let q = -0.5 * (b + b.signum() * s);
+    if q == 0.0 {
+        return vec![0.0];
+    }
+    vec![q / a, c / q]
 }
 
 #[cfg(test)]

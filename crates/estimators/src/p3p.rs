@@ -2,6 +2,7 @@
 //! Lambda Twist P3P (Persson & Nordberg, ECCV 2018) as minimal solver, LO-RANSAC with an MSAC
 //! score on angular errors, and Gauss-Newton refinement with a Cauchy-weighted tangent-plane cost.
 
+use crate::linalg::{real_cubic_roots, real_quadratic_roots};
 use nalgebra::{
     Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
 };
@@ -26,65 +27,6 @@ pub fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// The angle (radians) between a unit bearing and the ray to `p_cam`.
 pub fn angular_error(b: &Vector3<f64>, p_cam: &Vector3<f64>) -> f64 {
     b.cross(p_cam).norm().atan2(b.dot(p_cam))
-}
-
-/// All real roots of `c3 x³ + c2 x² + c1 x + c0` (or of the lower-degree polynomial).
-fn real_cubic_roots(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
-    let scale = c3.abs().max(c2.abs()).max(c1.abs()).max(c0.abs());
-    if scale == 0.0 {
-        return Vec::new();
-    }
-    if c3.abs() < 1e-14 * scale {
-        return real_quadratic_roots(c2, c1, c0);
-    }
-    let (a, b, c) = (c2 / c3, c1 / c3, c0 / c3);
-    // Depressed cubic t³ + p t + q with x = t - a/3.
-    let p = b - a * a / 3.0;
-    let q = 2.0 * a * a * a / 27.0 - a * b / 3.0 + c;
-    let disc = q * q / 4.0 + p * p * p / 27.0;
-    let mut roots = if disc > 0.0 {
-        let s = disc.sqrt();
-        vec![(-q / 2.0 + s).cbrt() + (-q / 2.0 - s).cbrt()]
-    } else {
-        let r = (-p / 3.0).max(0.0).sqrt();
-        if r == 0.0 {
-            vec![0.0]
-        } else {
-            let phi = (-q / (2.0 * r * r * r)).clamp(-1.0, 1.0).acos();
-            (0..3)
-                .map(|k| 2.0 * r * ((phi + 2.0 * std::f64::consts::PI * k as f64) / 3.0).cos())
-                .collect()
-        }
-    };
-    for t in &mut roots {
-        *t -= a / 3.0;
-        // Two Newton polishing steps.
-        for _ in 0..2 {
-            let f = ((*t + a) * *t + b) * *t + c;
-            let df = (3.0 * *t + 2.0 * a) * *t + b;
-            if df.abs() > 1e-300 {
-                *t -= f / df;
-            }
-        }
-    }
-    roots
-}
-
-fn real_quadratic_roots(a: f64, b: f64, c: f64) -> Vec<f64> {
-    if a == 0.0 {
-        return if b == 0.0 { Vec::new() } else { vec![-c / b] };
-    }
-    let d = b * b - 4.0 * a * c;
-    if d < 0.0 {
-        return Vec::new();
-    }
-    let s = d.sqrt();
-    // Numerically stable pair.
-    let q = -0.5 * (b + b.signum() * s);
-    if q == 0.0 {
-        return vec![0.0];
-    }
-    vec![q / a, c / q]
 }
 
 /// Lambda Twist P3P: all camera poses (cam_from_world) such that the world points lie on the three

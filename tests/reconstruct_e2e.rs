@@ -132,6 +132,35 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
         "median rotation error {rot_median:.3} deg (target < 0.5)"
     );
 
+    // The default matcher (the int8 AVX-512 VNNI kernel with exact re-scoring, where the CPU has
+    // it) finds exactly the f32 path's matches on real XFeat descriptors of neighbouring frames,
+    // not only on the random unit vectors of the benchmark.
+    {
+        use endosfm_matching::{
+            match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet,
+            MatchOptions,
+        };
+        let db = endosfm_colmap::Database::open_read_only(run.join("database.db")).unwrap();
+        let mut ids: Vec<u32> = db.images().unwrap().iter().map(|i| i.image_id).collect();
+        ids.sort();
+        let set = |id: u32| {
+            let d = db.descriptors(id).unwrap().expect("descriptors written");
+            DescriptorSet::from_db(&d, DescriptorFormat::Auto, id).unwrap()
+        };
+        let opts = MatchOptions::default();
+        let mut total = 0;
+        for w in ids.windows(2).take(4) {
+            let (a, b) = (set(w[0]), set(w[1]));
+            let fast = match_descriptors(&a, &b, &opts).unwrap();
+            let reference = match_descriptors_f32(&a, &b, &opts).unwrap();
+            assert_eq!(fast, reference, "images {} and {}", w[0], w[1]);
+            total += fast.len();
+        }
+        assert!(total > 4 * 300, "only {total} matches over 4 pairs");
+        let vnni = std::arch::is_x86_feature_detected!("avx512vnni");
+        eprintln!("int8 MNN (AVX-512 VNNI: {vnni}) = f32 MNN on 4 real pairs, {total} matches");
+    }
+
     // The summary records the time of every stage.
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();

@@ -137,8 +137,7 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
     // not only on the random unit vectors of the benchmark.
     {
         use endosfm_matching::{
-            match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet,
-            MatchOptions,
+            match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
         };
         let db = endosfm_colmap::Database::open_read_only(run.join("database.db")).unwrap();
         let mut ids: Vec<u32> = db.images().unwrap().iter().map(|i| i.image_id).collect();

@@ -627,17 +627,6 @@ mod tests {
         let one = required_iterations(0.5, 5, p);
         let each = required_iterations(0.5, 5, per_chain);
         assert!(each.abs_diff(one.div_ceil(2)) <= 1, "{one} vs 2 x {each}");
-        let bad = LoRansac::new(
-            Line,
-            RansacOptions {
-                confidence: 1.0,
-                ..Default::default()
-            },
-        );
-        assert!(matches!(
-            bad.run_chains(&line_data(), 2),
-            Err(RansacError::InvalidOptions(_))
-        ));
     }
 
     #[test]
@@ -663,10 +652,12 @@ mod tests {
                 ..Default::default()
             },
         );
-        assert!(matches!(
-            bad.run(&line_data()),
-            Err(RansacError::InvalidOptions(_))
-        ));
+        for chains in [1, 2] {
+            assert!(matches!(
+                bad.run_chains(&line_data(), chains),
+                Err(RansacError::InvalidOptions(_))
+            ));
+        }
     }
 
     #[test]

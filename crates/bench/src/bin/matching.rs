@@ -181,24 +181,26 @@ fn main() -> anyhow::Result<()> {
         if run == 0 {
             breakdown(&cam, &p1, &p2);
         }
-        // One pair on its own: two RANSAC chains per model use both threads.
-        let two_chains = VerifyOptions {
-            ransac_chains: 2,
-            ..Default::default()
+        // One pair on its own with two RANSAC chains per model (both threads), then with the
+        // default single chain (one thread but F || H).
+        let timed = |chains: usize| -> anyhow::Result<(f64, usize)> {
+            let options = VerifyOptions {
+                ransac_chains: chains,
+                ..Default::default()
+            };
+            let t0 = Instant::now();
+            let v = verify_pair(&cam, &k1, &cam, &k2, &m, &options, run as u64)?;
+            Ok((
+                t0.elapsed().as_secs_f64() * 1e3,
+                v.geometry.inlier_matches.len(),
+            ))
         };
-        let t0 = Instant::now();
-        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &two_chains, run as u64)?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
-        inliers.push(v.geometry.inlier_matches.len());
-        // The same pair with the default, one chain per model (one thread but F || H).
-        let one_chain = VerifyOptions {
-            ransac_chains: 1,
-            ..Default::default()
-        };
-        let t0 = Instant::now();
-        let v1 = verify_pair(&cam, &k1, &cam, &k2, &m, &one_chain, run as u64)?;
-        times_one_chain.push(t0.elapsed().as_secs_f64() * 1e3);
-        inliers_one_chain.push(v1.geometry.inlier_matches.len());
+        let (t2, n2) = timed(2)?;
+        times.push(t2);
+        inliers.push(n2);
+        let (t1, n1) = timed(1)?;
+        times_one_chain.push(t1);
+        inliers_one_chain.push(n1);
         jobs.push((k1, k2, m));
     }
     // Throughput as in `endosfm match`: pairs verified in parallel on the thread pool.

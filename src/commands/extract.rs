@@ -76,6 +76,12 @@ pub struct Args {
     /// Detection threshold (default: 0.05 XFeat, 0.015 SuperPoint).
     #[arg(long, value_name = "T")]
     pub threshold: Option<f32>,
+    /// Run the network on frames upsampled by N (1-4): keypoints localised N times finer, at
+    /// about N² the inference time. Learned detectors' localisation error does not follow scale
+    /// changes, which forward motion turns into scale drift; 2 halves it (COLMAP's SIFT also
+    /// starts at twice the resolution). Worth it for frames under ~500 px.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub upscale: u8,
     /// Descriptor interpolation: bicubic (default) or bilinear.
     #[arg(long, value_name = "MODE")]
     pub interpolation: Option<Interpolation>,
@@ -204,6 +210,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             max_keypoints: args.max_keypoints,
             threshold: args.threshold,
             interpolation: args.interpolation,
+            upscale: args.upscale as usize,
         },
     };
     tracing::info!(

@@ -189,3 +189,35 @@ fn wrong_model_is_a_clear_error() {
         .to_string();
     assert!(e.contains("bad.onnx"), "{e}");
 }
+
+/// `Upscaled` runs the network on the upsampled frame and maps the keypoints back exactly: the
+/// same keypoints, scores and descriptors as XFeat on a frame upsampled by hand, in frame pixels.
+#[test]
+fn upscaled_extraction_maps_keypoints_back() {
+    use endosfm_features::extract::upscale::{upsample_gray, Upscaled};
+    if !common::runtime_available("xfeat upscale") {
+        return;
+    }
+    let (img, _) = fixture();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let frame = GrayFrame::new(w, h, img.as_raw()).unwrap();
+    let up = upsample_gray(img.as_raw(), w, h, 2);
+    let by_hand = open()
+        .extract(
+            &GrayFrame::new(2 * w, 2 * h, &up).unwrap(),
+            &MaskOptions::default(),
+        )
+        .unwrap();
+    let mut wrapped = Upscaled::new(Box::new(open()), 2).unwrap();
+    let f = wrapped.extract(&frame, &MaskOptions::default()).unwrap();
+    assert!(f.len() > 100, "{} keypoints", f.len());
+    assert_eq!(f.len(), by_hand.len());
+    assert_eq!(f.descriptors, by_hand.descriptors);
+    for (k, r) in f.keypoints.iter().zip(&by_hand.keypoints) {
+        assert_eq!(k.score, r.score);
+        assert!((k.x - ((r.x + 0.5) / 2.0 - 0.5)).abs() < 1e-6);
+        assert!((k.y - ((r.y + 0.5) / 2.0 - 0.5)).abs() < 1e-6);
+        assert!(k.x >= -0.5 && k.x <= w as f32 - 0.5 && k.y >= -0.5 && k.y <= h as f32 - 0.5);
+    }
+    assert!(Upscaled::new(Box::new(open()), 5).is_err());
+}

@@ -8,6 +8,7 @@
 mod net;
 pub mod post;
 pub mod superpoint;
+pub mod upscale;
 pub mod xfeat;
 
 use std::path::PathBuf;
@@ -347,10 +348,25 @@ pub struct ExtractorOptions {
     pub threshold: Option<f32>,
     /// Descriptor interpolation (None: bicubic).
     pub interpolation: Option<Interpolation>,
+    /// Run the network on frames upsampled by this integer factor (1..=4; 0 and 1 mean none):
+    /// finer keypoint localisation at about factor² the inference cost (see [`upscale`]).
+    pub upscale: usize,
 }
 
 /// Opens the extractor for a model file of the given architecture.
 pub fn open_extractor(
+    model: &std::path::Path,
+    arch: Architecture,
+    options: &ExtractorOptions,
+) -> Result<Box<dyn Extractor>, FeatureError> {
+    let inner = open_network_extractor(model, arch, options)?;
+    Ok(match options.upscale {
+        0 | 1 => inner,
+        s => Box::new(upscale::Upscaled::new(inner, s)?),
+    })
+}
+
+fn open_network_extractor(
     model: &std::path::Path,
     arch: Architecture,
     options: &ExtractorOptions,

@@ -111,15 +111,14 @@ pub struct MatchingSummary {
     pub seconds: f64,
 }
 
-/// Per-image data loaded once.
+/// Per-image data loaded once; descriptors are loaded per pair window ([`DescriptorCache`]).
 struct ImageData {
     image: DbImage,
     keypoints: Keypoints,
-    descriptors: DescriptorSet,
 }
 
-/// Images sorted by name (time order for extracted video frames).
-fn load_images(db: &Database, format: DescriptorFormat) -> Result<Vec<ImageData>, MatchError> {
+/// Images sorted by name (time order for extracted video frames), with their keypoints.
+fn load_images(db: &Database) -> Result<Vec<ImageData>, MatchError> {
     let mut images = db.images()?;
     images.sort_by(|a, b| a.name.cmp(&b.name));
     images
@@ -128,32 +127,96 @@ fn load_images(db: &Database, format: DescriptorFormat) -> Result<Vec<ImageData>
             let keypoints = db
                 .keypoints(image.image_id)?
                 .unwrap_or_else(|| Keypoints::from_xy(&[]));
-            let descriptors = match db.descriptors(image.image_id)? {
-                Some(d) => DescriptorSet::from_db(&d, format, image.image_id)?,
-                None => DescriptorSet::from_f32(1, Vec::new())?,
-            };
-            if !descriptors.is_empty() && descriptors.len() != keypoints.len() {
-                return Err(MatchError::Invalid(format!(
-                    "image {} ({}): {} keypoints but {} descriptors",
-                    image.image_id,
-                    image.name,
-                    keypoints.len(),
-                    descriptors.len()
-                )));
-            }
-            Ok(ImageData {
-                image,
-                keypoints,
-                descriptors,
-            })
+            Ok(ImageData { image, keypoints })
         })
         .collect()
 }
 
+/// The descriptors of one image, checked against its keypoint count.
+fn load_descriptors(
+    db: &Database,
+    d: &ImageData,
+    format: DescriptorFormat,
+) -> Result<DescriptorSet, MatchError> {
+    let descriptors = match db.descriptors(d.image.image_id)? {
+        Some(x) => DescriptorSet::from_db(&x, format, d.image.image_id)?,
+        None => DescriptorSet::from_f32(1, Vec::new())?,
+    };
+    if !descriptors.is_empty() && descriptors.len() != d.keypoints.len() {
+        return Err(MatchError::Invalid(format!(
+            "image {} ({}): {} keypoints but {} descriptors",
+            d.image.image_id,
+            d.image.name,
+            d.keypoints.len(),
+            descriptors.len()
+        )));
+    }
+    Ok(descriptors)
+}
+
+/// Descriptors of the images that the current and later chunks of pairs still need: each image
+/// is loaded before its first chunk and dropped after its last one. Sequential pairs then hold
+/// about `overlap + chunk_size / overlap` images instead of every image of the video (f32
+/// descriptors were 2 GB of the 2.1 GB peak at 1,933 XFeat frames); exhaustive pairs keep
+/// nearly all of them, as before.
+struct DescriptorCache {
+    /// Per image position: index of the last chunk that uses it.
+    last_chunk: Vec<Option<usize>>,
+    loaded: HashMap<usize, DescriptorSet>,
+}
+
+impl DescriptorCache {
+    fn new(num_images: usize, chunks: &[&[(usize, usize)]]) -> Self {
+        let mut last_chunk = vec![None; num_images];
+        for (c, chunk) in chunks.iter().enumerate() {
+            for &(a, b) in chunk.iter() {
+                last_chunk[a] = Some(c);
+                last_chunk[b] = Some(c);
+            }
+        }
+        Self {
+            last_chunk,
+            loaded: HashMap::new(),
+        }
+    }
+
+    /// Loads (`load(image position)`) what a chunk needs and is not loaded yet.
+    fn prepare(
+        &mut self,
+        chunk: &[(usize, usize)],
+        mut load: impl FnMut(usize) -> Result<DescriptorSet, MatchError>,
+    ) -> Result<(), MatchError> {
+        for &(a, b) in chunk {
+            for i in [a, b] {
+                if !self.loaded.contains_key(&i) {
+                    self.loaded.insert(i, load(i)?);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn get(&self, i: usize) -> &DescriptorSet {
+        &self.loaded[&i]
+    }
+
+    /// Drops the images whose last chunk was `c`.
+    fn release(&mut self, c: usize) {
+        let last = &self.last_chunk;
+        self.loaded.retain(|&i, _| last[i] != Some(c));
+    }
+
+    fn len(&self) -> usize {
+        self.loaded.len()
+    }
+}
+
 /// Pairs of positions into the name-sorted image list.
 fn select_pairs_of(
+    db: &Database,
     images: &[ImageData],
     options: &PairOptions,
+    format: DescriptorFormat,
     seed: u64,
 ) -> Result<Vec<(usize, usize)>, MatchError> {
     let n = images.len();
@@ -162,7 +225,13 @@ fn select_pairs_of(
         PairMode::Exhaustive => exhaustive_pairs(n),
         PairMode::Retrieval => {
             let mut pairs = sequential_pairs(n, options.overlap, options.quadratic);
-            let sets: Vec<&DescriptorSet> = images.iter().map(|i| &i.descriptors).collect();
+            // The vocabulary and the global descriptors need every image's descriptors; they
+            // are dropped before matching.
+            let all: Vec<DescriptorSet> = images
+                .iter()
+                .map(|d| load_descriptors(db, d, format))
+                .collect::<Result<_, _>>()?;
+            let sets: Vec<&DescriptorSet> = all.iter().collect();
             if let Some(voc) = Vocabulary::train(&sets, options.vocabulary_size, 50_000, 10, seed) {
                 let global: Vec<Vec<f32>> = sets.par_iter().map(|s| voc.vlad(s)).collect();
                 pairs.extend(retrieval_pairs(
@@ -191,8 +260,14 @@ pub fn select_pairs(
     db: &Database,
     options: &MatchingOptions,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
-    let images = load_images(db, options.descriptor_format)?;
-    Ok(select_pairs_of(&images, &options.pairs, options.seed)?
+    let images = load_images(db)?;
+    Ok(select_pairs_of(
+        db,
+        &images,
+        &options.pairs,
+        options.descriptor_format,
+        options.seed,
+    )?
         .into_iter()
         .map(|(a, b)| (images[a].image.image_id, images[b].image.image_id))
         .collect())
@@ -215,7 +290,7 @@ pub fn match_database(
     mut on_progress: impl FnMut(usize, usize),
 ) -> Result<MatchingSummary, MatchError> {
     let start = Instant::now();
-    let images = load_images(db, options.descriptor_format)?;
+    let images = load_images(db)?;
     let cameras: HashMap<u32, DbCamera> = db
         .cameras()?
         .into_iter()
@@ -229,7 +304,13 @@ pub fn match_database(
             )));
         }
     }
-    let pairs = select_pairs_of(&images, &options.pairs, options.seed)?;
+    let pairs = select_pairs_of(
+        db,
+        &images,
+        &options.pairs,
+        options.descriptor_format,
+        options.seed,
+    )?;
     tracing::info!("{} images, {} pairs", images.len(), pairs.len());
     let mut summary = MatchingSummary {
         num_images: images.len(),
@@ -254,13 +335,21 @@ pub fn match_database(
         (options.verify.max_error_px / f).powi(2)
     };
     let mut done = 0;
-    for chunk in pairs.chunks(options.chunk_size.max(1)) {
+    let chunks: Vec<&[(usize, usize)]> = pairs.chunks(options.chunk_size.max(1)).collect();
+    let mut cache = DescriptorCache::new(images.len(), &chunks);
+    let mut max_loaded = 0;
+    for (c, chunk) in chunks.iter().enumerate() {
+        cache.prepare(chunk, |i| {
+            load_descriptors(db, &images[i], options.descriptor_format)
+        })?;
+        max_loaded = max_loaded.max(cache.len());
         let results: Vec<_> = chunk
             .par_iter()
             .map(|&(a, b)| -> Result<_, MatchError> {
                 let (da, db_) = (&images[a], &images[b]);
+                let (xa, xb) = (cache.get(a), cache.get(b));
                 let (ia, ib) = (da.image.image_id, db_.image.image_id);
-                let raw = match_descriptors(&da.descriptors, &db_.descriptors, &options.matcher)
+                let raw = match_descriptors(xa, xb, &options.matcher)
                     .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?;
                 let (c1, c2) = (
                     &cameras[&da.image.camera_id],
@@ -279,8 +368,8 @@ pub fn match_database(
                 if options.guided {
                     if let Some(m) = v.epipolar_on_rays {
                         let guided = guided_match(
-                            &da.descriptors,
-                            &db_.descriptors,
+                            xa,
+                            xb,
                             &rays[a],
                             &rays[b],
                             &m,
@@ -316,9 +405,46 @@ pub fn match_database(
                 summary.num_inliers += v.geometry.inlier_matches.len();
             }
         }
+        cache.release(c);
         done += chunk.len();
         on_progress(done, pairs.len());
     }
+    tracing::debug!("at most {max_loaded} images' descriptors were loaded at once");
     summary.seconds = start.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sequential pairs hold a window of images, never all; every pair finds both images loaded,
+    /// and each image is loaded exactly once.
+    #[test]
+    fn descriptor_window_of_sequential_pairs() {
+        let n = 300;
+        let pairs = sequential_pairs(n, 10, false);
+        let chunks: Vec<&[(usize, usize)]> = pairs.chunks(64).collect();
+        let mut cache = DescriptorCache::new(n, &chunks);
+        let mut loads = vec![0usize; n];
+        let mut most = 0;
+        for (c, chunk) in chunks.iter().enumerate() {
+            cache
+                .prepare(chunk, |i| {
+                    loads[i] += 1;
+                    DescriptorSet::from_f32(1, vec![i as f32 + 1.0])
+                })
+                .unwrap();
+            most = most.max(cache.len());
+            for &(a, b) in chunk.iter() {
+                assert_eq!(cache.get(a).len(), 1);
+                assert_eq!(cache.get(b).len(), 1);
+            }
+            cache.release(c);
+        }
+        assert_eq!(cache.len(), 0);
+        assert!(loads.iter().all(|&k| k == 1), "{loads:?}");
+        // 64 pairs span about 7 first images, plus the 10 after the last one.
+        assert!(most <= 20, "{most} images loaded at once");
+    }
 }

@@ -5,6 +5,7 @@
 //! `two_view_geometries` of any COLMAP database (ours or one written by COLMAP/pycolmap with SIFT).
 
 use std::collections::BTreeMap;
+use std::sync::OnceLock;
 
 use petgraph::graph::{NodeIndex, UnGraph};
 
@@ -35,9 +36,82 @@ pub enum CorrespondenceError {
 #[derive(Debug, Clone)]
 struct ImageEntry {
     node: NodeIndex,
-    /// Per keypoint: the observations in other images it corresponds to.
-    corrs: Vec<Vec<Observation>>,
+    num_points: u32,
     num_correspondences: usize,
+}
+
+/// Per-keypoint correspondences of every image in one flat array (CSR), built from `pairs` on
+/// the first query after the last change. One `Vec` per keypoint cost 24 bytes of header plus
+/// growth slack for each of 4,096 keypoints per frame; this costs 4 bytes per keypoint.
+#[derive(Debug, Clone, Default)]
+struct Index {
+    /// Per image: (first keypoint slot in `starts`, first entry in `entries`).
+    bases: BTreeMap<u32, (usize, usize)>,
+    /// Per keypoint of every image (image order, then keypoint order), plus one end slot per
+    /// image: the offset of its first entry relative to the image's first entry.
+    starts: Vec<u32>,
+    entries: Vec<Observation>,
+}
+
+impl Index {
+    fn build(images: &BTreeMap<u32, ImageEntry>, pairs: &BTreeMap<(u32, u32), Vec<(u32, u32)>>) -> Self {
+        let mut bases = BTreeMap::new();
+        let mut slot = 0usize;
+        for (&id, e) in images {
+            bases.insert(id, (slot, 0usize));
+            slot += e.num_points as usize + 1;
+        }
+        // Counts per keypoint, then prefix sums per image, then the entries in pair order (the
+        // order in which `add_pair` appended them before).
+        let mut counts = vec![0u32; slot];
+        for (&(i1, i2), m) in pairs {
+            let (b1, b2) = (bases[&i1].0, bases[&i2].0);
+            for &(a, b) in m {
+                counts[b1 + a as usize] += 1;
+                counts[b2 + b as usize] += 1;
+            }
+        }
+        let mut starts = vec![0u32; slot];
+        let mut entry_base = 0usize;
+        for (&id, e) in images {
+            let kb = bases[&id].0;
+            bases.get_mut(&id).expect("inserted").1 = entry_base;
+            let mut acc = 0u32;
+            for k in 0..=e.num_points as usize {
+                starts[kb + k] = acc;
+                if k < e.num_points as usize {
+                    acc += counts[kb + k];
+                }
+            }
+            entry_base += acc as usize;
+        }
+        let mut fill = counts;
+        fill.iter_mut().for_each(|c| *c = 0);
+        let mut entries = vec![(0u32, 0u32); entry_base];
+        for (&(i1, i2), m) in pairs {
+            let ((k1, e1), (k2, e2)) = (bases[&i1], bases[&i2]);
+            for &(a, b) in m {
+                let (s1, s2) = (k1 + a as usize, k2 + b as usize);
+                entries[e1 + (starts[s1] + fill[s1]) as usize] = (i2, b);
+                fill[s1] += 1;
+                entries[e2 + (starts[s2] + fill[s2]) as usize] = (i1, a);
+                fill[s2] += 1;
+            }
+        }
+        Index {
+            bases,
+            starts,
+            entries,
+        }
+    }
+
+    /// The entries of a keypoint (`point2d` below the image's keypoint count).
+    fn get(&self, image_id: u32, point2d: u32) -> &[Observation] {
+        let (kb, eb) = self.bases[&image_id];
+        let k = kb + point2d as usize;
+        let (s, e) = (self.starts[k] as usize, self.starts[k + 1] as usize);
+        &self.entries[eb + s..eb + e]
+    }
 }
 
 /// Verified correspondences between the keypoints of all images.
@@ -47,12 +121,18 @@ pub struct CorrespondenceGraph {
     /// (min id, max id) -> matches stored in that order.
     pairs: BTreeMap<(u32, u32), Vec<(u32, u32)>>,
     graph: UnGraph<u32, usize>,
+    index: OnceLock<Index>,
 }
 
 impl CorrespondenceGraph {
     /// An empty graph.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    fn index(&self) -> &Index {
+        self.index
+            .get_or_init(|| Index::build(&self.images, &self.pairs))
     }
 
     /// Adds an image with `num_points` keypoints. Adding it again keeps the first entry.
@@ -65,10 +145,11 @@ impl CorrespondenceGraph {
             image_id,
             ImageEntry {
                 node,
-                corrs: vec![Vec::new(); num_points as usize],
+                num_points,
                 num_correspondences: 0,
             },
         );
+        self.index = OnceLock::new();
     }
 
     /// Adds the verified matches `(idx in image1, idx in image2)` of a pair. Duplicate matches of a
@@ -87,8 +168,8 @@ impl CorrespondenceGraph {
                 return Err(CorrespondenceError::UnknownImage(image1, image2, id));
             }
         }
-        let n1 = self.images[&image1].corrs.len() as u32;
-        let n2 = self.images[&image2].corrs.len() as u32;
+        let n1 = self.images[&image1].num_points;
+        let n2 = self.images[&image2].num_points;
         for (k, &(a, b)) in matches.iter().enumerate() {
             for (image, p, n) in [(image1, a, n1), (image2, b, n2)] {
                 if p >= n {
@@ -104,33 +185,34 @@ impl CorrespondenceGraph {
             }
         }
         let key = (image1.min(image2), image1.max(image2));
-        let mut added = Vec::new();
+        let entry = self.pairs.entry(key).or_default();
+        let mut seen: std::collections::HashSet<(u32, u32)> = entry.iter().copied().collect();
+        let before = entry.len();
         for &(a, b) in matches {
-            let (pa, pb) = if image1 < image2 { (a, b) } else { (b, a) };
-            let e1 = &self.images[&key.0].corrs[pa as usize];
-            if e1.contains(&(key.1, pb)) {
-                continue;
+            let m = if image1 < image2 { (a, b) } else { (b, a) };
+            if seen.insert(m) {
+                entry.push(m);
             }
-            self.images.get_mut(&key.0).unwrap().corrs[pa as usize].push((key.1, pb));
-            self.images.get_mut(&key.1).unwrap().corrs[pb as usize].push((key.0, pa));
-            added.push((pa, pb));
         }
-        if added.is_empty() {
+        let added = entry.len() - before;
+        let count = entry.len();
+        if added == 0 {
+            if count == 0 {
+                self.pairs.remove(&key);
+            }
             return Ok(());
         }
         for id in [key.0, key.1] {
-            self.images.get_mut(&id).unwrap().num_correspondences += added.len();
+            self.images.get_mut(&id).unwrap().num_correspondences += added;
         }
-        let entry = self.pairs.entry(key).or_default();
-        entry.extend(added);
         let (na, nb) = (self.images[&key.0].node, self.images[&key.1].node);
-        let count = entry.len();
         match self.graph.find_edge(na, nb) {
             Some(e) => self.graph[e] = count,
             None => {
                 self.graph.add_edge(na, nb, count);
             }
         }
+        self.index = OnceLock::new();
         Ok(())
     }
 
@@ -146,7 +228,9 @@ impl CorrespondenceGraph {
 
     /// Number of keypoints of an image (0 when unknown).
     pub fn num_points(&self, image_id: u32) -> usize {
-        self.images.get(&image_id).map_or(0, |e| e.corrs.len())
+        self.images
+            .get(&image_id)
+            .map_or(0, |e| e.num_points as usize)
     }
 
     /// Number of correspondences of an image, summed over its pairs.
@@ -158,17 +242,22 @@ impl CorrespondenceGraph {
 
     /// Number of keypoints of an image that have at least one correspondence.
     pub fn num_observations(&self, image_id: u32) -> usize {
-        self.images
-            .get(&image_id)
-            .map_or(0, |e| e.corrs.iter().filter(|c| !c.is_empty()).count())
+        let Some(&(kb, _)) = self.index().bases.get(&image_id) else {
+            return 0;
+        };
+        let n = self.images[&image_id].num_points as usize;
+        self.index().starts[kb..=kb + n]
+            .windows(2)
+            .filter(|w| w[1] > w[0])
+            .count()
     }
 
     /// The correspondences of one keypoint.
     pub fn correspondences(&self, image_id: u32, point2d: u32) -> &[Observation] {
-        self.images
-            .get(&image_id)
-            .and_then(|e| e.corrs.get(point2d as usize))
-            .map_or(&[], |v| v.as_slice())
+        match self.images.get(&image_id) {
+            Some(e) if point2d < e.num_points => self.index().get(image_id, point2d),
+            _ => &[],
+        }
     }
 
     /// Verified matches between two images, as (idx in `image1`, idx in `image2`).
@@ -249,7 +338,7 @@ impl CorrespondenceGraph {
         let mut total = 0usize;
         for (id, e) in &self.images {
             offsets.insert(*id, total);
-            total += e.corrs.len();
+            total += e.num_points as usize;
         }
         let mut uf = UnionFind::new(total);
         for (&(i1, i2), matches) in &self.pairs {
@@ -261,12 +350,12 @@ impl CorrespondenceGraph {
         let mut groups: BTreeMap<usize, Vec<Observation>> = BTreeMap::new();
         for (id, e) in &self.images {
             let o = offsets[id];
-            for (p, c) in e.corrs.iter().enumerate() {
-                if !c.is_empty() {
+            for p in 0..e.num_points {
+                if !self.correspondences(*id, p).is_empty() {
                     groups
-                        .entry(uf.find(o + p))
+                        .entry(uf.find(o + p as usize))
                         .or_default()
-                        .push((*id, p as u32));
+                        .push((*id, p));
                 }
             }
         }

@@ -43,7 +43,8 @@ pub struct InputCamera {
     pub calibrated: bool,
 }
 
-/// One image: its name, camera and keypoint positions (pixels, COLMAP convention).
+/// One image: its name, camera and keypoint positions (pixels, COLMAP convention; f32 as in
+/// COLMAP databases, half the memory of f64 over thousands of keypoints per frame).
 #[derive(Debug, Clone, PartialEq)]
 pub struct InputImage {
     /// Name (usually the frame file name; frame order follows it).
@@ -51,7 +52,7 @@ pub struct InputImage {
     /// Camera id.
     pub camera_id: u32,
     /// Keypoint positions.
-    pub keypoints: Vec<Vector2<f64>>,
+    pub keypoints: Vec<Vector2<f32>>,
 }
 
 /// Everything the incremental mapper needs.
@@ -79,13 +80,25 @@ impl MapperInput {
             .insert(camera_id, InputCamera { camera, calibrated });
     }
 
-    /// Adds an image; its camera must have been added.
+    /// Adds an image; its camera must have been added. Keypoints are stored as f32.
     pub fn add_image(
         &mut self,
         image_id: u32,
         name: &str,
         camera_id: u32,
         keypoints: Vec<Vector2<f64>>,
+    ) -> Result<(), InputError> {
+        let kps = keypoints.iter().map(|k| k.cast::<f32>()).collect();
+        self.add_image_f32(image_id, name, camera_id, kps)
+    }
+
+    /// [`Self::add_image`] with f32 keypoints (a database's own precision).
+    pub fn add_image_f32(
+        &mut self,
+        image_id: u32,
+        name: &str,
+        camera_id: u32,
+        keypoints: Vec<Vector2<f32>>,
     ) -> Result<(), InputError> {
         if !self.cameras.contains_key(&camera_id) {
             return Err(InputError::UnknownCamera {
@@ -135,11 +148,11 @@ impl MapperInput {
                 .keypoints(im.image_id)?
                 .map(|k| {
                     k.iter_xy()
-                        .map(|[x, y]| Vector2::new(x as f64, y as f64))
+                        .map(|[x, y]| Vector2::new(x, y))
                         .collect()
                 })
                 .unwrap_or_default();
-            input.add_image(im.image_id, &im.name, im.camera_id, keypoints)?;
+            input.add_image_f32(im.image_id, &im.name, im.camera_id, keypoints)?;
         }
         for ((id1, id2), tvg) in db.all_two_view_geometries()? {
             let usable = !matches!(

@@ -222,7 +222,7 @@ impl Segment {
             let pts = im
                 .keypoints
                 .iter()
-                .map(|k| Point2D::new(k.x, k.y))
+                .map(|k| Point2D::new(k.x as f64, k.y as f64))
                 .collect();
             rec.add_image(Image::new(id, im.camera_id, im.name.clone(), pts))?;
             rec.register_image(id, si.cam_from_world)?;
@@ -479,8 +479,9 @@ struct Run<'a> {
     input: &'a MapperInput,
     opts: &'a MapperOptions,
     cameras: BTreeMap<u32, Camera>,
-    /// Per image, per keypoint: unit bearing (None when the pixel has no ray).
-    bearings: BTreeMap<u32, Vec<Option<Vector3<f64>>>>,
+    /// Per image, per keypoint: unit bearing as f32 (NaN when the pixel has no ray): 12 bytes
+    /// instead of 32 per keypoint, and f32 resolves 1e-7 rad, far below a pixel.
+    bearings: BTreeMap<u32, Vec<[f32; 3]>>,
     /// Images in kept segments.
     used: BTreeSet<u32>,
     rng: ChaCha8Rng,
@@ -543,7 +544,14 @@ impl<'a> Run<'a> {
     fn update_bearings(&mut self, image_id: u32) {
         let im = &self.input.images[&image_id];
         let cam = &self.cameras[&im.camera_id];
-        let b = im.keypoints.iter().map(|uv| cam.unproject(uv)).collect();
+        let b = im
+            .keypoints
+            .iter()
+            .map(|uv| match cam.unproject(&uv.cast::<f64>()) {
+                Some(v) => [v.x as f32, v.y as f32, v.z as f32],
+                None => [f32::NAN; 3],
+            })
+            .collect();
         self.bearings.insert(image_id, b);
     }
 
@@ -553,9 +561,11 @@ impl<'a> Run<'a> {
     }
 
     fn bearing(&self, obs: Observation) -> Option<Vector3<f64>> {
-        self.bearings
-            .get(&obs.0)
-            .and_then(|v| v.get(obs.1 as usize).copied().flatten())
+        let v = self.bearings.get(&obs.0)?.get(obs.1 as usize)?;
+        if v[0].is_nan() {
+            return None;
+        }
+        Some(Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64).normalize())
     }
 
     /// Pixel reprojection error of `xyz` at observation `obs` with pose `pose`.
@@ -564,7 +574,7 @@ impl<'a> Run<'a> {
         let cam = &self.cameras[&im.camera_id];
         let p = (pose * Point3::from(*xyz)).coords;
         match cam.project(&p) {
-            Some(uv) => (uv - im.keypoints[obs.1 as usize]).norm(),
+            Some(uv) => (uv - im.keypoints[obs.1 as usize].cast::<f64>()).norm(),
             None => f64::INFINITY,
         }
     }
@@ -685,6 +695,13 @@ impl<'a> Run<'a> {
         self.add_image(&mut seg, a, Isometry3::identity());
         self.add_image(&mut seg, b, best.pose2);
         for (x, (pa, pb)) in &best.points {
+            // Matches that are not mutual (COLMAP databases allow them) can give a keypoint two
+            // matches in the pair: it keeps its first point, one 3D point per keypoint.
+            if seg.images[&a].point3d_ids[*pa as usize].is_some()
+                || seg.images[&b].point3d_ids[*pb as usize].is_some()
+            {
+                continue;
+            }
             self.create_point(&mut seg, *x, vec![(a, *pa), (b, *pb)]);
         }
         self.global_ba(&mut seg);
@@ -820,7 +837,9 @@ impl<'a> Run<'a> {
         let id = seg.next_point_id;
         seg.next_point_id += 1;
         for &o in &track {
-            seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize] = Some(id);
+            let slot = &mut seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize];
+            debug_assert!(slot.is_none(), "{o:?} already observes a point");
+            *slot = Some(id);
             self.bump_visible(o, 1);
         }
         let mut p = SegmentPoint {
@@ -895,6 +914,22 @@ impl<'a> Run<'a> {
                 break;
             };
             progress.registered(base + seg.images.len());
+            if seg.images.len() % 50 == 0 {
+                // The cost curve of long videos: cumulative stage times against the model size.
+                let s = &self.stats;
+                tracing::info!(
+                    "{} images registered, {} points, {} observations; so far: register {:.1} s, triangulate {:.1} s, local BA {:.1} s, global BA {:.1} s ({}), filter {:.1} s",
+                    seg.images.len(),
+                    seg.points.len(),
+                    seg.num_observations(),
+                    s.time_register_s,
+                    s.time_triangulate_s,
+                    s.time_local_ba_s,
+                    s.time_global_ba_s,
+                    s.num_global_ba,
+                    s.time_filter_s
+                );
+            }
             let t = Instant::now();
             self.triangulate_image(&mut seg, image_id);
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
@@ -977,7 +1012,7 @@ impl<'a> Run<'a> {
             if c == 0 {
                 continue;
             }
-            let uv = im.keypoints[p];
+            let uv = im.keypoints[p].cast::<f64>();
             for (l, grid) in grids.iter_mut().enumerate() {
                 let n = 2usize << l;
                 let cx = ((uv.x / w * n as f64).floor().max(0.0) as usize).min(n - 1);
@@ -1423,7 +1458,7 @@ impl<'a> Run<'a> {
                 problem.observations.push(BaObservation {
                     image: image_index[&o.0],
                     point: k,
-                    uv: self.input.images[&o.0].keypoints[o.1 as usize],
+                    uv: self.input.images[&o.0].keypoints[o.1 as usize].cast::<f64>(),
                 });
             }
         }
@@ -1552,13 +1587,22 @@ impl<'a> Run<'a> {
         self.run_ba(seg, &variable, true);
         self.stats.num_local_ba += 1;
         self.stats.time_local_ba_s += t.elapsed().as_secs_f64();
-        // Filter and merge the points of the refined images.
+        // Complete and merge the tracks that the registration touched (the new image's points:
+        // the other refined images' points were completed when they were registered, and global
+        // refinements complete everything), then filter all refined points. Completing every
+        // refined image's points made this step several times the local BA itself.
         let t = Instant::now();
+        let touched: BTreeSet<u64> = seg.images[&image_id]
+            .point3d_ids
+            .iter()
+            .flatten()
+            .copied()
+            .collect();
+        self.complete_and_merge(seg, Some(&touched));
         let mut pids: BTreeSet<u64> = BTreeSet::new();
         for id in &variable {
             pids.extend(seg.images[id].point3d_ids.iter().flatten().copied());
         }
-        self.complete_and_merge(seg, Some(&pids));
         self.filter_points(seg, Some(&pids));
         self.stats.time_filter_s += t.elapsed().as_secs_f64();
     }

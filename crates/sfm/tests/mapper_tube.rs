@@ -216,3 +216,41 @@ fn pure_rotation_gives_no_initial_pair() {
     assert!(out.segments.is_empty());
     assert_eq!(out.empty_reason, Some(EmptyReason::NoInitialPair));
 }
+
+/// Regression: on this tube (its wrong matches give one keypoint two matches within a pair) the
+/// mapper once let a keypoint observe two 3D points, and writing the model failed with "image 12
+/// point 424 already observes 3D point 406". Every frame must register, accurately, and every
+/// segment must convert to a consistent COLMAP reconstruction (one 3D point per keypoint).
+#[test]
+fn one_point_per_keypoint_with_duplicate_matches() {
+    let spec = TubeSpec {
+        num_frames: 12,
+        num_points: 2500,
+        seed: 4,
+        ..Default::default()
+    };
+    let problem = generate(&spec);
+    let input = problem.to_input();
+    let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
+    let seg = &out.segments[0];
+    assert_eq!(seg.images.len(), spec.num_frames, "every frame registers");
+    for (&pid, p) in &seg.points {
+        let mut images: Vec<u32> = p.track.iter().map(|o| o.0).collect();
+        images.sort_unstable();
+        images.dedup();
+        assert_eq!(images.len(), p.track.len(), "point {pid}: two observations in one image");
+        for &(img, k) in &p.track {
+            assert_eq!(
+                seg.images[&img].point3d_ids[k as usize],
+                Some(pid),
+                "image {img} keypoint {k} is in the track of point {pid} but observes another"
+            );
+        }
+    }
+    seg.to_reconstruction(&input)
+        .expect("a consistent COLMAP reconstruction");
+    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    assert!(rot < 0.5, "rotation error {rot} deg");
+    assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
+}

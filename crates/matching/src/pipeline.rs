@@ -268,9 +268,9 @@ pub fn select_pairs(
         options.descriptor_format,
         options.seed,
     )?
-        .into_iter()
-        .map(|(a, b)| (images[a].image.image_id, images[b].image.image_id))
-        .collect())
+    .into_iter()
+    .map(|(a, b)| (images[a].image.image_id, images[b].image.image_id))
+    .collect())
 }
 
 /// A reproducible per-pair seed.

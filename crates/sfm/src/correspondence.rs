@@ -54,7 +54,10 @@ struct Index {
 }
 
 impl Index {
-    fn build(images: &BTreeMap<u32, ImageEntry>, pairs: &BTreeMap<(u32, u32), Vec<(u32, u32)>>) -> Self {
+    fn build(
+        images: &BTreeMap<u32, ImageEntry>,
+        pairs: &BTreeMap<(u32, u32), Vec<(u32, u32)>>,
+    ) -> Self {
         let mut bases = BTreeMap::new();
         let mut slot = 0usize;
         for (&id, e) in images {

@@ -146,11 +146,7 @@ impl MapperInput {
         for im in db.images()? {
             let keypoints = db
                 .keypoints(im.image_id)?
-                .map(|k| {
-                    k.iter_xy()
-                        .map(|[x, y]| Vector2::new(x, y))
-                        .collect()
-                })
+                .map(|k| k.iter_xy().map(|[x, y]| Vector2::new(x, y)).collect())
                 .unwrap_or_default();
             input.add_image_f32(im.image_id, &im.name, im.camera_id, keypoints)?;
         }

@@ -239,7 +239,11 @@ fn one_point_per_keypoint_with_duplicate_matches() {
         let mut images: Vec<u32> = p.track.iter().map(|o| o.0).collect();
         images.sort_unstable();
         images.dedup();
-        assert_eq!(images.len(), p.track.len(), "point {pid}: two observations in one image");
+        assert_eq!(
+            images.len(),
+            p.track.len(),
+            "point {pid}: two observations in one image"
+        );
         for &(img, k) in &p.track {
             assert_eq!(
                 seg.images[&img].point3d_ids[k as usize],

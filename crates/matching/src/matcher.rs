@@ -301,6 +301,21 @@ fn scan_block_generic(
 /// Per row of `a`: (best column, best similarity, second-best similarity).
 type RowBest = (u32, f32, f32);
 
+/// Whether there is anything to match: false when a set is empty, an error when the dimensions
+/// differ.
+fn comparable(a: &DescriptorSet, b: &DescriptorSet) -> Result<bool, MatchError> {
+    if a.is_empty() || b.is_empty() {
+        return Ok(false);
+    }
+    if a.dim != b.dim {
+        return Err(MatchError::Descriptors(format!(
+            "descriptor dimensions differ: {} vs {}",
+            a.dim, b.dim
+        )));
+    }
+    Ok(true)
+}
+
 /// Matches between two descriptor sets of equal dimension, as (index in `a`, index in `b`) sorted by
 /// the index in `a`.
 pub fn match_descriptors(
@@ -308,14 +323,8 @@ pub fn match_descriptors(
     b: &DescriptorSet,
     options: &MatchOptions,
 ) -> Result<Vec<[u32; 2]>, MatchError> {
-    if a.is_empty() || b.is_empty() {
+    if !comparable(a, b)? {
         return Ok(Vec::new());
-    }
-    if a.dim != b.dim {
-        return Err(MatchError::Descriptors(format!(
-            "descriptor dimensions differ: {} vs {}",
-            a.dim, b.dim
-        )));
     }
     // The ratio test needs second-best similarities, which the int8 pass does not keep.
     if options.max_ratio.is_none() {
@@ -338,14 +347,8 @@ pub fn match_descriptors_f32(
     b: &DescriptorSet,
     options: &MatchOptions,
 ) -> Result<Vec<[u32; 2]>, MatchError> {
-    if a.is_empty() || b.is_empty() {
+    if !comparable(a, b)? {
         return Ok(Vec::new());
-    }
-    if a.dim != b.dim {
-        return Err(MatchError::Descriptors(format!(
-            "descriptor dimensions differ: {} vs {}",
-            a.dim, b.dim
-        )));
     }
     let (n1, n2, d) = (a.len(), b.len(), a.dim);
     let need_second = options.max_ratio.is_some();

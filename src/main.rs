@@ -55,6 +55,8 @@ pub enum Command {
     Extract(commands::extract::Args),
     /// Select image pairs, match features and verify them geometrically (two-view geometries).
     Match(commands::matching::Args),
+    /// Refine the matched keypoints to sub-pixel accuracy by aligning image patches (before map).
+    Refine(commands::refine::Args),
     /// Build sparse models (one per trackable colon segment) from a COLMAP database.
     Map(commands::map::Args),
     /// Convert a COLMAP model to COLMAP binary, COLMAP text or PLY.

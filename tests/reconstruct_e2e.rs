@@ -163,7 +163,7 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
     // The summary records the time of every stage.
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
-    for stage in ["extract_s", "match_s", "map_s"] {
+    for stage in ["extract_s", "match_s", "refine_s", "map_s"] {
         assert!(
             summary["stages"][stage].as_f64().is_some(),
             "summary.json lacks stages.{stage}: {summary:#}"

@@ -11,6 +11,7 @@ pub mod matching;
 pub mod model;
 pub mod ply;
 pub mod reconstruct;
+pub mod refine;
 pub mod scene;
 
 use crate::{Command, GlobalArgs};
@@ -30,6 +31,7 @@ pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
         Command::Reconstruct(args) => reconstruct::run(args, global),
         Command::Extract(args) => extract::run(args, global),
         Command::Match(args) => matching::run(args, global),
+        Command::Refine(args) => refine::run(args, global),
         Command::Map(args) => map::run(args, global),
         Command::Export(args) => export::run(args, global),
         Command::Compare(args) => compare::run(args, global),

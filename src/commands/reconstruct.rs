@@ -1,14 +1,16 @@
 //! `endosfm reconstruct`: the whole pipeline on a video or a folder of frames — decode, select,
-//! mask, extract (`endosfm extract`), match and verify (`endosfm match`), map (`endosfm map`) — into
+//! mask, extract (`endosfm extract`), match and verify (`endosfm match`), refine the matched
+//! keypoints (`endosfm refine`), map (`endosfm map`) — into
 //! one output folder that COLMAP users can open (database.db, sparse/N/).
 //!
 //! Every stage is the corresponding subcommand, run with arguments assembled from, in increasing
-//! priority: the stage defaults, a TOML config file (`[extract]`, `[match]`, `[map]` tables whose keys
+//! priority: the stage defaults, a TOML config file (`[extract]`, `[match]`, `[refine]`, `[map]` tables whose keys
 //! are the stage's long flag names), this command's own flags, and `--set STAGE.FLAG=VALUE`.
 //! Resumable: `OUT/stages.json` records each finished stage with the arguments it ran with, and a
 //! rerun skips every stage whose arguments (and those of the stages before it) are unchanged;
-//! extraction itself resumes at the first frame without features. Point colours come from a second,
-//! streamed decode of the input during the map stage (or from `map.image-path` when given).
+//! extraction itself resumes at the first frame without features. Keypoint refinement and point
+//! colours each decode the input again, streamed, with extraction's decode options (point colours
+//! from `map.image-path` instead when given).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -16,7 +18,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 
-use crate::commands::{extract, map, matching, UsageError};
+use crate::commands::{extract, map, matching, refine, UsageError};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -29,7 +31,7 @@ use crate::GlobalArgs;
 
 Output: OUT/database.db (COLMAP database), OUT/sparse/N/ (one COLMAP binary model and points.ply per
 segment), OUT/summary.json (segments, time per stage), OUT/stages.json (what ran, for resuming).
-Config file: TOML with [extract], [match] and [map] tables; keys are the stages' long flags, e.g.
+Config file: TOML with [extract], [match], [refine] and [map] tables; keys are the stages' long flags, e.g.
   [extract]
   max-side = 960
   drop-specular = true
@@ -67,7 +69,7 @@ pub struct Args {
     /// The ONNX Runtime library.
     #[arg(long, value_name = "PATH")]
     pub ort_lib: Option<PathBuf>,
-    /// Stage options from a TOML file ([extract], [match], [map] tables of long flag names).
+    /// Stage options from a TOML file ([extract], [match], [refine], [map] tables of long flag names).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// One stage option, e.g. `extract.max-keypoints=2000` or `map.min-model-size=5` (repeatable).
@@ -79,7 +81,7 @@ pub struct Args {
 }
 
 /// The three stages in order, with the subcommand name each one is.
-const STAGES: [&str; 3] = ["extract", "match", "map"];
+const STAGES: [&str; 4] = ["extract", "match", "refine", "map"];
 
 /// Parses `argv` as the arguments of a subcommand whose clap `Args` type is `T`.
 fn parse_stage<T: clap::Args>(stage: &'static str, argv: &[String]) -> anyhow::Result<T> {
@@ -163,7 +165,7 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
         for (section, value) in &table {
             let Some(flags) = stages.get_mut(section.as_str()) else {
                 bail!(
-                    "{}: unknown section [{section}] (expected [extract], [match] or [map])",
+                    "{}: unknown section [{section}] (expected [extract], [match], [refine] or [map])",
                     path.display()
                 );
             };
@@ -216,7 +218,7 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
         };
         let Some(flags) = stages.get_mut(stage) else {
             return Err(UsageError(format!(
-                "--set {item}: unknown stage '{stage}' (extract, match or map)"
+                "--set {item}: unknown stage '{stage}' (extract, match, refine or map)"
             ))
             .into());
         };
@@ -287,6 +289,14 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             flags["match"].argv(&["--database".into(), db.clone()]),
         ),
         (
+            "refine",
+            flags["refine"].argv(&[
+                args.input.display().to_string(),
+                "--database".into(),
+                db.clone(),
+            ]),
+        ),
+        (
             "map",
             flags["map"].argv(&["--database".into(), db, "--out".into(), out]),
         ),
@@ -296,7 +306,12 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     // Parse every stage's arguments before running anything, so a typo fails at once.
     let extract_args: extract::Args = parse_stage("extract", &argv["extract"])?;
     let match_args: matching::Args = parse_stage("match", &argv["match"])?;
+    let mut refine_args: refine::Args = parse_stage("refine", &argv["refine"])?;
     let mut map_args: map::Args = parse_stage("map", &argv["map"])?;
+    // Refinement decodes the input again: with extraction's decode options and mask it sees
+    // exactly the frames the keypoints came from.
+    refine_args.decode = Some(extract::decode_options(&extract_args)?);
+    refine_args.mask = extract_args.mask.clone();
     if map_args.image_path.is_none() {
         // Point colours from a second decode of the input: extraction keeps no frames on disk,
         // and decoding again (streamed, only up to the last registered frame) costs far less
@@ -343,6 +358,10 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let mut match_args = Some(match_args);
     run_stage("match", &mut || {
         matching::run(match_args.take().expect("runs once"), global)
+    })?;
+    let mut refine_args = Some(refine_args);
+    run_stage("refine", &mut || {
+        refine::run(refine_args.take().expect("runs once"), global)
     })?;
     let mut map_args = Some(map_args);
     let mapped = run_stage("map", &mut || {

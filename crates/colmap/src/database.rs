@@ -535,6 +535,20 @@ impl Database {
         Ok(out)
     }
 
+    /// The pairs with at least one verified inlier match, as (smaller id, larger id), by pair id
+    /// (no blob is read).
+    pub fn verified_pairs(&self) -> Result<Vec<(u32, u32)>> {
+        let mut st = self.sql(self.conn.prepare_cached(
+            "SELECT pair_id FROM two_view_geometries WHERE rows > 0 ORDER BY pair_id",
+        ))?;
+        let rows = self.sql(st.query_map([], |r| r.get::<_, i64>(0)))?;
+        let mut out = Vec::new();
+        for r in rows {
+            out.push(image_ids_from_pair_id(self.sql(r)?));
+        }
+        Ok(out)
+    }
+
     fn tvg_columns(&self) -> &'static str {
         if self.schema.has_two_view_cameras {
             "pair_id, rows, cols, data, config, F, E, H, qvec, tvec, camera1, camera2"

@@ -29,6 +29,9 @@ pub enum MatchError {
         /// The cause.
         source: std::io::Error,
     },
+    /// The frame source of keypoint refinement failed (decoding, reading an image).
+    #[error("frames: {0}")]
+    Frames(#[source] Box<dyn std::error::Error + Send + Sync>),
     /// Inconsistent input (e.g. a match index beyond the keypoints, a missing camera).
     #[error("{0}")]
     Invalid(String),

@@ -8,7 +8,7 @@
 //! * [`guided`]: epipolar-guided re-matching.
 //! * [`pipeline`]: the whole `endosfm match` run on a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
-//! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
+//! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 
 pub mod error;
 pub mod guided;
@@ -17,6 +17,7 @@ pub mod metrics;
 mod mnn_int8;
 pub mod pairs;
 pub mod pipeline;
+pub mod refine;
 pub mod verify;
 
 pub use error::MatchError;
@@ -27,4 +28,5 @@ pub use metrics::{evaluate_matches, MatchMetrics, MetricsReport};
 pub use pipeline::{
     match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
+pub use refine::{refine_keypoints, RefineOptions, RefineSummary};
 pub use verify::{verify_pair, Verification, VerifyOptions};

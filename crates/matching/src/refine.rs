@@ -1,0 +1,1212 @@
+//! Sub-pixel refinement of matched keypoints by patch alignment, between verification and mapping.
+//!
+//! Why: a learned detector localises a keypoint on its own pixel grid, so the error depends on the
+//! scale at which the surface is seen. In forward motion along the colon that error changes sign
+//! with the zoom between two frames and integrates into scale drift (docs/BENCHMARKS.md, "The hard
+//! scene"). Aligning image patches under an affine warp is not biased by the zoom.
+//!
+//! How, per verified pair (earlier frame a, later frame b) and inlier match: the patch around a's
+//! keypoint is aligned in b (inverse-compositional Lucas-Kanade with an affine warp and a gain and
+//! offset per patch, for the light that moves with the scope), starting at b's keypoint with the
+//! affine of the neighbouring matches. An alignment that converges is one linear constraint on the
+//! two keypoints' displacements, `δ_b - A δ_a = b* - b` (A the aligned affine, b* where a's keypoint
+//! lands). All constraints of all images are solved together by least squares with a small pull
+//! towards zero displacement (a track may move as a whole: its gauge), by preconditioned conjugate
+//! gradients; constraints that disagree with the solution are dropped once and the system is solved
+//! again. Each keypoint then moves once, so every pair and the mapper see one refined position, as
+//! COLMAP's database model (one position per keypoint) requires. The idea is the keypoint adjustment
+//! of pixel-perfect SfM (Lindenberger et al., ICCV 2021), here on image intensities.
+//!
+//! Frames are streamed in decode order and kept only until their last pair has been aligned (or
+//! for at most [`RefineOptions::max_frame_gap`] further frames), so memory does not grow with the
+//! video; pairs further apart keep their keypoints' constraints from other pairs only.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use endosfm_colmap::{Database, Keypoints};
+use image::GrayImage;
+use nalgebra::{Matrix6, Vector6};
+use rayon::prelude::*;
+
+use crate::MatchError;
+
+/// An error of the frame source, passed through unchanged.
+pub type FrameError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Settings of [`refine_keypoints`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineOptions {
+    /// Half-size of the aligned patch in pixels (the patch has 2r+1 pixels a side).
+    pub patch_radius: usize,
+    /// Gauss-Newton iterations per alignment.
+    pub max_iterations: usize,
+    /// Alignments that move b's keypoint further, and keypoints whose solved displacement is
+    /// larger, are left out (pixels).
+    pub max_shift: f32,
+    /// Minimum normalised cross-correlation of the aligned patches.
+    pub min_ncc: f32,
+    /// A frame is kept for pairs with at most this many later frames of the stream.
+    pub max_frame_gap: usize,
+    /// Weight of the pull of each keypoint towards zero displacement, relative to one constraint.
+    pub regularization: f64,
+    /// Constraints whose residual after the first solve exceeds this (pixels) are dropped.
+    pub max_constraint_residual: f32,
+    /// Patches with a pixel at or above this gray level (specular highlights, which move with the
+    /// light rather than the surface) are not aligned.
+    pub saturation: u8,
+    /// Minimum texture: the smaller eigenvalue of the patch's mean gradient structure tensor
+    /// (gray levels² per pixel²).
+    pub min_texture: f32,
+    /// Estimate the patch's affine too (6 parameters) rather than only its position under the
+    /// affine of the neighbouring matches. Needs strong texture: on weakly textured mucosa the
+    /// affine is poorly constrained by one patch and most alignments wander off.
+    pub estimate_affine: bool,
+    /// Remove from each verified pair the inlier matches that could not be confirmed by patch
+    /// alignment (misaligned, textureless, specular, inconsistent): their keypoints keep the
+    /// detector's bias and errors of a pixel or more. A pair keeps all its inliers when fewer
+    /// than [`Self::min_confirmed_matches`] would remain, so weakly textured stretches still
+    /// register.
+    pub drop_unconfirmed: bool,
+    /// See [`Self::drop_unconfirmed`].
+    pub min_confirmed_matches: usize,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions {
+            patch_radius: 6,
+            max_iterations: 40,
+            max_shift: 2.0,
+            min_ncc: 0.8,
+            max_frame_gap: 64,
+            regularization: 0.01,
+            max_constraint_residual: 0.5,
+            saturation: 250,
+            min_texture: 2.0,
+            estimate_affine: false,
+            drop_unconfirmed: true,
+            min_confirmed_matches: 1,
+        }
+    }
+}
+
+impl RefineOptions {
+    /// Checks the settings, naming the first bad one.
+    pub fn validate(&self) -> Result<(), MatchError> {
+        let bad = |what: &str| Err(MatchError::Invalid(format!("refine options: {what}")));
+        if !(1..=32).contains(&self.patch_radius) {
+            return bad("patch radius must be 1..=32 pixels");
+        }
+        if self.max_iterations == 0 {
+            return bad("max iterations must be at least 1");
+        }
+        if !(self.max_shift > 0.0 && self.max_shift.is_finite()) {
+            return bad("max shift must be a positive number of pixels");
+        }
+        if !(-1.0..=1.0).contains(&self.min_ncc) {
+            return bad("min NCC must be in -1..=1");
+        }
+        if !(self.regularization > 0.0 && self.regularization.is_finite()) {
+            return bad("regularization must be positive");
+        }
+        if !(self.max_constraint_residual > 0.0) {
+            return bad("max constraint residual must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// What a refinement run did.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct RefineSummary {
+    /// Images of the database, and of them those whose frame was delivered.
+    pub images: usize,
+    pub images_decoded: usize,
+    /// Verified pairs, those aligned, and those whose earlier frame had left the window.
+    pub pairs: usize,
+    pub pairs_aligned: usize,
+    pub pairs_out_of_window: usize,
+    /// Inlier matches of the aligned pairs, and alignments that converged and passed the checks.
+    pub matches: u64,
+    pub alignments: u64,
+    /// Why the other matches were not aligned, by reason.
+    pub rejections: std::collections::BTreeMap<Rejection, u64>,
+    /// Pairs whose unconfirmed inliers were removed, and how many were removed.
+    pub pairs_filtered: usize,
+    pub matches_dropped: u64,
+    /// Constraints in the final solve.
+    pub constraints_used: u64,
+    /// Keypoints that moved, and keypoints whose displacement exceeded the maximum (not moved).
+    pub keypoints_moved: u64,
+    pub keypoints_rejected: u64,
+    /// Displacement of the moved keypoints, median and 95th percentile (pixels).
+    pub shift_median_px: f64,
+    pub shift_p95_px: f64,
+    /// RMS of the constraints' residuals before (keypoints as detected) and after refinement.
+    pub residual_rms_before_px: f64,
+    pub residual_rms_after_px: f64,
+    /// Conjugate-gradient iterations of the two solves.
+    pub solver_iterations: usize,
+    pub align_s: f64,
+    pub solve_s: f64,
+}
+
+/// A patch of `a` found in `b`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Alignment {
+    /// Where a's point lands in b (COLMAP pixel coordinates).
+    pub position: [f32; 2],
+    /// The local affine d(position in b) / d(position in a), row-major.
+    pub affine: [f32; 4],
+    /// Normalised cross-correlation of the aligned patches.
+    pub ncc: f32,
+}
+
+/// Bilinear sample at COLMAP coordinates (the centre of pixel (0, 0) is (0.5, 0.5)); None outside.
+#[inline]
+fn sample(img: &GrayImage, x: f32, y: f32) -> Option<f32> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let fx = x - 0.5;
+    let fy = y - 0.5;
+    if !(fx >= 0.0 && fy >= 0.0) {
+        return None;
+    }
+    let (x0, y0) = (fx as usize, fy as usize);
+    if x0 + 1 >= w || y0 + 1 >= h {
+        return None;
+    }
+    let (ax, ay) = (fx - x0 as f32, fy - y0 as f32);
+    let raw = img.as_raw();
+    let i = y0 * w + x0;
+    let (p00, p01) = (raw[i] as f32, raw[i + 1] as f32);
+    let (p10, p11) = (raw[i + w] as f32, raw[i + w + 1] as f32);
+    let top = p00 + ax * (p01 - p00);
+    let bottom = p10 + ax * (p11 - p10);
+    Some(top + ay * (bottom - top))
+}
+
+/// Whether the pixel under COLMAP coordinates (x, y) is valid in `mask` (non-zero).
+#[inline]
+fn valid(mask: Option<&GrayImage>, x: f32, y: f32) -> bool {
+    let Some(m) = mask else { return true };
+    if !(x >= 0.0 && y >= 0.0) {
+        return false;
+    }
+    let (px, py) = (x as u32, y as u32);
+    px < m.width() && py < m.height() && m.get_pixel(px, py)[0] > 0
+}
+
+/// Why a patch was not aligned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rejection {
+    /// The patch (or its warp) leaves an image.
+    Outside,
+    /// It touches the invalid region of the mask.
+    Masked,
+    /// It has saturated (specular) pixels.
+    Saturated,
+    /// Too little texture to align.
+    Flat,
+    /// The alignment did not converge (or degenerated).
+    Diverged,
+    /// It converged further from b's keypoint than the maximum shift.
+    Shift,
+    /// The aligned patches correlate less than the minimum NCC.
+    Ncc,
+}
+
+/// Aligns the patch of `a` around `pa` in `b`, starting at `pb` with the affine `affine`
+/// (row-major, d b / d a). Fails when the patch leaves an image or the mask, is saturated or
+/// textureless, or the alignment does not converge or fails the checks of `opts`.
+pub fn align_patch(
+    a: &GrayImage,
+    b: &GrayImage,
+    mask: Option<&GrayImage>,
+    pa: [f32; 2],
+    pb: [f32; 2],
+    affine: [f32; 4],
+    opts: &RefineOptions,
+) -> Result<Alignment, Rejection> {
+    let r = opts.patch_radius as i32;
+    let side = (2 * r + 1) as usize;
+    let n = side * side;
+    // Template, its gradient and the steepest-descent images at the identity warp.
+    let mut tmpl = Vec::with_capacity(n);
+    let mut sd = Vec::with_capacity(n);
+    let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
+    let sat = opts.saturation as f32;
+    for v in -r..=r {
+        for u in -r..=r {
+            let (x, y) = (pa[0] + u as f32, pa[1] + v as f32);
+            if !valid(mask, x, y) {
+                return Err(Rejection::Masked);
+            }
+            let t = sample(a, x, y).ok_or(Rejection::Outside)?;
+            if t >= sat {
+                return Err(Rejection::Saturated);
+            }
+            let gx = (sample(a, x + 0.5, y).ok_or(Rejection::Outside)?
+                - sample(a, x - 0.5, y).ok_or(Rejection::Outside)?) as f64;
+            let gy = (sample(a, x, y + 0.5).ok_or(Rejection::Outside)?
+                - sample(a, x, y - 0.5).ok_or(Rejection::Outside)?) as f64;
+            gxx += gx * gx;
+            gxy += gx * gy;
+            gyy += gy * gy;
+            let (uf, vf) = (u as f64, v as f64);
+            // Warp parameters: translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
+            let s = Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf);
+            tmpl.push(t);
+            sd.push(s);
+        }
+    }
+    let nf = n as f64;
+    let (gxx, gxy, gyy) = (gxx / nf, gxy / nf, gyy / nf);
+    let min_eig = 0.5 * (gxx + gyy) - (0.25 * (gxx - gyy).powi(2) + gxy * gxy).sqrt();
+    if min_eig < opts.min_texture as f64 {
+        return Err(Rejection::Flat);
+    }
+    // The gain and offset fitted per iteration remove the residual's components along the
+    // constant image and the template; the steepest-descent images are projected off that
+    // subspace too ("project out", Baker & Matthews 2004), else the steps fall short along the
+    // affine parameters, which correlate with the template, and convergence is slow.
+    let t_mean0 = tmpl.iter().map(|&t| t as f64).sum::<f64>() / nf;
+    let t_norm = tmpl
+        .iter()
+        .map(|&t| (t as f64 - t_mean0).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    if t_norm <= 0.0 {
+        return Err(Rejection::Flat);
+    }
+    let mut sd_mean = Vector6::<f64>::zeros();
+    let mut sd_t = Vector6::<f64>::zeros();
+    for (s, &t) in sd.iter().zip(&tmpl) {
+        sd_mean += s;
+        sd_t += s * ((t as f64 - t_mean0) / t_norm);
+    }
+    sd_mean /= nf;
+    let mut hess = Matrix6::<f64>::zeros();
+    for (s, &t) in sd.iter_mut().zip(&tmpl) {
+        *s -= sd_mean + sd_t * ((t as f64 - t_mean0) / t_norm);
+        hess += *s * s.transpose();
+    }
+    // Only the translation block when the affine is held at its start value.
+    let solve: Box<dyn Fn(&Vector6<f64>) -> Vector6<f64>> = if opts.estimate_affine {
+        let chol = hess.cholesky().ok_or(Rejection::Flat)?;
+        Box::new(move |rhs| chol.solve(rhs))
+    } else {
+        let h2 = hess.fixed_view::<2, 2>(0, 0).into_owned();
+        let chol = h2.cholesky().ok_or(Rejection::Flat)?;
+        Box::new(move |rhs| {
+            let t = chol.solve(&nalgebra::Vector2::new(rhs[0], rhs[1]));
+            Vector6::new(t[0], t[1], 0.0, 0.0, 0.0, 0.0)
+        })
+    };
+    let t_mean = t_mean0;
+
+    // Warp: position in b = c + M u, for u the offset from pa in a.
+    let mut c = [pb[0] as f64, pb[1] as f64];
+    let mut m = affine.map(|v| v as f64);
+    let mut warped = vec![0f32; n];
+    let mut converged = false;
+    for iter in 0..=opts.max_iterations {
+        // Sample the warped patch of b.
+        let mut k = 0;
+        for v in -r..=r {
+            for u in -r..=r {
+                let (uf, vf) = (u as f64, v as f64);
+                let x = c[0] + m[0] * uf + m[1] * vf;
+                let y = c[1] + m[2] * uf + m[3] * vf;
+                warped[k] = sample(b, x as f32, y as f32).ok_or(Rejection::Outside)?;
+                k += 1;
+            }
+        }
+        if converged || iter == opts.max_iterations {
+            break;
+        }
+        // Gain and offset that best map the warped patch onto the template.
+        let w_mean = warped.iter().map(|&w| w as f64).sum::<f64>() / nf;
+        let (mut cov, mut var) = (0f64, 0f64);
+        for (&w, &t) in warped.iter().zip(&tmpl) {
+            let dw = w as f64 - w_mean;
+            cov += dw * (t as f64 - t_mean);
+            var += dw * dw;
+        }
+        if var <= 1e-9 {
+            return Err(Rejection::Flat);
+        }
+        let gain = cov / var;
+        if gain <= 0.0 {
+            return Err(Rejection::Diverged);
+        }
+        let mut rhs = Vector6::<f64>::zeros();
+        for ((&w, &t), s) in warped.iter().zip(&tmpl).zip(&sd) {
+            let e = gain * (w as f64 - w_mean) + t_mean - t as f64;
+            rhs += s * e;
+        }
+        let dp = solve(&rhs);
+        // Compose with the inverse of the increment: M' = M (I + dA)^-1, c' = c - M' dt.
+        let (a00, a01, a10, a11) = (1.0 + dp[2], dp[3], dp[4], 1.0 + dp[5]);
+        let det = a00 * a11 - a01 * a10;
+        if det.abs() < 1e-6 {
+            return Err(Rejection::Diverged);
+        }
+        let inv = [a11 / det, -a01 / det, -a10 / det, a00 / det];
+        let m_new = [
+            m[0] * inv[0] + m[1] * inv[2],
+            m[0] * inv[1] + m[1] * inv[3],
+            m[2] * inv[0] + m[3] * inv[2],
+            m[2] * inv[1] + m[3] * inv[3],
+        ];
+        let step = [
+            m_new[0] * dp[0] + m_new[1] * dp[1],
+            m_new[2] * dp[0] + m_new[3] * dp[1],
+        ];
+        c = [c[0] - step[0], c[1] - step[1]];
+        m = m_new;
+        let det_m = m[0] * m[3] - m[1] * m[2];
+        if !(0.1..=10.0).contains(&det_m) {
+            return Err(Rejection::Diverged);
+        }
+        let affine_step = dp[2]
+            .abs()
+            .max(dp[3].abs())
+            .max(dp[4].abs())
+            .max(dp[5].abs());
+        converged = step[0].hypot(step[1]) < 0.01 && affine_step < 1e-3;
+    }
+    if !converged {
+        return Err(Rejection::Diverged);
+    }
+    let position = [c[0] as f32, c[1] as f32];
+    if (position[0] - pb[0]).hypot(position[1] - pb[1]) > opts.max_shift {
+        return Err(Rejection::Shift);
+    }
+    // The aligned patch must lie in the valid region and be unsaturated, like the template.
+    for (u, v) in [(-r, -r), (r, -r), (-r, r), (r, r), (0, 0)] {
+        let (uf, vf) = (u as f64, v as f64);
+        let x = c[0] + m[0] * uf + m[1] * vf;
+        let y = c[1] + m[2] * uf + m[3] * vf;
+        if !valid(mask, x as f32, y as f32) {
+            return Err(Rejection::Masked);
+        }
+    }
+    if warped.iter().any(|&w| w >= sat) {
+        return Err(Rejection::Saturated);
+    }
+    let ncc = ncc(&tmpl, &warped);
+    if ncc < opts.min_ncc {
+        return Err(Rejection::Ncc);
+    }
+    Ok(Alignment {
+        position,
+        affine: m.map(|v| v as f32),
+        ncc,
+    })
+}
+
+/// Normalised cross-correlation of two equally long patches (0 for a flat one).
+fn ncc(p: &[f32], q: &[f32]) -> f32 {
+    let n = p.len() as f64;
+    let mp = p.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let mq = q.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let (mut pq, mut pp, mut qq) = (0f64, 0f64, 0f64);
+    for (&a, &b) in p.iter().zip(q) {
+        let (da, db) = (a as f64 - mp, b as f64 - mq);
+        pq += da * db;
+        pp += da * da;
+        qq += db * db;
+    }
+    if pp <= 0.0 || qq <= 0.0 {
+        0.0
+    } else {
+        (pq / (pp * qq).sqrt()) as f32
+    }
+}
+
+/// The affine d b / d a at each match, fitted (with a translation) to the matches within `radius`
+/// pixels of it in a; the identity where fewer than six neighbours or a degenerate spread allow no
+/// fit.
+pub fn local_affines(pa: &[[f32; 2]], pb: &[[f32; 2]], radius: f32) -> Vec<[f32; 4]> {
+    const IDENTITY: [f32; 4] = [1.0, 0.0, 0.0, 1.0];
+    if pa.is_empty() {
+        return Vec::new();
+    }
+    let cell = radius.max(1.0);
+    let key = |p: [f32; 2]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
+    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    for (i, &p) in pa.iter().enumerate() {
+        grid.entry(key(p)).or_default().push(i);
+    }
+    let r2 = radius * radius;
+    // Least-squares affine (with translation, relative to p) of the neighbours `nb`; None when
+    // they are too few or too thinly spread.
+    let fit = |p: [f32; 2], nb: &[usize]| -> Option<nalgebra::Matrix3x2<f64>> {
+        if nb.len() < 6 {
+            return None;
+        }
+        let mut ata = nalgebra::Matrix3::<f64>::zeros();
+        let mut atb = nalgebra::Matrix3x2::<f64>::zeros();
+        for &j in nb {
+            let row =
+                nalgebra::Vector3::new((pa[j][0] - p[0]) as f64, (pa[j][1] - p[1]) as f64, 1.0);
+            ata += row * row.transpose();
+            atb += row * nalgebra::RowVector2::new(pb[j][0] as f64, pb[j][1] as f64);
+        }
+        // A spread too thin in some direction (matches on a line) gives no affine.
+        let spread = ata.fixed_view::<2, 2>(0, 0).into_owned() / nb.len() as f64;
+        if spread.symmetric_eigenvalues().min() < (0.1 * radius as f64).powi(2) {
+            return None;
+        }
+        Some(ata.cholesky()?.solve(&atb))
+    };
+    pa.iter()
+        .map(|&p| {
+            let (gx, gy) = key(p);
+            let mut nb = Vec::new();
+            for cx in gx - 1..=gx + 1 {
+                for cy in gy - 1..=gy + 1 {
+                    for &j in grid.get(&(cx, cy)).map_or(&[][..], |v| v.as_slice()) {
+                        let (dx, dy) = (pa[j][0] - p[0], pa[j][1] - p[1]);
+                        if dx * dx + dy * dy <= r2 {
+                            nb.push(j);
+                        }
+                    }
+                }
+            }
+            let Some(mut x) = fit(p, &nb) else {
+                return IDENTITY;
+            };
+            // Wrong matches among the neighbours (verification only bounds their epipolar error)
+            // pull a least-squares fit far off: drop the neighbours it does not explain and fit
+            // again, twice.
+            for _ in 0..2 {
+                let res: Vec<f64> = nb
+                    .iter()
+                    .map(|&j| {
+                        let (dx, dy) = ((pa[j][0] - p[0]) as f64, (pa[j][1] - p[1]) as f64);
+                        let bx = x[(0, 0)] * dx + x[(1, 0)] * dy + x[(2, 0)];
+                        let by = x[(0, 1)] * dx + x[(1, 1)] * dy + x[(2, 1)];
+                        (bx - pb[j][0] as f64).hypot(by - pb[j][1] as f64)
+                    })
+                    .collect();
+                let mut sorted = res.clone();
+                sorted.sort_by(f64::total_cmp);
+                let cut = (3.0 * sorted[sorted.len() / 2]).max(1.5);
+                let kept: Vec<usize> = nb
+                    .iter()
+                    .zip(&res)
+                    .filter(|(_, &r)| r <= cut)
+                    .map(|(&j, _)| j)
+                    .collect();
+                if kept.len() == nb.len() {
+                    break;
+                }
+                nb = kept;
+                match fit(p, &nb) {
+                    Some(refit) => x = refit,
+                    None => return IDENTITY,
+                }
+            }
+            let a = [x[(0, 0)], x[(1, 0)], x[(0, 1)], x[(1, 1)]];
+            let det = a[0] * a[3] - a[1] * a[2];
+            if !(0.1..=10.0).contains(&det) {
+                return IDENTITY;
+            }
+            a.map(|v| v as f32)
+        })
+        .collect()
+}
+
+/// One constraint between two keypoints (indices into the solve's unknowns):
+/// `x[b] - A x[a] = r`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Constraint {
+    pub a: u32,
+    pub b: u32,
+    pub affine: [f32; 4],
+    pub r: [f32; 2],
+    /// The match it came from (running index over all aligned pairs' inliers).
+    pub edge: u32,
+}
+
+#[inline]
+fn apply(a: &[f32; 4], x: [f64; 2]) -> [f64; 2] {
+    [
+        a[0] as f64 * x[0] + a[1] as f64 * x[1],
+        a[2] as f64 * x[0] + a[3] as f64 * x[1],
+    ]
+}
+
+#[inline]
+fn apply_t(a: &[f32; 4], x: [f64; 2]) -> [f64; 2] {
+    [
+        a[0] as f64 * x[0] + a[2] as f64 * x[1],
+        a[1] as f64 * x[0] + a[3] as f64 * x[1],
+    ]
+}
+
+/// Residual of one constraint at `x`.
+fn residual(c: &Constraint, x: &[[f64; 2]]) -> [f64; 2] {
+    let ax = apply(&c.affine, x[c.a as usize]);
+    let xb = x[c.b as usize];
+    [xb[0] - ax[0] - c.r[0] as f64, xb[1] - ax[1] - c.r[1] as f64]
+}
+
+/// Least-squares displacements for `num` unknowns under `constraints` plus `lambda |x|²`, by
+/// conjugate gradients with a 2x2 block-Jacobi preconditioner, from `x` (warm start). Returns the
+/// iterations used.
+pub fn solve_displacements(
+    constraints: &[Constraint],
+    lambda: f64,
+    x: &mut [[f64; 2]],
+    max_iterations: usize,
+) -> usize {
+    let num = x.len();
+    // Preconditioner: the inverse diagonal blocks of the normal matrix.
+    let mut diag = vec![[lambda, 0.0, 0.0, lambda]; num];
+    let mut rhs = vec![[0f64; 2]; num];
+    for c in constraints {
+        let a = c.affine.map(|v| v as f64);
+        let d = &mut diag[c.a as usize];
+        d[0] += a[0] * a[0] + a[2] * a[2];
+        d[1] += a[0] * a[1] + a[2] * a[3];
+        d[2] += a[0] * a[1] + a[2] * a[3];
+        d[3] += a[1] * a[1] + a[3] * a[3];
+        let d = &mut diag[c.b as usize];
+        d[0] += 1.0;
+        d[3] += 1.0;
+        let r = [c.r[0] as f64, c.r[1] as f64];
+        let rb = &mut rhs[c.b as usize];
+        rb[0] += r[0];
+        rb[1] += r[1];
+        let at = apply_t(&c.affine, r);
+        let ra = &mut rhs[c.a as usize];
+        ra[0] -= at[0];
+        ra[1] -= at[1];
+    }
+    let inv: Vec<[f64; 4]> = diag
+        .iter()
+        .map(|d| {
+            let det = d[0] * d[3] - d[1] * d[2];
+            [d[3] / det, -d[1] / det, -d[2] / det, d[0] / det]
+        })
+        .collect();
+    let normal = |v: &[[f64; 2]], out: &mut [[f64; 2]]| {
+        for (o, vi) in out.iter_mut().zip(v) {
+            *o = [lambda * vi[0], lambda * vi[1]];
+        }
+        for c in constraints {
+            let ax = apply(&c.affine, v[c.a as usize]);
+            let vb = v[c.b as usize];
+            let e = [vb[0] - ax[0], vb[1] - ax[1]];
+            let ob = &mut out[c.b as usize];
+            ob[0] += e[0];
+            ob[1] += e[1];
+            let at = apply_t(&c.affine, e);
+            let oa = &mut out[c.a as usize];
+            oa[0] -= at[0];
+            oa[1] -= at[1];
+        }
+    };
+    let precondition = |r: &[[f64; 2]], z: &mut [[f64; 2]]| {
+        for ((zi, ri), m) in z.iter_mut().zip(r).zip(&inv) {
+            *zi = [m[0] * ri[0] + m[1] * ri[1], m[2] * ri[0] + m[3] * ri[1]];
+        }
+    };
+    let dot = |p: &[[f64; 2]], q: &[[f64; 2]]| -> f64 {
+        p.iter()
+            .zip(q)
+            .map(|(a, b)| a[0] * b[0] + a[1] * b[1])
+            .sum()
+    };
+    let mut ax = vec![[0f64; 2]; num];
+    normal(x, &mut ax);
+    let mut res: Vec<[f64; 2]> = rhs
+        .iter()
+        .zip(&ax)
+        .map(|(b, a)| [b[0] - a[0], b[1] - a[1]])
+        .collect();
+    let rhs_norm = dot(&rhs, &rhs).sqrt();
+    if rhs_norm == 0.0 {
+        x.iter_mut().for_each(|v| *v = [0.0, 0.0]);
+        return 0;
+    }
+    let mut z = vec![[0f64; 2]; num];
+    precondition(&res, &mut z);
+    let mut p = z.clone();
+    let mut rz = dot(&res, &z);
+    let mut ap = ax;
+    for it in 0..max_iterations {
+        if dot(&res, &res).sqrt() <= 1e-10 * rhs_norm {
+            return it;
+        }
+        normal(&p, &mut ap);
+        let pap = dot(&p, &ap);
+        if pap <= 0.0 {
+            return it;
+        }
+        let alpha = rz / pap;
+        for ((xi, pi), (ri, api)) in x.iter_mut().zip(&p).zip(res.iter_mut().zip(&ap)) {
+            xi[0] += alpha * pi[0];
+            xi[1] += alpha * pi[1];
+            ri[0] -= alpha * api[0];
+            ri[1] -= alpha * api[1];
+        }
+        precondition(&res, &mut z);
+        let rz_new = dot(&res, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for (pi, zi) in p.iter_mut().zip(&z) {
+            pi[0] = zi[0] + beta * pi[0];
+            pi[1] = zi[1] + beta * pi[1];
+        }
+    }
+    max_iterations
+}
+
+/// A pair whose inliers were aligned: their edges are `first_edge..first_edge + len`.
+struct AlignedPair {
+    earlier: u32,
+    later: u32,
+    first_edge: u32,
+    len: u32,
+}
+
+/// A frame waiting for its later partners.
+struct Cached {
+    image: GrayImage,
+    arrival: usize,
+    pending: usize,
+}
+
+/// Refines the keypoints of every image of `db` that takes part in a verified pair, using the
+/// frames delivered by `frames` as (database image name, gray image) in stream order; frames the
+/// database does not name are skipped. `mask` (non-zero = valid, the frames' size) excludes the
+/// endoscope's border. The keypoints are rewritten in one transaction; matches and two-view
+/// geometries are unchanged (the refined positions move by fractions of a pixel).
+pub fn refine_keypoints<I>(
+    db: &mut Database,
+    frames: I,
+    mask: Option<&GrayImage>,
+    opts: &RefineOptions,
+    progress: Option<&indicatif::ProgressBar>,
+) -> Result<RefineSummary, MatchError>
+where
+    I: IntoIterator<Item = Result<(String, GrayImage), FrameError>>,
+{
+    opts.validate()?;
+    let images = db.images()?;
+    let mut summary = RefineSummary {
+        images: images.len(),
+        ..Default::default()
+    };
+    let by_name: HashMap<&str, u32> = images
+        .iter()
+        .map(|im| (im.name.as_str(), im.image_id))
+        .collect();
+    let pairs = db.verified_pairs()?;
+    summary.pairs = pairs.len();
+    if pairs.is_empty() {
+        return Ok(summary);
+    }
+    let mut partners: HashMap<u32, Vec<u32>> = HashMap::new();
+    for &(i, j) in &pairs {
+        partners.entry(i).or_default().push(j);
+        partners.entry(j).or_default().push(i);
+    }
+    // Keypoints of every paired image, and its first unknown.
+    let mut keypoints: HashMap<u32, Keypoints> = HashMap::new();
+    let mut offsets: HashMap<u32, u32> = HashMap::new();
+    let mut sizes: HashMap<u32, (u32, u32)> = HashMap::new();
+    let mut num = 0usize;
+    for im in &images {
+        if !partners.contains_key(&im.image_id) {
+            continue;
+        }
+        let kp = db.keypoints(im.image_id)?.ok_or_else(|| {
+            MatchError::Invalid(format!(
+                "image '{}' (id {}) is in a verified pair but has no keypoints",
+                im.name, im.image_id
+            ))
+        })?;
+        let cam = db.camera(im.camera_id)?.ok_or_else(|| {
+            MatchError::Invalid(format!(
+                "image '{}' refers to missing camera {}",
+                im.name, im.camera_id
+            ))
+        })?;
+        sizes.insert(
+            im.image_id,
+            (cam.camera.width as u32, cam.camera.height as u32),
+        );
+        offsets.insert(im.image_id, num as u32);
+        num += kp.len();
+        keypoints.insert(im.image_id, kp);
+    }
+    if num > u32::MAX as usize {
+        return Err(MatchError::Invalid(format!(
+            "{num} keypoints in paired images: more than refinement can index"
+        )));
+    }
+    if let Some(m) = mask {
+        if let Some((&id, &(w, h))) = sizes.iter().next() {
+            if (m.width(), m.height()) != (w, h) {
+                return Err(MatchError::Invalid(format!(
+                    "the mask is {}x{} but image {id}'s camera is {w}x{h}",
+                    m.width(),
+                    m.height()
+                )));
+            }
+        }
+    }
+
+    let t_align = Instant::now();
+    let mut constraints: Vec<Constraint> = Vec::new();
+    let mut aligned_pairs: Vec<AlignedPair> = Vec::new();
+    let mut r2_before = 0f64;
+    let mut cache: HashMap<u32, Cached> = HashMap::new();
+    let mut arrived: HashMap<u32, usize> = HashMap::new();
+    for (arrival, item) in frames.into_iter().enumerate() {
+        let (name, image) = item.map_err(MatchError::Frames)?;
+        let Some(&id) = by_name.get(name.as_str()) else {
+            continue;
+        };
+        let Some(mine) = partners.get(&id) else {
+            continue;
+        };
+        if arrived.contains_key(&id) {
+            return Err(MatchError::Invalid(format!(
+                "frame '{name}' was delivered twice"
+            )));
+        }
+        let (w, h) = sizes[&id];
+        if (image.width(), image.height()) != (w, h) {
+            return Err(MatchError::Invalid(format!(
+                "frame '{name}' is {}x{} but its camera in the database is {w}x{h} (decode with \
+                 the crop and size used for extraction)",
+                image.width(),
+                image.height()
+            )));
+        }
+        arrived.insert(id, arrival);
+        summary.images_decoded += 1;
+        if let Some(p) = progress {
+            p.inc(1);
+        }
+        let mut later = 0;
+        for &other in mine {
+            if !arrived.contains_key(&other) {
+                later += 1;
+                continue;
+            }
+            let Some(earlier) = cache.get_mut(&other) else {
+                summary.pairs_out_of_window += 1;
+                continue;
+            };
+            let geometry = db.two_view_geometry(other, id)?.ok_or_else(|| {
+                MatchError::Invalid(format!("pair ({other}, {id}) has no two-view geometry"))
+            })?;
+            let (kpa, kpb) = (&keypoints[&other], &keypoints[&id]);
+            let mut pa = Vec::with_capacity(geometry.inlier_matches.len());
+            let mut pb = Vec::with_capacity(geometry.inlier_matches.len());
+            for &[ia, ib] in &geometry.inlier_matches {
+                if ia as usize >= kpa.len() || ib as usize >= kpb.len() {
+                    return Err(MatchError::Invalid(format!(
+                        "pair ({other}, {id}): match ({ia}, {ib}) beyond the images' {} and {} \
+                         keypoints",
+                        kpa.len(),
+                        kpb.len()
+                    )));
+                }
+                pa.push(kpa.xy(ia as usize));
+                pb.push(kpb.xy(ib as usize));
+            }
+            let (wf, hf) = (w as f32, h as f32);
+            let density_radius = (wf * hf / pa.len().max(1) as f32).sqrt() * 3.0;
+            let radius = density_radius.max(3.0 * opts.patch_radius as f32);
+            let affines = local_affines(&pa, &pb, radius);
+            let a_img = &earlier.image;
+            let aligned: Vec<Result<Alignment, Rejection>> = (0..pa.len())
+                .into_par_iter()
+                .map(|k| align_patch(a_img, &image, mask, pa[k], pb[k], affines[k], opts))
+                .collect();
+            let (oa, ob) = (offsets[&other], offsets[&id]);
+            let first_edge = u32::try_from(summary.matches)
+                .ok()
+                .filter(|e| e.checked_add(pa.len() as u32).is_some())
+                .ok_or_else(|| {
+                    MatchError::Invalid("more than 2^32 inlier matches to refine".into())
+                })?;
+            for (k, (&[ia, ib], (al, &b0))) in geometry
+                .inlier_matches
+                .iter()
+                .zip(aligned.iter().zip(&pb))
+                .enumerate()
+            {
+                let al = match al {
+                    Ok(al) => al,
+                    Err(why) => {
+                        *summary.rejections.entry(*why).or_default() += 1;
+                        continue;
+                    }
+                };
+                let r = [al.position[0] - b0[0], al.position[1] - b0[1]];
+                r2_before += (r[0] * r[0] + r[1] * r[1]) as f64;
+                constraints.push(Constraint {
+                    a: oa + ia,
+                    b: ob + ib,
+                    affine: al.affine,
+                    r,
+                    edge: first_edge + k as u32,
+                });
+            }
+            aligned_pairs.push(AlignedPair {
+                earlier: other,
+                later: id,
+                first_edge,
+                len: pa.len() as u32,
+            });
+            summary.pairs_aligned += 1;
+            summary.matches += pa.len() as u64;
+            summary.alignments += aligned.iter().filter(|a| a.is_ok()).count() as u64;
+            earlier.pending -= 1;
+            if earlier.pending == 0 {
+                cache.remove(&other);
+            }
+        }
+        // Frames waited for longer than the window allows give up their remaining pairs.
+        cache.retain(|_, c| arrival - c.arrival < opts.max_frame_gap);
+        if later > 0 {
+            cache.insert(
+                id,
+                Cached {
+                    image,
+                    arrival,
+                    pending: later,
+                },
+            );
+        }
+    }
+    summary.align_s = t_align.elapsed().as_secs_f64();
+    summary.residual_rms_before_px = if constraints.is_empty() {
+        0.0
+    } else {
+        (r2_before / constraints.len() as f64).sqrt()
+    };
+
+    let t_solve = Instant::now();
+    let mut x = vec![[0f64; 2]; num];
+    summary.solver_iterations = solve_displacements(&constraints, opts.regularization, &mut x, 500);
+    // Drop the constraints the solution disagrees with (misaligned patches, wrong matches) and
+    // solve again from there, with a tightening threshold: one wrong constraint spreads its error
+    // over its neighbours in the first solve, so a single cut at the final threshold would also
+    // drop good constraints near it.
+    let final_r = opts.max_constraint_residual as f64;
+    for threshold in [4.0 * final_r, 2.0 * final_r, final_r] {
+        let max_r2 = threshold * threshold;
+        let before = constraints.len();
+        constraints.retain(|c| {
+            let e = residual(c, &x);
+            e[0] * e[0] + e[1] * e[1] <= max_r2
+        });
+        if constraints.len() < before {
+            summary.solver_iterations +=
+                solve_displacements(&constraints, opts.regularization, &mut x, 500);
+        }
+    }
+    summary.constraints_used = constraints.len() as u64;
+    if !constraints.is_empty() {
+        let r2: f64 = constraints
+            .iter()
+            .map(|c| {
+                let e = residual(c, &x);
+                e[0] * e[0] + e[1] * e[1]
+            })
+            .sum();
+        summary.residual_rms_after_px = (r2 / constraints.len() as f64).sqrt();
+    }
+    // The matches whose constraint survived: photometrically confirmed.
+    let mut confirmed = vec![false; summary.matches as usize];
+    for c in &constraints {
+        confirmed[c.edge as usize] = true;
+    }
+    drop(constraints);
+    summary.solve_s = t_solve.elapsed().as_secs_f64();
+
+    let mut shifts = Vec::new();
+    let max_shift = opts.max_shift as f64;
+    let moved_too_far = |node: usize| x[node][0].hypot(x[node][1]) > max_shift;
+    // The pairs' inliers without the unconfirmed matches, read before the one write transaction.
+    let mut filtered = Vec::new();
+    if opts.drop_unconfirmed {
+        for p in &aligned_pairs {
+            let (oa, ob) = (offsets[&p.earlier] as usize, offsets[&p.later] as usize);
+            let Some(mut g) = db.two_view_geometry(p.earlier, p.later)? else {
+                continue;
+            };
+            if g.inlier_matches.len() != p.len as usize {
+                return Err(MatchError::Invalid(format!(
+                    "pair ({}, {}) changed during refinement",
+                    p.earlier, p.later
+                )));
+            }
+            let keep: Vec<bool> = g
+                .inlier_matches
+                .iter()
+                .enumerate()
+                .map(|(k, &[ia, ib])| {
+                    confirmed[p.first_edge as usize + k]
+                        && !moved_too_far(oa + ia as usize)
+                        && !moved_too_far(ob + ib as usize)
+                })
+                .collect();
+            let kept = keep.iter().filter(|&&k| k).count();
+            if kept < opts.min_confirmed_matches || kept == keep.len() {
+                continue;
+            }
+            let mut k = keep.iter();
+            g.inlier_matches
+                .retain(|_| *k.next().expect("one flag per match"));
+            summary.pairs_filtered += 1;
+            summary.matches_dropped += (keep.len() - kept) as u64;
+            filtered.push((p.earlier, p.later, g));
+        }
+    }
+    drop(confirmed);
+    let mut ids: Vec<u32> = keypoints.keys().copied().collect();
+    ids.sort_unstable();
+    db.write(|w| {
+        for &id in &ids {
+            let kp = &keypoints[&id];
+            let start = offsets[&id] as usize;
+            let cols = kp.cols();
+            let mut data = kp.data().to_vec();
+            let mut changed = false;
+            for (k, d) in x[start..start + kp.len()].iter().enumerate() {
+                let len = d[0].hypot(d[1]);
+                if len == 0.0 {
+                    continue;
+                }
+                if len > max_shift {
+                    summary.keypoints_rejected += 1;
+                    continue;
+                }
+                data[k * cols] += d[0] as f32;
+                data[k * cols + 1] += d[1] as f32;
+                shifts.push(len);
+                changed = true;
+            }
+            if changed {
+                w.write_keypoints(id, &Keypoints::new(cols, data)?)?;
+            }
+        }
+        for (i, j, g) in &filtered {
+            w.write_two_view_geometry(*i, *j, g)?;
+        }
+        Ok(())
+    })?;
+    summary.keypoints_moved = shifts.len() as u64;
+    if !shifts.is_empty() {
+        shifts.sort_by(f64::total_cmp);
+        summary.shift_median_px = shifts[shifts.len() / 2];
+        summary.shift_p95_px = shifts[(shifts.len() * 95 / 100).min(shifts.len() - 1)];
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth random texture: a sum of Gaussian blobs, deterministic in `seed`.
+    fn texture(w: u32, h: u32, seed: u64) -> impl Fn(f64, f64) -> f64 {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let blobs: Vec<(f64, f64, f64, f64)> = (0..(w * h / 40))
+            .map(|_| {
+                (
+                    rng.random_range(-20.0..w as f64 + 20.0),
+                    rng.random_range(-20.0..h as f64 + 20.0),
+                    rng.random_range(1.5..4.0),
+                    rng.random_range(-60.0..60.0),
+                )
+            })
+            .collect();
+        move |x, y| {
+            let mut v = 120.0;
+            for &(bx, by, s, a) in &blobs {
+                let d2 = (x - bx).powi(2) + (y - by).powi(2);
+                if d2 < 16.0 * s * s {
+                    v += a * (-d2 / (2.0 * s * s)).exp();
+                }
+            }
+            v.clamp(1.0, 240.0)
+        }
+    }
+
+    /// Renders `f` at pixel centres, each pixel mapped through `to_tex` (image -> texture coords).
+    fn render(
+        w: u32,
+        h: u32,
+        f: &impl Fn(f64, f64) -> f64,
+        to_tex: impl Fn(f64, f64) -> (f64, f64),
+        gain: f64,
+        offset: f64,
+    ) -> GrayImage {
+        GrayImage::from_fn(w, h, |x, y| {
+            // Average 3x3 sub-samples: a camera integrates over the pixel.
+            let mut s = 0.0;
+            for sy in 0..3 {
+                for sx in 0..3 {
+                    let (u, v) = to_tex(
+                        x as f64 + (sx as f64 + 0.5) / 3.0,
+                        y as f64 + (sy as f64 + 0.5) / 3.0,
+                    );
+                    s += f(u, v);
+                }
+            }
+            image::Luma([(gain * s / 9.0 + offset).round().clamp(0.0, 255.0) as u8])
+        })
+    }
+
+    #[test]
+    fn alignment_recovers_a_zoomed_patch_despite_a_biased_start() {
+        let (w, h) = (160, 160);
+        let tex = texture(w, h, 7);
+        let (cx, cy, zoom) = (80.0, 80.0, 1.25);
+        // b is a zoomed about (cx, cy), brighter (the light comes closer): b(p) = a(c + (p - c) / zoom).
+        let a = render(w, h, &tex, |x, y| (x, y), 1.0, 0.0);
+        let b = render(
+            w,
+            h,
+            &tex,
+            |x, y| (cx + (x - cx) / zoom, cy + (y - cy) / zoom),
+            1.1,
+            5.0,
+        );
+        // The affine estimated from an identity start, and held at the true zoom (the default:
+        // the mapper's pipeline starts from the neighbouring matches' affine).
+        for (estimate_affine, start_affine) in [
+            (true, [1.0, 0.0, 0.0, 1.0]),
+            (false, [1.25, 0.0, 0.0, 1.25]),
+        ] {
+            let opts = RefineOptions {
+                estimate_affine,
+                ..Default::default()
+            };
+            let mut errors = Vec::new();
+            for &(px, py) in &[
+                (60.3f32, 70.7f32),
+                (95.5, 62.25),
+                (70.0, 101.4),
+                (100.2, 98.9),
+            ] {
+                let truth = [
+                    cx as f32 + (px - cx as f32) * zoom as f32,
+                    cy as f32 + (py - cy as f32) * zoom as f32,
+                ];
+                // Start 0.6 px off (like the detector's bias under zoom).
+                let start = [truth[0] - 0.4, truth[1] + 0.45];
+                let al = align_patch(&a, &b, None, [px, py], start, start_affine, &opts)
+                    .expect("a textured patch aligns");
+                let err = (al.position[0] - truth[0]).hypot(al.position[1] - truth[1]);
+                errors.push(err);
+                assert!(
+                    (al.affine[0] - 1.25).abs() < 0.05 && (al.affine[3] - 1.25).abs() < 0.05,
+                    "affine {:?}",
+                    al.affine
+                );
+                assert!(al.ncc > 0.98, "ncc {}", al.ncc);
+            }
+            let worst = errors.iter().cloned().fold(0f32, f32::max);
+            assert!(
+                worst < 0.05,
+                "alignment errors {errors:?} px (estimate_affine {estimate_affine})"
+            );
+        }
+    }
+
+    #[test]
+    fn alignment_refuses_flat_saturated_and_masked_patches() {
+        let flat = GrayImage::from_pixel(64, 64, image::Luma([100]));
+        let opts = RefineOptions::default();
+        let id = [1.0, 0.0, 0.0, 1.0];
+        assert!(align_patch(&flat, &flat, None, [32.0, 32.0], [32.0, 32.0], id, &opts).is_err());
+        let tex = texture(64, 64, 3);
+        let a = render(64, 64, &tex, |x, y| (x, y), 1.0, 0.0);
+        assert!(align_patch(&a, &a, None, [32.0, 32.0], [32.3, 31.8], id, &opts).is_ok());
+        let mut bright = a.clone();
+        bright.put_pixel(33, 30, image::Luma([255]));
+        assert!(align_patch(&bright, &a, None, [32.0, 32.0], [32.0, 32.0], id, &opts).is_err());
+        let mut mask = GrayImage::from_pixel(64, 64, image::Luma([255]));
+        mask.put_pixel(28, 28, image::Luma([0]));
+        assert!(align_patch(&a, &a, Some(&mask), [32.0, 32.0], [32.0, 32.0], id, &opts).is_err());
+        // Near the border the patch leaves the image.
+        assert!(align_patch(&a, &a, None, [4.0, 32.0], [4.0, 32.0], id, &opts).is_err());
+    }
+
+    #[test]
+    fn local_affine_fits_a_zoom_and_falls_back_to_identity() {
+        let pa: Vec<[f32; 2]> = (0..100)
+            .map(|i| [(i % 10) as f32 * 5.0 + 10.0, (i / 10) as f32 * 5.0 + 10.0])
+            .collect();
+        let pb: Vec<[f32; 2]> = pa
+            .iter()
+            .map(|p| {
+                [
+                    1.2 * p[0] - 0.1 * p[1] + 3.0,
+                    0.05 * p[0] + 0.9 * p[1] - 2.0,
+                ]
+            })
+            .collect();
+        let a = local_affines(&pa, &pb, 12.0);
+        for m in &a {
+            for (got, want) in m.iter().zip([1.2, -0.1, 0.05, 0.9]) {
+                assert!((got - want).abs() < 1e-4, "{m:?}");
+            }
+        }
+        let lonely = local_affines(&pa[..3], &pb[..3], 12.0);
+        assert!(lonely.iter().all(|m| *m == [1.0, 0.0, 0.0, 1.0]));
+    }
+
+    #[test]
+    fn solve_finds_consistent_displacements_of_a_track() {
+        // A track over four images with zoom 1.1 between neighbours; the true displacements are
+        // d = (0, 0.3, -0.2, 0.5) along x (and 0.1 * k along y). Constraints between all pairs are
+        // generated from them; the solution must reproduce them up to the track's gauge (a common
+        // motion through the affines), which the regulariser resolves towards small displacements.
+        let zoom = |k: usize| 1.1f32.powi(k as i32);
+        let d = [[0.0, 0.0], [0.3, 0.1], [-0.2, 0.2], [0.5, 0.3]];
+        let mut cons = Vec::new();
+        for i in 0..4 {
+            for j in i + 1..4 {
+                let s = zoom(j) / zoom(i);
+                let affine = [s, 0.0, 0.0, s];
+                let r = [d[j][0] - s * d[i][0], d[j][1] - s * d[i][1]];
+                cons.push(Constraint {
+                    a: i as u32,
+                    b: j as u32,
+                    affine,
+                    r,
+                    edge: cons.len() as u32,
+                });
+            }
+        }
+        let mut x = vec![[0f64; 2]; 4];
+        solve_displacements(&cons, 1e-6, &mut x, 100);
+        for c in &cons {
+            let e = residual(c, &x);
+            assert!(e[0].hypot(e[1]) < 1e-4, "residual {e:?}");
+        }
+        // The gauge: x_k = d_k + zoom(k) * g for one g.
+        let g = [x[0][0] - d[0][0] as f64, x[0][1] - d[0][1] as f64];
+        for k in 0..4 {
+            let z = zoom(k) as f64;
+            assert!((x[k][0] - d[k][0] as f64 - z * g[0]).abs() < 1e-4);
+            assert!((x[k][1] - d[k][1] as f64 - z * g[1]).abs() < 1e-4);
+        }
+    }
+}

@@ -1,0 +1,189 @@
+//! `endosfm refine`: sub-pixel refinement of the matched keypoints by patch alignment over all
+//! verified pairs (endosfm_matching::refine), run between `match` and `map`. The input is decoded
+//! again, streamed; the keypoints are rewritten in the database, nothing else changes.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use endosfm_colmap::Database;
+use endosfm_matching::{refine_keypoints, RefineOptions};
+use endosfm_video::{CropRect, DecodeOptions, EndoscopeMask, FrameSource};
+
+use crate::commands::UsageError;
+use crate::GlobalArgs;
+
+#[derive(Debug, clap::Args)]
+#[command(after_help = "Examples:\n  \
+endosfm refine clip.mp4 --database run1/database.db\n  \
+endosfm refine frames/ --database db.db --mask none --patch-radius 8\n\n\
+Why: a learned detector's keypoints shift with the scale at which the surface is seen, which\n\
+forward motion turns into scale drift; aligning the image patches of every verified match under an\n\
+affine warp removes that bias (docs/BENCHMARKS.md, \"Keypoint refinement\"). The input must be the\n\
+one the database was extracted from, with the same --crop and --max-side; frames are found by\n\
+their database names.")]
+pub struct Args {
+    /// The video file or image folder the database's features were extracted from.
+    pub input: PathBuf,
+    /// The COLMAP database with keypoints and verified two-view geometries.
+    #[arg(long, value_name = "DB")]
+    pub database: PathBuf,
+    /// Valid-region mask: `auto` (detect the endoscope's image circle), `none`, or a PNG
+    /// (non-zero = valid); patches that touch the invalid region are not aligned.
+    #[arg(long, value_name = "auto|none|PNG", default_value = "auto")]
+    pub mask: String,
+    /// Crop every frame first: X,Y,W,H in source pixels (as given to extract).
+    #[arg(long, value_name = "X,Y,W,H")]
+    pub crop: Option<CropRect>,
+    /// Downscale so that the longer side is at most this many pixels (as given to extract).
+    #[arg(long, value_name = "PX")]
+    pub max_side: Option<u32>,
+    /// Half-size of the aligned patches (pixels).
+    #[arg(long, value_name = "R", default_value_t = RefineOptions::default().patch_radius)]
+    pub patch_radius: usize,
+    /// Largest accepted move of a keypoint (pixels).
+    #[arg(long, value_name = "PX", default_value_t = RefineOptions::default().max_shift)]
+    pub max_shift: f32,
+    /// Smallest normalised cross-correlation of an aligned patch.
+    #[arg(long, value_name = "C", default_value_t = RefineOptions::default().min_ncc, allow_hyphen_values = true)]
+    pub min_ncc: f32,
+    /// Pairs further apart than this many frames of the stream are not aligned (memory bound).
+    #[arg(long, value_name = "N", default_value_t = RefineOptions::default().max_frame_gap)]
+    pub max_frame_gap: usize,
+    /// Keep the inlier matches that patch alignment could not confirm (by default they are removed
+    /// from their pair, unless fewer than --min-confirmed-matches would remain).
+    #[arg(long)]
+    pub keep_unconfirmed: bool,
+    /// A pair keeps all its inliers when fewer confirmed ones than this would remain.
+    #[arg(long, value_name = "N", default_value_t = RefineOptions::default().min_confirmed_matches)]
+    pub min_confirmed_matches: usize,
+    /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
+    #[arg(long)]
+    pub off: bool,
+    /// Decode options of the extraction (set by `reconstruct`, which knows them all).
+    #[arg(skip)]
+    pub decode: Option<DecodeOptions>,
+}
+
+fn options(args: &Args) -> anyhow::Result<RefineOptions> {
+    let opts = RefineOptions {
+        patch_radius: args.patch_radius,
+        max_shift: args.max_shift,
+        min_ncc: args.min_ncc,
+        max_frame_gap: args.max_frame_gap.max(1),
+        drop_unconfirmed: !args.keep_unconfirmed,
+        min_confirmed_matches: args.min_confirmed_matches,
+        ..Default::default()
+    };
+    opts.validate()
+        .map_err(|e| UsageError(e.to_string().replace("refine options: ", "")))?;
+    Ok(opts)
+}
+
+fn load_mask(
+    args: &Args,
+    decode: &DecodeOptions,
+) -> anyhow::Result<Option<endosfm_video::image::GrayImage>> {
+    let input = &args.input;
+    Ok(match args.mask.as_str() {
+        "none" => None,
+        "auto" => {
+            let m = EndoscopeMask::detect_in_source(
+                input,
+                decode,
+                &endosfm_video::mask::MaskOptions::default(),
+                32,
+            )
+            .with_context(|| format!("detecting the endoscope mask of {}", input.display()))?;
+            Some(m.mask)
+        }
+        file => {
+            let geometry = *FrameSource::open(input, decode)
+                .with_context(|| format!("opening {}", input.display()))?
+                .geometry();
+            Some(
+                EndoscopeMask::from_png(Path::new(file), &geometry)
+                    .with_context(|| format!("reading the mask {file}"))?
+                    .mask,
+            )
+        }
+    })
+}
+
+pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
+    let opts = options(&args)?;
+    if args.off {
+        tracing::info!("refine: off, keypoints left as detected");
+        return Ok(());
+    }
+    if !args.input.exists() {
+        anyhow::bail!(
+            "{}: no such video file or frame folder",
+            args.input.display()
+        );
+    }
+    let decode = args.decode.clone().unwrap_or_else(|| DecodeOptions {
+        crop: args.crop,
+        max_side: args.max_side,
+        ..Default::default()
+    });
+    let mut db = Database::open(&args.database)
+        .with_context(|| format!("opening database {}", args.database.display()))?;
+    let mask = load_mask(&args, &decode)?;
+    let source = FrameSource::open(&args.input, &decode)
+        .with_context(|| format!("decoding {}", args.input.display()))?;
+    let input = args.input.clone();
+    let frames = source.map(move |f| {
+        f.map(|f| (f.image_name(), f.gray)).map_err(|e| {
+            Box::new(std::io::Error::other(format!("{}: {e}", input.display())))
+                as endosfm_matching::refine::FrameError
+        })
+    });
+    let bar = crate::progress::bar(db.images()?.len() as u64, "refine");
+    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), &opts, Some(&bar))
+        .with_context(|| format!("refining the keypoints of {}", args.database.display()))?;
+    bar.finish_and_clear();
+    let rejected: Vec<String> = summary
+        .rejections
+        .iter()
+        .map(|(why, n)| {
+            format!(
+                "{} {n}",
+                serde_json::to_value(why)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default()
+            )
+        })
+        .collect();
+    tracing::info!(
+        "refine: {} of {} pairs aligned ({} beyond the {}-frame window), {} of {} matches aligned; \
+         not aligned: {}; {} keypoints moved (median {:.3} px, p95 {:.3} px, {} rejected); constraint residual \
+         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs; align {:.1} s, \
+         solve {:.1} s",
+        summary.pairs_aligned,
+        summary.pairs,
+        summary.pairs_out_of_window,
+        opts.max_frame_gap,
+        summary.alignments,
+        summary.matches,
+        rejected.join(", "),
+        summary.keypoints_moved,
+        summary.shift_median_px,
+        summary.shift_p95_px,
+        summary.keypoints_rejected,
+        summary.residual_rms_before_px,
+        summary.residual_rms_after_px,
+        summary.matches_dropped,
+        summary.pairs_filtered,
+        summary.align_s,
+        summary.solve_s
+    );
+    if summary.pairs > 0 && summary.images_decoded == 0 {
+        tracing::warn!(
+            "refine: no verified pair could be aligned: none of the database's images was found \
+             in {} under its name",
+            args.input.display()
+        );
+    }
+    Ok(())
+}

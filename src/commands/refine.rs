@@ -53,7 +53,8 @@ pub struct Args {
     /// from their pair, unless fewer than --min-confirmed-matches would remain).
     #[arg(long)]
     pub keep_unconfirmed: bool,
-    /// A pair keeps all its inliers when fewer confirmed ones than this would remain.
+    /// A pair with fewer confirmed matches keeps all its inliers when the pairs with at least this
+    /// many do not connect its two images otherwise (weak texture, fast motion, dropped frames).
     #[arg(long, value_name = "N", default_value_t = RefineOptions::default().min_confirmed_matches)]
     pub min_confirmed_matches: usize,
     /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
@@ -158,7 +159,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
     tracing::info!(
         "refine: {} of {} pairs aligned ({} beyond the {}-frame window), {} of {} matches aligned; \
          not aligned: {}; {} keypoints moved (median {:.3} px, p95 {:.3} px, {} rejected); constraint residual \
-         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs; align {:.1} s, \
+         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images); align {:.1} s, \
          solve {:.1} s",
         summary.pairs_aligned,
         summary.pairs,
@@ -175,6 +176,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
         summary.residual_rms_after_px,
         summary.matches_dropped,
         summary.pairs_filtered,
+        summary.pairs_bridging,
         summary.align_s,
         summary.solve_s
     );

@@ -64,11 +64,11 @@ pub struct RefineOptions {
     pub estimate_affine: bool,
     /// Remove from each verified pair the inlier matches that could not be confirmed by patch
     /// alignment (misaligned, textureless, specular, inconsistent): their keypoints keep the
-    /// detector's bias and errors of a pixel or more. A pair keeps all its inliers when fewer
-    /// than [`Self::min_confirmed_matches`] would remain, so weakly textured stretches still
-    /// register.
+    /// detector's bias and errors of a pixel or more, which is what drifts.
     pub drop_unconfirmed: bool,
-    /// See [`Self::drop_unconfirmed`].
+    /// A pair with fewer confirmed matches than this keeps all its inliers when the pairs with at
+    /// least this many do not connect its two images otherwise, so that a stretch of weak
+    /// texture, fast motion or dropped frames still registers in one model.
     pub min_confirmed_matches: usize,
 }
 
@@ -86,7 +86,7 @@ impl Default for RefineOptions {
             min_texture: 2.0,
             estimate_affine: false,
             drop_unconfirmed: true,
-            min_confirmed_matches: 1,
+            min_confirmed_matches: 30,
         }
     }
 }
@@ -134,6 +134,9 @@ pub struct RefineSummary {
     pub rejections: std::collections::BTreeMap<Rejection, u64>,
     /// Pairs whose unconfirmed inliers were removed, and how many were removed.
     pub pairs_filtered: usize,
+    /// Pairs left whole because they alone connect their images (see
+    /// [`RefineOptions::min_confirmed_matches`]).
+    pub pairs_bridging: usize,
     pub matches_dropped: u64,
     /// Constraints in the final solve.
     pub constraints_used: u64,
@@ -675,6 +678,49 @@ struct AlignedPair {
     len: u32,
 }
 
+/// Which pairs keep all their inliers because the pairs with at least `min_confirmed` confirmed
+/// matches do not connect their two images otherwise (a stretch of weak texture, fast motion or
+/// frames dropped by selection): removing the unconfirmed inliers there would split the model.
+fn bridging_pairs(pairs: &[AlignedPair], kept: &[usize], min_confirmed: usize) -> Vec<bool> {
+    let mut index: HashMap<u32, usize> = HashMap::new();
+    for p in pairs {
+        let n = index.len();
+        index.entry(p.earlier).or_insert(n);
+        let n = index.len();
+        index.entry(p.later).or_insert(n);
+    }
+    let mut parent: Vec<usize> = (0..index.len()).collect();
+    fn find(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for (p, &n) in pairs.iter().zip(kept) {
+        if n >= min_confirmed {
+            let (ra, rb) = (
+                find(&mut parent, index[&p.earlier]),
+                find(&mut parent, index[&p.later]),
+            );
+            parent[ra] = rb;
+        }
+    }
+    // Every weak pair across a cut stays whole (not only one per cut: registering an image across
+    // the gap needs several frames' points).
+    let mut bridge = vec![false; pairs.len()];
+    for (i, p) in pairs.iter().enumerate() {
+        if kept[i] < min_confirmed {
+            let (ra, rb) = (
+                find(&mut parent, index[&p.earlier]),
+                find(&mut parent, index[&p.later]),
+            );
+            bridge[i] = ra != rb;
+        }
+    }
+    bridge
+}
+
 /// A frame waiting for its later partners.
 struct Cached {
     image: GrayImage,
@@ -942,36 +988,52 @@ where
     // The pairs' inliers without the unconfirmed matches, read before the one write transaction.
     let mut filtered = Vec::new();
     if opts.drop_unconfirmed {
+        let mut keeps: Vec<Vec<bool>> = Vec::with_capacity(aligned_pairs.len());
         for p in &aligned_pairs {
             let (oa, ob) = (offsets[&p.earlier] as usize, offsets[&p.later] as usize);
+            let g = db.two_view_geometry(p.earlier, p.later)?;
+            let g = g
+                .filter(|g| g.inlier_matches.len() == p.len as usize)
+                .ok_or_else(|| {
+                    MatchError::Invalid(format!(
+                        "pair ({}, {}) changed during refinement",
+                        p.earlier, p.later
+                    ))
+                })?;
+            keeps.push(
+                g.inlier_matches
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &[ia, ib])| {
+                        confirmed[p.first_edge as usize + k]
+                            && !moved_too_far(oa + ia as usize)
+                            && !moved_too_far(ob + ib as usize)
+                    })
+                    .collect(),
+            );
+        }
+        let kept: Vec<usize> = keeps
+            .iter()
+            .map(|k| k.iter().filter(|&&f| f).count())
+            .collect();
+        let unchanged = bridging_pairs(&aligned_pairs, &kept, opts.min_confirmed_matches);
+        summary.pairs_bridging = unchanged.iter().filter(|&&u| u).count();
+        for ((p, keep), (&n, &bridge)) in aligned_pairs
+            .iter()
+            .zip(&keeps)
+            .zip(kept.iter().zip(&unchanged))
+        {
+            if bridge || n == keep.len() {
+                continue;
+            }
             let Some(mut g) = db.two_view_geometry(p.earlier, p.later)? else {
                 continue;
             };
-            if g.inlier_matches.len() != p.len as usize {
-                return Err(MatchError::Invalid(format!(
-                    "pair ({}, {}) changed during refinement",
-                    p.earlier, p.later
-                )));
-            }
-            let keep: Vec<bool> = g
-                .inlier_matches
-                .iter()
-                .enumerate()
-                .map(|(k, &[ia, ib])| {
-                    confirmed[p.first_edge as usize + k]
-                        && !moved_too_far(oa + ia as usize)
-                        && !moved_too_far(ob + ib as usize)
-                })
-                .collect();
-            let kept = keep.iter().filter(|&&k| k).count();
-            if kept < opts.min_confirmed_matches || kept == keep.len() {
-                continue;
-            }
             let mut k = keep.iter();
             g.inlier_matches
                 .retain(|_| *k.next().expect("one flag per match"));
             summary.pairs_filtered += 1;
-            summary.matches_dropped += (keep.len() - kept) as u64;
+            summary.matches_dropped += (keep.len() - n) as u64;
             filtered.push((p.earlier, p.later, g));
         }
     }

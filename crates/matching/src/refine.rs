@@ -944,7 +944,22 @@ where
     };
 
     let t_solve = Instant::now();
-    let mut x = vec![[0f64; 2]; num];
+    // Unknowns only for the keypoints some constraint touches (a third to a half of them): the
+    // solver's vectors are what this stage's memory grows with.
+    const UNTOUCHED: u32 = u32::MAX;
+    let mut compact = vec![UNTOUCHED; num];
+    let mut touched = 0u32;
+    for c in constraints.iter_mut() {
+        for node in [&mut c.a, &mut c.b] {
+            let slot = &mut compact[*node as usize];
+            if *slot == UNTOUCHED {
+                *slot = touched;
+                touched += 1;
+            }
+            *node = *slot;
+        }
+    }
+    let mut x = vec![[0f64; 2]; touched as usize];
     summary.solver_iterations = solve_displacements(&constraints, opts.regularization, &mut x, 500);
     // Drop the constraints the solution disagrees with (misaligned patches, wrong matches) and
     // solve again from there, with a tightening threshold: one wrong constraint spreads its error
@@ -984,7 +999,15 @@ where
 
     let mut shifts = Vec::new();
     let max_shift = opts.max_shift as f64;
-    let moved_too_far = |node: usize| x[node][0].hypot(x[node][1]) > max_shift;
+    // The solved displacement of a keypoint (zero where nothing constrained it).
+    let displacement = |node: usize| match compact[node] {
+        UNTOUCHED => [0.0, 0.0],
+        i => x[i as usize],
+    };
+    let moved_too_far = |node: usize| {
+        let d = displacement(node);
+        d[0].hypot(d[1]) > max_shift
+    };
     // The pairs' inliers without the unconfirmed matches, read before the one write transaction.
     let mut filtered = Vec::new();
     if opts.drop_unconfirmed {
@@ -1047,7 +1070,8 @@ where
             let cols = kp.cols();
             let mut data = kp.data().to_vec();
             let mut changed = false;
-            for (k, d) in x[start..start + kp.len()].iter().enumerate() {
+            for k in 0..kp.len() {
+                let d = displacement(start + k);
                 let len = d[0].hypot(d[1]);
                 if len == 0.0 {
                     continue;

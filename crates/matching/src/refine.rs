@@ -1259,6 +1259,29 @@ mod tests {
     }
 
     #[test]
+    fn weak_pairs_stay_whole_only_across_gaps_of_the_strong_graph() {
+        // Strong chains 1-2-3 and 4-5-6; weak pairs 3-4 and 2-4 cross the gap, 1-3 does not.
+        let pair = |earlier, later, len| AlignedPair {
+            earlier,
+            later,
+            first_edge: 0,
+            len,
+        };
+        let pairs = [
+            pair(1, 2, 500),
+            pair(2, 3, 400),
+            pair(4, 5, 450),
+            pair(5, 6, 300),
+            pair(3, 4, 200),
+            pair(2, 4, 150),
+            pair(1, 3, 300),
+        ];
+        let kept = [120, 90, 100, 60, 5, 2, 3];
+        let bridge = bridging_pairs(&pairs, &kept, 30);
+        assert_eq!(bridge, [false, false, false, false, true, true, false]);
+    }
+
+    #[test]
     fn solve_finds_consistent_displacements_of_a_track() {
         // A track over four images with zoom 1.1 between neighbours; the true displacements are
         // d = (0, 0.3, -0.2, 0.5) along x (and 0.1 * k along y). Constraints between all pairs are

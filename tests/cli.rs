@@ -6,10 +6,11 @@ fn endosfm() -> Command {
     Command::new(env!("CARGO_BIN_EXE_endosfm"))
 }
 
-const SUBCOMMANDS: [&str; 11] = [
+const SUBCOMMANDS: [&str; 12] = [
     "reconstruct",
     "extract",
     "match",
+    "refine",
     "map",
     "export",
     "compare",

@@ -57,6 +57,9 @@ pub struct Args {
     /// many do not connect its two images otherwise (weak texture, fast motion, dropped frames).
     #[arg(long, value_name = "N", default_value_t = RefineOptions::default().min_confirmed_matches)]
     pub min_confirmed_matches: usize,
+    /// An image with fewer confirmed matches over all its pairs keeps all its pairs whole.
+    #[arg(long, value_name = "N", default_value_t = RefineOptions::default().min_image_confirmed)]
+    pub min_image_confirmed: usize,
     /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
     #[arg(long)]
     pub off: bool,
@@ -73,6 +76,7 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
         max_frame_gap: args.max_frame_gap.max(1),
         drop_unconfirmed: !args.keep_unconfirmed,
         min_confirmed_matches: args.min_confirmed_matches,
+        min_image_confirmed: args.min_image_confirmed,
         ..Default::default()
     };
     opts.validate()
@@ -159,7 +163,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
     tracing::info!(
         "refine: {} of {} pairs aligned ({} beyond the {}-frame window), {} of {} matches aligned; \
          not aligned: {}; {} keypoints moved (median {:.3} px, p95 {:.3} px, {} rejected); constraint residual \
-         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images); align {:.1} s, \
+         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images, {} for {} weakly confirmed images); align {:.1} s, \
          solve {:.1} s",
         summary.pairs_aligned,
         summary.pairs,
@@ -177,6 +181,8 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
         summary.matches_dropped,
         summary.pairs_filtered,
         summary.pairs_bridging,
+        summary.pairs_weak_image,
+        summary.images_weak,
         summary.align_s,
         summary.solve_s
     );

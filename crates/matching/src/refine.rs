@@ -70,6 +70,9 @@ pub struct RefineOptions {
     /// least this many do not connect its two images otherwise, so that a stretch of weak
     /// texture, fast motion or dropped frames still registers in one model.
     pub min_confirmed_matches: usize,
+    /// An image with fewer confirmed matches than this over all its pairs keeps all its pairs
+    /// whole.
+    pub min_image_confirmed: usize,
 }
 
 impl Default for RefineOptions {
@@ -87,6 +90,7 @@ impl Default for RefineOptions {
             estimate_affine: false,
             drop_unconfirmed: true,
             min_confirmed_matches: 30,
+            min_image_confirmed: 300,
         }
     }
 }
@@ -137,6 +141,10 @@ pub struct RefineSummary {
     /// Pairs left whole because they alone connect their images (see
     /// [`RefineOptions::min_confirmed_matches`]).
     pub pairs_bridging: usize,
+    /// Images with too little confirmed support (see [`RefineOptions::min_image_confirmed`]),
+    /// and the further pairs left whole because of them.
+    pub images_weak: usize,
+    pub pairs_weak_image: usize,
     pub matches_dropped: u64,
     /// Constraints in the final solve.
     pub constraints_used: u64,
@@ -1039,8 +1047,24 @@ where
             .iter()
             .map(|k| k.iter().filter(|&&f| f).count())
             .collect();
-        let unchanged = bridging_pairs(&aligned_pairs, &kept, opts.min_confirmed_matches);
+        let mut unchanged = bridging_pairs(&aligned_pairs, &kept, opts.min_confirmed_matches);
         summary.pairs_bridging = unchanged.iter().filter(|&&u| u).count();
+        // An image with little confirmed support over all its pairs (a specular, blurred or fast
+        // stretch) keeps all its pairs whole: with only its few confirmed matches it would not
+        // register, and the model would split there.
+        let mut support: HashMap<u32, usize> = HashMap::new();
+        for (p, &n) in aligned_pairs.iter().zip(&kept) {
+            *support.entry(p.earlier).or_default() += n;
+            *support.entry(p.later).or_default() += n;
+        }
+        let weak = |id: u32| support[&id] < opts.min_image_confirmed;
+        summary.images_weak = support.keys().filter(|&&id| weak(id)).count();
+        for (p, u) in aligned_pairs.iter().zip(unchanged.iter_mut()) {
+            if !*u && (weak(p.earlier) || weak(p.later)) {
+                *u = true;
+                summary.pairs_weak_image += 1;
+            }
+        }
         for ((p, keep), (&n, &bridge)) in aligned_pairs
             .iter()
             .zip(&keeps)

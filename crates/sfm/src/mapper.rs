@@ -1399,6 +1399,9 @@ impl<'a> Run<'a> {
             }
         }
         let mut image_ids: BTreeSet<u32> = var_set.clone();
+        // Observations the problem will hold (same selection as below), so that its list is
+        // allocated once at its final size: the global BA's largest allocation.
+        let mut num_obs = 0usize;
         for pid in &point_ids {
             let mut constant_obs = 0;
             for o in &seg.points[pid].track {
@@ -1409,6 +1412,7 @@ impl<'a> Run<'a> {
                     constant_obs += 1;
                 }
                 image_ids.insert(o.0);
+                num_obs += 1;
             }
         }
         let image_list: Vec<u32> = image_ids.iter().copied().collect();
@@ -1442,7 +1446,7 @@ impl<'a> Run<'a> {
                 })
                 .collect(),
             points: point_list.iter().map(|pid| seg.points[pid].xyz).collect(),
-            observations: Vec::new(),
+            observations: Vec::with_capacity(num_obs),
         };
         for (k, pid) in point_list.iter().enumerate() {
             let mut constant_obs = 0;

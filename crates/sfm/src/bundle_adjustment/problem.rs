@@ -382,6 +382,9 @@ pub enum BaError {
     /// The symbolic factorisation could not be built (out of memory, index overflow).
     #[error("sparse symbolic factorisation failed: {0}")]
     Symbolic(String),
+    /// More observations than the solver's 32-bit residual indices address.
+    #[error("{0} observations: at most 4,294,967,295 per solve")]
+    TooManyObservations(usize),
 }
 
 impl BaProblem {

@@ -54,6 +54,10 @@ impl ReconstructionProblem {
             });
         }
         let mut point_ids = Vec::new();
+        // One allocation at (an upper bound of) the final size, no growth slack.
+        problem
+            .observations
+            .reserve_exact(rec.points3d().values().map(|p| p.track.len()).sum());
         for (&pid, p) in rec.points3d() {
             let j = problem.points.len();
             let mut any = false;

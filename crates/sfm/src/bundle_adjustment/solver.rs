@@ -24,13 +24,15 @@ use rayon::prelude::*;
 
 use super::loss::{Corrector, LossFunction};
 use super::problem::{
-    refined_intrinsic_indices, BaError, BaOptions, BaProblem, BaSelection, BaSummary, BlockState,
-    Gauge, LinearSolverType, Termination,
+    refined_intrinsic_indices, BaError, BaObservation, BaOptions, BaProblem, BaSelection,
+    BaSummary, BlockState, Gauge, LinearSolverType, Termination,
 };
 
 const RES_CHUNK: usize = 4096;
 
-/// One residual block (an observation that takes part).
+/// One residual block (an observation that takes part), assembled on the fly from the problem's
+/// observation and the per-image tables of [`Setup`] (nothing per residual is stored but its
+/// observation index).
 #[derive(Debug, Clone, Copy)]
 struct Res {
     image: u32,
@@ -43,7 +45,10 @@ struct Res {
 
 const NONE: u32 = u32::MAX;
 
-/// Residual and Jacobian columns (robust-corrected, gauge-masked) of one residual block.
+/// Residual and Jacobian columns (robust-corrected, gauge-masked) of one residual block. Not stored
+/// per residual: each pass that needs them (linearisation, Schur elimination, back-substitution)
+/// recomputes them point by point at the linearisation point with [`Solver::eval_residual`], the
+/// same deterministic arithmetic every time, so every pass sees bit-identical values.
 #[derive(Debug, Clone, Copy, Default)]
 struct ResJac {
     r: [f64; 2],
@@ -92,8 +97,12 @@ enum Factor {
 }
 
 struct Setup {
-    res: Vec<Res>,
-    /// Participating points (problem indices) and CSR into `res` (sorted by point).
+    /// Problem observation index of each residual block, sorted by (point, image); residual k
+    /// is [`Setup::res`]`(obs, k)`.
+    order: Vec<u32>,
+    /// Camera of each problem image.
+    image_camera: Vec<u32>,
+    /// Participating points (problem indices) and CSR into `order` (sorted by point).
     pts: Vec<u32>,
     pt_ptr: Vec<usize>,
     /// Variable-slot of each participating point, NONE when constant.
@@ -182,7 +191,42 @@ fn residual_sq(cam: &Camera, pose: &Rigid3, x: &Vector3<f64>, uv: &Vector2<f64>)
     s.is_finite().then_some(s)
 }
 
+/// The residual block of observation `o`.
+#[inline]
+fn res_of(
+    o: &BaObservation,
+    image_camera: &[u32],
+    image_block: &[u32],
+    camera_block: &[u32],
+) -> Res {
+    let camera = image_camera[o.image];
+    Res {
+        image: o.image as u32,
+        point: o.point as u32,
+        camera,
+        pose_block: image_block[o.image],
+        int_block: camera_block[camera as usize],
+        uv: o.uv,
+    }
+}
+
 impl Setup {
+    /// Residual block `k` (in point order); `obs` is the problem's observation list.
+    #[inline]
+    fn res(&self, obs: &[BaObservation], k: usize) -> Res {
+        res_of(
+            &obs[self.order[k] as usize],
+            &self.image_camera,
+            &self.image_block,
+            &self.camera_block,
+        )
+    }
+
+    /// Number of residual blocks.
+    fn num_res(&self) -> usize {
+        self.order.len()
+    }
+
     fn new(problem: &BaProblem, sel: &BaSelection, options: &BaOptions) -> Result<Self, BaError> {
         let mut image_state = sel.images.clone();
         if !options.refine_poses {
@@ -202,7 +246,10 @@ impl Setup {
         }
 
         // Residual blocks whose initial projection is valid, sorted by point.
-        let mut obs_idx: Vec<usize> = Vec::with_capacity(problem.observations.len());
+        if u32::try_from(problem.observations.len()).is_err() {
+            return Err(BaError::TooManyObservations(problem.observations.len()));
+        }
+        let mut obs_idx: Vec<u32> = Vec::with_capacity(problem.observations.len());
         let mut dropped = 0;
         for (k, o) in problem.observations.iter().enumerate() {
             if image_state[o.image] == BlockState::Excluded
@@ -222,14 +269,17 @@ impl Setup {
                 dropped += 1;
                 continue;
             }
-            obs_idx.push(k);
+            obs_idx.push(k as u32);
         }
-        obs_idx.sort_by_key(|&k| (problem.observations[k].point, problem.observations[k].image));
+        obs_idx.sort_by_key(|&k| {
+            let o = &problem.observations[k as usize];
+            (o.point, o.image)
+        });
 
         let n_img = problem.images.len();
         let mut img_used = vec![false; n_img];
         for &k in &obs_idx {
-            img_used[problem.observations[k].image] = true;
+            img_used[problem.observations[k as usize].image] = true;
         }
 
         // Gauge: hold the first variable image constant, fix the scale through one translation
@@ -239,7 +289,7 @@ impl Setup {
         {
             let mut last = usize::MAX;
             for &k in &obs_idx {
-                let p = problem.observations[k].point;
+                let p = problem.observations[k as usize].point;
                 if p != last && point_state[p] == BlockState::Constant {
                     const_pts += 1;
                 }
@@ -331,27 +381,23 @@ impl Setup {
             }
         }
 
-        let res: Vec<Res> = obs_idx
-            .iter()
-            .map(|&k| {
-                let o = &problem.observations[k];
-                let cam = problem.images[o.image].camera;
-                Res {
-                    image: o.image as u32,
-                    point: o.point as u32,
-                    camera: cam as u32,
-                    pose_block: image_block[o.image],
-                    int_block: camera_block[cam],
-                    uv: o.uv,
-                }
-            })
-            .collect();
+        let image_camera: Vec<u32> = problem.images.iter().map(|i| i.camera as u32).collect();
+        let order = obs_idx;
+        let res_at = |k: usize| {
+            res_of(
+                &problem.observations[order[k] as usize],
+                &image_camera,
+                &image_block,
+                &camera_block,
+            )
+        };
 
         let mut pts = Vec::new();
         let mut pt_ptr = vec![0usize];
         let mut pt_var = Vec::new();
         let mut n_var_pts = 0;
-        for (k, r) in res.iter().enumerate() {
+        for k in 0..order.len() {
+            let r = res_at(k);
             if pts.last() != Some(&r.point) {
                 if k > 0 {
                     pt_ptr.push(k);
@@ -365,8 +411,8 @@ impl Setup {
                 }
             }
         }
-        if !res.is_empty() {
-            pt_ptr.push(res.len());
+        if !order.is_empty() {
+            pt_ptr.push(order.len());
         }
 
         // Pattern of the reduced camera system (lower block triangle).
@@ -374,7 +420,7 @@ impl Setup {
         let mut scratch: Vec<u32> = Vec::new();
         for (j, w) in pt_ptr.windows(2).enumerate() {
             scratch.clear();
-            for r in &res[w[0]..w[1]] {
+            for r in (w[0]..w[1]).map(res_at) {
                 for b in [r.pose_block, r.int_block] {
                     if b != NONE {
                         scratch.push(b);
@@ -442,8 +488,8 @@ impl Setup {
                 continue;
             }
             let x = problem.points[pts[j] as usize];
-            let rays: Vec<Vector3<f64>> = res[w[0]..w[1]]
-                .iter()
+            let rays: Vec<Vector3<f64>> = (w[0]..w[1])
+                .map(res_at)
                 .map(|r| problem.images[r.image as usize].cam_from_world.center() - x)
                 .filter(|d| d.norm() > 0.0)
                 .map(|d| d.normalize())
@@ -463,7 +509,8 @@ impl Setup {
         }
 
         Ok(Self {
-            res,
+            order,
+            image_camera,
             pts,
             pt_ptr,
             pt_var,
@@ -532,12 +579,13 @@ fn build_sparse(blocks: &[Block], pattern: &BlockPattern, nc: usize) -> Result<F
     })
 }
 
-/// Working buffers of one solve.
+/// Working buffers of one solve. Nothing is stored per residual block: the Jacobians are
+/// recomputed per point in each pass (see [`ResJac`]).
 struct Solver<'a> {
     setup: &'a Setup,
+    /// The problem's observations (residual k is `obs[setup.order[k]]`).
+    obs: &'a [BaObservation],
     loss: LossFunction,
-    jac: Vec<ResJac>,
-    jint: Vec<f64>,
     pdata: Vec<PointData>,
     /// Camera-side gradient and JᵀJ diagonal at the current point.
     gc: Vec<f64>,
@@ -552,8 +600,7 @@ struct Solver<'a> {
 }
 
 impl<'a> Solver<'a> {
-    fn new(setup: &'a Setup, loss: LossFunction) -> Self {
-        let n = setup.res.len();
+    fn new(setup: &'a Setup, obs: &'a [BaObservation], loss: LossFunction) -> Self {
         let dense = if setup.factor_is_dense() {
             Mat::zeros(setup.nc, setup.nc)
         } else {
@@ -561,9 +608,8 @@ impl<'a> Solver<'a> {
         };
         Self {
             setup,
+            obs,
             loss,
-            jac: vec![ResJac::default(); n],
-            jint: vec![0.0; n * 2 * setup.nint],
             pdata: vec![PointData::default(); setup.pts.len()],
             gc: vec![0.0; setup.nc],
             diag_c: vec![0.0; setup.nc],
@@ -579,18 +625,20 @@ impl<'a> Solver<'a> {
     /// Cost ½Σρ at `state`; None if any residual is invalid.
     fn cost(&self, st: &State) -> Option<f64> {
         let s = self.setup;
+        let obs = self.obs;
         let loss = self.loss;
         let partial: Vec<Option<f64>> = s
-            .res
+            .order
             .par_chunks(RES_CHUNK)
             .map(|chunk| {
                 let mut c = 0.0;
-                for r in chunk {
+                for &oi in chunk {
+                    let o = &obs[oi as usize];
                     let sq = residual_sq(
-                        &st.cameras[r.camera as usize],
-                        &st.poses[r.image as usize],
-                        &st.points[r.point as usize],
-                        &r.uv,
+                        &st.cameras[s.image_camera[o.image] as usize],
+                        &st.poses[o.image],
+                        &st.points[o.point],
+                        &o.uv,
                     )?;
                     c += 0.5 * loss.evaluate(sq)[0];
                 }
@@ -604,101 +652,130 @@ impl<'a> Solver<'a> {
         Some(total)
     }
 
-    /// Residuals and Jacobians at `state` (robust-corrected, gauge-masked), then gradient and
-    /// JᵀJ diagonal. Returns the cost, or None if a residual is invalid.
-    fn linearize(&mut self, st: &State) -> Option<f64> {
+    /// Residual and Jacobian columns of residual block `r` at `st`, robust-corrected and
+    /// gauge-masked, into `j` and (intrinsics columns, 2 values each) `ji` (length 2·nint; left
+    /// untouched past the block's own columns). Returns ½ρ(|r|²), or None if the projection or
+    /// a derivative is invalid. Deterministic: every pass gets bit-identical values.
+    #[inline]
+    fn eval_residual(&self, st: &State, r: &Res, j: &mut ResJac, ji: &mut [f64]) -> Option<f64> {
         let s = self.setup;
-        let loss = self.loss;
-        let stride = 2 * s.nint;
-        let jint_chunks: Vec<&mut [f64]> = if stride == 0 {
-            (0..s.res.len().div_ceil(RES_CHUNK))
-                .map(|_| &mut [][..])
-                .collect()
-        } else {
-            self.jint.chunks_mut(RES_CHUNK * stride).collect()
-        };
-        let partial: Vec<Option<f64>> = s
-            .res
-            .par_chunks(RES_CHUNK)
-            .zip(self.jac.par_chunks_mut(RES_CHUNK))
-            .zip(jint_chunks.into_par_iter())
-            .map(|((rs, js), ji)| {
-                let mut cost = 0.0;
-                let mut tmp = [0.0f64; 32];
-                for (k, (r, j)) in rs.iter().zip(js.iter_mut()).enumerate() {
-                    let idx = &s.camera_int[r.camera as usize];
-                    let jint_k = if r.int_block != NONE {
-                        &mut tmp[..2 * idx.len()]
-                    } else {
-                        &mut tmp[..0]
-                    };
-                    let int_idx: &[usize] = if r.int_block != NONE { idx } else { &[] };
-                    let sq = eval_jac(
-                        &st.cameras[r.camera as usize],
-                        &st.poses[r.image as usize],
-                        &st.points[r.point as usize],
-                        &r.uv,
-                        int_idx,
-                        j,
-                        jint_k,
-                    )?;
-                    let rho = loss.evaluate(sq);
-                    cost += 0.5 * rho[0];
-                    let corr = Corrector::new(sq, rho);
-                    let rr = j.r;
-                    corr.correct_jacobian_cols(rr, &mut j.jpose);
-                    corr.correct_jacobian_cols(rr, &mut j.jpt);
-                    let mut cols = [[0.0; 2]; 16];
-                    for c in 0..int_idx.len() {
-                        cols[c] = [jint_k[2 * c], jint_k[2 * c + 1]];
-                    }
-                    corr.correct_jacobian_cols(rr, &mut cols[..int_idx.len()]);
-                    for c in 0..int_idx.len() {
-                        ji[k * stride + 2 * c] = cols[c][0];
-                        ji[k * stride + 2 * c + 1] = cols[c][1];
-                    }
-                    let sc = corr.residual_scaling();
-                    j.r = [rr[0] * sc, rr[1] * sc];
-                    let mask = &s.pose_mask[r.image as usize];
-                    for c in 0..6 {
-                        if mask[c] || r.pose_block == NONE {
-                            j.jpose[c] = [0.0; 2];
-                        }
-                    }
-                }
-                Some(cost)
-            })
-            .collect();
-        let mut total = 0.0;
-        for p in partial {
-            total += p?;
+        let idx = &s.camera_int[r.camera as usize];
+        let int_idx: &[usize] = if r.int_block != NONE { idx } else { &[] };
+        let mut tmp = [0.0f64; 32];
+        let jint_k = &mut tmp[..2 * int_idx.len()];
+        let sq = eval_jac(
+            &st.cameras[r.camera as usize],
+            &st.poses[r.image as usize],
+            &st.points[r.point as usize],
+            &r.uv,
+            int_idx,
+            j,
+            jint_k,
+        )?;
+        let rho = self.loss.evaluate(sq);
+        let corr = Corrector::new(sq, rho);
+        let rr = j.r;
+        corr.correct_jacobian_cols(rr, &mut j.jpose);
+        corr.correct_jacobian_cols(rr, &mut j.jpt);
+        let mut cols = [[0.0; 2]; 16];
+        for c in 0..int_idx.len() {
+            cols[c] = [jint_k[2 * c], jint_k[2 * c + 1]];
         }
-        self.gradient();
-        Some(total)
+        corr.correct_jacobian_cols(rr, &mut cols[..int_idx.len()]);
+        for c in 0..int_idx.len() {
+            ji[2 * c] = cols[c][0];
+            ji[2 * c + 1] = cols[c][1];
+        }
+        let sc = corr.residual_scaling();
+        j.r = [rr[0] * sc, rr[1] * sc];
+        let mask = &s.pose_mask[r.image as usize];
+        for c in 0..6 {
+            if mask[c] || r.pose_block == NONE {
+                j.jpose[c] = [0.0; 2];
+            }
+        }
+        Some(0.5 * rho[0])
     }
 
-    /// Gradient Jᵀr and diag(JᵀJ) on both sides; the undamped point blocks V.
-    fn gradient(&mut self) {
+    /// Residuals and Jacobians of the residual blocks of participating point `j` (blocks
+    /// `pt_ptr[j]..pt_ptr[j+1]`) at `st`, into `jac` and `jint` (resized; stride 2·nint, zero
+    /// past each block's own intrinsics columns). With `costs` (one entry per block of the
+    /// point), each block's ½ρ is written there. None if one is invalid.
+    fn eval_point(
+        &self,
+        st: &State,
+        j: usize,
+        jac: &mut Vec<ResJac>,
+        jint: &mut Vec<f64>,
+        mut costs: Option<&mut [f64]>,
+    ) -> Option<()> {
+        let s = self.setup;
+        let stride = 2 * s.nint;
+        let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
+        jac.clear();
+        jac.resize(hi - lo, ResJac::default());
+        jint.clear();
+        jint.resize((hi - lo) * stride, 0.0);
+        for (x, k) in (lo..hi).enumerate() {
+            let r = s.res(self.obs, k);
+            let c =
+                self.eval_residual(st, &r, &mut jac[x], &mut jint[x * stride..(x + 1) * stride])?;
+            if let Some(costs) = costs.as_deref_mut() {
+                costs[x] = c;
+            }
+        }
+        Some(())
+    }
+
+    /// Linearises at `state`: the cost, the gradient Jᵀr and diag(JᵀJ) on both sides, and the
+    /// undamped point blocks V, accumulated point by point from Jacobians evaluated on the fly.
+    /// Returns the cost, or None if a residual is invalid.
+    fn linearize(&mut self, st: &State) -> Option<f64> {
         let s = self.setup;
         let cl = s.chunk_len();
         let nc = s.nc;
-        let jac = &self.jac;
-        let jint = &self.jint;
         let stride = 2 * s.nint;
-        let parts: Vec<(Vec<f64>, Vec<f64>)> = self
-            .pdata
-            .par_chunks_mut(cl)
+        // ½ρ per residual block, summed afterwards in fixed blocks of RES_CHUNK residuals (the
+        // same order as `cost`): 8 bytes per residual, alive during this pass only.
+        let mut costs = vec![0.0f64; s.num_res()];
+        let mut pdata = std::mem::take(&mut self.pdata);
+        let this = &*self;
+        let cost_chunks: Vec<&mut [f64]> = pdata
+            .chunks(cl)
             .enumerate()
-            .map(|(ci, pd)| {
+            .scan(&mut costs[..], |rest, (ci, pd)| {
+                let lo = s.pt_ptr[ci * cl];
+                let hi = s.pt_ptr[ci * cl + pd.len()];
+                let (head, tail) = std::mem::take(rest).split_at_mut(hi - lo);
+                *rest = tail;
+                Some(head)
+            })
+            .collect();
+        let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = pdata
+            .par_chunks_mut(cl)
+            .zip(cost_chunks.into_par_iter())
+            .enumerate()
+            .map(|(ci, (pd, cc))| {
                 let mut g = vec![0.0; nc];
                 let mut d = vec![0.0; nc];
+                let mut jac: Vec<ResJac> = Vec::with_capacity(32);
+                let mut jint: Vec<f64> = Vec::with_capacity(32 * stride);
+                let base = s.pt_ptr[ci * cl];
                 for (jj, p) in pd.iter_mut().enumerate() {
                     let j = ci * cl + jj;
+                    let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
+                    this.eval_point(
+                        st,
+                        j,
+                        &mut jac,
+                        &mut jint,
+                        Some(&mut cc[lo - base..hi - base]),
+                    )?;
                     let mut v = [[0.0; 3]; 3];
                     let mut gp = [0.0; 3];
-                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
-                        let r = &s.res[k];
-                        let jk = &jac[k];
+                    for (x, k) in (lo..hi).enumerate() {
+                        let r = s.res(this.obs, k);
+                        let jk = &jac[x];
                         for a in 0..3 {
                             gp[a] += jk.jpt[a][0] * jk.r[0] + jk.jpt[a][1] * jk.r[1];
                             for b in 0..3 {
@@ -716,7 +793,7 @@ impl<'a> Solver<'a> {
                         }
                         if r.int_block != NONE {
                             let bl = s.blocks[r.int_block as usize];
-                            let ji = &jint[k * stride..];
+                            let ji = &jint[x * stride..];
                             for c in 0..bl.size {
                                 let (x0, x1) = (ji[2 * c], ji[2 * c + 1]);
                                 g[bl.offset + c] += x0 * jk.r[0] + x1 * jk.r[1];
@@ -727,9 +804,11 @@ impl<'a> Solver<'a> {
                     p.v = v;
                     p.gp = gp;
                 }
-                (g, d)
+                Some((g, d))
             })
             .collect();
+        self.pdata = pdata;
+        let parts: Vec<(Vec<f64>, Vec<f64>)> = parts.into_iter().collect::<Option<_>>()?;
         self.gc.iter_mut().for_each(|x| *x = 0.0);
         self.diag_c.iter_mut().for_each(|x| *x = 0.0);
         for (g, d) in parts {
@@ -742,6 +821,11 @@ impl<'a> Solver<'a> {
             self.gc[m] = 0.0;
             self.diag_c[m] = 0.0;
         }
+        let partial: Vec<f64> = costs
+            .par_chunks(RES_CHUNK)
+            .map(|c| c.iter().fold(0.0, |a, &x| a + x))
+            .collect();
+        Some(partial.into_iter().fold(0.0, |a, x| a + x))
     }
 
     fn set_jacobi_scaling(&mut self, enabled: bool) {
@@ -781,6 +865,7 @@ impl<'a> Solver<'a> {
     /// then variable point slots) and the model cost decrease, or None on a numerical failure.
     fn solve_step(
         &mut self,
+        st: &State,
         radius: f64,
         opts: &super::problem::SolverOptions,
     ) -> Option<(Vec<f64>, f64)> {
@@ -789,20 +874,21 @@ impl<'a> Solver<'a> {
         let nv = s.pattern.num_values;
         let cl = s.chunk_len();
         let (min_d, max_d) = (opts.min_lm_diagonal, opts.max_lm_diagonal);
-        let jac = &self.jac;
-        let jint = &self.jint;
         let stride = 2 * s.nint;
-        let scale_p = &self.scale_p;
         let t_schur = Instant::now();
+        let mut pdata = std::mem::take(&mut self.pdata);
+        let this = &*self;
+        let scale_p = &this.scale_p;
 
-        // 1. Eliminate points chunk by chunk.
-        let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = self
-            .pdata
+        // 1. Eliminate points chunk by chunk (each point's Jacobians evaluated on the fly).
+        let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = pdata
             .par_chunks_mut(cl)
             .enumerate()
             .map(|(ci, pd)| {
                 let mut sv = vec![0.0; nv];
                 let mut rhs = vec![0.0; nc];
+                let mut jac: Vec<ResJac> = Vec::with_capacity(32);
+                let mut jint: Vec<f64> = Vec::with_capacity(32 * stride);
                 // Per point: distinct blocks and their W = Σ Jbᵀ Jp (size × 3, row-major).
                 // Ids and values apart: the id search stays in one cache line.
                 let mut wb_ids: Vec<u32> = Vec::with_capacity(32);
@@ -814,10 +900,12 @@ impl<'a> Solver<'a> {
                     let var = s.pt_var[j] != NONE;
                     wb_ids.clear();
                     wb_vals.clear();
-                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
-                        let r = &s.res[k];
-                        let jk = &jac[k];
-                        let ji = &jint[k * stride..(k + 1) * stride];
+                    this.eval_point(st, j, &mut jac, &mut jint, None)?;
+                    let lo = s.pt_ptr[j];
+                    for k in lo..s.pt_ptr[j + 1] {
+                        let r = &s.res(this.obs, k);
+                        let jk = &jac[k - lo];
+                        let ji = &jint[(k - lo) * stride..(k - lo + 1) * stride];
                         let pb = r.pose_block;
                         let ib = r.int_block;
                         if pb != NONE {
@@ -976,6 +1064,7 @@ impl<'a> Solver<'a> {
                 Some((sv, rhs))
             })
             .collect();
+        self.pdata = pdata;
         let mut parts: Vec<(Vec<f64>, Vec<f64>)> = parts.into_iter().collect::<Option<Vec<_>>>()?;
         let (mut sv, mut rhs) = parts.swap_remove(0);
         // swap_remove moved the last chunk to 0; keep a fixed summation order regardless.
@@ -1056,28 +1145,34 @@ impl<'a> Solver<'a> {
         // 4. Back-substitute points and accumulate the model decrease −(Jδ)·r − ½|Jδ|².
         let mut dp = vec![0.0; 3 * s.n_var_pts];
         let dc_ref = &dc;
+        let this = &*self;
         let pdata = &self.pdata;
-        let partial: Vec<(usize, Vec<f64>, f64)> = (0..s.num_chunks())
+        let partial: Vec<Option<(usize, Vec<f64>, f64)>> = (0..s.num_chunks())
             .into_par_iter()
             .map(|ci| {
                 let lo = (ci * cl).min(s.pts.len());
                 let hi = ((ci + 1) * cl).min(s.pts.len());
                 let mut out = Vec::new();
                 let mut model = 0.0;
+                let mut jac: Vec<ResJac> = Vec::with_capacity(32);
+                let mut jint: Vec<f64> = Vec::with_capacity(32 * stride);
                 for j in lo..hi {
                     let mut jc: Vec<[f64; 2]> = Vec::new();
                     let mut t = [0.0; 3];
-                    for k in s.pt_ptr[j]..s.pt_ptr[j + 1] {
+                    this.eval_point(st, j, &mut jac, &mut jint, None)?;
+                    let k0 = s.pt_ptr[j];
+                    for k in k0..s.pt_ptr[j + 1] {
+                        let x = k - k0;
                         let v = Self::camera_jdelta(
                             s,
-                            &jac[k],
-                            &jint[k * stride..(k + 1) * stride],
-                            &s.res[k],
+                            &jac[x],
+                            &jint[x * stride..(x + 1) * stride],
+                            &s.res(this.obs, k),
                             dc_ref,
                         );
                         jc.push(v);
                         for a in 0..3 {
-                            t[a] += jac[k].jpt[a][0] * v[0] + jac[k].jpt[a][1] * v[1];
+                            t[a] += jac[x].jpt[a][0] * v[0] + jac[x].jpt[a][1] * v[1];
                         }
                     }
                     let mut d = [0.0; 3];
@@ -1092,8 +1187,8 @@ impl<'a> Solver<'a> {
                         }
                         out.extend_from_slice(&d);
                     }
-                    for (x, k) in (s.pt_ptr[j]..s.pt_ptr[j + 1]).enumerate() {
-                        let jk = &jac[k];
+                    for x in 0..s.pt_ptr[j + 1] - k0 {
+                        let jk = &jac[x];
                         let mut v = jc[x];
                         for a in 0..3 {
                             v[0] += jk.jpt[a][0] * d[a];
@@ -1103,9 +1198,10 @@ impl<'a> Solver<'a> {
                             v[0] * jk.r[0] + v[1] * jk.r[1] + 0.5 * (v[0] * v[0] + v[1] * v[1]);
                     }
                 }
-                (lo, out, model)
+                Some((lo, out, model))
             })
             .collect();
+        let partial: Vec<(usize, Vec<f64>, f64)> = partial.into_iter().collect::<Option<_>>()?;
         let mut model = 0.0;
         let mut w = 0;
         for (_, out, m) in partial {
@@ -1232,7 +1328,7 @@ pub fn solve(
         points: problem.points.clone(),
         cameras: problem.cameras.clone(),
     };
-    let mut solver = Solver::new(&setup, options.loss);
+    let mut solver = Solver::new(&setup, &problem.observations, options.loss);
     let mut summary = BaSummary {
         initial_cost: 0.0,
         final_cost: 0.0,
@@ -1242,7 +1338,7 @@ pub fn solve(
         termination: Termination::NothingToOptimize,
         total_time_s: 0.0,
         time_per_iteration_s: 0.0,
-        num_observations: setup.res.len(),
+        num_observations: setup.num_res(),
         num_dropped_observations: setup.dropped,
         num_parameters: setup.num_params(),
         num_camera_parameters: setup.nc - setup.masked.len(),
@@ -1263,7 +1359,7 @@ pub fn solve(
     };
     summary.initial_cost = cost;
     summary.final_cost = cost;
-    if setup.res.is_empty() || setup.num_params() == 0 {
+    if setup.num_res() == 0 || setup.num_params() == 0 {
         summary.total_time_s = t0.elapsed().as_secs_f64();
         return Ok(summary);
     }
@@ -1283,7 +1379,7 @@ pub fn solve(
             break Termination::MinTrustRegionRadius;
         }
         summary.iterations += 1;
-        let step = solver.solve_step(radius, opts);
+        let step = solver.solve_step(&state, radius, opts);
         let reject = |radius: &mut f64, decrease_factor: &mut f64| {
             *radius /= *decrease_factor;
             *decrease_factor *= 2.0;
@@ -1378,9 +1474,9 @@ mod tests {
     use endosfm_geometry::CameraModelId;
 
     /// Raw residuals (trivial loss) of every residual block at `st`.
-    fn residuals(s: &Setup, st: &State) -> Vec<f64> {
+    fn residuals(s: &Setup, obs: &[BaObservation], st: &State) -> Vec<f64> {
         let mut out = Vec::new();
-        for r in &s.res {
+        for r in (0..s.num_res()).map(|k| s.res(obs, k)) {
             let img = &st.poses[r.image as usize];
             let p = img.transform_point(&st.points[r.point as usize]);
             let uv = st.cameras[r.camera as usize].project(&p).unwrap();
@@ -1398,15 +1494,20 @@ mod tests {
         }
     }
 
-    /// Dense Jacobian (rows: residuals; columns: camera side then point slots) from the solver's
-    /// per-residual storage.
-    fn dense_jacobian(solver: &Solver, s: &Setup) -> Vec<Vec<f64>> {
+    /// Dense Jacobian (rows: residuals; columns: camera side then point slots) and the
+    /// (robust-corrected) residual vector at `st`, from the solver's per-point evaluation.
+    fn dense_jacobian(solver: &Solver, s: &Setup, st: &State) -> (Vec<Vec<f64>>, Vec<f64>) {
         let n = s.nc + 3 * s.n_var_pts;
-        let mut rows = vec![vec![0.0; n]; 2 * s.res.len()];
+        let mut rows = vec![vec![0.0; n]; 2 * s.num_res()];
+        let mut resid = vec![0.0; 2 * s.num_res()];
+        let (mut jac, mut jint) = (Vec::new(), Vec::new());
         for (j, w) in s.pt_ptr.windows(2).enumerate() {
+            solver.eval_point(st, j, &mut jac, &mut jint, None).unwrap();
             for k in w[0]..w[1] {
-                let r = &s.res[k];
-                let jk = &solver.jac[k];
+                let r = &s.res(solver.obs, k);
+                let jk = &jac[k - w[0]];
+                resid[2 * k] = jk.r[0];
+                resid[2 * k + 1] = jk.r[1];
                 for d in 0..2 {
                     let row = &mut rows[2 * k + d];
                     if r.pose_block != NONE {
@@ -1417,7 +1518,7 @@ mod tests {
                     }
                     if r.int_block != NONE {
                         let bl = s.blocks[r.int_block as usize];
-                        let ji = &solver.jint[k * 2 * s.nint..];
+                        let ji = &jint[(k - w[0]) * 2 * s.nint..];
                         for c in 0..bl.size {
                             row[bl.offset + c] = ji[2 * c + d];
                         }
@@ -1431,7 +1532,7 @@ mod tests {
                 }
             }
         }
-        rows
+        (rows, resid)
     }
 
     #[test]
@@ -1465,9 +1566,9 @@ mod tests {
             let sel = BaSelection::global(&problem);
             let setup = Setup::new(&problem, &sel, &options).unwrap();
             let st = state_of(&problem);
-            let mut solver = Solver::new(&setup, LossFunction::Trivial);
+            let mut solver = Solver::new(&setup, &problem.observations, LossFunction::Trivial);
             solver.linearize(&st).unwrap();
-            let jac = dense_jacobian(&solver, &setup);
+            let (jac, _) = dense_jacobian(&solver, &setup, &st);
             let n = setup.nc + 3 * setup.n_var_pts;
             assert_eq!(n, 4 * (6 + model.num_params()) + 36);
             let mut worst = 0.0f64;
@@ -1475,9 +1576,9 @@ mod tests {
                 let mut d = vec![0.0; n];
                 let h = 1e-6;
                 d[col] = h;
-                let rp = residuals(&setup, &setup.apply(&st, &d));
+                let rp = residuals(&setup, &problem.observations, &setup.apply(&st, &d));
                 d[col] = -h;
-                let rm = residuals(&setup, &setup.apply(&st, &d));
+                let rm = residuals(&setup, &problem.observations, &setup.apply(&st, &d));
                 for row in 0..rp.len() {
                     let fd = (rp[row] - rm[row]) / (2.0 * h);
                     let an = jac[row][col];
@@ -1520,7 +1621,7 @@ mod tests {
             let setup = Setup::new(&problem, &sel, &options).unwrap();
             assert_eq!(setup.masked.len(), 1, "scale coordinate fixed");
             let st = state_of(&problem);
-            let mut solver = Solver::new(&setup, loss);
+            let mut solver = Solver::new(&setup, &problem.observations, loss);
             let cost = solver.linearize(&st).unwrap();
             assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
             let mut grad = solver.gc.clone();
@@ -1546,5 +1647,143 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The passes that evaluate Jacobians on the fly (linearisation: gradient, JᵀJ diagonal, V;
+    /// Schur elimination and back-substitution: the LM step and its model decrease) agree with
+    /// the dense damped normal equations built from the same per-residual Jacobians, on a
+    /// problem with a robust loss, shared refined intrinsics, constant images, a gauge-masked
+    /// coordinate and constant points; and they give bit-identical results when repeated.
+    #[test]
+    fn on_the_fly_jacobians_match_dense_normal_equations() {
+        let spec = SyntheticSpec {
+            num_images: 6,
+            num_points: 40,
+            min_obs: 2,
+            max_obs: 5,
+            outlier_fraction: 0.1,
+            perturbation: 0.3,
+            model: CameraModelId::SimpleRadial,
+            shared_camera: true,
+            seed: 11,
+            ..Default::default()
+        };
+        let problem = generate(&spec).initial;
+        let loss = LossFunction::Cauchy { scale: 2.0 };
+        let options = BaOptions {
+            loss,
+            gauge: Gauge::TwoImages,
+            ..Default::default()
+        };
+        let mut sel = BaSelection::global(&problem);
+        sel.images[5] = BlockState::Constant;
+        sel.points[3] = BlockState::Constant;
+        sel.points[7] = BlockState::Constant;
+        let setup = Setup::new(&problem, &sel, &options).unwrap();
+        assert!(setup.nint > 0 && !setup.masked.is_empty());
+        let st = state_of(&problem);
+        let mut solver = Solver::new(&setup, &problem.observations, loss);
+        let cost = solver.linearize(&st).unwrap();
+        assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
+        solver.set_jacobi_scaling(true);
+        let (jac, r) = dense_jacobian(&solver, &setup, &st);
+        let n = setup.nc + 3 * setup.n_var_pts;
+        // H = JᵀJ, g = Jᵀr.
+        let mut h = nalgebra::DMatrix::<f64>::zeros(n, n);
+        let mut g = nalgebra::DVector::<f64>::zeros(n);
+        for (row, &ri) in jac.iter().zip(&r) {
+            for a in 0..n {
+                if row[a] == 0.0 {
+                    continue;
+                }
+                g[a] += row[a] * ri;
+                for b in 0..n {
+                    h[(a, b)] += row[a] * row[b];
+                }
+            }
+        }
+        let tol = |x: f64| 1e-9 * (1.0 + x.abs());
+        for i in 0..setup.nc {
+            assert!((solver.gc[i] - g[i]).abs() < tol(g[i]), "gradient {i}");
+            assert!(
+                (solver.diag_c[i] - h[(i, i)]).abs() < tol(h[(i, i)]),
+                "diag {i}"
+            );
+        }
+        for (j, p) in solver.pdata.iter().enumerate() {
+            if setup.pt_var[j] == NONE {
+                continue;
+            }
+            let o = setup.nc + 3 * setup.pt_var[j] as usize;
+            for a in 0..3 {
+                assert!((p.gp[a] - g[o + a]).abs() < tol(g[o + a]));
+                for b in 0..3 {
+                    assert!((p.v[a][b] - h[(o + a, o + b)]).abs() < tol(h[(o + a, o + b)]));
+                }
+            }
+        }
+        // (H + D) δ = −g with the solver's damping; gauge-fixed coordinates held at 0.
+        let opts = crate::bundle_adjustment::SolverOptions::default();
+        let radius = 1e3;
+        let mut m = h.clone();
+        let mut rhs = -g.clone();
+        for i in 0..setup.nc {
+            m[(i, i)] += Solver::damping(
+                solver.diag_c[i],
+                solver.scale_c[i],
+                radius,
+                opts.min_lm_diagonal,
+                opts.max_lm_diagonal,
+            );
+        }
+        for (j, p) in solver.pdata.iter().enumerate() {
+            if setup.pt_var[j] == NONE {
+                continue;
+            }
+            let o = setup.nc + 3 * setup.pt_var[j] as usize;
+            for a in 0..3 {
+                m[(o + a, o + a)] += Solver::damping(
+                    p.v[a][a],
+                    solver.scale_p[j][a],
+                    radius,
+                    opts.min_lm_diagonal,
+                    opts.max_lm_diagonal,
+                );
+            }
+        }
+        for &k in &setup.masked {
+            for x in 0..n {
+                m[(k, x)] = 0.0;
+                m[(x, k)] = 0.0;
+            }
+            m[(k, k)] = 1.0;
+            rhs[k] = 0.0;
+        }
+        let expected = m.cholesky().expect("positive definite").solve(&rhs);
+        let (delta, model) = solver.solve_step(&st, radius, &opts).unwrap();
+        assert_eq!(delta.len(), n);
+        let scale = expected.amax();
+        for i in 0..n {
+            assert!(
+                (delta[i] - expected[i]).abs() < 1e-7 * scale,
+                "step {i}: {} vs {}",
+                delta[i],
+                expected[i]
+            );
+        }
+        // Model decrease −(Jδ)·r − ½|Jδ|².
+        let mut expected_model = 0.0;
+        for (row, &ri) in jac.iter().zip(&r) {
+            let jd: f64 = row.iter().zip(&expected).map(|(a, b)| a * b).sum();
+            expected_model -= jd * ri + 0.5 * jd * jd;
+        }
+        assert!((model - expected_model).abs() < 1e-7 * expected_model.abs());
+        // Repeated passes see the same Jacobians: bit-identical results.
+        let (delta2, model2) = solver.solve_step(&st, radius, &opts).unwrap();
+        assert_eq!(delta, delta2);
+        assert_eq!(model.to_bits(), model2.to_bits());
+        let gc = solver.gc.clone();
+        assert_eq!(solver.linearize(&st).unwrap().to_bits(), cost.to_bits());
+        assert_eq!(gc, solver.gc);
     }
 }

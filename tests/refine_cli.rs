@@ -33,6 +33,22 @@ fn database(path: &Path) {
     .unwrap();
 }
 
+/// `endosfm -q refine INPUT --database DB EXTRA...`: its exit code and stderr.
+fn refine(input: &Path, db: &Path, extra: &[&str]) -> (Option<i32>, String) {
+    let out = endosfm()
+        .args(["-q", "refine"])
+        .arg(input)
+        .arg("--database")
+        .arg(db)
+        .args(extra)
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 fn keypoints(path: &Path) -> Vec<Vec<f32>> {
     let db = Database::open_read_only(path).unwrap();
     (1..=2)
@@ -48,15 +64,8 @@ fn refine_reports_bad_input_clearly_and_leaves_the_database() {
     let before = keypoints(&db);
 
     // No such input.
-    let out = endosfm()
-        .args(["-q", "refine"])
-        .arg(tmp.path().join("missing.mp4"))
-        .arg("--database")
-        .arg(&db)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let (code, stderr) = refine(&tmp.path().join("missing.mp4"), &db, &[]);
+    assert_eq!(code, Some(1), "{stderr}");
     assert!(
         stderr.contains("missing.mp4: no such video file"),
         "{stderr}"
@@ -70,32 +79,16 @@ fn refine_reports_bad_input_clearly_and_leaves_the_database() {
             .save(frames.join(name))
             .unwrap();
     }
-    let out = endosfm()
-        .args(["-q", "refine"])
-        .arg(&frames)
-        .arg("--database")
-        .arg(&db)
-        .args(["--mask", "none"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let (code, stderr) = refine(&frames, &db, &["--mask", "none"]);
+    assert_eq!(code, Some(1), "{stderr}");
     assert!(
         stderr.contains("frame 'a.png' is 32x32 but its camera in the database is 64x64"),
         "{stderr}"
     );
 
     // Bad option values are usage errors.
-    let out = endosfm()
-        .args(["-q", "refine"])
-        .arg(&frames)
-        .arg("--database")
-        .arg(&db)
-        .args(["--max-shift", "0"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    let (code, stderr) = refine(&frames, &db, &["--max-shift", "0"]);
+    assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("max shift"), "{stderr}");
 
     assert_eq!(

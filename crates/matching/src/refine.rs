@@ -559,6 +559,18 @@ fn apply_t(a: &[f32; 4], x: [f64; 2]) -> [f64; 2] {
     ]
 }
 
+/// Adds the constraint's Jacobian transposed times `e` to `out`: `e` at b, `-Aᵀ e` at a.
+#[inline]
+fn add_transposed(c: &Constraint, e: [f64; 2], out: &mut [[f64; 2]]) {
+    let ob = &mut out[c.b as usize];
+    ob[0] += e[0];
+    ob[1] += e[1];
+    let at = apply_t(&c.affine, e);
+    let oa = &mut out[c.a as usize];
+    oa[0] -= at[0];
+    oa[1] -= at[1];
+}
+
 /// Residual of one constraint at `x`.
 fn residual(c: &Constraint, x: &[[f64; 2]]) -> [f64; 2] {
     let ax = apply(&c.affine, x[c.a as usize]);
@@ -589,14 +601,7 @@ pub fn solve_displacements(
         let d = &mut diag[c.b as usize];
         d[0] += 1.0;
         d[3] += 1.0;
-        let r = [c.r[0] as f64, c.r[1] as f64];
-        let rb = &mut rhs[c.b as usize];
-        rb[0] += r[0];
-        rb[1] += r[1];
-        let at = apply_t(&c.affine, r);
-        let ra = &mut rhs[c.a as usize];
-        ra[0] -= at[0];
-        ra[1] -= at[1];
+        add_transposed(c, [c.r[0] as f64, c.r[1] as f64], &mut rhs);
     }
     let inv: Vec<[f64; 4]> = diag
         .iter()
@@ -612,14 +617,7 @@ pub fn solve_displacements(
         for c in constraints {
             let ax = apply(&c.affine, v[c.a as usize]);
             let vb = v[c.b as usize];
-            let e = [vb[0] - ax[0], vb[1] - ax[1]];
-            let ob = &mut out[c.b as usize];
-            ob[0] += e[0];
-            ob[1] += e[1];
-            let at = apply_t(&c.affine, e);
-            let oa = &mut out[c.a as usize];
-            oa[0] -= at[0];
-            oa[1] -= at[1];
+            add_transposed(c, [vb[0] - ax[0], vb[1] - ax[1]], out);
         }
     };
     let precondition = |r: &[[f64; 2]], z: &mut [[f64; 2]]| {

@@ -175,7 +175,7 @@ pub struct Alignment {
 }
 
 /// Bilinear sample at COLMAP coordinates (the centre of pixel (0, 0) is (0.5, 0.5)); None outside.
-#[inline]
+#[inline(always)]
 fn sample(img: &GrayImage, x: f32, y: f32) -> Option<f32> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let fx = x - 0.5;
@@ -222,7 +222,7 @@ pub enum Rejection {
     Flat,
     /// The alignment did not converge (or degenerated).
     Diverged,
-    /// It converged further from b's keypoint than the maximum shift.
+    /// It converged (or was heading) further from b's keypoint than the maximum shift.
     Shift,
     /// The aligned patches correlate less than the minimum NCC.
     Ncc,
@@ -377,6 +377,11 @@ pub fn align_patch(
         ];
         c = [c[0] - step[0], c[1] - step[1]];
         m = m_new;
+        // Gauss-Newton steps shrink near convergence, so an alignment twice the allowed shift
+        // away does not come back; stopping it here saves the rest of its iterations.
+        if (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64) > 2.0 * opts.max_shift as f64 {
+            return Err(Rejection::Shift);
+        }
         let det_m = m[0] * m[3] - m[1] * m[2];
         if !(0.1..=10.0).contains(&det_m) {
             return Err(Rejection::Diverged);

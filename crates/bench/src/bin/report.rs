@@ -130,6 +130,8 @@ struct SceneResult {
     ours_time: BTreeMap<String, f64>,
     colmap_time: BTreeMap<String, f64>,
     comparison: Option<String>,
+    /// endosfm's mapper on a copy of COLMAP's own SIFT database, and its mapping seconds.
+    ours_on_sift: Option<(GroundTruthReport, f64)>,
 }
 
 fn aligned_centres(
@@ -196,6 +198,7 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
 
     let (mut colmap, mut colmap_time, mut comparison, mut colmap_segments) =
         (None, BTreeMap::new(), None, vec![]);
+    let mut ours_on_sift = None;
     if let Some(py) = python {
         // The same frames endosfm kept: link them into a folder of their own.
         let frames = dir.join("colmap_frames");
@@ -229,6 +232,22 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         colmap = Some(evaluate_ground_truth(&colmap_segments, &truth, &options));
         let c = compare(&ours_segments, &colmap_segments, &options);
         comparison = Some(report::comparison_table(&c, "endosfm", "colmap"));
+
+        // The mapper alone on COLMAP's SIFT database (a copy: map writes nothing to it, but the
+        // baseline's folder stays as COLMAP left it).
+        let sift_dir = dir.join("endosfm_on_sift");
+        let _ = std::fs::remove_dir_all(&sift_dir);
+        std::fs::create_dir_all(&sift_dir)?;
+        let sift_db = sift_dir.join("database.db");
+        std::fs::copy(colmap_dir.join("database.db"), &sift_db)?;
+        let mut cmd = Command::new(endosfm_exe());
+        cmd.args(["-q", "map", "--database"])
+            .arg(&sift_db)
+            .arg("--out")
+            .arg(&sift_dir);
+        let wall = run(&mut cmd, "endosfm map on COLMAP's SIFT database")?;
+        let segments = load_segments(&sift_dir).unwrap_or_default();
+        ours_on_sift = Some((evaluate_ground_truth(&segments, &truth, &options), wall));
     }
 
     // Figures.
@@ -337,6 +356,7 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         ours_time,
         colmap_time,
         comparison,
+        ours_on_sift,
     })
 }
 
@@ -400,6 +420,13 @@ fn main() -> Result<()> {
                     md.push_str(&row(&format!("{} / COLMAP SIFT", r.name), g));
                     md.push('\n');
                 }
+                if let Some((g, _)) = &r.ours_on_sift {
+                    md.push_str(&row(
+                        &format!("{} / endosfm mapper on COLMAP's SIFT database", r.name),
+                        g,
+                    ));
+                    md.push('\n');
+                }
                 let fmt = |m: &BTreeMap<String, f64>| {
                     m.iter()
                         .map(|(k, v)| format!("{k} {v:.1} s"))
@@ -416,6 +443,13 @@ fn main() -> Result<()> {
                     details.push_str(&format!(
                         "\nwall-time ratio endosfm / COLMAP: {:.2}\n",
                         a / b
+                    ));
+                }
+                if let (Some((_, ours)), Some(theirs)) = (&r.ours_on_sift, r.colmap_time.get("map"))
+                {
+                    details.push_str(&format!(
+                        "\nCOLMAP's SIFT database: endosfm map {ours:.1} s (process wall), COLMAP's mapper {theirs:.1} s, ratio {:.2}\n",
+                        ours / theirs
                     ));
                 }
                 if let Some(c) = &r.comparison {

@@ -258,3 +258,49 @@ fn one_point_per_keypoint_with_duplicate_matches() {
     assert!(rot < 0.5, "rotation error {rot} deg");
     assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
 }
+
+/// An unknown scope: the camera is only COLMAP's guess (SIMPLE_RADIAL, f = 1.2 x the longest
+/// side, here 768 px for a true 400 px), not marked calibrated, so the mapper must estimate the
+/// focal length while it maps, and the model must still meet the accuracy targets.
+#[test]
+fn estimates_the_focal_length_of_an_uncalibrated_camera() {
+    use endosfm_geometry::{Camera, CameraModelId};
+    let spec = TubeSpec {
+        num_frames: 20,
+        num_points: 3000,
+        seed: 3,
+        ..Default::default()
+    };
+    let problem = generate(&spec);
+    let truth = problem.camera.mean_focal_length();
+    let guess = Camera::default_guess(CameraModelId::SimpleRadial, 640, 480);
+    assert!(
+        guess.mean_focal_length() > 1.9 * truth,
+        "the guess starts far off"
+    );
+    let mut input = endosfm_sfm::input::MapperInput::new();
+    input.add_camera(1, guess, false);
+    for (&id, kps) in &problem.keypoints {
+        let uv = kps.iter().map(|k| k.0).collect();
+        input
+            .add_image(id, &format!("frame_{id:06}.png"), 1, uv)
+            .unwrap();
+    }
+    for (&(a, b), m) in &problem.matches {
+        input.add_pair(a, b, m).unwrap();
+    }
+    let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
+    let seg = &out.segments[0];
+    assert_eq!(seg.images.len(), spec.num_frames, "every frame registers");
+    let focal = seg.cameras[&1].mean_focal_length();
+    eprintln!("focal {focal:.2} px (truth {truth}, guess 768)");
+    assert!(
+        (focal / truth - 1.0).abs() < 0.01,
+        "focal {focal} vs {truth}"
+    );
+    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    eprintln!("median rotation error {rot:.4} deg, ATE {rms:.5} on path {path:.3}");
+    assert!(rot < 0.5, "rotation error {rot}");
+    assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
+}

@@ -291,6 +291,8 @@ pub struct MapperStats {
     pub num_registration_failures: usize,
     pub num_dropped_segments: usize,
     pub num_merged_segments: usize,
+    /// Halvings of the initialisation thresholds (up to two per segment start).
+    pub num_init_relaxations: usize,
 }
 
 /// Why a run produced nothing (not an error of the input: the run still ends cleanly).
@@ -387,7 +389,7 @@ impl IncrementalMapper {
         while kept.len() < self.options.max_num_models {
             let mut segment_result = None;
             for _ in 0..self.options.init_max_trials {
-                let Some((pair, seg)) = run.initialize(&mut tried_pairs, kept.is_empty()) else {
+                let Some((pair, seg)) = run.initialize(&mut tried_pairs) else {
                     break;
                 };
                 any_init = true;
@@ -497,6 +499,9 @@ struct Run<'a> {
     final_ba: bool,
     /// How often the initialisation thresholds were halved because no model could start.
     init_relaxations: u32,
+    /// Pairs that started a segment (kept or dropped): never candidates again, also after a
+    /// relaxation makes the rejected pairs candidates again.
+    started: BTreeSet<(u32, u32)>,
 }
 
 /// Pairs with a smaller fraction of triangulated correspondences are retriangulated (COLMAP's
@@ -531,6 +536,7 @@ impl<'a> Run<'a> {
             retriangulated: BTreeSet::new(),
             final_ba: false,
             init_relaxations: 0,
+            started: BTreeSet::new(),
         };
         let t = Instant::now();
         let ids: Vec<u32> = input.images.keys().copied().collect();
@@ -591,24 +597,30 @@ impl<'a> Run<'a> {
         self.opts.init_min_tri_angle / f64::from(1u32 << self.init_relaxations)
     }
 
-    /// Starts a segment. When no pair passes and no segment exists yet (`may_relax`), the
-    /// minimum inliers and angle are halved, at most twice, as COLMAP's incremental pipeline
-    /// does: a slowly moving scope matched over a short sequential window gives only small
-    /// angles, and a model from them beats no model.
-    fn initialize(
-        &mut self,
-        tried: &mut BTreeSet<(u32, u32)>,
-        may_relax: bool,
-    ) -> Option<((u32, u32), Segment)> {
+    /// Starts a segment. When no pair passes, the minimum inliers and angle are halved, at most
+    /// twice, as COLMAP's incremental pipeline does for its first model: a slowly moving scope
+    /// matched over a short sequential window gives only small angles, and a model from them
+    /// beats no model. Unlike COLMAP this holds for every segment (each starts strict again): the
+    /// stretch between two segments is often the fast, blurred one whose pairs only pass relaxed,
+    /// and COLMAP's mapper still models it from its wide-baseline pairs.
+    fn initialize(&mut self, tried: &mut BTreeSet<(u32, u32)>) -> Option<((u32, u32), Segment)> {
         let t = Instant::now();
+        self.init_relaxations = 0;
         let mut result = self.initialize_inner(tried);
-        while result.is_none() && may_relax && self.init_relaxations < 2 {
+        while result.is_none() && self.init_relaxations < 2 {
             self.init_relaxations += 1;
-            tracing::warn!(
+            // Said once per run: later segments relax again, usually on their last few images.
+            let message = format!(
                 "no initial pair passes; relaxing the initialisation to {} points and a median angle of {}° (init_min_num_inliers, init_min_tri_angle halved, as COLMAP does)",
                 self.init_min_num_inliers(),
                 self.init_min_tri_angle()
             );
+            if self.stats.num_init_relaxations == 0 {
+                tracing::warn!("{message}");
+            } else {
+                tracing::debug!("{message}");
+            }
+            self.stats.num_init_relaxations += 1;
             // Pairs rejected under the stricter thresholds are candidates again.
             tried.clear();
             result = self.initialize_inner(tried);
@@ -649,6 +661,7 @@ impl<'a> Run<'a> {
                     if n >= min_matches
                         && !self.used.contains(&other)
                         && !tried.contains(&pair)
+                        && !self.started.contains(&pair)
                         && !candidates.contains(&pair)
                         && candidates.len() < self.opts.init_num_candidates
                     {
@@ -682,6 +695,7 @@ impl<'a> Run<'a> {
         };
         let best = best?;
         tried.insert(best.pair);
+        self.started.insert(best.pair);
         // Build the segment.
         self.visible.clear();
         self.num_visible.clear();
@@ -906,13 +920,24 @@ impl<'a> Run<'a> {
     fn grow(&mut self, mut seg: Segment, progress: &dyn MapperProgress, base: usize) -> Segment {
         let mut last_global_images = seg.images.len();
         let mut last_global_points = seg.points.len();
+        let mut refined_since_failure = false;
         loop {
             let t = Instant::now();
             let registered = self.register_next(&mut seg);
             self.stats.time_register_s += t.elapsed().as_secs_f64();
             let Some(image_id) = registered else {
-                break;
+                // As COLMAP: before giving up, refine globally once (BA, retriangulation, track
+                // completion), which can make enough points visible to the remaining images.
+                if refined_since_failure {
+                    break;
+                }
+                refined_since_failure = true;
+                self.global_refinement(&mut seg);
+                last_global_images = seg.images.len();
+                last_global_points = seg.points.len();
+                continue;
             };
+            refined_since_failure = false;
             progress.registered(base + seg.images.len());
             if seg.images.len() % 50 == 0 {
                 // The cost curve of long videos: cumulative stage times against the model size.
@@ -1056,6 +1081,10 @@ impl<'a> Run<'a> {
             }
         }
         if bearings.len() < self.opts.abs_pose_min_num_inliers {
+            tracing::debug!(
+                "image {image_id}: {} 2D-3D correspondences, too few to register",
+                bearings.len()
+            );
             return false;
         }
         let f = self.focal(image_id);
@@ -1064,12 +1093,21 @@ impl<'a> Run<'a> {
             ..Default::default()
         };
         let Some(res) = estimate_absolute_pose(&bearings, &points, &opts, &mut self.rng) else {
+            tracing::debug!(
+                "image {image_id}: no pose from {} 2D-3D correspondences",
+                bearings.len()
+            );
             return false;
         };
         if res.num_inliers < self.opts.abs_pose_min_num_inliers
             || (res.num_inliers as f64)
                 < self.opts.abs_pose_min_inlier_ratio * bearings.len() as f64
         {
+            tracing::debug!(
+                "image {image_id}: {} of {} 2D-3D correspondences are pose inliers, too few to register",
+                res.num_inliers,
+                bearings.len()
+            );
             return false;
         }
         self.add_image(seg, image_id, res.pose);

@@ -100,9 +100,13 @@ fn camera_of(scene_dir: &Path) -> Result<(String, String)> {
     Ok((model, params.join(",")))
 }
 
-/// Per-stage seconds from a run folder's summary.json (`stages` object), if any.
+/// Per-stage seconds from a run folder's summary.json (endosfm: `stages` object) or
+/// timings.json (the COLMAP baseline: `timings` object), if any.
 fn stage_times(run_dir: &Path) -> BTreeMap<String, f64> {
-    let Ok(text) = std::fs::read_to_string(run_dir.join("summary.json")) else {
+    let Some(text) = ["summary.json", "timings.json"]
+        .iter()
+        .find_map(|f| std::fs::read_to_string(run_dir.join(f)).ok())
+    else {
         return BTreeMap::new();
     };
     let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {

@@ -5,9 +5,10 @@
 //! images by P3P LO-RANSAC in the order of COLMAP's visibility-pyramid score, triangulate and
 //! continue tracks, run local BA after every registration and global BA whenever the model grew by
 //! a configurable ratio, filter by reprojection error and triangulation angle, retriangulate and
-//! merge tracks. When nothing more registers, the segment is closed and a new one starts from the
-//! remaining images; small segments are dropped, segments that share enough 3D structure are
-//! merged through a robust Sim3.
+//! merge tracks. When nothing more registers (after one more global refinement, as COLMAP), the
+//! segment is closed and a new one starts from the remaining images, relaxing the initial pair's
+//! thresholds when none passes; small segments are dropped, segments that share enough 3D
+//! structure are merged through a robust Sim3.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;

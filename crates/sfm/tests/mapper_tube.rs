@@ -150,6 +150,39 @@ fn broken_sequence_gives_two_segments() {
     assert!(out.stats.num_dropped_segments >= 2);
 }
 
+/// The second stretch of a broken sequence has too few matches per pair for the strict initial
+/// pair (100 points): the mapper relaxes its thresholds for that segment too, not only while no
+/// segment exists, and models both stretches.
+#[test]
+fn a_later_segment_starts_under_relaxed_thresholds() {
+    let spec = TubeSpec {
+        num_frames: 30,
+        num_points: 4000,
+        seed: 9,
+        ..Default::default()
+    };
+    let mut problem = generate(&spec);
+    problem.matches.retain(|&(a, b), _| (a <= 14) == (b <= 14));
+    for (&(a, _), m) in problem.matches.iter_mut() {
+        if a > 14 {
+            m.truncate(80);
+        }
+    }
+    let input = problem.to_input();
+    let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
+    let sizes: Vec<usize> = out.segments.iter().map(|s| s.images.len()).collect();
+    assert_eq!(sizes, vec![16, 14], "{:?}", out.stats);
+    assert_eq!(out.summaries[0].first_image, "frame_000015.png");
+    assert!(out.stats.num_init_relaxations >= 1);
+    for seg in &out.segments {
+        let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+        assert!(
+            rot < 0.5 && ate < 0.01 * path,
+            "rot {rot} ate {ate} path {path}"
+        );
+    }
+}
+
 /// A camera that only rotates (no baseline): every pair is degenerate, the run ends cleanly
 /// with `NoInitialPair`.
 #[test]

@@ -113,11 +113,8 @@ fn profile_tube() {
     check(&spec);
 }
 
-/// A video whose frames 1..=14 and 15..=30 share no verified match (e.g. a blurred stretch):
-/// two segments, each complete and accurate. With a minimum model size above 16, only none
-/// would remain, and the run says why.
-#[test]
-fn broken_sequence_gives_two_segments() {
+/// A 30-frame tube whose matches do not cross between frames 1-14 and 15-30.
+fn broken_tube() -> endosfm_sfm::tube::TubeProblem {
     let spec = TubeSpec {
         num_frames: 30,
         num_points: 4000,
@@ -126,6 +123,15 @@ fn broken_sequence_gives_two_segments() {
     };
     let mut problem = generate(&spec);
     problem.matches.retain(|&(a, b), _| (a <= 14) == (b <= 14));
+    problem
+}
+
+/// A video whose frames 1..=14 and 15..=30 share no verified match (e.g. a blurred stretch):
+/// two segments, each complete and accurate. With a minimum model size above 16, only none
+/// would remain, and the run says why.
+#[test]
+fn broken_sequence_gives_two_segments() {
+    let problem = broken_tube();
     let input = problem.to_input();
     let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
     let sizes: Vec<usize> = out.segments.iter().map(|s| s.images.len()).collect();
@@ -155,14 +161,7 @@ fn broken_sequence_gives_two_segments() {
 /// segment exists, and models both stretches.
 #[test]
 fn a_later_segment_starts_under_relaxed_thresholds() {
-    let spec = TubeSpec {
-        num_frames: 30,
-        num_points: 4000,
-        seed: 9,
-        ..Default::default()
-    };
-    let mut problem = generate(&spec);
-    problem.matches.retain(|&(a, b), _| (a <= 14) == (b <= 14));
+    let mut problem = broken_tube();
     for (&(a, _), m) in problem.matches.iter_mut() {
         if a > 14 {
             m.truncate(80);

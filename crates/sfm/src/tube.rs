@@ -193,8 +193,14 @@ pub fn generate(spec: &TubeSpec) -> TubeProblem {
 impl TubeProblem {
     /// The mapper input (one calibrated camera, id 1; images named frame_000001.png...).
     pub fn to_input(&self) -> MapperInput {
+        self.to_input_with_camera(self.camera.clone(), true)
+    }
+
+    /// The mapper input with `camera` (e.g. a guess) in place of the true one, marked
+    /// `calibrated` or not.
+    pub fn to_input_with_camera(&self, camera: Camera, calibrated: bool) -> MapperInput {
         let mut input = MapperInput::new();
-        input.add_camera(1, self.camera.clone(), true);
+        input.add_camera(1, camera, calibrated);
         for (&id, kps) in &self.keypoints {
             input
                 .add_image(

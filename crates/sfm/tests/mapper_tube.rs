@@ -310,17 +310,7 @@ fn estimates_the_focal_length_of_an_uncalibrated_camera() {
         guess.mean_focal_length() > 1.9 * truth,
         "the guess starts far off"
     );
-    let mut input = endosfm_sfm::input::MapperInput::new();
-    input.add_camera(1, guess, false);
-    for (&id, kps) in &problem.keypoints {
-        let uv = kps.iter().map(|k| k.0).collect();
-        input
-            .add_image(id, &format!("frame_{id:06}.png"), 1, uv)
-            .unwrap();
-    }
-    for (&(a, b), m) in &problem.matches {
-        input.add_pair(a, b, m).unwrap();
-    }
+    let input = problem.to_input_with_camera(guess, false);
     let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
     assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
     let seg = &out.segments[0];

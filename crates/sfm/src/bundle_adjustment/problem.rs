@@ -172,6 +172,16 @@ pub struct SolverOptions {
     pub linear_solver: LinearSolverType,
     /// `Auto` uses the dense solver up to this many camera-side parameters.
     pub max_dense_camera_params: usize,
+    /// Keep the residuals' Jacobians of the current linearisation for the step's Schur
+    /// elimination and back-substitution when they fit in this many bytes (160 per observation
+    /// with fixed intrinsics); larger problems re-evaluate them on the fly, bounding the memory.
+    /// Same values either way: the cache only saves the re-evaluation.
+    #[serde(default = "default_jacobian_cache_bytes")]
+    pub jacobian_cache_bytes: usize,
+}
+
+fn default_jacobian_cache_bytes() -> usize {
+    256 << 20
 }
 
 impl Default for SolverOptions {
@@ -191,6 +201,7 @@ impl Default for SolverOptions {
             jacobi_scaling: true,
             linear_solver: LinearSolverType::Auto,
             max_dense_camera_params: 400,
+            jacobian_cache_bytes: default_jacobian_cache_bytes(),
         }
     }
 }

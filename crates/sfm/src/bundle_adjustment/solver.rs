@@ -594,13 +594,41 @@ struct Solver<'a> {
     scale_c: Vec<f64>,
     scale_p: Vec<[f64; 3]>,
     dense: Mat<f64>,
+    /// The residual blocks' Jacobians at the last linearisation, when they fit the budget
+    /// (`SolverOptions::jacobian_cache_bytes`); otherwise each pass re-evaluates them.
+    jac_cache: Option<JacobianCache>,
     t_eval: f64,
     t_schur: f64,
     t_factor: f64,
 }
 
+/// Jacobians of every residual block, in residual order (intrinsics columns with stride 2·nint).
+/// Written by [`Solver::linearize`]; the Schur elimination and back-substitution of every step
+/// taken from that linearisation read them instead of re-evaluating.
+#[derive(Default)]
+struct JacobianCache {
+    jac: Vec<ResJac>,
+    jint: Vec<f64>,
+}
+
+impl JacobianCache {
+    fn bytes(setup: &Setup) -> usize {
+        setup.num_res() * (std::mem::size_of::<ResJac>() + 8 * 2 * setup.nint)
+    }
+}
+
 impl<'a> Solver<'a> {
-    fn new(setup: &'a Setup, obs: &'a [BaObservation], loss: LossFunction) -> Self {
+    fn new(
+        setup: &'a Setup,
+        obs: &'a [BaObservation],
+        loss: LossFunction,
+        jacobian_cache_bytes: usize,
+    ) -> Self {
+        let jac_cache =
+            (JacobianCache::bytes(setup) <= jacobian_cache_bytes).then(|| JacobianCache {
+                jac: vec![ResJac::default(); setup.num_res()],
+                jint: vec![0.0; setup.num_res() * 2 * setup.nint],
+            });
         let dense = if setup.factor_is_dense() {
             Mat::zeros(setup.nc, setup.nc)
         } else {
@@ -616,6 +644,7 @@ impl<'a> Solver<'a> {
             scale_c: vec![1.0; setup.nc],
             scale_p: vec![[1.0; 3]; setup.pts.len()],
             dense,
+            jac_cache,
             t_eval: 0.0,
             t_schur: 0.0,
             t_factor: 0.0,
@@ -707,15 +736,30 @@ impl<'a> Solver<'a> {
         j: usize,
         jac: &mut Vec<ResJac>,
         jint: &mut Vec<f64>,
+        costs: Option<&mut [f64]>,
+    ) -> Option<()> {
+        let s = self.setup;
+        let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
+        jac.clear();
+        jac.resize(hi - lo, ResJac::default());
+        jint.clear();
+        jint.resize((hi - lo) * 2 * s.nint, 0.0);
+        self.eval_point_into(st, j, jac, jint, costs)
+    }
+
+    /// [`Self::eval_point`] into slices of the point's length (`jint` zero past each block's
+    /// own columns on entry).
+    fn eval_point_into(
+        &self,
+        st: &State,
+        j: usize,
+        jac: &mut [ResJac],
+        jint: &mut [f64],
         mut costs: Option<&mut [f64]>,
     ) -> Option<()> {
         let s = self.setup;
         let stride = 2 * s.nint;
         let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
-        jac.clear();
-        jac.resize(hi - lo, ResJac::default());
-        jint.clear();
-        jint.resize((hi - lo) * stride, 0.0);
         for (x, k) in (lo..hi).enumerate() {
             let r = s.res(self.obs, k);
             let c =
@@ -725,6 +769,25 @@ impl<'a> Solver<'a> {
             }
         }
         Some(())
+    }
+
+    /// The Jacobians of point `j`'s residual blocks at `st`, the last linearisation point: from
+    /// the cache when there is one, else evaluated into `jac` / `jint`.
+    fn point_jacobians<'b>(
+        &'b self,
+        st: &State,
+        j: usize,
+        jac: &'b mut Vec<ResJac>,
+        jint: &'b mut Vec<f64>,
+    ) -> Option<(&'b [ResJac], &'b [f64])> {
+        let s = self.setup;
+        if let Some(c) = &self.jac_cache {
+            let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
+            let stride = 2 * s.nint;
+            return Some((&c.jac[lo..hi], &c.jint[lo * stride..hi * stride]));
+        }
+        self.eval_point(st, j, jac, jint, None)?;
+        Some((&jac[..], &jint[..]))
     }
 
     /// Linearises at `state`: the cost, the gradient Jᵀr and diag(JᵀJ) on both sides, and the
@@ -739,7 +802,25 @@ impl<'a> Solver<'a> {
         // same order as `cost`): 8 bytes per residual, alive during this pass only.
         let mut costs = vec![0.0f64; s.num_res()];
         let mut pdata = std::mem::take(&mut self.pdata);
+        let mut cache = self.jac_cache.take();
         let this = &*self;
+        // The cache split like the costs: each chunk writes its own points' residual blocks.
+        let cache_chunks: Vec<Option<(&mut [ResJac], &mut [f64])>> = match cache.as_mut() {
+            Some(c) => pdata
+                .chunks(cl)
+                .enumerate()
+                .scan((&mut c.jac[..], &mut c.jint[..]), |rest, (ci, pd)| {
+                    let lo = s.pt_ptr[ci * cl];
+                    let hi = s.pt_ptr[ci * cl + pd.len()];
+                    let (jr, ir) = std::mem::take(rest);
+                    let (jh, jt) = jr.split_at_mut(hi - lo);
+                    let (ih, it) = ir.split_at_mut((hi - lo) * stride);
+                    *rest = (jt, it);
+                    Some(Some((jh, ih)))
+                })
+                .collect(),
+            None => pdata.chunks(cl).map(|_| None).collect(),
+        };
         let cost_chunks: Vec<&mut [f64]> = pdata
             .chunks(cl)
             .enumerate()
@@ -754,8 +835,9 @@ impl<'a> Solver<'a> {
         let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = pdata
             .par_chunks_mut(cl)
             .zip(cost_chunks.into_par_iter())
+            .zip(cache_chunks.into_par_iter())
             .enumerate()
-            .map(|(ci, (pd, cc))| {
+            .map(|(ci, ((pd, cc), mut cch))| {
                 let mut g = vec![0.0; nc];
                 let mut d = vec![0.0; nc];
                 let mut jac: Vec<ResJac> = Vec::with_capacity(32);
@@ -764,13 +846,19 @@ impl<'a> Solver<'a> {
                 for (jj, p) in pd.iter_mut().enumerate() {
                     let j = ci * cl + jj;
                     let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
-                    this.eval_point(
-                        st,
-                        j,
-                        &mut jac,
-                        &mut jint,
-                        Some(&mut cc[lo - base..hi - base]),
-                    )?;
+                    let point_costs = Some(&mut cc[lo - base..hi - base]);
+                    let (jac, jint): (&[ResJac], &[f64]) = match cch.as_mut() {
+                        Some((cj, ci_)) => {
+                            let jp = &mut cj[lo - base..hi - base];
+                            let ip = &mut ci_[(lo - base) * stride..(hi - base) * stride];
+                            this.eval_point_into(st, j, jp, ip, point_costs)?;
+                            (jp, ip)
+                        }
+                        None => {
+                            this.eval_point(st, j, &mut jac, &mut jint, point_costs)?;
+                            (&jac, &jint)
+                        }
+                    };
                     let mut v = [[0.0; 3]; 3];
                     let mut gp = [0.0; 3];
                     for (x, k) in (lo..hi).enumerate() {
@@ -808,6 +896,7 @@ impl<'a> Solver<'a> {
             })
             .collect();
         self.pdata = pdata;
+        self.jac_cache = cache;
         let parts: Vec<(Vec<f64>, Vec<f64>)> = parts.into_iter().collect::<Option<_>>()?;
         self.gc.iter_mut().for_each(|x| *x = 0.0);
         self.diag_c.iter_mut().for_each(|x| *x = 0.0);
@@ -900,7 +989,7 @@ impl<'a> Solver<'a> {
                     let var = s.pt_var[j] != NONE;
                     wb_ids.clear();
                     wb_vals.clear();
-                    this.eval_point(st, j, &mut jac, &mut jint, None)?;
+                    let (jac, jint) = this.point_jacobians(st, j, &mut jac, &mut jint)?;
                     let lo = s.pt_ptr[j];
                     for k in lo..s.pt_ptr[j + 1] {
                         let r = &s.res(this.obs, k);
@@ -1159,7 +1248,7 @@ impl<'a> Solver<'a> {
                 for j in lo..hi {
                     let mut jc: Vec<[f64; 2]> = Vec::new();
                     let mut t = [0.0; 3];
-                    this.eval_point(st, j, &mut jac, &mut jint, None)?;
+                    let (jac, jint) = this.point_jacobians(st, j, &mut jac, &mut jint)?;
                     let k0 = s.pt_ptr[j];
                     for k in k0..s.pt_ptr[j + 1] {
                         let x = k - k0;
@@ -1328,7 +1417,12 @@ pub fn solve(
         points: problem.points.clone(),
         cameras: problem.cameras.clone(),
     };
-    let mut solver = Solver::new(&setup, &problem.observations, options.loss);
+    let mut solver = Solver::new(
+        &setup,
+        &problem.observations,
+        options.loss,
+        opts.jacobian_cache_bytes,
+    );
     let mut summary = BaSummary {
         initial_cost: 0.0,
         final_cost: 0.0,
@@ -1566,7 +1660,7 @@ mod tests {
             let sel = BaSelection::global(&problem);
             let setup = Setup::new(&problem, &sel, &options).unwrap();
             let st = state_of(&problem);
-            let mut solver = Solver::new(&setup, &problem.observations, LossFunction::Trivial);
+            let mut solver = Solver::new(&setup, &problem.observations, LossFunction::Trivial, 0);
             solver.linearize(&st).unwrap();
             let (jac, _) = dense_jacobian(&solver, &setup, &st);
             let n = setup.nc + 3 * setup.n_var_pts;
@@ -1621,7 +1715,7 @@ mod tests {
             let setup = Setup::new(&problem, &sel, &options).unwrap();
             assert_eq!(setup.masked.len(), 1, "scale coordinate fixed");
             let st = state_of(&problem);
-            let mut solver = Solver::new(&setup, &problem.observations, loss);
+            let mut solver = Solver::new(&setup, &problem.observations, loss, 0);
             let cost = solver.linearize(&st).unwrap();
             assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
             let mut grad = solver.gc.clone();
@@ -1682,108 +1776,161 @@ mod tests {
         let setup = Setup::new(&problem, &sel, &options).unwrap();
         assert!(setup.nint > 0 && !setup.masked.is_empty());
         let st = state_of(&problem);
-        let mut solver = Solver::new(&setup, &problem.observations, loss);
-        let cost = solver.linearize(&st).unwrap();
-        assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
-        solver.set_jacobi_scaling(true);
-        let (jac, r) = dense_jacobian(&solver, &setup, &st);
-        let n = setup.nc + 3 * setup.n_var_pts;
-        // H = JᵀJ, g = Jᵀr.
-        let mut h = nalgebra::DMatrix::<f64>::zeros(n, n);
-        let mut g = nalgebra::DVector::<f64>::zeros(n);
-        for (row, &ri) in jac.iter().zip(&r) {
-            for a in 0..n {
-                if row[a] == 0.0 {
+        // Both ways of getting the step's Jacobians: re-evaluated per pass, and cached.
+        let mut steps = Vec::new();
+        for cache_bytes in [0, usize::MAX] {
+            let mut solver = Solver::new(&setup, &problem.observations, loss, cache_bytes);
+            assert_eq!(solver.jac_cache.is_some(), cache_bytes > 0);
+            let cost = solver.linearize(&st).unwrap();
+            assert!((cost - problem.cost(loss).0).abs() < 1e-9 * cost);
+            solver.set_jacobi_scaling(true);
+            let (jac, r) = dense_jacobian(&solver, &setup, &st);
+            let n = setup.nc + 3 * setup.n_var_pts;
+            // H = JᵀJ, g = Jᵀr.
+            let mut h = nalgebra::DMatrix::<f64>::zeros(n, n);
+            let mut g = nalgebra::DVector::<f64>::zeros(n);
+            for (row, &ri) in jac.iter().zip(&r) {
+                for a in 0..n {
+                    if row[a] == 0.0 {
+                        continue;
+                    }
+                    g[a] += row[a] * ri;
+                    for b in 0..n {
+                        h[(a, b)] += row[a] * row[b];
+                    }
+                }
+            }
+            let tol = |x: f64| 1e-9 * (1.0 + x.abs());
+            for i in 0..setup.nc {
+                assert!((solver.gc[i] - g[i]).abs() < tol(g[i]), "gradient {i}");
+                assert!(
+                    (solver.diag_c[i] - h[(i, i)]).abs() < tol(h[(i, i)]),
+                    "diag {i}"
+                );
+            }
+            for (j, p) in solver.pdata.iter().enumerate() {
+                if setup.pt_var[j] == NONE {
                     continue;
                 }
-                g[a] += row[a] * ri;
-                for b in 0..n {
-                    h[(a, b)] += row[a] * row[b];
+                let o = setup.nc + 3 * setup.pt_var[j] as usize;
+                for a in 0..3 {
+                    assert!((p.gp[a] - g[o + a]).abs() < tol(g[o + a]));
+                    for b in 0..3 {
+                        assert!((p.v[a][b] - h[(o + a, o + b)]).abs() < tol(h[(o + a, o + b)]));
+                    }
                 }
             }
-        }
-        let tol = |x: f64| 1e-9 * (1.0 + x.abs());
-        for i in 0..setup.nc {
-            assert!((solver.gc[i] - g[i]).abs() < tol(g[i]), "gradient {i}");
-            assert!(
-                (solver.diag_c[i] - h[(i, i)]).abs() < tol(h[(i, i)]),
-                "diag {i}"
-            );
-        }
-        for (j, p) in solver.pdata.iter().enumerate() {
-            if setup.pt_var[j] == NONE {
-                continue;
-            }
-            let o = setup.nc + 3 * setup.pt_var[j] as usize;
-            for a in 0..3 {
-                assert!((p.gp[a] - g[o + a]).abs() < tol(g[o + a]));
-                for b in 0..3 {
-                    assert!((p.v[a][b] - h[(o + a, o + b)]).abs() < tol(h[(o + a, o + b)]));
-                }
-            }
-        }
-        // (H + D) δ = −g with the solver's damping; gauge-fixed coordinates held at 0.
-        let opts = crate::bundle_adjustment::SolverOptions::default();
-        let radius = 1e3;
-        let mut m = h.clone();
-        let mut rhs = -g.clone();
-        for i in 0..setup.nc {
-            m[(i, i)] += Solver::damping(
-                solver.diag_c[i],
-                solver.scale_c[i],
-                radius,
-                opts.min_lm_diagonal,
-                opts.max_lm_diagonal,
-            );
-        }
-        for (j, p) in solver.pdata.iter().enumerate() {
-            if setup.pt_var[j] == NONE {
-                continue;
-            }
-            let o = setup.nc + 3 * setup.pt_var[j] as usize;
-            for a in 0..3 {
-                m[(o + a, o + a)] += Solver::damping(
-                    p.v[a][a],
-                    solver.scale_p[j][a],
+            // (H + D) δ = −g with the solver's damping; gauge-fixed coordinates held at 0.
+            let opts = crate::bundle_adjustment::SolverOptions::default();
+            let radius = 1e3;
+            let mut m = h.clone();
+            let mut rhs = -g.clone();
+            for i in 0..setup.nc {
+                m[(i, i)] += Solver::damping(
+                    solver.diag_c[i],
+                    solver.scale_c[i],
                     radius,
                     opts.min_lm_diagonal,
                     opts.max_lm_diagonal,
                 );
             }
-        }
-        for &k in &setup.masked {
-            for x in 0..n {
-                m[(k, x)] = 0.0;
-                m[(x, k)] = 0.0;
+            for (j, p) in solver.pdata.iter().enumerate() {
+                if setup.pt_var[j] == NONE {
+                    continue;
+                }
+                let o = setup.nc + 3 * setup.pt_var[j] as usize;
+                for a in 0..3 {
+                    m[(o + a, o + a)] += Solver::damping(
+                        p.v[a][a],
+                        solver.scale_p[j][a],
+                        radius,
+                        opts.min_lm_diagonal,
+                        opts.max_lm_diagonal,
+                    );
+                }
             }
-            m[(k, k)] = 1.0;
-            rhs[k] = 0.0;
+            for &k in &setup.masked {
+                for x in 0..n {
+                    m[(k, x)] = 0.0;
+                    m[(x, k)] = 0.0;
+                }
+                m[(k, k)] = 1.0;
+                rhs[k] = 0.0;
+            }
+            let expected = m.cholesky().expect("positive definite").solve(&rhs);
+            let (delta, model) = solver.solve_step(&st, radius, &opts).unwrap();
+            assert_eq!(delta.len(), n);
+            let scale = expected.amax();
+            for i in 0..n {
+                assert!(
+                    (delta[i] - expected[i]).abs() < 1e-7 * scale,
+                    "step {i}: {} vs {}",
+                    delta[i],
+                    expected[i]
+                );
+            }
+            // Model decrease −(Jδ)·r − ½|Jδ|².
+            let mut expected_model = 0.0;
+            for (row, &ri) in jac.iter().zip(&r) {
+                let jd: f64 = row.iter().zip(&expected).map(|(a, b)| a * b).sum();
+                expected_model -= jd * ri + 0.5 * jd * jd;
+            }
+            assert!((model - expected_model).abs() < 1e-7 * expected_model.abs());
+            // Repeated passes see the same Jacobians: bit-identical results.
+            let (delta2, model2) = solver.solve_step(&st, radius, &opts).unwrap();
+            assert_eq!(delta, delta2);
+            assert_eq!(model.to_bits(), model2.to_bits());
+            let gc = solver.gc.clone();
+            assert_eq!(solver.linearize(&st).unwrap().to_bits(), cost.to_bits());
+            assert_eq!(gc, solver.gc);
+            steps.push((delta, model.to_bits()));
         }
-        let expected = m.cholesky().expect("positive definite").solve(&rhs);
-        let (delta, model) = solver.solve_step(&st, radius, &opts).unwrap();
-        assert_eq!(delta.len(), n);
-        let scale = expected.amax();
-        for i in 0..n {
+        assert_eq!(steps[0], steps[1], "the cache changes no value");
+    }
+
+    #[test]
+    fn a_solve_gives_the_same_bits_with_and_without_the_jacobian_cache() {
+        let spec = SyntheticSpec {
+            num_images: 12,
+            num_points: 300,
+            min_obs: 2,
+            max_obs: 8,
+            outlier_fraction: 0.05,
+            perturbation: 0.5,
+            model: CameraModelId::SimpleRadial,
+            shared_camera: true,
+            seed: 5,
+            ..Default::default()
+        };
+        let start = generate(&spec).initial;
+        let sel = BaSelection::global(&start);
+        let mut results = Vec::new();
+        for cache_bytes in [0, usize::MAX] {
+            let mut problem = start.clone();
+            let mut options = BaOptions {
+                loss: LossFunction::SoftL1 { scale: 1.0 },
+                ..Default::default()
+            };
+            options.solver.jacobian_cache_bytes = cache_bytes;
+            let summary = solve(&mut problem, &sel, &options).unwrap();
+            assert!(summary.successful_steps > 2, "{summary:?}");
             assert!(
-                (delta[i] - expected[i]).abs() < 1e-7 * scale,
-                "step {i}: {} vs {}",
-                delta[i],
-                expected[i]
+                summary.final_cost < 0.2 * summary.initial_cost,
+                "{summary:?}"
             );
+            let bits: Vec<u64> = problem
+                .points
+                .iter()
+                .flat_map(|p| p.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+                .chain(
+                    problem
+                        .cameras
+                        .iter()
+                        .flat_map(|c| c.params.iter().map(|x| x.to_bits())),
+                )
+                .collect();
+            results.push((bits, summary.iterations, summary.final_cost.to_bits()));
         }
-        // Model decrease −(Jδ)·r − ½|Jδ|².
-        let mut expected_model = 0.0;
-        for (row, &ri) in jac.iter().zip(&r) {
-            let jd: f64 = row.iter().zip(&expected).map(|(a, b)| a * b).sum();
-            expected_model -= jd * ri + 0.5 * jd * jd;
-        }
-        assert!((model - expected_model).abs() < 1e-7 * expected_model.abs());
-        // Repeated passes see the same Jacobians: bit-identical results.
-        let (delta2, model2) = solver.solve_step(&st, radius, &opts).unwrap();
-        assert_eq!(delta, delta2);
-        assert_eq!(model.to_bits(), model2.to_bits());
-        let gc = solver.gc.clone();
-        assert_eq!(solver.linearize(&st).unwrap().to_bits(), cost.to_bits());
-        assert_eq!(gc, solver.gc);
+        assert_eq!(results[0], results[1]);
     }
 }

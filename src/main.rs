@@ -8,10 +8,18 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// `endosfm --version`: the crate version and the commit the binary was built from (build.rs).
+const VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (commit ",
+    env!("ENDOSFM_COMMIT"),
+    ")"
+);
+
 /// Structure from motion for endoscopy videos: learned features, COLMAP-compatible databases,
 /// a native incremental mapper and COLMAP/PLY exports.
 #[derive(Debug, Parser)]
-#[command(name = "endosfm", version, about, long_about = None, propagate_version = true)]
+#[command(name = "endosfm", version = VERSION, about, long_about = None, propagate_version = true)]
 pub struct Cli {
     #[command(flatten)]
     pub global: GlobalArgs,

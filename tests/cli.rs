@@ -59,6 +59,26 @@ fn every_subcommand_has_help_with_examples() {
 }
 
 #[test]
+fn version_names_the_commit_the_binary_was_built_from() {
+    let out = endosfm().arg("--version").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    let head = Command::new("git")
+        .args(["rev-parse", "--short=7", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let expected = format!("(commit {}", head.as_deref().unwrap_or("unknown"));
+    assert!(
+        text.starts_with(&format!("endosfm {} ", env!("CARGO_PKG_VERSION")))
+            && text.contains(&expected),
+        "`endosfm --version` is {text:?}, expected it to name {expected:?}"
+    );
+}
+
+#[test]
 fn unknown_subcommand_is_a_usage_error() {
     let out = endosfm().arg("frobnicate").output().unwrap();
     assert_eq!(out.status.code(), Some(2));

@@ -175,13 +175,14 @@ pub struct SolverOptions {
     /// Keep the residuals' Jacobians of the current linearisation for the step's Schur
     /// elimination and back-substitution when they fit in this many bytes (160 per observation
     /// with fixed intrinsics); larger problems re-evaluate them on the fly, bounding the memory.
-    /// Same values either way: the cache only saves the re-evaluation.
+    /// Same values either way: the cache only saves the re-evaluation, which pays on the
+    /// mapper's many small BAs (the cache stays in the CPU caches) and not on large ones.
     #[serde(default = "default_jacobian_cache_bytes")]
     pub jacobian_cache_bytes: usize,
 }
 
 fn default_jacobian_cache_bytes() -> usize {
-    256 << 20
+    64 << 20
 }
 
 impl Default for SolverOptions {

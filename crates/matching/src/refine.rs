@@ -375,11 +375,16 @@ pub fn align_patch(
             m_new[0] * dp[0] + m_new[1] * dp[1],
             m_new[2] * dp[0] + m_new[3] * dp[1],
         ];
+        let dist_before = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
         c = [c[0] - step[0], c[1] - step[1]];
         m = m_new;
         // Gauss-Newton steps shrink near convergence, so an alignment twice the allowed shift
-        // away does not come back; stopping it here saves the rest of its iterations.
-        if (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64) > 2.0 * opts.max_shift as f64 {
+        // away, or beyond it and still moving away, does not come back; stopping it here saves
+        // the rest of its iterations. (On long's 120 frames the second rule saves 30 % of the
+        // iterations and stops 0.1 % of the alignments that would have converged in range.)
+        let dist = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
+        let max_shift = opts.max_shift as f64;
+        if dist > 2.0 * max_shift || (dist > max_shift && dist > dist_before) {
             return Err(Rejection::Shift);
         }
         let det_m = m[0] * m[3] - m[1] * m[2];

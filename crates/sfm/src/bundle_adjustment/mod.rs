@@ -15,10 +15,13 @@
 //!   evaluated in parallel with rayon; reductions are deterministic.
 //! - Memory: nothing is stored per observation but a 4-byte index into the problem's own
 //!   observation list (sorted by point), plus its ½ρ term during linearisation only (summed in
-//!   fixed blocks so that the cost is deterministic). The Jacobians are not stored: linearisation (gradient,
-//!   JᵀJ diagonal, point blocks), Schur elimination and back-substitution each re-evaluate them
-//!   point by point at the linearisation point, bit-identical every time. Per-point buffers (V,
-//!   V⁻¹, gradient, Jacobi scale: 192 bytes) and camera-side (reduced system) buffers remain.
+//!   fixed blocks so that the cost is deterministic). Large problems do not store the Jacobians:
+//!   linearisation (gradient, JᵀJ diagonal, point blocks), Schur elimination and back-substitution
+//!   each re-evaluate them point by point at the linearisation point, bit-identical every time.
+//!   Problems whose Jacobians fit `SolverOptions::jacobian_cache_bytes` (64 MiB: the mapper's local
+//!   BAs and its smaller global BAs) keep them from the linearisation instead, with the same
+//!   values. Per-point buffers (V, V⁻¹, gradient, Jacobi scale: 192 bytes) and camera-side
+//!   (reduced system) buffers remain.
 //! - [`global_bundle_adjustment`] and [`local_bundle_adjustment`] are the entry points on a plain
 //!   problem; [`global_bundle_adjustment_reconstruction`] and
 //!   [`local_bundle_adjustment_reconstruction`] run them on a colmap `Reconstruction` in place

@@ -45,10 +45,11 @@ struct Res {
 
 const NONE: u32 = u32::MAX;
 
-/// Residual and Jacobian columns (robust-corrected, gauge-masked) of one residual block. Not stored
-/// per residual: each pass that needs them (linearisation, Schur elimination, back-substitution)
-/// recomputes them point by point at the linearisation point with [`Solver::eval_residual`], the
-/// same deterministic arithmetic every time, so every pass sees bit-identical values.
+/// Residual and Jacobian columns (robust-corrected, gauge-masked) of one residual block. Stored
+/// per residual only within the [`JacobianCache`] budget; otherwise each pass that needs them
+/// (linearisation, Schur elimination, back-substitution) recomputes them point by point at the
+/// linearisation point with [`Solver::eval_residual`], the same deterministic arithmetic every
+/// time, so every pass sees bit-identical values either way.
 #[derive(Debug, Clone, Copy, Default)]
 struct ResJac {
     r: [f64; 2],

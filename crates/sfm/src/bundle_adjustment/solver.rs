@@ -606,7 +606,6 @@ struct Solver<'a> {
 /// Jacobians of every residual block, in residual order (intrinsics columns with stride 2·nint).
 /// Written by [`Solver::linearize`]; the Schur elimination and back-substitution of every step
 /// taken from that linearisation read them instead of re-evaluating.
-#[derive(Default)]
 struct JacobianCache {
     jac: Vec<ResJac>,
     jint: Vec<f64>,
@@ -616,6 +615,22 @@ impl JacobianCache {
     fn bytes(setup: &Setup) -> usize {
         setup.num_res() * (std::mem::size_of::<ResJac>() + 8 * 2 * setup.nint)
     }
+}
+
+/// `data` (`width` values per residual block, in residual order) cut at the residual blocks of
+/// each point chunk of `setup`, so that the chunks, processed in parallel, write disjoint parts.
+fn split_per_chunk<'x, T>(setup: &Setup, data: &'x mut [T], width: usize) -> Vec<&'x mut [T]> {
+    let (cl, np) = (setup.chunk_len(), setup.pts.len());
+    let mut rest = data;
+    let mut out = Vec::with_capacity(np.div_ceil(cl));
+    for lo in (0..np).step_by(cl) {
+        let hi = (lo + cl).min(np);
+        let len = (setup.pt_ptr[hi] - setup.pt_ptr[lo]) * width;
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+        out.push(head);
+        rest = tail;
+    }
+    out
 }
 
 impl<'a> Solver<'a> {
@@ -805,34 +820,16 @@ impl<'a> Solver<'a> {
         let mut pdata = std::mem::take(&mut self.pdata);
         let mut cache = self.jac_cache.take();
         let this = &*self;
-        // The cache split like the costs: each chunk writes its own points' residual blocks.
+        let cost_chunks = split_per_chunk(s, &mut costs, 1);
+        // The cache is cut like the costs: each chunk writes its own points' residual blocks.
         let cache_chunks: Vec<Option<(&mut [ResJac], &mut [f64])>> = match cache.as_mut() {
-            Some(c) => pdata
-                .chunks(cl)
-                .enumerate()
-                .scan((&mut c.jac[..], &mut c.jint[..]), |rest, (ci, pd)| {
-                    let lo = s.pt_ptr[ci * cl];
-                    let hi = s.pt_ptr[ci * cl + pd.len()];
-                    let (jr, ir) = std::mem::take(rest);
-                    let (jh, jt) = jr.split_at_mut(hi - lo);
-                    let (ih, it) = ir.split_at_mut((hi - lo) * stride);
-                    *rest = (jt, it);
-                    Some(Some((jh, ih)))
-                })
+            Some(c) => split_per_chunk(s, &mut c.jac, 1)
+                .into_iter()
+                .zip(split_per_chunk(s, &mut c.jint, stride))
+                .map(Some)
                 .collect(),
-            None => pdata.chunks(cl).map(|_| None).collect(),
+            None => cost_chunks.iter().map(|_| None).collect(),
         };
-        let cost_chunks: Vec<&mut [f64]> = pdata
-            .chunks(cl)
-            .enumerate()
-            .scan(&mut costs[..], |rest, (ci, pd)| {
-                let lo = s.pt_ptr[ci * cl];
-                let hi = s.pt_ptr[ci * cl + pd.len()];
-                let (head, tail) = std::mem::take(rest).split_at_mut(hi - lo);
-                *rest = tail;
-                Some(head)
-            })
-            .collect();
         let parts: Vec<Option<(Vec<f64>, Vec<f64>)>> = pdata
             .par_chunks_mut(cl)
             .zip(cost_chunks.into_par_iter())
@@ -849,9 +846,9 @@ impl<'a> Solver<'a> {
                     let (lo, hi) = (s.pt_ptr[j], s.pt_ptr[j + 1]);
                     let point_costs = Some(&mut cc[lo - base..hi - base]);
                     let (jac, jint): (&[ResJac], &[f64]) = match cch.as_mut() {
-                        Some((cj, ci_)) => {
+                        Some((cj, cji)) => {
                             let jp = &mut cj[lo - base..hi - base];
-                            let ip = &mut ci_[(lo - base) * stride..(hi - base) * stride];
+                            let ip = &mut cji[(lo - base) * stride..(hi - base) * stride];
                             this.eval_point_into(st, j, jp, ip, point_costs)?;
                             (jp, ip)
                         }

@@ -240,192 +240,265 @@ pub fn align_patch(
     affine: [f32; 4],
     opts: &RefineOptions,
 ) -> Result<Alignment, Rejection> {
-    let r = opts.patch_radius as i32;
-    let side = (2 * r + 1) as usize;
-    let n = side * side;
-    // Template, its gradient and the steepest-descent images at the identity warp.
-    let mut tmpl = Vec::with_capacity(n);
-    let mut sd = Vec::with_capacity(n);
-    let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
-    let sat = opts.saturation as f32;
-    for v in -r..=r {
-        for u in -r..=r {
-            let (x, y) = (pa[0] + u as f32, pa[1] + v as f32);
-            if !valid(mask, x, y) {
-                return Err(Rejection::Masked);
-            }
-            let t = sample(a, x, y).ok_or(Rejection::Outside)?;
-            if t >= sat {
-                return Err(Rejection::Saturated);
-            }
-            let gx = (sample(a, x + 0.5, y).ok_or(Rejection::Outside)?
-                - sample(a, x - 0.5, y).ok_or(Rejection::Outside)?) as f64;
-            let gy = (sample(a, x, y + 0.5).ok_or(Rejection::Outside)?
-                - sample(a, x, y - 0.5).ok_or(Rejection::Outside)?) as f64;
-            gxx += gx * gx;
-            gxy += gx * gy;
-            gyy += gy * gy;
-            let (uf, vf) = (u as f64, v as f64);
-            // Warp parameters: translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
-            let s = Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf);
-            tmpl.push(t);
-            sd.push(s);
-        }
-    }
-    let nf = n as f64;
-    let (gxx, gxy, gyy) = (gxx / nf, gxy / nf, gyy / nf);
-    let min_eig = 0.5 * (gxx + gyy) - (0.25 * (gxx - gyy).powi(2) + gxy * gxy).sqrt();
-    if min_eig < opts.min_texture as f64 {
-        return Err(Rejection::Flat);
-    }
-    // The gain and offset fitted per iteration remove the residual's components along the
-    // constant image and the template; the steepest-descent images are projected off that
-    // subspace too ("project out", Baker & Matthews 2004), else the steps fall short along the
-    // affine parameters, which correlate with the template, and convergence is slow.
-    let t_mean0 = tmpl.iter().map(|&t| t as f64).sum::<f64>() / nf;
-    let t_norm = tmpl
-        .iter()
-        .map(|&t| (t as f64 - t_mean0).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    if t_norm <= 0.0 {
-        return Err(Rejection::Flat);
-    }
-    let mut sd_mean = Vector6::<f64>::zeros();
-    let mut sd_t = Vector6::<f64>::zeros();
-    for (s, &t) in sd.iter().zip(&tmpl) {
-        sd_mean += s;
-        sd_t += s * ((t as f64 - t_mean0) / t_norm);
-    }
-    sd_mean /= nf;
-    let mut hess = Matrix6::<f64>::zeros();
-    for (s, &t) in sd.iter_mut().zip(&tmpl) {
-        *s -= sd_mean + sd_t * ((t as f64 - t_mean0) / t_norm);
-        hess += *s * s.transpose();
-    }
-    // Only the translation block when the affine is held at its start value.
-    let solve: Box<dyn Fn(&Vector6<f64>) -> Vector6<f64>> = if opts.estimate_affine {
-        let chol = hess.cholesky().ok_or(Rejection::Flat)?;
-        Box::new(move |rhs| chol.solve(rhs))
-    } else {
-        let h2 = hess.fixed_view::<2, 2>(0, 0).into_owned();
-        let chol = h2.cholesky().ok_or(Rejection::Flat)?;
-        Box::new(move |rhs| {
-            let t = chol.solve(&nalgebra::Vector2::new(rhs[0], rhs[1]));
-            Vector6::new(t[0], t[1], 0.0, 0.0, 0.0, 0.0)
-        })
-    };
-    let t_mean = t_mean0;
+    Template::new(a, mask, pa, opts)?.align(b, mask, pb, affine, opts)
+}
 
-    // Warp: position in b = c + M u, for u the offset from pa in a.
-    let mut c = [pb[0] as f64, pb[1] as f64];
-    let mut m = affine.map(|v| v as f64);
-    let mut warped = vec![0f32; n];
-    let mut converged = false;
-    for iter in 0..=opts.max_iterations {
-        // Sample the warped patch of b.
-        let mut k = 0;
+/// The patch of an image around a keypoint, prepared for alignment in any other image: what
+/// [`align_patch`] computes from `a` alone, so that a keypoint matched in several later frames is
+/// prepared once.
+pub struct Template {
+    /// Gray levels of the (2r+1)² pixels, row by row.
+    tmpl: Vec<f32>,
+    /// Steepest-descent images, projected off gain and offset, and the Cholesky factor of their
+    /// Gauss-Newton matrix: only the translation when the affine is held (the usual case).
+    steepest: Steepest,
+    t_mean: f64,
+}
+
+enum Steepest {
+    Translation(Vec<[f64; 2]>, nalgebra::Cholesky<f64, nalgebra::U2>),
+    Affine(Vec<Vector6<f64>>, nalgebra::Cholesky<f64, nalgebra::U6>),
+}
+
+impl Template {
+    /// Approximate heap size (bytes), for cache budgets.
+    fn bytes(&self) -> usize {
+        let per_pixel = match &self.steepest {
+            Steepest::Translation(..) => 4 + 16,
+            Steepest::Affine(..) => 4 + 48,
+        };
+        self.tmpl.len() * per_pixel + std::mem::size_of::<Self>()
+    }
+
+    /// Prepares the patch of `a` around `pa`. Fails when it leaves the image or the mask, is
+    /// saturated or textureless.
+    pub fn new(
+        a: &GrayImage,
+        mask: Option<&GrayImage>,
+        pa: [f32; 2],
+        opts: &RefineOptions,
+    ) -> Result<Template, Rejection> {
+        let r = opts.patch_radius as i32;
+        let side = (2 * r + 1) as usize;
+        let n = side * side;
+        // Template, its gradient and the steepest-descent images at the identity warp.
+        let mut tmpl = Vec::with_capacity(n);
+        let mut sd = Vec::with_capacity(n);
+        let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
+        let sat = opts.saturation as f32;
         for v in -r..=r {
             for u in -r..=r {
+                let (x, y) = (pa[0] + u as f32, pa[1] + v as f32);
+                if !valid(mask, x, y) {
+                    return Err(Rejection::Masked);
+                }
+                let t = sample(a, x, y).ok_or(Rejection::Outside)?;
+                if t >= sat {
+                    return Err(Rejection::Saturated);
+                }
+                let gx = (sample(a, x + 0.5, y).ok_or(Rejection::Outside)?
+                    - sample(a, x - 0.5, y).ok_or(Rejection::Outside)?)
+                    as f64;
+                let gy = (sample(a, x, y + 0.5).ok_or(Rejection::Outside)?
+                    - sample(a, x, y - 0.5).ok_or(Rejection::Outside)?)
+                    as f64;
+                gxx += gx * gx;
+                gxy += gx * gy;
+                gyy += gy * gy;
                 let (uf, vf) = (u as f64, v as f64);
-                let x = c[0] + m[0] * uf + m[1] * vf;
-                let y = c[1] + m[2] * uf + m[3] * vf;
-                warped[k] = sample(b, x as f32, y as f32).ok_or(Rejection::Outside)?;
-                k += 1;
+                // Warp parameters: translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
+                let s = Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf);
+                tmpl.push(t);
+                sd.push(s);
             }
         }
-        if converged || iter == opts.max_iterations {
-            break;
-        }
-        // Gain and offset that best map the warped patch onto the template.
-        let w_mean = warped.iter().map(|&w| w as f64).sum::<f64>() / nf;
-        let (mut cov, mut var) = (0f64, 0f64);
-        for (&w, &t) in warped.iter().zip(&tmpl) {
-            let dw = w as f64 - w_mean;
-            cov += dw * (t as f64 - t_mean);
-            var += dw * dw;
-        }
-        if var <= 1e-9 {
+        let nf = n as f64;
+        let (gxx, gxy, gyy) = (gxx / nf, gxy / nf, gyy / nf);
+        let min_eig = 0.5 * (gxx + gyy) - (0.25 * (gxx - gyy).powi(2) + gxy * gxy).sqrt();
+        if min_eig < opts.min_texture as f64 {
             return Err(Rejection::Flat);
         }
-        let gain = cov / var;
-        if gain <= 0.0 {
+        // The gain and offset fitted per iteration remove the residual's components along the
+        // constant image and the template; the steepest-descent images are projected off that
+        // subspace too ("project out", Baker & Matthews 2004), else the steps fall short along the
+        // affine parameters, which correlate with the template, and convergence is slow.
+        let t_mean0 = tmpl.iter().map(|&t| t as f64).sum::<f64>() / nf;
+        let t_norm = tmpl
+            .iter()
+            .map(|&t| (t as f64 - t_mean0).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        if t_norm <= 0.0 {
+            return Err(Rejection::Flat);
+        }
+        let mut sd_mean = Vector6::<f64>::zeros();
+        let mut sd_t = Vector6::<f64>::zeros();
+        for (s, &t) in sd.iter().zip(&tmpl) {
+            sd_mean += s;
+            sd_t += s * ((t as f64 - t_mean0) / t_norm);
+        }
+        sd_mean /= nf;
+        let mut hess = Matrix6::<f64>::zeros();
+        for (s, &t) in sd.iter_mut().zip(&tmpl) {
+            *s -= sd_mean + sd_t * ((t as f64 - t_mean0) / t_norm);
+            hess += *s * s.transpose();
+        }
+        // Only the translation block when the affine is held at its start value.
+        let steepest = if opts.estimate_affine {
+            Steepest::Affine(sd, hess.cholesky().ok_or(Rejection::Flat)?)
+        } else {
+            let h2 = hess.fixed_view::<2, 2>(0, 0).into_owned();
+            let chol = h2.cholesky().ok_or(Rejection::Flat)?;
+            Steepest::Translation(sd.iter().map(|s| [s[0], s[1]]).collect(), chol)
+        };
+        Ok(Template {
+            tmpl,
+            steepest,
+            t_mean: t_mean0,
+        })
+    }
+
+    /// Aligns the template in `b`, starting at `pb` with the affine `affine` (row-major,
+    /// d b / d a). Fails when the warped patch leaves `b` or the mask, or the alignment does not
+    /// converge or fails the checks of `opts`.
+    pub fn align(
+        &self,
+        b: &GrayImage,
+        mask: Option<&GrayImage>,
+        pb: [f32; 2],
+        affine: [f32; 4],
+        opts: &RefineOptions,
+    ) -> Result<Alignment, Rejection> {
+        let r = opts.patch_radius as i32;
+        let n = self.tmpl.len();
+        let nf = n as f64;
+        let sat = opts.saturation as f32;
+        let (tmpl, t_mean) = (&self.tmpl, self.t_mean);
+
+        // Warp: position in b = c + M u, for u the offset from pa in a.
+        let mut c = [pb[0] as f64, pb[1] as f64];
+        let mut m = affine.map(|v| v as f64);
+        let mut warped = vec![0f32; n];
+        let mut converged = false;
+        for iter in 0..=opts.max_iterations {
+            // Sample the warped patch of b.
+            let mut k = 0;
+            for v in -r..=r {
+                for u in -r..=r {
+                    let (uf, vf) = (u as f64, v as f64);
+                    let x = c[0] + m[0] * uf + m[1] * vf;
+                    let y = c[1] + m[2] * uf + m[3] * vf;
+                    warped[k] = sample(b, x as f32, y as f32).ok_or(Rejection::Outside)?;
+                    k += 1;
+                }
+            }
+            if converged || iter == opts.max_iterations {
+                break;
+            }
+            // Gain and offset that best map the warped patch onto the template.
+            let w_mean = warped.iter().map(|&w| w as f64).sum::<f64>() / nf;
+            let (mut cov, mut var) = (0f64, 0f64);
+            for (&w, &t) in warped.iter().zip(tmpl) {
+                let dw = w as f64 - w_mean;
+                cov += dw * (t as f64 - t_mean);
+                var += dw * dw;
+            }
+            if var <= 1e-9 {
+                return Err(Rejection::Flat);
+            }
+            let gain = cov / var;
+            if gain <= 0.0 {
+                return Err(Rejection::Diverged);
+            }
+            let error = |w: f32, t: f32| gain * (w as f64 - w_mean) + t_mean - t as f64;
+            let dp = match &self.steepest {
+                Steepest::Translation(sd, chol) => {
+                    let mut rhs = nalgebra::Vector2::<f64>::zeros();
+                    for ((&w, &t), s) in warped.iter().zip(tmpl).zip(sd) {
+                        let e = error(w, t);
+                        rhs[0] += s[0] * e;
+                        rhs[1] += s[1] * e;
+                    }
+                    let t = chol.solve(&rhs);
+                    Vector6::new(t[0], t[1], 0.0, 0.0, 0.0, 0.0)
+                }
+                Steepest::Affine(sd, chol) => {
+                    let mut rhs = Vector6::<f64>::zeros();
+                    for ((&w, &t), s) in warped.iter().zip(tmpl).zip(sd) {
+                        rhs += s * error(w, t);
+                    }
+                    chol.solve(&rhs)
+                }
+            };
+            // Compose with the inverse of the increment: M' = M (I + dA)^-1, c' = c - M' dt.
+            let (a00, a01, a10, a11) = (1.0 + dp[2], dp[3], dp[4], 1.0 + dp[5]);
+            let det = a00 * a11 - a01 * a10;
+            if det.abs() < 1e-6 {
+                return Err(Rejection::Diverged);
+            }
+            let inv = [a11 / det, -a01 / det, -a10 / det, a00 / det];
+            let m_new = [
+                m[0] * inv[0] + m[1] * inv[2],
+                m[0] * inv[1] + m[1] * inv[3],
+                m[2] * inv[0] + m[3] * inv[2],
+                m[2] * inv[1] + m[3] * inv[3],
+            ];
+            let step = [
+                m_new[0] * dp[0] + m_new[1] * dp[1],
+                m_new[2] * dp[0] + m_new[3] * dp[1],
+            ];
+            let dist_before = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
+            c = [c[0] - step[0], c[1] - step[1]];
+            m = m_new;
+            // Gauss-Newton steps shrink near convergence, so an alignment twice the allowed shift
+            // away, or beyond it and still moving away, does not come back; stopping it here saves
+            // the rest of its iterations. (On long's 120 frames the second rule saves 30 % of the
+            // iterations and stops 0.1 % of the alignments that would have converged in range.)
+            let dist = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
+            let max_shift = opts.max_shift as f64;
+            if dist > 2.0 * max_shift || (dist > max_shift && dist > dist_before) {
+                return Err(Rejection::Shift);
+            }
+            let det_m = m[0] * m[3] - m[1] * m[2];
+            if !(0.1..=10.0).contains(&det_m) {
+                return Err(Rejection::Diverged);
+            }
+            let affine_step = dp[2]
+                .abs()
+                .max(dp[3].abs())
+                .max(dp[4].abs())
+                .max(dp[5].abs());
+            converged = step[0].hypot(step[1]) < 0.01 && affine_step < 1e-3;
+        }
+        if !converged {
             return Err(Rejection::Diverged);
         }
-        let mut rhs = Vector6::<f64>::zeros();
-        for ((&w, &t), s) in warped.iter().zip(&tmpl).zip(&sd) {
-            let e = gain * (w as f64 - w_mean) + t_mean - t as f64;
-            rhs += s * e;
-        }
-        let dp = solve(&rhs);
-        // Compose with the inverse of the increment: M' = M (I + dA)^-1, c' = c - M' dt.
-        let (a00, a01, a10, a11) = (1.0 + dp[2], dp[3], dp[4], 1.0 + dp[5]);
-        let det = a00 * a11 - a01 * a10;
-        if det.abs() < 1e-6 {
-            return Err(Rejection::Diverged);
-        }
-        let inv = [a11 / det, -a01 / det, -a10 / det, a00 / det];
-        let m_new = [
-            m[0] * inv[0] + m[1] * inv[2],
-            m[0] * inv[1] + m[1] * inv[3],
-            m[2] * inv[0] + m[3] * inv[2],
-            m[2] * inv[1] + m[3] * inv[3],
-        ];
-        let step = [
-            m_new[0] * dp[0] + m_new[1] * dp[1],
-            m_new[2] * dp[0] + m_new[3] * dp[1],
-        ];
-        let dist_before = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
-        c = [c[0] - step[0], c[1] - step[1]];
-        m = m_new;
-        // Gauss-Newton steps shrink near convergence, so an alignment twice the allowed shift
-        // away, or beyond it and still moving away, does not come back; stopping it here saves
-        // the rest of its iterations. (On long's 120 frames the second rule saves 30 % of the
-        // iterations and stops 0.1 % of the alignments that would have converged in range.)
-        let dist = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
-        let max_shift = opts.max_shift as f64;
-        if dist > 2.0 * max_shift || (dist > max_shift && dist > dist_before) {
+        let position = [c[0] as f32, c[1] as f32];
+        if (position[0] - pb[0]).hypot(position[1] - pb[1]) > opts.max_shift {
             return Err(Rejection::Shift);
         }
-        let det_m = m[0] * m[3] - m[1] * m[2];
-        if !(0.1..=10.0).contains(&det_m) {
-            return Err(Rejection::Diverged);
+        // The aligned patch must lie in the valid region and be unsaturated, like the template.
+        for (u, v) in [(-r, -r), (r, -r), (-r, r), (r, r), (0, 0)] {
+            let (uf, vf) = (u as f64, v as f64);
+            let x = c[0] + m[0] * uf + m[1] * vf;
+            let y = c[1] + m[2] * uf + m[3] * vf;
+            if !valid(mask, x as f32, y as f32) {
+                return Err(Rejection::Masked);
+            }
         }
-        let affine_step = dp[2]
-            .abs()
-            .max(dp[3].abs())
-            .max(dp[4].abs())
-            .max(dp[5].abs());
-        converged = step[0].hypot(step[1]) < 0.01 && affine_step < 1e-3;
-    }
-    if !converged {
-        return Err(Rejection::Diverged);
-    }
-    let position = [c[0] as f32, c[1] as f32];
-    if (position[0] - pb[0]).hypot(position[1] - pb[1]) > opts.max_shift {
-        return Err(Rejection::Shift);
-    }
-    // The aligned patch must lie in the valid region and be unsaturated, like the template.
-    for (u, v) in [(-r, -r), (r, -r), (-r, r), (r, r), (0, 0)] {
-        let (uf, vf) = (u as f64, v as f64);
-        let x = c[0] + m[0] * uf + m[1] * vf;
-        let y = c[1] + m[2] * uf + m[3] * vf;
-        if !valid(mask, x as f32, y as f32) {
-            return Err(Rejection::Masked);
+        if warped.iter().any(|&w| w >= sat) {
+            return Err(Rejection::Saturated);
         }
+        let ncc = ncc(tmpl, &warped);
+        if ncc < opts.min_ncc {
+            return Err(Rejection::Ncc);
+        }
+        Ok(Alignment {
+            position,
+            affine: m.map(|v| v as f32),
+            ncc,
+        })
     }
-    if warped.iter().any(|&w| w >= sat) {
-        return Err(Rejection::Saturated);
-    }
-    let ncc = ncc(&tmpl, &warped);
-    if ncc < opts.min_ncc {
-        return Err(Rejection::Ncc);
-    }
-    Ok(Alignment {
-        position,
-        affine: m.map(|v| v as f32),
-        ncc,
-    })
 }
 
 /// Normalised cross-correlation of two equally long patches (0 for a flat one).

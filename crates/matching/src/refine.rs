@@ -447,16 +447,18 @@ impl Template {
                 m_new[0] * dp[0] + m_new[1] * dp[1],
                 m_new[2] * dp[0] + m_new[3] * dp[1],
             ];
-            let dist_before = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
+            // Squared distances: libm's hypot was 5 % of this stage's time.
+            let dist2 = |c: [f64; 2]| (c[0] - pb[0] as f64).powi(2) + (c[1] - pb[1] as f64).powi(2);
+            let dist2_before = dist2(c);
             c = [c[0] - step[0], c[1] - step[1]];
             m = m_new;
             // Gauss-Newton steps shrink near convergence, so an alignment twice the allowed shift
             // away, or beyond it and still moving away, does not come back; stopping it here saves
             // the rest of its iterations. (On long's 120 frames the second rule saves 30 % of the
             // iterations and stops 0.1 % of the alignments that would have converged in range.)
-            let dist = (c[0] - pb[0] as f64).hypot(c[1] - pb[1] as f64);
-            let max_shift = opts.max_shift as f64;
-            if dist > 2.0 * max_shift || (dist > max_shift && dist > dist_before) {
+            let dist2 = dist2(c);
+            let max_shift2 = (opts.max_shift as f64).powi(2);
+            if dist2 > 4.0 * max_shift2 || (dist2 > max_shift2 && dist2 > dist2_before) {
                 return Err(Rejection::Shift);
             }
             let det_m = m[0] * m[3] - m[1] * m[2];
@@ -468,7 +470,7 @@ impl Template {
                 .max(dp[3].abs())
                 .max(dp[4].abs())
                 .max(dp[5].abs());
-            converged = step[0].hypot(step[1]) < 0.01 && affine_step < 1e-3;
+            converged = step[0] * step[0] + step[1] * step[1] < 1e-4 && affine_step < 1e-3;
         }
         if !converged {
             return Err(Rejection::Diverged);

@@ -174,10 +174,28 @@ pub struct Alignment {
     pub ncc: f32,
 }
 
+/// A gray image as f32 levels (0-255), converted once per frame: the alignment samples each pixel
+/// of a patch ten to forty times, and the conversion from u8 was a fifth of its time.
+pub struct Intensity {
+    width: usize,
+    height: usize,
+    levels: Vec<f32>,
+}
+
+impl From<&GrayImage> for Intensity {
+    fn from(img: &GrayImage) -> Self {
+        Intensity {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            levels: img.as_raw().iter().map(|&v| v as f32).collect(),
+        }
+    }
+}
+
 /// Bilinear sample at COLMAP coordinates (the centre of pixel (0, 0) is (0.5, 0.5)); None outside.
 #[inline(always)]
-fn sample(img: &GrayImage, x: f32, y: f32) -> Option<f32> {
-    let (w, h) = (img.width() as usize, img.height() as usize);
+fn sample(img: &Intensity, x: f32, y: f32) -> Option<f32> {
+    let (w, h) = (img.width, img.height);
     let fx = x - 0.5;
     let fy = y - 0.5;
     if !(fx >= 0.0 && fy >= 0.0) {
@@ -188,10 +206,10 @@ fn sample(img: &GrayImage, x: f32, y: f32) -> Option<f32> {
         return None;
     }
     let (ax, ay) = (fx - x0 as f32, fy - y0 as f32);
-    let raw = img.as_raw();
+    let raw = &img.levels;
     let i = y0 * w + x0;
-    let (p00, p01) = (raw[i] as f32, raw[i + 1] as f32);
-    let (p10, p11) = (raw[i + w] as f32, raw[i + w + 1] as f32);
+    let (p00, p01) = (raw[i], raw[i + 1]);
+    let (p10, p11) = (raw[i + w], raw[i + w + 1]);
     let top = p00 + ax * (p01 - p00);
     let bottom = p10 + ax * (p11 - p10);
     Some(top + ay * (bottom - top))
@@ -230,7 +248,8 @@ pub enum Rejection {
 
 /// Aligns the patch of `a` around `pa` in `b`, starting at `pb` with the affine `affine`
 /// (row-major, d b / d a). Fails when the patch leaves an image or the mask, is saturated or
-/// textureless, or the alignment does not converge or fails the checks of `opts`.
+/// textureless, or the alignment does not converge or fails the checks of `opts`. For many
+/// alignments in the same images, convert them once ([`Intensity`]) and use [`Template`].
 pub fn align_patch(
     a: &GrayImage,
     b: &GrayImage,
@@ -240,7 +259,8 @@ pub fn align_patch(
     affine: [f32; 4],
     opts: &RefineOptions,
 ) -> Result<Alignment, Rejection> {
-    Template::new(a, mask, pa, opts)?.align(b, mask, pb, affine, opts)
+    let (a, b) = (Intensity::from(a), Intensity::from(b));
+    Template::new(&a, mask, pa, opts)?.align(&b, mask, pb, affine, opts)
 }
 
 /// The patch of an image around a keypoint, prepared for alignment in any other image: what
@@ -261,19 +281,10 @@ enum Steepest {
 }
 
 impl Template {
-    /// Approximate heap size (bytes), for cache budgets.
-    fn bytes(&self) -> usize {
-        let per_pixel = match &self.steepest {
-            Steepest::Translation(..) => 4 + 16,
-            Steepest::Affine(..) => 4 + 48,
-        };
-        self.tmpl.len() * per_pixel + std::mem::size_of::<Self>()
-    }
-
     /// Prepares the patch of `a` around `pa`. Fails when it leaves the image or the mask, is
     /// saturated or textureless.
     pub fn new(
-        a: &GrayImage,
+        a: &Intensity,
         mask: Option<&GrayImage>,
         pa: [f32; 2],
         opts: &RefineOptions,
@@ -363,7 +374,7 @@ impl Template {
     /// converge or fails the checks of `opts`.
     pub fn align(
         &self,
-        b: &GrayImage,
+        b: &Intensity,
         mask: Option<&GrayImage>,
         pb: [f32; 2],
         affine: [f32; 4],
@@ -814,7 +825,7 @@ fn bridging_pairs(pairs: &[AlignedPair], kept: &[usize], min_confirmed: usize) -
 
 /// A frame waiting for its later partners.
 struct Cached {
-    image: GrayImage,
+    image: Intensity,
     arrival: usize,
     pending: usize,
 }
@@ -929,6 +940,7 @@ where
             )));
         }
         arrived.insert(id, arrival);
+        let image = Intensity::from(&image);
         summary.images_decoded += 1;
         if let Some(p) = progress {
             p.inc(1);
@@ -968,7 +980,10 @@ where
             let a_img = &earlier.image;
             let aligned: Vec<Result<Alignment, Rejection>> = (0..pa.len())
                 .into_par_iter()
-                .map(|k| align_patch(a_img, &image, mask, pa[k], pb[k], affines[k], opts))
+                .map(|k| {
+                    Template::new(a_img, mask, pa[k], opts)?
+                        .align(&image, mask, pb[k], affines[k], opts)
+                })
                 .collect();
             let (oa, ob) = (offsets[&other], offsets[&id]);
             let first_edge = u32::try_from(summary.matches)

@@ -294,8 +294,6 @@ impl Template {
         let n = side * side;
         // Template, its gradient and the steepest-descent images at the identity warp.
         let mut tmpl = Vec::with_capacity(n);
-        let mut sd = Vec::with_capacity(n);
-        let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
         let sat = opts.saturation as f32;
         for v in -r..=r {
             for u in -r..=r {
@@ -307,20 +305,40 @@ impl Template {
                 if t >= sat {
                     return Err(Rejection::Saturated);
                 }
-                let gx = (sample(a, x + 0.5, y).ok_or(Rejection::Outside)?
-                    - sample(a, x - 0.5, y).ok_or(Rejection::Outside)?)
-                    as f64;
-                let gy = (sample(a, x, y + 0.5).ok_or(Rejection::Outside)?
-                    - sample(a, x, y - 0.5).ok_or(Rejection::Outside)?)
-                    as f64;
+                tmpl.push(t);
+            }
+        }
+        // The gradient is the difference of samples half a pixel to either side. Neighbouring
+        // pixels share those samples (all lie at pa's sub-pixel phase), so each is taken once:
+        // three samples per pixel instead of five.
+        let half = |k: i32| k as f32 - 0.5;
+        let mut across = Vec::with_capacity(side * (side + 1));
+        for v in -r..=r {
+            for k in -r..=r + 1 {
+                let s = sample(a, pa[0] + half(k), pa[1] + v as f32);
+                across.push(s.ok_or(Rejection::Outside)?);
+            }
+        }
+        let mut down = Vec::with_capacity((side + 1) * side);
+        for k in -r..=r + 1 {
+            for u in -r..=r {
+                let s = sample(a, pa[0] + u as f32, pa[1] + half(k));
+                down.push(s.ok_or(Rejection::Outside)?);
+            }
+        }
+        let mut sd = Vec::with_capacity(n);
+        let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
+        for (row, v) in (-r..=r).enumerate() {
+            for (col, u) in (-r..=r).enumerate() {
+                let gx =
+                    (across[row * (side + 1) + col + 1] - across[row * (side + 1) + col]) as f64;
+                let gy = (down[(row + 1) * side + col] - down[row * side + col]) as f64;
                 gxx += gx * gx;
                 gxy += gx * gy;
                 gyy += gy * gy;
                 let (uf, vf) = (u as f64, v as f64);
                 // Warp parameters: translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
-                let s = Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf);
-                tmpl.push(t);
-                sd.push(s);
+                sd.push(Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf));
             }
         }
         let nf = n as f64;

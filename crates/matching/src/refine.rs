@@ -263,6 +263,11 @@ pub fn align_patch(
     Template::new(&a, mask, pa, opts)?.align(&b, mask, pb, affine, opts)
 }
 
+/// Steps after which an alignment whose running correlation is below min_ncc minus the margin
+/// is given up.
+const HOPELESS_AFTER_STEPS: usize = 3;
+const HOPELESS_NCC_MARGIN: f64 = 0.3;
+
 /// The patch of an image around a keypoint, prepared for alignment in any other image: what
 /// [`align_patch`] computes from `a` alone, so that a keypoint matched in several later frames is
 /// prepared once.
@@ -273,6 +278,8 @@ pub struct Template {
     /// Gauss-Newton matrix: only the translation when the affine is held (the usual case).
     steepest: Steepest,
     t_mean: f64,
+    /// sqrt(sum (t - t_mean)^2), for the running correlation.
+    t_norm: f64,
 }
 
 enum Steepest {
@@ -384,6 +391,7 @@ impl Template {
             tmpl,
             steepest,
             t_mean: t_mean0,
+            t_norm,
         })
     }
 
@@ -438,6 +446,15 @@ impl Template {
             let gain = cov / var;
             if gain <= 0.0 {
                 return Err(Rejection::Diverged);
+            }
+            // A patch that after a few steps still correlates far below the acceptance almost
+            // never reaches it: on long's 120 frames, 0.05 % of the confirmed alignments are below
+            // min_ncc - 0.3 at their third step, against a quarter of the failing ones, which
+            // would otherwise run on (those that never converge, to the iteration cap).
+            if iter >= HOPELESS_AFTER_STEPS
+                && cov < (opts.min_ncc as f64 - HOPELESS_NCC_MARGIN) * var.sqrt() * self.t_norm
+            {
+                return Err(Rejection::Ncc);
             }
             let error = |w: f32, t: f32| gain * (w as f64 - w_mean) + t_mean - t as f64;
             let dp = match &self.steepest {

@@ -251,6 +251,10 @@ fn scan_block_avx512(
     scan_block_generic(s, n2, base, need_second, cols, best)
 }
 
+/// The scan of `scan_block_generic` in one pass per row with explicit AVX2: the compiler keeps the
+/// row maximum's fold and the position search scalar (they were two thirds of the scan's time).
+/// Same results: the maximum skips NaN like the fold, ties keep the first column, and the column
+/// bests keep the first row.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn scan_block_avx2(
@@ -261,7 +265,64 @@ fn scan_block_avx2(
     cols: &mut ColumnBest,
     best: &mut Vec<RowBest>,
 ) {
-    scan_block_generic(s, n2, base, need_second, cols, best)
+    use std::arch::x86_64::*;
+    if need_second {
+        return scan_block_generic(s, n2, base, need_second, cols, best);
+    }
+    assert!(cols.sim.len() == n2 && cols.row.len() == n2);
+    let vectors = n2 / 8 * 8;
+    for (r, srow) in s.chunks_exact(n2).enumerate() {
+        let i = base + r as u32;
+        let row_index = _mm256_set1_epi32(i as i32);
+        let mut max8 = _mm256_set1_ps(f32::NEG_INFINITY);
+        for j in (0..vectors).step_by(8) {
+            // SAFETY: j + 8 <= n2, the length of the row and of both column arrays.
+            unsafe {
+                let v = _mm256_loadu_ps(srow.as_ptr().add(j));
+                // max(v, m) returns m when v is NaN, as the fold skips it.
+                max8 = _mm256_max_ps(v, max8);
+                let cs = _mm256_loadu_ps(cols.sim.as_ptr().add(j));
+                let better = _mm256_cmp_ps::<_CMP_GT_OQ>(v, cs);
+                _mm256_storeu_ps(
+                    cols.sim.as_mut_ptr().add(j),
+                    _mm256_blendv_ps(cs, v, better),
+                );
+                let cr_ptr = cols.row.as_mut_ptr().add(j) as *mut __m256i;
+                let cr = _mm256_loadu_si256(cr_ptr);
+                let rows = _mm256_blendv_epi8(cr, row_index, _mm256_castps_si256(better));
+                _mm256_storeu_si256(cr_ptr, rows);
+            }
+        }
+        let mut lanes = [0f32; 8];
+        // SAFETY: lanes holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), max8) };
+        let mut b1 = lanes
+            .iter()
+            .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+        for j in vectors..n2 {
+            let v = srow[j];
+            b1 = if v > b1 { v } else { b1 };
+            if v > cols.sim[j] {
+                cols.sim[j] = v;
+                cols.row[j] = i;
+            }
+        }
+        let target = _mm256_set1_ps(b1);
+        let mut bj = None;
+        for j in (0..vectors).step_by(8) {
+            // SAFETY: j + 8 <= n2.
+            let v = unsafe { _mm256_loadu_ps(srow.as_ptr().add(j)) };
+            let equal = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(v, target));
+            if equal != 0 {
+                bj = Some(j + equal.trailing_zeros() as usize);
+                break;
+            }
+        }
+        let bj = bj
+            .or_else(|| (vectors..n2).find(|&j| srow[j] == b1))
+            .unwrap_or(0);
+        best.push((bj as u32, b1, f32::NEG_INFINITY));
+    }
 }
 
 #[inline(always)]

@@ -595,4 +595,40 @@ mod tests {
             .to_string()
             .contains("image 5"));
     }
+
+    /// The AVX2 scan against the portable one, on blocks with ties (quantised similarities), a
+    /// NaN and widths that leave a scalar tail.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_scan_gives_the_portable_scans_bests() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for n2 in [1usize, 7, 8, 13, 64, 203] {
+            let rows = 37;
+            let mut s: Vec<f32> = (0..rows * n2)
+                .map(|_| (rng.random_range(-1.0f32..1.0) * 8.0).round() / 8.0)
+                .collect();
+            s[rows * n2 / 2] = f32::NAN;
+            let (mut cols_a, mut cols_b) = (ColumnBest::new(n2), ColumnBest::new(n2));
+            let (mut best_a, mut best_b) = (Vec::new(), Vec::new());
+            for (k, block) in s.chunks(n2 * 10).enumerate() {
+                let base = (k * 10) as u32;
+                scan_block_generic(block, n2, base, false, &mut cols_a, &mut best_a);
+                // SAFETY: the CPU has AVX2 (checked above).
+                unsafe { scan_block_avx2(block, n2, base, false, &mut cols_b, &mut best_b) };
+            }
+            let key = |b: &Vec<RowBest>| -> Vec<(u32, u32)> {
+                b.iter().map(|&(j, v, _)| (j, v.to_bits())).collect()
+            };
+            assert_eq!(key(&best_a), key(&best_b), "row bests, width {n2}");
+            assert_eq!(cols_a.row, cols_b.row, "column rows, width {n2}");
+            assert_eq!(
+                cols_a.sim.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                cols_b.sim.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "column similarities, width {n2}"
+            );
+        }
+    }
 }

@@ -299,12 +299,15 @@ fn scan_block_avx2(
         let mut b1 = lanes
             .iter()
             .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
-        for j in vectors..n2 {
-            let v = srow[j];
+        let tail = srow[vectors..]
+            .iter()
+            .zip(&mut cols.sim[vectors..])
+            .zip(&mut cols.row[vectors..]);
+        for ((&v, cs), cr) in tail {
             b1 = if v > b1 { v } else { b1 };
-            if v > cols.sim[j] {
-                cols.sim[j] = v;
-                cols.row[j] = i;
+            if v > *cs {
+                *cs = v;
+                *cr = i;
             }
         }
         let target = _mm256_set1_ps(b1);

@@ -284,7 +284,10 @@ pub struct Template {
 
 enum Steepest {
     Translation(Vec<[f64; 2]>, nalgebra::Cholesky<f64, nalgebra::U2>),
-    Affine(Vec<Vector6<f64>>, nalgebra::Cholesky<f64, nalgebra::U6>),
+    Affine(
+        Vec<Vector6<f64>>,
+        Box<nalgebra::Cholesky<f64, nalgebra::U6>>,
+    ),
 }
 
 impl Template {
@@ -381,7 +384,7 @@ impl Template {
         }
         // Only the translation block when the affine is held at its start value.
         let steepest = if opts.estimate_affine {
-            Steepest::Affine(sd, hess.cholesky().ok_or(Rejection::Flat)?)
+            Steepest::Affine(sd, Box::new(hess.cholesky().ok_or(Rejection::Flat)?))
         } else {
             let h2 = hess.fixed_view::<2, 2>(0, 0).into_owned();
             let chol = h2.cholesky().ok_or(Rejection::Flat)?;

@@ -26,7 +26,7 @@ use std::time::Instant;
 
 use endosfm_colmap::{Database, Keypoints};
 use image::GrayImage;
-use nalgebra::{Matrix6, Vector6};
+use nalgebra::{SMatrix, SVector, Vector2, Vector6};
 use rayon::prelude::*;
 
 use crate::MatchError;
@@ -263,6 +263,30 @@ pub fn align_patch(
     Template::new(&a, mask, pa, opts)?.align(&b, mask, pb, affine, opts)
 }
 
+/// Projects the steepest-descent images `sd` off the constant image and the template (mean and
+/// norm given) and returns their Gauss-Newton matrix.
+fn project_out<const D: usize>(
+    sd: &mut [SVector<f64, D>],
+    tmpl: &[f32],
+    t_mean: f64,
+    t_norm: f64,
+) -> SMatrix<f64, D, D> {
+    let nf = sd.len() as f64;
+    let mut sd_mean = SVector::<f64, D>::zeros();
+    let mut sd_t = SVector::<f64, D>::zeros();
+    for (s, &t) in sd.iter().zip(tmpl) {
+        sd_mean += s;
+        sd_t += s * ((t as f64 - t_mean) / t_norm);
+    }
+    sd_mean /= nf;
+    let mut hess = SMatrix::<f64, D, D>::zeros();
+    for (s, &t) in sd.iter_mut().zip(tmpl) {
+        *s -= sd_mean + sd_t * ((t as f64 - t_mean) / t_norm);
+        hess += *s * s.transpose();
+    }
+    hess
+}
+
 /// Steps after which an alignment whose running correlation is below min_ncc minus the margin
 /// is given up.
 const HOPELESS_AFTER_STEPS: usize = 3;
@@ -283,7 +307,7 @@ pub struct Template {
 }
 
 enum Steepest {
-    Translation(Vec<[f64; 2]>, nalgebra::Cholesky<f64, nalgebra::U2>),
+    Translation(Vec<Vector2<f64>>, nalgebra::Cholesky<f64, nalgebra::U2>),
     Affine(
         Vec<Vector6<f64>>,
         Box<nalgebra::Cholesky<f64, nalgebra::U6>>,
@@ -336,19 +360,17 @@ impl Template {
                 down.push(s.ok_or(Rejection::Outside)?);
             }
         }
-        let mut sd = Vec::with_capacity(n);
+        let mut gradients = Vec::with_capacity(n);
         let (mut gxx, mut gxy, mut gyy) = (0f64, 0f64, 0f64);
-        for (row, v) in (-r..=r).enumerate() {
-            for (col, u) in (-r..=r).enumerate() {
+        for row in 0..side {
+            for col in 0..side {
                 let gx =
                     (across[row * (side + 1) + col + 1] - across[row * (side + 1) + col]) as f64;
                 let gy = (down[(row + 1) * side + col] - down[row * side + col]) as f64;
                 gxx += gx * gx;
                 gxy += gx * gy;
                 gyy += gy * gy;
-                let (uf, vf) = (u as f64, v as f64);
-                // Warp parameters: translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
-                sd.push(Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf));
+                gradients.push([gx, gy]);
             }
         }
         let nf = n as f64;
@@ -370,25 +392,24 @@ impl Template {
         if t_norm <= 0.0 {
             return Err(Rejection::Flat);
         }
-        let mut sd_mean = Vector6::<f64>::zeros();
-        let mut sd_t = Vector6::<f64>::zeros();
-        for (s, &t) in sd.iter().zip(&tmpl) {
-            sd_mean += s;
-            sd_t += s * ((t as f64 - t_mean0) / t_norm);
-        }
-        sd_mean /= nf;
-        let mut hess = Matrix6::<f64>::zeros();
-        for (s, &t) in sd.iter_mut().zip(&tmpl) {
-            *s -= sd_mean + sd_t * ((t as f64 - t_mean0) / t_norm);
-            hess += *s * s.transpose();
-        }
-        // Only the translation block when the affine is held at its start value.
+        // Only the translation when the affine is held at its start value (the translation's
+        // entries are the same either way: the projection and the matrix are per component).
         let steepest = if opts.estimate_affine {
+            let mut sd: Vec<Vector6<f64>> = gradients
+                .iter()
+                .enumerate()
+                .map(|(k, &[gx, gy])| {
+                    let (uf, vf) = ((k % side) as f64 - r as f64, (k / side) as f64 - r as f64);
+                    // Translation (2), then the affine's rows (dx/du, dx/dv, dy/du, dy/dv).
+                    Vector6::new(gx, gy, gx * uf, gx * vf, gy * uf, gy * vf)
+                })
+                .collect();
+            let hess = project_out(&mut sd, &tmpl, t_mean0, t_norm);
             Steepest::Affine(sd, Box::new(hess.cholesky().ok_or(Rejection::Flat)?))
         } else {
-            let h2 = hess.fixed_view::<2, 2>(0, 0).into_owned();
-            let chol = h2.cholesky().ok_or(Rejection::Flat)?;
-            Steepest::Translation(sd.iter().map(|s| [s[0], s[1]]).collect(), chol)
+            let mut sd: Vec<Vector2<f64>> = gradients.iter().map(|&g| Vector2::from(g)).collect();
+            let hess = project_out(&mut sd, &tmpl, t_mean0, t_norm);
+            Steepest::Translation(sd, hess.cholesky().ok_or(Rejection::Flat)?)
         };
         Ok(Template {
             tmpl,

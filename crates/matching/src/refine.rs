@@ -649,22 +649,23 @@ pub fn local_affines(pa: &[[f32; 2]], pb: &[[f32; 2]], radius: f32) -> Vec<[f32;
             // pull a least-squares fit far off: drop the neighbours it does not explain and fit
             // again, twice.
             for _ in 0..2 {
-                let res: Vec<f64> = nb
+                let res2: Vec<f64> = nb
                     .iter()
                     .map(|&j| {
                         let (dx, dy) = ((pa[j][0] - p[0]) as f64, (pa[j][1] - p[1]) as f64);
                         let bx = x[(0, 0)] * dx + x[(1, 0)] * dy + x[(2, 0)];
                         let by = x[(0, 1)] * dx + x[(1, 1)] * dy + x[(2, 1)];
-                        (bx - pb[j][0] as f64).hypot(by - pb[j][1] as f64)
+                        // Squared: libm's hypot was 4 % of this stage.
+                        (bx - pb[j][0] as f64).powi(2) + (by - pb[j][1] as f64).powi(2)
                     })
                     .collect();
-                let mut sorted = res.clone();
+                let mut sorted = res2.clone();
                 sorted.sort_by(f64::total_cmp);
-                let cut = (3.0 * sorted[sorted.len() / 2]).max(1.5);
+                let cut2 = (9.0 * sorted[sorted.len() / 2]).max(1.5 * 1.5);
                 let kept: Vec<usize> = nb
                     .iter()
-                    .zip(&res)
-                    .filter(|(_, &r)| r <= cut)
+                    .zip(&res2)
+                    .filter(|(_, &r2)| r2 <= cut2)
                     .map(|(&j, _)| j)
                     .collect();
                 if kept.len() == nb.len() {

@@ -29,6 +29,9 @@ use endosfm_sfm::mapper::{
 };
 use endosfm_sfm::tube::{generate, TubeSpec};
 
+const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
+       mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none]   (an existing database)";
+
 const PYCOLMAP_MAP: &str = r#"
 import json, sys, time, os, pycolmap
 db, out = sys.argv[1], sys.argv[2]
@@ -110,7 +113,11 @@ fn main() -> Result<()> {
                 );
                 i += 1;
             }
-            other => anyhow::bail!("unknown argument {other}"),
+            "--help" | "-h" => {
+                println!("{USAGE}");
+                return Ok(());
+            }
+            other => anyhow::bail!("unknown argument {other}\n{USAGE}"),
         }
         i += 1;
     }

@@ -175,7 +175,8 @@ pub struct Alignment {
 }
 
 /// A gray image as f32 levels (0-255), converted once per frame: the alignment samples each pixel
-/// of a patch ten to forty times, and the conversion from u8 was a fifth of its time.
+/// of a patch ten to forty times, so converting on every sample cost more than the 4 bytes per
+/// pixel of the frames held for later partners (1.2 MB at 640x480).
 pub struct Intensity {
     width: usize,
     height: usize,

@@ -420,14 +420,17 @@ pub fn match_descriptors_f32(
         .data
         .par_chunks(BLOCK_ROWS * d)
         .enumerate()
-        .map(|(block, rows)| {
+        // One similarity buffer per rayon job, not per block: zeroing a fresh one per block took
+        // 1.5 % of the stage (perf). The GEMM overwrites it (beta = 0), so its old contents do
+        // not matter.
+        .map_init(Vec::new, |s: &mut Vec<f32>, (block, rows)| {
             let m = rows.len() / d;
-            let mut s = vec![0.0f32; m * n2];
-            similarity_block(rows, &b.data, m, n2, d, &mut s);
+            s.resize(m * n2, 0.0);
+            similarity_block(rows, &b.data, m, n2, d, s);
             let mut cols = ColumnBest::new(n2);
             let mut best = Vec::with_capacity(m);
             let base = (block * BLOCK_ROWS) as u32;
-            scan_block(&s, n2, base, need_second, &mut cols, &mut best);
+            scan_block(s, n2, base, need_second, &mut cols, &mut best);
             (block, best, cols)
         })
         .collect();

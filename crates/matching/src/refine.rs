@@ -294,8 +294,9 @@ const HOPELESS_AFTER_STEPS: usize = 3;
 const HOPELESS_NCC_MARGIN: f64 = 0.3;
 
 /// The patch of an image around a keypoint, prepared for alignment in any other image: what
-/// [`align_patch`] computes from `a` alone, so that a keypoint matched in several later frames is
-/// prepared once.
+/// [`align_patch`] computes from `a` alone. The refine stage builds one per alignment; a keypoint
+/// matched in several later frames could share one (822 k templates for 995 k alignments on
+/// long's 120 frames), which is not done.
 pub struct Template {
     /// Gray levels of the (2r+1)² pixels, row by row.
     tmpl: Vec<f32>,
@@ -484,11 +485,9 @@ impl Template {
             let error = |w: f32, t: f32| gain * (w as f64 - w_mean) + t_mean - t as f64;
             let dp = match &self.steepest {
                 Steepest::Translation(sd, chol) => {
-                    let mut rhs = nalgebra::Vector2::<f64>::zeros();
+                    let mut rhs = Vector2::<f64>::zeros();
                     for ((&w, &t), s) in warped.iter().zip(tmpl).zip(sd) {
-                        let e = error(w, t);
-                        rhs[0] += s[0] * e;
-                        rhs[1] += s[1] * e;
+                        rhs += s * error(w, t);
                     }
                     let t = chol.solve(&rhs);
                     Vector6::new(t[0], t[1], 0.0, 0.0, 0.0, 0.0)

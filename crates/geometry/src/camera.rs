@@ -71,6 +71,19 @@ pub enum CameraError {
     /// The model can be stored but not projected with.
     #[error("camera model {0} has no projection implemented (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, OPENCV_FISHEYE, FULL_OPENCV)")]
     UnsupportedModel(CameraModelId),
+    /// The image has no pixels.
+    #[error("image size {width}x{height} is empty (width and height must be positive)")]
+    EmptyImage { width: u64, height: u64 },
+    /// A focal length is zero or negative.
+    #[error("focal length {name} = {} must be positive", format_g17(*.value))]
+    NonPositiveFocalLength { name: &'static str, value: f64 },
+    /// The principal point lies outside the image.
+    #[error("principal point {name} = {} is outside the image (0..{limit})", format_g17(*.value))]
+    PrincipalPointOutside {
+        name: &'static str,
+        value: f64,
+        limit: u64,
+    },
 }
 
 /// A projected pixel with its derivatives, from [`Camera::project_with_jacobians`].
@@ -680,6 +693,53 @@ impl Camera {
             height,
             params,
         })
+    }
+
+    /// Checks that this camera can describe a real image: width and height positive, the right
+    /// number of parameters, every parameter finite, focal lengths (`f`, `fx`, `fy`) positive and
+    /// the principal point inside the image (`0 <= cx <= width`, `0 <= cy <= height`). For
+    /// cameras given by users or read from calibration files; the first violation is returned.
+    /// (A camera cropped from a valid one may legitimately have its principal point outside.)
+    pub fn validate(&self) -> Result<(), CameraError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(CameraError::EmptyImage {
+                width: self.width,
+                height: self.height,
+            });
+        }
+        let model = self.model;
+        if self.params.len() != model.num_params() {
+            return Err(CameraError::WrongParamCount {
+                model,
+                expected: model.num_params(),
+                got: self.params.len(),
+            });
+        }
+        let names = model.param_names();
+        if let Some((index, &value)) = self.params.iter().enumerate().find(|(_, v)| !v.is_finite())
+        {
+            return Err(CameraError::NonFiniteParam {
+                model,
+                index,
+                name: names[index],
+                value,
+            });
+        }
+        for (&name, &value) in names.iter().zip(&self.params) {
+            match name {
+                "f" | "fx" | "fy" if !(value > 0.0) => {
+                    return Err(CameraError::NonPositiveFocalLength { name, value });
+                }
+                "cx" | "cy" => {
+                    let limit = if name == "cx" { self.width } else { self.height };
+                    if !(value >= 0.0 && value <= limit as f64) {
+                        return Err(CameraError::PrincipalPointOutside { name, value, limit });
+                    }
+                }
+                _ => {}
+            }
+        }
+        Ok(())
     }
 
     /// Parses COLMAP's model name and comma-separated parameter list, e.g.

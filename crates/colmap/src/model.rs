@@ -551,8 +551,17 @@ fn parse_binary(dir: &Path, bytes: &BinaryModelBytes<'_>) -> Result<Reconstructi
         let model_id = r.i32("model")?;
         let model = CameraModelId::from_id(model_id)
             .ok_or_else(|| r.error_at(model_at, format!("unknown camera model id {model_id}")))?;
+        let size_at = r.offset();
         let width = r.u64("width")?;
         let height = r.u64("height")?;
+        if width == 0 || height == 0 {
+            return Err(r.error_at(
+                size_at,
+                format!(
+                    "camera_id {id}: image size {width}x{height} is empty (width and height must be positive)"
+                ),
+            ));
+        }
         let mut params = Vec::with_capacity(model.num_params());
         for _ in 0..model.num_params() {
             params.push(r.f64("params")?);
@@ -888,6 +897,11 @@ fn parse_text(
             .map_err(|_| t.err(format!("unknown camera model '{model_name}'")))?;
         let width: u64 = t.parse("WIDTH")?;
         let height: u64 = t.parse("HEIGHT")?;
+        if width == 0 || height == 0 {
+            return Err(t.err(format!(
+                "image size {width}x{height} is empty (width and height must be positive)"
+            )));
+        }
         let mut params = Vec::new();
         for _ in 0..model.num_params() {
             params.push(t.parse::<f64>("PARAMS")?);

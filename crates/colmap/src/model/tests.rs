@@ -236,6 +236,40 @@ fn truncated_and_corrupt_binary_files_are_errors_with_offsets() {
 }
 
 #[test]
+fn cameras_without_pixels_are_rejected_naming_file_and_camera() {
+    let files = sample().to_binary_files();
+    let d = tempfile::tempdir().unwrap();
+    // The first camera (id 1): count (8), camera_id (4), model (4), width at 16, height at 24.
+    for (at, size) in [(16, "0x1080"), (24, "1440x0")] {
+        let mut f = files.clone();
+        f.iter_mut().find(|(n, _)| *n == "cameras.bin").unwrap().1[at..at + 8]
+            .copy_from_slice(&0u64.to_le_bytes());
+        write_bytes(&f, d.path());
+        let e = Reconstruction::read_binary(d.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&format!(
+                "cameras.bin: camera 1 of 2, byte offset 16: camera_id 1: image size {size} is empty"
+            )),
+            "{e}"
+        );
+    }
+    let t = tempfile::tempdir().unwrap();
+    sample().write_text(t.path()).unwrap();
+    let p = t.path().join("cameras.txt");
+    let s = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("SIMPLE_RADIAL 640 480", "SIMPLE_RADIAL 0 480");
+    std::fs::write(&p, s).unwrap();
+    let e = Reconstruction::read_text(t.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("cameras.txt:5: camera 3: image size 0x480 is empty"),
+        "{e}"
+    );
+}
+
+#[test]
 fn text_errors_name_the_line() {
     let d = tempfile::tempdir().unwrap();
     sample().write_text(d.path()).unwrap();

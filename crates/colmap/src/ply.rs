@@ -263,6 +263,295 @@ fn number(p: &Property) -> Option<f64> {
     })
 }
 
+/// ply-rs-bw's message without its parser internals: the first line only (the rest holds the
+/// input line and the grammar's debug dump).
+fn parser_message(e: &ply_rs_bw::parser::ParseError) -> String {
+    let text = e.to_string();
+    let first = text.lines().next().unwrap_or("").trim();
+    // "Line N: " is the parser's own count; callers say where they are themselves.
+    let first = match first.strip_prefix("Line ").and_then(|r| r.split_once(": ")) {
+        Some((n, m)) if n.bytes().all(|b| b.is_ascii_digit()) => m,
+        _ => first,
+    };
+    first.trim_end_matches(['.', ' ', ',']).to_string()
+}
+
+/// Whitespace-separated tokens of a line (spaces and tabs, as PLY's grammar has them) with their
+/// 1-based columns.
+fn tokens_with_columns(line: &str) -> Vec<(usize, &str)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for (i, c) in line.char_indices() {
+        if c == ' ' || c == '\t' {
+            if let Some(s) = start.take() {
+                out.push((s, &line[s..i]));
+            }
+        } else if start.is_none() {
+            start = Some(i);
+        }
+    }
+    if let Some(s) = start {
+        out.push((s, &line[s..]));
+    }
+    out.into_iter()
+        .map(|(b, t)| (line[..b].chars().count() + 1, t))
+        .collect()
+}
+
+const SCALAR_NAMES: [&str; 16] = [
+    "char", "int8", "uchar", "uint8", "short", "int16", "ushort", "uint16", "int", "int32",
+    "uint", "uint32", "float", "float32", "double", "float64",
+];
+
+fn is_ident(s: &str) -> bool {
+    let mut b = s.bytes();
+    matches!(b.next(), Some(c) if c.is_ascii_alphabetic() || c == b'_')
+        && b.all(|c| c.is_ascii_alphanumeric() || c == b'_' || c == b'-')
+}
+
+fn is_uint(s: &str) -> bool {
+    !s.is_empty() && s.bytes().all(|c| c.is_ascii_digit())
+}
+
+/// Checks the header's lines against PLY's grammar (as ply-rs-bw reads it), so that a bad header
+/// is reported as `header line L, column C: expected ...` instead of the parser's internals.
+fn check_header(path: &Path, header: &[u8]) -> Result<()> {
+    let text = match std::str::from_utf8(header) {
+        Ok(t) => t,
+        Err(e) => {
+            let at = e.valid_up_to();
+            let line = 1 + header[..at].iter().filter(|&&b| b == b'\n').count();
+            let col = at - header[..at].iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1) + 1;
+            return Err(Error::corrupt(
+                path,
+                format!("header line {line}, column {col}"),
+                at as u64,
+                "the header is not ASCII text",
+            ));
+        }
+    };
+    const KEYWORDS: &str = "format, comment, obj_info, element, property or end_header";
+    let mut offset = 0usize;
+    let mut format: Option<(&str, &str)> = None;
+    let mut have_element = false;
+    for (i, raw) in text.split_inclusive('\n').enumerate() {
+        let line_start = offset;
+        offset += raw.len();
+        let line = raw.strip_suffix('\n').unwrap_or(raw);
+        let line = line.strip_suffix('\r').unwrap_or(line);
+        let toks = tokens_with_columns(line);
+        let end_col = line.chars().count() + 1;
+        let err = |col: usize, message: String| {
+            let byte = line_start
+                + line
+                    .char_indices()
+                    .nth(col - 1)
+                    .map_or(line.len(), |(b, _)| b);
+            Error::corrupt(
+                path,
+                format!("header line {}, column {col}", i + 1),
+                byte as u64,
+                message,
+            )
+        };
+        // The token at `k` (or the line's end) must satisfy `ok`; `what` says what was expected.
+        let want = |k: usize, what: &str, ok: &dyn Fn(&str) -> bool| -> Result<()> {
+            match toks.get(k) {
+                Some(&(_, t)) if ok(t) => Ok(()),
+                Some(&(c, t)) => Err(err(c, format!("expected {what}, got '{t}'"))),
+                None => Err(err(end_col, format!("expected {what}, the line ends"))),
+            }
+        };
+        let no_more = |k: usize| -> Result<()> {
+            match toks.get(k) {
+                Some(&(c, t)) => Err(err(c, format!("unexpected '{t}' at the end of the line"))),
+                None => Ok(()),
+            }
+        };
+        if line.starts_with([' ', '\t']) {
+            return Err(err(1, "a header line may not start with whitespace".into()));
+        }
+        let Some(&(_, keyword)) = toks.first() else {
+            return Err(err(1, format!("expected {KEYWORDS}, the line is empty")));
+        };
+        if i == 0 {
+            if keyword != "ply" {
+                return Err(err(1, format!("expected 'ply', got '{keyword}'")));
+            }
+            no_more(1)?;
+            continue;
+        }
+        let scalar = |t: &str| SCALAR_NAMES.contains(&t);
+        let scalars = "a property type (char, uchar, short, ushort, int, uint, float, double, int8 ... float64)";
+        match keyword {
+            "comment" | "obj_info" => {}
+            "format" => {
+                want(1, "ascii, binary_little_endian or binary_big_endian", &|t| {
+                    matches!(t, "ascii" | "binary_little_endian" | "binary_big_endian")
+                })?;
+                want(2, "a version such as 1.0", &|t| {
+                    t.split_once('.').is_some_and(|(a, b)| {
+                        is_uint(a)
+                            && is_uint(b)
+                            && a.parse::<u16>().is_ok()
+                            && b.parse::<u8>().is_ok()
+                    })
+                })?;
+                no_more(3)?;
+                let this = (toks[1].1, toks[2].1);
+                match format {
+                    Some(f) if f != this => {
+                        return Err(err(
+                            1,
+                            format!(
+                                "a second format line ({} {}) contradicts the first ({} {})",
+                                this.0, this.1, f.0, f.1
+                            ),
+                        ))
+                    }
+                    _ => format = Some(this),
+                }
+            }
+            "element" => {
+                want(1, "an element name", &is_ident)?;
+                want(2, "the element count (a non-negative integer)", &|t| {
+                    is_uint(t) && t.parse::<usize>().is_ok()
+                })?;
+                no_more(3)?;
+                have_element = true;
+            }
+            "property" => {
+                if !have_element {
+                    return Err(err(1, "a property before any 'element' line".into()));
+                }
+                let name_at = if toks.get(1).map(|t| t.1) == Some("list") {
+                    want(2, "the list's count type", &scalar)?;
+                    want(3, "the list's item type", &scalar)?;
+                    4
+                } else {
+                    want(1, &format!("{scalars} or 'list'"), &scalar)?;
+                    2
+                };
+                want(name_at, "a property name", &is_ident)?;
+                no_more(name_at + 1)?;
+            }
+            "end_header" => {
+                no_more(1)?;
+                if format.is_none() {
+                    return Err(err(1, "no 'format' line before 'end_header'".into()));
+                }
+                return Ok(());
+            }
+            "ply" => return Err(err(1, "'ply' may only be the first line".into())),
+            other => return Err(err(1, format!("expected {KEYWORDS}, got '{other}'"))),
+        }
+    }
+    Ok(())
+}
+
+/// A number as PLY's ASCII grammar has them: `[-+]digits[.digits][e[-+]digits]`.
+fn is_ply_number(t: &str) -> bool {
+    let b = t.as_bytes();
+    let mut i = 0;
+    if matches!(b.first(), Some(b'-' | b'+')) {
+        i += 1;
+    }
+    let digits = |i: &mut usize| {
+        let s = *i;
+        while *i < b.len() && b[*i].is_ascii_digit() {
+            *i += 1;
+        }
+        *i > s
+    };
+    if !digits(&mut i) {
+        return false;
+    }
+    if b.get(i) == Some(&b'.') {
+        i += 1;
+        if !digits(&mut i) {
+            return false;
+        }
+    }
+    if matches!(b.get(i), Some(b'e' | b'E')) {
+        i += 1;
+        if matches!(b.get(i), Some(b'-' | b'+')) {
+            i += 1;
+        }
+        if !digits(&mut i) {
+            return false;
+        }
+    }
+    i == b.len()
+}
+
+/// Whether `t` reads as a value of `s` the way ply-rs-bw reads it (Rust's `FromStr`).
+fn fits_scalar(t: &str, s: &ScalarType) -> bool {
+    match s {
+        ScalarType::Char => t.parse::<i8>().is_ok(),
+        ScalarType::UChar => t.parse::<u8>().is_ok(),
+        ScalarType::Short => t.parse::<i16>().is_ok(),
+        ScalarType::UShort => t.parse::<u16>().is_ok(),
+        ScalarType::Int => t.parse::<i32>().is_ok(),
+        ScalarType::UInt => t.parse::<u32>().is_ok(),
+        ScalarType::Float => t.parse::<f32>().is_ok(),
+        ScalarType::Double => t.parse::<f64>().is_ok(),
+    }
+}
+
+fn expected_scalar(s: &ScalarType) -> &'static str {
+    match s {
+        ScalarType::Char => "an integer -128..127",
+        ScalarType::UChar => "an integer 0..255",
+        ScalarType::Short => "an integer -32768..32767",
+        ScalarType::UShort => "an integer 0..65535",
+        ScalarType::Int => "a 32-bit integer",
+        ScalarType::UInt => "a 32-bit unsigned integer",
+        ScalarType::Float | ScalarType::Double => "a number",
+    }
+}
+
+/// Checks one ASCII element line against its definition; `Err((column, message))`.
+fn check_ascii_element(line: &str, def: &ElementDef) -> std::result::Result<(), (usize, String)> {
+    let toks = tokens_with_columns(line);
+    let end_col = line.chars().count() + 1;
+    let mut it = toks.iter();
+    let mut take = |what: String, ok: &dyn Fn(&str) -> bool| match it.next() {
+        Some(&(_, t)) if is_ply_number(t) && ok(t) => Ok(t),
+        Some(&(c, t)) => Err((c, format!("expected {what}, got '{t}'"))),
+        None => Err((end_col, format!("expected {what}, the line ends"))),
+    };
+    for p in def.properties.values() {
+        match &p.data_type {
+            PropertyType::Scalar(s) => {
+                take(
+                    format!("{} for property '{}' ({})", expected_scalar(s), p.name, scalar_name(s)),
+                    &|t| fits_scalar(t, s),
+                )?;
+            }
+            PropertyType::List(_, item) => {
+                let n = take(
+                    format!("the item count of list property '{}'", p.name),
+                    &|t| t.parse::<usize>().is_ok(),
+                )?;
+                let n: usize = n.parse().unwrap_or(0);
+                for k in 0..n {
+                    take(
+                        format!(
+                            "{} for item {} of {n} of list property '{}' ({})",
+                            expected_scalar(item),
+                            k + 1,
+                            p.name,
+                            scalar_name(item)
+                        ),
+                        &|t| fits_scalar(t, item),
+                    )?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Parses PLY bytes; `path` is used in errors.
 pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
     if !data.starts_with(b"ply") {
@@ -275,10 +564,13 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
     }
     let header_len = find_header_end(data)
         .ok_or_else(|| Error::corrupt(path, "header", data.len() as u64, "no 'end_header' line"))?;
+    check_header(path, &data[..header_len])?;
     let parser = Parser::<DefaultElement>::new();
     let header: Header = parser
         .read_header(&mut Reader::new(&data[..header_len]))
-        .map_err(|e| Error::corrupt(path, "header", 0, format!("bad PLY header: {e}")))?;
+        .map_err(|e| {
+            Error::corrupt(path, "header", 0, format!("bad PLY header: {}", parser_message(&e)))
+        })?;
     let encoding = match header.encoding {
         Encoding::Ascii => PlyEncoding::Ascii,
         Encoding::BinaryLittleEndian => PlyEncoding::BinaryLittleEndian,
@@ -359,15 +651,18 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
                     "ASCII payload is not UTF-8",
                 )
             })?;
-            // Lines with their byte offsets; blank lines carry no element.
-            let mut lines = text.split('\n').scan(header_len, |off, l| {
+            // Lines with their byte offsets and 1-based line numbers in the file; blank lines
+            // carry no element.
+            let header_lines = data[..header_len].iter().filter(|&&b| b == b'\n').count();
+            let mut lines = text.split('\n').enumerate().scan(header_len, |off, (n, l)| {
                 let start = *off;
                 *off += l.len() + 1;
-                Some((start, l.trim()))
+                Some((start, header_lines + n + 1, l.trim()))
             });
             for def in header.elements.values() {
                 for i in 0..def.count {
-                    let Some((off, line)) = lines.by_ref().find(|(_, l)| !l.is_empty()) else {
+                    let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty())
+                    else {
                         return Err(Error::corrupt(
                             path,
                             format!("element '{}' {} of {}", def.name, i + 1, def.count),
@@ -378,12 +673,21 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
                             ),
                         ));
                     };
+                    let record = || format!("element '{}' {} of {}", def.name, i + 1, def.count);
+                    check_ascii_element(line, def).map_err(|(col, message)| {
+                        Error::corrupt(
+                            path,
+                            record(),
+                            off as u64,
+                            format!("line {line_no}, column {col}: {message}"),
+                        )
+                    })?;
                     let e = parser.read_ascii_element(line, def).map_err(|err| {
                         Error::corrupt(
                             path,
-                            format!("element '{}' {} of {}", def.name, i + 1, def.count),
+                            record(),
                             off as u64,
-                            err.to_string(),
+                            format!("line {line_no}: {}", parser_message(&err)),
                         )
                     })?;
                     if def.name == "vertex" {
@@ -391,7 +695,7 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
                     }
                 }
             }
-            if let Some((off, l)) = lines.find(|(_, l)| !l.is_empty()) {
+            if let Some((off, _, l)) = lines.find(|(_, _, l)| !l.is_empty()) {
                 return Err(Error::corrupt(
                     path,
                     "payload",
@@ -441,7 +745,7 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
                             path,
                             format!("element '{}' {} of {}", def.name, i + 1, def.count),
                             at,
-                            err.to_string(),
+                            parser_message(&err),
                         )
                     })?;
                     if def.name == "vertex" {

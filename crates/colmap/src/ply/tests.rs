@@ -190,3 +190,64 @@ fn preview_draws_points_in_their_colours() {
     assert!(count([10, 20, 30]) >= 4);
     assert!(count([0, 0, 255]) >= 4);
 }
+
+#[test]
+fn header_and_ascii_errors_are_one_line_with_line_and_column() {
+    let p = Path::new("bad.ply");
+    let err = |text: &str| {
+        let e = parse_ply(p, text.as_bytes()).unwrap_err().to_string();
+        assert!(
+            !e.contains('\n') && !e.contains("ParseError") && !e.contains("LineCol"),
+            "{e}"
+        );
+        e
+    };
+    let head = "ply\nformat ascii 1.0\nelement vertex 2\n";
+    let xyz = "property float x\nproperty float y\nproperty float z\n";
+    let e = err(&format!("{head}property flaot x\nend_header\n"));
+    assert!(
+        e.starts_with("bad.ply: header line 4, column 10, byte offset 47: expected a property type")
+            && e.ends_with("got 'flaot'"),
+        "{e}"
+    );
+    let e = err("ply\nformat ascii\nelement vertex 1\nend_header\n");
+    assert!(
+        e.contains("header line 2, column 13") && e.contains("expected a version such as 1.0, the line ends"),
+        "{e}"
+    );
+    let e = err("ply\nformat ascii 1.0\nelement vertex -1\nend_header\n");
+    assert!(e.contains("header line 3, column 16, byte offset 36: expected the element count"), "{e}");
+    let e = err("ply\nformat ascii 1.0\nproperty float x\nend_header\n");
+    assert!(e.contains("header line 3, column 1, byte offset 21: a property before any 'element'"), "{e}");
+    let e = err("ply\nformat ascii 1.0\nelement vertex 1\nvertex 1\nend_header\n");
+    assert!(e.contains("header line 4, column 1, byte offset 38: expected format, comment"), "{e}");
+    let e = err("ply\nelement vertex 1\nproperty float x\nend_header\n");
+    assert!(e.contains("header line 4, column 1, byte offset 38: no 'format' line"), "{e}");
+    // CRLF headers and trailing spaces are fine.
+    let ok = format!("{head}{xyz}end_header\n1 2 3\n4 5 6\n").replace('\n', "\r\n");
+    assert_eq!(parse_ply(p, ok.as_bytes()).unwrap().0.len(), 2);
+    // ASCII payload: the file's line and the value's column.
+    let e = err(&format!("{head}{xyz}end_header\n1 2 3\n4 abc 6\n"));
+    assert!(
+        e.contains("element 'vertex' 2 of 2")
+            && e.ends_with("line 9, column 3: expected a number for property 'y' (float), got 'abc'"),
+        "{e}"
+    );
+    let e = err(&format!("{head}{xyz}end_header\n1 2 3\n4 5\n"));
+    assert!(
+        e.ends_with("line 9, column 4: expected a number for property 'z' (float), the line ends"),
+        "{e}"
+    );
+    let rgb = "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+    let e = err(&format!("{head}{xyz}{rgb}end_header\n1 2 3 0 0 0\n1 2 3 255 256 0\n"));
+    assert!(
+        e.ends_with("line 12, column 11: expected an integer 0..255 for property 'green' (uchar), got '256'"),
+        "{e}"
+    );
+    let e = err("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n1 2 3\n3 0 1\n");
+    assert!(
+        e.contains("element 'face' 1 of 1")
+            && e.ends_with("line 11, column 6: expected a 32-bit integer for item 3 of 3 of list property 'vertex_indices' (int), the line ends"),
+        "{e}"
+    );
+}

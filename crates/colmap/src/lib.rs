@@ -7,6 +7,8 @@
 //! - [`colors`]: point colours from the images (COLMAP's bilinear mean over observations).
 //! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
 //!   inspection statistics and a rendered preview.
+//! - [`fuzzing`]: the fuzz targets' bodies (cargo-fuzz in `fuzz/`, the stable harness in
+//!   `tests/fuzz_stable.rs`).
 //!
 //! Conventions are COLMAP's: poses are `cam_from_world`, quaternions (w, x, y, z), image
 //! coordinates put the centre of the top-left pixel at (0.5, 0.5).
@@ -16,6 +18,7 @@ pub mod colors;
 pub mod database;
 pub mod error;
 pub mod features;
+pub mod fuzzing;
 pub mod model;
 pub mod ply;
 pub mod reconstruction;

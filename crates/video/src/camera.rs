@@ -108,14 +108,28 @@ pub struct VideoCamera {
 }
 
 impl VideoCamera {
-    /// Resolves `spec` for frames of `geometry`.
+    /// Resolves `spec` for frames of `geometry`; the warnings are logged.
     pub fn resolve(spec: &CameraSpec, geometry: &FrameGeometry) -> Result<VideoCamera> {
+        let vc = Self::resolve_quietly(spec, geometry)?;
+        for w in &vc.warnings {
+            tracing::warn!("{w}");
+        }
+        Ok(vc)
+    }
+
+    /// [`VideoCamera::resolve`] without logging the warnings (they are in
+    /// [`VideoCamera::warnings`]): for checking a camera before the run that resolves it again.
+    pub fn resolve_quietly(spec: &CameraSpec, geometry: &FrameGeometry) -> Result<VideoCamera> {
         let (sw, sh) = (geometry.source_width as u64, geometry.source_height as u64);
         let mut warnings = Vec::new();
         let cam_err = |e: endosfm_geometry::CameraError| VideoError::Camera(e.to_string());
         let (source_camera, origin) = match spec {
             CameraSpec::Given { model, params } => {
                 let c = Camera::from_params_str(model, sw, sh, params).map_err(cam_err)?;
+                // Range-checked at the source resolution the parameters are given for.
+                c.validate().map_err(|e| {
+                    VideoError::Camera(format!("{e} (parameters {params} for {sw}x{sh} frames)"))
+                })?;
                 (c, CameraOrigin::User)
             }
             CameraSpec::ModelGuess { model } => {
@@ -204,9 +218,6 @@ impl VideoCamera {
                 }
             }
         };
-        for w in &warnings {
-            tracing::warn!("{w}");
-        }
         Ok(VideoCamera {
             camera: camera_for_geometry(&source_camera, geometry),
             source_camera,
@@ -260,10 +271,14 @@ pub fn read_cameras_txt(path: &Path) -> Result<Vec<(u32, Camera)>> {
             .parse()
             .map_err(|_| bad(format!("height '{}' is not an integer", f[3])))?;
         if w == 0 || h == 0 {
-            return Err(bad("empty image size".into()));
+            return Err(bad(format!(
+                "camera {id}: image size {w}x{h} is empty (width and height must be positive)"
+            )));
         }
         let cam = Camera::from_params_str(f[1], w, h, &f[4..].join(","))
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(format!("camera {id}: {e}")))?;
+        cam.validate()
+            .map_err(|e| bad(format!("camera {id} ({w}x{h}): {e}")))?;
         if out.iter().any(|(j, _)| *j == id) {
             return Err(bad(format!("camera id {id} appears twice")));
         }
@@ -350,6 +365,22 @@ mod tests {
             VideoCamera::resolve(&bad, &geometry()),
             Err(VideoError::Camera(_))
         ));
+        // Parameters out of range, at the source resolution (1350x1080).
+        for (params, what) in [
+            ("-240,240,240,240", "focal length fx = -240 must be positive"),
+            ("240,0,240,240", "focal length fy = 0 must be positive"),
+            ("240,240,-5000,240", "principal point cx = -5000 is outside the image (0..1350)"),
+            ("240,240,675,1081", "principal point cy = 1081 is outside the image (0..1080)"),
+        ] {
+            let spec = CameraSpec::from_args(Some("PINHOLE"), Some(params), None, None).unwrap();
+            let e = VideoCamera::resolve(&spec, &geometry()).unwrap_err();
+            assert!(matches!(e, VideoError::Camera(_)), "{e}");
+            assert!(e.to_string().contains(what), "{e}");
+        }
+        // The principal point is checked before the crop, which may move it outside.
+        let off = CameraSpec::from_args(Some("PINHOLE"), Some("500,500,60,40"), None, None).unwrap();
+        let vc = VideoCamera::resolve(&off, &geometry()).unwrap();
+        assert!(vc.camera.params[2] < 0.0);
         let unknown = CameraSpec::from_args(Some("NOPE"), None, None, None).unwrap();
         assert!(matches!(
             VideoCamera::resolve(&unknown, &geometry()),
@@ -410,6 +441,20 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains(":1: height 'x'"));
+        std::fs::write(&p, "1 PINHOLE 640 480 -500 500 320 240\n").unwrap();
+        assert_eq!(
+            read_cameras_txt(&p).unwrap_err().to_string(),
+            format!(
+                "{}:1: camera 1 (640x480): focal length fx = -500 must be positive",
+                p.display()
+            )
+        );
+        std::fs::write(&p, "\n7 SIMPLE_PINHOLE 640 480 500 320 9000\n").unwrap();
+        let e = read_cameras_txt(&p).unwrap_err().to_string();
+        assert!(e.ends_with(":2: camera 7 (640x480): principal point cy = 9000 is outside the image (0..480)"), "{e}");
+        std::fs::write(&p, "3 PINHOLE 0 480 500 500 0 240\n").unwrap();
+        let e = read_cameras_txt(&p).unwrap_err().to_string();
+        assert!(e.contains(":1: camera 3: image size 0x480 is empty"), "{e}");
         std::fs::write(&p, "# nothing\n").unwrap();
         assert!(read_cameras_txt(&p).is_err());
         assert!(matches!(

@@ -38,6 +38,19 @@ pub enum VideoError {
     #[error("{path}: the folder contains no PNG or JPEG images")]
     EmptyFolder { path: PathBuf },
 
+    /// An image folder whose PNG/JPEG files all have names that are not UTF-8: frames are named
+    /// by their files, and database image names are UTF-8 text.
+    #[error(
+        "{path}: none of its {count} PNG/JPEG images has a UTF-8 file name (e.g. '{}'); frames are \
+         named by their files and database image names must be UTF-8 text: rename them",
+        .example.file_name().unwrap_or_default().to_string_lossy()
+    )]
+    NoUsableImages {
+        path: PathBuf,
+        count: usize,
+        example: PathBuf,
+    },
+
     /// An image in a folder could not be decoded.
     #[error("{path}: cannot decode image: {source}")]
     Image {

@@ -61,30 +61,47 @@ fn chunks(s: &str) -> Vec<Chunk<'_>> {
     out
 }
 
-/// The PNG/JPEG files directly inside `dir`, naturally sorted (hidden files skipped).
-pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+/// The PNG/JPEG files directly inside `dir`: those with UTF-8 names, naturally sorted (hidden
+/// files skipped), and those whose names are not UTF-8, in byte order. Frames are named by their
+/// file names and database image names are UTF-8 text, so the second list cannot be used; the
+/// caller says so (see [`crate::FrameSource::unusable_files`]). Errors when the first list is empty.
+pub fn list_images_split(dir: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
     let rd = std::fs::read_dir(dir).map_err(|e| VideoError::io(dir, e))?;
     let mut files = Vec::new();
+    let mut not_utf8 = Vec::new();
     for entry in rd {
         let entry = entry.map_err(|e| VideoError::io(dir, e))?;
         let path = entry.path();
-        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+        let Some(name) = path.file_name() else {
             continue;
         };
-        if name.starts_with('.') || !path.is_file() {
+        if name.as_encoded_bytes().starts_with(b".") || !path.is_file() {
             continue;
         }
+        // An extension that is not UTF-8 is none of these (the lossy form cannot match either).
         let ext = path
             .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase);
-        if matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg")) {
+            .map(|e| e.to_string_lossy().to_ascii_lowercase());
+        if !matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg")) {
+            continue;
+        }
+        if name.to_str().is_some() {
             files.push(path);
+        } else {
+            not_utf8.push(path);
         }
     }
+    not_utf8.sort();
     if files.is_empty() {
-        return Err(VideoError::EmptyFolder {
-            path: dir.to_path_buf(),
+        return Err(match not_utf8.first() {
+            None => VideoError::EmptyFolder {
+                path: dir.to_path_buf(),
+            },
+            Some(example) => VideoError::NoUsableImages {
+                path: dir.to_path_buf(),
+                count: not_utf8.len(),
+                example: example.clone(),
+            },
         });
     }
     files.sort_by(|a, b| {
@@ -93,7 +110,13 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
             &b.file_name().unwrap_or_default().to_string_lossy(),
         )
     });
-    Ok(files)
+    Ok((files, not_utf8))
+}
+
+/// The usable PNG/JPEG files directly inside `dir`, naturally sorted (hidden files and files
+/// whose names are not UTF-8 skipped; [`list_images_split`] lists the latter).
+pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    list_images_split(dir).map(|(files, _)| files)
 }
 
 #[cfg(test)]
@@ -137,6 +160,20 @@ mod tests {
             .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names, ["f1.jpeg", "f9.JPG", "f10.png"]);
+        #[cfg(unix)]
+        {
+            use std::os::unix::ffi::OsStrExt;
+            let odd = std::ffi::OsStr::from_bytes(b"f5_\xff.png");
+            std::fs::write(d.path().join(odd), b"x").unwrap();
+            let (files, unusable) = list_images_split(d.path()).unwrap();
+            assert_eq!(files.len(), 3);
+            assert_eq!(unusable, vec![d.path().join(odd)]);
+            let only = tempfile::tempdir().unwrap();
+            std::fs::write(only.path().join(odd), b"x").unwrap();
+            let e = list_images(only.path()).unwrap_err();
+            assert!(matches!(e, VideoError::NoUsableImages { count: 1, .. }), "{e}");
+            assert!(e.to_string().contains("f5_\u{FFFD}.png"), "{e}");
+        }
         let empty = tempfile::tempdir().unwrap();
         assert!(matches!(
             list_images(empty.path()),

@@ -24,7 +24,7 @@ use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use image::{GrayImage, RgbImage};
 
 use crate::error::{Result, VideoError};
-use crate::folder::list_images;
+use crate::folder::list_images_split;
 use crate::options::{DecodeOptions, FrameGeometry};
 use crate::probe::{last_lines, probe, VideoInfo};
 use crate::tools::FfmpegTools;
@@ -108,6 +108,7 @@ pub struct DecodeReport {
 /// ```
 pub struct FrameSource {
     kind: SourceKind,
+    unusable: Vec<PathBuf>,
     folder_fps: f64,
     geometry: FrameGeometry,
     rx: Option<Receiver<Result<Frame>>>,
@@ -144,6 +145,27 @@ impl FrameSource {
         }
     }
 
+    /// The geometry (source size, crop, delivered size) that [`FrameSource::open`] would give,
+    /// without starting a decoder: ffprobe for a video, the first image's header for a folder.
+    /// Fails as `open` does on a missing path, a file that is not a video, missing ffmpeg and
+    /// options that do not fit the source; for checking options before any work.
+    pub fn probe_geometry(path: &Path, opts: &DecodeOptions) -> Result<FrameGeometry> {
+        opts.validate()?;
+        if !path.exists() {
+            return Err(VideoError::NotFound {
+                path: path.to_path_buf(),
+            });
+        }
+        let (w, h) = if path.is_dir() {
+            let (files, _) = list_images_split(path)?;
+            first_image_size(&files[0])?
+        } else {
+            let info = probe(&FfmpegTools::locate()?, path)?;
+            (info.width, info.height)
+        };
+        opts.geometry(w, h)
+    }
+
     /// Like [`FrameSource::open`] for a video, with explicit ffmpeg tools.
     pub fn open_video(
         tools: &FfmpegTools,
@@ -171,6 +193,7 @@ impl FrameSource {
             .map_err(|e| VideoError::io(path, e))?;
         Ok(FrameSource {
             kind: SourceKind::Video(info),
+            unusable: Vec::new(),
             folder_fps: opts.folder_fps,
             geometry,
             rx: Some(rx),
@@ -181,12 +204,8 @@ impl FrameSource {
     }
 
     fn open_folder(dir: &Path, opts: &DecodeOptions) -> Result<FrameSource> {
-        let files = list_images(dir)?;
-        let first = &files[0];
-        let (w, h) = image::image_dimensions(first).map_err(|e| VideoError::Image {
-            path: first.clone(),
-            source: e,
-        })?;
+        let (files, unusable) = list_images_split(dir)?;
+        let (w, h) = first_image_size(&files[0])?;
         let geometry = opts.geometry(w, h)?;
         let (tx, rx) = bounded(opts.queue_len);
         let report = Arc::new(Mutex::new(DecodeReport::default()));
@@ -209,6 +228,7 @@ impl FrameSource {
                 path: dir.to_path_buf(),
                 files,
             },
+            unusable,
             geometry,
             rx: Some(rx),
             report,
@@ -220,6 +240,13 @@ impl FrameSource {
     /// The source and its probed parameters.
     pub fn kind(&self) -> &SourceKind {
         &self.kind
+    }
+
+    /// Images of a folder that are not delivered because their file names are not UTF-8 (frames
+    /// are named by their files; database image names are UTF-8 text), in byte order. Not logged
+    /// here, since a source is opened more than once per run: the caller says so, once.
+    pub fn unusable_files(&self) -> &[PathBuf] {
+        &self.unusable
     }
 
     /// Source size, crop and delivered size.
@@ -269,6 +296,13 @@ impl Drop for FrameSource {
             let _ = t.join();
         }
     }
+}
+
+fn first_image_size(path: &Path) -> Result<(u32, u32)> {
+    image::image_dimensions(path).map_err(|e| VideoError::Image {
+        path: path.to_path_buf(),
+        source: e,
+    })
 }
 
 /// Keeps the first frame of each `1/fps` bin of the time line: drops, never duplicates.

@@ -47,6 +47,15 @@ pub enum PipelineError {
     /// Feature extraction failed.
     #[error(transparent)]
     Feature(#[from] FeatureError),
+    /// Feature extraction failed on one frame.
+    #[error("frame '{frame}': {error}")]
+    AtFrame {
+        /// The frame's image name.
+        frame: String,
+        /// What went wrong (part of the message, not a separate `source`, so the CLI prints it
+        /// once).
+        error: FeatureError,
+    },
     /// A camera specification that does not parse or fit.
     #[error("camera: {0}")]
     Camera(String),
@@ -138,6 +147,9 @@ pub struct ExtractSummary {
     pub extract_seconds: f64,
     /// The camera id used.
     pub camera_id: u32,
+    /// Images of an input folder not used because their file names are not UTF-8 (database
+    /// image names are UTF-8 text); each is named in a warning.
+    pub unusable_files: u64,
 }
 
 impl ExtractSummary {
@@ -296,6 +308,13 @@ pub fn extract_to_database(
     let start = Instant::now();
     let source = FrameSource::open(&job.input, &job.decode)?;
     let geom = *source.geometry();
+    for f in source.unusable_files() {
+        tracing::warn!(
+            "{}: not used: its file name is not UTF-8, and database image names must be UTF-8 text (rename the file)",
+            f.display()
+        );
+    }
+    let unusable_files = source.unusable_files().len() as u64;
     let (w, h) = (geom.width, geom.height);
     // The runtime and model are checked before the database is touched.
     let mut extractor = open_extractor(&job.model.path, job.model.architecture, &job.extractor)?;
@@ -412,6 +431,7 @@ pub fn extract_to_database(
 
     let mut summary = ExtractSummary {
         camera_id,
+        unusable_files,
         ..Default::default()
     };
     let mut progress = progress;
@@ -489,8 +509,11 @@ pub fn extract_to_database(
         }
         let raw = match extractor.run_network(&gf) {
             Ok(r) => r,
-            Err(e) => {
-                failure = Some(e.into());
+            Err(source) => {
+                failure = Some(PipelineError::AtFrame {
+                    frame: name,
+                    error: source,
+                });
                 break;
             }
         };

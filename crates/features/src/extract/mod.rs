@@ -150,6 +150,26 @@ pub enum FeatureError {
         /// ONNX Runtime's message.
         message: String,
     },
+    /// The network produced NaN or infinite values: the model is broken (the extractor never
+    /// turns them into keypoints or descriptors).
+    #[error(
+        "model '{model}' output '{output}' has {count} non-finite values (NaN or infinite) of \
+         {total} on a {width}x{height} input: the model is broken (check its export and weights)"
+    )]
+    NonFiniteOutput {
+        /// The model file.
+        model: String,
+        /// The output's name.
+        output: String,
+        /// Non-finite values.
+        count: usize,
+        /// All values of the output.
+        total: usize,
+        /// Network input width.
+        width: usize,
+        /// Network input height.
+        height: usize,
+    },
     /// A frame whose buffer does not match its size.
     #[error("bad frame: {width}x{height} needs {} bytes, got {len}", width * height)]
     BadFrame {

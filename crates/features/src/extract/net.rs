@@ -176,6 +176,19 @@ impl Network {
                     ),
                 });
             }
+            // NaN or infinite outputs (a broken export, uninitialised or diverged weights, an
+            // fp16 overflow) would silently give no keypoints or NaN descriptors downstream.
+            let non_finite = data.iter().filter(|v| !v.is_finite()).count();
+            if non_finite > 0 {
+                return Err(FeatureError::NonFiniteOutput {
+                    model: model.clone(),
+                    output: name.to_string(),
+                    count: non_finite,
+                    total: data.len(),
+                    width: w,
+                    height: h,
+                });
+            }
             out.push(Output {
                 data: data.to_vec(),
             });

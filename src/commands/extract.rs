@@ -9,8 +9,13 @@ use endosfm_features::pipeline::{extract_to_database, ExtractJob, MaskSource};
 use endosfm_features::{
     resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL,
 };
-use endosfm_video::{parse_time, CropRect, DecodeOptions};
+use endosfm_geometry::{Camera, CameraError, CameraModelId};
+use endosfm_video::{
+    parse_time, CameraSpec, CropRect, DecodeOptions, FrameGeometry, FrameSource, VideoCamera,
+    VideoError,
+};
 
+use crate::commands::UsageError;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -118,9 +123,15 @@ pub struct Args {
 /// The decoding options of these flags; `reconstruct` decodes its input again with the same ones
 /// to colour the points, so both read them here.
 pub fn decode_options(args: &Args) -> anyhow::Result<DecodeOptions> {
+    let time = |flag: &str, t: &Option<String>| -> anyhow::Result<Option<f64>> {
+        t.as_deref()
+            .map(parse_time)
+            .transpose()
+            .map_err(|e| usage(flag, e).into())
+    };
     Ok(DecodeOptions {
-        start_s: args.start.as_deref().map(parse_time).transpose()?,
-        end_s: args.end.as_deref().map(parse_time).transpose()?,
+        start_s: time("--start", &args.start)?,
+        end_s: time("--end", &args.end)?,
         step: args.step,
         target_fps: args.fps,
         crop: args.crop,
@@ -135,15 +146,13 @@ fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOpti
     let mut opts = endosfm_video::SelectionOptions::default();
     if let Some(r) = args.blur_ratio {
         if !(0.0..=1.0).contains(&r) {
-            return Err(
-                crate::commands::UsageError(format!("--blur-ratio {r} is outside 0..1")).into(),
-            );
+            return Err(UsageError(format!("--blur-ratio {r} is outside 0..1")).into());
         }
         opts.blur_ratio = r;
     }
     if let Some(d) = args.min_motion {
         if !(d >= 0.0 && d.is_finite()) {
-            return Err(crate::commands::UsageError(format!(
+            return Err(UsageError(format!(
                 "--min-motion {d} must be a finite number >= 0"
             ))
             .into());
@@ -156,20 +165,96 @@ fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOpti
     Ok(opts)
 }
 
+/// A usage error (exit code 2) naming the option, from the video crate's message.
+fn usage(flag: &str, e: VideoError) -> UsageError {
+    match e {
+        VideoError::InvalidOption(m) | VideoError::Camera(m) => UsageError(format!("{flag}: {m}")),
+        e => UsageError(format!("{flag}: {e}")),
+    }
+}
+
+fn check_max_gray(args: &Args) -> anyhow::Result<()> {
+    if let Some(g) = args.max_gray {
+        if !(0.0..=1.0).contains(&g) {
+            return Err(UsageError(format!("--max-gray {g} is outside 0..1")).into());
+        }
+    }
+    Ok(())
+}
+
+/// Every check of these arguments that needs no decoding and no extraction, so that a bad option
+/// fails before any work (and before `reconstruct` starts its first stage): the model, the decoding
+/// options (times, step, fps, crop and resize against the input's frame size, probed without
+/// decoding), `--max-gray`, the selection thresholds, a mask PNG, and the camera: its model, its
+/// parameters range-checked at the input's source resolution (focal lengths positive, principal
+/// point inside the image), or the cameras.txt. Option errors exit with code 2; a missing or
+/// unreadable input or file with 1. `run` calls it first.
+pub fn check(args: &Args) -> anyhow::Result<()> {
+    resolve_model(&args.model, args.arch)?;
+    let decode = decode_options(args)?;
+    check_max_gray(args)?;
+    selection_options(args)?;
+    let geometry = FrameSource::probe_geometry(&args.input, &decode).map_err(|e| match e {
+        VideoError::InvalidOption(m) => UsageError(format!("invalid option: {m}")).into(),
+        e => anyhow::Error::from(e),
+    })?;
+    check_camera(args, &geometry)?;
+    if !matches!(args.mask.as_str(), "auto" | "none") {
+        endosfm_video::EndoscopeMask::from_png(std::path::Path::new(&args.mask), &geometry)
+            .context("--mask")?;
+    }
+    Ok(())
+}
+
+/// The camera options against the input's geometry: `--camera` and `--camera-params` are usage
+/// errors (exit 2) naming the option; a bad `--camera-file` is bad input (exit 1) naming the file
+/// and line.
+fn check_camera(args: &Args, geometry: &FrameGeometry) -> anyhow::Result<()> {
+    let spec = CameraSpec::from_args(
+        args.camera.as_deref(),
+        args.camera_params.as_deref(),
+        args.camera_file.as_deref(),
+        None,
+    )
+    .map_err(|e| match e {
+        VideoError::InvalidOption(m) => UsageError(m),
+        e => UsageError(e.to_string()),
+    })?;
+    let (sw, sh) = (geometry.source_width as u64, geometry.source_height as u64);
+    match &spec {
+        CameraSpec::Given { model, params } => {
+            let cam = Camera::from_params_str(model, sw, sh, params).map_err(|e| match e {
+                CameraError::UnknownModel(_) => UsageError(format!("--camera: {e}")),
+                e => UsageError(format!("--camera-params: {e}")),
+            })?;
+            cam.validate().map_err(|e| {
+                UsageError(format!(
+                    "--camera-params: {e} (parameters for the input's {sw}x{sh} frames, before --crop/--max-side)"
+                ))
+            })?;
+        }
+        CameraSpec::ModelGuess { model } => {
+            model
+                .parse::<CameraModelId>()
+                .map_err(|e| UsageError(format!("--camera: {e}")))?;
+        }
+        CameraSpec::CamerasTxt { .. } => {
+            // The error names the file and line.
+            VideoCamera::resolve_quietly(&spec, geometry)?;
+        }
+        CameraSpec::Guess => {}
+    }
+    Ok(())
+}
+
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    check(&args)?;
     if let Some(dir) = args.database.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating the database's folder {}", dir.display()))?;
     }
     let model = resolve_model(&args.model, args.arch)?;
     let decode = decode_options(&args)?;
-    if let Some(g) = args.max_gray {
-        if !(0.0..=1.0).contains(&g) {
-            return Err(
-                crate::commands::UsageError(format!("--max-gray {g} is outside 0..1")).into(),
-            );
-        }
-    }
     let job = ExtractJob {
         input: args.input.clone(),
         database: args.database.clone(),
@@ -233,8 +318,16 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     } else {
         0.0
     };
+    let unusable = if summary.unusable_files > 0 {
+        format!(
+            " ({} images of the folder not used: file names not UTF-8)",
+            summary.unusable_files
+        )
+    } else {
+        String::new()
+    };
     tracing::info!(
-        "{} frames ({} dropped by selection, see frames.csv): {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
+        "{} frames{unusable} ({} dropped by selection, see frames.csv): {} extracted, {} already in the database; {:.0} keypoints per frame, {:.1}% on specular pixels (gray > 0.7); {:.1} s ({:.1} frames/s)",
         summary.frames,
         summary.dropped,
         summary.extracted,

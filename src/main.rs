@@ -2,6 +2,8 @@
 //! done by the crates under `crates/`.
 
 mod commands;
+mod fingerprint;
+mod lock;
 mod progress;
 
 use std::process::ExitCode;
@@ -9,7 +11,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 /// `endosfm --version`: the crate version and the commit the binary was built from (build.rs).
-const VERSION: &str = concat!(
+pub const VERSION: &str = concat!(
     env!("CARGO_PKG_VERSION"),
     " (commit ",
     env!("ENDOSFM_COMMIT"),
@@ -44,14 +46,24 @@ pub struct GlobalArgs {
     pub seed: u64,
 }
 
+/// `--threads` is capped at this many threads per core: beyond it threads only cost memory and
+/// start-up time (100,000 of them took minutes before the first frame).
+const MAX_THREADS_PER_CORE: usize = 4;
+
+fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
 impl GlobalArgs {
-    /// The number of worker threads to use.
+    /// The number of worker threads to use: `--threads` (at most [`MAX_THREADS_PER_CORE`] per
+    /// core) or all cores.
     pub fn threads(&self) -> usize {
-        self.threads.filter(|&n| n > 0).unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
+        let cap = MAX_THREADS_PER_CORE * cores();
+        self.threads
+            .filter(|&n| n > 0)
+            .map_or_else(cores, |n| n.min(cap))
     }
 }
 
@@ -93,6 +105,13 @@ fn main() -> ExitCode {
         }
     };
     init_logging(&cli.global);
+    if let Some(n) = cli.global.threads.filter(|&n| n > cli.global.threads()) {
+        tracing::warn!(
+            "--threads {n}: more than {MAX_THREADS_PER_CORE} per core on this machine's {} cores; using {}",
+            cores(),
+            cli.global.threads()
+        );
+    }
     if let Err(e) = rayon::ThreadPoolBuilder::new()
         .num_threads(cli.global.threads())
         .build_global()

@@ -107,6 +107,13 @@ fn info(args: InfoArgs) -> anyhow::Result<()> {
             widths.join(", ")
         }
     );
+    if s.refined_images > 0 {
+        println!(
+            "keypoints refined (endosfm refine): {} images; their detections are kept in {}",
+            s.refined_images,
+            endosfm_colmap::database::DETECTED_KEYPOINTS_TABLE
+        );
+    }
     let d = &s.descriptors;
     let formats: Vec<String> = s
         .descriptor_formats

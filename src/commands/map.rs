@@ -6,8 +6,12 @@ use std::time::Instant;
 use anyhow::Context;
 use endosfm_colmap::{ColorAccumulator, Database, Reconstruction};
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperOutput, MapperProgress};
+use endosfm_sfm::mapper::{
+    EmptyReason, IncrementalMapper, MapperOptions, MapperOutput, MapperProgress,
+};
 
+use crate::commands::UsageError;
+use crate::lock::{Access, Lock};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -85,8 +89,9 @@ impl MapperProgress for Bar {
 #[error("no model: {0}")]
 pub struct NoModel(pub String);
 
-pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
-    let t0 = Instant::now();
+/// Checks every argument and builds the mapper options, before any work: a run that cannot
+/// write its output or read its images fails here, not after mapping.
+pub fn prepare(args: &Args, global: &GlobalArgs) -> anyhow::Result<MapperOptions> {
     let mut options = MapperOptions {
         min_model_size: args.min_model_size.max(2),
         refine_intrinsics: match args.refine_intrinsics {
@@ -115,9 +120,55 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         options = serde_json::from_value(value)
             .with_context(|| format!("mapper options {}", path.display()))?;
     }
+    if !(args.ba_global_ratio.is_finite() && args.ba_global_ratio > 1.0) {
+        return Err(UsageError(format!(
+            "--ba-global-ratio {} must be a number above 1",
+            args.ba_global_ratio
+        ))
+        .into());
+    }
+    if !(args.init_min_tri_angle.is_finite() && args.init_min_tri_angle >= 0.0) {
+        return Err(UsageError(format!(
+            "--init-min-tri-angle {} must be a finite number >= 0",
+            args.init_min_tri_angle
+        ))
+        .into());
+    }
+    if let Some(dir) = &args.image_path {
+        if !dir.is_dir() {
+            return Err(UsageError(format!("--image-path {}: not a folder", dir.display())).into());
+        }
+    }
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(UsageError(format!(
+            "--out {}: exists and is not a folder",
+            args.out.display()
+        ))
+        .into());
+    }
+    Ok(options)
+}
+
+pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    let options = prepare(&args, global)?;
     if !args.database.is_file() {
         anyhow::bail!("database {} does not exist", args.database.display());
     }
+    let _out = Lock::folder(&args.out)?;
+    let _db = Lock::database(&args.database, Access::Shared)?;
+    execute(&args, options)
+}
+
+/// Maps with options from [`prepare`]; the caller holds the locks on OUT and the database.
+pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    if !args.database.is_file() {
+        anyhow::bail!("database {} does not exist", args.database.display());
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let sparse = args.out.join("sparse");
+    recover_interrupted_swap(&sparse)?;
     let db = Database::open_read_only(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
     let input = MapperInput::from_database(&db, options.min_num_matches)
@@ -131,14 +182,30 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         input.num_pairs(),
         input.num_skipped_pairs
     );
-    let bar = Bar(crate::progress::bar(input.images.len() as u64, "map"));
-    let mut output = IncrementalMapper::new(options.clone()).run(&input, &bar);
-    bar.0.finish_and_clear();
+    // No segment can reach the minimum size when no connected set of images does: say so now
+    // rather than after mapping everything.
+    let largest = input
+        .graph
+        .connected_components()
+        .first()
+        .map_or(0, Vec::len);
+    let mut output =
+        if input.images.len() >= 2 && input.num_pairs() > 0 && largest < options.min_model_size {
+            let mut output = MapperOutput::default();
+            output.empty_reason = Some(EmptyReason::TooFewConnected {
+                largest,
+                images: input.images.len(),
+                min_model_size: options.min_model_size,
+            });
+            output
+        } else {
+            let bar = Bar(crate::progress::bar(input.images.len() as u64, "map"));
+            let output = IncrementalMapper::new(options.clone()).run(&input, &bar);
+            bar.0.finish_and_clear();
+            output
+        };
     output.stats.time_load_s += load_s;
 
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    let sparse = args.out.join("sparse");
     let mut recs = Vec::with_capacity(output.segments.len());
     for (i, seg) in output.segments.iter().enumerate() {
         recs.push(
@@ -147,20 +214,29 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         );
     }
     let tc = Instant::now();
-    let colors = color_models(&args, &mut recs)?;
+    let colors = color_models(args, &mut recs)?;
     let color_s = tc.elapsed().as_secs_f64();
     let tw = Instant::now();
+    // The model set is written beside sparse/ and swapped in whole: a reader never sees half of
+    // it, and no model of an earlier run survives (a run with no model leaves sparse/ empty).
+    let staging = args.out.join(format!("sparse.tmp-{}", std::process::id()));
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging)
+            .with_context(|| format!("removing {}", staging.display()))?;
+    }
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
     for (i, rec) in recs.iter().enumerate() {
-        let dir = sparse.join(i.to_string());
+        let dir = staging.join(i.to_string());
         rec.write_binary(&dir)
             .with_context(|| format!("writing {}", dir.display()))?;
         let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(rec);
         endosfm_colmap::ply::write_ply(dir.join("points.ply"), &cloud, Default::default())
             .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
     }
+    swap_into_place(&staging, &sparse)?;
     let write_s = tw.elapsed().as_secs_f64();
     write_summary(
-        &args,
+        args,
         &input,
         &output,
         &options,
@@ -171,6 +247,55 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     print_summary(&output, &args.out);
     if let Some(reason) = &output.empty_reason {
         return Err(NoModel(reason.to_string()).into());
+    }
+    Ok(())
+}
+
+/// The name sparse/ has while it is being replaced.
+fn retired(sparse: &Path) -> PathBuf {
+    sparse.with_file_name("sparse.old")
+}
+
+/// Replaces `target` by `staging` (both folders on one file system): two renames, with the old
+/// set under sparse.old for the instant between them; [`recover_interrupted_swap`] completes a
+/// swap a kill cut short.
+fn swap_into_place(staging: &Path, target: &Path) -> anyhow::Result<()> {
+    let old = retired(target);
+    if old.exists() {
+        std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+    }
+    if target.exists() {
+        std::fs::rename(target, &old)
+            .with_context(|| format!("moving {} aside", target.display()))?;
+    }
+    std::fs::rename(staging, target)
+        .with_context(|| format!("moving the new models into {}", target.display()))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+    }
+    Ok(())
+}
+
+/// After a kill during [`swap_into_place`]: the models of the last finished run are put back
+/// under sparse/ when only sparse.old has them, and abandoned staging folders are removed.
+fn recover_interrupted_swap(sparse: &Path) -> anyhow::Result<()> {
+    let old = retired(sparse);
+    if old.is_dir() && !sparse.exists() {
+        std::fs::rename(&old, sparse)
+            .with_context(|| format!("restoring {} from {}", sparse.display(), old.display()))?;
+    }
+    let Some(parent) = sparse.parent() else {
+        return Ok(());
+    };
+    for entry in
+        std::fs::read_dir(parent).with_context(|| format!("listing {}", parent.display()))?
+    {
+        let entry = entry?;
+        let name = entry.file_name();
+        if name.as_encoded_bytes().starts_with(b"sparse.tmp-") && entry.path().is_dir() {
+            std::fs::remove_dir_all(entry.path())
+                .with_context(|| format!("removing {}", entry.path().display()))?;
+        }
     }
     Ok(())
 }
@@ -186,7 +311,7 @@ fn write_summary(
 ) -> anyhow::Result<()> {
     let registered: usize = output.segments.iter().map(|s| s.images.len()).sum();
     let json = serde_json::json!({
-        "database": args.database,
+        "database": args.database.display().to_string(),
         "num_images": input.images.len(),
         "num_verified_pairs": input.num_pairs(),
         "num_registered_images": registered,
@@ -199,10 +324,10 @@ fn write_summary(
         "time_total_s": total_s,
         "options": options,
     });
-    let path = args.out.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    crate::commands::write_atomically(
+        &args.out.join("summary.json"),
+        (serde_json::to_string_pretty(&json)? + "\n").as_bytes(),
+    )
 }
 
 /// What the colour pass did (summary.json's "colors").
@@ -227,11 +352,6 @@ fn color_models(args: &Args, recs: &mut [Reconstruction]) -> anyhow::Result<Colo
     };
     if args.image_path.is_none() && args.decode_colors.is_none() {
         return Ok(report);
-    }
-    if let Some(dir) = &args.image_path {
-        if !dir.is_dir() {
-            anyhow::bail!("--image-path {}: not a folder", dir.display());
-        }
     }
     // Image name -> (model, image id); segments are disjoint in images.
     let mut wanted: std::collections::BTreeMap<String, (usize, u32)> = Default::default();

@@ -11,6 +11,7 @@ use endosfm_matching::{
 };
 
 use crate::commands::UsageError;
+use crate::lock::{Access, Lock};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -68,7 +69,8 @@ pub struct Args {
     pub list_pairs: bool,
 }
 
-fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptions> {
+/// Checks every argument and builds the matching options (before any work).
+pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptions> {
     let mode = match args.pairs.as_str() {
         "sequential" => PairMode::Sequential,
         "exhaustive" => PairMode::Exhaustive,
@@ -141,6 +143,14 @@ fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptions> 
 
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let opts = options(&args, global)?;
+    let _lock = (!args.list_pairs && args.database.is_file())
+        .then(|| Lock::database(&args.database, Access::Exclusive))
+        .transpose()?;
+    execute(&args, opts)
+}
+
+/// Matches with options from [`options`]; the caller holds the database's lock.
+pub fn execute(args: &Args, opts: MatchingOptions) -> anyhow::Result<()> {
     let mut db = Database::open(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
     if args.list_pairs {

@@ -43,9 +43,24 @@ pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
     }
 }
 
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so that a
+/// reader (or a run after a kill) sees the old file or the new one, never half of one.
+pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(".tmp-{}", std::process::id()));
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
 /// 2 for usage errors and unimplemented subcommands, 1 for everything else (bad input, I/O).
 pub fn exit_code(error: &anyhow::Error) -> u8 {
-    if error.is::<NotImplemented>() || error.is::<UsageError>() {
+    // Anywhere in the chain: a stage of `reconstruct` wraps its usage errors in context.
+    if error
+        .chain()
+        .any(|e| e.is::<NotImplemented>() || e.is::<UsageError>())
+    {
         2
     } else {
         1

@@ -6,19 +6,28 @@
 //! Every stage is the corresponding subcommand, run with arguments assembled from, in increasing
 //! priority: the stage defaults, a TOML config file (`[extract]`, `[match]`, `[refine]`, `[map]` tables whose keys
 //! are the stage's long flag names), this command's own flags, and `--set STAGE.FLAG=VALUE`.
-//! Resumable: `OUT/stages.json` records each finished stage with the arguments it ran with, and a
-//! rerun skips every stage whose arguments (and those of the stages before it) are unchanged;
-//! extraction itself resumes at the first frame without features. Keypoint refinement and point
-//! colours each decode the input again, streamed, with extraction's decode options (point colours
-//! from `map.image-path` instead when given).
+//! Resumable, and never stale: `OUT/stages.json` records for each stage a fingerprint of what it
+//! read (the source's size, modification time and sampled content, every option and every file an
+//! option names, the seed, the stage before it) and the identity of the database it left. A rerun
+//! reuses a stage only when its fingerprint is unchanged and the database is still the one it
+//! left; otherwise that stage and every one after it run again, and a one-line message says why.
+//! A changed extraction starts from a new database; extraction itself resumes at the first frame
+//! without features when the same extraction was interrupted. OUT and its database are locked for
+//! the whole run (`crate::lock`), and the models are replaced atomically by `map`. Keypoint
+//! refinement and point colours each decode the input again, streamed, with extraction's decode
+//! options (point colours from `map.image-path` instead when given).
 
 use std::collections::BTreeMap;
+use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
+use sha2::{Digest, Sha256};
 
 use crate::commands::{extract, map, matching, refine, UsageError};
+use crate::fingerprint::{fingerprint, hex, FileIdentity, SourceFingerprint};
+use crate::lock::{Access, Lock};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -84,7 +93,7 @@ pub struct Args {
 const STAGES: [&str; 4] = ["extract", "match", "refine", "map"];
 
 /// Parses `argv` as the arguments of a subcommand whose clap `Args` type is `T`.
-fn parse_stage<T: clap::Args>(stage: &'static str, argv: &[String]) -> anyhow::Result<T> {
+fn parse_stage<T: clap::Args>(stage: &'static str, argv: &[OsString]) -> anyhow::Result<T> {
     let command = T::augment_args(clap::Command::new(stage).no_binary_name(true));
     let matches = command
         .try_get_matches_from(argv)
@@ -93,13 +102,17 @@ fn parse_stage<T: clap::Args>(stage: &'static str, argv: &[String]) -> anyhow::R
         .map_err(|e| UsageError(format!("options of stage '{stage}': {e}")).into())
 }
 
-/// Flag/value pairs of one stage, later insertions overriding earlier ones.
-#[derive(Debug, Default, Clone)]
-struct StageFlags(BTreeMap<String, Vec<String>>);
+/// Flag/value pairs of one stage, later insertions overriding earlier ones. Values are OS strings:
+/// paths reach the stages byte for byte, UTF-8 or not.
+#[derive(Debug, Default, Clone, PartialEq)]
+struct StageFlags(BTreeMap<String, Vec<OsString>>);
 
 impl StageFlags {
-    fn set(&mut self, flag: &str, value: Option<String>) {
-        self.0.insert(flag.to_string(), value.into_iter().collect());
+    fn set(&mut self, flag: &str, value: Option<impl Into<OsString>>) {
+        self.0.insert(
+            flag.to_string(),
+            value.into_iter().map(Into::into).collect(),
+        );
     }
     fn set_switch(&mut self, flag: &str, on: bool) {
         if on {
@@ -108,18 +121,30 @@ impl StageFlags {
             self.0.remove(flag);
         }
     }
-    fn argv(&self, positional: &[String]) -> Vec<String> {
-        let mut v: Vec<String> = positional.to_vec();
+    fn argv(&self, positional: &[&OsStr]) -> Vec<OsString> {
+        let mut v: Vec<OsString> = positional.iter().map(|p| p.to_os_string()).collect();
         for (flag, values) in &self.0 {
             if values.is_empty() {
-                v.push(format!("--{flag}"));
+                v.push(format!("--{flag}").into());
             }
             for value in values {
-                v.push(format!("--{flag}"));
+                v.push(format!("--{flag}").into());
                 v.push(value.clone());
             }
         }
         v
+    }
+    /// The flags as people read them (stages.json, messages).
+    fn readable(&self) -> BTreeMap<String, Vec<String>> {
+        self.0
+            .iter()
+            .map(|(k, v)| {
+                (
+                    k.clone(),
+                    v.iter().map(|x| x.to_string_lossy().into_owned()).collect(),
+                )
+            })
+            .collect()
     }
 }
 
@@ -142,7 +167,10 @@ fn toml_value_to_flag(
                     other => other.to_string(),
                 })
                 .collect();
-            flags.0.insert(key.to_string(), values);
+            flags.0.insert(
+                key.to_string(),
+                values.into_iter().map(Into::into).collect(),
+            );
         }
         _ => bail!(
             "{}: '{key}' must be a boolean, number, string or array",
@@ -197,7 +225,7 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
         extract.set("step", Some(s.to_string()));
     }
     if let Some(p) = &args.ort_lib {
-        extract.set("ort-lib", Some(p.display().to_string()));
+        extract.set("ort-lib", Some(p.as_os_str()));
     }
     let matching = stages.get_mut("match").expect("stage exists");
     if let Some(n) = args.overlap {
@@ -231,32 +259,176 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
     Ok(stages)
 }
 
-/// What has run in OUT, read from and written to OUT/stages.json.
+/// Flags whose value is a path the stage writes, not an input: they take no part in fingerprints.
+const OUTPUT_FLAGS: [&str; 2] = ["save-masks", "frames-csv"];
+
+/// What has run in OUT: OUT/stages.json.
 #[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
 struct StageLog {
-    /// Per stage: the argument vector it finished with, and its wall time.
-    finished: BTreeMap<String, FinishedStage>,
+    /// Layout of this file (2: fingerprints).
+    version: u32,
+    /// The endosfm that wrote it (version and commit).
+    endosfm: String,
+    /// The source as the extraction read it.
+    source: Option<SourceFingerprint>,
+    /// By stage name.
+    stages: BTreeMap<String, StageRecord>,
 }
 
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-struct FinishedStage {
-    argv: Vec<String>,
-    seconds: f64,
+const LOG_VERSION: u32 = 2;
+
+/// One stage's entry in stages.json.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct StageRecord {
+    /// SHA-256 over everything the stage's result depends on.
+    fingerprint: String,
+    /// The fingerprint of the stage before it (extract: of the source).
+    upstream: String,
+    /// Its flags, as people read them.
+    options: BTreeMap<String, Vec<String>>,
+    /// SHA-256 of each file an option names.
+    files: BTreeMap<String, String>,
+    seed: u64,
+    /// "started" while it runs (or after it was interrupted or failed), then "finished".
+    state: String,
+    seconds: Option<f64>,
+    /// The database as the stage left it (the stages that write it).
+    database: Option<FileIdentity>,
+    /// summary.json as the stage left it (map).
+    #[serde(default)]
+    summary: Option<FileIdentity>,
 }
 
-impl StageLog {
-    fn load(path: &Path) -> Self {
-        std::fs::read_to_string(path)
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or_default()
+/// How stages.json was found.
+enum Loaded {
+    Missing,
+    /// Unreadable, or an older layout without fingerprints.
+    Unusable(String),
+    Log(StageLog),
+}
+
+fn load_log(path: &Path) -> Loaded {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Loaded::Missing,
+        Err(e) => return Loaded::Unusable(format!("cannot be read ({e})")),
+    };
+    match serde_json::from_str::<StageLog>(&text) {
+        Ok(log) if log.version == LOG_VERSION => Loaded::Log(log),
+        Ok(log) => Loaded::Unusable(format!("has layout {}, not {LOG_VERSION}", log.version)),
+        Err(_) => Loaded::Unusable("is from an older endosfm (no fingerprints) or damaged".into()),
     }
-    fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(self)?)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+fn save_log(log: &StageLog, path: &Path) -> anyhow::Result<()> {
+    crate::commands::write_atomically(path, serde_json::to_string_pretty(log)?.as_bytes())
+}
+
+/// The fingerprint of one stage: its name, endosfm's version, the seed, the upstream
+/// fingerprint, every flag (byte for byte) and the content of every input file a flag names.
+fn stage_record(
+    stage: &str,
+    flags: &StageFlags,
+    upstream: &str,
+    seed: u64,
+) -> anyhow::Result<StageRecord> {
+    let mut files = BTreeMap::new();
+    let mut h = Sha256::new();
+    let mut put = |bytes: &[u8]| {
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    put(stage.as_bytes());
+    put(env!("CARGO_PKG_VERSION").as_bytes());
+    put(&seed.to_le_bytes());
+    put(upstream.as_bytes());
+    for (flag, values) in &flags.0 {
+        put(flag.as_bytes());
+        put(&(values.len() as u64).to_le_bytes());
+        for value in values {
+            put(value.as_encoded_bytes());
+            let path = Path::new(value);
+            if OUTPUT_FLAGS.contains(&flag.as_str()) || !path.exists() {
+                continue;
+            }
+            let fp = fingerprint(path).with_context(|| format!("--{flag} {}", path.display()))?;
+            let digest = serde_json::to_string(&fp)?;
+            put(digest.as_bytes());
+            files.insert(format!("{flag}={}", path.display()), fp.sha256.clone());
+        }
     }
+    Ok(StageRecord {
+        fingerprint: hex(&h.finalize()),
+        upstream: upstream.to_string(),
+        options: flags.readable(),
+        files,
+        seed,
+        state: "started".into(),
+        seconds: None,
+        database: None,
+        summary: None,
+    })
+}
+
+/// Why a recorded stage differs from the one about to run, in a few words.
+fn what_changed(old: &StageRecord, new: &StageRecord, upstream_name: &str) -> String {
+    if old.upstream != new.upstream {
+        return if upstream_name == "source" {
+            "the input video or frame folder changed".into()
+        } else {
+            format!("'{upstream_name}' ran again")
+        };
+    }
+    let mut changed = Vec::new();
+    let keys: std::collections::BTreeSet<&String> =
+        old.options.keys().chain(new.options.keys()).collect();
+    let show = |v: Option<&Vec<String>>| match v {
+        None => "unset".to_string(),
+        Some(v) if v.is_empty() => "on".to_string(),
+        Some(v) => v.join(" "),
+    };
+    for k in keys {
+        let (a, b) = (old.options.get(k), new.options.get(k));
+        if a != b {
+            changed.push(format!("--{k} {} (was {})", show(b), show(a)));
+        }
+    }
+    if !changed.is_empty() {
+        return format!("options changed: {}", changed.join(", "));
+    }
+    if old.seed != new.seed {
+        return format!("--seed {} (was {})", new.seed, old.seed);
+    }
+    if old.files != new.files {
+        return "a file named by an option changed".into();
+    }
+    "endosfm's version changed".into()
+}
+
+/// Removes what a rerun from the first stage recomputes: the database and everything after it.
+fn remove_outputs(out: &Path, database: &Path, with_database: bool) -> anyhow::Result<()> {
+    let mut files = vec![out.join("summary.json")];
+    if with_database {
+        for suffix in ["", "-wal", "-shm", "-journal"] {
+            let mut p = database.as_os_str().to_owned();
+            p.push(suffix);
+            files.push(PathBuf::from(p));
+        }
+        files.push(out.join("frames.csv"));
+    }
+    for f in files {
+        match std::fs::remove_file(&f) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
+        }
+    }
+    let sparse = out.join("sparse");
+    if sparse.exists() {
+        std::fs::remove_dir_all(&sparse)
+            .with_context(|| format!("removing {}", sparse.display()))?;
+    }
+    Ok(())
 }
 
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
@@ -272,46 +444,44 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         )
         .into());
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(UsageError(format!(
+            "--out {}: exists and is not a folder",
+            args.out.display()
+        ))
+        .into());
+    }
     let flags = stage_flags(&args)?;
     let database = args.out.join("database.db");
-    let input = args.input.display().to_string();
-    let db = database.display().to_string();
-    let out = args.out.display().to_string();
-    let argv: BTreeMap<&str, Vec<String>> = [
-        (
-            "extract",
-            flags["extract"].argv(&[input, "--database".into(), db.clone()]),
-        ),
-        (
-            "match",
-            flags["match"].argv(&["--database".into(), db.clone()]),
-        ),
-        (
-            "refine",
-            flags["refine"].argv(&[
-                args.input.display().to_string(),
-                "--database".into(),
-                db.clone(),
-            ]),
-        ),
+    let (input, db, out) = (
+        args.input.as_os_str(),
+        database.as_os_str(),
+        args.out.as_os_str(),
+    );
+    let dash_db = OsStr::new("--database");
+    let argv: BTreeMap<&str, Vec<OsString>> = [
+        ("extract", flags["extract"].argv(&[input, dash_db, db])),
+        ("match", flags["match"].argv(&[dash_db, db])),
+        ("refine", flags["refine"].argv(&[input, dash_db, db])),
         (
             "map",
-            flags["map"].argv(&["--database".into(), db, "--out".into(), out]),
+            flags["map"].argv(&[dash_db, db, OsStr::new("--out"), out]),
         ),
     ]
     .into_iter()
     .collect();
-    // Parse every stage's arguments before running anything, so a typo fails at once.
+    // Every stage's arguments are parsed and checked before anything runs, so that a typo or an
+    // impossible value fails at once, not after an hour of extraction.
     let extract_args: extract::Args = parse_stage("extract", &argv["extract"])?;
     let match_args: matching::Args = parse_stage("match", &argv["match"])?;
     let mut refine_args: refine::Args = parse_stage("refine", &argv["refine"])?;
     let mut map_args: map::Args = parse_stage("map", &argv["map"])?;
+    let match_opts = matching::options(&match_args, global)?;
     // Refinement decodes the input again: with extraction's decode options and mask it sees
     // exactly the frames the keypoints came from.
     refine_args.decode = Some(extract::decode_options(&extract_args)?);
     refine_args.mask = extract_args.mask.clone();
+    let refine_opts = refine::check(&refine_args)?;
     if map_args.image_path.is_none() {
         // Point colours from a second decode of the input: extraction keeps no frames on disk,
         // and decoding again (streamed, only up to the last registered frame) costs far less
@@ -319,66 +489,211 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         map_args.decode_colors =
             Some((args.input.clone(), extract::decode_options(&extract_args)?));
     }
+    let map_opts = map::prepare(&map_args, global)?;
+    // Last, as it probes the input.
+    extract::check(&extract_args)?;
+
+    let _out_lock = Lock::folder(&args.out)?;
+    let _db_lock = Lock::database(&database, Access::Exclusive)?;
+
+    let source = fingerprint(&args.input)?;
+    let mut records: Vec<StageRecord> = Vec::with_capacity(STAGES.len());
+    let mut upstream = serde_json::to_string(&source)?;
+    for stage in STAGES {
+        let r = stage_record(stage, &flags[stage], &upstream, global.seed)?;
+        upstream = r.fingerprint.clone();
+        records.push(r);
+    }
 
     let log_path = args.out.join("stages.json");
-    let mut log = if args.force {
-        StageLog::default()
-    } else {
-        StageLog::load(&log_path)
-    };
-    let mut rerun_rest = !database.is_file();
-    let mut times = BTreeMap::new();
-    let mut run_stage =
-        |name: &str, f: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<()> {
-            let unchanged = log.finished.get(name).is_some_and(|s| s.argv == argv[name]);
-            if unchanged && !rerun_rest {
-                tracing::info!("{name}: finished earlier with the same options, skipped");
-                times.insert(format!("{name}_s"), log.finished[name].seconds);
-                return Ok(());
+    let db_exists = database.is_file();
+    let mut restart: Option<String> = None;
+    let mut log = match load_log(&log_path) {
+        _ if args.force => {
+            restart = Some("--force".into());
+            StageLog::default()
+        }
+        Loaded::Missing => {
+            if db_exists {
+                bail!(
+                    "{} exists but {} does not, so what made it is unknown: move it away, use \
+                     another --out, or pass --force to recompute it from the input",
+                    database.display(),
+                    log_path.display()
+                );
             }
-            rerun_rest = true;
-            log.finished.remove(name);
-            let t = Instant::now();
-            f().with_context(|| format!("stage '{name}'"))?;
-            let seconds = t.elapsed().as_secs_f64();
-            times.insert(format!("{name}_s"), seconds);
-            log.finished.insert(
-                name.to_string(),
-                FinishedStage {
-                    argv: argv[name].clone(),
-                    seconds,
-                },
+            StageLog::default()
+        }
+        Loaded::Unusable(why) => {
+            if db_exists {
+                restart = Some(format!("{} {why}", log_path.display()));
+            }
+            StageLog::default()
+        }
+        Loaded::Log(log) => log,
+    };
+    if restart.is_none() && !log.stages.is_empty() && !db_exists {
+        restart = Some(format!("{} is missing", database.display()));
+    }
+    if restart.is_none() {
+        if let Some(old) = log.stages.get("extract") {
+            if old.fingerprint != records[0].fingerprint {
+                restart = Some(format!(
+                    "extract: {}",
+                    what_changed(old, &records[0], "source")
+                ));
+            }
+        }
+    }
+    // The first stage that must run: unrecorded, unfinished or changed.
+    // The models are the mapper's as long as summary.json, written last, is (a `map` run by hand
+    // into OUT replaces both).
+    let summary_path = args.out.join("summary.json");
+    let models_unchanged = |r: &StageRecord| {
+        args.out.join("sparse").is_dir()
+            && r.summary.is_some()
+            && r.summary == FileIdentity::of(&summary_path)
+    };
+    let mut first = STAGES
+        .iter()
+        .zip(&records)
+        .position(|(stage, new)| {
+            !log.stages.get(*stage).is_some_and(|old| {
+                old.state == "finished"
+                    && old.fingerprint == new.fingerprint
+                    && (*stage != "map" || models_unchanged(old))
+            })
+        })
+        .unwrap_or(STAGES.len());
+    if restart.is_none() && first > 0 {
+        // The database must still be the one the last reused stage left: a stage interrupted in
+        // the last run changed it itself (and runs again), anything else means another program
+        // wrote it, and what depends on it can no longer be trusted.
+        let interrupted = STAGES[..STAGES.len() - 1]
+            .get(first)
+            .and_then(|s| log.stages.get(*s))
+            .is_some_and(|r| r.state == "started");
+        let left = STAGES[..first]
+            .iter()
+            .rev()
+            .find_map(|s| log.stages.get(*s).and_then(|r| r.database));
+        if !interrupted && left.is_some() && left != FileIdentity::of(&database) {
+            bail!(
+                "{} changed after endosfm's stage '{}' wrote it (by another program?): rerun with \
+                 --force to recompute everything from the input, or use another --out",
+                database.display(),
+                STAGES[..first]
+                    .iter()
+                    .rev()
+                    .find(|s| log.stages.get(**s).is_some_and(|r| r.database.is_some()))
+                    .unwrap_or(&"extract")
             );
-            log.save(&log_path)
+        }
+    }
+    if let Some(why) = &restart {
+        tracing::info!("{why}: starting over from extraction with a new database");
+        remove_outputs(&args.out, &database, true)?;
+        log = StageLog::default();
+        first = 0;
+    } else if first < STAGES.len() {
+        let stage = STAGES[first];
+        let why = match log.stages.get(stage) {
+            None => None,
+            Some(old) if old.state != "finished" => Some(format!(
+                "{stage}: interrupted or failed in the last run, running it again"
+            )),
+            Some(old) if old.fingerprint == records[first].fingerprint => Some(format!(
+                "{stage}: its outputs are missing or were replaced, running it again"
+            )),
+            Some(old) => Some(format!(
+                "{stage}: {}; running it and the stages after it again",
+                what_changed(old, &records[first], STAGES[first.saturating_sub(1)])
+            )),
         };
+        if let Some(why) = why {
+            tracing::info!("{why}");
+        }
+        if first < STAGES.len() - 1 {
+            // Models of the old inputs must not outlive this run's changes, even if it fails.
+            remove_outputs(&args.out, &database, false)?;
+        }
+    }
+    log.version = LOG_VERSION;
+    log.endosfm = crate::VERSION.to_string();
+    log.source = Some(source);
+
+    let mut times = BTreeMap::new();
+    for stage in STAGES.iter().take(first) {
+        tracing::info!("{stage}: finished earlier with the same inputs, skipped");
+        times.insert(
+            format!("{stage}_s"),
+            log.stages[*stage].seconds.unwrap_or(0.0),
+        );
+    }
     let mut extract_args = Some(extract_args);
-    run_stage("extract", &mut || {
-        extract::run(extract_args.take().expect("runs once"), global)
-    })?;
-    let mut match_args = Some(match_args);
-    run_stage("match", &mut || {
-        matching::run(match_args.take().expect("runs once"), global)
-    })?;
-    let mut refine_args = Some(refine_args);
-    run_stage("refine", &mut || {
-        refine::run(refine_args.take().expect("runs once"), global)
-    })?;
-    let mut map_args = Some(map_args);
-    let mapped = run_stage("map", &mut || {
-        map::run(map_args.take().expect("runs once"), global)
-    });
-    // The time per stage goes into the mapper's summary.json, also when mapping found no model.
-    add_stage_times(&args.out.join("summary.json"), &times)?;
+    let mut match_opts = Some(match_opts);
+    let mut map_opts = Some(map_opts);
+    let mut mapped = Ok(());
+    for k in first..STAGES.len() {
+        let stage = STAGES[k];
+        for later in &STAGES[k..] {
+            log.stages.remove(*later);
+        }
+        log.stages.insert(stage.to_string(), records[k].clone());
+        save_log(&log, &log_path)?;
+        let t = Instant::now();
+        let result = match stage {
+            "extract" => extract::run(extract_args.take().expect("runs once"), global),
+            "match" => clear_matches(&database).and_then(|()| {
+                matching::execute(&match_args, match_opts.take().expect("runs once"))
+            }),
+            "refine" => refine::execute(&refine_args, &refine_opts),
+            _ => map::execute(&map_args, map_opts.take().expect("runs once")),
+        }
+        .with_context(|| format!("stage '{stage}'"));
+        let seconds = t.elapsed().as_secs_f64();
+        times.insert(format!("{stage}_s"), seconds);
+        if let Err(e) = result {
+            if stage == "map" {
+                // The time per stage goes into summary.json also when mapping found no model.
+                mapped = Err(e);
+                break;
+            }
+            return Err(e);
+        }
+        let record = log.stages.get_mut(stage).expect("inserted above");
+        record.state = "finished".into();
+        record.seconds = Some(seconds);
+        if stage == "map" {
+            add_stage_times(&summary_path, &times)?;
+            record.summary = FileIdentity::of(&summary_path);
+        } else {
+            record.database = FileIdentity::of(&database);
+        }
+        save_log(&log, &log_path)?;
+    }
+    if mapped.is_err() {
+        add_stage_times(&summary_path, &times)?;
+    }
     mapped?;
     tracing::info!(
         "done: {} (COLMAP database), {} (models)",
-        args.out.join("database.db").display(),
+        database.display(),
         args.out.join("sparse").display()
     );
     Ok(())
 }
 
-/// The decode options `extract` uses for these arguments (the same frames, names and geometry).
+/// Before matching again: no pair of an earlier matching survives (the new options may select
+/// other pairs), so the verified pairs are exactly this run's.
+fn clear_matches(database: &Path) -> anyhow::Result<()> {
+    let mut db = endosfm_colmap::Database::open(database)
+        .with_context(|| format!("opening database {}", database.display()))?;
+    db.write(|w| w.clear_matches())?;
+    Ok(())
+}
+
+/// Adds the time of every stage to the mapper's summary.json.
 fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Result<()> {
     let mut value: serde_json::Value = match std::fs::read_to_string(summary) {
         Ok(text) => serde_json::from_str(&text).unwrap_or_else(|_| serde_json::json!({})),
@@ -387,6 +702,8 @@ fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Res
     if let Some(obj) = value.as_object_mut() {
         obj.insert("stages".into(), serde_json::to_value(times)?);
     }
-    std::fs::write(summary, serde_json::to_string_pretty(&value)? + "\n")
-        .with_context(|| format!("writing {}", summary.display()))
+    crate::commands::write_atomically(
+        summary,
+        (serde_json::to_string_pretty(&value)? + "\n").as_bytes(),
+    )
 }

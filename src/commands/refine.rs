@@ -10,6 +10,7 @@ use endosfm_matching::{refine_keypoints, RefineOptions};
 use endosfm_video::{CropRect, DecodeOptions, EndoscopeMask, FrameSource};
 
 use crate::commands::UsageError;
+use crate::lock::{Access, Lock};
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -114,17 +115,52 @@ fn load_mask(
     })
 }
 
-pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    let opts = options(&args)?;
-    if args.off {
-        tracing::info!("refine: off, keypoints left as detected");
-        return Ok(());
-    }
-    if !args.input.exists() {
+/// Checks every argument and builds the refinement options (before any work).
+pub fn check(args: &Args) -> anyhow::Result<RefineOptions> {
+    let opts = options(args)?;
+    if !args.off && !args.input.exists() {
         anyhow::bail!(
             "{}: no such video file or frame folder",
             args.input.display()
         );
+    }
+    if let Some(file) = Some(args.mask.as_str()).filter(|m| !matches!(*m, "auto" | "none")) {
+        if !Path::new(file).is_file() {
+            return Err(
+                UsageError(format!("--mask {file}: no such file (auto, none or a PNG)")).into(),
+            );
+        }
+    }
+    Ok(opts)
+}
+
+pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
+    let opts = check(&args)?;
+    let _lock = args
+        .database
+        .is_file()
+        .then(|| Lock::database(&args.database, Access::Exclusive))
+        .transpose()?;
+    execute(&args, &opts)
+}
+
+/// Refines with options from [`check`]; the caller holds the database's lock.
+pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
+    if args.off {
+        // Off means the detections: an earlier refinement of this database is undone.
+        if args.database.is_file() {
+            let mut db = Database::open(&args.database)
+                .with_context(|| format!("opening database {}", args.database.display()))?;
+            let (images, pairs) = db.write(|w| w.undo_refinement())?;
+            if images + pairs > 0 {
+                tracing::info!(
+                    "refine: off; an earlier refinement undone ({images} images' detections and {pairs} pairs' verified inliers restored)"
+                );
+                return Ok(());
+            }
+        }
+        tracing::info!("refine: off, keypoints left as detected");
+        return Ok(());
     }
     let decode = args.decode.clone().unwrap_or_else(|| DecodeOptions {
         crop: args.crop,
@@ -133,7 +169,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
     });
     let mut db = Database::open(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
-    let mask = load_mask(&args, &decode)?;
+    let mask = load_mask(args, &decode)?;
     let source = FrameSource::open(&args.input, &decode)
         .with_context(|| format!("decoding {}", args.input.display()))?;
     let input = args.input.clone();
@@ -144,7 +180,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
         })
     });
     let bar = crate::progress::bar(db.images()?.len() as u64, "refine");
-    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), &opts, Some(&bar))
+    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, Some(&bar))
         .with_context(|| format!("refining the keypoints of {}", args.database.display()))?;
     bar.finish_and_clear();
     let rejected: Vec<String> = summary
@@ -186,6 +222,21 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
         summary.align_s,
         summary.solve_s
     );
+    if !summary.images_missing.is_empty() && summary.images_decoded > 0 {
+        let n = summary.images_missing.len();
+        let shown: Vec<&str> = summary
+            .images_missing
+            .iter()
+            .take(5)
+            .map(String::as_str)
+            .collect();
+        tracing::warn!(
+            "refine: {n} of the database's paired images are not in {}: {}{}; their keypoints stay as detected",
+            args.input.display(),
+            shown.join(", "),
+            if n > shown.len() { format!(" and {} more", n - shown.len()) } else { String::new() }
+        );
+    }
     if summary.pairs > 0 && summary.images_decoded == 0 {
         tracing::warn!(
             "refine: no verified pair could be aligned: none of the database's images was found \

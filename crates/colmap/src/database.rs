@@ -33,6 +33,14 @@ pub const MAX_NUM_IMAGES: u64 = 2_147_483_647;
 /// `PRAGMA user_version` written by COLMAP 4.2.1 (what pycolmap 4.2.1 sets).
 pub const COLMAP_USER_VERSION: i64 = 4_020_100;
 
+/// Where [`Writer::write_refined_keypoints`] keeps the detector's keypoints of refined images
+/// (the `keypoints` columns; COLMAP ignores the table).
+pub const DETECTED_KEYPOINTS_TABLE: &str = "endosfm_detected_keypoints";
+
+/// Where [`Writer::write_filtered_two_view_geometry`] keeps the verified geometries of pairs that
+/// refinement filtered (the `two_view_geometries` columns).
+pub const VERIFIED_GEOMETRIES_TABLE: &str = "endosfm_verified_two_view_geometries";
+
 /// The pair id COLMAP stores for images `a` and `b` (order independent).
 pub fn pair_id(a: u32, b: u32) -> i64 {
     let (lo, hi) = if a <= b { (a, b) } else { (b, a) };
@@ -185,6 +193,9 @@ pub struct DbStats {
     /// Verified pairs by configuration.
     pub two_view_configs: BTreeMap<TwoViewConfig, u64>,
     pub rig_frame_state: RigFrameState,
+    /// Images whose keypoints are refined positions, their detections kept aside
+    /// ([`DETECTED_KEYPOINTS_TABLE`]).
+    pub refined_images: u64,
 }
 
 /// An open COLMAP database.
@@ -673,7 +684,26 @@ impl Database {
             inliers,
             two_view_configs,
             rig_frame_state: self.rig_frame_state()?,
+            refined_images: self.refined_images()?,
         })
+    }
+
+    /// Images whose keypoints were replaced by refined positions (0 when never refined).
+    pub fn refined_images(&self) -> Result<u64> {
+        let exists: bool = self.sql(self.conn.query_row(
+            "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
+            [DETECTED_KEYPOINTS_TABLE],
+            |r| r.get(0),
+        ))?;
+        if !exists {
+            return Ok(0);
+        }
+        let n: i64 = self.sql(self.conn.query_row(
+            &format!("SELECT count(*) FROM {DETECTED_KEYPOINTS_TABLE}"),
+            [],
+            |r| r.get(0),
+        ))?;
+        Ok(n as u64)
     }
 }
 
@@ -846,8 +876,105 @@ impl Writer<'_> {
         Ok(())
     }
 
-    /// Stores (replaces) the keypoints of an image.
+    /// Stores (replaces) the keypoints of an image, as detected: a detection kept aside by
+    /// [`Writer::write_refined_keypoints`] for this image is dropped with the keypoints it refined.
     pub fn write_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
+        if self.table_exists(DETECTED_KEYPOINTS_TABLE)? {
+            self.sql(self.tx.execute(
+                &format!("DELETE FROM {DETECTED_KEYPOINTS_TABLE} WHERE image_id = ?1"),
+                [image_id],
+            ))?;
+        }
+        self.store_keypoints(image_id, keypoints)
+    }
+
+    /// Replaces the keypoints of an image by refined positions. The detector's keypoints are kept
+    /// once, in `endosfm_detected_keypoints` (COLMAP ignores the table), so that a second
+    /// refinement starts from the detections, not from refined positions, and
+    /// [`Writer::undo_refinement`] can restore them.
+    pub fn write_refined_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
+        self.sql(self.tx.execute(
+            &format!(
+                "CREATE TABLE IF NOT EXISTS {DETECTED_KEYPOINTS_TABLE} (image_id INTEGER PRIMARY KEY NOT NULL, rows INTEGER NOT NULL, cols INTEGER NOT NULL, data BLOB)"
+            ),
+            [],
+        ))?;
+        self.sql(self.tx.execute(
+            &format!(
+                "INSERT OR IGNORE INTO {DETECTED_KEYPOINTS_TABLE} (image_id, rows, cols, data) SELECT image_id, rows, cols, data FROM keypoints WHERE image_id = ?1"
+            ),
+            [image_id],
+        ))?;
+        self.store_keypoints(image_id, keypoints)
+    }
+
+    /// Replaces the verified geometry of a pair by a filtered one (refinement removing
+    /// unconfirmed inliers), keeping the verified original once in
+    /// `endosfm_verified_two_view_geometries` as [`Writer::write_refined_keypoints`] does.
+    pub fn write_filtered_two_view_geometry(
+        &mut self,
+        image_id1: u32,
+        image_id2: u32,
+        geometry: &TwoViewGeometry,
+    ) -> Result<()> {
+        check_pair(image_id1, image_id2)?;
+        // Same columns as the file's own two_view_geometries (4.2 with camera blobs, or older).
+        self.sql(self.tx.execute(
+            &format!(
+                "CREATE TABLE IF NOT EXISTS {VERIFIED_GEOMETRIES_TABLE} AS SELECT * FROM two_view_geometries WHERE 0"
+            ),
+            [],
+        ))?;
+        self.sql(self.tx.execute(
+            &format!(
+                "INSERT INTO {VERIFIED_GEOMETRIES_TABLE} SELECT * FROM two_view_geometries WHERE pair_id = ?1 AND NOT EXISTS (SELECT 1 FROM {VERIFIED_GEOMETRIES_TABLE} WHERE pair_id = ?1)"
+            ),
+            [pair_id(image_id1, image_id2)],
+        ))?;
+        self.store_two_view_geometry(image_id1, image_id2, geometry)
+    }
+
+    /// Puts back the detector's keypoints and the verified geometries that refinement replaced,
+    /// and drops the tables that kept them. Returns (images, pairs) restored; (0, 0) on a
+    /// database that was never refined.
+    pub fn undo_refinement(&mut self) -> Result<(usize, usize)> {
+        let mut restored = (0, 0);
+        if self.table_exists(DETECTED_KEYPOINTS_TABLE)? {
+            restored.0 = self.sql(self.tx.execute(
+                &format!(
+                    "INSERT OR REPLACE INTO keypoints (image_id, rows, cols, data) SELECT image_id, rows, cols, data FROM {DETECTED_KEYPOINTS_TABLE}"
+                ),
+                [],
+            ))?;
+            self.sql(
+                self.tx
+                    .execute(&format!("DROP TABLE {DETECTED_KEYPOINTS_TABLE}"), []),
+            )?;
+        }
+        if self.table_exists(VERIFIED_GEOMETRIES_TABLE)? {
+            restored.1 = self.sql(self.tx.execute(
+                &format!(
+                    "INSERT OR REPLACE INTO two_view_geometries SELECT * FROM {VERIFIED_GEOMETRIES_TABLE}"
+                ),
+                [],
+            ))?;
+            self.sql(
+                self.tx
+                    .execute(&format!("DROP TABLE {VERIFIED_GEOMETRIES_TABLE}"), []),
+            )?;
+        }
+        Ok(restored)
+    }
+
+    fn table_exists(&self, name: &str) -> Result<bool> {
+        self.sql(self.tx.query_row(
+            "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
+            [name],
+            |r| r.get(0),
+        ))
+    }
+
+    fn store_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
         let mut st = self.sql(self.tx.prepare_cached(
             "INSERT OR REPLACE INTO keypoints (image_id, rows, cols, data) VALUES (?1, ?2, ?3, ?4)",
         ))?;
@@ -900,6 +1027,7 @@ impl Writer<'_> {
     }
 
     /// Stores (replaces) the verified geometry of a pair, oriented from `image_id1` to `image_id2`.
+    /// An original kept aside by [`Writer::write_filtered_two_view_geometry`] is dropped.
     pub fn write_two_view_geometry(
         &mut self,
         image_id1: u32,
@@ -907,6 +1035,21 @@ impl Writer<'_> {
         geometry: &TwoViewGeometry,
     ) -> Result<()> {
         check_pair(image_id1, image_id2)?;
+        if self.table_exists(VERIFIED_GEOMETRIES_TABLE)? {
+            self.sql(self.tx.execute(
+                &format!("DELETE FROM {VERIFIED_GEOMETRIES_TABLE} WHERE pair_id = ?1"),
+                [pair_id(image_id1, image_id2)],
+            ))?;
+        }
+        self.store_two_view_geometry(image_id1, image_id2, geometry)
+    }
+
+    fn store_two_view_geometry(
+        &mut self,
+        image_id1: u32,
+        image_id2: u32,
+        geometry: &TwoViewGeometry,
+    ) -> Result<()> {
         let inverted;
         let g = if image_id1 > image_id2 {
             inverted = geometry.inverted();
@@ -958,12 +1101,12 @@ impl Writer<'_> {
         Ok(())
     }
 
-    /// Deletes all matches and two-view geometries (e.g. before re-matching).
+    /// Deletes all matches and two-view geometries (e.g. before re-matching), with the verified
+    /// originals that refinement kept aside.
     pub fn clear_matches(&mut self) -> Result<()> {
-        self.sql(
-            self.tx
-                .execute_batch("DELETE FROM matches; DELETE FROM two_view_geometries"),
-        )
+        self.sql(self.tx.execute_batch(&format!(
+            "DELETE FROM matches; DELETE FROM two_view_geometries; DROP TABLE IF EXISTS {VERIFIED_GEOMETRIES_TABLE}"
+        )))
     }
 }
 

@@ -283,13 +283,16 @@ pub(crate) fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
 }
 
 /// Runs matching and verification on `db`, replacing existing results of the selected pairs.
-/// `on_progress(done, total)` is called after each written chunk.
+/// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
+/// (which the refinement, run after matching, starts from). `on_progress(done, total)` is called
+/// after each written chunk.
 pub fn match_database(
     db: &mut Database,
     options: &MatchingOptions,
     mut on_progress: impl FnMut(usize, usize),
 ) -> Result<MatchingSummary, MatchError> {
     let start = Instant::now();
+    db.write(|w| w.undo_refinement())?;
     let images = load_images(db)?;
     let cameras: HashMap<u32, DbCamera> = db
         .cameras()?

@@ -127,6 +127,9 @@ pub struct RefineSummary {
     /// Images of the database, and of them those whose frame was delivered.
     pub images: usize,
     pub images_decoded: usize,
+    /// Images in a verified pair whose frame the stream never delivered (by name, in id order):
+    /// their keypoints stay as detected and their pairs unaligned.
+    pub images_missing: Vec<String>,
     /// Verified pairs, those aligned, and those whose earlier frame had left the window.
     pub pairs: usize,
     pub pairs_aligned: usize,
@@ -893,8 +896,11 @@ struct Cached {
 /// Refines the keypoints of every image of `db` that takes part in a verified pair, using the
 /// frames delivered by `frames` as (database image name, gray image) in stream order; frames the
 /// database does not name are skipped. `mask` (non-zero = valid, the frames' size) excludes the
-/// endoscope's border. The keypoints are rewritten in one transaction; matches and two-view
-/// geometries are unchanged (the refined positions move by fractions of a pixel).
+/// endoscope's border. The keypoints are rewritten in one transaction, with the pairs' unconfirmed
+/// inliers removed when [`RefineOptions::drop_unconfirmed`]; the detections and the verified
+/// geometries they replace are kept aside by the database (`Writer::write_refined_keypoints`), so
+/// callers undo an earlier refinement first (`Writer::undo_refinement`) to refine from the
+/// detections again.
 pub fn refine_keypoints<I>(
     db: &mut Database,
     frames: I,
@@ -906,6 +912,8 @@ where
     I: IntoIterator<Item = Result<(String, GrayImage), FrameError>>,
 {
     opts.validate()?;
+    // From the detections and the verified inliers, never from an earlier refinement's output.
+    db.write(|w| w.undo_refinement())?;
     let images = db.images()?;
     let mut summary = RefineSummary {
         images: images.len(),
@@ -1102,6 +1110,11 @@ where
             );
         }
     }
+    summary.images_missing = images
+        .iter()
+        .filter(|im| partners.contains_key(&im.image_id) && !arrived.contains_key(&im.image_id))
+        .map(|im| im.name.clone())
+        .collect();
     summary.align_s = t_align.elapsed().as_secs_f64();
     summary.residual_rms_before_px = if constraints.is_empty() {
         0.0
@@ -1268,11 +1281,11 @@ where
                 changed = true;
             }
             if changed {
-                w.write_keypoints(id, &Keypoints::new(cols, data)?)?;
+                w.write_refined_keypoints(id, &Keypoints::new(cols, data)?)?;
             }
         }
         for (i, j, g) in &filtered {
-            w.write_two_view_geometry(*i, *j, g)?;
+            w.write_filtered_two_view_geometry(*i, *j, g)?;
         }
         Ok(())
     })?;

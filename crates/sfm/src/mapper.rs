@@ -307,22 +307,40 @@ pub enum EmptyReason {
     NoInitialPair,
     /// Initialisations worked but every segment stayed below the minimum model size.
     AllSegmentsTooSmall,
+    /// No connected set of images (over the verified pairs) is as large as the minimum model
+    /// size, so no segment could be: found before mapping.
+    TooFewConnected {
+        /// Images in the largest connected set.
+        largest: usize,
+        /// Images in the input.
+        images: usize,
+        /// The minimum model size.
+        min_model_size: usize,
+    },
 }
 
 impl std::fmt::Display for EmptyReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            EmptyReason::TooFewImages => "fewer than two images in the database",
-            EmptyReason::NoVerifiedPairs => {
-                "the database has no verified image pairs (run 'endosfm match' first)"
-            }
-            EmptyReason::NoInitialPair => {
-                "no image pair gives a usable initialisation (too few inliers, or every pair is degenerate: pure rotation or a plane)"
-            }
+        match self {
+            EmptyReason::TooFewImages => f.write_str("fewer than two images in the database"),
+            EmptyReason::NoVerifiedPairs => f.write_str(
+                "the database has no verified image pairs (run 'endosfm match' first)",
+            ),
+            EmptyReason::NoInitialPair => f.write_str(
+                "no image pair gives a usable initialisation (too few inliers, or every pair is degenerate: pure rotation or a plane)",
+            ),
             EmptyReason::AllSegmentsTooSmall => {
-                "every segment stayed below the minimum model size"
+                f.write_str("every segment stayed below the minimum model size")
             }
-        })
+            EmptyReason::TooFewConnected {
+                largest,
+                images,
+                min_model_size,
+            } => write!(
+                f,
+                "the largest set of images connected by verified pairs has {largest} of the {images} images, fewer than the minimum model size {min_model_size} (--min-model-size)"
+            ),
+        }
     }
 }
 

@@ -781,7 +781,13 @@ fn repro() {
         .find(|(n, _)| *n == name)
         .unwrap_or_else(|| panic!("unknown target {name}"))
         .1;
-    let data = std::fs::read(file).unwrap_or_else(|e| panic!("{file}: {e}"));
+    // Tests run in crates/colmap; a relative path may also be meant from the workspace root.
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(file);
+    let data = std::fs::read(file)
+        .or_else(|_| std::fs::read(&root))
+        .unwrap_or_else(|e| panic!("{file}: {e}"));
     eprintln!(
         "{name} on {file} ({} bytes):\n{}",
         data.len(),

@@ -518,3 +518,56 @@ fn refine_names_frames_it_cannot_find_and_map_stops_early_below_the_minimum_size
         stderr(&o)
     );
 }
+
+#[test]
+fn a_run_killed_in_any_stage_resumes_to_the_model_of_an_uninterrupted_run() {
+    if !tools_available() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let clip = Clip::render(&tmp.path().join("a"), 1);
+    let fresh = tmp.path().join("fresh");
+    reconstruct_ok(&clip, &clip.video(), &fresh, &[]);
+    let truth = model(&fresh.join("sparse/0"));
+    for stage in ["extract", "match", "refine", "map"] {
+        let out = tmp.path().join(format!("killed_in_{stage}"));
+        let mut child = endosfm()
+            .args(["-q", "--seed", "3", "reconstruct"])
+            .arg(clip.video())
+            .arg("--out")
+            .arg(&out)
+            .args(&clip.camera)
+            .args(["--overlap", "4", "--step", "2"])
+            .spawn()
+            .unwrap();
+        // SIGKILL as soon as stages.json says the stage is running (written before it starts).
+        let started = |text: &str| {
+            serde_json::from_str::<serde_json::Value>(text)
+                .ok()
+                .is_some_and(|v| v["stages"][stage]["state"] == "started")
+        };
+        let mut killed = false;
+        while child.try_wait().unwrap().is_none() {
+            if std::fs::read_to_string(out.join("stages.json")).is_ok_and(|t| started(&t)) {
+                child.kill().unwrap();
+                killed = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        child.wait().unwrap();
+        eprintln!("{stage}: killed while running: {killed}");
+        let log = reconstruct_ok(&clip, &clip.video(), &out, &[]);
+        if killed {
+            assert!(
+                log.contains(&format!("{stage}: interrupted or failed in the last run"))
+                    || (stage == "extract" && !log.contains("extract: finished earlier")),
+                "{log}"
+            );
+        }
+        assert!(
+            model(&out.join("sparse/0")) == truth,
+            "killed in {stage}: the resumed model differs from an uninterrupted run's"
+        );
+    }
+}

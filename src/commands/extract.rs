@@ -152,10 +152,9 @@ fn selection_options(args: &Args) -> anyhow::Result<endosfm_video::SelectionOpti
     }
     if let Some(d) = args.min_motion {
         if !(d >= 0.0 && d.is_finite()) {
-            return Err(UsageError(format!(
-                "--min-motion {d} must be a finite number >= 0"
-            ))
-            .into());
+            return Err(
+                UsageError(format!("--min-motion {d} must be a finite number >= 0")).into(),
+            );
         }
         opts.min_motion = d;
     }
@@ -253,6 +252,12 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating the database's folder {}", dir.display()))?;
     }
+    let _lock = crate::lock::Lock::database(&args.database, crate::lock::Access::Exclusive)?;
+    execute(args, global)
+}
+
+/// Extracts with arguments that passed [`check`]; the caller holds the database's lock.
+pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let model = resolve_model(&args.model, args.arch)?;
     let decode = decode_options(&args)?;
     let job = ExtractJob {

@@ -643,7 +643,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         save_log(&log, &log_path)?;
         let t = Instant::now();
         let result = match stage {
-            "extract" => extract::run(extract_args.take().expect("runs once"), global),
+            "extract" => extract::execute(extract_args.take().expect("runs once"), global),
             "match" => clear_matches(&database).and_then(|()| {
                 matching::execute(&match_args, match_opts.take().expect("runs once"))
             }),

@@ -1110,7 +1110,7 @@ impl Writer<'_> {
     }
 }
 
-/// Fuzzing entry point (used by `fuzz/fuzz_targets/db_blobs.rs` and a unit test): stores rows
+/// Fuzzing entry point (used by `fuzzing::db_blobs`, which the cargo-fuzz target and the stable harness call, and a unit test): stores rows
 /// with rows/cols/type/config and blobs taken from `data` in an in-memory database with the
 /// COLMAP schema, then reads them through every typed reader. Returns the first error; must
 /// never panic.

@@ -490,3 +490,56 @@ fn databases_from_before_4_2_have_no_camera_blobs() {
         (full_geometry().inlier_matches, full_geometry().f, None)
     );
 }
+
+#[test]
+fn refinement_keeps_the_detections_and_undoing_it_restores_them() {
+    let (_d, path) = tmp();
+    let mut db = Database::create(&path).unwrap();
+    let detected = Keypoints::from_xy(&[[1.0, 2.0], [3.0, 4.0]]);
+    let refined = Keypoints::from_xy(&[[1.25, 2.0], [3.0, 3.5]]);
+    let verified = TwoViewGeometry::new(TwoViewConfig::Calibrated, vec![[0, 0], [1, 1]]);
+    let filtered = TwoViewGeometry::new(TwoViewConfig::Calibrated, vec![[1, 1]]);
+    db.write(|w| {
+        let c = w.add_camera(&cam(), true)?;
+        for name in ["a", "b"] {
+            let id = w.add_image(name, c)?;
+            w.write_keypoints(id, &detected)?;
+        }
+        w.write_two_view_geometry(1, 2, &verified)
+    })
+    .unwrap();
+    assert_eq!(db.refined_images().unwrap(), 0);
+    // Refined twice: the kept detection is the first one, never a refined position.
+    for _ in 0..2 {
+        db.write(|w| {
+            w.write_refined_keypoints(1, &refined)?;
+            w.write_filtered_two_view_geometry(2, 1, &filtered.inverted())
+        })
+        .unwrap();
+    }
+    assert_eq!(db.keypoints(1).unwrap().unwrap(), refined);
+    assert_eq!(
+        db.two_view_geometry(1, 2).unwrap().unwrap().inlier_matches,
+        vec![[1, 1]]
+    );
+    assert_eq!(db.refined_images().unwrap(), 1);
+    let restored = db.write(|w| w.undo_refinement()).unwrap();
+    assert_eq!(restored, (1, 1));
+    assert_eq!(db.keypoints(1).unwrap().unwrap(), detected);
+    assert_eq!(db.two_view_geometry(1, 2).unwrap().unwrap(), verified);
+    assert_eq!(db.refined_images().unwrap(), 0);
+    assert_eq!(db.write(|w| w.undo_refinement()).unwrap(), (0, 0));
+
+    // New detections or new verification replace what refinement kept.
+    db.write(|w| w.write_refined_keypoints(2, &refined))
+        .unwrap();
+    db.write(|w| w.write_keypoints(2, &detected)).unwrap();
+    assert_eq!(db.refined_images().unwrap(), 0);
+    db.write(|w| {
+        w.write_filtered_two_view_geometry(1, 2, &filtered)?;
+        w.clear_matches()
+    })
+    .unwrap();
+    assert_eq!(db.write(|w| w.undo_refinement()).unwrap(), (0, 0));
+    assert!(db.two_view_geometry(1, 2).unwrap().is_none());
+}

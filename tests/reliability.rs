@@ -361,8 +361,19 @@ fn models_are_replaced_whole_and_outputs_are_locked() {
     }
     // reconstruct notices that its model is gone and maps again.
     let log = reconstruct_ok(&clip, &clip.video(), &out, &[]);
-    assert!(log.contains("map: "), "{log}");
+    assert!(
+        log.contains("map: its outputs are missing or were replaced"),
+        "{log}"
+    );
     assert!(out.join("sparse/0/points3D.bin").is_file());
+
+    // A database nobody recorded (no stages.json) is never overwritten.
+    std::fs::remove_file(out.join("stages.json")).unwrap();
+    let before = std::fs::read(&db).unwrap();
+    let o = reconstruct(&clip, &clip.video(), &out, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("what made it is unknown"), "{}", stderr(&o));
+    assert!(std::fs::read(&db).unwrap() == before, "the database was touched");
 }
 
 #[test]

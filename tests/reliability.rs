@@ -439,12 +439,13 @@ fn bad_options_fail_before_any_work() {
     let video = tmp.path().join("v.mp4");
     std::fs::write(&video, b"never decoded").unwrap();
     let out = tmp.path().join("run");
-    let cases: [&[&str]; 3] = [
-        &["--overlap", "0"],
-        &["--pairs", "bogus"],
-        &["--set", "map.image-path=/nonexistent/images"],
+    // Usage errors exit 2, a missing path 1: both before OUT exists.
+    let cases: [(&[&str], i32); 3] = [
+        (&["--overlap", "0"], 2),
+        (&["--pairs", "bogus"], 2),
+        (&["--set", "map.image-path=/nonexistent/images"], 1),
     ];
-    for extra in cases {
+    for (extra, code) in cases {
         let o = endosfm()
             .arg("reconstruct")
             .arg(&video)
@@ -453,7 +454,7 @@ fn bad_options_fail_before_any_work() {
             .args(extra)
             .output()
             .unwrap();
-        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
+        assert_eq!(o.status.code(), Some(code), "{extra:?}: {}", stderr(&o));
         assert!(!out.exists(), "{extra:?}: OUT was created before the check");
     }
     // map: an unreadable image path or an OUT that is a file fail before loading anything.
@@ -468,7 +469,8 @@ fn bad_options_fail_before_any_work() {
             cmd.arg("--out").arg(tmp.path().join("m"));
         }
         let o = cmd.arg(flag).arg(value).output().unwrap();
-        assert_eq!(o.status.code(), Some(2), "{flag}: {}", stderr(&o));
+        assert_eq!(o.status.code(), Some(1), "{flag}: {}", stderr(&o));
+        assert!(!tmp.path().join("m").exists(), "{flag}: OUT created before the check");
         assert!(stderr(&o).contains(flag), "{}", stderr(&o));
     }
 }

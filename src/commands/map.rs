@@ -120,9 +120,9 @@ pub fn prepare(args: &Args, global: &GlobalArgs) -> anyhow::Result<MapperOptions
         options = serde_json::from_value(value)
             .with_context(|| format!("mapper options {}", path.display()))?;
     }
-    if !(args.ba_global_ratio.is_finite() && args.ba_global_ratio > 1.0) {
+    if !(args.ba_global_ratio.is_finite() && args.ba_global_ratio > 0.0) {
         return Err(UsageError(format!(
-            "--ba-global-ratio {} must be a number above 1",
+            "--ba-global-ratio {} must be a positive number",
             args.ba_global_ratio
         ))
         .into());
@@ -134,17 +134,14 @@ pub fn prepare(args: &Args, global: &GlobalArgs) -> anyhow::Result<MapperOptions
         ))
         .into());
     }
+    // Paths are bad input (exit 1), not usage errors.
     if let Some(dir) = &args.image_path {
         if !dir.is_dir() {
-            return Err(UsageError(format!("--image-path {}: not a folder", dir.display())).into());
+            anyhow::bail!("--image-path {}: not a folder", dir.display());
         }
     }
     if args.out.exists() && !args.out.is_dir() {
-        return Err(UsageError(format!(
-            "--out {}: exists and is not a folder",
-            args.out.display()
-        ))
-        .into());
+        anyhow::bail!("--out {}: exists and is not a folder", args.out.display());
     }
     Ok(options)
 }

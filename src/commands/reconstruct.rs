@@ -445,11 +445,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         .into());
     }
     if args.out.exists() && !args.out.is_dir() {
-        return Err(UsageError(format!(
-            "--out {}: exists and is not a folder",
-            args.out.display()
-        ))
-        .into());
+        bail!("--out {}: exists and is not a folder", args.out.display());
     }
     let flags = stage_flags(&args)?;
     let database = args.out.join("database.db");
@@ -706,4 +702,58 @@ fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Res
         summary,
         (serde_json::to_string_pretty(&value)? + "\n").as_bytes(),
     )
+}
+
+/// Checks `args`' stage options the way `run` parses them (stage names, flags, value types),
+/// without touching the input or OUT: `endosfm batch` validates a whole manifest with it before
+/// any job runs.
+pub fn check_options(args: &Args) -> anyhow::Result<()> {
+    let flags = stage_flags(args)?;
+    let (input, db, out) = (
+        args.input.as_os_str(),
+        OsStr::new("database.db"),
+        args.out.as_os_str(),
+    );
+    let dash_db = OsStr::new("--database");
+    parse_stage::<extract::Args>("extract", &flags["extract"].argv(&[input, dash_db, db]))?;
+    parse_stage::<matching::Args>("match", &flags["match"].argv(&[dash_db, db]))?;
+    parse_stage::<refine::Args>("refine", &flags["refine"].argv(&[input, dash_db, db]))?;
+    parse_stage::<map::Args>(
+        "map",
+        &flags["map"].argv(&[dash_db, db, OsStr::new("--out"), out]),
+    )?;
+    Ok(())
+}
+
+/// Whether `args.out` holds a finished run of exactly this input, these options and this seed,
+/// with the database and models it left still in place: a run that `run` would skip entirely.
+/// Reads stages.json and fingerprints the source (a few MiB), nothing more; takes no lock.
+pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
+    let Loaded::Log(log) = load_log(&args.out.join("stages.json")) else {
+        return Ok(false);
+    };
+    let flags = stage_flags(args)?;
+    let source = fingerprint(&args.input)?;
+    let mut upstream = serde_json::to_string(&source)?;
+    for stage in STAGES {
+        let new = stage_record(stage, &flags[stage], &upstream, global.seed)?;
+        let Some(old) = log.stages.get(stage) else {
+            return Ok(false);
+        };
+        if old.state != "finished" || old.fingerprint != new.fingerprint {
+            return Ok(false);
+        }
+        upstream = new.fingerprint;
+    }
+    let database = args.out.join("database.db");
+    let left = STAGES
+        .iter()
+        .rev()
+        .find_map(|s| log.stages.get(*s).and_then(|r| r.database));
+    let summary = log.stages.get("map").and_then(|r| r.summary);
+    Ok(left.is_some()
+        && left == FileIdentity::of(&database)
+        && args.out.join("sparse").is_dir()
+        && summary.is_some()
+        && summary == FileIdentity::of(&args.out.join("summary.json")))
 }

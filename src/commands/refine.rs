@@ -126,9 +126,7 @@ pub fn check(args: &Args) -> anyhow::Result<RefineOptions> {
     }
     if let Some(file) = Some(args.mask.as_str()).filter(|m| !matches!(*m, "auto" | "none")) {
         if !Path::new(file).is_file() {
-            return Err(
-                UsageError(format!("--mask {file}: no such file (auto, none or a PNG)")).into(),
-            );
+            anyhow::bail!("--mask {file}: no such file (auto, none or a PNG)");
         }
     }
     Ok(opts)

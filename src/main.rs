@@ -93,6 +93,8 @@ pub enum Command {
     Ply(commands::ply::Args),
     /// Feature models: list, inspect, import user checkpoints.
     Model(commands::model::Args),
+    /// Write a run's page: one self-contained HTML file with the 3D model, the video's timeline and the stage statistics.
+    View(commands::view::Args),
 }
 
 fn main() -> ExitCode {

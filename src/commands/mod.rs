@@ -13,6 +13,7 @@ pub mod ply;
 pub mod reconstruct;
 pub mod refine;
 pub mod scene;
+pub mod view;
 
 use crate::{Command, GlobalArgs};
 
@@ -40,6 +41,7 @@ pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
         Command::Db(args) => db::run(args, global),
         Command::Ply(args) => ply::run(args, global),
         Command::Model(args) => model::run(args, global),
+        Command::View(args) => view::run(args, global),
     }
 }
 

@@ -1,7 +1,8 @@
 //! Evaluation of endosfm's outputs: robust Sim3 alignment of trajectories, model-against-model
 //! comparison (e.g. endosfm against a COLMAP SIFT run), ground-truth metrics (ATE, RTE, ROT as
 //! SimCol3D defines them; rotation-error percentiles as in the E-SuperPoint paper), text reports,
-//! and robust statistics shared by every report.
+//! the run page (`report_page`: one self-contained HTML file) and robust statistics shared by every
+//! report.
 
 pub mod align;
 pub mod compare;
@@ -9,6 +10,7 @@ pub mod figures;
 pub mod ground_truth;
 pub mod nearest;
 pub mod report;
+pub mod report_page;
 pub mod stats;
 pub mod trajectory;
 

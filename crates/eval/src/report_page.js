@@ -393,5 +393,6 @@
 
   render();
   drawTimeline();
+  body.dataset.readyMs = String(Math.round(performance.now()));
   body.dataset.ready = '1';
 })();

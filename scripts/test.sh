@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 scripts/setup.sh --test
+scripts/slurm/start.sh || echo "[slurm] not running: tests/batch.rs will fail and say why" >&2
 # Oracle-backed tests fail instead of skipping when their tools are missing.
 export ENDOSFM_REQUIRE_ORACLES=1
 export ENDOSFM_PYTHON="$PWD/.endosfm/venv/bin/python"

@@ -95,6 +95,8 @@ pub enum Command {
     Model(commands::model::Args),
     /// Write a run's page: one self-contained HTML file with the 3D model, the video's timeline and the stage statistics.
     View(commands::view::Args),
+    /// Batches of videos: one reconstruct job each, run here or as a Slurm job array; status per job.
+    Batch(commands::batch::Args),
 }
 
 fn main() -> ExitCode {

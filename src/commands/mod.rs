@@ -1,5 +1,6 @@
 //! One module per subcommand: its clap arguments (with examples in `--help`) and its `run`.
 
+pub mod batch;
 pub mod compare;
 pub mod db;
 pub mod eval;
@@ -42,6 +43,7 @@ pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
         Command::Ply(args) => ply::run(args, global),
         Command::Model(args) => model::run(args, global),
         Command::View(args) => view::run(args, global),
+        Command::Batch(args) => batch::run(args, global),
     }
 }
 

@@ -2,41 +2,11 @@
 //! before decoding, PLY errors in one line, non-finite network outputs an error naming the frame
 //! and the model, and paths that are not UTF-8.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Output;
 
-fn endosfm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_endosfm"))
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn ort_available() -> bool {
-    std::env::var_os("ORT_DYLIB_PATH").is_some()
-        || root().join(".endosfm/lib/libonnxruntime.so").exists()
-}
-
-fn ffmpeg_available() -> bool {
-    Command::new("ffmpeg").arg("-version").output().is_ok()
-        || root().join(".endosfm/bin/ffmpeg").is_file()
-}
-
-fn require(what: &str, ok: bool) -> bool {
-    if !ok {
-        assert!(
-            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
-            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
-        );
-        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
-    }
-    ok
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
+mod common;
+use common::{endosfm, ffmpeg_available, ort_available, require, root, stderr};
 
 /// The lines of stderr that start an error report (`error: ...`).
 fn error_lines(out: &Output) -> Vec<String> {
@@ -101,7 +71,11 @@ fn extract_rejects_camera_parameters_out_of_range_before_any_work() {
             "240,240,80",
             "--camera-params: camera model PINHOLE takes 4 parameters",
         ),
-        ("KANNALA", "1,2,3", "--camera: unknown camera model 'KANNALA'"),
+        (
+            "KANNALA",
+            "1,2,3",
+            "--camera: unknown camera model 'KANNALA'",
+        ),
     ] {
         let t = std::time::Instant::now();
         let out = extract(
@@ -118,7 +92,11 @@ fn extract_rejects_camera_parameters_out_of_range_before_any_work() {
         );
         // Nothing was started: no database, no frames.csv, not even their folder.
         assert!(!db.parent().unwrap().exists(), "{params}");
-        assert!(t.elapsed().as_secs_f64() < 5.0, "{params}: {:?}", t.elapsed());
+        assert!(
+            t.elapsed().as_secs_f64() < 5.0,
+            "{params}: {:?}",
+            t.elapsed()
+        );
     }
     // The same checks on a calibration file: bad input (exit 1) naming the file, line and camera.
     let cams = tmp.path().join("cameras.txt");
@@ -196,7 +174,11 @@ fn ply_errors_are_one_clear_line() {
         ),
     ] {
         std::fs::write(&ply, body).unwrap();
-        let out = endosfm().args(["ply", "inspect"]).arg(&ply).output().unwrap();
+        let out = endosfm()
+            .args(["ply", "inspect"])
+            .arg(&ply)
+            .output()
+            .unwrap();
         assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
         let err = stderr(&out);
         assert_eq!(err.lines().count(), 1, "{err}");
@@ -330,7 +312,10 @@ fn paths_that_are_not_utf8_are_read_and_unusable_names_are_reported() {
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
     // The unusable frame is named (lossily) once, with the reason, and counted in the summary.
-    let warnings: Vec<&str> = err.lines().filter(|l| l.contains("f_\u{FFFD}.png")).collect();
+    let warnings: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("f_\u{FFFD}.png"))
+        .collect();
     assert_eq!(warnings.len(), 1, "{err}");
     assert!(
         warnings[0].contains("not used") && warnings[0].contains("not UTF-8"),

@@ -5,23 +5,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn endosfm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_endosfm"))
-}
+mod common;
+use common::{endosfm, ort_available, require, root};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
+/// Runs `cmd`, fails the test unless it succeeds, and returns its stdout.
 fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("endosfm runs");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed ({}):\n{stderr}",
-        out.status
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    String::from_utf8_lossy(&common::run_ok(cmd).stdout).into_owned()
 }
 
 fn python() -> Option<PathBuf> {
@@ -29,22 +18,6 @@ fn python() -> Option<PathBuf> {
         .map(PathBuf::from)
         .unwrap_or(root().join(".endosfm/venv/bin/python"));
     p.is_file().then_some(p)
-}
-
-fn ort_available() -> bool {
-    std::env::var_os("ORT_DYLIB_PATH").is_some()
-        || root().join(".endosfm/lib/libonnxruntime.so").exists()
-}
-
-fn require(what: &str, ok: bool) -> bool {
-    if !ok {
-        assert!(
-            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
-            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
-        );
-        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
-    }
-    ok
 }
 
 #[test]

@@ -9,49 +9,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-fn endosfm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_endosfm"))
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn require(what: &str, ok: bool) -> bool {
-    if !ok {
-        assert!(
-            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
-            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
-        );
-        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
-    }
-    ok
-}
-
-fn tools_available() -> bool {
-    let ort = std::env::var_os("ORT_DYLIB_PATH").is_some()
-        || root().join(".endosfm/lib/libonnxruntime.so").exists();
-    require("ONNX Runtime", ort)
-        && require(
-            "ffmpeg",
-            Command::new("ffmpeg").arg("-version").output().is_ok(),
-        )
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn run_ok(cmd: &mut Command) -> Output {
-    let out = cmd.output().expect("endosfm runs");
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed ({}):\n{}",
-        out.status,
-        stderr(&out)
-    );
-    out
-}
+mod common;
+use common::{endosfm, pipeline_tools as tools_available, root, run_ok, stderr};
 
 /// A rendered easy_pinhole clip (32 frames, 240 px; reconstructed with --step 2) and its camera
 /// as reconstruct flags.
@@ -95,16 +54,22 @@ impl Clip {
     }
 }
 
-/// `endosfm --seed 3 reconstruct INPUT --out OUT CAMERA --overlap 4 --step 2 EXTRA...`, unchecked.
-fn reconstruct(clip: &Clip, input: &Path, out: &Path, extra: &[&str]) -> Output {
-    endosfm()
-        .args(["--seed", "3", "reconstruct"])
+/// `endosfm --seed 3 reconstruct INPUT --out OUT CAMERA --overlap 4 --step 2 EXTRA...`.
+fn reconstruct_command(clip: &Clip, input: &Path, out: &Path, extra: &[&str]) -> Command {
+    let mut cmd = endosfm();
+    cmd.args(["--seed", "3", "reconstruct"])
         .arg(input)
         .arg("--out")
         .arg(out)
         .args(&clip.camera)
         .args(["--overlap", "4", "--step", "2"])
-        .args(extra)
+        .args(extra);
+    cmd
+}
+
+/// [`reconstruct_command`], run to its end, unchecked.
+fn reconstruct(clip: &Clip, input: &Path, out: &Path, extra: &[&str]) -> Output {
+    reconstruct_command(clip, input, out, extra)
         .output()
         .expect("endosfm runs")
 }
@@ -372,8 +337,15 @@ fn models_are_replaced_whole_and_outputs_are_locked() {
     let before = std::fs::read(&db).unwrap();
     let o = reconstruct(&clip, &clip.video(), &out, &[]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(stderr(&o).contains("what made it is unknown"), "{}", stderr(&o));
-    assert!(std::fs::read(&db).unwrap() == before, "the database was touched");
+    assert!(
+        stderr(&o).contains("what made it is unknown"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        std::fs::read(&db).unwrap() == before,
+        "the database was touched"
+    );
 }
 
 #[test]
@@ -470,7 +442,10 @@ fn bad_options_fail_before_any_work() {
         }
         let o = cmd.arg(flag).arg(value).output().unwrap();
         assert_eq!(o.status.code(), Some(1), "{flag}: {}", stderr(&o));
-        assert!(!tmp.path().join("m").exists(), "{flag}: OUT created before the check");
+        assert!(
+            !tmp.path().join("m").exists(),
+            "{flag}: OUT created before the check"
+        );
         assert!(stderr(&o).contains(flag), "{}", stderr(&o));
     }
 }
@@ -544,13 +519,8 @@ fn a_run_killed_in_any_stage_resumes_to_the_model_of_an_uninterrupted_run() {
     let truth = model(&fresh.join("sparse/0"));
     for stage in ["extract", "match", "refine", "map"] {
         let out = tmp.path().join(format!("killed_in_{stage}"));
-        let mut child = endosfm()
-            .args(["-q", "--seed", "3", "reconstruct"])
-            .arg(clip.video())
-            .arg("--out")
-            .arg(&out)
-            .args(&clip.camera)
-            .args(["--overlap", "4", "--step", "2"])
+        let mut child = reconstruct_command(&clip, &clip.video(), &out, &[])
+            .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
         // SIGKILL as soon as stages.json says the stage is running (written before it starts).

@@ -879,12 +879,7 @@ impl Writer<'_> {
     /// Stores (replaces) the keypoints of an image, as detected: a detection kept aside by
     /// [`Writer::write_refined_keypoints`] for this image is dropped with the keypoints it refined.
     pub fn write_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
-        if self.table_exists(DETECTED_KEYPOINTS_TABLE)? {
-            self.sql(self.tx.execute(
-                &format!("DELETE FROM {DETECTED_KEYPOINTS_TABLE} WHERE image_id = ?1"),
-                [image_id],
-            ))?;
-        }
+        self.drop_original(DETECTED_KEYPOINTS_TABLE, "image_id", image_id as i64)?;
         self.store_keypoints(image_id, keypoints)
     }
 
@@ -893,18 +888,12 @@ impl Writer<'_> {
     /// refinement starts from the detections, not from refined positions, and
     /// [`Writer::undo_refinement`] can restore them.
     pub fn write_refined_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
-        self.sql(self.tx.execute(
-            &format!(
-                "CREATE TABLE IF NOT EXISTS {DETECTED_KEYPOINTS_TABLE} (image_id INTEGER PRIMARY KEY NOT NULL, rows INTEGER NOT NULL, cols INTEGER NOT NULL, data BLOB)"
-            ),
-            [],
-        ))?;
-        self.sql(self.tx.execute(
-            &format!(
-                "INSERT OR IGNORE INTO {DETECTED_KEYPOINTS_TABLE} (image_id, rows, cols, data) SELECT image_id, rows, cols, data FROM keypoints WHERE image_id = ?1"
-            ),
-            [image_id],
-        ))?;
+        self.keep_original(
+            DETECTED_KEYPOINTS_TABLE,
+            "keypoints",
+            "image_id",
+            image_id as i64,
+        )?;
         self.store_keypoints(image_id, keypoints)
     }
 
@@ -918,19 +907,13 @@ impl Writer<'_> {
         geometry: &TwoViewGeometry,
     ) -> Result<()> {
         check_pair(image_id1, image_id2)?;
-        // Same columns as the file's own two_view_geometries (4.2 with camera blobs, or older).
-        self.sql(self.tx.execute(
-            &format!(
-                "CREATE TABLE IF NOT EXISTS {VERIFIED_GEOMETRIES_TABLE} AS SELECT * FROM two_view_geometries WHERE 0"
-            ),
-            [],
-        ))?;
-        self.sql(self.tx.execute(
-            &format!(
-                "INSERT INTO {VERIFIED_GEOMETRIES_TABLE} SELECT * FROM two_view_geometries WHERE pair_id = ?1 AND NOT EXISTS (SELECT 1 FROM {VERIFIED_GEOMETRIES_TABLE} WHERE pair_id = ?1)"
-            ),
-            [pair_id(image_id1, image_id2)],
-        ))?;
+        let pair = pair_id(image_id1, image_id2);
+        self.keep_original(
+            VERIFIED_GEOMETRIES_TABLE,
+            "two_view_geometries",
+            "pair_id",
+            pair,
+        )?;
         self.store_two_view_geometry(image_id1, image_id2, geometry)
     }
 
@@ -938,32 +921,51 @@ impl Writer<'_> {
     /// and drops the tables that kept them. Returns (images, pairs) restored; (0, 0) on a
     /// database that was never refined.
     pub fn undo_refinement(&mut self) -> Result<(usize, usize)> {
-        let mut restored = (0, 0);
-        if self.table_exists(DETECTED_KEYPOINTS_TABLE)? {
-            restored.0 = self.sql(self.tx.execute(
-                &format!(
-                    "INSERT OR REPLACE INTO keypoints (image_id, rows, cols, data) SELECT image_id, rows, cols, data FROM {DETECTED_KEYPOINTS_TABLE}"
-                ),
-                [],
-            ))?;
+        Ok((
+            self.restore_originals(DETECTED_KEYPOINTS_TABLE, "keypoints")?,
+            self.restore_originals(VERIFIED_GEOMETRIES_TABLE, "two_view_geometries")?,
+        ))
+    }
+
+    /// Copies the row of `table` whose `key` column is `value` into `kept` (a table of the same
+    /// columns, created on first use), unless `kept` has that row already: the first original
+    /// stays, whatever replaces it later.
+    fn keep_original(&self, kept: &str, table: &str, key: &str, value: i64) -> Result<()> {
+        self.sql(self.tx.execute(
+            &format!("CREATE TABLE IF NOT EXISTS {kept} AS SELECT * FROM {table} WHERE 0"),
+            [],
+        ))?;
+        self.sql(self.tx.execute(
+            &format!(
+                "INSERT INTO {kept} SELECT * FROM {table} WHERE {key} = ?1 AND NOT EXISTS (SELECT 1 FROM {kept} WHERE {key} = ?1)"
+            ),
+            [value],
+        ))?;
+        Ok(())
+    }
+
+    /// Forgets the original kept for one row (a new original replaces it).
+    fn drop_original(&self, kept: &str, key: &str, value: i64) -> Result<()> {
+        if self.table_exists(kept)? {
             self.sql(
                 self.tx
-                    .execute(&format!("DROP TABLE {DETECTED_KEYPOINTS_TABLE}"), []),
+                    .execute(&format!("DELETE FROM {kept} WHERE {key} = ?1"), [value]),
             )?;
         }
-        if self.table_exists(VERIFIED_GEOMETRIES_TABLE)? {
-            restored.1 = self.sql(self.tx.execute(
-                &format!(
-                    "INSERT OR REPLACE INTO two_view_geometries SELECT * FROM {VERIFIED_GEOMETRIES_TABLE}"
-                ),
-                [],
-            ))?;
-            self.sql(
-                self.tx
-                    .execute(&format!("DROP TABLE {VERIFIED_GEOMETRIES_TABLE}"), []),
-            )?;
+        Ok(())
+    }
+
+    /// Writes every kept original back into `table` and drops `kept`; returns the rows restored.
+    fn restore_originals(&self, kept: &str, table: &str) -> Result<usize> {
+        if !self.table_exists(kept)? {
+            return Ok(0);
         }
-        Ok(restored)
+        let n = self.sql(self.tx.execute(
+            &format!("INSERT OR REPLACE INTO {table} SELECT * FROM {kept}"),
+            [],
+        ))?;
+        self.sql(self.tx.execute(&format!("DROP TABLE {kept}"), []))?;
+        Ok(n)
     }
 
     fn table_exists(&self, name: &str) -> Result<bool> {
@@ -1035,12 +1037,11 @@ impl Writer<'_> {
         geometry: &TwoViewGeometry,
     ) -> Result<()> {
         check_pair(image_id1, image_id2)?;
-        if self.table_exists(VERIFIED_GEOMETRIES_TABLE)? {
-            self.sql(self.tx.execute(
-                &format!("DELETE FROM {VERIFIED_GEOMETRIES_TABLE} WHERE pair_id = ?1"),
-                [pair_id(image_id1, image_id2)],
-            ))?;
-        }
+        self.drop_original(
+            VERIFIED_GEOMETRIES_TABLE,
+            "pair_id",
+            pair_id(image_id1, image_id2),
+        )?;
         self.store_two_view_geometry(image_id1, image_id2, geometry)
     }
 

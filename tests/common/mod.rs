@@ -1,0 +1,63 @@
+//! What the integration tests share: the binary under test, the checkout, and the rule that a
+//! missing tool skips a test locally but fails it in CI (`ENDOSFM_REQUIRE_ORACLES`, set by
+//! scripts/test.sh). Each test file includes it with `mod common;` and uses what it needs.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// The `endosfm` binary of this build.
+pub fn endosfm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_endosfm"))
+}
+
+/// The checkout's root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Whether `what` is available; when it is not, a skip message locally and a failure in CI.
+pub fn require(what: &str, ok: bool) -> bool {
+    if !ok {
+        assert!(
+            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
+            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
+        );
+        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
+    }
+    ok
+}
+
+/// ONNX Runtime: `ORT_DYLIB_PATH` or what scripts/setup.sh installed.
+pub fn ort_available() -> bool {
+    std::env::var_os("ORT_DYLIB_PATH").is_some()
+        || root().join(".endosfm/lib/libonnxruntime.so").exists()
+}
+
+/// ffmpeg on the PATH or where scripts/setup.sh put it.
+pub fn ffmpeg_available() -> bool {
+    Command::new("ffmpeg").arg("-version").output().is_ok()
+        || root().join(".endosfm/bin/ffmpeg").is_file()
+}
+
+/// ONNX Runtime and ffmpeg, each through [`require`].
+pub fn pipeline_tools() -> bool {
+    require("ONNX Runtime", ort_available()) && require("ffmpeg", ffmpeg_available())
+}
+
+/// A command's stderr as text.
+pub fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Runs `cmd` and fails the test, with its stderr, unless it succeeds.
+pub fn run_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("the command runs");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed ({}):\n{}",
+        out.status,
+        stderr(&out)
+    );
+    out
+}

@@ -69,9 +69,9 @@ if ! munge -n </dev/null 2>/dev/null | unmunge >/dev/null 2>&1; then
 fi
 
 # --- slurm.conf -----------------------------------------------------------------------------------
-HOST="$(hostname -s)"
+HOST="$(hostname -s 2>/dev/null || uname -n | cut -d. -f1)"
 CPUS="$(nproc)"
-MEM_MB="$(free -m | awk '/^Mem:/ {print $2}')"
+MEM_MB="$(awk '/^MemTotal:/ {print int($2 / 1024)}' /proc/meminfo)"  # as free -m, without procps
 # Leave the system and the daemons a margin: a tenth of the memory, at least 512 MiB.
 MARGIN=$(( MEM_MB / 10 > 512 ? MEM_MB / 10 : 512 ))
 REAL_MEM=$(( MEM_MB - MARGIN ))

@@ -61,10 +61,9 @@ fn chromium() -> Option<PathBuf> {
         })
 }
 
-/// Runs headless chromium on `page` with `extra` arguments; (stdout, stderr, seconds). Killed
+/// Runs headless chromium on `url` with `extra` arguments; (stdout, stderr, seconds). Killed
 /// after 90 s (a hung browser fails the test instead of hanging it).
-fn headless(browser: &Path, profile: &Path, page: &Path, extra: &[&str]) -> (String, String, f64) {
-    let url = format!("file://{}", page.display());
+fn headless(browser: &Path, profile: &Path, url: &str, extra: &[&str]) -> (String, String, f64) {
     let t = Instant::now();
     let mut child = Command::new(browser)
         .args([
@@ -76,7 +75,7 @@ fn headless(browser: &Path, profile: &Path, page: &Path, extra: &[&str]) -> (Str
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .args(extra)
-        .arg(&url)
+        .arg(url)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -188,10 +187,12 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
     assert!(points > 100, "the reconstruction has {points} points");
 
     let profile = tmp.path().join("chromium-profile");
+    let url = format!("file://{}", page.display());
+    // #selftest: the script also picks the first point on screen, as a click there would.
     let (dom, log, seconds) = headless(
         &browser,
         &profile,
-        &page,
+        &format!("{url}#selftest"),
         &[
             "--enable-logging=stderr",
             "--v=0",
@@ -233,12 +234,24 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
     let lit: usize = body_data(&dom, "canvas-pixels").unwrap().parse().unwrap();
     assert!(lit > 2000, "the canvas shows {lit} non-background pixels");
 
+    let track: usize = body_data(&dom, "picked-track")
+        .expect("a point picked")
+        .parse()
+        .unwrap();
+    assert!(track >= 2, "a picked point has a track of {track}");
+    let text = body_data(&dom, "picked-text").unwrap();
+    assert!(
+        text.contains(&format!("track length {track} observations"))
+            && text.contains("reprojection error"),
+        "the pick box says '{text}'"
+    );
+
     let shot = tmp.path().join("page.png");
     let arg = format!("--screenshot={}", shot.display());
     headless(
         &browser,
         &profile,
-        &page,
+        &url,
         &[&arg, "--virtual-time-budget=5000"],
     );
     let png = std::fs::read(&shot).expect("a screenshot");

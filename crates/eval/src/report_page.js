@@ -233,7 +233,11 @@
 
   function pick(e) {
     var r = canvas.getBoundingClientRect();
-    var mx = (e.clientX - r.left) * dpr, my = (e.clientY - r.top) * dpr;
+    pickAt((e.clientX - r.left) * dpr, (e.clientY - r.top) * dpr);
+  }
+
+  // Picks the front-most point within 8 CSS pixels of canvas pixel (mx, my).
+  function pickAt(mx, my) {
     var best = -1, bestZ = Infinity, r2 = (8 * dpr) * (8 * dpr);
     for (var i = 0; i < n; i++) {
       if (sx[i] < -1e8) continue;
@@ -393,6 +397,18 @@
 
   render();
   drawTimeline();
+  // #selftest (tests/view_page.rs): pick the first point on screen as a click there would.
+  if (location.hash === '#selftest') {
+    for (i = 0; i < n && sx[i] < -1e8; i++) { /* first visible point */ }
+    if (i < n) {
+      pickAt(sx[i], sy[i]);
+      render();
+      if (picked >= 0) {
+        body.dataset.pickedTrack = String(P.track[picked]);
+        body.dataset.pickedText = pickBox.textContent.replace(/\n/g, '; ');
+      }
+    }
+  }
   body.dataset.readyMs = String(Math.round(performance.now()));
   body.dataset.ready = '1';
 })();

@@ -380,3 +380,58 @@ fn a_failed_job_is_reported_and_a_rerun_runs_only_it() {
         }
     }
 }
+
+#[test]
+fn a_cancelled_slurm_task_shows_as_failed_not_running() {
+    if !pipeline_available() || !require("Slurm", slurm_unavailable()) {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let (video, model, params) = render(&tmp.path().join("scene"), 7);
+    let manifest = tmp.path().join("archive.toml");
+    std::fs::write(&manifest, video_table(&video, "only", &model, &params)).unwrap();
+    let dir = tmp.path().join("runs");
+    // Submitted without --wait: batch run returns once the array is queued.
+    run_ok(
+        endosfm()
+            .args(["batch", "run"])
+            .arg(&manifest)
+            .arg("--out")
+            .arg(&dir)
+            .args(["--engine", "slurm", "--cpus", "1", "--mem", "500M"]),
+    );
+    let job = || -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("only/job.json")).unwrap()).unwrap()
+    };
+    let id = job()["slurm_job_id"].as_str().unwrap().to_string();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while job()["state"] != "running" {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the task never started: {}",
+            job()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let array = id.split('_').next().unwrap();
+    run_ok(Command::new("scancel").arg(array));
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let lines = status(&dir);
+        if lines[0].1 == "failed" {
+            assert!(
+                lines[0]
+                    .2
+                    .contains(&format!("Slurm task {id} ended without reporting")),
+                "{lines:?}"
+            );
+            break;
+        }
+        assert_eq!(lines[0].1, "running", "{lines:?}");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "still {lines:?} after scancel"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+}

@@ -58,7 +58,7 @@
   var pickBox = document.getElementById('pick');
   var st = {};
   function resetView() {
-    st.yaw = -0.35; st.pitch = 0.3; st.dist = radius * 2.2;
+    st.yaw = -0.35; st.pitch = 0.3; st.dist = radius * 1.7;
     st.t = center0.slice();
   }
   resetView();
@@ -142,12 +142,13 @@
           } else open = false;
         }
         ctx.stroke();
-        // Frustums: at most ~120 per segment (every k-th camera), plus the highlighted one.
-        var stride = Math.max(1, Math.ceil(nc / 120));
+        // Frustums: about 30 per segment (every k-th camera, the last one too), plus the
+        // highlighted one; more would hide the path.
+        var stride = Math.max(1, Math.ceil(nc / 30));
         ctx.lineWidth = 1 * dpr;
         for (j = 0; j < nc; j++) {
           var hl = highlight && highlight[0] === kseg && highlight[1] === j;
-          if (j % stride !== 0 && !hl) continue;
+          if (j % stride !== 0 && j !== nc - 1 && !hl) continue;
           drawFrustum(sg, j, a, b, project, hl ? '#ffffff' : sg.color, hl ? 3 * dpr : dpr);
         }
       });

@@ -514,7 +514,7 @@ impl PageData {
             frame.offset = Vector3::new(x_next - lo, 0.0, 0.0);
             x_next += hi - lo + 0.5;
 
-            let frustum_depth = 0.08 * frame.scale;
+            let frustum_depth = 0.06 * frame.scale;
             let cameras = cams
                 .iter()
                 .map(|&(name, index, c, r, camera_id)| {

@@ -396,7 +396,9 @@
 
   window.addEventListener('resize', function () { drawTimeline(); redraw(); });
 
+  var t0 = performance.now();
   render();
+  body.dataset.renderMs = String(Math.round(performance.now() - t0));
   drawTimeline();
   // #selftest (tests/view_page.rs): pick the first point on screen as a click there would.
   if (location.hash === '#selftest') {

@@ -982,9 +982,16 @@ impl<'a> Solver<'a> {
                 let mut wb_vals: Vec<[[f64; 3]; 16]> = Vec::with_capacity(32);
                 let mut order: Vec<usize> = Vec::with_capacity(32);
                 let mut z: Vec<[[f64; 3]; 16]> = Vec::with_capacity(32);
+                // W_b transposed (3 × size), in sorted block order: the pair kernel's rows.
+                let mut wt: Vec<[[f64; 16]; 3]> = Vec::with_capacity(32);
+                // Slot of each camera-side block in wb_ids for the current point (NONE if absent).
+                let mut slot: Vec<u32> = vec![NONE; s.blocks.len()];
                 for (jj, p) in pd.iter_mut().enumerate() {
                     let j = ci * cl + jj;
                     let var = s.pt_var[j] != NONE;
+                    for &b in &wb_ids {
+                        slot[b as usize] = NONE;
+                    }
                     wb_ids.clear();
                     wb_vals.clear();
                     let (jac, jint) = this.point_jacobians(st, j, &mut jac, &mut jint)?;
@@ -1047,13 +1054,14 @@ impl<'a> Solver<'a> {
                             if blk == NONE {
                                 continue;
                             }
-                            let pos = match wb_ids.iter().position(|b| *b == blk) {
-                                Some(x) => x,
-                                None => {
+                            let pos = match slot[blk as usize] {
+                                NONE => {
+                                    slot[blk as usize] = wb_ids.len() as u32;
                                     wb_ids.push(blk);
                                     wb_vals.push([[0.0; 3]; 16]);
                                     wb_ids.len() - 1
                                 }
+                                x => x as usize,
                             };
                             let w = &mut wb_vals[pos];
                             if is_pose {
@@ -1094,16 +1102,19 @@ impl<'a> Solver<'a> {
                     order.sort_unstable_by_key(|&x| wb_ids[x]);
                     // Z_a = W_a V⁻¹; S_ab −= Z_a W_bᵀ (a ≥ b); rhs_a += Z_a g_p.
                     z.clear();
+                    wt.clear();
                     for &x in order.iter() {
                         let blk = wb_ids[x];
                         let w = &wb_vals[x];
                         let n = s.blocks[blk as usize].size;
                         let mut za = [[0.0; 3]; 16];
+                        let mut wtb = [[0.0; 16]; 3];
                         for a in 0..n {
                             for c in 0..3 {
                                 za[a][c] = w[a][0] * vinv[(0, c)]
                                     + w[a][1] * vinv[(1, c)]
                                     + w[a][2] * vinv[(2, c)];
+                                wtb[c][a] = w[a][c];
                             }
                         }
                         let o = s.blocks[blk as usize].offset;
@@ -1112,41 +1123,9 @@ impl<'a> Solver<'a> {
                                 za[a][0] * p.gp[0] + za[a][1] * p.gp[1] + za[a][2] * p.gp[2];
                         }
                         z.push(za);
+                        wt.push(wtb);
                     }
-                    for (x, &ox) in order.iter().enumerate() {
-                        let ba = wb_ids[ox];
-                        let na = s.blocks[ba as usize].size;
-                        let za = &z[x];
-                        let col_search = &s.pattern;
-                        for &oy in order[..=x].iter() {
-                            let bb = wb_ids[oy];
-                            let wbv = &wb_vals[oy];
-                            let nb = s.blocks[bb as usize].size;
-                            let off = col_search.offset(ba, bb);
-                            if na == 6 && nb == 6 {
-                                // Pose-pose blocks (the usual case): fixed bounds let the compiler
-                                // unroll and drop the bounds checks; same arithmetic, same result.
-                                let dst = &mut sv[off..off + 36];
-                                for a in 0..6 {
-                                    let zr = za[a];
-                                    for b in 0..6 {
-                                        dst[a * 6 + b] -= zr[0] * wbv[b][0]
-                                            + zr[1] * wbv[b][1]
-                                            + zr[2] * wbv[b][2];
-                                    }
-                                }
-                                continue;
-                            }
-                            for a in 0..na {
-                                let row = &mut sv[off + a * nb..off + (a + 1) * nb];
-                                for (b, dst) in row.iter_mut().enumerate() {
-                                    *dst -= za[a][0] * wbv[b][0]
-                                        + za[a][1] * wbv[b][1]
-                                        + za[a][2] * wbv[b][2];
-                                }
-                            }
-                        }
-                    }
+                    subtract_pairs(s, &wb_ids, &order, &z, &wt, &mut sv);
                 }
                 Some((sv, rhs))
             })
@@ -1320,6 +1299,103 @@ impl<'a> Solver<'a> {
             }
         }
         v
+    }
+}
+
+/// S_ab −= Z_a W_bᵀ for every pair a ≥ b of one point's camera-side blocks (`order` sorts
+/// `ids`; `z` and `wt` are in that sorted order). Column by column, each column's destination
+/// offsets found by one forward walk through the pattern's sorted rows (no search per pair).
+/// Each destination entry gets exactly one term per point, so the visiting order does not change
+/// any result.
+fn subtract_pairs(
+    s: &Setup,
+    ids: &[u32],
+    order: &[usize],
+    z: &[[[f64; 3]; 16]],
+    wt: &[[[f64; 16]; 3]],
+    sv: &mut [f64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { subtract_pairs_avx2(s, ids, order, z, wt, sv) };
+            return;
+        }
+    }
+    subtract_pairs_body(s, ids, order, z, wt, sv);
+}
+
+/// [`subtract_pairs_body`] compiled for AVX2: separate multiplies and adds (no FMA contraction
+/// in Rust), so the same bits as the baseline build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2")]
+unsafe fn subtract_pairs_avx2(
+    s: &Setup,
+    ids: &[u32],
+    order: &[usize],
+    z: &[[[f64; 3]; 16]],
+    wt: &[[[f64; 16]; 3]],
+    sv: &mut [f64],
+) {
+    subtract_pairs_body(s, ids, order, z, wt, sv);
+}
+
+#[inline(always)]
+fn subtract_pairs_body(
+    s: &Setup,
+    ids: &[u32],
+    order: &[usize],
+    z: &[[[f64; 3]; 16]],
+    wt: &[[[f64; 16]; 3]],
+    sv: &mut [f64],
+) {
+    for y in 0..order.len() {
+        let bb = ids[order[y]];
+        let nb = s.blocks[bb as usize].size;
+        let col = &s.pattern.cols[bb as usize];
+        let wb = &wt[y];
+        let mut pos = 0usize;
+        for x in y..order.len() {
+            let ba = ids[order[x]];
+            while col[pos].0 < ba {
+                pos += 1;
+            }
+            debug_assert_eq!(col[pos].0, ba);
+            let off = col[pos].1;
+            let na = s.blocks[ba as usize].size;
+            let za = &z[x];
+            match (na, nb) {
+                (6, 6) => pair_kernel::<6, 6>(za, wb, &mut sv[off..off + 36]),
+                (3, 6) => pair_kernel::<3, 6>(za, wb, &mut sv[off..off + 18]),
+                (6, 3) => pair_kernel::<6, 3>(za, wb, &mut sv[off..off + 18]),
+                (3, 3) => pair_kernel::<3, 3>(za, wb, &mut sv[off..off + 9]),
+                _ => {
+                    for a in 0..na {
+                        let row = &mut sv[off + a * nb..off + (a + 1) * nb];
+                        for (b, dst) in row.iter_mut().enumerate() {
+                            *dst -= za[a][0] * wb[0][b] + za[a][1] * wb[1][b] + za[a][2] * wb[2][b];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// dst (NA × NB, row-major) −= Z Wᵀ with Z = `za` (NA × 3) and Wᵀ = `wt` (3 × NB).
+#[inline(always)]
+fn pair_kernel<const NA: usize, const NB: usize>(
+    za: &[[f64; 3]; 16],
+    wt: &[[f64; 16]; 3],
+    dst: &mut [f64],
+) {
+    let dst: &mut [f64] = &mut dst[..NA * NB];
+    for a in 0..NA {
+        let zr = za[a];
+        for b in 0..NB {
+            dst[a * NB + b] -= zr[0] * wt[0][b] + zr[1] * wt[1][b] + zr[2] * wt[2][b];
+        }
     }
 }
 

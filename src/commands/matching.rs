@@ -61,6 +61,17 @@ pub struct Args {
     /// Re-match with the epipolar constraint after verification.
     #[arg(long)]
     pub guided: bool,
+    /// How pairs within the sequential window are searched: `exhaustive` (every keypoint against
+    /// every keypoint) or `predicted` (each keypoint only around where the pair's measured motion
+    /// puts it, falling back to exhaustive when the motion cannot be measured; experimental, see
+    /// docs/BENCHMARKS.md "Predicted search"). Other pairs (retrieval, quadratic, exhaustive mode,
+    /// match lists) are always exhaustive.
+    #[arg(long, value_name = "MODE", default_value = "exhaustive")]
+    pub search: String,
+    /// Predicted search: radius around the predicted position, as a fraction of the larger
+    /// image side.
+    #[arg(long, value_name = "F", default_value_t = endosfm_matching::PredictedOptions::default().radius)]
+    pub search_radius: f32,
     /// Descriptor bytes: auto, float32 or uint8.
     #[arg(long, value_name = "FMT", default_value = "auto")]
     pub descriptor_format: String,
@@ -112,6 +123,28 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             return Err(UsageError(format!("--max-ratio {r} must be in (0, 1]")).into());
         }
     }
+    let predicted = match args.search.as_str() {
+        "predicted" => {
+            if !(args.search_radius > 0.0 && args.search_radius <= 1.0) {
+                return Err(UsageError(format!(
+                    "--search-radius {} must be in (0, 1] (a fraction of the image side)",
+                    args.search_radius
+                ))
+                .into());
+            }
+            Some(endosfm_matching::PredictedOptions {
+                radius: args.search_radius,
+                ..Default::default()
+            })
+        }
+        "exhaustive" => None,
+        other => {
+            return Err(UsageError(format!(
+                "--search {other:?}: expected predicted or exhaustive"
+            ))
+            .into())
+        }
+    };
     if matches!(mode, PairMode::Sequential | PairMode::Retrieval) && args.overlap == 0 {
         return Err(UsageError("--overlap must be at least 1".into()).into());
     }
@@ -138,6 +171,7 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
         guided: args.guided,
         seed: global.seed,
         chunk_size: 64,
+        predicted,
     })
 }
 
@@ -177,9 +211,10 @@ pub fn execute(args: &Args, opts: MatchingOptions) -> anyhow::Result<()> {
         .map(|(k, v)| format!("{k} {v}"))
         .collect();
     tracing::info!(
-        "{} images, {} pairs: {} verified ({}); {:.1} matches and {:.1} inliers per pair; {:.1} s",
+        "{} images, {} pairs ({} searched around predicted positions): {} verified ({}); {:.1} matches and {:.1} inliers per pair; {:.1} s",
         summary.num_images,
         summary.num_pairs,
+        summary.num_predicted_pairs,
         summary.num_verified_pairs,
         configs.join(", "),
         summary.num_matches as f64 / summary.num_pairs.max(1) as f64,

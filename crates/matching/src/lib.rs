@@ -6,6 +6,7 @@
 //! * [`matcher`]: MNN on L2-normalised descriptors as a blocked matrix product.
 //! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
 //! * [`guided`]: epipolar-guided re-matching.
+//! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
 //! * [`pipeline`]: the whole `endosfm match` run on a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
@@ -17,6 +18,7 @@ pub mod metrics;
 mod mnn_int8;
 pub mod pairs;
 pub mod pipeline;
+pub mod predicted;
 pub mod refine;
 pub mod verify;
 
@@ -28,5 +30,6 @@ pub use metrics::{evaluate_matches, MatchMetrics, MetricsReport};
 pub use pipeline::{
     match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
+pub use predicted::{match_predicted, PredictedOptions};
 pub use refine::{refine_keypoints, RefineOptions, RefineSummary};
 pub use verify::{verify_pair, Verification, VerifyOptions};

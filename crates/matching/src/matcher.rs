@@ -189,7 +189,14 @@ impl ColumnBest {
 
 /// `s = rows · bᵀ` for `rows` (m x d) and `b` (n x d), both row-major; `s` is m x n row-major.
 /// (The `gemm` crate's AVX-512 kernels measured no faster here than `matrixmultiply`.)
-fn similarity_block(rows: &[f32], b: &[f32], m: usize, n: usize, d: usize, s: &mut [f32]) {
+pub(crate) fn similarity_block(
+    rows: &[f32],
+    b: &[f32],
+    m: usize,
+    n: usize,
+    d: usize,
+    s: &mut [f32],
+) {
     assert!(rows.len() >= m * d && b.len() >= n * d && s.len() >= m * n);
     // SAFETY: the assert bounds every access: `rows` is m x d (row stride d), `b` read as bᵀ is
     // d x n (row stride 1, column stride d), `s` is m x n (row stride n) and only written (beta 0).

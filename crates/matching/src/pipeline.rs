@@ -17,6 +17,7 @@ use crate::matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOp
 use crate::pairs::{
     exhaustive_pairs, read_match_list, retrieval_pairs, sequential_pairs, Vocabulary,
 };
+use crate::predicted::{match_predicted, Frame, PredictedOptions};
 use crate::verify::{keypoint_ray, verify_pair, VerifyOptions};
 
 /// How pairs are chosen.
@@ -76,6 +77,11 @@ pub struct MatchingOptions {
     pub seed: u64,
     /// Pairs per write transaction.
     pub chunk_size: usize,
+    /// Pairs within the sequential window (sequential and retrieval modes) are searched around
+    /// positions predicted from their measured motion ([`crate::predicted`]); `None` matches
+    /// every pair exhaustively. Retrieval, quadratic, exhaustive and match-list pairs are always
+    /// matched exhaustively.
+    pub predicted: Option<PredictedOptions>,
 }
 
 impl Default for MatchingOptions {
@@ -88,6 +94,7 @@ impl Default for MatchingOptions {
             guided: false,
             seed: 0,
             chunk_size: 64,
+            predicted: None,
         }
     }
 }
@@ -107,6 +114,8 @@ pub struct MatchingSummary {
     pub num_inliers: usize,
     /// Pairs per configuration name.
     pub configs: std::collections::BTreeMap<String, usize>,
+    /// Pairs matched around predicted positions (the others exhaustively).
+    pub num_predicted_pairs: usize,
     /// Wall-clock seconds.
     pub seconds: f64,
 }
@@ -352,12 +361,39 @@ pub fn match_database(
                 let (da, db_) = (&images[a], &images[b]);
                 let (xa, xb) = (cache.get(a), cache.get(b));
                 let (ia, ib) = (da.image.image_id, db_.image.image_id);
-                let raw = match_descriptors(xa, xb, &options.matcher)
-                    .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?;
                 let (c1, c2) = (
                     &cameras[&da.image.camera_id],
                     &cameras[&db_.image.camera_id],
                 );
+                let within_window = matches!(
+                    options.pairs.mode,
+                    PairMode::Sequential | PairMode::Retrieval
+                ) && a.abs_diff(b) <= options.pairs.overlap;
+                let predicted = options.predicted.filter(|_| within_window).and_then(|p| {
+                    let (pa, pb): (Vec<_>, Vec<_>) = (
+                        da.keypoints.iter_xy().collect(),
+                        db_.keypoints.iter_xy().collect(),
+                    );
+                    if pa.len() != xa.len() || pb.len() != xb.len() {
+                        return None; // the exhaustive path reports the mismatch
+                    }
+                    let size = |c: &DbCamera| (c.camera.width as u32, c.camera.height as u32);
+                    let fa = Frame {
+                        xy: &pa,
+                        size: size(c1),
+                    };
+                    let fb = Frame {
+                        xy: &pb,
+                        size: size(c2),
+                    };
+                    match_predicted(xa, xb, &fa, &fb, &options.matcher, &p)
+                });
+                let was_predicted = predicted.is_some();
+                let raw = match predicted {
+                    Some(m) => m,
+                    None => match_descriptors(xa, xb, &options.matcher)
+                        .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?,
+                };
                 let seed = pair_seed(options.seed, ia, ib);
                 let mut v = verify_pair(
                     c1,
@@ -384,19 +420,20 @@ pub fn match_database(
                         }
                     }
                 }
-                Ok((ia, ib, raw, v))
+                Ok((ia, ib, raw, v, was_predicted))
             })
             .collect();
         let results: Vec<_> = results.into_iter().collect::<Result<_, _>>()?;
         db.write(|w| {
-            for (ia, ib, raw, v) in &results {
+            for (ia, ib, raw, v, _) in &results {
                 w.write_matches(*ia, *ib, raw)?;
                 w.write_two_view_geometry(*ia, *ib, &v.geometry)?;
             }
             Ok(())
         })?;
-        for (_, _, raw, v) in &results {
+        for (_, _, raw, v, was_predicted) in &results {
             summary.num_matches += raw.len();
+            summary.num_predicted_pairs += *was_predicted as usize;
             let c = v.geometry.config;
             *summary.configs.entry(c.name()).or_default() += 1;
             if !matches!(

@@ -370,6 +370,24 @@ fn stage_record(
     })
 }
 
+/// The source's fingerprint and every stage's record, in stage order, each chained to the one
+/// before it.
+fn stage_records(
+    input: &Path,
+    flags: &BTreeMap<&'static str, StageFlags>,
+    seed: u64,
+) -> anyhow::Result<(SourceFingerprint, Vec<StageRecord>)> {
+    let source = fingerprint(input)?;
+    let mut records: Vec<StageRecord> = Vec::with_capacity(STAGES.len());
+    let mut upstream = serde_json::to_string(&source)?;
+    for stage in STAGES {
+        let r = stage_record(stage, &flags[stage], &upstream, seed)?;
+        upstream = r.fingerprint.clone();
+        records.push(r);
+    }
+    Ok((source, records))
+}
+
 /// Why a recorded stage differs from the one about to run, in a few words.
 fn what_changed(old: &StageRecord, new: &StageRecord, upstream_name: &str) -> String {
     if old.upstream != new.upstream {
@@ -492,14 +510,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let _out_lock = Lock::folder(&args.out)?;
     let _db_lock = Lock::database(&database, Access::Exclusive)?;
 
-    let source = fingerprint(&args.input)?;
-    let mut records: Vec<StageRecord> = Vec::with_capacity(STAGES.len());
-    let mut upstream = serde_json::to_string(&source)?;
-    for stage in STAGES {
-        let r = stage_record(stage, &flags[stage], &upstream, global.seed)?;
-        upstream = r.fingerprint.clone();
-        records.push(r);
-    }
+    let (source, records) = stage_records(&args.input, &flags, global.seed)?;
 
     let log_path = args.out.join("stages.json");
     let db_exists = database.is_file();
@@ -672,11 +683,15 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         add_stage_times(&summary_path, &times)?;
     }
     mapped?;
+    let page = crate::commands::view::write_page(&args.out, &args.out.join("report.html"))
+        .context("writing the run's page")?;
     tracing::info!(
-        "done: {} (COLMAP database), {} (models)",
+        "done: {} (COLMAP database), {} (models), {} (the run's page: open it in a browser)",
         database.display(),
-        args.out.join("sparse").display()
+        args.out.join("sparse").display(),
+        page.display()
     );
+    println!("report: {}", page.display());
     Ok(())
 }
 
@@ -732,18 +747,14 @@ pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
     let Loaded::Log(log) = load_log(&args.out.join("stages.json")) else {
         return Ok(false);
     };
-    let flags = stage_flags(args)?;
-    let source = fingerprint(&args.input)?;
-    let mut upstream = serde_json::to_string(&source)?;
-    for stage in STAGES {
-        let new = stage_record(stage, &flags[stage], &upstream, global.seed)?;
-        let Some(old) = log.stages.get(stage) else {
+    let (_, records) = stage_records(&args.input, &stage_flags(args)?, global.seed)?;
+    for (stage, new) in STAGES.iter().zip(&records) {
+        let Some(old) = log.stages.get(*stage) else {
             return Ok(false);
         };
         if old.state != "finished" || old.fingerprint != new.fingerprint {
             return Ok(false);
         }
-        upstream = new.fingerprint;
     }
     let database = args.out.join("database.db");
     let left = STAGES

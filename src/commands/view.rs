@@ -60,7 +60,6 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
 
 /// Writes the page of the run folder `run` to `out` with the default options and returns its
 /// path (for `endosfm reconstruct` to print at the end).
-#[allow(dead_code)] // until `reconstruct` calls it
 pub fn write_page(run: &Path, out: &Path) -> anyhow::Result<PathBuf> {
     write_page_with(run, out, &PageOptions::default())?;
     Ok(out.to_path_buf())

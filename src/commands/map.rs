@@ -188,13 +188,14 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
         .map_or(0, Vec::len);
     let mut output =
         if input.images.len() >= 2 && input.num_pairs() > 0 && largest < options.min_model_size {
-            let mut output = MapperOutput::default();
-            output.empty_reason = Some(EmptyReason::TooFewConnected {
-                largest,
-                images: input.images.len(),
-                min_model_size: options.min_model_size,
-            });
-            output
+            MapperOutput {
+                empty_reason: Some(EmptyReason::TooFewConnected {
+                    largest,
+                    images: input.images.len(),
+                    min_model_size: options.min_model_size,
+                }),
+                ..Default::default()
+            }
         } else {
             let bar = Bar(crate::progress::bar(input.images.len() as u64, "map"));
             let output = IncrementalMapper::new(options.clone()).run(&input, &bar);

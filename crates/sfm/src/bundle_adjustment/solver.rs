@@ -108,6 +108,11 @@ struct Setup {
     pt_ptr: Vec<usize>,
     /// Variable-slot of each participating point, NONE when constant.
     pt_var: Vec<u32>,
+    /// Order in which the Schur elimination visits the points of each reduction chunk: chunk
+    /// `ci` is `elim_order[ci·cl..]` (indices within the chunk), sorted by the point's first
+    /// image so that consecutive points update overlapping parts of the reduced system while
+    /// they are in cache (long tracks touch O(L²) blocks each).
+    elim_order: Vec<u32>,
     n_var_pts: usize,
     blocks: Vec<Block>,
     nc: usize,
@@ -509,12 +514,13 @@ impl Setup {
             }
         }
 
-        Ok(Self {
+        let mut setup = Self {
             order,
             image_camera,
             pts,
             pt_ptr,
             pt_var,
+            elim_order: Vec::new(),
             n_var_pts,
             blocks,
             nc,
@@ -529,7 +535,19 @@ impl Setup {
             dropped,
             underconstrained,
             linear_solver,
-        })
+        };
+        let cl = setup.chunk_len();
+        let first_image =
+            |j: usize| problem.observations[setup.order[setup.pt_ptr[j]] as usize].image;
+        let mut elim_order = Vec::with_capacity(setup.pts.len());
+        for lo in (0..setup.pts.len()).step_by(cl) {
+            let hi = (lo + cl).min(setup.pts.len());
+            let mut local: Vec<u32> = (0..(hi - lo) as u32).collect();
+            local.sort_by_key(|&x| (first_image(lo + x as usize), x));
+            elim_order.extend_from_slice(&local);
+        }
+        setup.elim_order = elim_order;
+        Ok(setup)
     }
 
     fn num_params(&self) -> usize {
@@ -986,7 +1004,9 @@ impl<'a> Solver<'a> {
                 let mut wt: Vec<[[f64; 16]; 3]> = Vec::with_capacity(32);
                 // Slot of each camera-side block in wb_ids for the current point (NONE if absent).
                 let mut slot: Vec<u32> = vec![NONE; s.blocks.len()];
-                for (jj, p) in pd.iter_mut().enumerate() {
+                for &jj in &s.elim_order[ci * cl..ci * cl + pd.len()] {
+                    let jj = jj as usize;
+                    let p = &mut pd[jj];
                     let j = ci * cl + jj;
                     let var = s.pt_var[j] != NONE;
                     for &b in &wb_ids {

@@ -54,6 +54,16 @@ impl Clip {
     }
 }
 
+/// A temporary folder holding clip "a" (scene seed 1); `None` when the tools are missing.
+fn rendered_clip() -> Option<(tempfile::TempDir, Clip)> {
+    if !tools_available() {
+        return None;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let clip = Clip::render(&tmp.path().join("a"), 1);
+    Some((tmp, clip))
+}
+
 /// `endosfm --seed 3 reconstruct INPUT --out OUT CAMERA --overlap 4 --step 2 EXTRA...`.
 fn reconstruct_command(clip: &Clip, input: &Path, out: &Path, extra: &[&str]) -> Command {
     let mut cmd = endosfm();
@@ -178,11 +188,9 @@ fn a_different_video_into_an_existing_out_gives_that_videos_model() {
 
 #[test]
 fn reruns_refine_from_the_detections_and_honour_changed_extract_options() {
-    if !tools_available() {
+    let Some((tmp, clip)) = rendered_clip() else {
         return;
-    }
-    let tmp = tempfile::tempdir().unwrap();
-    let clip = Clip::render(&tmp.path().join("a"), 1);
+    };
     let out = tmp.path().join("run");
     reconstruct_ok(&clip, &clip.video(), &out, &[]);
     let first = model(&out.join("sparse/0"));
@@ -260,11 +268,9 @@ fn reruns_refine_from_the_detections_and_honour_changed_extract_options() {
 
 #[test]
 fn models_are_replaced_whole_and_outputs_are_locked() {
-    if !tools_available() {
+    let Some((tmp, clip)) = rendered_clip() else {
         return;
-    }
-    let tmp = tempfile::tempdir().unwrap();
-    let clip = Clip::render(&tmp.path().join("a"), 1);
+    };
     let out = tmp.path().join("run");
     reconstruct_ok(&clip, &clip.video(), &out, &[]);
     let db = out.join("database.db");
@@ -378,11 +384,9 @@ fn more_threads_than_sane_are_capped_with_a_warning() {
 
 #[test]
 fn non_utf8_paths_are_kept_byte_for_byte() {
-    if !tools_available() {
+    let Some((tmp, clip)) = rendered_clip() else {
         return;
-    }
-    let tmp = tempfile::tempdir().unwrap();
-    let clip = Clip::render(&tmp.path().join("a"), 1);
+    };
     let odd = |prefix: &str| {
         let mut name = prefix.as_bytes().to_vec();
         name.push(0xff);
@@ -452,11 +456,9 @@ fn bad_options_fail_before_any_work() {
 
 #[test]
 fn refine_names_frames_it_cannot_find_and_map_stops_early_below_the_minimum_size() {
-    if !tools_available() {
+    let Some((tmp, clip)) = rendered_clip() else {
         return;
-    }
-    let tmp = tempfile::tempdir().unwrap();
-    let clip = Clip::render(&tmp.path().join("a"), 1);
+    };
     let out = tmp.path().join("run");
     reconstruct_ok(&clip, &clip.frames(), &out, &[]);
     let db = out.join("database.db");
@@ -509,11 +511,9 @@ fn refine_names_frames_it_cannot_find_and_map_stops_early_below_the_minimum_size
 
 #[test]
 fn a_run_killed_in_any_stage_resumes_to_the_model_of_an_uninterrupted_run() {
-    if !tools_available() {
+    let Some((tmp, clip)) = rendered_clip() else {
         return;
-    }
-    let tmp = tempfile::tempdir().unwrap();
-    let clip = Clip::render(&tmp.path().join("a"), 1);
+    };
     let fresh = tmp.path().join("fresh");
     reconstruct_ok(&clip, &clip.video(), &fresh, &[]);
     let truth = model(&fresh.join("sparse/0"));

@@ -18,11 +18,6 @@ pub mod view;
 
 use crate::{Command, GlobalArgs};
 
-/// A subcommand whose issue has not landed yet. Exits with code 2 (usage), not 1 (bad input).
-#[derive(Debug, thiserror::Error)]
-#[error("'endosfm {0}' is not yet implemented")]
-pub struct NotImplemented(pub &'static str);
-
 /// A usage error found after parsing (e.g. two options that contradict each other). Exit code 2.
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -58,13 +53,10 @@ pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }
 
-/// 2 for usage errors and unimplemented subcommands, 1 for everything else (bad input, I/O).
+/// 2 for usage errors, 1 for everything else (bad input, I/O).
 pub fn exit_code(error: &anyhow::Error) -> u8 {
     // Anywhere in the chain: a stage of `reconstruct` wraps its usage errors in context.
-    if error
-        .chain()
-        .any(|e| e.is::<NotImplemented>() || e.is::<UsageError>())
-    {
+    if error.chain().any(|e| e.is::<UsageError>()) {
         2
     } else {
         1

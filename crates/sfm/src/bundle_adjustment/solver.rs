@@ -15,8 +15,9 @@
 use std::time::Instant;
 
 use endosfm_geometry::{Camera, Rigid3};
+use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, SymbolicCholesky};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::{Mat, MatMut, Side};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -93,7 +94,7 @@ enum Factor {
     Sparse {
         pattern: SymbolicSparseColMat<usize>,
         src: Vec<usize>,
-        symbolic: SymbolicLlt<usize>,
+        symbolic: SymbolicCholesky<usize>,
     },
 }
 
@@ -589,8 +590,14 @@ fn build_sparse(blocks: &[Block], pattern: &BlockPattern, nc: usize) -> Result<F
         }
     }
     let pattern = SymbolicSparseColMat::new_checked(nc, nc, col_ptr, None, row_idx);
-    let symbolic = SymbolicLlt::try_new(pattern.as_ref(), Side::Lower)
-        .map_err(|e| BaError::Symbolic(format!("{e:?}")))?;
+    // faer's defaults (AMD ordering), as `SymbolicLlt::try_new` uses.
+    let symbolic = factorize_symbolic_cholesky(
+        pattern.as_ref(),
+        Side::Lower,
+        Default::default(),
+        Default::default(),
+    )
+    .map_err(|e| BaError::Symbolic(format!("{e:?}")))?;
     Ok(Factor::Sparse {
         pattern,
         src,
@@ -1217,9 +1224,33 @@ impl<'a> Solver<'a> {
                 } => {
                     let vals: Vec<f64> = src.par_iter().map(|&i| sv[i]).collect();
                     let a = SparseColMatRef::new(pattern.as_ref(), &vals);
-                    let llt =
-                        SparseLlt::try_new_with_symbolic(symbolic.clone(), a, Side::Lower).ok()?;
-                    llt.solve_in_place(MatMut::from_column_major_slice_mut(&mut dc, nc, 1));
+                    // The numeric factorisation and the solve run sequentially: faer's
+                    // parallel supernodal kernels split the work by the pool's thread count,
+                    // which changed the result's bits between 1 and 2 threads.
+                    let par = faer::Par::Seq;
+                    let req = symbolic
+                        .factorize_numeric_llt_scratch::<f64>(par, Default::default())
+                        .or(symbolic.solve_in_place_scratch::<f64>(1, par));
+                    let mut mem = MemBuffer::try_new(req).ok()?;
+                    let stack = MemStack::new(&mut mem);
+                    let mut lvals = vec![0.0f64; symbolic.len_val()];
+                    let llt = symbolic
+                        .factorize_numeric_llt::<f64>(
+                            &mut lvals,
+                            a,
+                            Side::Lower,
+                            Default::default(),
+                            par,
+                            stack,
+                            Default::default(),
+                        )
+                        .ok()?;
+                    llt.solve_in_place_with_conj(
+                        faer::Conj::No,
+                        MatMut::from_column_major_slice_mut(&mut dc, nc, 1),
+                        par,
+                        stack,
+                    );
                 }
             }
             if !dc.iter().all(|x| x.is_finite()) {

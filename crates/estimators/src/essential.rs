@@ -368,15 +368,118 @@ pub fn project_to_essential_matrix(e: &Matrix3<f64>) -> Option<Matrix3<f64>> {
 /// angles between each ray and its epipolar plane. Multiply the square root by a focal length to
 /// get an error comparable to pixels at the image centre.
 pub fn angular_epipolar_error_sq(e: &Matrix3<f64>, x1: &Vector3<f64>, x2: &Vector3<f64>) -> f64 {
-    let ex1 = e * x1;
-    let etx2 = e.tr_mul(x2);
-    let c = x2.dot(&ex1);
-    let n2 = ex1.norm_squared();
-    let n1 = etx2.norm_squared();
-    if n1 == 0.0 || n2 == 0.0 {
-        return f64::INFINITY;
+    // Written out, in the order nalgebra evaluates `e * x1`, `eᵀ x2` and the dot products, so that
+    // the batched residuals (`EpipolarRows`) give exactly the same values.
+    let m = EpipolarRows::new(e);
+    m.error_sq([x1[0], x1[1], x1[2]], [x2[0], x2[1], x2[2]])
+}
+
+/// An essential or fundamental matrix's entries, for evaluating the angular epipolar error of
+/// many ray pairs.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct EpipolarRows {
+    e: [[f64; 3]; 3],
+}
+
+impl EpipolarRows {
+    pub(crate) fn new(e: &Matrix3<f64>) -> Self {
+        Self {
+            e: std::array::from_fn(|r| std::array::from_fn(|c| e[(r, c)])),
+        }
     }
-    0.5 * c * c * (1.0 / n1 + 1.0 / n2)
+
+    #[inline(always)]
+    pub(crate) fn error_sq(&self, x1: [f64; 3], x2: [f64; 3]) -> f64 {
+        let e = &self.e;
+        let ex1: [f64; 3] =
+            std::array::from_fn(|r| e[r][0] * x1[0] + e[r][1] * x1[1] + e[r][2] * x1[2]);
+        let etx2: [f64; 3] =
+            std::array::from_fn(|c| e[0][c] * x2[0] + e[1][c] * x2[1] + e[2][c] * x2[2]);
+        let c = x2[0] * ex1[0] + x2[1] * ex1[1] + x2[2] * ex1[2];
+        let n2 = ex1[0] * ex1[0] + ex1[1] * ex1[1] + ex1[2] * ex1[2];
+        let n1 = etx2[0] * etx2[0] + etx2[1] * etx2[1] + etx2[2] * etx2[2];
+        if n1 == 0.0 || n2 == 0.0 {
+            return f64::INFINITY;
+        }
+        0.5 * c * c * (1.0 / n1 + 1.0 / n2)
+    }
+
+    /// [`Self::error_sq`] of every pair in `data` into `out` (equal lengths): four pairs at a
+    /// time in AVX2 where the CPU has it, with the same operations per lane (separate multiplies
+    /// and adds, no fused multiply-add), so the values are bit-identical to the scalar ones.
+    pub(crate) fn errors_sq(&self, data: &[BearingPair], out: &mut [f64]) {
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked just above).
+            done = unsafe { self.errors_sq_avx2(data, out) };
+        }
+        for (o, d) in out[done..].iter_mut().zip(&data[done..]) {
+            *o = self.error_sq([d.x1[0], d.x1[1], d.x1[2]], [d.x2[0], d.x2[1], d.x2[2]]);
+        }
+    }
+
+    /// The whole groups of four of [`Self::errors_sq`]; returns how many pairs it wrote.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn errors_sq_avx2(&self, data: &[BearingPair], out: &mut [f64]) -> usize {
+        use std::arch::x86_64::*;
+        let n = data.len().min(out.len()) / 4 * 4;
+        let e: [[__m256d; 3]; 3] =
+            std::array::from_fn(|r| std::array::from_fn(|c| _mm256_set1_pd(self.e[r][c])));
+        let (zero, inf, half, one) = (
+            _mm256_setzero_pd(),
+            _mm256_set1_pd(f64::INFINITY),
+            _mm256_set1_pd(0.5),
+            _mm256_set1_pd(1.0),
+        );
+        for k in (0..n).step_by(4) {
+            let d = &data[k..k + 4];
+            let lane = |f: &dyn Fn(&BearingPair) -> f64| {
+                _mm256_setr_pd(f(&d[0]), f(&d[1]), f(&d[2]), f(&d[3]))
+            };
+            let x1 = [lane(&|p| p.x1[0]), lane(&|p| p.x1[1]), lane(&|p| p.x1[2])];
+            let x2 = [lane(&|p| p.x2[0]), lane(&|p| p.x2[1]), lane(&|p| p.x2[2])];
+            let (mul, add) = (|a, b| _mm256_mul_pd(a, b), |a, b| _mm256_add_pd(a, b));
+            let ex1: [__m256d; 3] = std::array::from_fn(|r| {
+                add(
+                    add(mul(e[r][0], x1[0]), mul(e[r][1], x1[1])),
+                    mul(e[r][2], x1[2]),
+                )
+            });
+            let etx2: [__m256d; 3] = std::array::from_fn(|c| {
+                add(
+                    add(mul(e[0][c], x2[0]), mul(e[1][c], x2[1])),
+                    mul(e[2][c], x2[2]),
+                )
+            });
+            let c = add(
+                add(mul(x2[0], ex1[0]), mul(x2[1], ex1[1])),
+                mul(x2[2], ex1[2]),
+            );
+            let n2 = add(
+                add(mul(ex1[0], ex1[0]), mul(ex1[1], ex1[1])),
+                mul(ex1[2], ex1[2]),
+            );
+            let n1 = add(
+                add(mul(etx2[0], etx2[0]), mul(etx2[1], etx2[1])),
+                mul(etx2[2], etx2[2]),
+            );
+            let r = mul(
+                mul(mul(half, c), c),
+                add(_mm256_div_pd(one, n1), _mm256_div_pd(one, n2)),
+            );
+            let degenerate = _mm256_or_pd(
+                _mm256_cmp_pd::<_CMP_EQ_OQ>(n1, zero),
+                _mm256_cmp_pd::<_CMP_EQ_OQ>(n2, zero),
+            );
+            _mm256_storeu_pd(
+                out[k..k + 4].as_mut_ptr(),
+                _mm256_blendv_pd(r, inf, degenerate),
+            );
+        }
+        n
+    }
 }
 
 /// [`Estimator`] for essential matrices on [`BearingPair`]s; residuals are
@@ -412,8 +515,39 @@ impl Estimator for EssentialEstimator {
         angular_epipolar_error_sq(model, &datum.x1, &datum.x2)
     }
 
+    fn residuals(&self, model: &Matrix3<f64>, data: &[BearingPair], out: &mut [f64]) {
+        EpipolarRows::new(model).errors_sq(data, out);
+    }
+
     fn is_valid(&self, d: &BearingPair) -> bool {
         d.is_finite()
+    }
+}
+
+#[cfg(test)]
+mod batch_tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn batched_epipolar_errors_equal_the_scalar_ones_bit_for_bit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let e = Matrix3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+        let mut data: Vec<BearingPair> = (0..103)
+            .map(|_| BearingPair {
+                x1: Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize(),
+                x2: Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize(),
+            })
+            .collect();
+        // A zero ray: the infinite-error branch in a batched lane.
+        data[6].x1 = Vector3::zeros();
+        let mut out = vec![0.0; data.len()];
+        EpipolarRows::new(&e).errors_sq(&data, &mut out);
+        for (d, &o) in data.iter().zip(&out) {
+            let want = angular_epipolar_error_sq(&e, &d.x1, &d.x2);
+            assert_eq!(o.to_bits(), want.to_bits(), "{o} vs {want}");
+        }
+        assert!(out[6].is_infinite());
     }
 }
 

@@ -155,6 +155,10 @@ impl Estimator for FundamentalEstimator {
         angular_epipolar_error_sq(model, &d.x1, &d.x2)
     }
 
+    fn residuals(&self, model: &Matrix3<f64>, data: &[BearingPair], out: &mut [f64]) {
+        crate::essential::EpipolarRows::new(model).errors_sq(data, out);
+    }
+
     fn is_valid(&self, d: &BearingPair) -> bool {
         d.is_finite()
     }

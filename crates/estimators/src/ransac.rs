@@ -15,6 +15,11 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// Residuals computed per batch in full scores (the model's entries loaded once per batch).
+const BLOCK: usize = 64;
+/// Batch of the SPRT: a bad model is rejected after a few residuals, so a smaller one wastes less.
+const SPRT_BLOCK: usize = 16;
+
 /// A model family that RANSAC can fit: a minimal solver, a non-minimal solver and a residual.
 pub trait Estimator {
     /// One observation (e.g. a correspondence).
@@ -31,6 +36,15 @@ pub trait Estimator {
 
     /// Squared residual of one datum (same unit as [`RansacOptions::max_error`] squared).
     fn residual(&self, model: &Self::Model, datum: &Self::Datum) -> f64;
+
+    /// [`Self::residual`] of each datum of `data` into `out` (of the same length), exactly equal
+    /// to one call per datum; estimators override it where a batch is cheaper (the model's
+    /// entries loaded once, independent data in flight together).
+    fn residuals(&self, model: &Self::Model, data: &[Self::Datum], out: &mut [f64]) {
+        for (o, d) in out.iter_mut().zip(data) {
+            *o = self.residual(model, d);
+        }
+    }
 
     /// Whether a datum can be used at all (finite coordinates); invalid data are an error.
     fn is_valid(&self, _datum: &Self::Datum) -> bool {
@@ -186,14 +200,13 @@ impl Sprt {
 }
 
 impl<E: Estimator> LoRansac<E> {
-    /// SPRT-evaluated MSAC score: `None` when the test rejects the model early.
-    /// `order` is a random permutation of the data: the test assumes that inliers and outliers
-    /// arrive in random order, which the input order (e.g. sorted matches) need not satisfy.
+    /// SPRT-evaluated MSAC score: `None` when the test rejects the model early. `shuffled` is
+    /// the data in a random order: the test assumes that inliers and outliers arrive in random
+    /// order, which the input order (e.g. sorted matches) need not satisfy.
     fn score_sprt(
         &self,
         model: &E::Model,
-        data: &[E::Datum],
-        order: &[u32],
+        shuffled: &[E::Datum],
         t2: f64,
         sprt: &Sprt,
     ) -> Option<f64> {
@@ -201,16 +214,21 @@ impl<E: Estimator> LoRansac<E> {
         let down = (1.0 - sprt.delta) / (1.0 - sprt.epsilon);
         let mut lambda = 1.0;
         let mut s = 0.0;
-        for &i in order {
-            let r = self.estimator.residual(model, &data[i as usize]);
-            if r < t2 {
-                s += r;
-                lambda *= up;
-            } else {
-                s += t2;
-                lambda *= down;
-                if lambda > sprt.threshold {
-                    return None;
+        // Small blocks: a bad model is usually rejected after a few residuals.
+        let mut buf = [0f64; SPRT_BLOCK];
+        for chunk in shuffled.chunks(SPRT_BLOCK) {
+            let rs = &mut buf[..chunk.len()];
+            self.estimator.residuals(model, chunk, rs);
+            for &r in rs.iter() {
+                if r < t2 {
+                    s += r;
+                    lambda *= up;
+                } else {
+                    s += t2;
+                    lambda *= down;
+                    if lambda > sprt.threshold {
+                        return None;
+                    }
                 }
             }
         }
@@ -225,21 +243,41 @@ impl<E: Estimator> LoRansac<E> {
     /// MSAC score of `model`, stopping early once it exceeds `bound`.
     fn score(&self, model: &E::Model, data: &[E::Datum], t2: f64, bound: f64) -> f64 {
         let mut s = 0.0;
-        for d in data {
-            let r = self.estimator.residual(model, d);
-            s += if r < t2 { r } else { t2 };
-            if s > bound {
-                return f64::INFINITY;
+        let mut buf = [0f64; BLOCK];
+        for chunk in data.chunks(BLOCK) {
+            let rs = &mut buf[..chunk.len()];
+            self.estimator.residuals(model, chunk, rs);
+            for &r in rs.iter() {
+                s += if r < t2 { r } else { t2 };
+                if s > bound {
+                    return f64::INFINITY;
+                }
             }
         }
         s
     }
 
+    /// Calls `keep(i, inlier)` for every datum, in order.
+    fn for_each_inlier(
+        &self,
+        model: &E::Model,
+        data: &[E::Datum],
+        t2: f64,
+        mut keep: impl FnMut(usize, bool),
+    ) {
+        let mut buf = [0f64; BLOCK];
+        for (c, chunk) in data.chunks(BLOCK).enumerate() {
+            let rs = &mut buf[..chunk.len()];
+            self.estimator.residuals(model, chunk, rs);
+            for (k, &r) in rs.iter().enumerate() {
+                keep(c * BLOCK + k, r <= t2);
+            }
+        }
+    }
+
     fn inliers(&self, model: &E::Model, data: &[E::Datum], t2: f64) -> (Vec<bool>, usize) {
-        let mask: Vec<bool> = data
-            .iter()
-            .map(|d| self.estimator.residual(model, d) <= t2)
-            .collect();
+        let mut mask = Vec::with_capacity(data.len());
+        self.for_each_inlier(model, data, t2, |_, inlier| mask.push(inlier));
         let n = mask.iter().filter(|&&b| b).count();
         (mask, n)
     }
@@ -255,11 +293,11 @@ impl<E: Estimator> LoRansac<E> {
     ) -> (E::Model, f64) {
         for _ in 0..self.options.local_iterations {
             buffer.clear();
-            buffer.extend(
-                data.iter()
-                    .filter(|d| self.estimator.residual(&model, d) <= t2)
-                    .cloned(),
-            );
+            self.for_each_inlier(&model, data, t2, |i, inlier| {
+                if inlier {
+                    buffer.push(data[i].clone());
+                }
+            });
             if buffer.len() < self.estimator.min_nonminimal_samples().max(1)
                 || buffer.len() <= self.estimator.min_samples()
             {
@@ -317,10 +355,12 @@ impl<E: Estimator> LoRansac<E> {
         let mut iterations = 0;
         // SPRT starts pessimistic (10% inliers) and learns the inlier ratio from the best model.
         let mut sprt = Sprt::new(0.1, 0.05, 1.0);
-        let order: Vec<u32> = if o.sprt {
+        // The data in the random order the test assumes, copied once so that it reads them in
+        // sequence.
+        let shuffled: Vec<E::Datum> = if o.sprt {
             let mut v: Vec<u32> = (0..n as u32).collect();
             rand::seq::SliceRandom::shuffle(v.as_mut_slice(), &mut rng);
-            v
+            v.iter().map(|&i| data[i as usize].clone()).collect()
         } else {
             Vec::new()
         };
@@ -339,7 +379,7 @@ impl<E: Estimator> LoRansac<E> {
                 // The first model is scored in full so that a best model (and an iteration
                 // bound) exists even when no model would pass the test.
                 let s = if o.sprt && best.is_some() {
-                    match self.score_sprt(&model, data, &order, t2, &sprt) {
+                    match self.score_sprt(&model, &shuffled, t2, &sprt) {
                         Some(s) => s,
                         None => {
                             sprt.rejections += 1;
@@ -473,6 +513,9 @@ impl<E: Estimator> Estimator for &E {
     }
     fn residual(&self, model: &Self::Model, datum: &Self::Datum) -> f64 {
         (**self).residual(model, datum)
+    }
+    fn residuals(&self, model: &Self::Model, data: &[Self::Datum], out: &mut [f64]) {
+        (**self).residuals(model, data, out)
     }
     fn is_valid(&self, datum: &Self::Datum) -> bool {
         (**self).is_valid(datum)

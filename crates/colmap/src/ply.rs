@@ -299,8 +299,8 @@ fn tokens_with_columns(line: &str) -> Vec<(usize, &str)> {
 }
 
 const SCALAR_NAMES: [&str; 16] = [
-    "char", "int8", "uchar", "uint8", "short", "int16", "ushort", "uint16", "int", "int32",
-    "uint", "uint32", "float", "float32", "double", "float64",
+    "char", "int8", "uchar", "uint8", "short", "int16", "ushort", "uint16", "int", "int32", "uint",
+    "uint32", "float", "float32", "double", "float64",
 ];
 
 fn is_ident(s: &str) -> bool {
@@ -321,7 +321,12 @@ fn check_header(path: &Path, header: &[u8]) -> Result<()> {
         Err(e) => {
             let at = e.valid_up_to();
             let line = 1 + header[..at].iter().filter(|&&b| b == b'\n').count();
-            let col = at - header[..at].iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1) + 1;
+            let col = at
+                - header[..at]
+                    .iter()
+                    .rposition(|&b| b == b'\n')
+                    .map_or(0, |p| p + 1)
+                + 1;
             return Err(Error::corrupt(
                 path,
                 format!("header line {line}, column {col}"),
@@ -386,9 +391,11 @@ fn check_header(path: &Path, header: &[u8]) -> Result<()> {
         match keyword {
             "comment" | "obj_info" => {}
             "format" => {
-                want(1, "ascii, binary_little_endian or binary_big_endian", &|t| {
-                    matches!(t, "ascii" | "binary_little_endian" | "binary_big_endian")
-                })?;
+                want(
+                    1,
+                    "ascii, binary_little_endian or binary_big_endian",
+                    &|t| matches!(t, "ascii" | "binary_little_endian" | "binary_big_endian"),
+                )?;
                 want(2, "a version such as 1.0", &|t| {
                     t.split_once('.').is_some_and(|(a, b)| {
                         is_uint(a)
@@ -524,7 +531,12 @@ fn check_ascii_element(line: &str, def: &ElementDef) -> std::result::Result<(), 
         match &p.data_type {
             PropertyType::Scalar(s) => {
                 take(
-                    format!("{} for property '{}' ({})", expected_scalar(s), p.name, scalar_name(s)),
+                    format!(
+                        "{} for property '{}' ({})",
+                        expected_scalar(s),
+                        p.name,
+                        scalar_name(s)
+                    ),
                     &|t| fits_scalar(t, s),
                 )?;
             }
@@ -569,7 +581,12 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
     let header: Header = parser
         .read_header(&mut Reader::new(&data[..header_len]))
         .map_err(|e| {
-            Error::corrupt(path, "header", 0, format!("bad PLY header: {}", parser_message(&e)))
+            Error::corrupt(
+                path,
+                "header",
+                0,
+                format!("bad PLY header: {}", parser_message(&e)),
+            )
         })?;
     let encoding = match header.encoding {
         Encoding::Ascii => PlyEncoding::Ascii,
@@ -654,11 +671,14 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
             // Lines with their byte offsets and 1-based line numbers in the file; blank lines
             // carry no element.
             let header_lines = data[..header_len].iter().filter(|&&b| b == b'\n').count();
-            let mut lines = text.split('\n').enumerate().scan(header_len, |off, (n, l)| {
-                let start = *off;
-                *off += l.len() + 1;
-                Some((start, header_lines + n + 1, l.trim()))
-            });
+            let mut lines = text
+                .split('\n')
+                .enumerate()
+                .scan(header_len, |off, (n, l)| {
+                    let start = *off;
+                    *off += l.len() + 1;
+                    Some((start, header_lines + n + 1, l.trim()))
+                });
             for def in header.elements.values() {
                 for i in 0..def.count {
                     let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty())

@@ -731,7 +731,11 @@ impl Camera {
                     return Err(CameraError::NonPositiveFocalLength { name, value });
                 }
                 "cx" | "cy" => {
-                    let limit = if name == "cx" { self.width } else { self.height };
+                    let limit = if name == "cx" {
+                        self.width
+                    } else {
+                        self.height
+                    };
                     if !(value >= 0.0 && value <= limit as f64) {
                         return Err(CameraError::PrincipalPointOutside { name, value, limit });
                     }

@@ -453,24 +453,49 @@ fn parameter_strings_parse_and_fail_clearly() {
 #[test]
 fn validate_range_checks_size_focal_lengths_and_principal_point() {
     assert_eq!(endomapper().validate(), Ok(()));
-    for m in [CameraModelId::SimpleRadial, CameraModelId::OpenCvFisheye, CameraModelId::Fov] {
+    for m in [
+        CameraModelId::SimpleRadial,
+        CameraModelId::OpenCvFisheye,
+        CameraModelId::Fov,
+    ] {
         assert_eq!(Camera::default_guess(m, 640, 480).validate(), Ok(()));
     }
     let pinhole = |p: [f64; 4]| Camera::new(CameraModelId::Pinhole, 640, 480, p.to_vec()).unwrap();
     // The principal point may lie on the image border.
     assert_eq!(pinhole([240.0, 240.0, 0.0, 480.0]).validate(), Ok(()));
-    let err = pinhole([-240.0, 240.0, 240.0, 240.0]).validate().unwrap_err();
+    let err = pinhole([-240.0, 240.0, 240.0, 240.0])
+        .validate()
+        .unwrap_err();
     assert_eq!(err.to_string(), "focal length fx = -240 must be positive");
     let err = pinhole([240.0, 0.0, 240.0, 240.0]).validate().unwrap_err();
     assert_eq!(err.to_string(), "focal length fy = 0 must be positive");
-    let err = pinhole([240.0, 240.0, -5000.0, 240.0]).validate().unwrap_err();
+    let err = pinhole([240.0, 240.0, -5000.0, 240.0])
+        .validate()
+        .unwrap_err();
     assert_eq!(
         err.to_string(),
         "principal point cx = -5000 is outside the image (0..640)"
     );
-    let err = pinhole([240.0, 240.0, 320.0, 480.5]).validate().unwrap_err();
-    assert!(matches!(err, CameraError::PrincipalPointOutside { name: "cy", limit: 480, .. }), "{err}");
-    let simple = Camera::new(CameraModelId::SimpleRadial, 640, 480, vec![0.0, 320.0, 240.0, 0.1]);
+    let err = pinhole([240.0, 240.0, 320.0, 480.5])
+        .validate()
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            CameraError::PrincipalPointOutside {
+                name: "cy",
+                limit: 480,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let simple = Camera::new(
+        CameraModelId::SimpleRadial,
+        640,
+        480,
+        vec![0.0, 320.0, 240.0, 0.1],
+    );
     assert!(matches!(
         simple.unwrap().validate(),
         Err(CameraError::NonPositiveFocalLength { name: "f", .. })
@@ -483,9 +508,15 @@ fn validate_range_checks_size_focal_lengths_and_principal_point() {
     // Fields set directly (not through `Camera::new`) are checked too.
     let mut nan = pinhole([240.0, 240.0, 320.0, 240.0]);
     nan.params[3] = f64::NAN;
-    assert!(matches!(nan.validate(), Err(CameraError::NonFiniteParam { index: 3, .. })));
+    assert!(matches!(
+        nan.validate(),
+        Err(CameraError::NonFiniteParam { index: 3, .. })
+    ));
     nan.params.pop();
-    assert!(matches!(nan.validate(), Err(CameraError::WrongParamCount { got: 3, .. })));
+    assert!(matches!(
+        nan.validate(),
+        Err(CameraError::WrongParamCount { got: 3, .. })
+    ));
 }
 
 #[test]

@@ -367,10 +367,19 @@ mod tests {
         ));
         // Parameters out of range, at the source resolution (1350x1080).
         for (params, what) in [
-            ("-240,240,240,240", "focal length fx = -240 must be positive"),
+            (
+                "-240,240,240,240",
+                "focal length fx = -240 must be positive",
+            ),
             ("240,0,240,240", "focal length fy = 0 must be positive"),
-            ("240,240,-5000,240", "principal point cx = -5000 is outside the image (0..1350)"),
-            ("240,240,675,1081", "principal point cy = 1081 is outside the image (0..1080)"),
+            (
+                "240,240,-5000,240",
+                "principal point cx = -5000 is outside the image (0..1350)",
+            ),
+            (
+                "240,240,675,1081",
+                "principal point cy = 1081 is outside the image (0..1080)",
+            ),
         ] {
             let spec = CameraSpec::from_args(Some("PINHOLE"), Some(params), None, None).unwrap();
             let e = VideoCamera::resolve(&spec, &geometry()).unwrap_err();
@@ -378,7 +387,8 @@ mod tests {
             assert!(e.to_string().contains(what), "{e}");
         }
         // The principal point is checked before the crop, which may move it outside.
-        let off = CameraSpec::from_args(Some("PINHOLE"), Some("500,500,60,40"), None, None).unwrap();
+        let off =
+            CameraSpec::from_args(Some("PINHOLE"), Some("500,500,60,40"), None, None).unwrap();
         let vc = VideoCamera::resolve(&off, &geometry()).unwrap();
         assert!(vc.camera.params[2] < 0.0);
         let unknown = CameraSpec::from_args(Some("NOPE"), None, None, None).unwrap();
@@ -451,7 +461,12 @@ mod tests {
         );
         std::fs::write(&p, "\n7 SIMPLE_PINHOLE 640 480 500 320 9000\n").unwrap();
         let e = read_cameras_txt(&p).unwrap_err().to_string();
-        assert!(e.ends_with(":2: camera 7 (640x480): principal point cy = 9000 is outside the image (0..480)"), "{e}");
+        assert!(
+            e.ends_with(
+                ":2: camera 7 (640x480): principal point cy = 9000 is outside the image (0..480)"
+            ),
+            "{e}"
+        );
         std::fs::write(&p, "3 PINHOLE 0 480 500 500 0 240\n").unwrap();
         let e = read_cameras_txt(&p).unwrap_err().to_string();
         assert!(e.contains(":1: camera 3: image size 0x480 is empty"), "{e}");

@@ -171,7 +171,10 @@ mod tests {
             let only = tempfile::tempdir().unwrap();
             std::fs::write(only.path().join(odd), b"x").unwrap();
             let e = list_images(only.path()).unwrap_err();
-            assert!(matches!(e, VideoError::NoUsableImages { count: 1, .. }), "{e}");
+            assert!(
+                matches!(e, VideoError::NoUsableImages { count: 1, .. }),
+                "{e}"
+            );
             assert!(e.to_string().contains("f5_\u{FFFD}.png"), "{e}");
         }
         let empty = tempfile::tempdir().unwrap();

@@ -206,23 +206,37 @@ fn header_and_ascii_errors_are_one_line_with_line_and_column() {
     let xyz = "property float x\nproperty float y\nproperty float z\n";
     let e = err(&format!("{head}property flaot x\nend_header\n"));
     assert!(
-        e.starts_with("bad.ply: header line 4, column 10, byte offset 47: expected a property type")
-            && e.ends_with("got 'flaot'"),
+        e.starts_with(
+            "bad.ply: header line 4, column 10, byte offset 47: expected a property type"
+        ) && e.ends_with("got 'flaot'"),
         "{e}"
     );
     let e = err("ply\nformat ascii\nelement vertex 1\nend_header\n");
     assert!(
-        e.contains("header line 2, column 13") && e.contains("expected a version such as 1.0, the line ends"),
+        e.contains("header line 2, column 13")
+            && e.contains("expected a version such as 1.0, the line ends"),
         "{e}"
     );
     let e = err("ply\nformat ascii 1.0\nelement vertex -1\nend_header\n");
-    assert!(e.contains("header line 3, column 16, byte offset 36: expected the element count"), "{e}");
+    assert!(
+        e.contains("header line 3, column 16, byte offset 36: expected the element count"),
+        "{e}"
+    );
     let e = err("ply\nformat ascii 1.0\nproperty float x\nend_header\n");
-    assert!(e.contains("header line 3, column 1, byte offset 21: a property before any 'element'"), "{e}");
+    assert!(
+        e.contains("header line 3, column 1, byte offset 21: a property before any 'element'"),
+        "{e}"
+    );
     let e = err("ply\nformat ascii 1.0\nelement vertex 1\nvertex 1\nend_header\n");
-    assert!(e.contains("header line 4, column 1, byte offset 38: expected format, comment"), "{e}");
+    assert!(
+        e.contains("header line 4, column 1, byte offset 38: expected format, comment"),
+        "{e}"
+    );
     let e = err("ply\nelement vertex 1\nproperty float x\nend_header\n");
-    assert!(e.contains("header line 4, column 1, byte offset 38: no 'format' line"), "{e}");
+    assert!(
+        e.contains("header line 4, column 1, byte offset 38: no 'format' line"),
+        "{e}"
+    );
     // CRLF headers and trailing spaces are fine.
     let ok = format!("{head}{xyz}end_header\n1 2 3\n4 5 6\n").replace('\n', "\r\n");
     assert_eq!(parse_ply(p, ok.as_bytes()).unwrap().0.len(), 2);
@@ -230,7 +244,9 @@ fn header_and_ascii_errors_are_one_line_with_line_and_column() {
     let e = err(&format!("{head}{xyz}end_header\n1 2 3\n4 abc 6\n"));
     assert!(
         e.contains("element 'vertex' 2 of 2")
-            && e.ends_with("line 9, column 3: expected a number for property 'y' (float), got 'abc'"),
+            && e.ends_with(
+                "line 9, column 3: expected a number for property 'y' (float), got 'abc'"
+            ),
         "{e}"
     );
     let e = err(&format!("{head}{xyz}end_header\n1 2 3\n4 5\n"));
@@ -239,7 +255,9 @@ fn header_and_ascii_errors_are_one_line_with_line_and_column() {
         "{e}"
     );
     let rgb = "property uchar red\nproperty uchar green\nproperty uchar blue\n";
-    let e = err(&format!("{head}{xyz}{rgb}end_header\n1 2 3 0 0 0\n1 2 3 255 256 0\n"));
+    let e = err(&format!(
+        "{head}{xyz}{rgb}end_header\n1 2 3 0 0 0\n1 2 3 255 256 0\n"
+    ));
     assert!(
         e.ends_with("line 12, column 11: expected an integer 0..255 for property 'green' (uchar), got '256'"),
         "{e}"

@@ -690,12 +690,7 @@ impl Database {
 
     /// Images whose keypoints were replaced by refined positions (0 when never refined).
     pub fn refined_images(&self) -> Result<u64> {
-        let exists: bool = self.sql(self.conn.query_row(
-            "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
-            [DETECTED_KEYPOINTS_TABLE],
-            |r| r.get(0),
-        ))?;
-        if !exists {
+        if !table_exists(&self.conn, &self.path, DETECTED_KEYPOINTS_TABLE)? {
             return Ok(0);
         }
         let n: i64 = self.sql(self.conn.query_row(
@@ -969,11 +964,7 @@ impl Writer<'_> {
     }
 
     fn table_exists(&self, name: &str) -> Result<bool> {
-        self.sql(self.tx.query_row(
-            "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
-            [name],
-            |r| r.get(0),
-        ))
+        table_exists(&self.tx, self.path, name)
     }
 
     fn store_keypoints(&mut self, image_id: u32, keypoints: &Keypoints) -> Result<()> {
@@ -1557,6 +1548,16 @@ impl RawTvg {
             camera2: cam("camera2", &self.camera2)?,
         })
     }
+}
+
+/// Whether the file has a table of this name.
+fn table_exists(conn: &Connection, path: &Path, name: &str) -> Result<bool> {
+    conn.query_row(
+        "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
+        [name],
+        |r| r.get(0),
+    )
+    .map_err(|e| Error::sqlite(path, e))
 }
 
 fn table_columns(conn: &Connection, path: &Path, table: &str) -> Result<Vec<String>> {

@@ -7,13 +7,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn endosfm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_endosfm"))
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::{endosfm, ort_available, root};
 
 fn text(out: &Output) -> String {
     format!(
@@ -32,11 +27,6 @@ fn run_ok(cmd: &mut Command) -> Output {
         text(&out)
     );
     out
-}
-
-fn ort_available() -> bool {
-    std::env::var_os("ORT_DYLIB_PATH").is_some()
-        || root().join(".endosfm/lib/libonnxruntime.so").exists()
 }
 
 fn require(what: &str, why_not: Option<String>) -> bool {

@@ -7,39 +7,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn endosfm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_endosfm"))
-}
+mod common;
+use common::{endosfm, ort_available, require, root};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
+/// Runs `cmd`, fails the test unless it succeeds, and returns its stdout.
 fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("endosfm runs");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed ({}):\n{stderr}",
-        out.status
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn ort_available() -> bool {
-    std::env::var_os("ORT_DYLIB_PATH").is_some()
-        || root().join(".endosfm/lib/libonnxruntime.so").exists()
-}
-
-fn require(what: &str, ok: bool) -> bool {
-    if !ok {
-        assert!(
-            std::env::var_os("ENDOSFM_REQUIRE_ORACLES").is_none(),
-            "{what} is required (ENDOSFM_REQUIRE_ORACLES)"
-        );
-        eprintln!("skipped: {what} not available (run scripts/setup.sh --test)");
-    }
-    ok
+    String::from_utf8_lossy(&common::run_ok(cmd).stdout).into_owned()
 }
 
 /// `ENDOSFM_CHROMIUM`, else `chromium` or `chromium-browser` on PATH.

@@ -462,9 +462,6 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         )
         .into());
     }
-    if args.out.exists() && !args.out.is_dir() {
-        bail!("--out {}: exists and is not a folder", args.out.display());
-    }
     let flags = stage_flags(&args)?;
     let database = args.out.join("database.db");
     let (input, db, out) = (

@@ -6,6 +6,7 @@
 //! * [`fundamental`]: seven- and eight-point fundamental matrix (Hartley-normalised for pixels).
 //! * [`homography`]: four-point (and N-point) normalised DLT homography.
 //! * [`pose`]: relative pose from an essential matrix (decomposition plus cheirality on rays).
+//! * [`sim3`]: robust similarity between two 3D point sets (aligning chunk models).
 //! * [`ransac`]: the [`Estimator`] trait and [`LoRansac`] (confidence-driven iteration count, MSAC
 //!   scoring, local optimisation by re-estimation on the inliers, deterministic for a seed).
 //!
@@ -21,6 +22,7 @@ pub mod p3p;
 mod poly;
 pub mod pose;
 pub mod ransac;
+pub mod sim3;
 
 pub use essential::{
     essential_five_point, essential_linear, project_to_essential_matrix, EssentialEstimator,
@@ -35,6 +37,7 @@ pub use pose::{
     RelativePose,
 };
 pub use ransac::{Estimator, LoRansac, RansacError, RansacOptions, RansacReport};
+pub use sim3::{PointPair, Sim3Estimator};
 
 use nalgebra::Vector3;
 

@@ -87,6 +87,57 @@ pub struct Args {
     /// Rerun every stage even when stages.json says it is finished.
     #[arg(long)]
     pub force: bool,
+    /// The stage defaults to start from (a config file, the flags above and `--set` override
+    /// them): `fast` picks keyframes by measured motion, maps them at a 640-px working resolution
+    /// and localises every other frame against the map; `exhaustive` maps every kept frame at full
+    /// resolution, matched with the next 10, with refined keypoints (the last hundredth of a
+    /// degree, at many times the cost).
+    #[arg(long, value_enum, default_value_t = Preset::Exhaustive)]
+    pub preset: Preset,
+}
+
+/// Named sets of stage defaults (`--preset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// Keyframes by measured motion, the frames between them localised; 640-px working side.
+    Fast,
+    /// Every kept frame mapped at full resolution with refined keypoints.
+    Exhaustive,
+}
+
+impl Preset {
+    /// The name stages.json and messages use.
+    fn name(self) -> &'static str {
+        match self {
+            Preset::Fast => "fast",
+            Preset::Exhaustive => "exhaustive",
+        }
+    }
+}
+
+/// Where the match stage of the `fast` preset writes its keyframe list, read by map.
+fn keyframe_list(out: &Path) -> PathBuf {
+    out.join("keyframes.txt")
+}
+
+/// The stage flags a preset sets, below everything the user gives.
+fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, StageFlags>) {
+    match preset {
+        Preset::Exhaustive => {}
+        Preset::Fast => {
+            let extract = stages.get_mut("extract").expect("stage exists");
+            // XFeat and SuperPoint were trained near VGA: more pixels cost time, not accuracy.
+            extract.set("max-side", Some("640"));
+            // Keyframes are chosen from keypoint motion in the match stage; a frame that barely
+            // moves is localised there, not dropped here by its gray levels.
+            extract.set("min-motion", Some("0"));
+            let matching = stages.get_mut("match").expect("stage exists");
+            matching.set("pairs", Some("keyframes"));
+            matching.set("keyframe-list", Some(keyframe_list(out).into_os_string()));
+            let map = stages.get_mut("map").expect("stage exists");
+            map.set("image-list", Some(keyframe_list(out).into_os_string()));
+        }
+    }
 }
 
 /// The three stages in order, with the subcommand name each one is.
@@ -184,6 +235,7 @@ fn toml_value_to_flag(
 fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>> {
     let mut stages: BTreeMap<&'static str, StageFlags> =
         STAGES.iter().map(|s| (*s, StageFlags::default())).collect();
+    preset_flags(args.preset, &args.out, &mut stages);
     if let Some(path) = &args.config {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading config {}", path.display()))?;
@@ -259,8 +311,10 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
     Ok(stages)
 }
 
-/// Flags whose value is a path the stage writes, not an input: they take no part in fingerprints.
-const OUTPUT_FLAGS: [&str; 2] = ["save-masks", "frames-csv"];
+/// Flags whose value is a path the stage writes, not an input: they take no part in fingerprints,
+/// and neither does a later stage's flag naming the same file (what it reads there is covered by
+/// the chain of upstream fingerprints).
+const OUTPUT_FLAGS: [&str; 3] = ["save-masks", "frames-csv", "keyframe-list"];
 
 /// What has run in OUT: OUT/stages.json.
 #[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
@@ -331,6 +385,7 @@ fn stage_record(
     flags: &StageFlags,
     upstream: &str,
     seed: u64,
+    produced: &[OsString],
 ) -> anyhow::Result<StageRecord> {
     let mut files = BTreeMap::new();
     let mut h = Sha256::new();
@@ -348,7 +403,7 @@ fn stage_record(
         for value in values {
             put(value.as_encoded_bytes());
             let path = Path::new(value);
-            if OUTPUT_FLAGS.contains(&flag.as_str()) || !path.exists() {
+            if OUTPUT_FLAGS.contains(&flag.as_str()) || produced.contains(value) || !path.exists() {
                 continue;
             }
             let fp = fingerprint(path).with_context(|| format!("--{flag} {}", path.display()))?;
@@ -380,10 +435,14 @@ fn stage_records(
     let source = fingerprint(input)?;
     let mut records: Vec<StageRecord> = Vec::with_capacity(STAGES.len());
     let mut upstream = serde_json::to_string(&source)?;
+    let mut produced: Vec<OsString> = Vec::new();
     for stage in STAGES {
-        let r = stage_record(stage, &flags[stage], &upstream, seed)?;
+        let r = stage_record(stage, &flags[stage], &upstream, seed, &produced)?;
         upstream = r.fingerprint.clone();
         records.push(r);
+        for flag in OUTPUT_FLAGS {
+            produced.extend(flags[stage].0.get(flag).into_iter().flatten().cloned());
+        }
     }
     Ok((source, records))
 }
@@ -463,6 +522,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         .into());
     }
     let flags = stage_flags(&args)?;
+    tracing::info!("preset {}", args.preset.name());
     let database = args.out.join("database.db");
     let (input, db, out) = (
         args.input.as_os_str(),

@@ -266,6 +266,7 @@ impl VideoJob {
             config: None,
             set,
             force: false,
+            preset: crate::commands::reconstruct::Preset::Exhaustive,
         }
     }
 }

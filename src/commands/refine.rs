@@ -61,6 +61,11 @@ pub struct Args {
     /// An image with fewer confirmed matches over all its pairs keeps all its pairs whole.
     #[arg(long, value_name = "N", default_value_t = RefineOptions::default().min_image_confirmed)]
     pub min_image_confirmed: usize,
+    /// Align only the pairs whose two images are both listed (one image name per line, COLMAP's
+    /// image-list format: the keyframes of `match --pairs keyframes`); other pairs keep their
+    /// detections. Read when the stage runs, so an earlier stage may write it.
+    #[arg(long, value_name = "FILE")]
+    pub image_list: Option<PathBuf>,
     /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
     #[arg(long)]
     pub off: bool,
@@ -83,6 +88,22 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
     opts.validate()
         .map_err(|e| UsageError(e.to_string().replace("refine options: ", "")))?;
     Ok(opts)
+}
+
+/// The names of an image list: one per line, surrounding blanks and empty lines ignored.
+fn read_image_list(path: &Path) -> anyhow::Result<std::collections::BTreeSet<String>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("--image-list {}: cannot be read", path.display()))?;
+    let names: std::collections::BTreeSet<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(String::from)
+        .collect();
+    if names.is_empty() {
+        anyhow::bail!("--image-list {}: names no image", path.display());
+    }
+    Ok(names)
 }
 
 fn load_mask(
@@ -177,6 +198,11 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
                 as endosfm_matching::refine::FrameError
         })
     });
+    let mut opts = opts.clone();
+    if let Some(list) = &args.image_list {
+        opts.only_images = Some(read_image_list(list)?);
+    }
+    let opts = &opts;
     let bar = crate::progress::bar(db.images()?.len() as u64, "refine");
     let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, Some(&bar))
         .with_context(|| format!("refining the keypoints of {}", args.database.display()))?;

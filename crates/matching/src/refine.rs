@@ -73,6 +73,10 @@ pub struct RefineOptions {
     /// An image with fewer confirmed matches than this over all its pairs keeps all its pairs
     /// whole.
     pub min_image_confirmed: usize,
+    /// Only the pairs whose two images are both named here are aligned and filtered (the
+    /// keyframes the mapper builds the model from); every other pair keeps its detections and
+    /// inliers. `None`: every verified pair.
+    pub only_images: Option<std::collections::BTreeSet<String>>,
 }
 
 impl Default for RefineOptions {
@@ -91,6 +95,7 @@ impl Default for RefineOptions {
             drop_unconfirmed: true,
             min_confirmed_matches: 30,
             min_image_confirmed: 300,
+            only_images: None,
         }
     }
 }
@@ -923,7 +928,15 @@ where
         .iter()
         .map(|im| (im.name.as_str(), im.image_id))
         .collect();
-    let pairs = db.verified_pairs()?;
+    let mut pairs = db.verified_pairs()?;
+    if let Some(only) = &opts.only_images {
+        let listed: std::collections::HashSet<u32> = images
+            .iter()
+            .filter(|im| only.contains(&im.name))
+            .map(|im| im.image_id)
+            .collect();
+        pairs.retain(|(i, j)| listed.contains(i) && listed.contains(j));
+    }
     summary.pairs = pairs.len();
     if pairs.is_empty() {
         return Ok(summary);

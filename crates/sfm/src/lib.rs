@@ -5,5 +5,6 @@ pub mod bundle_adjustment;
 pub mod correspondence;
 pub mod input;
 pub mod mapper;
+pub mod merge;
 pub mod triangulation;
 pub mod tube;

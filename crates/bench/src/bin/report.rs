@@ -27,6 +27,8 @@ struct Options {
     frames: Option<usize>,
     scale: Option<f64>,
     overlap: usize,
+    /// `endosfm reconstruct --preset` (unset: reconstruct's default).
+    preset: Option<String>,
 }
 
 fn parse_args() -> Result<Options> {
@@ -41,6 +43,7 @@ fn parse_args() -> Result<Options> {
         frames: None,
         scale: None,
         overlap: 10,
+        preset: None,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -51,8 +54,9 @@ fn parse_args() -> Result<Options> {
             "--frames" => o.frames = Some(value()?.parse()?),
             "--scale" => o.scale = Some(value()?.parse()?),
             "--overlap" => o.overlap = value()?.parse()?,
+            "--preset" => o.preset = Some(value()?),
             "-h" | "--help" => {
-                println!("report --out DIR [--scenes a,b] [--frames N] [--scale S] [--overlap N]");
+                println!("report --out DIR [--scenes a,b] [--frames N] [--scale S] [--overlap N] [--preset fast|exhaustive]");
                 std::process::exit(0);
             }
             other => bail!("unknown argument {other}"),
@@ -136,6 +140,8 @@ struct SceneResult {
     comparison: Option<String>,
     /// endosfm's mapper on a copy of COLMAP's own SIFT database, and its mapping seconds.
     ours_on_sift: Option<(GroundTruthReport, f64)>,
+    /// Frames both pipelines were given (the images of endosfm's database).
+    frames: usize,
 }
 
 fn aligned_centres(
@@ -194,10 +200,16 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
             "--overlap",
             &o.overlap.to_string(),
         ]);
+    if let Some(p) = &o.preset {
+        cmd.args(["--preset", p]);
+    }
     let ours_wall = run(&mut cmd, "endosfm reconstruct")?;
     let mut ours_time = stage_times(&ours_dir);
     ours_time.insert("total".into(), ours_wall);
     let ours_segments = load_segments(&ours_dir).unwrap_or_default();
+    let frames = endosfm_colmap::Database::open_read_only(ours_dir.join("database.db"))?
+        .images()?
+        .len();
     let ours = Some(evaluate_ground_truth(&ours_segments, &truth, &options));
 
     let (mut colmap, mut colmap_time, mut comparison, mut colmap_segments) =
@@ -361,6 +373,7 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         colmap_time,
         comparison,
         ours_on_sift,
+        frames,
     })
 }
 
@@ -452,8 +465,17 @@ fn main() -> Result<()> {
                 ));
                 if let (Some(a), Some(b)) = (r.ours_time.get("total"), r.colmap_time.get("total")) {
                     details.push_str(&format!(
-                        "\nwall-time ratio endosfm / COLMAP: {:.2}\n",
-                        a / b
+                        "\nwall-time ratio endosfm / COLMAP: {:.2}; end to end on {} frames: endosfm {:.2} frames/s, COLMAP {:.2} frames/s\n",
+                        a / b,
+                        r.frames,
+                        r.frames as f64 / a,
+                        r.frames as f64 / b
+                    ));
+                } else if let Some(a) = r.ours_time.get("total") {
+                    details.push_str(&format!(
+                        "\nend to end on {} frames: endosfm {:.2} frames/s\n",
+                        r.frames,
+                        r.frames as f64 / a
                     ));
                 }
                 if let (Some((_, ours)), Some(theirs)) = (&r.ours_on_sift, r.colmap_time.get("map"))

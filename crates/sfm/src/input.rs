@@ -1,7 +1,7 @@
 //! What the mapper reads: cameras, images with keypoints, and the correspondence graph of the
 //! verified image pairs, loaded from any COLMAP database (ours or COLMAP's own) or built in memory.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use endosfm_colmap::{Database, TwoViewConfig};
 use endosfm_geometry::Camera;
@@ -32,6 +32,45 @@ pub enum InputError {
     /// A verified pair that contradicts the keypoints.
     #[error("two_view_geometries: {0}")]
     Correspondence(#[from] CorrespondenceError),
+    /// An image list names an image the database does not have.
+    #[error("{source_name}: line {line}: no image named '{name}' in the database")]
+    UnknownListedImage {
+        source_name: String,
+        line: usize,
+        name: String,
+    },
+}
+
+/// Parses an image list (COLMAP's `image_list_path`: one image name per line, blank lines
+/// ignored) against the database's images and returns the listed image ids. `source_name`
+/// (usually the file's path) names the list in errors; an unknown name is an error with its line.
+pub fn parse_image_list(
+    text: &str,
+    source_name: &str,
+    images: &[(u32, String)],
+) -> Result<BTreeSet<u32>, InputError> {
+    let by_name: BTreeMap<&str, u32> = images.iter().map(|(id, n)| (n.as_str(), *id)).collect();
+    let mut ids = BTreeSet::new();
+    for (k, line) in text.lines().enumerate() {
+        // Trailing spaces and CR (a list written on Windows) are not part of a name.
+        let name = line.trim_end();
+        if name.trim().is_empty() {
+            continue;
+        }
+        match by_name.get(name) {
+            Some(&id) => {
+                ids.insert(id);
+            }
+            None => {
+                return Err(InputError::UnknownListedImage {
+                    source_name: source_name.to_string(),
+                    line: k + 1,
+                    name: name.to_string(),
+                })
+            }
+        }
+    }
+    Ok(ids)
 }
 
 /// A camera and whether its intrinsics are trusted (calibration or prior focal length).
@@ -132,6 +171,16 @@ impl MapperInput {
     /// Loads cameras, images, keypoints and the verified two-view geometries with at least
     /// `min_num_matches` inliers (degenerate and watermark pairs are left out, as in COLMAP).
     pub fn from_database(db: &Database, min_num_matches: usize) -> Result<Self, InputError> {
+        Self::from_database_subset(db, min_num_matches, None)
+    }
+
+    /// [`Self::from_database`] restricted to the images in `only` (all when None): the others
+    /// and their pairs are left out, as COLMAP's mapper does with an image list.
+    pub fn from_database_subset(
+        db: &Database,
+        min_num_matches: usize,
+        only: Option<&BTreeSet<u32>>,
+    ) -> Result<Self, InputError> {
         let mut input = MapperInput::new();
         for c in db.cameras()? {
             if let Err(e) = c.camera.check_projection() {
@@ -144,6 +193,9 @@ impl MapperInput {
             input.add_camera(c.camera_id, c.camera, c.has_prior_focal_length);
         }
         for im in db.images()? {
+            if only.is_some_and(|o| !o.contains(&im.image_id)) {
+                continue;
+            }
             let keypoints = db
                 .keypoints(im.image_id)?
                 .map(|k| k.iter_xy().map(|[x, y]| Vector2::new(x, y)).collect())
@@ -170,5 +222,26 @@ impl MapperInput {
     /// Number of image pairs with verified correspondences.
     pub fn num_pairs(&self) -> usize {
         self.graph.pairs().count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_list_names_map_to_ids_and_unknown_names_name_their_line() {
+        let images = vec![
+            (1, "a.png".to_string()),
+            (2, "b.png".to_string()),
+            (3, "c d.png".to_string()),
+        ];
+        let ids = parse_image_list("a.png\r\n\nc d.png  \na.png\n", "list.txt", &images).unwrap();
+        assert_eq!(ids.into_iter().collect::<Vec<_>>(), vec![1, 3]);
+        let e = parse_image_list("a.png\nz.png\n", "keyframes.txt", &images).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "keyframes.txt: line 2: no image named 'z.png' in the database"
+        );
     }
 }

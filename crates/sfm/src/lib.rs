@@ -4,6 +4,7 @@ pub mod absolute_pose;
 pub mod bundle_adjustment;
 pub mod correspondence;
 pub mod input;
+pub mod localise;
 pub mod mapper;
 pub mod merge;
 pub mod triangulation;

@@ -1,12 +1,17 @@
-//! PNG figures for reports, drawn with the image crate and an embedded 8x8 bitmap font (no system
-//! fonts needed): line/scatter plots with axes (e.g. rotation-error CDFs), grouped bar charts (time
+//! PNG figures for reports and for the run page, drawn with `plotters` (bitmap backend) in DejaVu
+//! Sans, embedded (crates/eval/fonts: its licence and origin beside it; no system font needed):
+//! line/scatter plots with axes (rotation-error CDFs, error per frame), grouped bar charts (time
 //! per stage) and trajectory views (top and side, ground truth vs reconstructions, equal aspect).
 
 use std::path::Path;
+use std::sync::Once;
 
-use font8x8::UnicodeFonts;
-use image::{Rgb, RgbImage};
+use image::RgbImage;
 use nalgebra::{Matrix3, Vector3};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::Color as _;
 
 pub type Color = [u8; 3];
 
@@ -22,98 +27,69 @@ pub const PALETTE: [Color; 8] = [
     [23, 190, 207],
 ];
 
-const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
-const AXIS: Color = [60, 60, 60];
-const GRID: Color = [225, 225, 225];
+const AXIS: RGBColor = RGBColor(60, 60, 60);
+const GRID: RGBColor = RGBColor(232, 232, 232);
+const FONT: &str = "sans-serif";
+/// DejaVu Sans 2.37 (Bitstream Vera licence): crates/eval/fonts/{LICENSE,ORIGIN}.
+static FONT_BYTES: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
 
-/// A drawing surface with pixel-level primitives.
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        for style in [FontStyle::Normal, FontStyle::Bold] {
+            // The embedded font parses (tested); registering cannot fail otherwise.
+            plotters::style::register_font(FONT, style, FONT_BYTES)
+                .unwrap_or_else(|_| panic!("the embedded DejaVu Sans does not parse"));
+        }
+    });
+}
+
+fn rgb(c: Color) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// A drawn figure.
 pub struct Canvas {
     pub image: RgbImage,
 }
 
 impl Canvas {
-    pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            image: RgbImage::from_pixel(width, height, WHITE),
-        }
-    }
-
-    fn put(&mut self, x: i64, y: i64, c: Color) {
-        if x >= 0 && y >= 0 && (x as u32) < self.image.width() && (y as u32) < self.image.height() {
-            self.image.put_pixel(x as u32, y as u32, Rgb(c));
-        }
-    }
-
-    /// A line `width` pixels thick.
-    pub fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: Color, width: u32) {
-        if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) {
-            return;
-        }
-        let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).clamp(1, 20_000);
-        let r = width as i64 / 2;
-        for i in 0..=steps {
-            let t = i as f64 / steps as f64;
-            let (x, y) = (
-                (x0 + t * (x1 - x0)).round() as i64,
-                (y0 + t * (y1 - y0)).round() as i64,
-            );
-            for dx in -r..=r {
-                for dy in -r..=r {
-                    self.put(x + dx, y + dy, c);
-                }
-            }
-        }
-    }
-
-    /// A filled disc.
-    pub fn dot(&mut self, (x, y): (f64, f64), radius: f64, c: Color) {
-        if !(x.is_finite() && y.is_finite()) {
-            return;
-        }
-        let r = radius.ceil() as i64;
-        for dx in -r..=r {
-            for dy in -r..=r {
-                if ((dx * dx + dy * dy) as f64) <= radius * radius {
-                    self.put(x.round() as i64 + dx, y.round() as i64 + dy, c);
-                }
-            }
-        }
-    }
-
-    /// Text in the 8x8 font, each font pixel drawn as `scale` x `scale`.
-    pub fn text(&mut self, x: i64, y: i64, s: &str, c: Color, scale: u32) {
-        let scale = scale.max(1) as i64;
-        for (k, ch) in s.chars().enumerate() {
-            let glyph = font8x8::BASIC_FONTS
-                .get(ch)
-                .or_else(|| font8x8::BASIC_FONTS.get('?'))
-                .unwrap_or([0; 8]);
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8 {
-                    if bits >> col & 1 == 1 {
-                        for sy in 0..scale {
-                            for sx in 0..scale {
-                                self.put(
-                                    x + (k as i64 * 8 + col) * scale + sx,
-                                    y + row as i64 * scale + sy,
-                                    c,
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-
     pub fn save(&self, path: &Path) -> image::ImageResult<()> {
         self.image.save(path)
     }
+
+    /// The figure as PNG bytes (for the run page).
+    pub fn png(&self) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        self.image
+            .write_to(&mut out, image::ImageFormat::Png)
+            .expect("PNG encoding into memory");
+        out.into_inner()
+    }
 }
 
-/// Text width in pixels at `scale`.
-pub fn text_width(s: &str, scale: u32) -> i64 {
-    s.chars().count() as i64 * 8 * scale as i64
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+/// Draws with `f` on a white `width` x `height` bitmap. Drawing into memory with the embedded
+/// font fails only on a bug, which is reported as a panic naming the figure.
+fn draw(
+    width: u32,
+    height: u32,
+    what: &str,
+    f: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> DrawResult,
+) -> Canvas {
+    register_font();
+    let (width, height) = (width.max(64), height.max(64));
+    let mut buf = vec![255u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        f(&root)
+            .and_then(|()| root.present().map_err(Into::into))
+            .unwrap_or_else(|e| panic!("drawing the figure '{what}': {e}"));
+    }
+    Canvas {
+        image: RgbImage::from_raw(width, height, buf).expect("buffer of the figure's size"),
+    }
 }
 
 /// How a series is drawn.
@@ -132,25 +108,6 @@ pub struct Series {
     pub color: Color,
     pub style: Style,
     pub points: Vec<(f64, f64)>,
-}
-
-/// A rectangular plot area mapping data to pixels.
-struct Frame {
-    left: f64,
-    top: f64,
-    width: f64,
-    height: f64,
-    x_range: (f64, f64),
-    y_range: (f64, f64),
-}
-
-impl Frame {
-    fn map(&self, (x, y): (f64, f64)) -> (f64, f64) {
-        let u = self.left + (x - self.x_range.0) / (self.x_range.1 - self.x_range.0) * self.width;
-        let v = self.top + self.height
-            - (y - self.y_range.0) / (self.y_range.1 - self.y_range.0) * self.height;
-        (u, v)
-    }
 }
 
 /// "Nice" tick positions (1, 2, 5 x 10^k) covering `lo..hi`.
@@ -211,84 +168,91 @@ fn widen((lo, hi): (f64, f64)) -> (f64, f64) {
     }
 }
 
-/// Draws axes, grid, ticks and the series into `frame`; `legend` lists the series in a corner.
-fn draw_axes_and_series(
-    c: &mut Canvas,
-    f: &Frame,
-    series: &[Series],
-    xlabel: &str,
-    ylabel: &str,
-    legend: bool,
-) {
-    for t in ticks(f.x_range.0, f.x_range.1, 6) {
-        let (u, _) = f.map((t, f.y_range.0));
-        c.line((u, f.top), (u, f.top + f.height), GRID, 1);
-        let label = format_tick(t);
-        c.text(
-            u as i64 - text_width(&label, 1) / 2,
-            (f.top + f.height) as i64 + 6,
-            &label,
-            AXIS,
-            1,
-        );
+/// Runs of consecutive finite points (a non-finite point breaks a line).
+fn finite_runs(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
+    let mut runs = vec![Vec::new()];
+    for &(x, y) in points {
+        if x.is_finite() && y.is_finite() {
+            runs.last_mut().expect("non-empty").push((x, y));
+        } else if !runs.last().expect("non-empty").is_empty() {
+            runs.push(Vec::new());
+        }
     }
-    for t in ticks(f.y_range.0, f.y_range.1, 5) {
-        let (_, v) = f.map((f.x_range.0, t));
-        c.line((f.left, v), (f.left + f.width, v), GRID, 1);
-        let label = format_tick(t);
-        c.text(
-            f.left as i64 - text_width(&label, 1) - 6,
-            v as i64 - 4,
-            &label,
-            AXIS,
-            1,
-        );
-    }
-    let (l, t, r, b) = (f.left, f.top, f.left + f.width, f.top + f.height);
-    for (p, q) in [
-        ((l, t), (l, b)),
-        ((l, b), (r, b)),
-        ((r, b), (r, t)),
-        ((r, t), (l, t)),
-    ] {
-        c.line(p, q, AXIS, 1);
-    }
-    c.text(
-        (l + f.width / 2.0) as i64 - text_width(xlabel, 1) / 2,
-        b as i64 + 22,
-        xlabel,
-        AXIS,
-        1,
-    );
-    // Vertical axis label, written horizontally above the axis (the font has no rotation).
-    c.text(l as i64 - 40, t as i64 - 14, ylabel, AXIS, 1);
+    runs.retain(|r| !r.is_empty());
+    runs
+}
+
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The series of a plot, with legend entries for the labelled ones.
+fn draw_series<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, series: &[Series]) -> DrawResult {
     for s in series {
-        let mapped: Vec<(f64, f64)> = s.points.iter().map(|&p| f.map(p)).collect();
+        let color = rgb(s.color);
+        let mut labelled = s.label.is_empty();
         if matches!(s.style, Style::Line | Style::LineDots) {
-            for w in mapped.windows(2) {
-                c.line(w[0], w[1], s.color, 2);
+            for run in finite_runs(&s.points) {
+                let anno = chart.draw_series(LineSeries::new(run, color.stroke_width(2)))?;
+                if !labelled {
+                    anno.label(s.label.clone()).legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
+                    });
+                    labelled = true;
+                }
             }
         }
         if matches!(s.style, Style::Dots | Style::LineDots) {
-            for &p in &mapped {
-                c.dot(p, 2.0, s.color);
+            let dots = s
+                .points
+                .iter()
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .map(|&p| Circle::new(p, 2, color.filled()));
+            let anno = chart.draw_series(dots)?;
+            if !labelled {
+                anno.label(s.label.clone())
+                    .legend(move |(x, y)| Circle::new((x + 9, y), 3, color.filled()));
             }
         }
     }
-    if legend {
-        let mut y = t as i64 + 8;
-        for s in series.iter().filter(|s| !s.label.is_empty()) {
-            let x = r as i64 - 8 - text_width(&s.label, 1) - 24;
-            c.line(
-                (x as f64, y as f64 + 4.0),
-                (x as f64 + 16.0, y as f64 + 4.0),
-                s.color,
-                3,
-            );
-            c.text(x + 22, y, &s.label, AXIS, 1);
-            y += 14;
-        }
+    if series.iter().any(|s| !s.label.is_empty()) {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(AXIS.mix(0.5))
+            .label_font((FONT, 13))
+            .draw()?;
     }
+    Ok(())
+}
+
+fn mesh(
+    chart: &mut Chart<'_, '_>,
+    xlabel: &str,
+    ylabel: &str,
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> DrawResult {
+    let nx = ticks(x0, x1, 6).len().max(2);
+    let ny = ticks(y0, y1, 5).len().max(2);
+    chart
+        .configure_mesh()
+        .x_labels(nx)
+        .y_labels(ny)
+        .max_light_lines(0)
+        .bold_line_style(GRID)
+        .axis_style(AXIS)
+        .x_desc(xlabel)
+        .y_desc(ylabel)
+        .label_style((FONT, 12).into_font().color(&AXIS))
+        .axis_desc_style((FONT, 13).into_font().color(&AXIS))
+        .x_label_formatter(&|v| format_tick(*v))
+        .y_label_formatter(&|v| format_tick(*v))
+        .draw()?;
+    Ok(())
 }
 
 /// A line/scatter plot with auto-scaled axes.
@@ -300,19 +264,19 @@ pub fn plot(
     width: u32,
     height: u32,
 ) -> Canvas {
-    let mut c = Canvas::new(width, height);
-    c.text(12, 10, title, AXIS, 2);
-    let ((x0, x1), (y0, y1)) = bounds(series).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
-    let f = Frame {
-        left: 70.0,
-        top: 50.0,
-        width: width as f64 - 95.0,
-        height: height as f64 - 95.0,
-        x_range: widen((x0, x1)),
-        y_range: widen((y0, y1)),
-    };
-    draw_axes_and_series(&mut c, &f, series, xlabel, ylabel, true);
-    c
+    draw(width, height, title, |root| {
+        root.fill(&WHITE)?;
+        let ((x0, x1), (y0, y1)) = bounds(series).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
+        let (xr, yr) = (widen((x0, x1)), widen((y0, y1)));
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, (FONT, 18).into_font().color(&AXIS))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)?;
+        mesh(&mut chart, xlabel, ylabel, xr, yr)?;
+        draw_series(&mut chart, series)
+    })
 }
 
 /// The empirical CDF of `values` (sorted, y from 1/n to 1), for [`plot`].
@@ -335,68 +299,73 @@ pub fn bar_chart(
     width: u32,
     height: u32,
 ) -> Canvas {
-    let mut c = Canvas::new(width, height);
-    c.text(12, 10, title, AXIS, 2);
-    let max = series
-        .iter()
-        .flat_map(|s| s.2.iter())
-        .copied()
-        .filter(|v| v.is_finite())
-        .fold(0.0, f64::max);
-    let f = Frame {
-        left: 70.0,
-        top: 50.0,
-        width: width as f64 - 95.0,
-        height: height as f64 - 100.0,
-        x_range: (0.0, categories.len().max(1) as f64),
-        y_range: (0.0, if max > 0.0 { max * 1.1 } else { 1.0 }),
-    };
-    let legend: Vec<Series> = series
-        .iter()
-        .map(|(l, col, _)| Series {
-            label: l.clone(),
-            color: *col,
-            style: Style::Line,
-            points: vec![],
-        })
-        .collect();
-    draw_axes_and_series(
-        &mut c,
-        &Frame {
-            x_range: (0.0, 1.0),
-            ..f
-        },
-        &legend,
-        "",
-        ylabel,
-        true,
-    );
-    let n = series.len().max(1) as f64;
-    for (k, cat) in categories.iter().enumerate() {
-        let (u0, _) = f.map((k as f64 + 0.1, 0.0));
-        let (u1, _) = f.map((k as f64 + 0.9, 0.0));
-        let bw = (u1 - u0) / n;
-        for (j, (_, col, values)) in series.iter().enumerate() {
-            let Some(&v) = values.get(k) else { continue };
-            if !v.is_finite() {
-                continue;
-            }
-            let (_, top) = f.map((0.0, v));
-            let (_, base) = f.map((0.0, 0.0));
-            for x in (u0 + j as f64 * bw) as i64..(u0 + (j as f64 + 0.9) * bw) as i64 {
-                c.line((x as f64, top), (x as f64, base), *col, 1);
-            }
+    draw(width, height, title, |root| {
+        root.fill(&WHITE)?;
+        let max = series
+            .iter()
+            .flat_map(|s| s.2.iter())
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max);
+        let y1 = if max > 0.0 { max * 1.12 } else { 1.0 };
+        let ncat = categories.len().max(1) as f64;
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, (FONT, 18).into_font().color(&AXIS))
+            .margin(12)
+            .x_label_area_size(34)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..ncat, 0.0..y1)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(0)
+            .y_labels(ticks(0.0, y1, 5).len().max(2))
+            .max_light_lines(0)
+            .bold_line_style(GRID)
+            .axis_style(AXIS)
+            .y_desc(ylabel)
+            .label_style((FONT, 12).into_font().color(&AXIS))
+            .axis_desc_style((FONT, 13).into_font().color(&AXIS))
+            .y_label_formatter(&|v| format_tick(*v))
+            .draw()?;
+        let n = series.len().max(1) as f64;
+        for (j, (label, col, values)) in series.iter().enumerate() {
+            let color = rgb(*col);
+            let bars = values
+                .iter()
+                .enumerate()
+                .filter(|(k, v)| v.is_finite() && (*k as f64) < ncat)
+                .map(|(k, &v)| {
+                    let x0 = k as f64 + 0.1 + 0.8 * j as f64 / n;
+                    let x1 = x0 + 0.8 / n * 0.9;
+                    Rectangle::new([(x0, 0.0), (x1, v)], color.filled())
+                });
+            chart
+                .draw_series(bars)?
+                .label(label.clone())
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled())
+                });
         }
-        let cx = ((u0 + u1) / 2.0) as i64;
-        c.text(
-            cx - text_width(cat, 1) / 2,
-            (f.top + f.height) as i64 + 8,
-            cat,
-            AXIS,
-            1,
-        );
-    }
-    c
+        let label_font = (FONT, 12)
+            .into_font()
+            .color(&AXIS)
+            .pos(Pos::new(HPos::Center, VPos::Top));
+        for (k, cat) in categories.iter().enumerate() {
+            let (px, py) = chart.backend_coord(&(k as f64 + 0.5, 0.0));
+            root.draw(&Text::new(cat.clone(), (px, py + 8), label_font.clone()))?;
+        }
+        if !series.is_empty() {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(AXIS.mix(0.5))
+                .label_font((FONT, 13))
+                .draw()?;
+        }
+        Ok(())
+    })
 }
 
 /// A named 3D trajectory (camera centres in frame order) or point set for [`trajectory_views`].
@@ -416,8 +385,6 @@ pub fn trajectory_views(
     width: u32,
     height: u32,
 ) -> Canvas {
-    let mut c = Canvas::new(width, height);
-    c.text(12, 10, title, AXIS, 2);
     let reference: Vec<&Vector3<f64>> = trajectories.iter().flat_map(|t| t.points.iter()).collect();
     let n = reference.len().max(1) as f64;
     let mean = reference.iter().fold(Vector3::zeros(), |a, p| a + *p) / n;
@@ -442,54 +409,67 @@ pub fn trajectory_views(
         } else {
             vec![Vector3::x(), Vector3::y(), Vector3::z()]
         };
-    let panel_w = (width as f64 - 40.0) / 2.0;
-    for (panel, (vertical, name)) in [(1usize, "top view"), (2usize, "side view")]
-        .into_iter()
-        .enumerate()
-    {
-        let series: Vec<Series> = trajectories
-            .iter()
-            .map(|t| Series {
-                label: t.label.clone(),
-                color: t.color,
-                style: Style::Line,
-                points: t
+    draw(width, height, title, |root| {
+        root.fill(&WHITE)?;
+        let root = root.titled(title, (FONT, 18).into_font().color(&AXIS))?;
+        let (w, h) = root.dim_in_pixel();
+        let panels = root.split_evenly((1, 2));
+        for (panel, (vertical, name)) in [(1usize, "top view"), (2usize, "side view")]
+            .into_iter()
+            .enumerate()
+        {
+            let series: Vec<Series> = trajectories
+                .iter()
+                .map(|t| Series {
+                    label: if panel == 0 {
+                        t.label.clone()
+                    } else {
+                        String::new()
+                    },
+                    color: t.color,
+                    style: Style::Line,
+                    points: t
+                        .points
+                        .iter()
+                        .map(|p| ((p - mean).dot(&axes[0]), (p - mean).dot(&axes[vertical])))
+                        .collect(),
+                })
+                .collect();
+            let ((x0, x1), (y0, y1)) = bounds(&series).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
+            // Equal aspect: one data unit is the same number of pixels on both axes.
+            let (margin, xl, yl) = (10.0, 44.0, 64.0);
+            let pw = (w as f64 / 2.0 - 2.0 * margin - yl).max(10.0);
+            let ph = (h as f64 - 2.0 * margin - xl).max(10.0);
+            let span = ((x1 - x0) / pw).max((y1 - y0) / ph).max(1e-12) * 1.08;
+            let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+            let xr = (cx - span * pw / 2.0, cx + span * pw / 2.0);
+            let yr = (cy - span * ph / 2.0, cy + span * ph / 2.0);
+            let mut chart = ChartBuilder::on(&panels[panel])
+                .margin(margin as i32)
+                .x_label_area_size(xl as i32)
+                .y_label_area_size(yl as i32)
+                .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)?;
+            mesh(
+                &mut chart,
+                &format!("{name}: along the path"),
+                "across",
+                xr,
+                yr,
+            )?;
+            draw_series(&mut chart, &series)?;
+            for t in &series {
+                if let Some(&p) = t
                     .points
                     .iter()
-                    .map(|p| ((p - mean).dot(&axes[0]), (p - mean).dot(&axes[vertical])))
-                    .collect(),
-            })
-            .collect();
-        let ((x0, x1), (y0, y1)) = bounds(&series).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
-        let (pw, ph) = (panel_w - 90.0, height as f64 - 100.0);
-        // Equal aspect: one data unit is the same number of pixels on both axes.
-        let span = ((x1 - x0) / pw).max((y1 - y0) / ph).max(1e-12) * 1.08;
-        let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-        let f = Frame {
-            left: 20.0 + panel as f64 * panel_w + 70.0,
-            top: 50.0,
-            width: pw,
-            height: ph,
-            x_range: (cx - span * pw / 2.0, cx + span * pw / 2.0),
-            y_range: (cy - span * ph / 2.0, cy + span * ph / 2.0),
-        };
-        draw_axes_and_series(
-            &mut c,
-            &f,
-            &series,
-            &format!("{name}: along the path"),
-            "across",
-            panel == 1,
-        );
-        for t in &series {
-            if let Some(&p) = t.points.first() {
-                c.dot(f.map(p), 4.0, t.color);
+                    .find(|(x, y)| x.is_finite() && y.is_finite())
+                {
+                    chart.draw_series(std::iter::once(Circle::new(p, 4, rgb(t.color).filled())))?;
+                }
             }
         }
-    }
-    c
+        Ok(())
+    })
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -540,5 +520,20 @@ mod tests {
             300,
         );
         assert!(b.image.pixels().filter(|p| p.0 == PALETTE[3]).count() > 500);
+        // Text is drawn: dark anti-aliased pixels beyond the axes' own.
+        assert!(
+            b.image
+                .pixels()
+                .filter(|p| p.0[0] < 128 && p.0 != PALETTE[3])
+                .count()
+                > 300
+        );
+        assert!(c.png().starts_with(b"\x89PNG"));
+        if let Some(dir) = std::env::var_os("ENDOSFM_FIGURE_DIR") {
+            let dir = std::path::Path::new(&dir);
+            c.save(&dir.join("plot.png")).unwrap();
+            v.save(&dir.join("trajectory.png")).unwrap();
+            b.save(&dir.join("bars.png")).unwrap();
+        }
     }
 }

@@ -7,12 +7,14 @@
 //! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
 //! * [`guided`]: epipolar-guided re-matching.
 //! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
+//! * [`keyframes`]: keyframes chosen by measured motion, and the pairs they need.
 //! * [`pipeline`]: the whole `endosfm match` run on a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 
 pub mod error;
 pub mod guided;
+pub mod keyframes;
 pub mod matcher;
 pub mod metrics;
 mod mnn_int8;
@@ -23,6 +25,7 @@ pub mod refine;
 pub mod verify;
 
 pub use error::MatchError;
+pub use keyframes::{match_keyframes, KeyframeOptions, KeyframeRun, Role};
 pub use matcher::{
     match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
 };

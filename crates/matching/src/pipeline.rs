@@ -31,6 +31,9 @@ pub enum PairMode {
     Retrieval,
     /// COLMAP match-list file ("NAME1 NAME2" per line).
     File(PathBuf),
+    /// Keyframes chosen by measured motion ([`crate::keyframes`]); the pairs depend on the
+    /// matches, so they are chosen by [`crate::keyframes::match_keyframes`], not here.
+    Keyframes,
 }
 
 /// Pair-selection settings.
@@ -121,9 +124,9 @@ pub struct MatchingSummary {
 }
 
 /// Per-image data loaded once; descriptors are loaded per pair window ([`DescriptorCache`]).
-struct ImageData {
-    image: DbImage,
-    keypoints: Keypoints,
+pub(crate) struct ImageData {
+    pub image: DbImage,
+    pub keypoints: Keypoints,
 }
 
 /// Images sorted by name (time order for extracted video frames), with their keypoints.
@@ -142,7 +145,7 @@ fn load_images(db: &Database) -> Result<Vec<ImageData>, MatchError> {
 }
 
 /// The descriptors of one image, checked against its keypoint count.
-fn load_descriptors(
+pub(crate) fn load_descriptors(
     db: &Database,
     d: &ImageData,
     format: DescriptorFormat,
@@ -168,14 +171,14 @@ fn load_descriptors(
 /// about `overlap + chunk_size / overlap` images instead of every image of the video (f32
 /// descriptors were 2 GB of the 2.1 GB peak at 1,933 XFeat frames); exhaustive pairs keep
 /// nearly all of them, as before.
-struct DescriptorCache {
+pub(crate) struct DescriptorCache {
     /// Per image position: index of the last chunk that uses it.
     last_chunk: Vec<Option<usize>>,
     loaded: HashMap<usize, DescriptorSet>,
 }
 
 impl DescriptorCache {
-    fn new(num_images: usize, chunks: &[&[(usize, usize)]]) -> Self {
+    pub fn new(num_images: usize, chunks: &[&[(usize, usize)]]) -> Self {
         let mut last_chunk = vec![None; num_images];
         for (c, chunk) in chunks.iter().enumerate() {
             for &(a, b) in chunk.iter() {
@@ -190,7 +193,7 @@ impl DescriptorCache {
     }
 
     /// Loads (`load(image position)`) what a chunk needs and is not loaded yet.
-    fn prepare(
+    pub fn prepare(
         &mut self,
         chunk: &[(usize, usize)],
         mut load: impl FnMut(usize) -> Result<DescriptorSet, MatchError>,
@@ -205,17 +208,17 @@ impl DescriptorCache {
         Ok(())
     }
 
-    fn get(&self, i: usize) -> &DescriptorSet {
+    pub fn get(&self, i: usize) -> &DescriptorSet {
         &self.loaded[&i]
     }
 
     /// Drops the images whose last chunk was `c`.
-    fn release(&mut self, c: usize) {
+    pub fn release(&mut self, c: usize) {
         let last = &self.last_chunk;
         self.loaded.retain(|&i, _| last[i] != Some(c));
     }
 
-    fn len(&self) -> usize {
+    pub fn len(&self) -> usize {
         self.loaded.len()
     }
 }
@@ -261,6 +264,13 @@ fn select_pairs_of(
                 .collect();
             read_match_list(path, &names)?
         }
+        PairMode::Keyframes => {
+            return Err(MatchError::Invalid(
+                "keyframe pairs depend on the matches: they are chosen while matching \
+                 (match_keyframes), not listed beforehand"
+                    .into(),
+            ))
+        }
     })
 }
 
@@ -291,16 +301,12 @@ pub(crate) fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
     x ^ (x >> 31)
 }
 
-/// Runs matching and verification on `db`, replacing existing results of the selected pairs.
-/// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
-/// (which the refinement, run after matching, starts from). `on_progress(done, total)` is called
-/// after each written chunk.
-pub fn match_database(
+/// Undoes an earlier keypoint refinement (pairs are verified on the detector's keypoints, which
+/// the refinement, run after matching, starts from), then loads the name-sorted images with
+/// their keypoints and the cameras, checking that every image's camera exists.
+pub(crate) fn prepare(
     db: &mut Database,
-    options: &MatchingOptions,
-    mut on_progress: impl FnMut(usize, usize),
-) -> Result<MatchingSummary, MatchError> {
-    let start = Instant::now();
+) -> Result<(Vec<ImageData>, HashMap<u32, DbCamera>), MatchError> {
     db.write(|w| w.undo_refinement())?;
     let images = load_images(db)?;
     let cameras: HashMap<u32, DbCamera> = db
@@ -316,6 +322,176 @@ pub fn match_database(
             )));
         }
     }
+    Ok((images, cameras))
+}
+
+/// One matched and verified pair, ready to be written.
+#[derive(Debug, Clone)]
+pub(crate) struct PairResult {
+    pub ia: u32,
+    pub ib: u32,
+    /// Mutual nearest neighbours (what `matches` stores).
+    pub raw: endosfm_colmap::Matches,
+    pub verification: crate::verify::Verification,
+    /// Searched around predicted positions (else exhaustively).
+    pub was_predicted: bool,
+}
+
+impl PairResult {
+    /// Verified: a geometry other than DEGENERATE/UNDEFINED.
+    pub fn is_verified(&self) -> bool {
+        !matches!(
+            self.verification.geometry.config,
+            endosfm_colmap::TwoViewConfig::Degenerate | endosfm_colmap::TwoViewConfig::Undefined
+        )
+    }
+}
+
+impl MatchingSummary {
+    pub(crate) fn add(&mut self, r: &PairResult) {
+        self.num_matches += r.raw.len();
+        self.num_predicted_pairs += r.was_predicted as usize;
+        let c = r.verification.geometry.config;
+        *self.configs.entry(c.name()).or_default() += 1;
+        if r.is_verified() {
+            self.num_verified_pairs += 1;
+            self.num_inliers += r.verification.geometry.inlier_matches.len();
+        }
+    }
+}
+
+/// What matching one pair needs besides the two descriptor sets.
+pub(crate) struct PairContext<'a> {
+    pub images: &'a [ImageData],
+    pub cameras: &'a HashMap<u32, DbCamera>,
+    options: &'a MatchingOptions,
+    /// Keypoint rays per image (guided matching only).
+    rays: Vec<Vec<Option<nalgebra::Vector3<f64>>>>,
+}
+
+impl<'a> PairContext<'a> {
+    pub fn new(
+        images: &'a [ImageData],
+        cameras: &'a HashMap<u32, DbCamera>,
+        options: &'a MatchingOptions,
+    ) -> Self {
+        let rays = if options.guided {
+            images
+                .par_iter()
+                .map(|d| {
+                    let cam = &cameras[&d.image.camera_id].camera;
+                    (0..d.keypoints.len())
+                        .map(|i| keypoint_ray(cam, &d.keypoints, i))
+                        .collect()
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Self {
+            images,
+            cameras,
+            options,
+            rays,
+        }
+    }
+
+    /// Matches images `a` and `b` (positions in the name-sorted list; `xa`, `xb` their
+    /// descriptors), verifies the matches (seeded by the pair) and re-matches guided when asked.
+    /// `video_neighbours`: the pair may be searched around predicted positions when
+    /// `options.predicted` is set.
+    pub fn match_pair(
+        &self,
+        a: usize,
+        b: usize,
+        xa: &DescriptorSet,
+        xb: &DescriptorSet,
+        video_neighbours: bool,
+    ) -> Result<PairResult, MatchError> {
+        let options = self.options;
+        let (da, db_) = (&self.images[a], &self.images[b]);
+        let (ia, ib) = (da.image.image_id, db_.image.image_id);
+        let (c1, c2) = (
+            &self.cameras[&da.image.camera_id],
+            &self.cameras[&db_.image.camera_id],
+        );
+        let predicted = options
+            .predicted
+            .filter(|_| video_neighbours)
+            .and_then(|p| {
+                let (pa, pb): (Vec<_>, Vec<_>) = (
+                    da.keypoints.iter_xy().collect(),
+                    db_.keypoints.iter_xy().collect(),
+                );
+                if pa.len() != xa.len() || pb.len() != xb.len() {
+                    return None; // the exhaustive path reports the mismatch
+                }
+                let size = |c: &DbCamera| (c.camera.width as u32, c.camera.height as u32);
+                let fa = Frame {
+                    xy: &pa,
+                    size: size(c1),
+                };
+                let fb = Frame {
+                    xy: &pb,
+                    size: size(c2),
+                };
+                match_predicted(xa, xb, &fa, &fb, &options.matcher, &p)
+            });
+        let was_predicted = predicted.is_some();
+        let raw = match predicted {
+            Some(m) => m,
+            None => match_descriptors(xa, xb, &options.matcher)
+                .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?,
+        };
+        let seed = pair_seed(options.seed, ia, ib);
+        let mut v = verify_pair(
+            c1,
+            &da.keypoints,
+            c2,
+            &db_.keypoints,
+            &raw,
+            &options.verify,
+            seed,
+        )?;
+        if options.guided {
+            if let Some(m) = v.epipolar_on_rays {
+                let f = 0.5 * (c1.camera.mean_focal_length() + c2.camera.mean_focal_length());
+                let t2 = (options.verify.max_error_px / f).powi(2);
+                let guided = guided_match(
+                    xa,
+                    xb,
+                    &self.rays[a],
+                    &self.rays[b],
+                    &m,
+                    t2,
+                    &options.matcher,
+                );
+                if guided.len() > v.geometry.inlier_matches.len() {
+                    v.geometry.inlier_matches = guided;
+                }
+            }
+        }
+        Ok(PairResult {
+            ia,
+            ib,
+            raw,
+            verification: v,
+            was_predicted,
+        })
+    }
+}
+
+/// Runs matching and verification on `db`, replacing existing results of the selected pairs.
+/// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
+/// (which the refinement, run after matching, starts from). `on_progress(done, total)` is called
+/// after each written chunk.
+pub fn match_database(
+    db: &mut Database,
+    options: &MatchingOptions,
+    mut on_progress: impl FnMut(usize, usize),
+) -> Result<MatchingSummary, MatchError> {
+    let start = Instant::now();
+    let (images, cameras) = prepare(db)?;
     let pairs = select_pairs_of(
         db,
         &images,
@@ -329,23 +505,7 @@ pub fn match_database(
         num_pairs: pairs.len(),
         ..Default::default()
     };
-    let rays: Vec<Vec<Option<nalgebra::Vector3<f64>>>> = if options.guided {
-        images
-            .par_iter()
-            .map(|d| {
-                let cam = &cameras[&d.image.camera_id].camera;
-                (0..d.keypoints.len())
-                    .map(|i| keypoint_ray(cam, &d.keypoints, i))
-                    .collect()
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
-    let t2 = |c1: &DbCamera, c2: &DbCamera| {
-        let f = 0.5 * (c1.camera.mean_focal_length() + c2.camera.mean_focal_length());
-        (options.verify.max_error_px / f).powi(2)
-    };
+    let ctx = PairContext::new(&images, &cameras, options);
     let mut done = 0;
     let chunks: Vec<&[(usize, usize)]> = pairs.chunks(options.chunk_size.max(1)).collect();
     let mut cache = DescriptorCache::new(images.len(), &chunks);
@@ -357,93 +517,24 @@ pub fn match_database(
         max_loaded = max_loaded.max(cache.len());
         let results: Vec<_> = chunk
             .par_iter()
-            .map(|&(a, b)| -> Result<_, MatchError> {
-                let (da, db_) = (&images[a], &images[b]);
-                let (xa, xb) = (cache.get(a), cache.get(b));
-                let (ia, ib) = (da.image.image_id, db_.image.image_id);
-                let (c1, c2) = (
-                    &cameras[&da.image.camera_id],
-                    &cameras[&db_.image.camera_id],
-                );
+            .map(|&(a, b)| {
                 let within_window = matches!(
                     options.pairs.mode,
                     PairMode::Sequential | PairMode::Retrieval
                 ) && a.abs_diff(b) <= options.pairs.overlap;
-                let predicted = options.predicted.filter(|_| within_window).and_then(|p| {
-                    let (pa, pb): (Vec<_>, Vec<_>) = (
-                        da.keypoints.iter_xy().collect(),
-                        db_.keypoints.iter_xy().collect(),
-                    );
-                    if pa.len() != xa.len() || pb.len() != xb.len() {
-                        return None; // the exhaustive path reports the mismatch
-                    }
-                    let size = |c: &DbCamera| (c.camera.width as u32, c.camera.height as u32);
-                    let fa = Frame {
-                        xy: &pa,
-                        size: size(c1),
-                    };
-                    let fb = Frame {
-                        xy: &pb,
-                        size: size(c2),
-                    };
-                    match_predicted(xa, xb, &fa, &fb, &options.matcher, &p)
-                });
-                let was_predicted = predicted.is_some();
-                let raw = match predicted {
-                    Some(m) => m,
-                    None => match_descriptors(xa, xb, &options.matcher)
-                        .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?,
-                };
-                let seed = pair_seed(options.seed, ia, ib);
-                let mut v = verify_pair(
-                    c1,
-                    &da.keypoints,
-                    c2,
-                    &db_.keypoints,
-                    &raw,
-                    &options.verify,
-                    seed,
-                )?;
-                if options.guided {
-                    if let Some(m) = v.epipolar_on_rays {
-                        let guided = guided_match(
-                            xa,
-                            xb,
-                            &rays[a],
-                            &rays[b],
-                            &m,
-                            t2(c1, c2),
-                            &options.matcher,
-                        );
-                        if guided.len() > v.geometry.inlier_matches.len() {
-                            v.geometry.inlier_matches = guided;
-                        }
-                    }
-                }
-                Ok((ia, ib, raw, v, was_predicted))
+                ctx.match_pair(a, b, cache.get(a), cache.get(b), within_window)
             })
             .collect();
         let results: Vec<_> = results.into_iter().collect::<Result<_, _>>()?;
         db.write(|w| {
-            for (ia, ib, raw, v, _) in &results {
-                w.write_matches(*ia, *ib, raw)?;
-                w.write_two_view_geometry(*ia, *ib, &v.geometry)?;
+            for r in &results {
+                w.write_matches(r.ia, r.ib, &r.raw)?;
+                w.write_two_view_geometry(r.ia, r.ib, &r.verification.geometry)?;
             }
             Ok(())
         })?;
-        for (_, _, raw, v, was_predicted) in &results {
-            summary.num_matches += raw.len();
-            summary.num_predicted_pairs += *was_predicted as usize;
-            let c = v.geometry.config;
-            *summary.configs.entry(c.name()).or_default() += 1;
-            if !matches!(
-                c,
-                endosfm_colmap::TwoViewConfig::Degenerate
-                    | endosfm_colmap::TwoViewConfig::Undefined
-            ) {
-                summary.num_verified_pairs += 1;
-                summary.num_inliers += v.geometry.inlier_matches.len();
-            }
+        for r in &results {
+            summary.add(r);
         }
         cache.release(c);
         done += chunk.len();

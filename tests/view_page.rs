@@ -1,7 +1,9 @@
 //! `endosfm view` in a real headless browser (Debian's chromium, installed by `scripts/setup.sh
 //! --test`): a rendered scene is reconstructed, its page written and loaded; the page's script
-//! must run without errors, draw the model (non-blank canvas pixels read back from the canvas)
-//! and put one timeline entry per decoded frame of frames.csv.
+//! must run without errors, draw the model (non-blank canvas pixels read back from the canvas),
+//! put one timeline entry per decoded frame of frames.csv, show a thumbnail of the hovered frame
+//! and draw the ground truth's trajectory given with --gt. A batch folder's index page has a row
+//! per video whose links open the videos' pages.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -124,7 +126,15 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
             .args(["--overlap", "4", "--step", "2"]),
     );
     let page = run.join("report.html");
-    let printed = run_ok(endosfm().arg("view").arg(&run));
+    let printed = run_ok(
+        endosfm()
+            .arg("view")
+            .arg(&run)
+            .arg("--input")
+            .arg(scene.join("video.mp4"))
+            .arg("--gt")
+            .arg(&scene),
+    );
     assert_eq!(
         printed.trim(),
         page.display().to_string(),
@@ -219,6 +229,46 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
         "the pick box says '{text}'"
     );
 
+    // Thumbnails: one per decoded frame here (fewer than the page's 300), the hovered frame's own
+    // shown in the tip, decoded by the browser at no more than 96 pixels.
+    let thumbs: usize = body_data(&dom, "thumbnails").unwrap().parse().unwrap();
+    assert_eq!(thumbs, decoded, "a thumbnail per decoded frame");
+    let hovered = body_data(&dom, "hover-frame").expect("a frame hovered");
+    let tip = body_data(&dom, "hover-tip").unwrap();
+    assert!(
+        tip.starts_with(&format!("frame {hovered} at ")),
+        "the tip describes the hovered frame: '{tip}'"
+    );
+    assert_eq!(
+        body_data(&dom, "hover-thumb").as_deref(),
+        Some(hovered.as_str()),
+        "the hovered frame's thumbnail is shown"
+    );
+    let size = body_data(&dom, "thumb-loaded").expect("the thumbnail image decodes");
+    let (w, h) = size.split_once('x').unwrap();
+    let (w, h): (u32, u32) = (w.parse().unwrap(), h.parse().unwrap());
+    assert!(
+        w.max(h) <= 96 && w.min(h) >= 16,
+        "thumbnail of {w}x{h} pixels"
+    );
+    // The ground truth, aligned onto every segment, drawn as a path; its error figures embedded.
+    let segments = std::fs::read_dir(run.join("sparse")).unwrap().count();
+    let refs: usize = body_data(&dom, "reference-paths").unwrap().parse().unwrap();
+    assert_eq!(refs, segments, "a ground-truth path per segment on screen");
+    for id in [
+        "fig-stages",
+        "fig-ref0-0",
+        "fig-ref0-1",
+        "fig-ref0-2",
+        "fig-ref0-3",
+    ] {
+        assert!(
+            html.contains(&format!("<img id=\"{id}\" alt=\"figure\"")),
+            "figure {id} in the page"
+        );
+    }
+    assert!(html.contains("id=\"reference-table\""));
+
     let shot = tmp.path().join("page.png");
     let arg = format!("--screenshot={}", shot.display());
     headless(
@@ -231,5 +281,103 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
     assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000);
     if let Some(dir) = std::env::var_os("ENDOSFM_VIEW_SCREENSHOT_DIR") {
         std::fs::copy(&shot, Path::new(&dir).join("view_page.png")).unwrap();
+    }
+}
+
+/// A batch of two videos (the same rendered clip under two names): `endosfm view DIR` writes
+/// DIR/index.html with a row per video, writes the page a video lacks, and every link opens a
+/// page whose script runs.
+#[test]
+fn the_batch_index_page_links_every_video_s_page() {
+    if !require("ONNX Runtime", ort_available())
+        || !require(
+            "ffmpeg",
+            Command::new("ffmpeg").arg("-version").output().is_ok(),
+        )
+    {
+        return;
+    }
+    let Some(browser) = chromium() else {
+        require("chromium (headless browser)", false);
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    run_ok(
+        endosfm()
+            .args(["-q", "scene", "render"])
+            .arg(root().join("scenes/easy_pinhole.toml"))
+            .arg("--out")
+            .arg(&scene)
+            .args(["--frames", "24", "--scale", "0.5", "--no-mesh"]),
+    );
+    let mut manifest = String::new();
+    for name in ["first", "second"] {
+        manifest += &format!(
+            "[[video]]\npath = \"{}\"\nname = \"{name}\"\ncamera = \"PINHOLE\"\n\
+             camera-params = \"120,120,120,120\"\nset = [\"match.overlap=4\", \"extract.step=2\"]\n\n",
+            scene.join("video.mp4").display()
+        );
+    }
+    let manifest_path = tmp.path().join("videos.toml");
+    std::fs::write(&manifest_path, manifest).unwrap();
+    let dir = tmp.path().join("batch");
+    run_ok(
+        endosfm()
+            .args(["-q", "batch", "run"])
+            .arg(&manifest_path)
+            .arg("--out")
+            .arg(&dir),
+    );
+    // One video's page is missing: the index writes it.
+    std::fs::remove_file(dir.join("second/report.html")).ok();
+    let printed = run_ok(endosfm().arg("view").arg(&dir));
+    let index = dir.join("index.html");
+    assert_eq!(printed.trim(), index.display().to_string());
+    assert!(
+        dir.join("second/report.html").is_file(),
+        "the missing page is written"
+    );
+
+    let profile = tmp.path().join("chromium-profile");
+    let (dom, _, _) = headless(
+        &browser,
+        &profile,
+        &format!("file://{}", index.display()),
+        &["--virtual-time-budget=2000", "--dump-dom"],
+    );
+    assert_eq!(body_data(&dom, "ready").as_deref(), Some("1"));
+    assert_eq!(
+        body_data(&dom, "rows").as_deref(),
+        Some("2"),
+        "a row per video"
+    );
+    for name in ["first", "second"] {
+        let row_at = dom
+            .find(&format!("data-name=\"{name}\""))
+            .unwrap_or_else(|| panic!("no row for {name}"));
+        let row = &dom[row_at..row_at + dom[row_at..].find("</tr>").unwrap()];
+        assert!(row.contains("<td>done</td>"), "{name}: {row}");
+        let at = row.find("href=\"").expect("a link") + 6;
+        let href = &row[at..at + row[at..].find('"').unwrap()];
+        assert_eq!(href, format!("{name}/report.html"));
+        let target = dir.join(href);
+        let (page_dom, _, _) = headless(
+            &browser,
+            &profile,
+            &format!("file://{}", target.display()),
+            &["--virtual-time-budget=5000", "--dump-dom"],
+        );
+        assert_eq!(
+            body_data(&page_dom, "ready").as_deref(),
+            Some("1"),
+            "{name}'s page runs"
+        );
+        assert_eq!(body_data(&page_dom, "errors"), None);
+        let thumbs: usize = body_data(&page_dom, "thumbnails").unwrap().parse().unwrap();
+        assert!(
+            thumbs > 0,
+            "{name}'s page has thumbnails (the manifest's input)"
+        );
     }
 }

@@ -12,7 +12,7 @@
 
 mod manifest;
 mod slurm;
-mod state;
+pub(crate) mod state;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -740,8 +740,12 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         add_stage_times(&summary_path, &times)?;
     }
     mapped?;
-    let page = crate::commands::view::write_page(&args.out, &args.out.join("report.html"))
-        .context("writing the run's page")?;
+    let page = crate::commands::view::write_page(
+        &args.out,
+        &args.out.join("report.html"),
+        Some(&args.input),
+    )
+    .context("writing the run's page")?;
     tracing::info!(
         "done: {} (COLMAP database), {} (models), {} (the run's page: open it in a browser)",
         database.display(),

@@ -16,6 +16,13 @@
     too_little_motion: '#6a5640'
   };
   var KEPT_UNREGISTERED = '#80858e';
+  // The mapper's status per frame (frames.csv's `status`, when it has one).
+  var DROPPED_BY_SELECTION = '#b07fe0';
+  var STATUS_LABEL = {
+    keyframe: 'keyframe', localised: 'localised (not a keyframe)',
+    'dropped-by-selection': 'dropped by keyframe selection', unregistered: 'kept, not registered'
+  };
+  var refs = D.references || [];
 
   function pack(r, g, b) { return ((255 << 24) | (b << 16) | (g << 8) | r) >>> 0; }
   function hexRgb(h) {
@@ -23,13 +30,18 @@
     return [(v >> 16) & 255, (v >> 8) & 255, v & 255];
   }
   var segRgb = segs.map(function (s) { return hexRgb(s.color); });
-  var colPoint = new Uint32Array(n), colSeg = new Uint32Array(n);
-  for (var i = 0; i < n; i++) {
-    var c = P.rgb[i];
-    colPoint[i] = pack((c >> 16) & 255, (c >> 8) & 255, c & 255);
-    var sc = segRgb[P.seg[i]] || [200, 200, 200];
-    colSeg[i] = pack(sc[0], sc[1], sc[2]);
+  var colPoint, colSeg;
+  function pointColours() {
+    colPoint = new Uint32Array(n); colSeg = new Uint32Array(n);
+    for (var i = 0; i < n; i++) {
+      var c = P.rgb[i];
+      colPoint[i] = pack((c >> 16) & 255, (c >> 8) & 255, c & 255);
+      var sc = segRgb[P.seg[i]] || [200, 200, 200];
+      colSeg[i] = pack(sc[0], sc[1], sc[2]);
+    }
   }
+  pointColours();
+  var i;
 
   // Bounds of everything drawn: the initial view frames it.
   var lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
@@ -62,7 +74,7 @@
     st.t = center0.slice();
   }
   resetView();
-  var opt = { points: true, cams: true, segColors: false, size: 2 };
+  var opt = { points: true, cams: true, refs: true, segColors: false, size: 2 };
   var img = null, buf = null, depth = null, sx = null, sy = null, sz = null;
   var picked = -1, highlight = null, firstDone = false;
 
@@ -153,6 +165,29 @@
         }
       });
     }
+    var refDrawn = 0;
+    if (opt.refs) {
+      var ra = [0, 0, 0];
+      ctx.setLineDash([6 * dpr, 4 * dpr]);
+      ctx.lineWidth = 2 * dpr;
+      refs.forEach(function (rf) {
+        ctx.strokeStyle = rf.color;
+        rf.paths.forEach(function (pth) {
+          var q3 = pth.xyz, shown = 0, open = false;
+          ctx.beginPath();
+          for (var j = 0; j < q3.length; j += 3) {
+            if (project(q3[j], q3[j + 1], q3[j + 2], ra)) {
+              if (open) ctx.lineTo(ra[0], ra[1]); else ctx.moveTo(ra[0], ra[1]);
+              open = true;
+              if (ra[0] >= 0 && ra[1] >= 0 && ra[0] < W && ra[1] < H) shown++;
+            } else open = false;
+          }
+          ctx.stroke();
+          if (shown >= 2) refDrawn++;
+        });
+      });
+      ctx.setLineDash([]);
+    }
     if (picked >= 0 && sx[picked] > -1e8) {
       ctx.strokeStyle = '#ffffff';
       ctx.lineWidth = 2 * dpr;
@@ -169,6 +204,7 @@
       }
       body.dataset.canvasPixels = String(lit);
       body.dataset.pointsDrawn = String(n);
+      body.dataset.referencePaths = String(refDrawn);
     }
   }
 
@@ -266,6 +302,26 @@
   bindCheck('show-points', 'points');
   bindCheck('show-cams', 'cams');
   bindCheck('seg-colors', 'segColors');
+  bindCheck('show-refs', 'refs');
+  // The points beyond the display budget: parsed and added only when asked for.
+  var allBtn = document.getElementById('all-points');
+  if (!D.more_points) allBtn.disabled = true;
+  allBtn.addEventListener('click', function () {
+    var el = document.getElementById('run-data-more');
+    if (!el || !D.more_points) return;
+    var M = JSON.parse(el.textContent);
+    ['xyz', 'rgb', 'seg', 'track', 'err', 'id'].forEach(function (k) { P[k] = P[k].concat(M[k]); });
+    el.textContent = '';
+    D.more_points = 0;
+    n = P.rgb.length;
+    xyz = new Float32Array(P.xyz);
+    pointColours();
+    sx = null;
+    allBtn.disabled = true;
+    allBtn.textContent = 'all ' + n + ' points shown';
+    body.dataset.pointsDrawn = String(n);
+    redraw();
+  });
   var sizeEl = document.getElementById('point-size');
   sizeEl.addEventListener('input', function () { opt.size = +sizeEl.value; redraw(); });
   document.getElementById('reset-view').addEventListener('click', function () {
@@ -289,10 +345,16 @@
   var tl = document.getElementById('timeline'), tctx = tl.getContext('2d');
   var tip = document.getElementById('tip');
   var lay = {};
+  var TS = T.statuses || [];
+  function status(i) { var c = T.status ? T.status[i] : -1; return c >= 0 ? TS[c] : null; }
+  function lighter(hex) {
+    var c = hexRgb(hex);
+    return 'rgb(' + c.map(function (v) { return Math.round(v + (255 - v) * 0.45); }).join(',') + ')';
+  }
   function frameColor(i) {
-    var g = T.segment[i];
-    if (g >= 0) return segs[g].color;
-    if (g === -1) return KEPT_UNREGISTERED;
+    var g = T.segment[i], st = status(i);
+    if (g >= 0) return st === 'localised' ? lighter(segs[g].color) : segs[g].color;
+    if (g === -1) return st === 'dropped-by-selection' ? DROPPED_BY_SELECTION : KEPT_UNREGISTERED;
     return DROPPED[T.reasons[T.reason[i]]] || '#6b2a2a';
   }
   function drawTimeline() {
@@ -311,7 +373,7 @@
     for (var i = 0; i < nf; i++) {
       var r = Math.floor(i / perRow), c = i % perRow;
       var x = c * cell, y = r * (rowH + gap);
-      var dropped = T.segment[i] === -2;
+      var dropped = T.segment[i] === -2 || status(i) === 'dropped-by-selection';
       tctx.fillStyle = frameColor(i);
       // Dropped frames are drawn lower: the gaps in the procedure stand out.
       var h = dropped ? Math.round(rowH * 0.55) : rowH;
@@ -338,25 +400,62 @@
   function describe(i) {
     var g = T.segment[i], idx = T.index[i];
     var s = 'frame ' + idx + ' at ' + fmt(T.t[i], 3) + ' s\n';
+    var st = status(i);
     if (g >= 0) {
       var cj = camOfFrame[idx];
-      s += 'registered in segment ' + segs[g].label +
+      s += (st === 'localised' ? 'localised' : st === 'keyframe' ? 'keyframe' : 'registered') +
+        ' in segment ' + segs[g].label +
         (cj ? ' (camera ' + (cj[1] + 1) + ' of ' + segs[g].frames.length + ', ' + segs[g].names[cj[1]] + ')' : '');
     } else if (g === -1) {
-      s += 'kept, not registered';
+      s += st ? (STATUS_LABEL[st] || st) : 'kept, not registered';
     } else {
       s += 'dropped: ' + T.reasons[T.reason[i]].replace(/_/g, ' ');
     }
     s += '\nsharpness ' + fmt(T.sharpness[i], 1) + ' (threshold ' + fmt(T.threshold[i], 1) + ')' +
       '\nmean ' + fmt(T.mean[i], 1) + ', saturated ' + fmt(100 * T.saturated[i], 2) + ' %' +
       ', motion ' + fmt(T.motion[i], 2);
+    if (T.inliers && (T.inliers[i] !== null || T.reproj[i] !== null)) {
+      s += '\ninliers ' + fmt(T.inliers[i], 0) + ', reprojection error ' + fmt(T.reproj[i], 3) + ' px';
+    }
     return s;
+  }
+  // Thumbnails: the nearest embedded one to the hovered frame (by decoded frame index).
+  var TH = D.thumbs || { frame: [], jpeg: [] };
+  var tipText = document.createElement('div'), tipImg = document.createElement('img');
+  tipImg.id = 'tip-thumb';
+  tipImg.addEventListener('load', function () {
+    body.dataset.thumbLoaded = tipImg.naturalWidth + 'x' + tipImg.naturalHeight;
+  });
+  tip.appendChild(tipText); tip.appendChild(tipImg);
+  function nearestThumb(f) {
+    var a = TH.frame, lo2 = 0, hi2 = a.length - 1;
+    if (hi2 < 0) return -1;
+    while (lo2 < hi2) {
+      var mid = (lo2 + hi2) >> 1;
+      if (a[mid] < f) lo2 = mid + 1; else hi2 = mid;
+    }
+    if (lo2 > 0 && Math.abs(a[lo2 - 1] - f) <= Math.abs(a[lo2] - f)) lo2--;
+    return lo2;
+  }
+  function showTip(i) {
+    tipText.textContent = describe(i);
+    var k = nearestThumb(T.index[i]);
+    if (k >= 0) {
+      var src = 'data:image/jpeg;base64,' + TH.jpeg[k];
+      if (tipImg.getAttribute('src') !== src) tipImg.setAttribute('src', src);
+      tipImg.dataset.frame = String(TH.frame[k]);
+      tipImg.title = 'frame ' + TH.frame[k];
+      tipImg.style.display = 'block';
+    } else {
+      tipImg.style.display = 'none';
+    }
+    tip.style.display = 'block';
+    return k;
   }
   tl.addEventListener('mousemove', function (e) {
     var i = frameAt(e);
     if (i < 0) { tip.style.display = 'none'; return; }
-    tip.textContent = describe(i);
-    tip.style.display = 'block';
+    showTip(i);
     var wrap = tl.parentNode.getBoundingClientRect();
     var left = e.clientX - wrap.left + 14;
     if (left + tip.offsetWidth > wrap.width) left = Math.max(0, e.clientX - wrap.left - tip.offsetWidth - 14);
@@ -389,6 +488,15 @@
     legendItem(s.color, 'segment ' + s.label + ' (' + (counts['s' + k] || 0) + ')');
   });
   legendItem(KEPT_UNREGISTERED, 'kept, not registered (' + (counts.k || 0) + ')');
+  if (TS.length) {
+    var nsel = 0, nloc = 0;
+    for (i = 0; i < nf; i++) {
+      if (status(i) === 'dropped-by-selection') nsel++;
+      if (status(i) === 'localised' && T.segment[i] >= 0) nloc++;
+    }
+    if (segs.length) legendItem(lighter(segs[0].color), 'lighter: localised, not a keyframe (' + nloc + ')');
+    legendItem(DROPPED_BY_SELECTION, 'dropped by keyframe selection (' + nsel + ')');
+  }
   T.reasons.forEach(function (r, code) {
     if (r === 'kept' || !counts['d' + code]) return;
     legendItem(DROPPED[r] || '#6b2a2a', 'dropped: ' + r.replace(/_/g, ' ') + ' (' + counts['d' + code] + ')');
@@ -400,7 +508,18 @@
   render();
   body.dataset.renderMs = String(Math.round(performance.now() - t0));
   drawTimeline();
-  // #selftest (tests/view_page.rs): pick the first point on screen as a click there would.
+  body.dataset.thumbnails = String(TH.frame.length);
+  // #selftest (tests/view_page.rs): pick the first point on screen as a click there would, and
+  // hover the middle frame of the timeline as the mouse would.
+  if (location.hash === '#selftest' && nf > 0) {
+    var mi = Math.floor(nf / 2), rr = tl.getBoundingClientRect();
+    var cx0 = rr.left + (mi % lay.perRow) * lay.cell + lay.cell / 2;
+    var cy0 = rr.top + Math.floor(mi / lay.perRow) * (lay.rowH + lay.gap) + lay.rowH / 2;
+    tl.dispatchEvent(new MouseEvent('mousemove', { clientX: cx0, clientY: cy0, bubbles: true }));
+    body.dataset.hoverFrame = String(T.index[mi]);
+    body.dataset.hoverTip = tip.style.display === 'block' ? tipText.textContent.split('\n')[0] : '';
+    body.dataset.hoverThumb = tipImg.style.display === 'block' ? (tipImg.dataset.frame || '') : '';
+  }
   if (location.hash === '#selftest') {
     for (i = 0; i < n && sx[i] < -1e8; i++) { /* first visible point */ }
     if (i < n) {
@@ -413,5 +532,15 @@
     }
   }
   body.dataset.readyMs = String(Math.round(performance.now()));
+  // #bench (crates/bench/src/bin/view_page.rs): a redraw after a rotation, then "all points".
+  if (location.hash === '#bench') {
+    var tb = performance.now();
+    for (var rep = 0; rep < 5; rep++) { st.yaw += 0.1; render(); }
+    body.dataset.redrawMs = String(Math.round((performance.now() - tb) / 5));
+    tb = performance.now();
+    allBtn.click();
+    render();
+    body.dataset.allPointsMs = String(Math.round(performance.now() - tb));
+  }
   body.dataset.ready = '1';
 })();

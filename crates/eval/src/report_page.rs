@@ -2,6 +2,11 @@
 //! camera paths (a canvas renderer written for this page, no external script), the video's
 //! timeline from frames.csv (every decoded frame: registered in which segment, kept but not
 //! registered, dropped and why) and the per-stage times and mapper statistics from summary.json.
+//! Optionally: thumbnails of the frames (decoded by the caller, at most [`MAX_THUMBNAILS`], the
+//! nearest shown on hover), and references (ground truth, a COLMAP run) aligned onto each segment
+//! by the Sim3 of `endosfm eval gt` / `endosfm compare`: their trajectories drawn beside ours and
+//! the errors per frame as figures ([`crate::figures`], PNG embedded). [`build_index_page`]
+//! writes the index page of a batch folder.
 //!
 //! The data travel as one JSON block (`<script type="application/json" id="run-data">`) with
 //! numbers rounded to 3 decimals. Each segment is its own model with its own gauge (segments are
@@ -14,31 +19,90 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use endosfm_colmap::Reconstruction;
+use endosfm_geometry::Rigid3;
+use image::RgbImage;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
+use crate::align::AlignOptions;
 use crate::compare::{load_segments, Segment};
+use crate::figures::{self, Series, Style, Trajectory3};
+use crate::trajectory::{trajectory_errors, PosePair, TrajectoryErrors};
 use crate::EvalError;
 
 /// The page's JavaScript renderer and style (written for this page; no third-party code).
 const SCRIPT: &str = include_str!("report_page.js");
 const STYLE: &str = include_str!("report_page.css");
 
-/// Points embedded in a page by default; more are decimated deterministically.
+/// Points drawn when the page opens by default; more are decimated deterministically.
 pub const DEFAULT_MAX_POINTS: usize = 200_000;
+/// Points embedded in all by default: those beyond the display budget travel in a second data
+/// block that the page parses only when asked ("all points").
+pub const DEFAULT_MAX_EMBEDDED_POINTS: usize = 1_000_000;
+/// Thumbnails in a page at most (decimated uniformly over the decoded frames).
+pub const MAX_THUMBNAILS: usize = 300;
+/// A thumbnail's longer side in pixels at most.
+pub const THUMBNAIL_SIDE: u32 = 96;
+
+/// A trajectory to draw beside ours: ground truth (one model) or another run's segments.
+#[derive(Debug, Clone)]
+pub struct Reference {
+    /// As the page names it ("ground truth", "COLMAP").
+    pub label: String,
+    pub segments: Vec<Segment>,
+}
 
 /// What to put on the page.
 #[derive(Debug, Clone)]
 pub struct PageOptions {
-    /// At most this many points are embedded (a deterministic uniform subset beyond).
+    /// At most this many points are drawn when the page opens (a deterministic uniform subset).
     pub max_points: usize,
+    /// At most this many points are embedded (the rest of the subset loads on demand).
+    pub max_embedded_points: usize,
+    /// Frames by decoded frame index (any size: shrunk to [`THUMBNAIL_SIDE`]); see
+    /// [`thumbnail_frames`] for which to decode.
+    pub thumbnails: Vec<(u64, RgbImage)>,
+    pub references: Vec<Reference>,
+    /// The alignment onto the references (as `endosfm eval gt` / `endosfm compare` run it).
+    pub align: AlignOptions,
 }
 
 impl Default for PageOptions {
     fn default() -> Self {
         PageOptions {
             max_points: DEFAULT_MAX_POINTS,
+            max_embedded_points: DEFAULT_MAX_EMBEDDED_POINTS,
+            thumbnails: Vec::new(),
+            references: Vec::new(),
+            align: AlignOptions::default(),
         }
     }
+}
+
+/// The frames worth a thumbnail among `frames` (decoded frame indices, in decode order): at most
+/// `max`, evenly spaced, the first and the last included.
+pub fn thumbnail_frames(frames: &[u64], max: usize) -> std::collections::BTreeSet<u64> {
+    let n = frames.len();
+    if n <= max {
+        return frames.iter().copied().collect();
+    }
+    if max == 0 {
+        return Default::default();
+    }
+    if max == 1 {
+        return std::iter::once(frames[0]).collect();
+    }
+    (0..max)
+        .map(|k| frames[(k * (n - 1) + (max - 1) / 2) / (max - 1)])
+        .collect()
+}
+
+/// The decoded frame indices listed in RUN/frames.csv (empty without one).
+pub fn decoded_frames(run: &Path) -> Result<Vec<u64>, EvalError> {
+    let path = run.join("frames.csv");
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    Ok(read_frames_csv(&path)?.iter().map(|r| r.index).collect())
 }
 
 /// What a written page holds (for the caller's message and for tests).
@@ -52,6 +116,10 @@ pub struct PageInfo {
     pub shown_points: usize,
     /// Timeline entries (rows of frames.csv: one per decoded frame).
     pub timeline_entries: usize,
+    /// Thumbnails embedded.
+    pub thumbnails: usize,
+    /// Reference trajectories drawn (one per segment aligned to a reference).
+    pub reference_paths: usize,
     /// The page's size in bytes.
     pub bytes: usize,
 }
@@ -67,6 +135,12 @@ struct FrameRow {
     mean: f64,
     saturated_fraction: f64,
     motion: Option<f64>,
+    /// The mapper's columns (when frames.csv has them): keyframe / localised /
+    /// dropped-by-selection / unregistered, the segment, inliers, reprojection error.
+    status: Option<String>,
+    segment: Option<i64>,
+    inliers: Option<f64>,
+    reproj_error_px: Option<f64>,
 }
 
 /// Segment colours (distinct on a dark background, one per segment, cycling).
@@ -102,10 +176,8 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
     let frame_of_name = frame_indices(run, frames.as_deref());
 
     let data = PageData::collect(&segments, frames.as_deref(), &frame_of_name, options);
-    let mut json = serde_json::to_string(&data.to_json(run))
-        .map_err(|e| EvalError::Invalid(format!("page data: {e}")))?;
-    // Inside <script>: no '<' at all, so neither "</script>" nor "<!--" can occur.
-    json = json.replace('<', "\\u003c");
+    let json = script_json(&data.to_json(run))?;
+    let more_json = script_json(&data.more_points_json())?;
 
     let title = format!(
         "endosfm run: {}",
@@ -140,18 +212,39 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         data.total_points,
         if data.shown_points < data.total_points {
             format!(
-                "{} shown (a deterministic uniform subset: the display budget is {} points)",
-                data.shown_points, options.max_points
+                "{} shown (a deterministic uniform subset: the display budget is {} points; \
+                 {} more embedded, drawn with the button \u{201c}all points\u{201d})",
+                data.shown_points,
+                options.max_points,
+                data.more.len()
             )
         } else {
             "all shown".to_string()
         }
     );
+    if !data.references.is_empty() {
+        let _ = writeln!(
+            html,
+            "<p class=\"note\">Dashed: {}, aligned onto each segment by the Sim3 of `endosfm \
+             eval gt` / `endosfm compare` (camera centres, robust; orientation from the inlier \
+             frames) and drawn in that segment's display frame.</p>",
+            escape(
+                &data
+                    .references
+                    .iter()
+                    .map(|r| format!("{} ({})", r.label, r.color))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        );
+    }
     html.push_str(
         "<div class=\"controls\"><label><input type=\"checkbox\" id=\"show-points\" checked> points</label>\
          <label><input type=\"checkbox\" id=\"show-cams\" checked> cameras</label>\
          <label><input type=\"checkbox\" id=\"seg-colors\"> colour by segment</label>\
+         <label><input type=\"checkbox\" id=\"show-refs\" checked> references</label>\
          <label>point size <input type=\"range\" id=\"point-size\" min=\"1\" max=\"5\" value=\"2\"></label>\
+         <button id=\"all-points\">all points</button>\
          <button id=\"reset-view\">reset view</button></div>\n\
          <div id=\"view-wrap\"><canvas id=\"view\"></canvas><div id=\"pick\"></div></div>\n\
          <div id=\"seg-legend\" class=\"legend\"></div>\n</section>\n",
@@ -163,9 +256,18 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
             let _ = writeln!(
                 html,
                 "<p class=\"note\">One cell per decoded frame ({} in frames.csv), in decode order; \
-                 hover for the frame's decision and measurements, click a registered frame to \
+                 hover for the frame's decision and measurements{}, click a registered frame to \
                  mark its camera.</p>",
-                rows.len()
+                rows.len(),
+                if data.thumbs.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " and the nearest of {} thumbnails (about one per {} frames)",
+                        data.thumbs.len(),
+                        (rows.len() as f64 / data.thumbs.len() as f64).round().max(1.0)
+                    )
+                }
             );
         }
         None => {
@@ -179,13 +281,33 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
 
     html.push_str("<section id=\"stats\">\n<h2>Stages and mapper statistics</h2>\n");
     match &summary {
-        Some(s) => html.push_str(&summary_tables(s, frames.as_ref().map(|f| f.len()))),
+        Some(s) => {
+            html.push_str(&summary_tables(s, frames.as_ref().map(|f| f.len())));
+            if let Some(fig) = stage_figure(s) {
+                html.push_str(&figure_html("fig-stages", &fig));
+            }
+        }
         None => html.push_str("<p class=\"note\">No summary.json in this run folder.</p>\n"),
     }
     html.push_str("</section>\n");
 
+    if !data.references.is_empty() {
+        html.push_str("<section id=\"references\">\n<h2>Against the references</h2>\n");
+        html.push_str(&reference_tables(&data.references));
+        for (k, r) in data.references.iter().enumerate() {
+            for (j, fig) in reference_figures(r).iter().enumerate() {
+                html.push_str(&figure_html(&format!("fig-ref{k}-{j}"), fig));
+            }
+        }
+        html.push_str("</section>\n");
+    }
+
     html.push_str("<script type=\"application/json\" id=\"run-data\">");
     html.push_str(&json);
+    html.push_str("</script>\n");
+    // Parsed only on demand ("all points").
+    html.push_str("<script type=\"application/json\" id=\"run-data-more\">");
+    html.push_str(&more_json);
     html.push_str("</script>\n<script>\n");
     html.push_str(SCRIPT);
     html.push_str("</script>\n</body>\n</html>\n");
@@ -195,6 +317,8 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         total_points: data.total_points,
         shown_points: data.shown_points,
         timeline_entries: frames.as_ref().map_or(0, |f| f.len()),
+        thumbnails: data.thumbs.len(),
+        reference_paths: data.references.iter().map(|r| r.paths.len()).sum(),
         bytes: html.len(),
     };
     Ok((html, info))
@@ -203,14 +327,85 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
 /// Writes the page of `run` to `out` (through a temporary file and a rename).
 pub fn write_page(run: &Path, out: &Path, options: &PageOptions) -> Result<PageInfo, EvalError> {
     let (html, info) = build_page(run, options)?;
+    write_html(out, &html)?;
+    Ok(info)
+}
+
+/// One video of a batch on its index page.
+#[derive(Debug, Clone, Default)]
+pub struct IndexRow {
+    pub name: String,
+    /// pending / running / done / failed.
+    pub status: String,
+    /// The error, or where it ran.
+    pub detail: String,
+    pub frames_kept: Option<u64>,
+    pub frames_registered: Option<u64>,
+    pub segments: Option<usize>,
+    pub seconds: Option<f64>,
+    /// The video's page, relative to the index page.
+    pub report: Option<String>,
+}
+
+/// The index page of a batch folder: one row per video.
+pub fn build_index_page(title: &str, folder: &str, rows: &[IndexRow]) -> String {
+    let mut h = String::with_capacity(4096 + rows.len() * 256);
+    h.push_str("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n");
+    let _ = writeln!(h, "<title>{}</title>", escape(title));
+    let _ = writeln!(h, "<style>\n{STYLE}</style>\n</head>\n<body>");
+    let _ = writeln!(h, "<h1>{}</h1>", escape(title));
+    let _ = writeln!(h, "<p class=\"sub\">{}</p>", escape(folder));
+    let count = |w: &str| rows.iter().filter(|r| r.status == w).count();
+    let _ = writeln!(
+        h,
+        "<p class=\"note\">{} videos: {} done, {} failed, {} running, {} pending.</p>",
+        rows.len(),
+        count("done"),
+        count("failed"),
+        count("running"),
+        count("pending")
+    );
+    h.push_str("<table id=\"batch-table\"><thead><tr><th>video</th><th>status</th><th>frames registered</th><th>segments</th><th>time (s)</th><th>page</th><th>detail</th></tr></thead><tbody>\n");
+    for r in rows {
+        let registered = match (r.frames_registered, r.frames_kept) {
+            (Some(reg), Some(kept)) if kept > 0 => {
+                format!(
+                    "{reg} of {kept} ({:.1} %)",
+                    100.0 * reg as f64 / kept as f64
+                )
+            }
+            (Some(reg), _) => reg.to_string(),
+            _ => "–".into(),
+        };
+        let link = r.report.as_ref().map_or("–".to_string(), |href| {
+            format!("<a class=\"report\" href=\"{}\">report</a>", escape(href))
+        });
+        let _ = writeln!(
+            h,
+            "<tr class=\"job {}\" data-name=\"{}\"><td>{}</td><td>{}</td><td>{registered}</td><td>{}</td><td>{}</td><td>{link}</td><td>{}</td></tr>",
+            escape(&r.status),
+            escape(&r.name),
+            escape(&r.name),
+            escape(&r.status),
+            r.segments.map_or("–".into(), |n| n.to_string()),
+            r.seconds.map_or("–".into(), |t| format!("{t:.1}")),
+            escape(&r.detail),
+        );
+    }
+    h.push_str("</tbody></table>\n");
+    h.push_str("<script>document.body.dataset.rows=String(document.querySelectorAll('#batch-table tbody tr').length);document.body.dataset.ready='1';</script>\n</body>\n</html>\n");
+    h
+}
+
+/// Writes `html` to `out` through a temporary file and a rename.
+pub fn write_html(out: &Path, html: &str) -> Result<(), EvalError> {
     let mut tmp = out.as_os_str().to_owned();
     tmp.push(format!(".tmp-{}", std::process::id()));
     let tmp = PathBuf::from(tmp);
     std::fs::write(&tmp, html.as_bytes())
         .map_err(|e| EvalError::Invalid(format!("writing {}: {e}", tmp.display())))?;
     std::fs::rename(&tmp, out)
-        .map_err(|e| EvalError::Invalid(format!("writing {}: {e}", out.display())))?;
-    Ok(info)
+        .map_err(|e| EvalError::Invalid(format!("writing {}: {e}", out.display())))
 }
 
 /// Reads frames.csv (columns found by name in the header, so added columns do not break it).
@@ -233,6 +428,12 @@ fn read_frames_csv(path: &Path) -> Result<Vec<FrameRow>, EvalError> {
         col("mean"),
         col("saturated_fraction"),
         col("motion"),
+    );
+    let (i_status, i_seg, i_inl, i_rep) = (
+        col("status"),
+        col("segment"),
+        col("inliers"),
+        col("reproj_error_px"),
     );
     let mut rows = Vec::new();
     for (k, line) in lines.enumerate() {
@@ -260,6 +461,15 @@ fn read_frames_csv(path: &Path) -> Result<Vec<FrameRow>, EvalError> {
             mean: num(i_mean).unwrap_or(f64::NAN),
             saturated_fraction: num(i_sat).unwrap_or(f64::NAN),
             motion: num(i_mot),
+            status: i_status
+                .and_then(|i| f.get(i))
+                .map(|s| s.trim().to_string())
+                .filter(|s| !s.is_empty()),
+            segment: i_seg
+                .and_then(|i| f.get(i))
+                .and_then(|s| s.trim().parse::<i64>().ok()),
+            inliers: num(i_inl),
+            reproj_error_px: num(i_rep),
         });
     }
     Ok(rows)
@@ -344,19 +554,98 @@ struct SegmentData {
     cameras: Vec<PathCamera>,
 }
 
-/// Everything the script draws.
-struct PageData {
-    total_points: usize,
-    shown_points: usize,
+/// Points in display coordinates, as the script reads them.
+#[derive(Default)]
+struct PointsBlock {
     xyz: Vec<f64>,
     rgb: Vec<u32>,
     seg: Vec<usize>,
     track: Vec<usize>,
     err: Vec<f64>,
     ids: Vec<u64>,
+}
+
+impl PointsBlock {
+    fn of(segments: &[Segment], display: &[DisplayFrame], which: &[(usize, u64)]) -> PointsBlock {
+        let mut b = PointsBlock {
+            xyz: Vec::with_capacity(which.len() * 3),
+            ..Default::default()
+        };
+        for &(k, id) in which {
+            let p = &segments[k].model.points3d()[&id];
+            let v = display[k].apply(&p.xyz);
+            b.xyz.extend([r3(v.x), r3(v.y), r3(v.z)]);
+            let [r, g, bl] = p.color;
+            b.rgb
+                .push((u32::from(r) << 16) | (u32::from(g) << 8) | u32::from(bl));
+            b.seg.push(k);
+            b.track.push(p.track.len());
+            b.err.push(r3(p.error));
+            b.ids.push(id);
+        }
+        b
+    }
+
+    fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "xyz": self.xyz,
+            "rgb": self.rgb,
+            "seg": self.seg,
+            "track": self.track,
+            "err": self.err,
+            "id": self.ids,
+        })
+    }
+}
+
+/// One of our segments aligned onto a reference.
+struct RefSegment {
+    /// Our segment (index) and the reference segment's label.
+    segment: usize,
+    reference_segment: String,
+    /// Decoded frame index (else position) of each shared frame, in frame order.
+    frames_x: Vec<f64>,
+    errors: TrajectoryErrors,
+    /// Our camera centres under the alignment (reference frame) and the reference's.
+    ours_aligned: Vec<Vector3<f64>>,
+    reference_centres: Vec<Vector3<f64>>,
+}
+
+/// A reference as the page draws it.
+struct RefData {
+    label: String,
+    color: &'static str,
+    figure_color: figures::Color,
+    /// Per aligned segment: the reference's centres in that segment's display frame.
+    paths: Vec<(usize, Vec<Vector3<f64>>)>,
+    segments: Vec<RefSegment>,
+    segment_labels: Vec<String>,
+}
+
+/// Reference colours on the page (dark background) and in the figures (white background).
+const REF_COLORS: [(&str, figures::Color); 3] = [
+    ("#f4f4f4", figures::PALETTE[0]),
+    ("#ff4fd8", [200, 30, 170]),
+    ("#7dffb0", [20, 150, 80]),
+];
+
+/// Everything the script draws.
+struct PageData {
+    total_points: usize,
+    shown_points: usize,
+    points: PointsBlock,
+    /// Embedded beyond the display budget, parsed on demand.
+    more: PointsBlock,
     segments: Vec<SegmentData>,
     frames: Vec<FrameRow>,
     frame_segment: Vec<i64>,
+    /// (decoded frame index, base64 JPEG), by frame index.
+    thumbs: Vec<(u64, String)>,
+    references: Vec<RefData>,
 }
 
 /// A segment's display frame: display = rotation * (x - center) / scale + offset.
@@ -452,24 +741,31 @@ impl PageData {
             }
         }
         let total_points = all.len();
-        if all.len() > options.max_points {
-            all.select_nth_unstable(options.max_points);
-            all.truncate(options.max_points);
+        let embedded = options.max_embedded_points.max(options.max_points);
+        if all.len() > embedded {
+            all.select_nth_unstable(embedded);
+            all.truncate(embedded);
         }
+        // The display subset: the smallest hashes; the rest of the embedded ones on demand.
+        let mut more: Vec<(u64, usize, u64)> = if all.len() > options.max_points {
+            all.select_nth_unstable(options.max_points);
+            all.split_off(options.max_points)
+        } else {
+            Vec::new()
+        };
         all.sort_by_key(|&(_, k, id)| (k, id));
+        more.sort_by_key(|&(_, k, id)| (k, id));
 
         let mut data = PageData {
             total_points,
             shown_points: all.len(),
-            xyz: Vec::with_capacity(all.len() * 3),
-            rgb: Vec::with_capacity(all.len()),
-            seg: Vec::with_capacity(all.len()),
-            track: Vec::with_capacity(all.len()),
-            err: Vec::with_capacity(all.len()),
-            ids: Vec::with_capacity(all.len()),
+            points: PointsBlock::default(),
+            more: PointsBlock::default(),
             segments: Vec::new(),
             frames: frames.map(<[FrameRow]>::to_vec).unwrap_or_default(),
             frame_segment: Vec::new(),
+            thumbs: thumbnails(&options.thumbnails),
+            references: Vec::new(),
         };
         let mut registered: BTreeMap<u64, usize> = BTreeMap::new();
         let mut display = Vec::new();
@@ -542,30 +838,61 @@ impl PageData {
             });
             display.push(frame);
         }
-        for &(_, k, id) in &all {
-            let p = &segments[k].model.points3d()[&id];
-            let v = display[k].apply(&p.xyz);
-            data.xyz.extend([r3(v.x), r3(v.y), r3(v.z)]);
-            let [r, g, b] = p.color;
-            data.rgb
-                .push((u32::from(r) << 16) | (u32::from(g) << 8) | u32::from(b));
-            data.seg.push(k);
-            data.track.push(p.track.len());
-            data.err.push(r3(p.error));
-            data.ids.push(id);
-        }
+        let ids = |v: &[(u64, usize, u64)]| v.iter().map(|&(_, k, id)| (k, id)).collect::<Vec<_>>();
+        data.points = PointsBlock::of(segments, &display, &ids(&all));
+        data.more = PointsBlock::of(segments, &display, &ids(&more));
+        let nseg = segments.len() as i64;
         data.frame_segment = data
             .frames
             .iter()
             .map(|f| {
                 if f.reason != "kept" {
-                    -2
-                } else {
-                    registered.get(&f.index).map_or(-1, |&k| k as i64)
+                    return -2;
+                }
+                if let Some(&k) = registered.get(&f.index) {
+                    return k as i64;
+                }
+                // The mapper's own record, when frames.csv has it and no model says otherwise.
+                match (f.status.as_deref(), f.segment) {
+                    (Some("keyframe" | "localised"), Some(g)) if (0..nseg).contains(&g) => g,
+                    _ => -1,
                 }
             })
             .collect();
+        for (r, reference) in options.references.iter().enumerate() {
+            let (color, figure_color) = REF_COLORS[r % REF_COLORS.len()];
+            let mut rd = RefData {
+                label: reference.label.clone(),
+                color,
+                figure_color,
+                paths: Vec::new(),
+                segments: Vec::new(),
+                segment_labels: segments.iter().map(|s| s.label.clone()).collect(),
+            };
+            for (k, s) in segments.iter().enumerate() {
+                let Some(aligned) = align_segment(&s.model, reference, &frame_of, &options.align)
+                else {
+                    continue;
+                };
+                let inv = aligned.errors.sim3.inverse();
+                let path = aligned
+                    .reference_centres
+                    .iter()
+                    .map(|c| display[k].apply(&inv.transform_point(c)))
+                    .collect();
+                rd.paths.push((k, path));
+                rd.segments.push(RefSegment {
+                    segment: k,
+                    ..aligned
+                });
+            }
+            data.references.push(rd);
+        }
         data
+    }
+
+    fn more_points_json(&self) -> serde_json::Value {
+        self.more.to_json()
     }
 
     fn to_json(&self, run: &Path) -> serde_json::Value {
@@ -606,20 +933,38 @@ impl PageData {
         };
         let reason_code: HashMap<&str, usize> =
             reasons.iter().enumerate().map(|(i, r)| (*r, i)).collect();
+        let statuses: Vec<&str> = {
+            let mut r: Vec<&str> = self
+                .frames
+                .iter()
+                .filter_map(|f| f.status.as_deref())
+                .collect();
+            r.sort_unstable();
+            r.dedup();
+            r
+        };
+        let status_code: HashMap<&str, usize> =
+            statuses.iter().enumerate().map(|(i, r)| (*r, i)).collect();
         let rd = |x: f64| r3(x);
         json!({
             "run": run.display().to_string(),
             "total_points": self.total_points,
             "shown_points": self.shown_points,
-            "points": {
-                "xyz": self.xyz,
-                "rgb": self.rgb,
-                "seg": self.seg,
-                "track": self.track,
-                "err": self.err,
-                "id": self.ids,
-            },
+            "more_points": self.more.len(),
+            "points": self.points.to_json(),
             "segments": segments,
+            "thumbs": {
+                "frame": self.thumbs.iter().map(|t| t.0).collect::<Vec<_>>(),
+                "jpeg": self.thumbs.iter().map(|t| t.1.as_str()).collect::<Vec<_>>(),
+            },
+            "references": self.references.iter().map(|r| json!({
+                "label": r.label,
+                "color": r.color,
+                "paths": r.paths.iter().map(|(k, p)| json!({
+                    "segment": k,
+                    "xyz": p.iter().flat_map(|v| [r3(v.x), r3(v.y), r3(v.z)]).collect::<Vec<_>>(),
+                })).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
             "timeline": {
                 "reasons": reasons,
                 "index": self.frames.iter().map(|f| f.index).collect::<Vec<_>>(),
@@ -631,6 +976,10 @@ impl PageData {
                 "mean": self.frames.iter().map(|f| rd(f.mean)).collect::<Vec<_>>(),
                 "saturated": self.frames.iter().map(|f| rd(f.saturated_fraction)).collect::<Vec<_>>(),
                 "motion": self.frames.iter().map(|f| f.motion.map(rd)).collect::<Vec<_>>(),
+                "statuses": statuses,
+                "status": self.frames.iter().map(|f| f.status.as_deref().map_or(-1, |s| status_code[s] as i64)).collect::<Vec<_>>(),
+                "inliers": self.frames.iter().map(|f| f.inliers.map(rd)).collect::<Vec<_>>(),
+                "reproj": self.frames.iter().map(|f| f.reproj_error_px.map(rd)).collect::<Vec<_>>(),
             },
         })
     }
@@ -658,6 +1007,295 @@ fn frustum_corners(model: &Reconstruction, camera_id: u32) -> [Vector2<f64>; 4] 
             .unwrap_or_else(|| Vector2::new((u - cx) / fx.max(1e-9), (v - cy) / fy.max(1e-9)));
         Vector2::new(xy.x.clamp(-2.0, 2.0), xy.y.clamp(-2.0, 2.0))
     })
+}
+
+/// Our segment `model` aligned onto the reference segment sharing most frames with it; `None`
+/// when fewer than two frames are shared or the alignment fails.
+fn align_segment(
+    model: &Reconstruction,
+    reference: &Reference,
+    frame_of: &dyn Fn(&str) -> Option<u64>,
+    options: &AlignOptions,
+) -> Option<RefSegment> {
+    let ours: Vec<(&str, Rigid3)> = model
+        .images()
+        .values()
+        .filter_map(|im| Some((im.name.as_str(), im.cam_from_world?)))
+        .collect();
+    let best = reference.segments.iter().max_by_key(|r| {
+        let names: std::collections::HashSet<&str> = r
+            .model
+            .images()
+            .values()
+            .filter(|im| im.cam_from_world.is_some())
+            .map(|im| im.name.as_str())
+            .collect();
+        ours.iter().filter(|(n, _)| names.contains(n)).count()
+    })?;
+    let poses: HashMap<&str, Rigid3> = best
+        .model
+        .images()
+        .values()
+        .filter_map(|im| Some((im.name.as_str(), im.cam_from_world?)))
+        .collect();
+    let mut shared: Vec<(Option<u64>, &str, PosePair)> = ours
+        .iter()
+        .filter_map(|&(name, estimate)| {
+            let reference = *poses.get(name)?;
+            Some((
+                frame_of(name),
+                name,
+                PosePair {
+                    reference,
+                    estimate,
+                },
+            ))
+        })
+        .collect();
+    shared.sort_by(|a, b| {
+        (a.0, a.1)
+            .partial_cmp(&(b.0, b.1))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    let pairs: Vec<PosePair> = shared.iter().map(|s| s.2).collect();
+    let errors = trajectory_errors(&pairs, options)?;
+    Some(RefSegment {
+        segment: 0,
+        reference_segment: best.label.clone(),
+        frames_x: shared
+            .iter()
+            .enumerate()
+            .map(|(i, s)| s.0.map_or(i as f64, |f| f as f64))
+            .collect(),
+        ours_aligned: pairs
+            .iter()
+            .map(|p| errors.sim3.transform_point(&p.estimate.center()))
+            .collect(),
+        reference_centres: pairs.iter().map(|p| p.reference.center()).collect(),
+        errors,
+    })
+}
+
+/// The thumbnails as (frame index, base64 JPEG of at most [`THUMBNAIL_SIDE`] pixels), at most
+/// [`MAX_THUMBNAILS`] (evenly spaced when given more), by frame index.
+fn thumbnails(images: &[(u64, RgbImage)]) -> Vec<(u64, String)> {
+    let mut frames: Vec<u64> = images.iter().map(|t| t.0).collect();
+    frames.sort_unstable();
+    frames.dedup();
+    let keep = thumbnail_frames(&frames, MAX_THUMBNAILS);
+    let mut out: Vec<(u64, String)> = Vec::new();
+    for (frame, img) in images {
+        if !keep.contains(frame) || out.iter().any(|t| t.0 == *frame) {
+            continue;
+        }
+        out.push((*frame, base64(&thumbnail_jpeg(img))));
+    }
+    out.sort_by_key(|t| t.0);
+    out
+}
+
+/// `img` shrunk to at most [`THUMBNAIL_SIDE`] pixels on its longer side, as a JPEG.
+pub fn thumbnail_jpeg(img: &RgbImage) -> Vec<u8> {
+    let (w, h) = img.dimensions();
+    let s = f64::from(THUMBNAIL_SIDE) / f64::from(w.max(h).max(1));
+    let small;
+    let img = if s < 1.0 {
+        let (tw, th) = (
+            ((f64::from(w) * s).round() as u32).max(1),
+            ((f64::from(h) * s).round() as u32).max(1),
+        );
+        small = image::imageops::resize(img, tw, th, image::imageops::FilterType::Triangle);
+        &small
+    } else {
+        img
+    };
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 72)
+        .encode_image(img)
+        .expect("JPEG encoding into memory");
+    out
+}
+
+/// Standard base64 with padding (RFC 4648).
+fn base64(bytes: &[u8]) -> String {
+    const A: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
+    for c in bytes.chunks(3) {
+        let n = (u32::from(c[0]) << 16)
+            | (u32::from(*c.get(1).unwrap_or(&0)) << 8)
+            | u32::from(*c.get(2).unwrap_or(&0));
+        for k in 0..4 {
+            if k <= c.len() {
+                out.push(A[(n >> (18 - 6 * k) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+/// JSON for inside a <script> element: no '<' at all, so neither "</script>" nor "<!--" occurs.
+fn script_json(v: &serde_json::Value) -> Result<String, EvalError> {
+    Ok(serde_json::to_string(v)
+        .map_err(|e| EvalError::Invalid(format!("page data: {e}")))?
+        .replace('<', "\\u003c"))
+}
+
+fn figure_html(id: &str, fig: &figures::Canvas) -> String {
+    format!(
+        "<figure><img id=\"{id}\" alt=\"figure\" width=\"{}\" height=\"{}\" src=\"data:image/png;base64,{}\"></figure>\n",
+        fig.image.width(),
+        fig.image.height(),
+        base64(&fig.png())
+    )
+}
+
+/// Seconds per stage from summary.json (as `reconstruct` writes it), as a bar chart.
+fn stage_figure(s: &serde_json::Value) -> Option<figures::Canvas> {
+    let stages = s.get("stages")?.as_object()?;
+    let (names, secs): (Vec<String>, Vec<f64>) = stages
+        .iter()
+        .filter_map(|(k, v)| Some((k.strip_suffix("_s")?.to_string(), v.as_f64()?)))
+        .unzip();
+    if names.is_empty() {
+        return None;
+    }
+    Some(figures::bar_chart(
+        "seconds per stage",
+        "s",
+        &names,
+        &[("endosfm".into(), figures::PALETTE[2], secs)],
+        640,
+        320,
+    ))
+}
+
+/// Per reference and aligned segment: the alignment and the errors.
+fn reference_tables(refs: &[RefData]) -> String {
+    let mut h = String::from(
+        "<table id=\"reference-table\"><thead><tr><th>reference</th><th>segment</th><th>reference segment</th><th>shared frames</th><th>alignment inliers</th><th>scale</th><th>ATE RMSE</th><th>ATE / path</th><th>RTE</th><th>ROT (deg)</th><th>rotation error median (deg)</th></tr></thead><tbody>\n",
+    );
+    for r in refs {
+        if r.segments.is_empty() {
+            let _ = writeln!(
+                h,
+                "<tr><td>{}</td><td colspan=\"10\">no segment shares two frames with it</td></tr>",
+                escape(&r.label)
+            );
+        }
+        for s in &r.segments {
+            let e = &s.errors;
+            let _ = writeln!(
+                h,
+                "<tr><td><span class=\"sw\" style=\"background:{}\"></span>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.4}</td><td>{:.4}</td><td>{:.2} %</td><td>{:.4}</td><td>{:.3}</td><td>{}</td></tr>",
+                r.color,
+                escape(&r.label),
+                escape(&r.segment_labels[s.segment]),
+                escape(&s.reference_segment),
+                e.frames,
+                e.alignment_inliers,
+                e.alignment_scale,
+                e.ate_rmse,
+                100.0 * e.ate_fraction_of_path,
+                e.rte_mean,
+                e.rot_mean_deg,
+                crate::stats::median(&e.rotation_errors_deg)
+                    .map_or("–".into(), |m| format!("{m:.3}")),
+            );
+        }
+    }
+    h.push_str("</tbody></table>\n");
+    h
+}
+
+/// The figures of one reference: trajectories, errors per frame, rotation-error CDF.
+fn reference_figures(r: &RefData) -> Vec<figures::Canvas> {
+    if r.segments.is_empty() {
+        return Vec::new();
+    }
+    let color = |s: &RefSegment| figures::PALETTE[1 + s.segment % (figures::PALETTE.len() - 1)];
+    let name = |s: &RefSegment| format!("segment {}", r.segment_labels[s.segment]);
+    let mut traj = Vec::new();
+    for s in &r.segments {
+        traj.push(Trajectory3 {
+            label: if traj.is_empty() {
+                r.label.clone()
+            } else {
+                String::new()
+            },
+            color: r.figure_color,
+            points: s.reference_centres.clone(),
+        });
+    }
+    for s in &r.segments {
+        traj.push(Trajectory3 {
+            label: name(s),
+            color: color(s),
+            points: s.ours_aligned.clone(),
+        });
+    }
+    let per_frame = |what: &dyn Fn(&TrajectoryErrors) -> &Vec<f64>| -> Vec<Series> {
+        r.segments
+            .iter()
+            .map(|s| Series {
+                label: name(s),
+                color: color(s),
+                style: Style::LineDots,
+                points: s
+                    .frames_x
+                    .iter()
+                    .copied()
+                    .zip(what(&s.errors).iter().copied())
+                    .collect(),
+            })
+            .collect()
+    };
+    let cdfs: Vec<Series> = r
+        .segments
+        .iter()
+        .map(|s| Series {
+            label: name(s),
+            color: color(s),
+            style: Style::Line,
+            points: figures::cdf(&s.errors.rotation_errors_deg),
+        })
+        .collect();
+    vec![
+        figures::trajectory_views(
+            &format!(
+                "camera centres against {} (Sim3-aligned per segment)",
+                r.label
+            ),
+            &traj,
+            1100,
+            440,
+        ),
+        figures::plot(
+            &format!("position error per frame against {}", r.label),
+            "frame",
+            &format!("position error ({} units)", r.label),
+            &per_frame(&|e| &e.position_errors),
+            640,
+            340,
+        ),
+        figures::plot(
+            &format!("rotation error per frame against {}", r.label),
+            "frame",
+            "rotation error (deg)",
+            &per_frame(&|e| &e.rotation_errors_deg),
+            640,
+            340,
+        ),
+        figures::plot(
+            &format!("rotation error CDF against {}", r.label),
+            "rotation error (deg)",
+            "fraction of frames",
+            &cdfs,
+            640,
+            340,
+        ),
+    ]
 }
 
 fn escape(s: &str) -> String {

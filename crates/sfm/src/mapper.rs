@@ -88,6 +88,32 @@ pub struct MapperOptions {
     /// Global BA when points grew by this ratio since the last one (COLMAP: 1.1; new points of
     /// forward motion grow fast, and the images ratio already keeps the model consistent).
     pub ba_global_points_ratio: f64,
+    /// From this model size on, global BAs during growth hold what has settled constant (see
+    /// [`GlobalBaKind::Frozen`]) and run on the schedule below instead of the growth ratios
+    /// alone; `usize::MAX` keeps every global BA full (the schedule before the freezing).
+    pub ba_global_freeze_min_images: usize,
+    /// The most recently registered images (and every point they observe) stay variable in a
+    /// frozen global BA.
+    pub ba_global_recent_images: usize,
+    /// An older image or point is held constant when its last update in a BA moved its
+    /// projections by less than this (pixels).
+    pub ba_global_freeze_tolerance_px: f64,
+    /// Frozen phase: a global BA at the latest after this many new images.
+    pub ba_global_max_interval: usize,
+    /// Frozen phase: a global BA when the local BAs since the last one moved their older images
+    /// by this much in all (pixels, summed over local BAs of each one's largest image update).
+    pub ba_global_max_local_motion_px: f64,
+    /// A registration that observes this many points seen by no recent image closes a loop:
+    /// the next global BA is full (nothing frozen).
+    pub ba_global_loop_min_points: usize,
+    /// Frozen phase: full global BAs (loops) at most when the model grew by this ratio since the
+    /// last full one.
+    pub ba_global_full_images_ratio: f64,
+    /// Frozen phase: intrinsics of uncalibrated cameras are refined (in a full global BA) when the
+    /// model grew by this ratio since their last refinement.
+    pub ba_global_intrinsics_ratio: f64,
+    /// LM iterations of a frozen global BA.
+    pub ba_global_frozen_max_iterations: usize,
     /// Refine intrinsics in global BA: None = only cameras that are not calibrated.
     pub refine_intrinsics: Option<bool>,
     /// Segments with fewer registered images are dropped.
@@ -126,6 +152,15 @@ impl Default for MapperOptions {
             ba_global_function_tolerance: 1e-4,
             ba_global_images_ratio: 1.1,
             ba_global_points_ratio: 1.3,
+            ba_global_freeze_min_images: 40,
+            ba_global_recent_images: 20,
+            ba_global_freeze_tolerance_px: 0.1,
+            ba_global_max_interval: 20,
+            ba_global_max_local_motion_px: 20.0,
+            ba_global_loop_min_points: 50,
+            ba_global_full_images_ratio: 1.1,
+            ba_global_intrinsics_ratio: 2.0,
+            ba_global_frozen_max_iterations: 20,
             refine_intrinsics: None,
             min_model_size: 10,
             max_num_models: 50,
@@ -286,6 +321,11 @@ pub struct MapperStats {
     pub time_total_s: f64,
     pub num_local_ba: usize,
     pub num_global_ba: usize,
+    /// Of those, global BAs with settled images and points held constant.
+    pub num_global_ba_frozen: usize,
+    /// Images / points held constant or left out, summed over the frozen global BAs.
+    pub num_frozen_images: usize,
+    pub num_frozen_points: usize,
     /// LM iterations summed over all local / global BAs.
     pub num_local_ba_iterations: usize,
     pub num_global_ba_iterations: usize,
@@ -516,6 +556,8 @@ struct Run<'a> {
     retriangulated: BTreeSet<(u32, u32)>,
     /// Global BAs use the solver's tight tolerance (each segment's last refinement, merges).
     final_ba: bool,
+    /// The global BA schedule and freezing state of the segment being built.
+    settle: Settle,
     /// How often the initialisation thresholds were halved because no model could start.
     init_relaxations: u32,
     /// Pairs that started a segment (kept or dropped): never candidates again, also after a
@@ -526,6 +568,132 @@ struct Run<'a> {
 /// Pairs with a smaller fraction of triangulated correspondences are retriangulated (COLMAP's
 /// `re_min_ratio`).
 const RETRI_MIN_RATIO: f64 = 0.2;
+
+/// The kind of a global BA during growth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum GlobalBaKind {
+    /// Every image and point variable; with `intrinsics`, the intrinsics of the cameras that are
+    /// refined at all ([`MapperOptions::refine_intrinsics`]) too.
+    Full { intrinsics: bool },
+    /// Settled images and points held constant (or left out when nothing variable sees them),
+    /// intrinsics constant: the problem stays about the size of the recent part of the model.
+    Frozen,
+}
+
+/// Per-segment state of the global BA schedule and of the freezing: registration order, the
+/// size of each image's and point's last update, and what happened since the last global BA.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Settle {
+    /// Registration order of the segment's images.
+    reg_index: BTreeMap<u32, usize>,
+    num_registered: usize,
+    /// How far (pixels of projection) the last BA that refined it moved each image / point;
+    /// absent: not refined since it was added, or its track changed since.
+    image_motion: BTreeMap<u32, f64>,
+    point_motion: BTreeMap<u64, f64>,
+    /// Sum over the local BAs since the last global BA of their largest older-image update.
+    local_motion: f64,
+    /// A registration saw many points that no recent image sees.
+    loop_pending: bool,
+    /// Model size at the last global BA, the last full one, the last one with intrinsics.
+    last_images: usize,
+    last_points: usize,
+    last_full_images: usize,
+    last_intrinsics_images: usize,
+}
+
+impl Settle {
+    /// State for a segment that starts with `num_images` images and `num_points` points (the
+    /// initial pair, refined once).
+    fn new(images: &[u32], num_points: usize) -> Self {
+        let mut s = Settle::default();
+        for &id in images {
+            s.register(id);
+        }
+        s.last_images = images.len();
+        s.last_points = num_points;
+        s.last_full_images = images.len();
+        s.last_intrinsics_images = images.len();
+        s
+    }
+
+    fn register(&mut self, image_id: u32) {
+        self.reg_index.insert(image_id, self.num_registered);
+        self.num_registered += 1;
+    }
+
+    /// Among the `ba_global_recent_images` most recently registered (or not registered here).
+    fn is_recent(&self, image_id: u32, opts: &MapperOptions) -> bool {
+        self.reg_index
+            .get(&image_id)
+            .is_none_or(|&k| k + opts.ba_global_recent_images >= self.num_registered)
+    }
+
+    fn image_settled(&self, image_id: u32, opts: &MapperOptions) -> bool {
+        !self.is_recent(image_id, opts)
+            && self
+                .image_motion
+                .get(&image_id)
+                .is_some_and(|&m| m < opts.ba_global_freeze_tolerance_px)
+    }
+
+    fn point_settled(&self, point_id: u64, track: &[Observation], opts: &MapperOptions) -> bool {
+        self.point_motion
+            .get(&point_id)
+            .is_some_and(|&m| m < opts.ba_global_freeze_tolerance_px)
+            && track.iter().all(|o| !self.is_recent(o.0, opts))
+    }
+
+    /// The global BA due now, if any, for a model of `num_images` images and `num_points`
+    /// points; `refines_intrinsics`: some camera of the model has its intrinsics refined.
+    fn due(
+        &self,
+        opts: &MapperOptions,
+        num_images: usize,
+        num_points: usize,
+        refines_intrinsics: bool,
+    ) -> Option<GlobalBaKind> {
+        let (ni, np) = (num_images as f64, num_points as f64);
+        let grown = ni >= opts.ba_global_images_ratio * self.last_images as f64
+            || np >= opts.ba_global_points_ratio * self.last_points as f64;
+        if num_images < opts.ba_global_freeze_min_images {
+            return grown.then_some(GlobalBaKind::Full { intrinsics: true });
+        }
+        let intrinsics = refines_intrinsics
+            && ni >= opts.ba_global_intrinsics_ratio * self.last_intrinsics_images as f64;
+        let full_loop = self.loop_pending
+            && ni >= opts.ba_global_full_images_ratio * self.last_full_images as f64;
+        if intrinsics || full_loop {
+            return Some(GlobalBaKind::Full { intrinsics });
+        }
+        let frozen = grown
+            || num_images >= self.last_images + opts.ba_global_max_interval
+            || self.local_motion >= opts.ba_global_max_local_motion_px;
+        frozen.then_some(GlobalBaKind::Frozen)
+    }
+
+    /// Records a global BA of `kind` at this model size.
+    fn done(&mut self, kind: GlobalBaKind, num_images: usize, num_points: usize) {
+        self.last_images = num_images;
+        self.last_points = num_points;
+        self.local_motion = 0.0;
+        if let GlobalBaKind::Full { intrinsics } = kind {
+            self.last_full_images = num_images;
+            self.loop_pending = false;
+            if intrinsics {
+                self.last_intrinsics_images = num_images;
+            }
+        }
+    }
+}
+
+/// How far (pixels at focal length `focal`) a pose update moves the projections of points at
+/// distance `depth`: rotation angle plus centre shift over depth.
+fn pose_motion_px(old: &Rigid3, new: &Rigid3, depth: f64, focal: f64) -> f64 {
+    let angle = (new.rotation * old.rotation.inverse()).angle();
+    let shift = (new.center() - old.center()).norm();
+    focal * (angle + shift / depth.max(1e-12))
+}
 
 struct InitCandidate {
     score: f64,
@@ -554,6 +722,7 @@ impl<'a> Run<'a> {
             reg_trials: BTreeMap::new(),
             retriangulated: BTreeSet::new(),
             final_ba: false,
+            settle: Settle::default(),
             init_relaxations: 0,
             started: BTreeSet::new(),
         };
@@ -727,6 +896,7 @@ impl<'a> Run<'a> {
         let (a, b) = best.pair;
         self.add_image(&mut seg, a, Isometry3::identity());
         self.add_image(&mut seg, b, best.pose2);
+        self.settle = Settle::new(&[a, b], 0);
         for (x, (pa, pb)) in &best.points {
             // Matches that are not mutual (COLMAP databases allow them) can give a keypoint two
             // matches in the pair: it keeps its first point, one 3D point per keypoint.
@@ -737,7 +907,7 @@ impl<'a> Run<'a> {
             }
             self.create_point(&mut seg, *x, vec![(a, *pa), (b, *pb)]);
         }
-        self.global_ba(&mut seg);
+        self.global_ba(&mut seg, GlobalBaKind::Full { intrinsics: true });
         self.filter_points(&mut seg, None);
         if seg.points.len() < self.init_min_num_inliers() / 2 {
             return self.initialize_inner(tried);
@@ -907,10 +1077,12 @@ impl<'a> Run<'a> {
             .expect("point")
             .track
             .push(obs);
+        self.settle.point_motion.remove(&point_id);
         self.bump_visible(obs, 1);
     }
 
     fn delete_point(&mut self, seg: &mut Segment, point_id: u64) {
+        self.settle.point_motion.remove(&point_id);
         if let Some(p) = seg.points.remove(&point_id) {
             for o in p.track {
                 if let Some(img) = seg.images.get_mut(&o.0) {
@@ -937,8 +1109,8 @@ impl<'a> Run<'a> {
     // ----- growth -----------------------------------------------------------------------------
 
     fn grow(&mut self, mut seg: Segment, progress: &dyn MapperProgress, base: usize) -> Segment {
-        let mut last_global_images = seg.images.len();
-        let mut last_global_points = seg.points.len();
+        self.settle.last_images = seg.images.len();
+        self.settle.last_points = seg.points.len();
         let mut refined_since_failure = false;
         loop {
             let t = Instant::now();
@@ -951,9 +1123,12 @@ impl<'a> Run<'a> {
                     break;
                 }
                 refined_since_failure = true;
-                self.global_refinement(&mut seg);
-                last_global_images = seg.images.len();
-                last_global_points = seg.points.len();
+                let kind = if seg.images.len() < self.opts.ba_global_freeze_min_images {
+                    GlobalBaKind::Full { intrinsics: true }
+                } else {
+                    GlobalBaKind::Frozen
+                };
+                self.global_refinement(&mut seg, kind);
                 continue;
             };
             refined_since_failure = false;
@@ -978,38 +1153,38 @@ impl<'a> Run<'a> {
             self.triangulate_image(&mut seg, image_id);
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
             self.local_ba(&mut seg, image_id);
-            if seg.images.len() as f64
-                >= self.opts.ba_global_images_ratio * last_global_images as f64
-                || seg.points.len() as f64
-                    >= self.opts.ba_global_points_ratio * last_global_points as f64
+            let refines = seg.cameras.keys().any(|&c| self.refine_intrinsics_of(c));
+            if let Some(kind) =
+                self.settle
+                    .due(self.opts, seg.images.len(), seg.points.len(), refines)
             {
-                self.global_refinement(&mut seg);
-                last_global_images = seg.images.len();
-                last_global_points = seg.points.len();
+                self.global_refinement(&mut seg, kind);
             }
         }
-        // Always end with a tight refinement: the ones during growth stopped early.
+        // Always end with a tight, full refinement: the ones during growth stopped early or held
+        // the settled part constant.
         self.final_ba = true;
-        self.global_refinement(&mut seg);
+        self.global_refinement(&mut seg, GlobalBaKind::Full { intrinsics: true });
         self.final_ba = false;
         seg
     }
 
-    fn global_refinement(&mut self, seg: &mut Segment) {
+    fn global_refinement(&mut self, seg: &mut Segment, kind: GlobalBaKind) {
         for _ in 0..2 {
-            self.global_ba(seg);
+            let scope = self.global_ba(seg, kind);
             let t = Instant::now();
-            let removed = self.filter_points(seg, None);
+            let removed = self.filter_points(seg, scope.as_ref().map(|s| &s.1));
             self.stats.time_filter_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let mut changed = self.retriangulate(seg);
-            changed += self.complete_and_merge(seg, None);
+            let mut changed = self.retriangulate(seg, scope.as_ref().map(|s| &s.0));
+            changed += self.complete_and_merge(seg, scope.as_ref().map(|s| &s.1));
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
             // Another pass only when filtering and retriangulation changed more than 1 %.
             if removed + changed < seg.num_observations() / 100 + 1 {
                 break;
             }
         }
+        self.settle.done(kind, seg.images.len(), seg.points.len());
     }
 
     /// Registers the best next image of the pool; None when no candidate registers.
@@ -1129,6 +1304,26 @@ impl<'a> Run<'a> {
             );
             return false;
         }
+        // Loop closure: many inliers on points that no recent image sees.
+        let old: BTreeSet<u64> = refs
+            .iter()
+            .zip(&res.inliers)
+            .filter(|&(&(_, pid), &inl)| {
+                inl && seg.points[&pid]
+                    .track
+                    .iter()
+                    .all(|o| !self.settle.is_recent(o.0, self.opts))
+            })
+            .map(|(&(_, pid), _)| pid)
+            .collect();
+        if old.len() >= self.opts.ba_global_loop_min_points {
+            tracing::debug!(
+                "image {image_id}: {} inliers on points no recent image sees (loop)",
+                old.len()
+            );
+            self.settle.loop_pending = true;
+        }
+        self.settle.register(image_id);
         self.add_image(seg, image_id, res.pose);
         // Inliers within the triangulation threshold join their tracks (one per keypoint).
         for (k, &(p, pid)) in refs.iter().enumerate() {
@@ -1244,7 +1439,8 @@ impl<'a> Run<'a> {
     /// correspondences are mostly not triangulated (ratio below [`RETRI_MIN_RATIO`]), each pair
     /// once per segment. Retriangulating every keypoint of every image instead made each global
     /// refinement O(all keypoints x correspondences), mostly retrying the same failures.
-    fn retriangulate(&mut self, seg: &mut Segment) -> usize {
+    /// With `only`, just the pairs with at least one image of it.
+    fn retriangulate(&mut self, seg: &mut Segment, only: Option<&BTreeSet<u32>>) -> usize {
         let pairs: Vec<(u32, u32)> = self
             .input
             .graph
@@ -1253,6 +1449,7 @@ impl<'a> Run<'a> {
             .filter(|(a, b)| {
                 seg.images.contains_key(a)
                     && seg.images.contains_key(b)
+                    && only.is_none_or(|s| s.contains(a) || s.contains(b))
                     && !self.retriangulated.contains(&(*a, *b))
             })
             .collect();
@@ -1379,6 +1576,8 @@ impl<'a> Run<'a> {
         for &o in &pb.track {
             seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize] = Some(a);
         }
+        self.settle.point_motion.remove(&a);
+        self.settle.point_motion.remove(&b);
         let pa = seg.points.get_mut(&a).expect("exists");
         pa.xyz = x;
         pa.track.extend(pb.track);
@@ -1445,31 +1644,60 @@ impl<'a> Run<'a> {
         }
     }
 
-    /// Builds a BA problem over `images` (variable) plus, when `local`, the other images that see
-    /// their points (constant), and writes the result back.
-    fn run_ba(&mut self, seg: &mut Segment, variable: &[u32], local: bool) {
+    /// Builds a BA problem over `variable` images plus the other images that see its points
+    /// (constant), and writes the result back. `points`: the points of the problem and whether
+    /// each is refined (None: every point of the variable images, refined); constant points
+    /// contribute only their observations in variable images. `intrinsics`: refine the cameras
+    /// that are refined at all (never in local BA). Records each refined image's and point's
+    /// update in `settle`; returns the largest update (pixels) of a refined image other than
+    /// `variable[0]`.
+    fn run_ba(
+        &mut self,
+        seg: &mut Segment,
+        variable: &[u32],
+        points: Option<&BTreeMap<u64, bool>>,
+        local: bool,
+        intrinsics: bool,
+    ) -> f64 {
         let var_set: BTreeSet<u32> = variable.iter().copied().collect();
-        let mut point_ids: BTreeSet<u64> = BTreeSet::new();
-        for id in variable {
-            for pid in seg.images[id].point3d_ids.iter().flatten() {
-                point_ids.insert(*pid);
+        let mut point_ids: BTreeMap<u64, bool> = BTreeMap::new();
+        match points {
+            Some(p) => point_ids.clone_from(p),
+            None => {
+                for id in variable {
+                    for pid in seg.images[id].point3d_ids.iter().flatten() {
+                        point_ids.insert(*pid, true);
+                    }
+                }
             }
         }
+        // One rule for which observations take part: local BA gives long tracks a few constant
+        // views, enough to hold the point (the rest only slows the solve); a constant point
+        // counts only where a variable image sees it; global BA uses every other observation.
+        let keep = |constant_obs: &mut usize, image: u32, variable_point: bool| -> bool {
+            if var_set.contains(&image) {
+                return true;
+            }
+            if local {
+                if *constant_obs >= self.opts.ba_local_max_constant_views {
+                    return false;
+                }
+                *constant_obs += 1;
+                return true;
+            }
+            variable_point
+        };
         let mut image_ids: BTreeSet<u32> = var_set.clone();
         // Observations the problem will hold (same selection as below), so that its list is
         // allocated once at its final size: the global BA's largest allocation.
         let mut num_obs = 0usize;
-        for pid in &point_ids {
+        for (pid, &var) in &point_ids {
             let mut constant_obs = 0;
             for o in &seg.points[pid].track {
-                if local && !var_set.contains(&o.0) {
-                    if constant_obs >= self.opts.ba_local_max_constant_views {
-                        continue;
-                    }
-                    constant_obs += 1;
+                if keep(&mut constant_obs, o.0, var) {
+                    image_ids.insert(o.0);
+                    num_obs += 1;
                 }
-                image_ids.insert(o.0);
-                num_obs += 1;
             }
         }
         let image_list: Vec<u32> = image_ids.iter().copied().collect();
@@ -1489,7 +1717,7 @@ impl<'a> Run<'a> {
             .enumerate()
             .map(|(i, &id)| (id, i))
             .collect();
-        let point_list: Vec<u64> = point_ids.iter().copied().collect();
+        let point_list: Vec<(u64, bool)> = point_ids.iter().map(|(&k, &v)| (k, v)).collect();
         let mut problem = BaProblem {
             cameras: camera_list
                 .iter()
@@ -1502,30 +1730,29 @@ impl<'a> Run<'a> {
                     cam_from_world: seg.images[id].cam_from_world,
                 })
                 .collect(),
-            points: point_list.iter().map(|pid| seg.points[pid].xyz).collect(),
+            points: point_list
+                .iter()
+                .map(|(pid, _)| seg.points[pid].xyz)
+                .collect(),
             observations: Vec::with_capacity(num_obs),
         };
-        for (k, pid) in point_list.iter().enumerate() {
+        for (k, (pid, var)) in point_list.iter().enumerate() {
             let mut constant_obs = 0;
             for &o in &seg.points[pid].track {
-                // Local BA: long tracks contribute a few constant views, enough to hold the
-                // point; the rest only slows the solve (global BA uses every observation).
-                if local && !var_set.contains(&o.0) {
-                    if constant_obs >= self.opts.ba_local_max_constant_views {
-                        continue;
-                    }
-                    constant_obs += 1;
+                if keep(&mut constant_obs, o.0, *var) {
+                    problem.observations.push(BaObservation {
+                        image: image_index[&o.0],
+                        point: k,
+                        uv: self.input.images[&o.0].keypoints[o.1 as usize].cast::<f64>(),
+                    });
                 }
-                problem.observations.push(BaObservation {
-                    image: image_index[&o.0],
-                    point: k,
-                    uv: self.input.images[&o.0].keypoints[o.1 as usize].cast::<f64>(),
-                });
             }
         }
         let refine_cams: Vec<bool> = camera_list
             .iter()
-            .map(|&id| !local && self.refine_intrinsics_of(id) && seg.images.len() >= 3)
+            .map(|&id| {
+                !local && intrinsics && self.refine_intrinsics_of(id) && seg.images.len() >= 3
+            })
             .collect();
         let selection = BaSelection {
             images: image_list
@@ -1538,9 +1765,19 @@ impl<'a> Run<'a> {
                     }
                 })
                 .collect(),
-            points: vec![BlockState::Variable; point_list.len()],
+            points: point_list
+                .iter()
+                .map(|&(_, var)| {
+                    if var {
+                        BlockState::Variable
+                    } else {
+                        BlockState::Constant
+                    }
+                })
+                .collect(),
             constant_cameras: refine_cams.iter().map(|r| !r).collect(),
         };
+        let frozen = points.is_some() && !local;
         let options = BaOptions {
             refine_focal_length: true,
             refine_principal_point: false,
@@ -1552,6 +1789,8 @@ impl<'a> Run<'a> {
             solver: SolverOptions {
                 max_num_iterations: if local {
                     self.opts.ba_local_max_iterations
+                } else if frozen {
+                    self.opts.ba_global_frozen_max_iterations
                 } else {
                     self.opts.ba_global_max_iterations
                 },
@@ -1571,9 +1810,10 @@ impl<'a> Run<'a> {
                     self.stats.num_global_ba_iterations += summary.iterations;
                 }
                 tracing::debug!(
-                    "{} BA: {} images, {} points, {} observations, {} iterations, {:.3} s ({:?})",
-                    if local { "local" } else { "global" },
+                    "{} BA: {} images ({} variable), {} points, {} observations, {} iterations, {:.3} s ({:?})",
+                    if local { "local" } else if frozen { "frozen global" } else { "global" },
                     problem.images.len(),
+                    var_set.len(),
                     problem.points.len(),
                     problem.observations.len(),
                     summary.iterations,
@@ -1583,8 +1823,49 @@ impl<'a> Run<'a> {
             }
             Err(e) => {
                 tracing::warn!("bundle adjustment failed: {e}");
-                return;
+                return 0.0;
             }
+        }
+        // How far each refined block moved, in pixels: what the freezing decides on. Measured
+        // before the write-back (old poses, old points); changes nothing in the result.
+        let mut older_motion = 0.0f64;
+        for (i, id) in image_list.iter().enumerate() {
+            if !var_set.contains(id) {
+                continue;
+            }
+            let old = &seg.images[id].cam_from_world;
+            let (mut sum, mut n) = (0.0, 0usize);
+            for pid in seg.images[id].point3d_ids.iter().flatten() {
+                let z = old.transform_point(&seg.points[pid].xyz).z;
+                if z > 0.0 {
+                    sum += z;
+                    n += 1;
+                }
+            }
+            let m = if n == 0 {
+                f64::INFINITY
+            } else {
+                pose_motion_px(
+                    old,
+                    &problem.images[i].cam_from_world,
+                    sum / n as f64,
+                    self.focal(*id),
+                )
+            };
+            self.settle.image_motion.insert(*id, m);
+            if *id != variable[0] {
+                older_motion = older_motion.max(m);
+            }
+        }
+        for (k, &(pid, var)) in point_list.iter().enumerate() {
+            if !var {
+                continue;
+            }
+            let p = &seg.points[&pid];
+            let first = p.track[0];
+            let depth = (p.xyz - seg.images[&first.0].cam_from_world.center()).norm();
+            let m = self.focal(first.0) * (problem.points[k] - p.xyz).norm() / depth.max(1e-12);
+            self.settle.point_motion.insert(pid, m);
         }
         for (i, id) in image_list.iter().enumerate() {
             if var_set.contains(id) {
@@ -1592,8 +1873,10 @@ impl<'a> Run<'a> {
                     problem.images[i].cam_from_world;
             }
         }
-        for (k, pid) in point_list.iter().enumerate() {
-            seg.points.get_mut(pid).expect("exists").xyz = problem.points[k];
+        for (k, &(pid, var)) in point_list.iter().enumerate() {
+            if var {
+                seg.points.get_mut(&pid).expect("exists").xyz = problem.points[k];
+            }
         }
         let mut changed_cams = Vec::new();
         for (i, id) in camera_list.iter().enumerate() {
@@ -1615,14 +1898,61 @@ impl<'a> Run<'a> {
                 self.update_bearings(id);
             }
         }
+        older_motion
     }
 
-    fn global_ba(&mut self, seg: &mut Segment) {
+    /// A global BA of `kind`. Frozen: returns the refined images and points (what the rest of
+    /// the refinement then revisits); full: None.
+    fn global_ba(
+        &mut self,
+        seg: &mut Segment,
+        kind: GlobalBaKind,
+    ) -> Option<(BTreeSet<u32>, BTreeSet<u64>)> {
         let t = Instant::now();
-        let ids: Vec<u32> = seg.images.keys().copied().collect();
-        self.run_ba(seg, &ids, false);
+        let scope = match kind {
+            GlobalBaKind::Full { intrinsics } => {
+                let ids: Vec<u32> = seg.images.keys().copied().collect();
+                self.run_ba(seg, &ids, None, false, intrinsics);
+                None
+            }
+            GlobalBaKind::Frozen => {
+                let (images, points) = self.frozen_plan(seg);
+                let ids: Vec<u32> = images.iter().copied().collect();
+                self.stats.num_global_ba_frozen += 1;
+                self.stats.num_frozen_images += seg.images.len() - images.len();
+                let variable: BTreeSet<u64> =
+                    points.iter().filter(|p| *p.1).map(|p| *p.0).collect();
+                self.stats.num_frozen_points += seg.points.len() - variable.len();
+                self.run_ba(seg, &ids, Some(&points), false, false);
+                Some((images, variable))
+            }
+        };
         self.stats.num_global_ba += 1;
         self.stats.time_global_ba_s += t.elapsed().as_secs_f64();
+        scope
+    }
+
+    /// The problem of a frozen global BA: the images that have not settled (refined), and the
+    /// points that have not (refined) plus the settled points those images see (constant).
+    fn frozen_plan(&self, seg: &Segment) -> (BTreeSet<u32>, BTreeMap<u64, bool>) {
+        let images: BTreeSet<u32> = seg
+            .images
+            .keys()
+            .copied()
+            .filter(|&id| !self.settle.image_settled(id, self.opts))
+            .collect();
+        let mut points: BTreeMap<u64, bool> = BTreeMap::new();
+        for (&pid, p) in &seg.points {
+            if !self.settle.point_settled(pid, &p.track, self.opts) {
+                points.insert(pid, true);
+            }
+        }
+        for id in &images {
+            for pid in seg.images[id].point3d_ids.iter().flatten() {
+                points.entry(*pid).or_insert(false);
+            }
+        }
+        (images, points)
     }
 
     fn local_ba(&mut self, seg: &mut Segment, image_id: u32) {
@@ -1645,7 +1975,10 @@ impl<'a> Run<'a> {
                 .take(self.opts.ba_local_num_images.saturating_sub(1))
                 .map(|x| x.1),
         );
-        self.run_ba(seg, &variable, true);
+        let moved = self.run_ba(seg, &variable, None, true, false);
+        if moved.is_finite() {
+            self.settle.local_motion += moved;
+        }
         self.stats.num_local_ba += 1;
         self.stats.time_local_ba_s += t.elapsed().as_secs_f64();
         // Complete and merge the tracks that the registration touched (the new image's points:
@@ -1792,7 +2125,7 @@ impl<'a> Run<'a> {
         self.num_visible.clear();
         self.complete_and_merge(a, None);
         self.final_ba = true;
-        self.global_ba(a);
+        self.global_ba(a, GlobalBaKind::Full { intrinsics: true });
         self.final_ba = false;
         self.filter_points(a, None);
     }
@@ -1861,5 +2194,142 @@ pub mod eval {
             .map(|w| (truth[&w[1]].center() - truth[&w[0]].center()).norm())
             .sum();
         Some((rot_errors[rot_errors.len() / 2], rms, path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    fn opts() -> MapperOptions {
+        MapperOptions {
+            ba_global_freeze_min_images: 40,
+            ba_global_recent_images: 3,
+            ba_global_freeze_tolerance_px: 0.1,
+            ba_global_max_interval: 20,
+            ba_global_max_local_motion_px: 5.0,
+            ba_global_images_ratio: 1.1,
+            ba_global_points_ratio: 1.3,
+            ba_global_full_images_ratio: 1.1,
+            ba_global_intrinsics_ratio: 2.0,
+            ..Default::default()
+        }
+    }
+
+    fn settle_at(images: usize, points: usize) -> Settle {
+        let ids: Vec<u32> = (0..images as u32).collect();
+        Settle::new(&ids, points)
+    }
+
+    #[test]
+    fn small_models_use_the_growth_ratios_with_full_global_bas() {
+        let o = opts();
+        let s = settle_at(20, 1000);
+        // 21 < 1.1 * 20 = 22 and 1299 < 1.3 * 1000: nothing due.
+        assert_eq!(s.due(&o, 21, 1299, true), None);
+        assert_eq!(
+            s.due(&o, 22, 1000, false),
+            Some(GlobalBaKind::Full { intrinsics: true })
+        );
+        assert_eq!(
+            s.due(&o, 21, 1300, false),
+            Some(GlobalBaKind::Full { intrinsics: true })
+        );
+        // Loops and local motion do not matter below the freezing size.
+        let mut s = s;
+        s.loop_pending = true;
+        s.local_motion = 100.0;
+        assert_eq!(s.due(&o, 21, 1000, false), None);
+    }
+
+    #[test]
+    fn large_models_get_frozen_global_bas_by_ratio_interval_and_local_motion() {
+        let o = opts();
+        let mut s = settle_at(300, 50_000);
+        s.last_intrinsics_images = 200;
+        // 319 images: below 1.1 x 300 and under the 20-image interval.
+        assert_eq!(s.due(&o, 319, 50_000, false), None);
+        assert_eq!(s.due(&o, 320, 50_000, false), Some(GlobalBaKind::Frozen));
+        assert_eq!(s.due(&o, 301, 65_000, false), Some(GlobalBaKind::Frozen));
+        s.local_motion = 4.99;
+        assert_eq!(s.due(&o, 301, 50_000, false), None);
+        s.local_motion = 5.0;
+        assert_eq!(s.due(&o, 301, 50_000, false), Some(GlobalBaKind::Frozen));
+        s.done(GlobalBaKind::Frozen, 301, 50_100);
+        assert_eq!(s.local_motion, 0.0);
+        assert_eq!(
+            (s.last_images, s.last_points, s.last_full_images),
+            (301, 50_100, 300)
+        );
+        assert_eq!(s.due(&o, 320, 50_100, false), None);
+        assert_eq!(s.due(&o, 321, 50_100, false), Some(GlobalBaKind::Frozen));
+    }
+
+    #[test]
+    fn loops_and_intrinsics_make_full_global_bas_at_most_at_their_ratios() {
+        let o = opts();
+        let mut s = settle_at(300, 50_000);
+        s.loop_pending = true;
+        // Full only once the model is 1.1x the last full BA's; until then a pending loop
+        // changes nothing.
+        assert_eq!(s.due(&o, 329, 50_000, false), Some(GlobalBaKind::Frozen));
+        assert_eq!(
+            s.due(&o, 330, 50_000, false),
+            Some(GlobalBaKind::Full { intrinsics: false })
+        );
+        s.done(GlobalBaKind::Full { intrinsics: false }, 330, 50_000);
+        assert!(!s.loop_pending);
+        assert_eq!((s.last_full_images, s.last_intrinsics_images), (330, 300));
+        // Intrinsics: at 2x the images of their last refinement, and only when refined at all.
+        assert_eq!(s.due(&o, 599, 50_000, true), Some(GlobalBaKind::Frozen));
+        assert_eq!(s.due(&o, 600, 50_000, false), Some(GlobalBaKind::Frozen));
+        assert_eq!(
+            s.due(&o, 600, 50_000, true),
+            Some(GlobalBaKind::Full { intrinsics: true })
+        );
+        s.done(GlobalBaKind::Full { intrinsics: true }, 600, 50_000);
+        assert_eq!(s.last_intrinsics_images, 600);
+    }
+
+    #[test]
+    fn recent_images_and_their_points_never_settle() {
+        let o = opts(); // 3 recent images
+        let mut s = settle_at(10, 0); // images 0..9 registered in order
+        assert!(!s.is_recent(6, &o));
+        assert!(s.is_recent(7, &o) && s.is_recent(9, &o));
+        assert!(s.is_recent(99, &o), "not registered: never frozen");
+        // Settled: old and its last update below the tolerance.
+        assert!(!s.image_settled(2, &o), "never refined");
+        s.image_motion.insert(2, 0.099);
+        s.image_motion.insert(3, 0.1);
+        s.image_motion.insert(8, 0.0);
+        assert!(s.image_settled(2, &o));
+        assert!(!s.image_settled(3, &o), "moved by the tolerance");
+        assert!(!s.image_settled(8, &o), "recent");
+        s.point_motion.insert(5, 0.01);
+        assert!(s.point_settled(5, &[(1, 0), (6, 4)], &o));
+        assert!(
+            !s.point_settled(5, &[(1, 0), (7, 4)], &o),
+            "seen by a recent image"
+        );
+        assert!(!s.point_settled(6, &[(1, 0), (2, 4)], &o), "never refined");
+        // Registering moves the recent window.
+        s.register(10);
+        assert!(!s.is_recent(7, &o) && s.is_recent(8, &o));
+    }
+
+    #[test]
+    fn pose_motion_is_the_rotation_angle_plus_the_centre_shift_over_depth_in_pixels() {
+        let old = Rigid3::identity();
+        let rot = Rigid3::new(
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.002),
+            Vector3::zeros(),
+        );
+        assert!((pose_motion_px(&old, &rot, 10.0, 100.0) - 0.2).abs() < 1e-12);
+        // Identity rotation, centre moved by 0.5 at depth 10 and focal 100: 5 px.
+        let moved = Rigid3::new(UnitQuaternion::identity(), Vector3::new(0.0, 0.3, -0.4));
+        assert!((pose_motion_px(&old, &moved, 10.0, 100.0) - 5.0).abs() < 1e-12);
+        assert_eq!(pose_motion_px(&moved, &moved, 10.0, 100.0), 0.0);
     }
 }

@@ -25,12 +25,12 @@ use endosfm_colmap::{Database, Reconstruction};
 use endosfm_geometry::Rigid3;
 use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress,
+    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, MapperProgress, NoProgress,
 };
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
-       mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none]   (an existing database)";
+       mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none] [--options JSON_FILE]   (an existing database)";
 
 const PYCOLMAP_MAP: &str = r#"
 import json, sys, time, os, pycolmap
@@ -87,6 +87,7 @@ fn main() -> Result<()> {
     let mut frames = 40usize;
     let mut db_mode: Option<PathBuf> = None;
     let mut gt: Option<PathBuf> = None;
+    let mut options_file: Option<PathBuf> = None;
     let mut i = 1;
     while i < args.len() {
         match args[i].as_str() {
@@ -113,6 +114,14 @@ fn main() -> Result<()> {
                 );
                 i += 1;
             }
+            "--options" => {
+                options_file = Some(
+                    args.get(i + 1)
+                        .map(PathBuf::from)
+                        .context("--options JSON_FILE")?,
+                );
+                i += 1;
+            }
             "--help" | "-h" => {
                 println!("{USAGE}");
                 return Ok(());
@@ -130,7 +139,13 @@ fn main() -> Result<()> {
     let work = std::env::temp_dir().join(format!("endosfm-bench-mapper-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
     let result = match db_mode {
-        Some(db) => bench_database(&db, gt.as_deref(), python.as_deref(), &work),
+        Some(db) => bench_database(
+            &db,
+            gt.as_deref(),
+            options_file.as_deref(),
+            python.as_deref(),
+            &work,
+        ),
         None => bench_tubes(frames, python.as_deref(), &work),
     };
     let _ = std::fs::remove_dir_all(&work);
@@ -154,9 +169,56 @@ fn ground_truth(scene: &Path, input: &MapperInput) -> Result<BTreeMap<u32, Rigid
         .collect())
 }
 
+/// Wall time at every 100th registration (all segments together): the mapper's growth rate.
+struct Windows {
+    t0: Instant,
+    marks: std::cell::RefCell<Vec<f64>>,
+}
+
+impl MapperProgress for Windows {
+    fn registered(&self, total: usize) {
+        if total % 100 == 0 {
+            self.marks
+                .borrow_mut()
+                .push(self.t0.elapsed().as_secs_f64());
+        }
+    }
+}
+
+/// FNV-1a over every segment's poses and points (bits, in id order): the same hash means the
+/// same model.
+fn model_hash(segments: &[endosfm_sfm::mapper::Segment]) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325;
+    let mut eat = |x: u64| {
+        for b in x.to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+        }
+    };
+    for s in segments {
+        for (&id, im) in &s.images {
+            eat(id as u64);
+            for q in im.cam_from_world.qvec_wxyz() {
+                eat(q.to_bits());
+            }
+            for t in im.cam_from_world.tvec() {
+                eat(t.to_bits());
+            }
+        }
+        for (&id, p) in &s.points {
+            eat(id);
+            for c in p.xyz.iter() {
+                eat(c.to_bits());
+            }
+            eat(p.track.len() as u64);
+        }
+    }
+    h
+}
+
 fn bench_database(
     db_path: &Path,
     gt: Option<&Path>,
+    options_file: Option<&Path>,
     python: Option<&Path>,
     work: &Path,
 ) -> Result<()> {
@@ -170,12 +232,40 @@ fn bench_database(
     let input = MapperInput::from_database(&db, 15)?;
     // The options of `endosfm map` (its --ba-global-ratio sets both global-BA ratios).
     let defaults = MapperOptions::default();
-    let options = MapperOptions {
+    let mut options = MapperOptions {
         ba_global_points_ratio: defaults.ba_global_images_ratio,
         ..defaults
     };
-    let out = IncrementalMapper::new(options).run(&input, &NoProgress);
+    if let Some(path) = options_file {
+        // Given fields override (as `endosfm map --options`).
+        let mut value = serde_json::to_value(&options)?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let over: serde_json::Value = serde_json::from_str(&text)?;
+        if let (Some(base), Some(over)) = (value.as_object_mut(), over.as_object()) {
+            for (k, v) in over {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+        options = serde_json::from_value(value)?;
+    }
+    let windows = Windows {
+        t0: Instant::now(),
+        marks: Default::default(),
+    };
+    let out = IncrementalMapper::new(options).run(&input, &windows);
     let ours_s = t.elapsed().as_secs_f64();
+    let marks = windows.marks.borrow();
+    let per100: Vec<String> = marks
+        .iter()
+        .enumerate()
+        .map(|(k, &m)| format!("{:.1}", m - if k == 0 { 0.0 } else { marks[k - 1] }))
+        .collect();
+    println!(
+        "endosfm wall per 100 registrations (s): [{}]",
+        per100.join(", ")
+    );
+    println!("endosfm model hash: {:016x}", model_hash(&out.segments));
     let ours_cpu = cpu_seconds();
     let theirs = run_pycolmap(python, &theirs_db, &work.join("pycolmap"))?;
     let regs: Vec<usize> = out.segments.iter().map(|s| s.images.len()).collect();

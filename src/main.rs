@@ -79,6 +79,8 @@ pub enum Command {
     Refine(commands::refine::Args),
     /// Build sparse models (one per trackable colon segment) from a COLMAP database.
     Map(commands::map::Args),
+    /// Pose the database's images that no model registers (frames between keyframes) against the models and add them.
+    Localise(commands::localise::Args),
     /// Convert a COLMAP model to COLMAP binary, COLMAP text or PLY.
     Export(commands::export::Args),
     /// Compare two reconstructions (e.g. endosfm against a COLMAP SIFT run), metric for metric.

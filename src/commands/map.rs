@@ -18,7 +18,8 @@ use crate::GlobalArgs;
 #[command(
     after_help = "Examples:\n  endosfm map --database run1/database.db --out run1\n  \
 endosfm map --database colmap.db --out out --refine-intrinsics yes --min-model-size 5\n  \
-endosfm map --database run1/database.db --out run1 --image-path run1/images\n\n\
+endosfm map --database run1/database.db --out run1 --image-path run1/images\n  \
+endosfm map --database run1/database.db --out run1 --image-list run1/keyframes.txt\n\n\
 Writes OUT/sparse/N/ (COLMAP binary model) and OUT/sparse/N/points.ply per segment, largest first,\n\
 and OUT/summary.json (frames per segment, first/last frame, points, track length, reprojection error,\n\
 time per stage)."
@@ -52,6 +53,11 @@ pub struct Args {
     /// the mean colour of its observations. Without it (and outside `reconstruct`) points are grey.
     #[arg(long, value_name = "DIR")]
     pub image_path: Option<PathBuf>,
+    /// Map only the images named in FILE (one database image name per line, like COLMAP's
+    /// image_list_path); the others stay in the database, unregistered (`endosfm localise` can
+    /// pose them afterwards).
+    #[arg(long, value_name = "FILE")]
+    pub image_list: Option<PathBuf>,
     /// Set by `reconstruct`: colours from a second decode of the input extraction read, with the
     /// same decode options, so that names and pixel geometry match the database.
     #[arg(skip)]
@@ -140,6 +146,11 @@ pub fn prepare(args: &Args, global: &GlobalArgs) -> anyhow::Result<MapperOptions
             anyhow::bail!("--image-path {}: not a folder", dir.display());
         }
     }
+    if let Some(list) = &args.image_list {
+        if !list.is_file() {
+            anyhow::bail!("--image-list {}: no such file", list.display());
+        }
+    }
     if args.out.exists() && !args.out.is_dir() {
         anyhow::bail!("--out {}: exists and is not a folder", args.out.display());
     }
@@ -168,7 +179,11 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
     recover_interrupted_swap(&sparse)?;
     let db = Database::open_read_only(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
-    let input = MapperInput::from_database(&db, options.min_num_matches)
+    let only = match &args.image_list {
+        Some(list) => Some(read_image_list(list, &db)?),
+        None => None,
+    };
+    let input = MapperInput::from_database_subset(&db, options.min_num_matches, only.as_ref())
         .with_context(|| format!("loading {}", args.database.display()))?;
     let load_s = t0.elapsed().as_secs_f64();
     tracing::info!(
@@ -215,23 +230,13 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
     let colors = color_models(args, &mut recs)?;
     let color_s = tc.elapsed().as_secs_f64();
     let tw = Instant::now();
-    // The model set is written beside sparse/ and swapped in whole: a reader never sees half of
-    // it, and no model of an earlier run survives (a run with no model leaves sparse/ empty).
-    let staging = args.out.join(format!("sparse.tmp-{}", std::process::id()));
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging)
-            .with_context(|| format!("removing {}", staging.display()))?;
-    }
-    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
-    for (i, rec) in recs.iter().enumerate() {
-        let dir = staging.join(i.to_string());
-        rec.write_binary(&dir)
-            .with_context(|| format!("writing {}", dir.display()))?;
-        let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(rec);
-        endosfm_colmap::ply::write_ply(dir.join("points.ply"), &cloud, Default::default())
-            .with_context(|| format!("writing {}", dir.join("points.ply").display()))?;
-    }
-    swap_into_place(&staging, &sparse)?;
+    // No model of an earlier run survives (a run with no model leaves sparse/ empty).
+    replace_model_set(&sparse, |staging| {
+        for (i, rec) in recs.iter().enumerate() {
+            write_model(&staging.join(i.to_string()), rec)?;
+        }
+        Ok(())
+    })?;
     let write_s = tw.elapsed().as_secs_f64();
     write_summary(
         args,
@@ -249,9 +254,73 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The name sparse/ has while it is being replaced.
+/// Reads `--image-list` against the database's image names.
+fn read_image_list(list: &Path, db: &Database) -> anyhow::Result<std::collections::BTreeSet<u32>> {
+    let text = std::fs::read_to_string(list)
+        .with_context(|| format!("reading --image-list {}", list.display()))?;
+    let images: Vec<(u32, String)> = db
+        .images()
+        .context("reading the database's images")?
+        .into_iter()
+        .map(|i| (i.image_id, i.name))
+        .collect();
+    let ids = endosfm_sfm::input::parse_image_list(&text, &list.display().to_string(), &images)?;
+    if ids.is_empty() {
+        anyhow::bail!("--image-list {}: lists no image", list.display());
+    }
+    tracing::info!(
+        "--image-list {}: {} of {} images",
+        list.display(),
+        ids.len(),
+        images.len()
+    );
+    Ok(ids)
+}
+
+/// Writes one model folder as `map` does: the COLMAP binary files and points.ply.
+pub(crate) fn write_model(dir: &Path, rec: &Reconstruction) -> anyhow::Result<()> {
+    rec.write_binary(dir)
+        .with_context(|| format!("writing {}", dir.display()))?;
+    let cloud = endosfm_colmap::ply::PointCloud::from_reconstruction(rec);
+    endosfm_colmap::ply::write_ply(dir.join("points.ply"), &cloud, Default::default())
+        .with_context(|| format!("writing {}", dir.join("points.ply").display()))
+}
+
+/// Replaces the model set `sparse` whole: `fill` writes the new set into a staging folder
+/// beside it, which is then swapped in, so that a reader never sees half of it and a failure
+/// before the swap leaves the old set untouched (the staging folder is removed).
+pub(crate) fn replace_model_set(
+    sparse: &Path,
+    fill: impl FnOnce(&Path) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    recover_interrupted_swap(sparse)?;
+    let staging = staging_name(sparse, std::process::id());
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging)
+            .with_context(|| format!("removing {}", staging.display()))?;
+    }
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    if let Err(e) = fill(&staging) {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
+    swap_into_place(&staging, sparse)
+}
+
+fn folder_name(sparse: &Path) -> String {
+    sparse
+        .file_name()
+        .map_or_else(|| "sparse".into(), |n| n.to_string_lossy().into_owned())
+}
+
+/// Where a new model set is written before the swap (sparse.tmp-PID for sparse/).
+fn staging_name(sparse: &Path, pid: u32) -> PathBuf {
+    sparse.with_file_name(format!("{}.tmp-{pid}", folder_name(sparse)))
+}
+
+/// The name the model set has while it is being replaced (sparse.old for sparse/).
 fn retired(sparse: &Path) -> PathBuf {
-    sparse.with_file_name("sparse.old")
+    sparse.with_file_name(format!("{}.old", folder_name(sparse)))
 }
 
 /// Replaces `target` by `staging` (both folders on one file system): two renames, with the old
@@ -276,7 +345,7 @@ fn swap_into_place(staging: &Path, target: &Path) -> anyhow::Result<()> {
 
 /// After a kill during [`swap_into_place`]: the models of the last finished run are put back
 /// under sparse/ when only sparse.old has them, and abandoned staging folders are removed.
-fn recover_interrupted_swap(sparse: &Path) -> anyhow::Result<()> {
+pub(crate) fn recover_interrupted_swap(sparse: &Path) -> anyhow::Result<()> {
     let old = retired(sparse);
     if old.is_dir() && !sparse.exists() {
         std::fs::rename(&old, sparse)
@@ -285,12 +354,19 @@ fn recover_interrupted_swap(sparse: &Path) -> anyhow::Result<()> {
     let Some(parent) = sparse.parent() else {
         return Ok(());
     };
+    let prefix = format!("{}.tmp-", folder_name(sparse));
+    // `parent` is "" for a relative path without folders: the current directory.
+    let listed = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
     for entry in
-        std::fs::read_dir(parent).with_context(|| format!("listing {}", parent.display()))?
+        std::fs::read_dir(listed).with_context(|| format!("listing {}", listed.display()))?
     {
         let entry = entry?;
         let name = entry.file_name();
-        if name.as_encoded_bytes().starts_with(b"sparse.tmp-") && entry.path().is_dir() {
+        if name.as_encoded_bytes().starts_with(prefix.as_bytes()) && entry.path().is_dir() {
             std::fs::remove_dir_all(entry.path())
                 .with_context(|| format!("removing {}", entry.path().display()))?;
         }
@@ -311,6 +387,7 @@ fn write_summary(
     let json = serde_json::json!({
         "database": args.database.display().to_string(),
         "num_images": input.images.len(),
+        "image_list": args.image_list.as_ref().map(|p| p.display().to_string()),
         "num_verified_pairs": input.num_pairs(),
         "num_registered_images": registered,
         "segments": output.summaries,

@@ -7,6 +7,7 @@ pub mod eval;
 pub mod eval_matches;
 pub mod export;
 pub mod extract;
+pub mod localise;
 pub mod map;
 pub mod matching;
 pub mod model;
@@ -30,6 +31,7 @@ pub fn run(command: Command, global: &GlobalArgs) -> anyhow::Result<()> {
         Command::Match(args) => matching::run(args, global),
         Command::Refine(args) => refine::run(args, global),
         Command::Map(args) => map::run(args, global),
+        Command::Localise(args) => localise::run(args, global),
         Command::Export(args) => export::run(args, global),
         Command::Compare(args) => compare::run(args, global),
         Command::Eval(args) => eval::run(args, global),

@@ -123,7 +123,7 @@ impl std::fmt::Display for Failure {
                 min_ratio,
             } => write!(
                 f,
-                "RANSAC: {inliers} inliers of {correspondences} correspondences, ratio {:.2} < {min_ratio}",
+                "RANSAC: {inliers} inliers of {correspondences} correspondences (ratio {:.2} < {min_ratio})",
                 *inliers as f64 / (*correspondences).max(1) as f64
             ),
             Failure::TooFewRefinedInliers {

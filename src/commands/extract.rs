@@ -75,6 +75,10 @@ pub struct Args {
     /// The ONNX Runtime library (libonnxruntime.so.1.31.1).
     #[arg(long, value_name = "PATH")]
     pub ort_lib: Option<PathBuf>,
+    /// Where the network runs: `auto` (CUDA when ONNX Runtime has it, else the CPU with a
+    /// warning), `cpu`, or `cuda` (an error without it). summary.json says which provider ran.
+    #[arg(long, value_name = "auto|cpu|cuda", default_value = "auto")]
+    pub device: endosfm_features::Device,
     /// Keypoints kept per frame, best first (default: 4096 XFeat, 10000 SuperPoint).
     #[arg(long, value_name = "N")]
     pub max_keypoints: Option<usize>,
@@ -106,6 +110,13 @@ pub struct Args {
     /// End time (seconds or HH:MM:SS.sss).
     #[arg(long, value_name = "TIME")]
     pub end: Option<String>,
+    /// First frame to extract: its index among all frames of the source (frame_NNNNNN.png's
+    /// number), so that names and --step stay those of the whole video (chunked runs).
+    #[arg(long, value_name = "N")]
+    pub start_frame: Option<u64>,
+    /// Frame index at which extraction stops (exclusive).
+    #[arg(long, value_name = "N")]
+    pub end_frame: Option<u64>,
     /// Keep every N-th frame.
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub step: u32,
@@ -129,15 +140,25 @@ pub fn decode_options(args: &Args) -> anyhow::Result<DecodeOptions> {
             .transpose()
             .map_err(|e| usage(flag, e).into())
     };
-    Ok(DecodeOptions {
+    let opts = DecodeOptions {
         start_s: time("--start", &args.start)?,
         end_s: time("--end", &args.end)?,
+        start_frame: args.start_frame,
+        end_frame: args.end_frame,
         step: args.step,
         target_fps: args.fps,
         crop: args.crop,
         max_side: args.max_side,
         ..Default::default()
-    })
+    };
+    if let (Some(a), Some(b)) = (args.start_frame, args.end_frame) {
+        if b <= a {
+            return Err(
+                UsageError(format!("--end-frame {b} is not after --start-frame {a}")).into(),
+            );
+        }
+    }
+    Ok(opts)
 }
 
 /// The frame-selection policy: the tuned defaults (docs/BENCHMARKS.md, "Frame selection") with
@@ -296,6 +317,7 @@ pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             session: SessionOptions {
                 intra_threads: global.threads(),
                 ort_lib: args.ort_lib.clone(),
+                device: args.device,
             },
             max_keypoints: args.max_keypoints,
             threshold: args.threshold,
@@ -318,6 +340,7 @@ pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let summary = extract_to_database(&job, Some(&mut on_progress))
         .with_context(|| format!("extracting features from {}", args.input.display()))?;
     bar.finish_and_clear();
+    write_device_record(&args)?;
     let per_frame = if summary.extracted > 0 {
         summary.keypoints as f64 / summary.extracted as f64
     } else {
@@ -343,4 +366,32 @@ pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         if summary.seconds > 0.0 { summary.extracted as f64 / summary.seconds } else { 0.0 }
     );
     Ok(())
+}
+
+/// `extract.json` beside the database: the device asked for and the execution provider that
+/// ran, which `reconstruct` copies into summary.json.
+fn write_device_record(args: &Args) -> anyhow::Result<()> {
+    let provider = endosfm_features::provider_used().unwrap_or("none");
+    tracing::info!("feature network ran on ONNX Runtime's {provider}");
+    let json = serde_json::json!({
+        "device": format!("{:?}", args.device).to_lowercase(),
+        "provider": provider,
+    });
+    crate::commands::write_atomically(
+        &device_record_path(&args.database),
+        (serde_json::to_string_pretty(&json)? + "\n").as_bytes(),
+    )
+}
+
+/// Where [`write_device_record`] writes for `database`.
+pub fn device_record_path(database: &std::path::Path) -> PathBuf {
+    database
+        .parent()
+        .unwrap_or(std::path::Path::new("."))
+        .join("extract.json")
+}
+
+/// What extraction recorded for `database`, if it did.
+pub fn device_record(database: &std::path::Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(device_record_path(database)).ok()?).ok()
 }

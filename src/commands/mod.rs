@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap arguments (with examples in `--help`) and its `run`.
 
 pub mod batch;
+pub mod chunked;
 pub mod compare;
 pub mod db;
 pub mod eval;
@@ -10,6 +11,7 @@ pub mod extract;
 pub mod localise;
 pub mod map;
 pub mod matching;
+pub mod merge;
 pub mod model;
 pub mod ply;
 pub mod reconstruct;

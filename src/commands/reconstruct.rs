@@ -94,6 +94,13 @@ pub struct Args {
     /// degree, at many times the cost).
     #[arg(long, value_enum, default_value_t = Preset::Exhaustive)]
     pub preset: Preset,
+    /// Reconstruct in chunks of N decoded frames, merged at the end (OUT/chunks/NNN/; 0: whole;
+    /// default: chunks of 300 for inputs longer than 450 frames).
+    #[arg(long, value_name = "N")]
+    pub chunk_frames: Option<u64>,
+    /// Decoded frames that neighbouring chunks share (default: 60, at most a quarter of a chunk).
+    #[arg(long, value_name = "N")]
+    pub chunk_overlap: Option<u64>,
 }
 
 /// Named sets of stage defaults (`--preset`).
@@ -509,6 +516,9 @@ fn remove_outputs(out: &Path, database: &Path, with_database: bool) -> anyhow::R
 }
 
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    if let Some(ranges) = crate::commands::chunked::plan(&args)? {
+        return crate::commands::chunked::run(args, ranges, global);
+    }
     if !args.input.exists() {
         bail!(
             "{}: no such video file or frame folder",
@@ -773,6 +783,12 @@ fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Res
     };
     if let Some(obj) = value.as_object_mut() {
         obj.insert("stages".into(), serde_json::to_value(times)?);
+        if let Some(device) = summary
+            .parent()
+            .and_then(|d| extract::device_record(&d.join("database.db")))
+        {
+            obj.insert("extract".into(), device);
+        }
     }
     crate::commands::write_atomically(
         summary,
@@ -805,6 +821,9 @@ pub fn check_options(args: &Args) -> anyhow::Result<()> {
 /// with the database and models it left still in place: a run that `run` would skip entirely.
 /// Reads stages.json and fingerprints the source (a few MiB), nothing more; takes no lock.
 pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
+    if let Some(ranges) = crate::commands::chunked::plan(args)? {
+        return crate::commands::chunked::is_up_to_date(args, &ranges, global);
+    }
     let Loaded::Log(log) = load_log(&args.out.join("stages.json")) else {
         return Ok(false);
     };

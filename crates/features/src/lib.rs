@@ -22,4 +22,4 @@ pub use extract::{
     Interpolation, Keypoint, MaskOptions, SPECULAR_THRESHOLD,
 };
 pub use models::{resolve_model, ModelInfo, ResolvedModel, DEFAULT_MODEL, KNOWN_MODELS};
-pub use runtime::{RuntimeError, SessionOptions};
+pub use runtime::{provider_used, Device, RuntimeError, SessionOptions};

@@ -338,9 +338,16 @@ pub fn extract_to_database(
         MaskSource::None => None,
         MaskSource::File(p) => Some(load_mask(p, &geom)?),
         MaskSource::Detect => {
+            // From the whole source, not the frame range: chunks of one video then share one
+            // mask, and so the keypoints of the frames they share.
+            let whole = endosfm_video::DecodeOptions {
+                start_frame: None,
+                end_frame: None,
+                ..job.decode.clone()
+            };
             let m = endosfm_video::EndoscopeMask::detect_in_source(
                 &job.input,
-                &job.decode,
+                &whole,
                 &endosfm_video::mask::MaskOptions::default(),
                 32,
             )?;

@@ -56,6 +56,12 @@ pub enum RuntimeError {
         /// The one asked for.
         requested: PathBuf,
     },
+    /// `--device cuda` and the CUDA execution provider could not be used.
+    #[error("--device cuda: {message} (use --device auto to fall back to the CPU)")]
+    Device {
+        /// Why: the library has no CUDA provider, or registering it failed.
+        message: String,
+    },
     /// Creating a session from a model file failed.
     #[error("cannot create an ONNX Runtime session for '{model}': {message}")]
     Session {
@@ -192,6 +198,39 @@ pub fn environment(
     Ok((env, path))
 }
 
+/// Where the network runs (`--device`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Device {
+    /// CUDA when the library has its execution provider and it registers, else the CPU with a
+    /// warning.
+    Auto,
+    /// The CPU provider only.
+    #[default]
+    Cpu,
+    /// CUDA or an error.
+    Cuda,
+}
+
+impl std::str::FromStr for Device {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Device::Auto),
+            "cpu" => Ok(Device::Cpu),
+            "cuda" => Ok(Device::Cuda),
+            _ => Err(format!("unknown device '{s}' (auto, cpu or cuda)")),
+        }
+    }
+}
+
+/// The execution provider of the last session created in this process ("CUDAExecutionProvider"
+/// or "CPUExecutionProvider"): what `summary.json` reports.
+pub fn provider_used() -> Option<&'static str> {
+    *PROVIDER.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+static PROVIDER: Mutex<Option<&'static str>> = Mutex::new(None);
+
 /// Session settings.
 #[derive(Debug, Clone)]
 pub struct SessionOptions {
@@ -199,6 +238,8 @@ pub struct SessionOptions {
     pub intra_threads: usize,
     /// An explicit ONNX Runtime library (the `--ort-lib` flag).
     pub ort_lib: Option<PathBuf>,
+    /// The execution provider asked for.
+    pub device: Device,
 }
 
 impl Default for SessionOptions {
@@ -206,8 +247,39 @@ impl Default for SessionOptions {
         SessionOptions {
             intra_threads: 1,
             ort_lib: None,
+            device: Device::Cpu,
         }
     }
+}
+
+/// Registers the CUDA execution provider on `builder` as `device` asks: `Ok(true)` when it is
+/// registered, `Ok(false)` when the CPU is to be used (asked for, or `auto` without CUDA, with
+/// a warning), an error for `cuda` without it.
+fn register_device(
+    builder: &mut ort::session::builder::SessionBuilder,
+    device: Device,
+) -> Result<bool, RuntimeError> {
+    use ort::ep::ExecutionProvider;
+    if device == Device::Cpu {
+        return Ok(false);
+    }
+    let why = match ort::ep::CUDA::is_available() {
+        Ok(false) => "this ONNX Runtime library has no CUDA execution provider (a CPU-only build; \
+             the onnxruntime-gpu wheel's library has it)"
+            .to_string(),
+        Err(e) => format!("cannot list ONNX Runtime's execution providers: {e}"),
+        Ok(true) => match ort::ep::CUDA::default().register(builder) {
+            Ok(()) => return Ok(true),
+            Err(e) => format!("the CUDA execution provider did not register: {e}"),
+        },
+    };
+    if device == Device::Cuda {
+        return Err(RuntimeError::Device { message: why });
+    }
+    // Once per process: every chunk and model would repeat it.
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    WARNED.call_once(|| tracing::warn!("--device auto: {why}; running on the CPU"));
+    Ok(false)
 }
 
 /// Creates a session for an ONNX model file (sequential execution, full graph optimisation).
@@ -241,9 +313,16 @@ pub fn create_session_from_memory(
             .with_intra_threads(options.intra_threads)
             .map_err(|e| err(e.to_string()))?;
     }
-    builder
+    let cuda = register_device(&mut builder, options.device)?;
+    let session = builder
         .commit_from_memory(bytes)
-        .map_err(|e| err(e.to_string()))
+        .map_err(|e| err(e.to_string()))?;
+    *PROVIDER.lock().unwrap_or_else(|p| p.into_inner()) = Some(if cuda {
+        "CUDAExecutionProvider"
+    } else {
+        "CPUExecutionProvider"
+    });
+    Ok(session)
 }
 
 #[cfg(test)]

@@ -42,6 +42,7 @@ fn job(frames: &Path, db: &Path) -> ExtractJob {
             session: SessionOptions {
                 intra_threads: 2,
                 ort_lib: None,
+                ..Default::default()
             },
             ..Default::default()
         },

@@ -142,6 +142,7 @@ fn onnx_runtime_matches_reference_forward_pass() {
         &SessionOptions {
             intra_threads: 2,
             ort_lib: None,
+            ..Default::default()
         },
     )
     .unwrap();

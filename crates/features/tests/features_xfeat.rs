@@ -25,6 +25,7 @@ fn open() -> XFeatExtractor {
         &SessionOptions {
             intra_threads: 2,
             ort_lib: None,
+            ..Default::default()
         },
     )
     .unwrap()
@@ -132,6 +133,7 @@ fn mask_top_k_and_padding() {
         &SessionOptions {
             intra_threads: 1,
             ort_lib: None,
+            ..Default::default()
         },
     )
     .unwrap();

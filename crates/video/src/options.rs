@@ -82,6 +82,12 @@ pub struct DecodeOptions {
     pub start_s: Option<f64>,
     /// End time in seconds (exclusive): frames with a time stamp `>= end_s` are not decoded.
     pub end_s: Option<f64>,
+    /// First frame index to deliver (position among all frames of the source, as
+    /// [`crate::Frame::index`]); frames before it are decoded and skipped, so indices, names and
+    /// `step` stay those of the whole source (chunks of one video share frame names).
+    pub start_frame: Option<u64>,
+    /// Frame index at which delivery stops (exclusive).
+    pub end_frame: Option<u64>,
     /// Keep every `step`-th decoded frame (1 = all). Applied before `target_fps`.
     pub step: u32,
     /// Drop frames so that at most this many per second remain (never duplicates frames).
@@ -107,6 +113,8 @@ impl Default for DecodeOptions {
         DecodeOptions {
             start_s: None,
             end_s: None,
+            start_frame: None,
+            end_frame: None,
             step: 1,
             target_fps: None,
             crop: None,
@@ -138,6 +146,11 @@ impl DecodeOptions {
         if let (Some(s), Some(e)) = (self.start_s, self.end_s) {
             if e <= s {
                 return bad(format!("end time {e} s is not after start time {s} s"));
+            }
+        }
+        if let (Some(a), Some(b)) = (self.start_frame, self.end_frame) {
+            if b <= a {
+                return bad(format!("end frame {b} is not after start frame {a}"));
             }
         }
         if let Some(f) = self.target_fps {

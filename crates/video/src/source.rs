@@ -578,17 +578,22 @@ impl VideoJob {
                 stopped_early = true;
                 break;
             }
+            let index = match (self.opts.keyframes_only, fps) {
+                // Key frames are counted alone: the time stamp says where they are.
+                (true, Some(fps)) => (t * fps).round().max(0.0) as u64,
+                _ => (stamp.n as i64 + offset).max(0) as u64,
+            };
+            if self.opts.end_frame.is_some_and(|e| index >= e) {
+                stopped_early = true;
+                break;
+            }
             decoded = stamp.n + 1;
-            if !thinner.keep(t) {
+            if self.opts.start_frame.is_some_and(|s| index < s) || !thinner.keep(t) {
                 continue;
             }
             let frame = match make_frame(buf, w as u32, h as u32, self.opts.rgb) {
                 Some(mut f) => {
-                    f.index = match (self.opts.keyframes_only, fps) {
-                        // Key frames are counted alone: the time stamp says where they are.
-                        (true, Some(fps)) => (t * fps).round().max(0.0) as u64,
-                        _ => (stamp.n as i64 + offset).max(0) as u64,
-                    };
+                    f.index = index;
                     f.timestamp_s = t;
                     f
                 }
@@ -657,7 +662,7 @@ impl VideoJob {
                 }
                 d
             } else {
-                format!("{decoded} frames decoded but none left after step/fps/end-time thinning")
+                format!("{decoded} frames decoded but none left after step/fps/end-time/frame-range thinning")
             };
             let _ = self.tx.send(Err(VideoError::NoFrames {
                 path: self.info.path.clone(),
@@ -733,8 +738,13 @@ impl FolderJob {
             if self.opts.start_s.is_some_and(|s| t < s - 1e-9) {
                 continue;
             }
-            if self.opts.end_s.is_some_and(|e| t >= e - 1e-9) {
+            if self.opts.end_s.is_some_and(|e| t >= e - 1e-9)
+                || self.opts.end_frame.is_some_and(|e| i as u64 >= e)
+            {
                 break;
+            }
+            if self.opts.start_frame.is_some_and(|s| (i as u64) < s) {
+                continue;
             }
             decoded += 1;
             if !(i as u64).is_multiple_of(self.opts.step as u64) || !thinner.keep(t) {

@@ -267,6 +267,8 @@ impl VideoJob {
             set,
             force: false,
             preset: crate::commands::reconstruct::Preset::Exhaustive,
+            chunk_frames: None,
+            chunk_overlap: None,
         }
     }
 }

@@ -214,6 +214,7 @@ fn main() -> Result<()> {
         session: SessionOptions {
             intra_threads: threads,
             ort_lib: None,
+            ..Default::default()
         },
         ..Default::default()
     };

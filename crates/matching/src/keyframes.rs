@@ -405,8 +405,8 @@ pub fn match_keyframes(
             .map(|&i| ctx.match_pair(k, i, &held[&k], &held[&i], true))
             .collect::<Result<_, _>>()?;
         selection_pairs += results.len();
-        // Only the results for keyframe k can still be used (see `select_keyframes`).
-        computed.retain(|&(a, _), _| a == k);
+        // Every result is kept until the decisions are made (a tracked frame's pair is written
+        // as computed): about one pair per frame, its matches and inliers, some 20 kB each.
         Ok::<_, MatchError>(
             frames
                 .iter()

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use endosfm_colmap::Database;
 use endosfm_matching::{
-    match_database, select_pairs, DescriptorFormat, MatchOptions, MatchingOptions, PairMode,
-    PairOptions, VerifyOptions,
+    match_database, match_keyframes, select_pairs, DescriptorFormat, KeyframeOptions, KeyframeRun,
+    MatchOptions, MatchingOptions, PairMode, PairOptions, Role, VerifyOptions,
 };
 
 use crate::commands::UsageError;
@@ -19,19 +19,25 @@ use crate::GlobalArgs;
 endosfm match --database run1/database.db\n  \
 endosfm match --database db.db --pairs retrieval --overlap 10 --retrieval-top-k 5\n  \
 endosfm match --database db.db --pairs exhaustive --max-ratio 0.9 --guided\n  \
-endosfm match --database db.db --pairs match_list.txt --max-error 3\n\n\
+endosfm match --database db.db --pairs match_list.txt --max-error 3\n  \
+endosfm match --database db.db --pairs keyframes --keyframe-motion 0.05 --overlap 5\n\n\
 Pairs: sequential (each frame with the next N by name), exhaustive, retrieval (sequential plus\n\
-the most similar frames beyond the window, by VLAD of the local descriptors), or a COLMAP\n\
-match-list file (\"NAME1 NAME2\" per line).")]
+the most similar frames beyond the window, by VLAD of the local descriptors), keyframes (frames\n\
+walked in name order, each matched with the current keyframe; a new keyframe when the median\n\
+inlier motion, rotation removed, or the inlier count leaves the bounds; writes keyframe pairs\n\
+within --overlap keyframes and every other frame with its previous and next keyframe, the\n\
+keyframe list for `map --image-list` and a CSV of the decisions), or a COLMAP match-list file\n\
+(\"NAME1 NAME2\" per line).")]
 pub struct Args {
     /// The COLMAP database with keypoints and descriptors.
     #[arg(long, value_name = "DB")]
     pub database: PathBuf,
-    /// Pair selection: sequential, exhaustive, retrieval, or a match-list FILE.
+    /// Pair selection: sequential, exhaustive, retrieval, keyframes, or a match-list FILE.
     #[arg(long, value_name = "MODE|FILE", default_value = "sequential")]
     pub pairs: String,
     /// Sequential window: each frame is matched with the next N (10: tuned on the rendered
-    /// scenes, see docs/BENCHMARKS.md "Matching and verification").
+    /// scenes, see docs/BENCHMARKS.md "Matching and verification"); with `--pairs keyframes`,
+    /// each keyframe with the next N keyframes.
     #[arg(long, value_name = "N", default_value_t = 10)]
     pub overlap: usize,
     /// Also match frames at offsets 2^k (COLMAP's quadratic overlap).
@@ -78,6 +84,31 @@ pub struct Args {
     /// Only print the selected pairs (image names), do not match.
     #[arg(long)]
     pub list_pairs: bool,
+    /// Keyframes: a frame is no longer tracked by the keyframe when the median motion of its
+    /// inliers (the rotation removed) exceeds this fraction of the longer image side (see
+    /// docs/BENCHMARKS.md "Keyframe selection").
+    #[arg(long, value_name = "F", default_value_t = KeyframeOptions::default().max_motion)]
+    pub keyframe_motion: f64,
+    /// Keyframes: ... or when it has fewer verified inliers against the keyframe than this.
+    #[arg(long, value_name = "N", default_value_t = KeyframeOptions::default().min_inliers)]
+    pub keyframe_min_inliers: usize,
+    /// Keyframes: the keyframe list (image names, one per line: COLMAP's image_list, for
+    /// `map --image-list`); default keyframes.txt beside the database. The per-frame decisions go
+    /// beside it, with the extension .csv.
+    #[arg(long, value_name = "FILE")]
+    pub keyframe_list: Option<PathBuf>,
+}
+
+/// Where `--pairs keyframes` writes the keyframe list and the decisions CSV.
+pub fn keyframe_outputs(args: &Args) -> (PathBuf, PathBuf) {
+    let list = args.keyframe_list.clone().unwrap_or_else(|| {
+        args.database
+            .parent()
+            .unwrap_or(std::path::Path::new(""))
+            .join("keyframes.txt")
+    });
+    let csv = list.with_extension("csv");
+    (list, csv)
 }
 
 /// Checks every argument and builds the matching options (before any work).
@@ -86,11 +117,12 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
         "sequential" => PairMode::Sequential,
         "exhaustive" => PairMode::Exhaustive,
         "retrieval" => PairMode::Retrieval,
+        "keyframes" => PairMode::Keyframes,
         file => {
             let p = PathBuf::from(file);
             if !p.is_file() {
                 return Err(UsageError(format!(
-                    "--pairs {file:?} is neither sequential, exhaustive, retrieval nor an existing file"
+                    "--pairs {file:?} is neither sequential, exhaustive, retrieval, keyframes nor an existing file"
                 ))
                 .into());
             }
@@ -145,8 +177,45 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             .into())
         }
     };
-    if matches!(mode, PairMode::Sequential | PairMode::Retrieval) && args.overlap == 0 {
+    if matches!(
+        mode,
+        PairMode::Sequential | PairMode::Retrieval | PairMode::Keyframes
+    ) && args.overlap == 0
+    {
         return Err(UsageError("--overlap must be at least 1".into()).into());
+    }
+    if mode == PairMode::Keyframes {
+        if !(args.keyframe_motion > 0.0 && args.keyframe_motion <= 1.0) {
+            return Err(UsageError(format!(
+                "--keyframe-motion {} must be in (0, 1] (a fraction of the longer image side)",
+                args.keyframe_motion
+            ))
+            .into());
+        }
+        if args.keyframe_min_inliers == 0 {
+            return Err(UsageError("--keyframe-min-inliers must be at least 1".into()).into());
+        }
+        if args.list_pairs {
+            return Err(UsageError(
+                "--list-pairs cannot list keyframe pairs: they depend on the matches".into(),
+            )
+            .into());
+        }
+        let (list, csv) = keyframe_outputs(args);
+        for p in [&list, &csv] {
+            if p.is_dir() {
+                return Err(UsageError(format!("{} is a folder", p.display())).into());
+            }
+            let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+            if let Some(d) = dir.filter(|d| !d.is_dir()) {
+                return Err(UsageError(format!(
+                    "{}: folder {} does not exist",
+                    p.display(),
+                    d.display()
+                ))
+                .into());
+            }
+        }
     }
     Ok(MatchingOptions {
         pairs: PairOptions {
@@ -198,6 +267,9 @@ pub fn execute(args: &Args, opts: MatchingOptions) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    if opts.pairs.mode == PairMode::Keyframes {
+        return execute_keyframes(args, &mut db, &opts);
+    }
     let bar = crate::progress::bar(0, "match");
     let summary = match_database(&mut db, &opts, |done, total| {
         bar.set_length(total as u64);
@@ -222,4 +294,75 @@ pub fn execute(args: &Args, opts: MatchingOptions) -> anyhow::Result<()> {
         summary.seconds
     );
     Ok(())
+}
+
+/// `--pairs keyframes`: selection and pairs in the database, then the keyframe list and the
+/// decisions CSV (each written atomically, after the database).
+fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> anyhow::Result<()> {
+    let kf = KeyframeOptions {
+        max_motion: args.keyframe_motion,
+        min_inliers: args.keyframe_min_inliers,
+        overlap: args.overlap,
+    };
+    let bar = crate::progress::bar(0, "match");
+    let run = match_keyframes(db, opts, &kf, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })
+    .with_context(|| format!("matching keyframes in {}", args.database.display()))?;
+    bar.finish_and_clear();
+    let (list, csv) = keyframe_outputs(args);
+    let mut text = String::new();
+    for name in run.keyframe_names() {
+        text.push_str(name);
+        text.push('\n');
+    }
+    crate::commands::write_atomically(&list, text.as_bytes())?;
+    crate::commands::write_atomically(&csv, keyframe_csv(&run).as_bytes())?;
+    let s = &run.summary;
+    tracing::info!(
+        "{} images: {} keyframes ({}), {} tracked, {} unusable; {} pairs measured in selection ({:.1} s); {} pairs written ({} from the selection), {} verified; {:.1} inliers per pair; {:.1} s",
+        s.num_images,
+        run.keyframe_names().len(),
+        list.display(),
+        run.frames.iter().filter(|f| f.decision.role == Role::Tracked).count(),
+        run.frames.iter().filter(|f| f.decision.role == Role::Unusable).count(),
+        run.selection_pairs,
+        run.selection_seconds,
+        s.num_pairs,
+        run.reused_pairs,
+        s.num_verified_pairs,
+        s.num_inliers as f64 / s.num_pairs.max(1) as f64,
+        s.seconds
+    );
+    Ok(())
+}
+
+/// One row per frame: name, keyframe (0/1), reference keyframe, inliers against it, median
+/// motion (fraction of the longer side), reason. Fields with a comma or quote are quoted.
+fn keyframe_csv(run: &KeyframeRun) -> String {
+    let quote = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    let mut out = String::from("name,keyframe,reference,inliers,motion,reason\n");
+    for f in &run.frames {
+        let d = &f.decision;
+        let m = d.measurement.as_ref();
+        out.push_str(&format!(
+            "{},{},{},{},{},{}\n",
+            quote(&f.name),
+            (d.role == Role::Keyframe) as u8,
+            quote(f.reference_name.as_deref().unwrap_or("")),
+            m.map(|m| m.inliers.to_string()).unwrap_or_default(),
+            m.and_then(|m| m.motion)
+                .map(|v| format!("{v:.4}"))
+                .unwrap_or_default(),
+            quote(&d.reason)
+        ));
+    }
+    out
 }

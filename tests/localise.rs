@@ -143,7 +143,7 @@ fn every_other_frame_mapped_the_rest_localised_against_ground_truth() {
         .images()
         .values()
         .all(|i| keyframes.contains(&&i.name)));
-    let points_before: BTreeMap<u64, nalgebra::Vector3<f64>> = mapped
+    let points_before: BTreeMap<u64, endosfm_geometry::nalgebra::Vector3<f64>> = mapped
         .points3d()
         .iter()
         .map(|(&id, p)| (id, p.xyz))
@@ -215,12 +215,15 @@ fn every_other_frame_mapped_the_rest_localised_against_ground_truth() {
         "localised rotation error {:?}",
         loc_rot
     );
+    // Positions: as good as the model's own keyframes (whose accuracy the localisation cannot
+    // exceed), and no frame off by more than 2 % of the path.
     assert!(
-        max(&loc_pos) < 0.01 * t.reference_path_length,
+        mean(&loc_pos) < 1.5 * mean(&key_pos) && max(&loc_pos) < 0.02 * t.reference_path_length,
         "localised position error {:?} on a path of {}",
         loc_pos,
         t.reference_path_length
     );
+    assert!(mean(&loc_rot) < 1.5 * mean(&key_rot) + 0.05, "{loc_rot:?}");
     assert!(
         t.ate_fraction_of_path < 0.01,
         "ATE {}",

@@ -1505,4 +1505,90 @@ mod tests {
             .unwrap()
             .contains('<'));
     }
+
+    #[test]
+    fn thumbnail_frames_are_spread_and_bounded() {
+        let frames: Vec<u64> = (0..2400).map(|i| i * 2).collect();
+        let t = thumbnail_frames(&frames, 300);
+        assert_eq!(t.len(), 300);
+        assert!(t.contains(&0) && t.contains(&4798));
+        let v: Vec<u64> = t.into_iter().collect();
+        let gaps: Vec<u64> = v.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(gaps.iter().all(|&g| (14..=18).contains(&g)), "{gaps:?}");
+        assert_eq!(thumbnail_frames(&frames[..10], 300).len(), 10);
+        assert!(thumbnail_frames(&frames, 0).is_empty());
+    }
+
+    #[test]
+    fn base64_matches_rfc4648() {
+        assert_eq!(base64(b""), "");
+        assert_eq!(base64(b"f"), "Zg==");
+        assert_eq!(base64(b"fo"), "Zm8=");
+        assert_eq!(base64(b"foo"), "Zm9v");
+        assert_eq!(base64(b"foobar"), "Zm9vYmFy");
+    }
+
+    #[test]
+    fn thumbnails_are_small_jpegs() {
+        let img = RgbImage::from_fn(320, 240, |x, y| image::Rgb([x as u8, y as u8, 90]));
+        let jpeg = thumbnail_jpeg(&img);
+        let back = image::load_from_memory(&jpeg).unwrap();
+        assert_eq!((back.width(), back.height()), (96, 72));
+    }
+
+    #[test]
+    fn frames_csv_reads_the_mapper_columns_when_present() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("frames.csv");
+        std::fs::write(
+            &p,
+            "index,timestamp_s,kept,reason,status,segment,inliers,reproj_error_px\n\
+             0,0.0,1,kept,keyframe,0,250,0.61\n\
+             1,0.1,1,kept,localised,0,120,0.9\n\
+             2,0.2,1,kept,dropped-by-selection,,,\n\
+             3,0.3,0,blurred,,,,\n",
+        )
+        .unwrap();
+        let rows = read_frames_csv(&p).unwrap();
+        assert_eq!(rows[0].status.as_deref(), Some("keyframe"));
+        assert_eq!(rows[1].segment, Some(0));
+        assert_eq!(rows[1].inliers, Some(120.0));
+        assert_eq!(rows[0].reproj_error_px, Some(0.61));
+        assert_eq!(rows[2].status.as_deref(), Some("dropped-by-selection"));
+        assert_eq!(rows[2].segment, None);
+        assert_eq!(rows[3].status, None);
+        // Without a model, the timeline takes the segment from frames.csv only for a segment
+        // that exists: here none, so every kept frame is "not registered" (-1), dropped -2.
+        let (html, info) = build_page(dir.path(), &PageOptions::default()).unwrap();
+        assert_eq!(info.timeline_entries, 4);
+        assert!(html.contains("\"statuses\":[\"dropped-by-selection\",\"keyframe\",\"localised\"]"));
+        assert!(html.contains("\"segment\":[-1,-1,-1,-2]"));
+    }
+
+    #[test]
+    fn the_index_page_has_a_row_per_video() {
+        let rows = vec![
+            IndexRow {
+                name: "a".into(),
+                status: "done".into(),
+                frames_kept: Some(10),
+                frames_registered: Some(9),
+                segments: Some(1),
+                seconds: Some(12.5),
+                report: Some("a/report.html".into()),
+                ..Default::default()
+            },
+            IndexRow {
+                name: "b<".into(),
+                status: "failed".into(),
+                detail: "bad input".into(),
+                ..Default::default()
+            },
+        ];
+        let html = build_index_page("t", "/x", &rows);
+        assert_eq!(html.matches("<tr class=\"job ").count(), 2);
+        assert!(html.contains("href=\"a/report.html\""));
+        assert!(html.contains("9 of 10 (90.0 %)"));
+        assert!(html.contains("b&lt;") && !html.contains("b<"));
+    }
 }

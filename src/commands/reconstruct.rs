@@ -1,11 +1,13 @@
 //! `endosfm reconstruct`: the whole pipeline on a video or a folder of frames — decode, select,
 //! mask, extract (`endosfm extract`), match and verify (`endosfm match`), refine the matched
-//! keypoints (`endosfm refine`), map (`endosfm map`) — into
-//! one output folder that COLMAP users can open (database.db, sparse/N/).
+//! keypoints (`endosfm refine`), map (`endosfm map`), pose the frames the models lack
+//! (`endosfm localise`) — into one output folder that COLMAP users can open (database.db,
+//! sparse/N/).
 //!
 //! Every stage is the corresponding subcommand, run with arguments assembled from, in increasing
-//! priority: the stage defaults, a TOML config file (`[extract]`, `[match]`, `[refine]`, `[map]` tables whose keys
-//! are the stage's long flag names), this command's own flags, and `--set STAGE.FLAG=VALUE`.
+//! priority: the stage defaults, the `--preset`'s, a TOML config file (`[extract]`, `[match]`,
+//! `[refine]`, `[map]`, `[localise]` tables whose keys are the stage's long flag names), this
+//! command's own flags, and `--set STAGE.FLAG=VALUE`.
 //! Resumable, and never stale: `OUT/stages.json` records for each stage a fingerprint of what it
 //! read (the source's size, modification time and sampled content, every option and every file an
 //! option names, the seed, the stage before it) and the identity of the database it left. A rerun
@@ -25,7 +27,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use sha2::{Digest, Sha256};
 
-use crate::commands::{extract, map, matching, refine, UsageError};
+use crate::commands::{extract, localise, map, matching, refine, UsageError};
 use crate::fingerprint::{fingerprint, hex, FileIdentity, SourceFingerprint};
 use crate::lock::{Access, Lock};
 use crate::GlobalArgs;
@@ -40,7 +42,7 @@ use crate::GlobalArgs;
 
 Output: OUT/database.db (COLMAP database), OUT/sparse/N/ (one COLMAP binary model and points.ply per
 segment), OUT/summary.json (segments, time per stage), OUT/stages.json (what ran, for resuming).
-Config file: TOML with [extract], [match], [refine] and [map] tables; keys are the stages' long flags, e.g.
+Config file: TOML with [extract], [match], [refine], [map] and [localise] tables; keys are the stages' long flags, e.g.
   [extract]
   max-side = 960
   drop-specular = true
@@ -78,7 +80,7 @@ pub struct Args {
     /// The ONNX Runtime library.
     #[arg(long, value_name = "PATH")]
     pub ort_lib: Option<PathBuf>,
-    /// Stage options from a TOML file ([extract], [match], [refine], [map] tables of long flag names).
+    /// Stage options from a TOML file ([extract], [match], [refine], [map], [localise] tables of long flag names).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// One stage option, e.g. `extract.max-keypoints=2000` or `map.min-model-size=5` (repeatable).
@@ -141,14 +143,26 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             let matching = stages.get_mut("match").expect("stage exists");
             matching.set("pairs", Some("keyframes"));
             matching.set("keyframe-list", Some(keyframe_list(out).into_os_string()));
+            // Refinement removes the detector's scale bias that forward motion turns into drift
+            // (without it `long` drifts to 3.2 % ATE against 0.24 %): kept, on the keyframes.
+            let refine = stages.get_mut("refine").expect("stage exists");
+            refine.set("image-list", Some(keyframe_list(out).into_os_string()));
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));
         }
     }
 }
 
-/// The three stages in order, with the subcommand name each one is.
-const STAGES: [&str; 4] = ["extract", "match", "refine", "map"];
+/// The stages in order, each named as the subcommand it is.
+const STAGES: [&str; 5] = ["extract", "match", "refine", "map", "localise"];
+
+/// The stages that write the database (the others write the models and summary.json).
+const DATABASE_STAGES: [&str; 3] = ["extract", "match", "refine"];
+
+/// The stages whose output is the models under OUT/sparse, recognised by summary.json.
+fn writes_models(stage: &str) -> bool {
+    matches!(stage, "map" | "localise")
+}
 
 /// Parses `argv` as the arguments of a subcommand whose clap `Args` type is `T`.
 fn parse_stage<T: clap::Args>(stage: &'static str, argv: &[OsString]) -> anyhow::Result<T> {
@@ -252,7 +266,7 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
         for (section, value) in &table {
             let Some(flags) = stages.get_mut(section.as_str()) else {
                 bail!(
-                    "{}: unknown section [{section}] (expected [extract], [match], [refine] or [map])",
+                    "{}: unknown section [{section}] (expected [extract], [match], [refine], [map] or [localise])",
                     path.display()
                 );
             };
@@ -305,7 +319,7 @@ fn stage_flags(args: &Args) -> anyhow::Result<BTreeMap<&'static str, StageFlags>
         };
         let Some(flags) = stages.get_mut(stage) else {
             return Err(UsageError(format!(
-                "--set {item}: unknown stage '{stage}' (extract, match, refine or map)"
+                "--set {item}: unknown stage '{stage}' (extract, match, refine, map or localise)"
             ))
             .into());
         };
@@ -330,6 +344,9 @@ struct StageLog {
     version: u32,
     /// The endosfm that wrote it (version and commit).
     endosfm: String,
+    /// The input as given (for `endosfm view`'s thumbnails; lossy where the path is not UTF-8).
+    #[serde(default)]
+    input: Option<String>,
     /// The source as the extraction read it.
     source: Option<SourceFingerprint>,
     /// By stage name.
@@ -515,6 +532,64 @@ fn remove_outputs(out: &Path, database: &Path, with_database: bool) -> anyhow::R
     Ok(())
 }
 
+/// Every stage's arguments, parsed and checked.
+struct Checked {
+    extract_args: extract::Args,
+    match_args: matching::Args,
+    match_opts: endosfm_matching::MatchingOptions,
+    refine_args: refine::Args,
+    refine_opts: endosfm_matching::RefineOptions,
+    map_args: map::Args,
+    map_opts: endosfm_sfm::mapper::MapperOptions,
+    localise_args: localise::Args,
+}
+
+fn check_stages(
+    args: &Args,
+    argv: &BTreeMap<&str, Vec<OsString>>,
+    global: &GlobalArgs,
+) -> anyhow::Result<Checked> {
+    let extract_args: extract::Args = parse_stage("extract", &argv["extract"])?;
+    let match_args: matching::Args = parse_stage("match", &argv["match"])?;
+    let mut refine_args: refine::Args = parse_stage("refine", &argv["refine"])?;
+    let mut map_args: map::Args = parse_stage("map", &argv["map"])?;
+    let localise_args: localise::Args = parse_stage("localise", &argv["localise"])?;
+    localise::check(&localise_args)?;
+    let match_opts = matching::options(&match_args, global)?;
+    // Refinement decodes the input again: with extraction's decode options and mask it sees
+    // exactly the frames the keypoints came from.
+    refine_args.decode = Some(extract::decode_options(&extract_args)?);
+    refine_args.mask = extract_args.mask.clone();
+    let refine_opts = refine::check(&refine_args)?;
+    if map_args.image_path.is_none() {
+        // Point colours from a second decode of the input: extraction keeps no frames on disk,
+        // and decoding again (streamed, only up to the last registered frame) costs far less
+        // than storing every frame, while giving exactly the frames the keypoints came from.
+        map_args.decode_colors =
+            Some((args.input.clone(), extract::decode_options(&extract_args)?));
+    }
+    // The keyframe list is the match stage's output: it exists once that stage has run.
+    let produced = (match_opts.pairs.mode == endosfm_matching::PairMode::Keyframes)
+        .then(|| matching::keyframe_outputs(&match_args).0);
+    let image_list = map_args
+        .image_list
+        .take_if(|list| Some(&*list) == produced.as_ref());
+    let map_opts = map::prepare(&map_args, global)?;
+    map_args.image_list = map_args.image_list.take().or(image_list);
+    // Last, as it probes the input.
+    extract::check(&extract_args)?;
+    Ok(Checked {
+        extract_args,
+        match_args,
+        match_opts,
+        refine_args,
+        refine_opts,
+        map_args,
+        map_opts,
+        localise_args,
+    })
+}
+
 pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     if let Some(ranges) = crate::commands::chunked::plan(&args)? {
         return crate::commands::chunked::run(args, ranges, global);
@@ -548,31 +623,35 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             "map",
             flags["map"].argv(&[dash_db, db, OsStr::new("--out"), out]),
         ),
+        (
+            "localise",
+            flags["localise"].argv(&[db, OsStr::new("--sparse"), out]),
+        ),
     ]
     .into_iter()
     .collect();
     // Every stage's arguments are parsed and checked before anything runs, so that a typo or an
-    // impossible value fails at once, not after an hour of extraction.
-    let extract_args: extract::Args = parse_stage("extract", &argv["extract"])?;
-    let match_args: matching::Args = parse_stage("match", &argv["match"])?;
-    let mut refine_args: refine::Args = parse_stage("refine", &argv["refine"])?;
-    let mut map_args: map::Args = parse_stage("map", &argv["map"])?;
-    let match_opts = matching::options(&match_args, global)?;
-    // Refinement decodes the input again: with extraction's decode options and mask it sees
-    // exactly the frames the keypoints came from.
-    refine_args.decode = Some(extract::decode_options(&extract_args)?);
-    refine_args.mask = extract_args.mask.clone();
-    let refine_opts = refine::check(&refine_args)?;
-    if map_args.image_path.is_none() {
-        // Point colours from a second decode of the input: extraction keeps no frames on disk,
-        // and decoding again (streamed, only up to the last registered frame) costs far less
-        // than storing every frame, while giving exactly the frames the keypoints came from.
-        map_args.decode_colors =
-            Some((args.input.clone(), extract::decode_options(&extract_args)?));
+    // impossible value fails at once, not after an hour of extraction. The checks see OUT as the
+    // stages will (some name files in it); a folder made only for them goes again if they fail.
+    let made_out = !args.out.exists();
+    if made_out {
+        std::fs::create_dir_all(&args.out)
+            .with_context(|| format!("creating {}", args.out.display()))?;
     }
-    let map_opts = map::prepare(&map_args, global)?;
-    // Last, as it probes the input.
-    extract::check(&extract_args)?;
+    let checked = check_stages(&args, &argv, global);
+    if checked.is_err() && made_out {
+        let _ = std::fs::remove_dir(&args.out);
+    }
+    let Checked {
+        extract_args,
+        match_args,
+        match_opts,
+        refine_args,
+        refine_opts,
+        map_args,
+        map_opts,
+        localise_args,
+    } = checked?;
 
     let _out_lock = Lock::folder(&args.out)?;
     let _db_lock = Lock::database(&database, Access::Exclusive)?;
@@ -635,15 +714,20 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             !log.stages.get(*stage).is_some_and(|old| {
                 old.state == "finished"
                     && old.fingerprint == new.fingerprint
-                    && (*stage != "map" || models_unchanged(old))
+                    && (!writes_models(stage) || models_unchanged(old))
             })
         })
         .unwrap_or(STAGES.len());
+    if STAGES.get(first) == Some(&"localise") && log.stages.contains_key("localise") {
+        // Localisation added its frames to the mapper's models in place: with other options it
+        // must start from the mapper's models again, not from its own earlier result.
+        first -= 1;
+    }
     if restart.is_none() && first > 0 {
         // The database must still be the one the last reused stage left: a stage interrupted in
         // the last run changed it itself (and runs again), anything else means another program
         // wrote it, and what depends on it can no longer be trusted.
-        let interrupted = STAGES[..STAGES.len() - 1]
+        let interrupted = DATABASE_STAGES
             .get(first)
             .and_then(|s| log.stages.get(*s))
             .is_some_and(|r| r.state == "started");
@@ -687,13 +771,14 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         if let Some(why) = why {
             tracing::info!("{why}");
         }
-        if first < STAGES.len() - 1 {
+        if DATABASE_STAGES.contains(&STAGES[first]) {
             // Models of the old inputs must not outlive this run's changes, even if it fails.
             remove_outputs(&args.out, &database, false)?;
         }
     }
     log.version = LOG_VERSION;
     log.endosfm = crate::VERSION.to_string();
+    log.input = Some(args.input.to_string_lossy().into_owned());
     log.source = Some(source);
 
     let mut times = BTreeMap::new();
@@ -707,6 +792,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     let mut extract_args = Some(extract_args);
     let mut match_opts = Some(match_opts);
     let mut map_opts = Some(map_opts);
+    let localise_json = args.out.join("localise.json");
     let mut mapped = Ok(());
     for k in first..STAGES.len() {
         let stage = STAGES[k];
@@ -722,7 +808,9 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
                 matching::execute(&match_args, match_opts.take().expect("runs once"))
             }),
             "refine" => refine::execute(&refine_args, &refine_opts),
-            _ => map::execute(&map_args, map_opts.take().expect("runs once")),
+            "map" => map::execute(&map_args, map_opts.take().expect("runs once")),
+            _ => localise::prepare(&localise_args, global)
+                .and_then(|plan| localise::execute(&localise_args, &plan)),
         }
         .with_context(|| format!("stage '{stage}'"));
         let seconds = t.elapsed().as_secs_f64();
@@ -738,16 +826,22 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         let record = log.stages.get_mut(stage).expect("inserted above");
         record.state = "finished".into();
         record.seconds = Some(seconds);
-        if stage == "map" {
-            add_stage_times(&summary_path, &times)?;
-            record.summary = FileIdentity::of(&summary_path);
+        if writes_models(stage) {
+            add_stage_times(&summary_path, &times, &localise_json)?;
+            // summary.json changed: every stage that is recognised by it is recorded anew.
+            let summary = FileIdentity::of(&summary_path);
+            for (name, r) in log.stages.iter_mut() {
+                if writes_models(name) {
+                    r.summary = summary;
+                }
+            }
         } else {
             record.database = FileIdentity::of(&database);
         }
         save_log(&log, &log_path)?;
     }
     if mapped.is_err() {
-        add_stage_times(&summary_path, &times)?;
+        add_stage_times(&summary_path, &times, &localise_json)?;
     }
     mapped?;
     let page = crate::commands::view::write_page(
@@ -775,8 +869,13 @@ fn clear_matches(database: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Adds the time of every stage to the mapper's summary.json.
-fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Result<()> {
+/// Adds the time of every stage, and localisation's counts when it ran, to the mapper's
+/// summary.json.
+fn add_stage_times(
+    summary: &Path,
+    times: &BTreeMap<String, f64>,
+    localise_json: &Path,
+) -> anyhow::Result<()> {
     let mut value: serde_json::Value = match std::fs::read_to_string(summary) {
         Ok(text) => serde_json::from_str(&text).unwrap_or_else(|_| serde_json::json!({})),
         Err(_) => serde_json::json!({}),
@@ -788,6 +887,18 @@ fn add_stage_times(summary: &Path, times: &BTreeMap<String, f64>) -> anyhow::Res
             .and_then(|d| extract::device_record(&d.join("database.db")))
         {
             obj.insert("extract".into(), device);
+        }
+        if times.contains_key("localise_s") {
+            let counts = std::fs::read_to_string(localise_json)
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+            if let Some(mut counts) = counts {
+                if let Some(c) = counts.as_object_mut() {
+                    // Per frame it is in frames.csv; the summary keeps the counts.
+                    c.remove("localised_frames");
+                }
+                obj.insert("localise".into(), counts);
+            }
         }
     }
     crate::commands::write_atomically(
@@ -814,6 +925,11 @@ pub fn check_options(args: &Args) -> anyhow::Result<()> {
         "map",
         &flags["map"].argv(&[dash_db, db, OsStr::new("--out"), out]),
     )?;
+    let localise_args: localise::Args = parse_stage(
+        "localise",
+        &flags["localise"].argv(&[db, OsStr::new("--sparse"), out]),
+    )?;
+    localise::check(&localise_args)?;
     Ok(())
 }
 
@@ -841,7 +957,7 @@ pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
         .iter()
         .rev()
         .find_map(|s| log.stages.get(*s).and_then(|r| r.database));
-    let summary = log.stages.get("map").and_then(|r| r.summary);
+    let summary = log.stages.get("localise").and_then(|r| r.summary);
     Ok(left.is_some()
         && left == FileIdentity::of(&database)
         && args.out.join("sparse").is_dir()

@@ -153,7 +153,7 @@ fn keyframes_follow_the_camera_motion() {
             assert!(index(w[1]) - index(w[0]) <= 15, "{keys:?}");
         }
     }
-    let last_rest = rows.iter().rposition(|r| at_rest(&r.name)).unwrap();
+    let last_rest = rows.iter().rposition(|r| at_rest(r.name.as_str())).unwrap();
     assert!(
         index(*keys.last().unwrap()) + 15 >= rows.len() && index(keys[1]) > last_rest,
         "{keys:?}"

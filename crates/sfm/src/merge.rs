@@ -137,7 +137,8 @@ pub fn align(
                 continue;
             };
             let depth = (tx.xyz - centre).norm();
-            if !(depth > 0.0) {
+            // NaN (a broken point) and zero depths give no usable threshold.
+            if depth.is_nan() || depth <= 0.0 {
                 continue;
             }
             depths.push(depth);
@@ -383,7 +384,7 @@ pub fn refine(
     for (&id, p) in rec.points3d() {
         for el in &p.track {
             let e = rec.reprojection_error(id, el);
-            if e.is_none_or(|e| !(e <= options.max_reprojection_error)) {
+            if e.is_none_or(|e| e.is_nan() || e > options.max_reprojection_error) {
                 bad.push(*el);
             }
         }

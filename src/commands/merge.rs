@@ -70,7 +70,7 @@ pub struct MergeReport {
 }
 
 /// Name order of frames: natural, so frame_2 < frame_10 for folders of unpadded names.
-fn name_cmp(a: &String, b: &String) -> std::cmp::Ordering {
+fn name_cmp(a: &str, b: &str) -> std::cmp::Ordering {
     endosfm_video::natural_cmp(a, b)
 }
 
@@ -129,11 +129,11 @@ pub fn merge_chunks(
                 .push((k, img.image_id));
             names.push(img.name);
         }
-        names.sort_by(name_cmp);
+        names.sort_by(|a, b| name_cmp(a, b));
         chunk_names.push(names);
     }
     let mut names: Vec<String> = per_name.keys().cloned().collect();
-    names.sort_by(name_cmp);
+    names.sort_by(|a, b| name_cmp(a, b));
     let rank_in: Vec<BTreeMap<&str, usize>> = chunk_names
         .iter()
         .map(|v| v.iter().enumerate().map(|(i, n)| (n.as_str(), i)).collect())
@@ -248,17 +248,16 @@ pub fn merge_chunks(
             };
             for (pair, m) in db.all_matches()? {
                 let (a, b, owned) = key(pair);
-                let e = matches.entry((a.min(b), a.max(b)));
-                if owned || matches!(e, std::collections::btree_map::Entry::Vacant(_)) {
-                    e.insert_entry((a, b, m));
+                let k = (a.min(b), a.max(b));
+                if owned || !matches.contains_key(&k) {
+                    matches.insert(k, (a, b, m));
                 }
             }
             for (pair, g) in db.all_two_view_geometries()? {
                 let (a, b, owned) = key(pair);
-                let e = geometries.entry((a.min(b), a.max(b)));
-                let first = matches!(e, std::collections::btree_map::Entry::Vacant(_));
-                if owned || first {
-                    e.insert_entry((a, b, g, owned));
+                let k = (a.min(b), a.max(b));
+                if owned || !geometries.contains_key(&k) {
+                    geometries.insert(k, (a, b, g));
                 }
             }
         }
@@ -267,7 +266,7 @@ pub fn merge_chunks(
             for (a, b, m) in matches.values() {
                 w.write_matches(*a, *b, m)?;
             }
-            for (a, b, g, _) in geometries.values() {
+            for (a, b, g) in geometries.values() {
                 w.write_two_view_geometry(*a, *b, g)?;
             }
             Ok(())

@@ -21,10 +21,6 @@ use crate::fingerprint::FileIdentity;
 use crate::lock::Lock;
 use crate::GlobalArgs;
 
-/// Decoded frames per chunk by default (docs/SCALING.md, "Chunks": at the measured rate a chunk
-/// of 300 frames maps in minutes on one core, and the mapper's superlinear global adjustments
-/// stay small).
-pub const DEFAULT_CHUNK_FRAMES: u64 = 300;
 /// Decoded frames two neighbouring chunks share by default: enough registered frames (with
 /// `extract.step=2` and frame selection, 20 to 30) and their points for a robust alignment.
 pub const DEFAULT_CHUNK_OVERLAP: u64 = 60;
@@ -70,11 +66,13 @@ fn frame_count(input: &Path) -> anyhow::Result<Option<u64>> {
 /// than 1.5 chunks (short clips stay unchanged) unless `--chunk-frames` is given, an unknown
 /// frame count, or a frame range of the user's own (`extract.start`/`end`...).
 pub fn plan(args: &Args) -> anyhow::Result<Option<Vec<(u64, u64)>>> {
+    // Whole unless asked: chunked runs were measured at 1.21x the whole run's ATE on `long`
+    // (docs/BENCHMARKS.md, "Chunked reconstruction"), so chunking is not yet a default.
     let explicit = args.chunk_frames.is_some();
-    let chunk = args.chunk_frames.unwrap_or(DEFAULT_CHUNK_FRAMES);
-    if chunk == 0 {
-        return Ok(None);
-    }
+    let chunk = match args.chunk_frames {
+        None | Some(0) => return Ok(None),
+        Some(n) => n,
+    };
     let overlap = args
         .chunk_overlap
         .unwrap_or(DEFAULT_CHUNK_OVERLAP.min(chunk / 4));

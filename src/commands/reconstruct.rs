@@ -96,8 +96,8 @@ pub struct Args {
     /// degree, at many times the cost).
     #[arg(long, value_enum, default_value_t = Preset::Exhaustive)]
     pub preset: Preset,
-    /// Reconstruct in chunks of N decoded frames, merged at the end (OUT/chunks/NNN/; 0: whole;
-    /// default: chunks of 300 for inputs longer than 450 frames).
+    /// Reconstruct in chunks of N decoded frames, merged at the end (OUT/chunks/NNN/; default
+    /// and 0: whole; docs/SCALING.md suggests 300). Inputs of at most N frames run whole.
     #[arg(long, value_name = "N")]
     pub chunk_frames: Option<u64>,
     /// Decoded frames that neighbouring chunks share (default: 60, at most a quarter of a chunk).

@@ -119,11 +119,13 @@ fn keyframes_follow_the_camera_motion() {
     assert_eq!(keys, from_csv);
     assert_eq!(keys[0], "frame_000000.png");
 
-    // The ground truth: frames at frame 0's position are the static segment.
+    // The ground truth: frames within 0.05 mm of frame 0's position are the static segment.
     let c = centres(&scene.join("sparse/0_text/images.txt"));
     let at_rest = |n: &str| {
         let (p, q) = (c[n], c["frame_000000.png"]);
-        (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt() < 1e-6
+        // The resting camera still drifts by about 1e-4 mm a frame (the look-ahead); moving,
+        // it travels 0.27 mm a frame.
+        (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt() < 0.05
     };
     let resting: Vec<&str> = rows
         .iter()

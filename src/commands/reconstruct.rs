@@ -144,9 +144,10 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             matching.set("pairs", Some("keyframes"));
             matching.set("keyframe-list", Some(keyframe_list(out).into_os_string()));
             // Refinement removes the detector's scale bias that forward motion turns into drift
-            // (without it `long` drifts to 3.2 % ATE against 0.24 %): kept, on the keyframes.
-            let refine = stages.get_mut("refine").expect("stage exists");
-            refine.set("image-list", Some(keyframe_list(out).into_os_string()));
+            // (without it `long` drifts to 3.2 % ATE against 0.24 %), and it stays on every
+            // written pair: on the keyframe pairs alone (`refine.image-list`) it costs half as
+            // much, but the localised frames keep the detector's keypoints (1.4 px against
+            // 0.3 px) and `long` ends at 0.265 % / 0.167° instead of 0.227 % / 0.123°.
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));
         }

@@ -36,7 +36,9 @@ use crate::verify::keypoint_ray;
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct KeyframeOptions {
     /// A frame whose median inlier motion against the keyframe exceeds this fraction of the
-    /// longer image side is not tracked by it.
+    /// longer image side is not tracked by it. 0.03 from the mapped result on `long` (120
+    /// frames, docs/BENCHMARKS.md "The fast preset"): 0.05 left 10 keyframes and a model at 33 %
+    /// ATE; 0.03 gives 40 keyframes at 0.27 %, 0.02 gives 86 at 0.26 %.
     pub max_motion: f64,
     /// A frame with fewer verified inliers against the keyframe is not tracked by it. Frames
     /// with fewer keypoints than this can neither be tracked nor start a keyframe.
@@ -48,7 +50,7 @@ pub struct KeyframeOptions {
 impl Default for KeyframeOptions {
     fn default() -> Self {
         Self {
-            max_motion: 0.05,
+            max_motion: 0.03,
             min_inliers: 60,
             overlap: 10,
         }

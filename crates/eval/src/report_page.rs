@@ -1315,10 +1315,20 @@ fn fmt_num(v: Option<&serde_json::Value>, decimals: usize) -> String {
 /// The stage and mapper tables from summary.json (as `reconstruct` and `map` write it).
 fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
     let mut h = String::new();
-    let kept = s.get("num_images").and_then(serde_json::Value::as_u64);
-    let registered = s
-        .get("num_registered_images")
-        .and_then(serde_json::Value::as_u64);
+    // After `localise` (reconstruct's last stage) the models hold the mapper's images and the
+    // localised ones; the mapper's own counts are those of the images it was given.
+    let localise = s.get("localise");
+    let count = |v: Option<&serde_json::Value>, k: &str| {
+        v.and_then(|v| v.get(k)).and_then(serde_json::Value::as_u64)
+    };
+    let localised = count(localise, "num_localised")
+        .map(|n| n + count(localise, "num_localised_earlier").unwrap_or(0));
+    let kept = count(localise, "num_images").or(count(Some(s), "num_images"));
+    let mapped = count(Some(s), "num_registered_images");
+    let registered = match (mapped, localised) {
+        (Some(m), Some(l)) => Some(m + l),
+        (m, _) => m,
+    };
     let stages = s.get("stages").and_then(serde_json::Value::as_object);
     h.push_str("<table id=\"stage-table\"><thead><tr><th>stage</th><th>time (s)</th><th>share</th><th>throughput</th></tr></thead><tbody>\n");
     match stages {
@@ -1328,7 +1338,8 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
                 ("extract", "decoded frames", decoded.map(|d| d as u64)),
                 ("match", "kept frames", kept),
                 ("refine", "kept frames", kept),
-                ("map", "registered frames", registered),
+                ("map", "mapped frames", mapped),
+                ("localise", "localised frames", localised),
             ] {
                 let Some(t) = st.get(&format!("{stage}_s")).and_then(|v| v.as_f64()) else {
                     continue;
@@ -1371,6 +1382,12 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
             .map(|k| format!(" ({:.1} % of kept)", 100.0 * r as f64 / k as f64))
             .unwrap_or_default();
         row("registered frames", format!("{r}{pct}"));
+    }
+    if let (Some(m), Some(l)) = (mapped, localised) {
+        row(
+            "of them mapped / localised",
+            format!("{m} / {l} (localised frames are posed against the model, their observations added to its tracks)"),
+        );
     }
     if let Some(p) = s
         .get("num_verified_pairs")
@@ -1421,8 +1438,8 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
     }
     h.push_str("</tbody></table>\n");
 
-    // Segments.
-    h.push_str("<table id=\"segment-table\"><thead><tr><th>segment</th><th>frames</th><th>first .. last</th><th>points</th><th>observations</th><th>mean track length</th><th>mean reprojection error (px)</th></tr></thead><tbody>\n");
+    // Segments, as the mapper left them (localised frames are counted above).
+    h.push_str("<table id=\"segment-table\"><thead><tr><th>segment</th><th>mapped frames</th><th>first .. last</th><th>points</th><th>observations</th><th>mean track length</th><th>mean reprojection error (px)</th></tr></thead><tbody>\n");
     let segs = s
         .get("segments")
         .and_then(serde_json::Value::as_array)
@@ -1454,6 +1471,39 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn localised_frames_count_as_registered() {
+        let summary = serde_json::json!({
+            "num_images": 40,
+            "num_registered_images": 38,
+            "stages": {"extract_s": 4.0, "map_s": 2.0, "localise_s": 0.5},
+            "localise": {"num_images": 120, "num_localised": 70, "num_localised_earlier": 2}
+        });
+        let h = summary_tables(&summary, Some(125));
+        assert!(
+            h.contains("<th>kept frames (database images)</th><td>120</td>"),
+            "{h}"
+        );
+        assert!(
+            h.contains("<th>registered frames</th><td>110 (91.7 % of kept)</td>"),
+            "{h}"
+        );
+        assert!(
+            h.contains("<th>of them mapped / localised</th><td>38 / 72 "),
+            "{h}"
+        );
+        assert!(h.contains("<td>localise</td><td>0.50</td>"), "{h}");
+        assert!(h.contains("144.0 localised frames/s"), "{h}");
+        // A `map` run's summary alone: the mapper's counts.
+        let map_only = serde_json::json!({"num_images": 40, "num_registered_images": 38});
+        let h = summary_tables(&map_only, None);
+        assert!(
+            h.contains("<th>registered frames</th><td>38 (95.0 % of kept)</td>"),
+            "{h}"
+        );
+        assert!(!h.contains("localised"), "{h}");
+    }
 
     #[test]
     fn index_in_names() {

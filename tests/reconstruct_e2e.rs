@@ -68,6 +68,69 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
             .args(extra);
         run_ok(&mut cmd)
     };
+    // The fast preset: keyframes mapped, every other frame localised into the same model.
+    {
+        let fast = tmp.path().join("fast");
+        let mut cmd = endosfm();
+        cmd.args(["-q", "--seed", "7", "reconstruct"])
+            .arg(scene.join("video.mp4"))
+            .arg("--out")
+            .arg(&fast)
+            .args(["--camera", model, "--camera-params", &params])
+            .args(["--step", "2", "--preset", "fast"]);
+        run_ok(&mut cmd);
+        let keyframes = std::fs::read_to_string(fast.join("keyframes.txt")).unwrap();
+        let num_keyframes = keyframes.lines().count();
+        assert!((3..24).contains(&num_keyframes), "{keyframes}");
+        let csv = std::fs::read_to_string(fast.join("frames.csv")).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let status = header
+            .iter()
+            .position(|h| *h == "status")
+            .expect("status column");
+        let statuses: Vec<String> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(status).unwrap_or("").to_string())
+            .collect();
+        assert_eq!(statuses.len(), 24, "{csv}");
+        assert_eq!(
+            statuses.iter().filter(|s| *s == "keyframe").count(),
+            num_keyframes,
+            "{csv}"
+        );
+        assert_eq!(
+            statuses.iter().filter(|s| *s == "localised").count(),
+            24 - num_keyframes,
+            "{csv}"
+        );
+        let json = tmp.path().join("gt_fast.json");
+        run_ok(
+            endosfm()
+                .args(["eval", "gt"])
+                .arg(&fast)
+                .arg("--scene-gt")
+                .arg(&scene)
+                .arg("--json")
+                .arg(&json),
+        );
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(report["largest_segment_frames"], 24, "{report:#}");
+        let seg = &report["segments"][0];
+        let ate = seg["trajectory"]["ate_fraction_of_path"].as_f64().unwrap();
+        let rot_median = seg["rotation_error_percentiles_deg"][4].as_f64().unwrap();
+        assert!(
+            ate < 0.01,
+            "fast preset: ATE {:.3}% of the path",
+            100.0 * ate
+        );
+        assert!(
+            rot_median < 0.5,
+            "fast preset: rotation p50 {rot_median:.3} deg"
+        );
+    }
+
     reconstruct(&[]);
     assert!(run.join("database.db").is_file() && run.join("sparse/0/cameras.bin").is_file());
     assert!(run.join("sparse/0/points.ply").is_file());

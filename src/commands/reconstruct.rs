@@ -150,6 +150,9 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // 0.3 px) and `long` ends at 0.265 % / 0.167° instead of 0.227 % / 0.123°.
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));
+            // Keyframes are sparse (easy_pinhole: 7 of 120 frames, all posed in the end), so the
+            // mapper's minimum model size of 10 images would drop a good model.
+            map.set("min-model-size", Some("3"));
         }
     }
 }

@@ -27,8 +27,8 @@ use rayon::prelude::*;
 use crate::error::MatchError;
 use crate::matcher::DescriptorSet;
 use crate::pipeline::{
-    load_descriptors, prepare, DescriptorCache, MatchingOptions, MatchingSummary, PairContext,
-    PairResult,
+    load_descriptors, prepare, write_pair_results, DescriptorCache, MatchingOptions,
+    MatchingSummary, PairContext, PairResult,
 };
 use crate::verify::keypoint_ray;
 
@@ -489,16 +489,7 @@ pub fn match_keyframes(
                 None => fresh.next().expect("one fresh result per pair to match"),
             })
             .collect();
-        db.write(|w| {
-            for r in &results {
-                w.write_matches(r.ia, r.ib, &r.raw)?;
-                w.write_two_view_geometry(r.ia, r.ib, &r.verification.geometry)?;
-            }
-            Ok(())
-        })?;
-        for r in &results {
-            summary.add(r);
-        }
+        write_pair_results(db, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
         on_progress(done, pairs.len());

@@ -347,6 +347,26 @@ impl PairResult {
     }
 }
 
+/// Writes one window's matched pairs (raw matches and verified geometry) in one transaction
+/// and counts them in `summary`.
+pub(crate) fn write_pair_results(
+    db: &mut Database,
+    results: &[PairResult],
+    summary: &mut MatchingSummary,
+) -> Result<(), MatchError> {
+    db.write(|w| {
+        for r in results {
+            w.write_matches(r.ia, r.ib, &r.raw)?;
+            w.write_two_view_geometry(r.ia, r.ib, &r.verification.geometry)?;
+        }
+        Ok(())
+    })?;
+    for r in results {
+        summary.add(r);
+    }
+    Ok(())
+}
+
 impl MatchingSummary {
     pub(crate) fn add(&mut self, r: &PairResult) {
         self.num_matches += r.raw.len();
@@ -526,16 +546,7 @@ pub fn match_database(
             })
             .collect();
         let results: Vec<_> = results.into_iter().collect::<Result<_, _>>()?;
-        db.write(|w| {
-            for r in &results {
-                w.write_matches(r.ia, r.ib, &r.raw)?;
-                w.write_two_view_geometry(r.ia, r.ib, &r.verification.geometry)?;
-            }
-            Ok(())
-        })?;
-        for r in &results {
-            summary.add(r);
-        }
+        write_pair_results(db, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
         on_progress(done, pairs.len());

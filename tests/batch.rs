@@ -85,33 +85,7 @@ fn slurm_unavailable() -> Option<String> {
 
 /// A rendered 32-frame scene: (video, camera model, parameters).
 fn render(dir: &Path, seed: u32) -> (PathBuf, String, String) {
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(dir)
-            .args([
-                "--frames",
-                "32",
-                "--scale",
-                "0.5",
-                "--no-mesh",
-                "--scene-seed",
-            ])
-            .arg(seed.to_string()),
-    );
-    let cameras = std::fs::read_to_string(dir.join("sparse/0_text/cameras.txt")).unwrap();
-    let line = cameras
-        .lines()
-        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
-        .unwrap();
-    let fields: Vec<&str> = line.split_whitespace().collect();
-    (
-        dir.join("video.mp4"),
-        fields[1].to_string(),
-        fields[4..].join(","),
-    )
+    render_frames(dir, seed, 32)
 }
 
 fn video_table(path: &Path, name: &str, model: &str, params: &str) -> String {
@@ -423,5 +397,137 @@ fn a_cancelled_slurm_task_shows_as_failed_not_running() {
             "still {lines:?} after scancel"
         );
         std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+}
+
+/// A rendered scene of `frames` frames: (video, camera model, parameters).
+fn render_frames(dir: &Path, seed: u32, frames: u32) -> (PathBuf, String, String) {
+    run_ok(
+        endosfm()
+            .args(["-q", "scene", "render"])
+            .arg(root().join("scenes/easy_pinhole.toml"))
+            .arg("--out")
+            .arg(dir)
+            .args(["--frames", &frames.to_string(), "--scale", "0.5"])
+            .args(["--no-mesh", "--scene-seed", &seed.to_string()]),
+    );
+    let (model, params) = common::scene_camera(dir);
+    (dir.join("video.mp4"), model, params)
+}
+
+fn job_json(dir: &Path, name: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join(name).join("job.json")).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn a_chunked_video_runs_as_chunk_tasks_then_a_dependent_merge_on_both_engines() {
+    if !pipeline_available() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    // 48 decoded frames in chunks of 24 sharing 12: chunks 0..24, 12..36, 24..48.
+    let (video, model, params) = render_frames(&tmp.path().join("scene"), 5, 48);
+    let manifest = tmp.path().join("archive.toml");
+    std::fs::write(
+        &manifest,
+        video_table(&video, "long", &model, &params) + "chunk-frames = 24\nchunk-overlap = 12\n",
+    )
+    .unwrap();
+    let chunks = ["long/chunks/000", "long/chunks/001", "long/chunks/002"];
+
+    let local = tmp.path().join("local");
+    let out = batch_run(&manifest, &local, "local");
+    assert!(out.status.success(), "{}", text(&out));
+    let lines = status(&local);
+    let names: Vec<&str> = lines.iter().map(|l| l.0.as_str()).collect();
+    assert_eq!(names, [&chunks[..], &["long"]].concat(), "{lines:?}");
+    assert!(lines.iter().all(|l| l.1 == "done"), "{lines:?}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(local.join("long/summary.json")).unwrap())
+            .unwrap();
+    // extract.step=2: 24 kept frames, every one in the one merged model.
+    assert_eq!(summary["num_registered_images"], 24, "{summary}");
+    assert_eq!(
+        summary["segments"].as_array().unwrap().len(),
+        1,
+        "{summary}"
+    );
+    assert!(local.join("long/report.html").is_file());
+    let again = batch_run(&manifest, &local, "local");
+    assert!(
+        text(&again).contains("4 done already, 0 to run"),
+        "{}",
+        text(&again)
+    );
+
+    if !require("Slurm", slurm_unavailable()) {
+        return;
+    }
+    // Without --wait, one task at a time (2 CPUs each): the last chunk is still queued when it is
+    // cancelled, and the merge must not run on what that chunk's folder does not hold.
+    let cluster = tmp.path().join("slurm");
+    run_ok(
+        endosfm()
+            .args(["--seed", "3", "batch", "run"])
+            .arg(&manifest)
+            .arg("--out")
+            .arg(&cluster)
+            .args(["--engine", "slurm", "--cpus", "2", "--mem", "500M"]),
+    );
+    let last = job_json(&cluster, chunks[2])["slurm_job_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    run_ok(Command::new("scancel").arg(&last));
+    let merge_id = job_json(&cluster, "long")["slurm_job_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(
+        !merge_id.contains('_'),
+        "the merge is a job of its own: {merge_id}"
+    );
+    let script = std::fs::read_to_string(cluster.join("slurm/merge-long.sbatch")).unwrap();
+    assert!(
+        script.contains("--index 3\n") && !script.contains("--array"),
+        "{script}"
+    );
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    let lines = loop {
+        let lines = status(&cluster);
+        if ["done", "failed"].contains(&lines[3].1.as_str()) {
+            break lines;
+        }
+        assert!(std::time::Instant::now() < deadline, "{lines:?}");
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    };
+    assert_eq!(lines[2].1, "failed", "{lines:?}");
+    assert_eq!(lines[3].1, "failed", "{lines:?}");
+    assert!(
+        lines[3].2.contains("not merged: long/chunks/002"),
+        "{lines:?}"
+    );
+    assert!(!cluster.join("long/sparse/0").exists(), "{lines:?}");
+    // A rerun submits only the cancelled chunk and the merge.
+    let out = batch_run(&manifest, &cluster, "slurm");
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(
+        text(&out).contains("2 done already, 2 to run"),
+        "{}",
+        text(&out)
+    );
+    let script = std::fs::read_to_string(cluster.join("slurm/batch.sbatch")).unwrap();
+    assert!(script.contains("#SBATCH --array=2\n"), "{script}");
+    assert!(status(&cluster).iter().all(|l| l.1 == "done"));
+    let model_files = files(&local.join("long/sparse/0"));
+    assert!(model_files.contains(&"points3D.bin".to_string()));
+    let compared = model_files.iter().map(|f| format!("sparse/0/{f}"));
+    for f in std::iter::once("database.db".to_string()).chain(compared) {
+        assert!(
+            std::fs::read(local.join("long").join(&f)).unwrap()
+                == std::fs::read(cluster.join("long").join(&f)).unwrap(),
+            "long/{f} differs between the local and the Slurm engine"
+        );
     }
 }

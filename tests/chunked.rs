@@ -44,13 +44,8 @@ fn chunked_reconstruction_matches_the_whole_run() {
             .arg(&scene)
             .args(["--frames", "96", "--scale", "0.5"]),
     );
-    let cameras = std::fs::read_to_string(scene.join("sparse/0_text/cameras.txt")).unwrap();
-    let line = cameras
-        .lines()
-        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
-        .unwrap();
-    let fields: Vec<&str> = line.split_whitespace().collect();
-    let (model, params) = (fields[1], fields[4..].join(","));
+    let (model, params) = common::scene_camera(&scene);
+    let model = model.as_str();
     let reconstruct = |out: &Path, extra: &[&str]| {
         let mut cmd = endosfm();
         cmd.args(["-q", "--seed", "3", "reconstruct"])

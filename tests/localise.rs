@@ -49,12 +49,7 @@ fn prepared_scene(tmp: &Path, frames: usize) -> (PathBuf, PathBuf) {
             .arg(&scene)
             .args(["--frames", &frames.to_string(), "--scale", "0.5"]),
     );
-    let cameras = std::fs::read_to_string(scene.join("sparse/0_text/cameras.txt")).unwrap();
-    let line = cameras
-        .lines()
-        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
-        .unwrap();
-    let fields: Vec<&str> = line.split_whitespace().collect();
+    let (model, params) = common::scene_camera(&scene);
     let run = tmp.join("run");
     std::fs::create_dir_all(&run).unwrap();
     let db = run.join("database.db");
@@ -64,8 +59,7 @@ fn prepared_scene(tmp: &Path, frames: usize) -> (PathBuf, PathBuf) {
             .arg(scene.join("video.mp4"))
             .arg("--database")
             .arg(&db)
-            .args(["--camera", fields[1], "--camera-params"])
-            .arg(fields[4..].join(","))
+            .args(["--camera", &model, "--camera-params", &params])
             .args(["--keep-all-frames", "--max-keypoints", "2048"]),
     );
     run_ok(

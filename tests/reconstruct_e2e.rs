@@ -41,13 +41,8 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
             .arg(&scene)
             .args(["--frames", "48", "--scale", "0.5"]),
     );
-    let cameras = std::fs::read_to_string(scene.join("sparse/0_text/cameras.txt")).unwrap();
-    let line = cameras
-        .lines()
-        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
-        .unwrap();
-    let fields: Vec<&str> = line.split_whitespace().collect();
-    let (model, params) = (fields[1], fields[4..].join(","));
+    let (model, params) = common::scene_camera(&scene);
+    let model = model.as_str();
 
     let reconstruct = |extra: &[&str]| {
         let mut cmd = endosfm();

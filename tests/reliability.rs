@@ -30,20 +30,10 @@ impl Clip {
                 .args(["--frames", "32", "--scale", "0.5", "--no-mesh"])
                 .args(["--scene-seed", &scene_seed.to_string()]),
         );
-        let cameras = std::fs::read_to_string(dir.join("sparse/0_text/cameras.txt")).unwrap();
-        let line = cameras
-            .lines()
-            .find(|l| !l.starts_with('#') && !l.trim().is_empty())
-            .unwrap();
-        let fields: Vec<&str> = line.split_whitespace().collect();
+        let (model, params) = common::scene_camera(dir);
         Clip {
             dir: dir.to_path_buf(),
-            camera: vec![
-                "--camera".into(),
-                fields[1].into(),
-                "--camera-params".into(),
-                fields[4..].join(","),
-            ],
+            camera: vec!["--camera".into(), model, "--camera-params".into(), params],
         }
     }
     fn video(&self) -> PathBuf {

@@ -23,7 +23,7 @@ use anyhow::{bail, Context};
 use crate::commands::UsageError;
 use crate::lock::{file_lock_path, Access, InUse, Lock};
 use crate::GlobalArgs;
-use state::{BatchFile, JobState, State, Submission};
+use state::{BatchFile, Job, JobState, Kind, State, Submission};
 
 #[derive(Debug, clap::Args)]
 #[command(after_help = "Examples:
@@ -31,6 +31,7 @@ use state::{BatchFile, JobState, State, Submission};
   endosfm batch run archive.toml --out runs --engine slurm --partition cpu --time 04:00:00 --cpus 8 --mem 16G
   endosfm batch status runs                                      # one line per job
   endosfm batch run archive.toml --out runs --engine slurm --wait   # again: only the failed or missing jobs
+  endosfm batch run archive.toml --out runs --engine slurm --chunk-frames 3000   # long videos in chunks
 
 Manifest (TOML; relative paths are resolved against the manifest's folder):
   [slurm]                      # optional defaults for --partition, --time, --cpus, --mem
@@ -41,6 +42,8 @@ Manifest (TOML; relative paths are resolved against the manifest's folder):
   camera = \"OPENCV_FISHEYE\"
   camera-params = \"717.2,717.5,735.4,552.8,-0.139,-0.00124,0.00091,-4.1e-5\"
   set = [\"extract.max-keypoints=2000\", \"match.overlap=12\"]   # reconstruct --set
+  chunk-frames = 3000          # chunks of 3000 decoded frames, one job each, then a merge job
+  chunk-overlap = 60           # after them (Slurm: --dependency=afterok); see reconstruct --chunk-frames
   [[video]]
   path = \"procedures/p002.mp4\"
   camera-file = \"calib/cameras.txt\"
@@ -95,6 +98,14 @@ struct RunArgs {
     /// Memory per job, e.g. 8G (default: the manifest's, else 8G).
     #[arg(long, value_name = "SIZE")]
     mem: Option<String>,
+    /// Chunk every video longer than 1.5 chunks whose manifest entry sets no `chunk-frames`:
+    /// chunks of N decoded frames, one job each (array tasks with --engine slurm), then a merge
+    /// job per video that runs after its chunks (Slurm: --dependency=afterok).
+    #[arg(long, value_name = "N")]
+    chunk_frames: Option<u64>,
+    /// Decoded frames neighbouring chunks share (default: 60, at most a quarter of a chunk).
+    #[arg(long, value_name = "N", requires = "chunk_frames")]
+    chunk_overlap: Option<u64>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -134,8 +145,27 @@ fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
     std::path::absolute(p).with_context(|| format!("{}: cannot make it absolute", p.display()))
 }
 
-/// The frames a job will decode and keep (`extract.step`), as far as a quick probe tells.
-fn kept_frames(job: &manifest::VideoJob) -> Option<u64> {
+/// The frames a job will decode and keep (`extract.step`), as far as a quick probe tells: a
+/// chunk's frames, a merge's whole video.
+fn kept_frames(job: &Job) -> Option<u64> {
+    let total = match job.chunk {
+        Some((_, (a, b))) => b - a,
+        None => decoded_frames(&job.video)?,
+    };
+    let step = job
+        .video
+        .set
+        .iter()
+        .rev()
+        .find_map(|s| s.strip_prefix("extract.step="))
+        .and_then(|s| s.parse::<u64>().ok())
+        .filter(|&s| s > 0)
+        .unwrap_or(1);
+    Some(total.div_ceil(step))
+}
+
+/// The frames the video decodes, as far as a quick probe tells.
+fn decoded_frames(job: &manifest::VideoJob) -> Option<u64> {
     let total = if job.input.is_dir() {
         let entries = std::fs::read_dir(&job.input).ok()?;
         entries
@@ -151,21 +181,13 @@ fn kept_frames(job: &manifest::VideoJob) -> Option<u64> {
             .ok()?
             .expected_frames()?
     };
-    let step = job
-        .set
-        .iter()
-        .rev()
-        .find_map(|s| s.strip_prefix("extract.step="))
-        .and_then(|s| s.parse::<u64>().ok())
-        .filter(|&s| s > 0)
-        .unwrap_or(1);
-    Some(total.div_ceil(step))
+    Some(total)
 }
 
 fn resources(
     a: &RunArgs,
     m: &manifest::Manifest,
-    pending: &[&manifest::VideoJob],
+    pending: &[&Job],
 ) -> anyhow::Result<slurm::Resources> {
     let cpus = a.cpus.or(m.slurm.cpus).unwrap_or(DEFAULT_CPUS);
     if cpus == 0 {
@@ -189,7 +211,7 @@ fn resources(
                 frames as f64 * SECONDS_PER_FRAME_CORE * TIME_SAFETY / f64::from(cpus.min(8));
             let t = slurm::format_time((seconds.ceil() as u64).max(MIN_TIME_S));
             tracing::info!(
-                "time limit per job {t}: the longest video keeps about {frames} frames, at \
+                "time limit per job {t}: the longest job keeps about {frames} frames, at \
                  {SECONDS_PER_FRAME_CORE} s per frame and core, x{TIME_SAFETY} (--time overrides)"
             );
             t
@@ -306,6 +328,33 @@ fn effective(dir: &Path, name: &str, live: &mut Live) -> Option<(JobState, bool)
     }
 }
 
+/// [`effective`] for job `i` of `batch`, and for a merge that Slurm cancelled because one of its
+/// chunks failed (`--kill-on-invalid-dep`), the chunks that failed as its error.
+fn effective_in(
+    dir: &Path,
+    batch: &BatchFile,
+    i: usize,
+    live: &mut Live,
+) -> Option<(JobState, bool)> {
+    let job = &batch.jobs[i];
+    let (mut st, corrected) = effective(dir, &job.name(), live)?;
+    if job.kind == Kind::Merge && st.state == State::Failed && st.started.is_none() {
+        let failed: BTreeSet<usize> = job
+            .after
+            .iter()
+            .copied()
+            .filter(|&a| {
+                effective(dir, &batch.jobs[a].name(), live)
+                    .is_some_and(|(c, _)| c.state == State::Failed)
+            })
+            .collect();
+        if let Some(why) = blocked(batch, job, &failed) {
+            st.error = Some(why);
+        }
+    }
+    Some((st, corrected))
+}
+
 fn describe(st: &JobState) -> String {
     let via = match &st.slurm_job_id {
         Some(id) => format!("slurm {id}"),
@@ -347,17 +396,12 @@ fn describe(st: &JobState) -> String {
 
 fn status(dir: &Path) -> anyhow::Result<()> {
     let batch = BatchFile::load(dir)?;
-    let width = batch
-        .jobs
-        .iter()
-        .map(|j| j.video.name.len())
-        .max()
-        .unwrap_or(0);
+    let width = batch.jobs.iter().map(|j| j.name().len()).max().unwrap_or(0);
     let mut live = Live::default();
     let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
-    for job in &batch.jobs {
-        let name = &job.video.name;
-        let (word, detail) = match effective(dir, name, &mut live) {
+    for (i, job) in batch.jobs.iter().enumerate() {
+        let name = &job.name();
+        let (word, detail) = match effective_in(dir, &batch, i, &mut live) {
             Some((st, _)) => (st.state.word(), describe(&st)),
             None => ("pending", "not run yet".to_string()),
         };
@@ -373,7 +417,16 @@ fn status(dir: &Path) -> anyhow::Result<()> {
 }
 
 fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
-    let m = manifest::read(&a.manifest)?;
+    let mut m = manifest::read(&a.manifest)?;
+    if let Some(n) = a.chunk_frames {
+        if n > 0 {
+            crate::commands::chunked::overlap_of(n, a.chunk_overlap)?;
+        }
+        for v in m.videos.iter_mut().filter(|v| v.chunk_frames.is_none()) {
+            v.chunk_frames = Some(n);
+            v.chunk_overlap = a.chunk_overlap;
+        }
+    }
     if a.out.exists() && !a.out.is_dir() {
         return Err(UsageError(format!(
             "--out {}: exists and is not a folder",
@@ -399,7 +452,7 @@ fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
     let mut live = Live::default();
     let old = BatchFile::load(&dir).ok();
     for job in old.iter().flat_map(|b| &b.jobs) {
-        let name = &job.video.name;
+        let name = &job.name();
         if let Some((st, _)) = effective(&dir, name, &mut live) {
             if !st.state.ended() {
                 if let Some(id) = &st.slurm_job_id {
@@ -421,7 +474,14 @@ fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
         }
     }
 
-    let batch = BatchFile::new(&absolute(&m.path)?, global.seed, &m.videos);
+    // Which videos run chunked, and their chunks (a probe of each video's frame count).
+    let mut plans = Vec::with_capacity(m.videos.len());
+    for v in &m.videos {
+        let plan = crate::commands::chunked::plan(&v.reconstruct_args(&dir.join(&v.name)))
+            .with_context(|| format!("video '{}' ({})", v.name, v.input.display()))?;
+        plans.push(plan);
+    }
+    let batch = BatchFile::new(&absolute(&m.path)?, global.seed, &m.videos, &plans);
     let engine = match a.engine {
         Engine::Local => "local",
         Engine::Slurm => "slurm",
@@ -430,14 +490,11 @@ fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
     let mut todo = Vec::new();
     let mut done = 0;
     for (i, job) in batch.jobs.iter().enumerate() {
-        let name = &job.video.name;
-        let out = dir.join(name);
-        let up =
-            crate::commands::reconstruct::is_up_to_date(&job.video.reconstruct_args(&out), &job_g)
-                .unwrap_or_else(|e| {
-                    tracing::debug!("{name}: {e:#}");
-                    false
-                });
+        let name = &job.name();
+        let up = is_up_to_date(&dir, job, &job_g).unwrap_or_else(|e| {
+            tracing::debug!("{name}: {e:#}");
+            false
+        });
         let prev = JobState::load(&dir, name);
         if up {
             done += 1;
@@ -460,7 +517,7 @@ fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
     // The job list first: a task reads it as soon as it starts.
     batch.save(&dir)?;
     for &i in &todo {
-        let name = &batch.jobs[i].video.name;
+        let name = &batch.jobs[i].name();
         let mut st = JobState::new(name, i, State::Pending, engine);
         if a.engine == Engine::Local {
             st.log = Some(dir.join(name).join("job.log"));
@@ -478,21 +535,39 @@ fn run_batch(a: RunArgs, global: &GlobalArgs) -> anyhow::Result<()> {
     match a.engine {
         Engine::Local => run_local(&dir, &batch, &todo, global),
         Engine::Slurm => {
-            let pending: Vec<&manifest::VideoJob> =
-                todo.iter().map(|&i| &batch.jobs[i].video).collect();
+            let pending: Vec<&Job> = todo.iter().map(|&i| &batch.jobs[i]).collect();
             let res = resources(&a, &m, &pending)?;
-            let id = submit(&dir, &batch, &todo, &res, global, submissions)?;
+            let ids = submit(&dir, &batch, &todo, &res, global, submissions)?;
             if a.wait {
-                wait(&dir, &batch, &todo, &id)
+                wait(&dir, &batch, &todo, &ids)
             } else {
                 eprintln!(
-                    "submitted Slurm array {id} ({} tasks); `endosfm batch status {}` tells how they are doing",
+                    "submitted {} ({} jobs); `endosfm batch status {}` tells how they are doing",
+                    ids.join(", "),
                     todo.len(),
                     dir.display()
                 );
                 Ok(())
             }
         }
+    }
+}
+
+/// The reconstruct arguments of the video of `job`, into DIR/<video>.
+fn video_args(dir: &Path, job: &Job) -> crate::commands::reconstruct::Args {
+    job.video.reconstruct_args(&dir.join(&job.video.name))
+}
+
+/// Whether DIR holds the finished result of `job` for exactly its input and options.
+fn is_up_to_date(dir: &Path, job: &Job, g: &GlobalArgs) -> anyhow::Result<bool> {
+    let args = video_args(dir, job);
+    match (job.kind, job.chunk) {
+        (Kind::Chunk, Some((k, range))) => crate::commands::reconstruct::is_up_to_date(
+            &crate::commands::chunked::chunk_args(&args, k, range),
+            g,
+        ),
+        (Kind::Merge, _) => crate::commands::chunked::is_up_to_date(&args, &job.ranges, g),
+        _ => crate::commands::reconstruct::is_up_to_date(&args, g),
     }
 }
 
@@ -517,8 +592,26 @@ fn run_local(
 ) -> anyhow::Result<()> {
     let exe = std::env::current_exe().context("locating the endosfm executable")?;
     let mut failed = Vec::new();
+    let mut failed_jobs = BTreeSet::new();
     for (k, &i) in todo.iter().enumerate() {
-        let name = &batch.jobs[i].video.name;
+        let job = &batch.jobs[i];
+        let name = &job.name();
+        if let Some(why) = blocked(batch, job, &failed_jobs) {
+            // A merge of chunks that failed: the chunks' own errors say what to mend.
+            let mut st = JobState::new(name, i, State::Failed, "local");
+            st.error = Some(why);
+            st.ended = Some(state::now_utc());
+            st.save(dir)?;
+            eprintln!(
+                "[{}/{}] {name}: failed {}",
+                k + 1,
+                todo.len(),
+                describe(&st)
+            );
+            failed.push(name.clone());
+            failed_jobs.insert(i);
+            continue;
+        }
         let log_path = dir.join(name).join("job.log");
         let log = std::fs::File::create(&log_path)
             .with_context(|| format!("creating {}", log_path.display()))?;
@@ -565,9 +658,27 @@ fn run_local(
         );
         if st.state != State::Done {
             failed.push(name.clone());
+            failed_jobs.insert(i);
         }
     }
     finish(dir, batch.jobs.len(), &failed)
+}
+
+/// Why a merge job cannot run: the names of the jobs it waits for that failed (`None`: it can).
+fn blocked(batch: &BatchFile, job: &Job, failed: &BTreeSet<usize>) -> Option<String> {
+    let names: Vec<String> = job
+        .after
+        .iter()
+        .filter(|i| failed.contains(i))
+        .map(|&i| batch.jobs[i].name())
+        .collect();
+    (!names.is_empty()).then(|| {
+        format!(
+            "not merged: {} failed (`batch run` again reruns {})",
+            names.join(", "),
+            if names.len() == 1 { "it" } else { "them" }
+        )
+    })
 }
 
 fn finish(dir: &Path, total: usize, failed: &[String]) -> anyhow::Result<()> {
@@ -585,6 +696,9 @@ fn finish(dir: &Path, total: usize, failed: &[String]) -> anyhow::Result<()> {
     }
 }
 
+/// Submits the jobs `todo`: one array for the whole videos and chunks, one dependent job per
+/// merge. Everything is submitted held and released only once every job.json names its Slurm
+/// job, so that no job starts before that is written. Returns the Slurm job ids.
 fn submit(
     dir: &Path,
     batch: &BatchFile,
@@ -592,57 +706,97 @@ fn submit(
     res: &slurm::Resources,
     global: &GlobalArgs,
     mut submissions: Vec<Submission>,
-) -> anyhow::Result<String> {
+) -> anyhow::Result<Vec<String>> {
     let exe = std::env::current_exe().context("locating the endosfm executable")?;
     let slurm_dir = dir.join("slurm");
     std::fs::create_dir_all(&slurm_dir)
         .with_context(|| format!("creating {}", slurm_dir.display()))?;
-    let script_path = slurm_dir.join("batch.sbatch");
-    let text = slurm::script(&exe, dir, todo, res, &verbosity(global))?;
-    crate::commands::write_atomically(&script_path, text.as_bytes())?;
-    // Held until every job.json names its task, so that no task starts before that is written.
-    let id = slurm::submit_held(&script_path, dir)?;
+    let (merges, tasks): (Vec<usize>, Vec<usize>) = todo
+        .iter()
+        .partition(|&&i| batch.jobs[i].kind == Kind::Merge);
+    let mut held: Vec<String> = Vec::new();
     let recorded = (|| -> anyhow::Result<()> {
-        for &i in todo {
-            let name = &batch.jobs[i].video.name;
-            let mut st = JobState::new(name, i, State::Pending, "slurm");
-            st.slurm_job_id = Some(format!("{id}_{i}"));
-            st.log = Some(slurm::task_output(dir, &id, i));
+        // Job index -> (Slurm job id, its output file).
+        let mut ids: BTreeMap<usize, (String, PathBuf)> = BTreeMap::new();
+        let mut sub = |script: &Path, target, after: &[String], indices: Vec<usize>| {
+            let id = slurm::submit_held(script, dir, target, after)?;
+            held.push(id.clone());
+            submissions.push(Submission {
+                job_id: id.clone(),
+                indices,
+                submitted: state::now_utc(),
+                script: script.to_path_buf(),
+            });
+            anyhow::Ok(id)
+        };
+        if !tasks.is_empty() {
+            let target = slurm::Target::Array(&tasks);
+            let path = slurm_dir.join("batch.sbatch");
+            let text = slurm::script(&exe, dir, target, res, &verbosity(global))?;
+            crate::commands::write_atomically(&path, text.as_bytes())?;
+            let id = sub(&path, target, &[], tasks.clone())?;
+            for &i in &tasks {
+                let out = slurm::task_output(dir, &id, Some(i));
+                ids.insert(i, (format!("{id}_{i}"), out));
+            }
+        }
+        for &i in &merges {
+            let job = &batch.jobs[i];
+            let after: Vec<String> = job
+                .after
+                .iter()
+                .filter_map(|a| ids.get(a).map(|(id, _)| id.clone()))
+                .collect();
+            let target = slurm::Target::Single(i);
+            let path = slurm_dir.join(format!("merge-{}.sbatch", job.video.name));
+            let text = slurm::script(&exe, dir, target, res, &verbosity(global))?;
+            crate::commands::write_atomically(&path, text.as_bytes())?;
+            let id = sub(&path, target, &after, vec![i])?;
+            let out = slurm::task_output(dir, &id, None);
+            ids.insert(i, (id, out));
+        }
+        for (&i, (id, out)) in &ids {
+            let mut st = JobState::new(&batch.jobs[i].name(), i, State::Pending, "slurm");
+            st.slurm_job_id = Some(id.clone());
+            st.log = Some(out.clone());
             st.save(dir)?;
         }
-        submissions.push(Submission {
-            array_id: id.clone(),
-            indices: todo.to_vec(),
-            submitted: state::now_utc(),
-            script: script_path.clone(),
-        });
         state::save_submissions(dir, &submissions)?;
-        slurm::release(&id)
+        held.iter().try_for_each(|id| slurm::release(id))
     })();
     if let Err(e) = recorded {
-        slurm::cancel(&id);
-        return Err(e.context(format!("Slurm array {id} cancelled")));
+        held.iter().for_each(|id| slurm::cancel(id));
+        return Err(e.context(format!("Slurm jobs {} cancelled", held.join(", "))));
     }
     tracing::info!(
-        "submitted {} as Slurm array {id} (--array={}, {} CPUs, {}, {}{})",
-        script_path.display(),
-        slurm::array_spec(todo),
+        "submitted {} to Slurm ({} CPUs, {}, {}{}): {}",
+        if merges.is_empty() {
+            format!("array {}", slurm::array_spec(&tasks))
+        } else {
+            format!(
+                "array {} and {} merge job(s) after their chunks",
+                slurm::array_spec(&tasks),
+                merges.len()
+            )
+        },
         res.cpus,
         res.mem,
         res.time,
         res.partition
             .as_ref()
-            .map_or(String::new(), |p| format!(", partition {p}"))
+            .map_or(String::new(), |p| format!(", partition {p}")),
+        held.join(", ")
     );
-    Ok(id)
+    Ok(held)
 }
 
 /// How often `--wait` looks at the job files and asks squeue.
 const POLL: Duration = Duration::from_secs(2);
 
-fn wait(dir: &Path, batch: &BatchFile, todo: &[usize], id: &str) -> anyhow::Result<()> {
+fn wait(dir: &Path, batch: &BatchFile, todo: &[usize], ids: &[String]) -> anyhow::Result<()> {
     eprintln!(
-        "submitted Slurm array {id} ({} tasks); waiting for them",
+        "submitted Slurm jobs {} ({} jobs); waiting for them",
+        ids.join(", "),
         todo.len()
     );
     let mut open: BTreeSet<usize> = todo.iter().copied().collect();
@@ -651,8 +805,8 @@ fn wait(dir: &Path, batch: &BatchFile, todo: &[usize], id: &str) -> anyhow::Resu
     while !open.is_empty() {
         let mut live = Live::default();
         for i in open.clone() {
-            let name = &batch.jobs[i].video.name;
-            let Some((st, corrected)) = effective(dir, name, &mut live) else {
+            let name = &batch.jobs[i].name();
+            let Some((st, corrected)) = effective_in(dir, batch, i, &mut live) else {
                 continue;
             };
             if corrected {
@@ -673,7 +827,8 @@ fn wait(dir: &Path, batch: &BatchFile, todo: &[usize], id: &str) -> anyhow::Resu
         }
     }
     tracing::info!(
-        "Slurm array {id} ended after {:.1} s",
+        "Slurm jobs {} ended after {:.1} s",
+        ids.join(", "),
         t0.elapsed().as_secs_f64()
     );
     finish(dir, batch.jobs.len(), &failed)
@@ -692,7 +847,7 @@ fn run_job(dir: &Path, index: usize, global: &GlobalArgs) -> anyhow::Result<()> 
         ))
         .into());
     };
-    let name = &job.video.name;
+    let name = &job.name();
     let out = dir.join(name);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let job_file = JobState::path(&dir, name);
@@ -704,7 +859,8 @@ fn run_job(dir: &Path, index: usize, global: &GlobalArgs) -> anyhow::Result<()> 
         std::env::var("SLURM_ARRAY_TASK_ID"),
     ) {
         (Ok(a), Ok(t)) => Some(format!("{a}_{t}")),
-        _ => None,
+        // A merge is a job of its own.
+        _ => std::env::var("SLURM_JOB_ID").ok(),
     };
     let mut st = JobState::new(
         name,
@@ -719,11 +875,36 @@ fn run_job(dir: &Path, index: usize, global: &GlobalArgs) -> anyhow::Result<()> 
     st.pid = Some(std::process::id());
     st.save(&dir)?;
 
-    let args = job.video.reconstruct_args(&out);
+    let args = video_args(&dir, job);
     let g = job_global(global, batch.seed);
     let t = Instant::now();
-    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        crate::commands::reconstruct::run(args, &g)
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match job.kind {
+        Kind::Reconstruct => crate::commands::reconstruct::run(args, &g),
+        Kind::Chunk => {
+            let (k, range) = job.chunk.context("a chunk job without its chunk")?;
+            crate::commands::chunked::run_chunk(&args, k, range, &g).map(|_| ())
+        }
+        Kind::Merge => {
+            // Slurm's afterok is not proof: a dependency on a task cancelled while pending
+            // counts as met, and the chunk's folder may hold an older run's database. A chunk
+            // is done when its job.json says so: `batch run` marks it pending unless it was up
+            // to date, and only a finished run marks it done (also one that found no model).
+            let unfinished: Vec<String> = job
+                .after
+                .iter()
+                .map(|&a| batch.jobs[a].name())
+                .filter(|c| JobState::load(&dir, c).is_none_or(|st| st.state != State::Done))
+                .collect();
+            if !unfinished.is_empty() {
+                bail!(
+                    "not merged: {} did not finish (`endosfm batch status {}` says why; `batch \
+                     run` again reruns what is missing)",
+                    unfinished.join(", "),
+                    dir.display()
+                );
+            }
+            crate::commands::chunked::finish(&args, &job.ranges, &g)
+        }
     }))
     .unwrap_or_else(|panic| {
         let msg = panic

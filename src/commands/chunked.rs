@@ -62,6 +62,23 @@ fn frame_count(input: &Path) -> anyhow::Result<Option<u64>> {
         .expected_frames())
 }
 
+/// The overlap of chunks of `chunk` frames: `overlap`, or the default (60 frames, at most a
+/// quarter of a chunk); an error when chunks could not be aligned with it.
+pub fn overlap_of(chunk: u64, overlap: Option<u64>) -> Result<u64, UsageError> {
+    let overlap = overlap.unwrap_or(DEFAULT_CHUNK_OVERLAP.min(chunk / 4));
+    if overlap >= chunk {
+        return Err(UsageError(format!(
+            "--chunk-overlap {overlap} must be smaller than --chunk-frames {chunk}"
+        )));
+    }
+    if overlap < 2 {
+        return Err(UsageError(format!(
+            "--chunk-overlap {overlap}: chunks must share at least 2 frames to be aligned"
+        )));
+    }
+    Ok(overlap)
+}
+
 /// The chunks of this run, or `None` when it runs whole: `--chunk-frames 0`, a video not longer
 /// than 1.5 chunks (short clips stay unchanged) unless `--chunk-frames` is given, an unknown
 /// frame count, or a frame range of the user's own (`extract.start`/`end`...).
@@ -73,21 +90,7 @@ pub fn plan(args: &Args) -> anyhow::Result<Option<Vec<(u64, u64)>>> {
         None | Some(0) => return Ok(None),
         Some(n) => n,
     };
-    let overlap = args
-        .chunk_overlap
-        .unwrap_or(DEFAULT_CHUNK_OVERLAP.min(chunk / 4));
-    if overlap >= chunk {
-        return Err(UsageError(format!(
-            "--chunk-overlap {overlap} must be smaller than --chunk-frames {chunk}"
-        ))
-        .into());
-    }
-    if overlap < 2 {
-        return Err(UsageError(format!(
-            "--chunk-overlap {overlap}: chunks must share at least 2 frames to be aligned"
-        ))
-        .into());
-    }
+    let overlap = overlap_of(chunk, args.chunk_overlap)?;
     if let Some(s) = args.set.iter().find(|s| {
         RANGE_OPTIONS
             .iter()
@@ -326,7 +329,12 @@ pub fn run(args: Args, ranges: Vec<(u64, u64)>, global: &GlobalArgs) -> anyhow::
         tracing::info!("chunk {i} of {}: frames {}..{}", ranges.len(), r.0, r.1);
         run_chunk(&args, i, *r, global)?;
     }
-    run_merge(&args, &ranges, global)?;
+    finish(&args, &ranges, global)
+}
+
+/// After the chunks: the merge, then the run's page (what `batch` runs as a video's merge job).
+pub fn finish(args: &Args, ranges: &[(u64, u64)], global: &GlobalArgs) -> anyhow::Result<()> {
+    run_merge(args, ranges, global)?;
     let page = crate::commands::view::write_page(
         &args.out,
         &args.out.join("report.html"),

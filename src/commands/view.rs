@@ -275,7 +275,10 @@ fn batch_input(run: &Path) -> Option<PathBuf> {
     let dir = run.parent()?;
     let name = run.file_name()?.to_str()?;
     let batch = BatchFile::load(dir).ok()?;
-    let job = batch.jobs.iter().find(|j| j.video.name == name)?;
+    let job = batch
+        .jobs
+        .iter()
+        .find(|j| j.is_video() && j.video.name == name)?;
     Some(job.video.input.clone())
 }
 
@@ -289,7 +292,8 @@ fn write_index(args: &Args, out: &Path, global: &GlobalArgs) -> anyhow::Result<u
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     let mut rows = Vec::new();
-    for job in &batch.jobs {
+    // One row per video: a chunked video's row is its merge.
+    for job in batch.jobs.iter().filter(|j| j.is_video()) {
         let name = &job.video.name;
         let run = dir.join(name);
         let st = JobState::load(dir, name);

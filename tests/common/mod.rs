@@ -61,3 +61,17 @@ pub fn run_ok(cmd: &mut Command) -> Output {
     );
     out
 }
+
+/// The camera of a rendered scene folder (`endosfm scene render --out DIR`): its COLMAP model
+/// name and its parameters as `--camera-params` takes them ("f,cx,cy" or "fx,fy,cx,cy,...").
+pub fn scene_camera(scene: &std::path::Path) -> (String, String) {
+    let path = scene.join("sparse/0_text/cameras.txt");
+    let cameras =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let line = cameras
+        .lines()
+        .find(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .unwrap_or_else(|| panic!("{}: no camera", path.display()));
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    (fields[1].to_string(), fields[4..].join(","))
+}

@@ -15,6 +15,8 @@
 //! camera = "OPENCV_FISHEYE"
 //! camera-params = "717.2,717.5,735.4,552.8,-0.139,-0.00124,0.00091,-4.1e-5"
 //! set = ["extract.max-keypoints=2000"]
+//! chunk-frames = 3000                 # optional: chunks of 3000 decoded frames, one job each,
+//! chunk-overlap = 60                  #   then a merge job (reconstruct --chunk-frames/--chunk-overlap)
 //! ```
 
 use std::collections::BTreeMap;
@@ -44,6 +46,8 @@ struct Video {
     camera_file: Option<Spanned<String>>,
     #[serde(default)]
     set: Vec<Spanned<String>>,
+    chunk_frames: Option<Spanned<u64>>,
+    chunk_overlap: Option<Spanned<u64>>,
 }
 
 /// `[slurm]`: resource defaults for every job of the manifest (command-line flags override them).
@@ -69,6 +73,12 @@ pub struct VideoJob {
     pub camera_file: Option<PathBuf>,
     /// The reconstruct `--set` strings, in order.
     pub set: Vec<String>,
+    /// `reconstruct --chunk-frames`: chunks of this many decoded frames, each its own job.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_frames: Option<u64>,
+    /// `reconstruct --chunk-overlap`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_overlap: Option<u64>,
 }
 
 /// A read and checked manifest.
@@ -201,7 +211,30 @@ pub fn read(path: &Path) -> anyhow::Result<Manifest> {
             camera_params: v.camera_params.as_ref().map(|c| c.get_ref().clone()),
             camera_file,
             set: v.set.iter().map(|s| s.get_ref().clone()).collect(),
+            chunk_frames: v.chunk_frames.as_ref().map(|c| *c.get_ref()),
+            chunk_overlap: v.chunk_overlap.as_ref().map(|c| *c.get_ref()),
         };
+        if let Some(o) = &v.chunk_overlap {
+            match job.chunk_frames {
+                None | Some(0) => {
+                    return Err(usage(format!(
+                        "{}: chunk-overlap needs chunk-frames (the chunk length)",
+                        at(o.span())
+                    )))
+                }
+                Some(n) => {
+                    if let Err(e) = crate::commands::chunked::overlap_of(n, job.chunk_overlap) {
+                        return Err(usage(format!("{}: {}", at(o.span()), e.0)));
+                    }
+                }
+            }
+        } else if let (Some(c), Some(n)) = (&v.chunk_frames, job.chunk_frames) {
+            if n > 0 {
+                if let Err(e) = crate::commands::chunked::overlap_of(n, None) {
+                    return Err(usage(format!("{}: chunk-frames: {}", at(c.span()), e.0)));
+                }
+            }
+        }
         // Each `set` string alone, so that the error names its line; then all together.
         for s in &v.set {
             let mut one = job.clone();
@@ -267,8 +300,8 @@ impl VideoJob {
             set,
             force: false,
             preset: crate::commands::reconstruct::Preset::Exhaustive,
-            chunk_frames: None,
-            chunk_overlap: None,
+            chunk_frames: self.chunk_frames,
+            chunk_overlap: self.chunk_overlap,
         }
     }
 }
@@ -343,6 +376,27 @@ mod tests {
             "[[video]]\npath = \"a.mp4\"\nname = \"slurm\"\n",
         ));
         assert!(e.contains("m.toml:3: name"), "{e}");
+        let e = err(&manifest(
+            dir.path(),
+            "[[video]]\npath = \"a.mp4\"\nchunk-overlap = 10\n",
+        ));
+        assert!(
+            e.contains("m.toml:3: chunk-overlap needs chunk-frames"),
+            "{e}"
+        );
+        let e = err(&manifest(
+            dir.path(),
+            "[[video]]\npath = \"a.mp4\"\nchunk-frames = 100\nchunk-overlap = 100\n",
+        ));
+        assert!(e.contains("m.toml:4:") && e.contains("smaller than"), "{e}");
+        let m = read(&manifest(
+            dir.path(),
+            "[[video]]\npath = \"a.mp4\"\nchunk-frames = 100\n",
+        ))
+        .unwrap();
+        assert_eq!(m.videos[0].chunk_frames, Some(100));
+        let args = m.videos[0].reconstruct_args(Path::new("out"));
+        assert_eq!((args.chunk_frames, args.chunk_overlap), (Some(100), None));
         let e = err(&manifest(dir.path(), "# nothing\n"));
         assert!(e.contains("no [[video]]"), "{e}");
         let e = err(&manifest(dir.path(), "[[video]\n"));

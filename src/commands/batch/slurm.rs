@@ -1,6 +1,8 @@
 //! The Slurm engine: one job-array script (DIR/slurm/batch.sbatch) whose task i runs
-//! `endosfm batch job DIR --index i`, submitted with `sbatch`; `squeue` says which tasks are
-//! still queued or running. Slurm schedules; the files in DIR carry everything else.
+//! `endosfm batch job DIR --index i` (whole videos and chunks), and one script per chunked
+//! video's merge (DIR/slurm/merge-<video>.sbatch) submitted with `--dependency=afterok` on its
+//! chunks' tasks; `squeue` says which are still queued or running. Slurm schedules; the files in
+//! DIR carry everything else.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -96,18 +98,40 @@ fn utf8(p: &Path) -> anyhow::Result<&str> {
     })
 }
 
-/// The job-array script: task i runs job i of DIR/batch.json with this executable.
+/// What a script runs: array task i runs job i of DIR/batch.json, a single job its one index.
+#[derive(Debug, Clone, Copy)]
+pub enum Target<'a> {
+    Array(&'a [usize]),
+    Single(usize),
+}
+
+impl Target<'_> {
+    /// Slurm's `--output` file pattern in DIR/slurm.
+    fn output_pattern(self) -> &'static str {
+        match self {
+            Target::Array(_) => "%A_%a.out",
+            Target::Single(_) => "%j.out",
+        }
+    }
+}
+
+/// The job script of `target` with this executable.
 pub fn script(
     exe: &Path,
     dir: &Path,
-    indices: &[usize],
+    target: Target,
     res: &Resources,
     verbosity: &[&str],
 ) -> anyhow::Result<String> {
     let slurm = dir.join("slurm");
     let mut s = String::from("#!/bin/sh\n");
-    s += "#SBATCH --job-name=endosfm-batch\n";
-    s += &format!("#SBATCH --array={}\n", array_spec(indices));
+    match target {
+        Target::Array(indices) => {
+            s += "#SBATCH --job-name=endosfm-batch\n";
+            s += &format!("#SBATCH --array={}\n", array_spec(indices));
+        }
+        Target::Single(_) => s += "#SBATCH --job-name=endosfm-merge\n",
+    }
     s += "#SBATCH --ntasks=1\n";
     s += &format!("#SBATCH --cpus-per-task={}\n", res.cpus);
     s += &format!("#SBATCH --mem={}\n", res.mem);
@@ -115,15 +139,23 @@ pub fn script(
     if let Some(p) = &res.partition {
         s += &format!("#SBATCH --partition={p}\n");
     }
-    s += &format!("#SBATCH --output={}/%A_%a.out\n", utf8(&slurm)?);
-    s += "# Written by `endosfm batch run`: array task i runs job i of DIR/batch.json and writes\n";
-    s += "# DIR/<name>/job.json. `endosfm batch status DIR` reads them.\n";
+    s += &format!(
+        "#SBATCH --output={}/{}\n",
+        utf8(&slurm)?,
+        target.output_pattern()
+    );
+    s += "# Written by `endosfm batch run`: it runs job i of DIR/batch.json (array task i, or\n";
+    s += "# the index below) and writes DIR/<name>/job.json. `endosfm batch status DIR` reads them.\n";
     let mut cmd = vec![sh_quote(utf8(exe)?)];
     cmd.extend(verbosity.iter().map(|v| v.to_string()));
     cmd.push("--threads".into());
     cmd.push("\"${SLURM_CPUS_PER_TASK:-1}\"".into());
     cmd.extend(["batch".into(), "job".into(), sh_quote(utf8(dir)?)]);
-    cmd.extend(["--index".into(), "\"$SLURM_ARRAY_TASK_ID\"".into()]);
+    cmd.push("--index".into());
+    cmd.push(match target {
+        Target::Array(_) => "\"$SLURM_ARRAY_TASK_ID\"".into(),
+        Target::Single(i) => i.to_string(),
+    });
     s += &format!("exec {}\n", cmd.join(" "));
     Ok(s)
 }
@@ -144,17 +176,25 @@ fn stderr_line(out: &std::process::Output) -> String {
         .to_string()
 }
 
-/// Submits `script` held (`sbatch --parsable --hold`); returns the array job id. `--output` is
-/// given on the command line too: `#SBATCH` lines cannot quote a path with spaces.
-pub fn submit_held(script: &Path, dir: &Path) -> anyhow::Result<String> {
+/// Submits `script` of `target` held (`sbatch --parsable --hold`), to start only after every job
+/// of `after` ended well (`--dependency=afterok`; Slurm cancels it if one failed); returns its
+/// job id. `--output` is given on the command line too: `#SBATCH` lines cannot quote a path with
+/// spaces.
+pub fn submit_held(
+    script: &Path,
+    dir: &Path,
+    target: Target,
+    after: &[String],
+) -> anyhow::Result<String> {
     let mut output = std::ffi::OsString::from("--output=");
-    output.push(dir.join("slurm").join("%A_%a.out"));
-    let out = run_tool(
-        Command::new("sbatch")
-            .args(["--parsable", "--hold"])
-            .arg(output)
-            .arg(script),
-    )?;
+    output.push(dir.join("slurm").join(target.output_pattern()));
+    let mut cmd = Command::new("sbatch");
+    cmd.args(["--parsable", "--hold"]).arg(output);
+    if !after.is_empty() {
+        cmd.arg(format!("--dependency=afterok:{}", after.join(":")));
+        cmd.arg("--kill-on-invalid-dep=yes");
+    }
+    let out = run_tool(cmd.arg(script))?;
     if !out.status.success() {
         bail!(
             "sbatch {} failed ({}): {}",
@@ -217,9 +257,12 @@ pub fn live_tasks(id: &str) -> anyhow::Result<BTreeSet<String>> {
         .collect())
 }
 
-/// Where Slurm writes the output of task `index` of array `id`.
-pub fn task_output(dir: &Path, id: &str, index: usize) -> PathBuf {
-    dir.join("slurm").join(format!("{id}_{index}.out"))
+/// Where Slurm writes the output of task `index` of array `id`, or of job `id` (no index).
+pub fn task_output(dir: &Path, id: &str, index: Option<usize>) -> PathBuf {
+    dir.join("slurm").join(match index {
+        Some(i) => format!("{id}_{i}.out"),
+        None => format!("{id}.out"),
+    })
 }
 
 #[cfg(test)]
@@ -258,7 +301,7 @@ mod tests {
         let s = script(
             Path::new("/opt/endosfm"),
             Path::new("/data/it's"),
-            &[2, 5],
+            Target::Array(&[2, 5]),
             &res,
             &["-q"],
         )
@@ -270,5 +313,16 @@ mod tests {
             "{s}"
         );
         assert!(s.ends_with("exec '/opt/endosfm' -q --threads \"${SLURM_CPUS_PER_TASK:-1}\" batch job '/data/it'\\''s' --index \"$SLURM_ARRAY_TASK_ID\"\n"), "{s}");
+        let m = script(
+            Path::new("/opt/endosfm"),
+            Path::new("/data"),
+            Target::Single(7),
+            &res,
+            &[],
+        )
+        .unwrap();
+        assert!(!m.contains("--array"), "{m}");
+        assert!(m.contains("#SBATCH --output=/data/slurm/%j.out\n"), "{m}");
+        assert!(m.ends_with(" batch job '/data' --index 7\n"), "{m}");
     }
 }

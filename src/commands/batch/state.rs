@@ -12,17 +12,53 @@ use crate::commands::write_atomically;
 
 pub const BATCH_FILE: &str = "batch.json";
 pub const JOB_FILE: &str = "job.json";
-const LAYOUT: u32 = 1;
+/// 2: job kinds chunk and merge.
+const LAYOUT: u32 = 2;
 
-/// One job: one `endosfm reconstruct` of one input with its options, into DIR/<name>. A chunk of
-/// a long video (issue #22, part 1) would be one more job of the same kind with its time span in
-/// `set`; a merge would be another kind, run after the jobs it names.
+/// What a job runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// One whole `endosfm reconstruct` of the video into DIR/<video>.
+    Reconstruct,
+    /// One chunk of a chunked video (`chunk-frames`) into DIR/<video>/chunks/NNN.
+    Chunk,
+    /// The merge of a chunked video's chunks into DIR/<video>, after the jobs in `after`.
+    Merge,
+}
+
+/// One job of a batch. A video is one `Reconstruct` job, or, when it is chunked, one `Chunk` job
+/// per chunk (Slurm array tasks like the whole videos) and a `Merge` job that runs after them.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Job {
-    /// "reconstruct" (the only kind so far).
-    pub kind: String,
+    pub kind: Kind,
     #[serde(flatten)]
     pub video: VideoJob,
+    /// `Chunk`: the chunk's position and its decoded frames [a, b).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk: Option<(usize, (u64, u64))>,
+    /// `Merge`: every chunk's decoded frames, in order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ranges: Vec<(u64, u64)>,
+    /// `Merge`: the indices of the jobs it waits for (its chunks).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub after: Vec<usize>,
+}
+
+impl Job {
+    /// The job's name and folder under DIR: the video's name, or `<video>/chunks/NNN` for a chunk
+    /// (where chunked reconstruct puts it).
+    pub fn name(&self) -> String {
+        match self.chunk {
+            Some((k, _)) => format!("{}/chunks/{k:03}", self.video.name),
+            None => self.video.name.clone(),
+        }
+    }
+
+    /// Whether the job stands for a whole video (its run folder is DIR/<video>), not for a chunk.
+    pub fn is_video(&self) -> bool {
+        self.kind != Kind::Chunk
+    }
 }
 
 /// DIR/batch.json: the jobs in index order (the Slurm array index is the position here).
@@ -39,19 +75,46 @@ pub struct BatchFile {
 }
 
 impl BatchFile {
-    pub fn new(manifest: &Path, seed: u64, videos: &[VideoJob]) -> BatchFile {
+    /// The jobs of `videos`; `chunks[i]` is video i's chunk ranges when it runs chunked.
+    pub fn new(
+        manifest: &Path,
+        seed: u64,
+        videos: &[VideoJob],
+        chunks: &[Option<Vec<(u64, u64)>>],
+    ) -> BatchFile {
+        let mut jobs = Vec::new();
+        for (video, ranges) in videos.iter().zip(chunks) {
+            let job = |kind| Job {
+                kind,
+                video: video.clone(),
+                chunk: None,
+                ranges: Vec::new(),
+                after: Vec::new(),
+            };
+            match ranges {
+                None => jobs.push(job(Kind::Reconstruct)),
+                Some(ranges) => {
+                    let first = jobs.len();
+                    for (k, r) in ranges.iter().enumerate() {
+                        jobs.push(Job {
+                            chunk: Some((k, *r)),
+                            ..job(Kind::Chunk)
+                        });
+                    }
+                    jobs.push(Job {
+                        ranges: ranges.clone(),
+                        after: (first..first + ranges.len()).collect(),
+                        ..job(Kind::Merge)
+                    });
+                }
+            }
+        }
         BatchFile {
             layout: LAYOUT,
             endosfm: crate::VERSION.to_string(),
             manifest: manifest.to_path_buf(),
             seed,
-            jobs: videos
-                .iter()
-                .map(|v| Job {
-                    kind: "reconstruct".into(),
-                    video: v.clone(),
-                })
-                .collect(),
+            jobs,
         }
     }
 
@@ -65,9 +128,10 @@ impl BatchFile {
         })?;
         let file: BatchFile = serde_json::from_str(&text)
             .with_context(|| format!("{}: damaged or from another endosfm", path.display()))?;
-        if file.layout != LAYOUT {
+        // Layout 1 had whole-video jobs only, which read the same.
+        if !(1..=LAYOUT).contains(&file.layout) {
             anyhow::bail!(
-                "{}: layout {}, this endosfm reads {LAYOUT}",
+                "{}: layout {}, this endosfm reads {LAYOUT} (run `batch run` again to rewrite it)",
                 path.display(),
                 file.layout
             );
@@ -179,10 +243,12 @@ impl JobState {
     }
 }
 
-/// One `sbatch` of this batch: DIR/slurm/submissions.json holds them all, oldest first.
+/// One `sbatch` of this batch (the array, or one merge job): DIR/slurm/submissions.json holds them all, oldest first.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Submission {
-    pub array_id: String,
+    /// The Slurm job id: the array's, or a merge job's.
+    #[serde(alias = "array_id")]
+    pub job_id: String,
     pub indices: Vec<usize>,
     pub submitted: String,
     pub script: PathBuf,
@@ -247,6 +313,44 @@ pub fn host_name() -> Option<String> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn a_chunked_video_is_chunk_jobs_then_a_merge_after_them() {
+        let video = |name: &str| VideoJob {
+            name: name.into(),
+            input: PathBuf::from(format!("/v/{name}.mp4")),
+            camera: None,
+            camera_params: None,
+            camera_file: None,
+            set: Vec::new(),
+            chunk_frames: None,
+            chunk_overlap: None,
+        };
+        let ranges = vec![(0, 300), (240, 540)];
+        let b = BatchFile::new(
+            Path::new("/m.toml"),
+            7,
+            &[video("a"), video("b"), video("c")],
+            &[None, Some(ranges.clone()), None],
+        );
+        let names: Vec<String> = b.jobs.iter().map(Job::name).collect();
+        assert_eq!(names, ["a", "b/chunks/000", "b/chunks/001", "b", "c"]);
+        let kinds: Vec<Kind> = b.jobs.iter().map(|j| j.kind).collect();
+        use Kind::*;
+        assert_eq!(kinds, [Reconstruct, Chunk, Chunk, Merge, Reconstruct]);
+        assert_eq!(b.jobs[2].chunk, Some((1, (240, 540))));
+        assert_eq!(
+            (b.jobs[3].after.clone(), b.jobs[3].ranges.clone()),
+            (vec![1, 2], ranges)
+        );
+        assert!(b.jobs[3].is_video() && !b.jobs[1].is_video());
+        // What batch.json holds reads back the same.
+        let text = serde_json::to_string(&b).unwrap();
+        let back: BatchFile = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.jobs, b.jobs);
+    }
+
     #[test]
     fn rfc3339_dates() {
         assert_eq!(super::rfc3339(0), "1970-01-01T00:00:00Z");

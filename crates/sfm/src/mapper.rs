@@ -527,6 +527,13 @@ fn any_angle_at_least(centers: &[Vector3<f64>], point: &Vector3<f64>, min_angle:
     false
 }
 
+/// Sets the flags of the images of `track` to `value`.
+fn mark(flags: &mut [bool], track: &[Observation], value: bool) {
+    for o in track {
+        flags[o.0 as usize] = value;
+    }
+}
+
 fn iso(r: &Rigid3) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(r.translation), r.rotation)
 }
@@ -1508,14 +1515,30 @@ impl<'a> Run<'a> {
         let input = self.input;
         let mut changes = 0;
         let mut track = Vec::new();
+        // Which images the point's track holds. A correspondence into one of them changes
+        // nothing: it is the point's own observation, or a free keypoint of an image the point
+        // is already seen in (one observation per image), or another point's, which cannot be
+        // merged because the two share that image (`try_merge`'s first test). On long tracks
+        // nearly every correspondence is such, and this flag answers without visiting the
+        // image's keypoint slots (a cache miss each; the scan is quadratic in the track length).
+        let num_ids = seg.images.keys().next_back().map_or(0, |&k| k as usize + 1);
+        let mut in_track = vec![false; num_ids];
         for pid in ids {
             let Some(pt) = seg.points.get(&pid) else {
                 continue;
             };
+            // Seen in every registered image: no correspondence can add or merge anything.
+            if pt.track.len() >= seg.images.len() {
+                continue;
+            }
             track.clear();
             track.extend_from_slice(&pt.track);
+            mark(&mut in_track, &track, true);
             for &o in &track {
                 for &(img, q) in input.graph.correspondences(o.0, o.1) {
+                    if in_track.get(img as usize).copied().unwrap_or(false) {
+                        continue;
+                    }
                     let Some(si) = seg.images.get(&img) else {
                         continue;
                     };
@@ -1541,16 +1564,24 @@ impl<'a> Run<'a> {
                             {
                                 self.add_observation(seg, pid, (img, q));
                                 changes += 1;
+                                in_track[img as usize] = true;
                             }
                         }
                         Some(other) if other != pid => {
                             if self.try_merge(seg, pid, other) {
                                 changes += 1;
+                                if let Some(p) = seg.points.get(&pid) {
+                                    mark(&mut in_track, &p.track, true);
+                                }
                             }
                         }
                         _ => {}
                     }
                 }
+            }
+            mark(&mut in_track, &track, false);
+            if let Some(p) = seg.points.get(&pid) {
+                mark(&mut in_track, &p.track, false);
             }
         }
         changes

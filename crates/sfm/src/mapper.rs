@@ -555,9 +555,9 @@ struct Run<'a> {
     rng: ChaCha8Rng,
     stats: MapperStats,
     // Per-segment bookkeeping, reset by `initialize`.
-    /// Per image: for each keypoint, how many of its correspondences observe a 3D point.
-    visible: BTreeMap<u32, Vec<u32>>,
-    num_visible: BTreeMap<u32, usize>,
+    /// Per image: for each keypoint, how many of its correspondences observe a 3D point, and
+    /// how many keypoints have at least one.
+    visible: BTreeMap<u32, (Vec<u32>, usize)>,
     reg_trials: BTreeMap<u32, usize>,
     /// Image pairs already retriangulated in this segment.
     retriangulated: BTreeSet<(u32, u32)>,
@@ -725,7 +725,6 @@ impl<'a> Run<'a> {
             rng: ChaCha8Rng::seed_from_u64(opts.seed),
             stats: MapperStats::default(),
             visible: BTreeMap::new(),
-            num_visible: BTreeMap::new(),
             reg_trials: BTreeMap::new(),
             retriangulated: BTreeSet::new(),
             final_ba: false,
@@ -893,7 +892,6 @@ impl<'a> Run<'a> {
         self.started.insert(best.pair);
         // Build the segment.
         self.visible.clear();
-        self.num_visible.clear();
         self.reg_trials.clear();
         self.retriangulated.clear();
         let mut seg = Segment {
@@ -1023,13 +1021,17 @@ impl<'a> Run<'a> {
     }
 
     fn bump_visible(&mut self, obs: Observation, delta: i64) {
-        for &(img, p) in self.input.graph.correspondences(obs.0, obs.1) {
-            let n = self.input.images[&img].keypoints.len();
-            let v = self.visible.entry(img).or_insert_with(|| vec![0; n]);
-            let c = &mut v[p as usize];
+        let input = self.input;
+        // One map lookup per correspondence: this runs for every correspondence of every new
+        // observation (a long track's observation has one per other frame of the track).
+        for &(img, p) in input.graph.correspondences(obs.0, obs.1) {
+            let (counts, nv) = self
+                .visible
+                .entry(img)
+                .or_insert_with(|| (vec![0; input.images[&img].keypoints.len()], 0));
+            let c = &mut counts[p as usize];
             let before = *c;
             *c = (*c as i64 + delta).max(0) as u32;
-            let nv = self.num_visible.entry(img).or_insert(0);
             if before == 0 && *c > 0 {
                 *nv += 1;
             } else if before > 0 && *c == 0 {
@@ -1197,9 +1199,9 @@ impl<'a> Run<'a> {
     /// Registers the best next image of the pool; None when no candidate registers.
     fn register_next(&mut self, seg: &mut Segment) -> Option<u32> {
         let mut cands: Vec<(u64, u32)> = self
-            .num_visible
+            .visible
             .iter()
-            .filter(|(id, &n)| {
+            .filter(|(id, &(_, n))| {
                 n >= self.opts.abs_pose_min_num_inliers
                     && !seg.images.contains_key(id)
                     && !self.used.contains(id)
@@ -1224,7 +1226,7 @@ impl<'a> Run<'a> {
         let im = &self.input.images[&image_id];
         let cam = &self.cameras[&im.camera_id];
         let (w, h) = (cam.width.max(1) as f64, cam.height.max(1) as f64);
-        let Some(vis) = self.visible.get(&image_id) else {
+        let Some((vis, _)) = self.visible.get(&image_id) else {
             return 0;
         };
         const LEVELS: usize = 6;
@@ -2153,7 +2155,6 @@ impl<'a> Run<'a> {
         }
         // Join tracks across the seam, refine, clean.
         self.visible.clear();
-        self.num_visible.clear();
         self.complete_and_merge(a, None);
         self.final_ba = true;
         self.global_ba(a, GlobalBaKind::Full { intrinsics: true });

@@ -2,8 +2,11 @@
 //!
 //! - [`Database`]: the COLMAP 4.x SQLite schema, typed reads, transactional batched writes;
 //!   reads COLMAP 3.x databases too.
-//! - [`Reconstruction`]: the in-memory sparse model (cameras, images with 2D points, 3D points with
-//!   tracks, rigs and frames) that the mapper edits, with COLMAP binary/text reading and writing.
+//! - [`Reconstruction`]: the in-memory sparse model as COLMAP files hold it (cameras, images with
+//!   2D points, 3D points with tracks, rigs and frames), with COLMAP binary/text reading and
+//!   writing. The incremental mapper works on its own `endosfm_sfm::mapper::Segment` and converts
+//!   each finished segment into a `Reconstruction` for writing; localisation, chunk merging and
+//!   the model commands read, edit and write `Reconstruction`s.
 //! - [`colors`]: point colours from the images (COLMAP's bilinear mean over observations).
 //! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
 //!   inspection statistics and a rendered preview.

@@ -8,7 +8,9 @@
 //! - [`pipeline`]: `endosfm extract` — decode, extract, write the COLMAP database, resumable.
 //! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
 //!
-//! Matching and geometric verification live in their own modules (issue 7).
+//! Matching and geometric verification are `endosfm-matching`'s.
+
+#![warn(missing_docs)]
 
 pub mod extract;
 pub mod import;

@@ -1,6 +1,6 @@
 //! Geometry for endosfm: COLMAP camera models (projection, unprojection, analytic Jacobians,
-//! validity domains, parameter strings), rigid and similarity transforms (composition, inverse,
-//! Umeyama alignment), and minimal solvers with RANSAC.
+//! validity domains, parameter strings) and rigid and similarity transforms (composition, inverse,
+//! Umeyama alignment). The minimal solvers and RANSAC live in `endosfm-estimators`.
 //!
 //! Conventions follow COLMAP: poses are `cam_from_world` (`x_cam = R x_world + t`), quaternions are
 //! stored (w, x, y, z), image coordinates put the centre of the top-left pixel at (0.5, 0.5).

@@ -87,15 +87,19 @@ pub enum SchemaLayout {
 /// What [`Database`] found when it opened a file.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SchemaInfo {
+    /// Which COLMAP generation the tables are.
     pub layout: SchemaLayout,
     /// `PRAGMA user_version` (COLMAP 4 encodes its version, e.g. 4020100 for 4.2.1; 0 before).
     pub user_version: i64,
+    /// The `rigs`, `frames` and `frame_data` tables exist (COLMAP 3.12+).
     pub has_rigs_and_frames: bool,
+    /// `descriptors.type` exists (COLMAP 4).
     pub has_descriptor_type: bool,
     /// `two_view_geometries.camera1/camera2` (COLMAP 4.2).
     pub has_two_view_cameras: bool,
     /// `images.prior_qw..prior_tz` (COLMAP 3.x).
     pub has_image_priors: bool,
+    /// The `pose_priors` table exists (COLMAP 3.12+).
     pub has_pose_priors: bool,
 }
 
@@ -127,8 +131,11 @@ impl std::fmt::Display for SchemaInfo {
 /// An `images` row.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DbImage {
+    /// `image_id` (1-based, COLMAP's).
     pub image_id: u32,
+    /// The image name, relative to the image folder (e.g. `frame_000012.png`).
     pub name: String,
+    /// The `cameras` row the image uses.
     pub camera_id: u32,
 }
 
@@ -151,9 +158,13 @@ pub enum RigFrameState {
 /// Count, sum, min, max of a per-row quantity (e.g. keypoints per image).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CountStats {
+    /// Rows counted.
     pub count: u64,
+    /// Sum of the quantity over the rows.
     pub total: u64,
+    /// Smallest per-row value (0 when empty).
     pub min: u64,
+    /// Largest per-row value (0 when empty).
     pub max: u64,
 }
 
@@ -171,10 +182,15 @@ impl CountStats {
 /// Summary of a database, computed with SQL aggregates (no blob is read).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DbStats {
+    /// Rows of `cameras`.
     pub num_cameras: u64,
+    /// Rows of `images`.
     pub num_images: u64,
+    /// Rows of `rigs` (`None`: no such table, COLMAP 3.x).
     pub num_rigs: Option<u64>,
+    /// Rows of `frames` (`None`: no such table).
     pub num_frames: Option<u64>,
+    /// Rows of `pose_priors` (`None`: no such table).
     pub num_pose_priors: Option<u64>,
     /// Cameras by model name.
     pub camera_models: BTreeMap<String, u64>,
@@ -192,6 +208,7 @@ pub struct DbStats {
     pub inliers: CountStats,
     /// Verified pairs by configuration.
     pub two_view_configs: BTreeMap<TwoViewConfig, u64>,
+    /// Whether the rig/frame tables are complete enough for COLMAP's mapper.
     pub rig_frame_state: RigFrameState,
     /// Images whose keypoints are refined positions, their detections kept aside
     /// ([`DETECTED_KEYPOINTS_TABLE`]).

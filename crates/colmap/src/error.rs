@@ -12,32 +12,52 @@ pub enum Error {
     /// The file could not be opened, read or written. (The I/O error is part of the message, not
     /// a separate `source`, so the CLI prints it once.)
     #[error("{}: {error}", path.display())]
-    Io { path: PathBuf, error: IoError },
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        error: IoError,
+    },
     /// Binary data (a model file, a PLY payload or a database blob) does not parse.
     #[error("{}: {record}, byte offset {offset}: {message}", path.display())]
     Corrupt {
+        /// The file read or written (a database's path for blob records).
         path: PathBuf,
         /// Which record, e.g. "image 3 of 10 (image_id 7)" or "keypoints of image_id 5".
         record: String,
         /// Byte offset in the file (or in the blob, for database records) where the problem starts.
         offset: u64,
+        /// What is wrong.
         message: String,
     },
     /// A text model file (or an ASCII PLY) does not parse.
     #[error("{}:{line}: {record}: {message}", path.display())]
     Text {
+        /// The file.
         path: PathBuf,
         /// 1-based line number.
         line: usize,
+        /// The record (e.g. "image 3").
         record: String,
+        /// What is wrong.
         message: String,
     },
     /// The SQLite file opened but its tables are not a COLMAP database.
     #[error("{}: not a COLMAP database: {reason}", path.display())]
-    NotColmapDatabase { path: PathBuf, reason: String },
+    NotColmapDatabase {
+        /// The SQLite file.
+        path: PathBuf,
+        /// What is missing or wrong (e.g. a table without a required column).
+        reason: String,
+    },
     /// SQLite reported an error.
     #[error("{}: SQLite: {error}", path.display())]
-    Sqlite { path: PathBuf, error: SqliteError },
+    Sqlite {
+        /// The database file.
+        path: PathBuf,
+        /// SQLite's error.
+        error: SqliteError,
+    },
     /// The caller asked for something the data cannot represent (e.g. a camera whose parameter
     /// count does not match its model, an image id out of COLMAP's range, a dangling reference).
     #[error("{0}")]

@@ -236,15 +236,25 @@ pub type Matches = Vec<[u32; 2]>;
 /// `two_view_geometries.config` (COLMAP's `TwoViewGeometry::ConfigurationType`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum TwoViewConfig {
+    /// 0: not verified (or no geometry found).
     Undefined,
+    /// 1: too few inliers, or a geometry that cannot be used.
     Degenerate,
+    /// 2: an essential matrix explains the inliers (known intrinsics).
     Calibrated,
+    /// 3: only a fundamental matrix explains them (unknown intrinsics).
     Uncalibrated,
+    /// 4: a homography of a plane, with enough parallax to decompose.
     Planar,
+    /// 5: a homography of a pure rotation (no translation).
     Panoramic,
+    /// 6: a homography, plane or rotation not told apart.
     PlanarOrPanoramic,
+    /// 7: a pure 2D translation at the image border (overlaid text, a watermark).
     Watermark,
+    /// 8: several motions.
     Multiple,
+    /// 9: calibrated, between sensors of one rig.
     CalibratedRig,
     /// A value this version does not know.
     Other(i64),
@@ -307,7 +317,9 @@ impl TwoViewConfig {
 /// A camera as the database stores it: id, intrinsics and the prior-focal-length flag.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DbCamera {
+    /// COLMAP's `camera_id` (1-based).
     pub camera_id: u32,
+    /// Model, size and parameters.
     pub camera: Camera,
     /// True when the focal length is trusted (e.g. from EXIF or calibration).
     pub has_prior_focal_length: bool,
@@ -317,6 +329,7 @@ pub struct DbCamera {
 /// request that produced or reads it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TwoViewGeometry {
+    /// COLMAP's configuration of the pair; says which of `f`, `e`, `h` mean something.
     pub config: TwoViewConfig,
     /// Inlier matches (index in image 1, index in image 2).
     pub inlier_matches: Matches,
@@ -330,6 +343,7 @@ pub struct TwoViewGeometry {
     pub cam2_from_cam1: Option<Rigid3>,
     /// The cameras used for verification (COLMAP 4.2 `camera1`/`camera2` blobs).
     pub camera1: Option<DbCamera>,
+    /// The camera of image 2, as `camera1` is image 1's.
     pub camera2: Option<DbCamera>,
 }
 

@@ -26,7 +26,9 @@ use crate::reconstruction::{
 /// The on-disk flavour of a model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ModelFormat {
+    /// `cameras.bin`, `images.bin`, `points3D.bin` (and `rigs.bin`, `frames.bin`).
     Binary,
+    /// `cameras.txt`, `images.txt`, `points3D.txt` (and `rigs.txt`, `frames.txt`).
     Text,
 }
 
@@ -34,10 +36,15 @@ pub enum ModelFormat {
 /// the fuzz targets). `rigs` and `frames` are optional, as on disk.
 #[derive(Debug, Clone, Default)]
 pub struct BinaryModelBytes<'a> {
+    /// Contents of `cameras.bin`.
     pub cameras: &'a [u8],
+    /// Contents of `images.bin`.
     pub images: &'a [u8],
+    /// Contents of `points3D.bin`.
     pub points3d: &'a [u8],
+    /// Contents of `rigs.bin`, if the model has one.
     pub rigs: Option<&'a [u8]>,
+    /// Contents of `frames.bin`, if the model has one.
     pub frames: Option<&'a [u8]>,
 }
 

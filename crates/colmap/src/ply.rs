@@ -23,8 +23,11 @@ use crate::reconstruction::Reconstruction;
 /// A point cloud: positions, optional normals, optional colours (same length as `xyz`).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PointCloud {
+    /// Positions in the model's world frame (`vertex` x, y, z).
     pub xyz: Vec<[f64; 3]>,
+    /// Unit normals (`nx`, `ny`, `nz`), when the file has them.
     pub normals: Option<Vec<[f32; 3]>>,
+    /// Colours (`red`, `green`, `blue`, 0-255), when the file has them.
     pub colors: Option<Vec<[u8; 3]>>,
 }
 
@@ -64,8 +67,11 @@ impl PointCloud {
 /// Payload encoding of a PLY file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PlyEncoding {
+    /// `binary_little_endian`: COLMAP's choice.
     BinaryLittleEndian,
+    /// `binary_big_endian`.
     BinaryBigEndian,
+    /// `ascii`: one vertex per line.
     Ascii,
 }
 
@@ -74,13 +80,16 @@ pub enum PlyEncoding {
 pub enum PlyPrecision {
     /// 32-bit float, what COLMAP writes.
     Float,
+    /// 64-bit float, for coordinates far from the origin.
     Double,
 }
 
 /// How [`write_ply`] writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlyWriteOptions {
+    /// Binary (little- or big-endian) or ASCII.
     pub encoding: PlyEncoding,
+    /// Float or double coordinates.
     pub precision: PlyPrecision,
 }
 
@@ -97,7 +106,9 @@ impl Default for PlyWriteOptions {
 /// One element declared in a PLY header.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlyElementInfo {
+    /// The element's name (`vertex`, `face`, ...).
     pub name: String,
+    /// Number of entries the header declares.
     pub count: usize,
     /// (property name, type as written in the header, e.g. "float" or "list uchar int").
     pub properties: Vec<(String, String)>,
@@ -106,9 +117,11 @@ pub struct PlyElementInfo {
 /// What the header of a PLY file declared.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlyInfo {
+    /// The payload encoding.
     pub encoding: PlyEncoding,
     /// Elements in file order.
     pub elements: Vec<PlyElementInfo>,
+    /// `comment` lines of the header, without the keyword.
     pub comments: Vec<String>,
     /// Bytes of header, up to and including `end_header\n`.
     pub header_len: usize,
@@ -793,32 +806,47 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
 /// Per-channel colour statistics.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ColorStats {
+    /// Mean per channel (R, G, B; 0-255).
     pub mean: [f64; 3],
+    /// Standard deviation per channel.
     pub std: [f64; 3],
+    /// Smallest value per channel.
     pub min: [u8; 3],
+    /// Largest value per channel.
     pub max: [u8; 3],
 }
 
 /// Nearest-neighbour distances (over all points, or an evenly spaced sample of large clouds).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SpacingStats {
+    /// Points whose nearest neighbour was searched.
     pub samples: usize,
+    /// Mean nearest-neighbour distance (model units).
     pub mean: f64,
+    /// Median nearest-neighbour distance.
     pub median: f64,
+    /// Smallest nearest-neighbour distance.
     pub min: f64,
+    /// Largest nearest-neighbour distance.
     pub max: f64,
 }
 
 /// What `endosfm ply inspect` prints.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CloudStats {
+    /// Number of points.
     pub count: usize,
+    /// Per-axis minimum of the positions.
     pub bbox_min: [f64; 3],
+    /// Per-axis maximum of the positions.
     pub bbox_max: [f64; 3],
+    /// Mean position.
     pub centroid: [f64; 3],
     /// bbox_max - bbox_min.
     pub extent: [f64; 3],
+    /// Colour statistics, when the cloud has colours.
     pub colors: Option<ColorStats>,
+    /// Nearest-neighbour spacing (`None` below two points).
     pub spacing: Option<SpacingStats>,
 }
 

@@ -18,6 +18,7 @@ use crate::error::{Error, Result};
 /// A 2D feature of an image (COLMAP image coordinates: top-left pixel centre at (0.5, 0.5)).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Point2D {
+    /// Position in pixels, COLMAP image coordinates.
     pub xy: Vector2<f64>,
     /// The 3D point this feature observes, if triangulated.
     pub point3d_id: Option<u64>,
@@ -36,8 +37,11 @@ impl Point2D {
 /// An image of the model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Image {
+    /// COLMAP's `image_id` (the database's).
     pub image_id: u32,
+    /// The camera the image was taken with.
     pub camera_id: u32,
+    /// The image name, relative to the image folder.
     pub name: String,
     /// `x_cam = R x_world + t`; `None` while the image is not registered.
     pub cam_from_world: Option<Rigid3>,
@@ -81,14 +85,18 @@ impl Image {
 /// One observation of a 3D point.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct TrackElement {
+    /// The observing image.
     pub image_id: u32,
+    /// Index of the observing 2D point in that image's `points2d`.
     pub point2d_idx: u32,
 }
 
 /// A triangulated point.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Point3D {
+    /// Position in world coordinates (the model's units).
     pub xyz: Vector3<f64>,
+    /// RGB colour, 0-255 (grey until coloured from the images).
     pub color: [u8; 3],
     /// Mean reprojection error in pixels (COLMAP's `error`).
     pub error: f64,
@@ -99,9 +107,13 @@ pub struct Point3D {
 /// COLMAP's `SensorType`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum SensorType {
+    /// -1: COLMAP's invalid sensor.
     Invalid,
+    /// 0: a camera.
     Camera,
+    /// 1: an inertial measurement unit.
     Imu,
+    /// Any other stored integer, kept as read.
     Other(i32),
 }
 
@@ -147,7 +159,9 @@ impl SensorType {
 /// A sensor: its type and id (a camera id for cameras).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct SensorId {
+    /// What kind of sensor.
     pub sensor_type: SensorType,
+    /// The sensor's id among sensors of its type (the camera id for cameras).
     pub id: u32,
 }
 
@@ -164,16 +178,22 @@ impl SensorId {
 /// A rig: a reference sensor and other sensors with (optional) `sensor_from_rig` poses.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rig {
+    /// COLMAP's `rig_id`.
     pub rig_id: u32,
+    /// The sensor the rig frame is attached to (its `sensor_from_rig` is the identity).
     pub ref_sensor: Option<SensorId>,
+    /// The other sensors with their `sensor_from_rig` poses, when known.
     pub sensors: Vec<(SensorId, Option<Rigid3>)>,
 }
 
 /// A frame: one exposure of a rig, with the data (images) it contains.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
+    /// COLMAP's `frame_id`.
     pub frame_id: u32,
+    /// The rig this frame is an exposure of.
     pub rig_id: u32,
+    /// `x_rig = R x_world + t`; `None` while the frame is not registered.
     pub rig_from_world: Option<Rigid3>,
     /// (sensor, data id); for cameras the data id is the image id.
     pub data_ids: Vec<(SensorId, u64)>,

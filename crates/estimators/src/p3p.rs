@@ -203,8 +203,9 @@ pub struct AbsolutePoseOptions {
     pub max_angular_error: f64,
     /// RANSAC stops once this confidence of having seen an all-inlier sample is reached.
     pub confidence: f64,
-    /// Iteration bounds.
+    /// Fewest RANSAC iterations, whatever the confidence says.
     pub min_iterations: usize,
+    /// Most RANSAC iterations.
     pub max_iterations: usize,
 }
 

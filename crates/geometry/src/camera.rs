@@ -48,24 +48,35 @@ pub enum CameraError {
     /// The parameter list has the wrong length for the model.
     #[error("camera model {model} takes {expected} parameters ({}), got {got}", .model.param_names().join(","))]
     WrongParamCount {
+        /// The model named.
         model: CameraModelId,
+        /// Parameters the model takes.
         expected: usize,
+        /// Parameters given.
         got: usize,
     },
     /// A parameter string entry does not parse as a number.
     #[error("camera parameter {index} ('{name}') of {model} is not a number: '{text}'")]
     BadParam {
+        /// The model named.
         model: CameraModelId,
+        /// Zero-based position in the list.
         index: usize,
+        /// The parameter's name in COLMAP's order (e.g. `fx`).
         name: &'static str,
+        /// The entry as given.
         text: String,
     },
     /// A parameter is NaN or infinite.
     #[error("camera parameter {index} ('{name}') of {model} is not finite: {value}")]
     NonFiniteParam {
+        /// The model named.
         model: CameraModelId,
+        /// Zero-based position in the list.
         index: usize,
+        /// The parameter's name in COLMAP's order.
         name: &'static str,
+        /// The value given.
         value: f64,
     },
     /// The model can be stored but not projected with.
@@ -73,15 +84,28 @@ pub enum CameraError {
     UnsupportedModel(CameraModelId),
     /// The image has no pixels.
     #[error("image size {width}x{height} is empty (width and height must be positive)")]
-    EmptyImage { width: u64, height: u64 },
+    EmptyImage {
+        /// Width in pixels.
+        width: u64,
+        /// Height in pixels.
+        height: u64,
+    },
     /// A focal length is zero or negative.
     #[error("focal length {name} = {} must be positive", format_g17(*.value))]
-    NonPositiveFocalLength { name: &'static str, value: f64 },
+    NonPositiveFocalLength {
+        /// `f`, `fx` or `fy`.
+        name: &'static str,
+        /// The value given (pixels).
+        value: f64,
+    },
     /// The principal point lies outside the image.
     #[error("principal point {name} = {} is outside the image (0..{limit})", format_g17(*.value))]
     PrincipalPointOutside {
+        /// `cx` or `cy`.
         name: &'static str,
+        /// The value given (pixels).
         value: f64,
+        /// The image width (for `cx`) or height (for `cy`) in pixels.
         limit: u64,
     },
 }

@@ -14,23 +14,45 @@ use std::str::FromStr;
 )]
 #[repr(i32)]
 pub enum CameraModelId {
+    /// `SIMPLE_PINHOLE` (0): `f, cx, cy`; no distortion.
     SimplePinhole = 0,
+    /// `PINHOLE` (1): `fx, fy, cx, cy`; no distortion.
     Pinhole = 1,
+    /// `SIMPLE_RADIAL` (2): `f, cx, cy, k`; one radial term.
     SimpleRadial = 2,
+    /// `RADIAL` (3): `f, cx, cy, k1, k2`; two radial terms.
     Radial = 3,
+    /// `OPENCV` (4): `fx, fy, cx, cy, k1, k2, p1, p2`; radial and tangential distortion.
     OpenCv = 4,
+    /// `OPENCV_FISHEYE` (5): `fx, fy, cx, cy, k1, k2, k3, k4`; Kannala-Brandt on the
+    /// angle to the axis (endoscopes).
     OpenCvFisheye = 5,
+    /// `FULL_OPENCV` (6): `fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6`; rational radial
+    /// and tangential distortion.
     FullOpenCv = 6,
+    /// `FOV` (7): `fx, fy, cx, cy, omega`; field-of-view model (files only, no projection here).
     Fov = 7,
+    /// `SIMPLE_RADIAL_FISHEYE` (8): `f, cx, cy, k` (files only).
     SimpleRadialFisheye = 8,
+    /// `RADIAL_FISHEYE` (9): `f, cx, cy, k1, k2` (files only).
     RadialFisheye = 9,
+    /// `THIN_PRISM_FISHEYE` (10): `fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, sx1, sy1`
+    /// (files only).
     ThinPrismFisheye = 10,
+    /// `RAD_TAN_THIN_PRISM_FISHEYE` (11): 16 parameters, `fx, fy, cx, cy, k0..k5, p0, p1,
+    /// s0..s3` (files only).
     RadTanThinPrismFisheye = 11,
+    /// `SIMPLE_DIVISION` (12): `f, cx, cy, k`; division distortion (files only).
     SimpleDivision = 12,
+    /// `DIVISION` (13): `fx, fy, cx, cy, k` (files only).
     Division = 13,
+    /// `SIMPLE_FISHEYE` (14): `f, cx, cy`; equidistant fisheye (files only).
     SimpleFisheye = 14,
+    /// `FISHEYE` (15): `fx, fy, cx, cy`; equidistant fisheye (files only).
     Fisheye = 15,
+    /// `EUCM` (16): `fx, fy, cx, cy, alpha, beta`; extended unified camera model (files only).
     Eucm = 16,
+    /// `EQUIRECTANGULAR` (17): `w, h`; panoramas (files only).
     Equirectangular = 17,
 }
 

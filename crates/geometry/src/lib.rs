@@ -19,6 +19,7 @@
 //! # let _ = Vector2::<f64>::zeros();
 //! ```
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is used on purpose: unlike `x <= 0.0` it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 

@@ -8,7 +8,10 @@ use std::path::PathBuf;
 pub enum VideoError {
     /// The input path does not exist.
     #[error("{path}: no such file or directory")]
-    NotFound { path: PathBuf },
+    NotFound {
+        /// The path given.
+        path: PathBuf,
+    },
 
     /// ffmpeg or ffprobe could not be found or started.
     #[error(
@@ -17,26 +20,45 @@ pub enum VideoError {
          at the binary"
     )]
     ToolMissing {
+        /// `ffmpeg` or `ffprobe`.
         tool: &'static str,
+        /// The suffix of the environment variable that names the binary (`ENDOSFM_FFMPEG`, ...).
         env: &'static str,
+        /// The places searched, comma-separated, with why each failed.
         tried: String,
     },
 
     /// ffprobe could not read the file as a media file at all.
     #[error("{path}: not a video ffmpeg can read: {detail}")]
-    NotAVideo { path: PathBuf, detail: String },
+    NotAVideo {
+        /// The file.
+        path: PathBuf,
+        /// ffprobe's message.
+        detail: String,
+    },
 
     /// The file is a media file but has no video stream (e.g. audio only).
     #[error("{path}: the file has no video stream")]
-    NoVideoStream { path: PathBuf },
+    NoVideoStream {
+        /// The file.
+        path: PathBuf,
+    },
 
     /// The stream opened but not a single frame could be decoded.
     #[error("{path}: no decodable frames{}", fmt_detail(.detail))]
-    NoFrames { path: PathBuf, detail: String },
+    NoFrames {
+        /// The file.
+        path: PathBuf,
+        /// Why: ffmpeg's message, or what the time range and thinning left (may be empty).
+        detail: String,
+    },
 
     /// An image folder without PNG or JPEG files.
     #[error("{path}: the folder contains no PNG or JPEG images")]
-    EmptyFolder { path: PathBuf },
+    EmptyFolder {
+        /// The folder.
+        path: PathBuf,
+    },
 
     /// An image folder whose PNG/JPEG files all have names that are not UTF-8: frames are named
     /// by their files, and database image names are UTF-8 text.
@@ -46,26 +68,36 @@ pub enum VideoError {
         .example.file_name().unwrap_or_default().to_string_lossy()
     )]
     NoUsableImages {
+        /// The folder.
         path: PathBuf,
+        /// PNG/JPEG files found.
         count: usize,
+        /// One of them, for the message.
         example: PathBuf,
     },
 
     /// An image in a folder could not be decoded.
     #[error("{path}: cannot decode image: {source}")]
     Image {
+        /// The image file.
         path: PathBuf,
         #[source]
+        /// The decoder's error.
         source: image::ImageError,
     },
 
     /// Images of one folder (or a mask and its frames) must share one size.
     #[error("{path}: image is {found_w}x{found_h}, expected {expected_w}x{expected_h}")]
     SizeMismatch {
+        /// The image (or mask) of the wrong size.
         path: PathBuf,
+        /// Its width in pixels.
         found_w: u32,
+        /// Its height in pixels.
         found_h: u32,
+        /// The expected width in pixels.
         expected_w: u32,
+        /// The expected height in pixels.
         expected_h: u32,
     },
 
@@ -76,8 +108,11 @@ pub enum VideoError {
     /// A malformed record in a text file (cameras.txt, a crop string...).
     #[error("{path}:{line}: {message}")]
     Parse {
+        /// The text file (a COLMAP cameras.txt).
         path: PathBuf,
+        /// 1-based line number.
         line: usize,
+        /// What is wrong.
         message: String,
     },
 
@@ -88,16 +123,21 @@ pub enum VideoError {
     /// Output of ffmpeg/ffprobe that this crate does not understand (a bug or an unusual build).
     #[error("{path}: unexpected output from {tool}: {detail}")]
     ToolOutput {
+        /// The input being read.
         path: PathBuf,
+        /// `ffmpeg` or `ffprobe`.
         tool: &'static str,
+        /// What was unexpected.
         detail: String,
     },
 
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
         #[source]
+        /// The operating system's error.
         source: std::io::Error,
     },
 }

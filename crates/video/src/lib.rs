@@ -44,6 +44,8 @@
 //! # let _ = camera; Ok(()) }
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod camera;
 pub mod error;
 pub mod folder;

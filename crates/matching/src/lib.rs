@@ -12,6 +12,8 @@
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 
+#![warn(missing_docs)]
+
 pub mod error;
 pub mod guided;
 pub mod keyframes;

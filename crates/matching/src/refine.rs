@@ -129,18 +129,22 @@ impl RefineOptions {
 /// What a refinement run did.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct RefineSummary {
-    /// Images of the database, and of them those whose frame was delivered.
+    /// Images of the database.
     pub images: usize,
+    /// Images whose frame the stream delivered.
     pub images_decoded: usize,
     /// Images in a verified pair whose frame the stream never delivered (by name, in id order):
     /// their keypoints stay as detected and their pairs unaligned.
     pub images_missing: Vec<String>,
-    /// Verified pairs, those aligned, and those whose earlier frame had left the window.
+    /// Verified pairs of the database.
     pub pairs: usize,
+    /// Verified pairs whose inliers were aligned.
     pub pairs_aligned: usize,
+    /// Verified pairs not aligned because the earlier frame had left the window of held frames.
     pub pairs_out_of_window: usize,
-    /// Inlier matches of the aligned pairs, and alignments that converged and passed the checks.
+    /// Inlier matches of the aligned pairs.
     pub matches: u64,
+    /// Alignments that converged and passed the checks (constraints of the solve).
     pub alignments: u64,
     /// Why the other matches were not aligned, by reason.
     pub rejections: std::collections::BTreeMap<Rejection, u64>,
@@ -149,25 +153,31 @@ pub struct RefineSummary {
     /// Pairs left whole because they alone connect their images (see
     /// [`RefineOptions::min_confirmed_matches`]).
     pub pairs_bridging: usize,
-    /// Images with too little confirmed support (see [`RefineOptions::min_image_confirmed`]),
-    /// and the further pairs left whole because of them.
+    /// Images with too little confirmed support (see [`RefineOptions::min_image_confirmed`]).
     pub images_weak: usize,
+    /// Further pairs left whole because one of their images is weak.
     pub pairs_weak_image: usize,
+    /// Unconfirmed inlier matches removed from the filtered pairs, over all of them.
     pub matches_dropped: u64,
     /// Constraints in the final solve.
     pub constraints_used: u64,
-    /// Keypoints that moved, and keypoints whose displacement exceeded the maximum (not moved).
+    /// Keypoints that moved.
     pub keypoints_moved: u64,
+    /// Keypoints whose solved displacement exceeded the maximum (left as detected).
     pub keypoints_rejected: u64,
-    /// Displacement of the moved keypoints, median and 95th percentile (pixels).
+    /// Median displacement of the moved keypoints (pixels).
     pub shift_median_px: f64,
+    /// 95th percentile of the displacement of the moved keypoints (pixels).
     pub shift_p95_px: f64,
-    /// RMS of the constraints' residuals before (keypoints as detected) and after refinement.
+    /// RMS of the constraints' residuals with the keypoints as detected (pixels).
     pub residual_rms_before_px: f64,
+    /// RMS of the constraints' residuals after refinement (pixels).
     pub residual_rms_after_px: f64,
     /// Conjugate-gradient iterations of the two solves.
     pub solver_iterations: usize,
+    /// Wall-clock seconds of decoding and patch alignment.
     pub align_s: f64,
+    /// Wall-clock seconds of the displacement solves (with their outlier passes).
     pub solve_s: f64,
 }
 
@@ -699,9 +709,13 @@ pub fn local_affines(pa: &[[f32; 2]], pb: &[[f32; 2]], radius: f32) -> Vec<[f32;
 /// `x[b] - A x[a] = r`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Constraint {
+    /// Unknown (keypoint displacement) in the earlier image.
     pub a: u32,
+    /// Unknown (keypoint displacement) in the later image.
     pub b: u32,
+    /// `A`, the alignment's local affine, row-major.
     pub affine: [f32; 4],
+    /// `r`: where the alignment put a's point in b minus b's detected position (pixels).
     pub r: [f32; 2],
     /// The match it came from (running index over all aligned pairs' inliers).
     pub edge: u32,

@@ -21,11 +21,17 @@ pub enum CorrespondenceError {
     /// A match refers to a keypoint index beyond the image's keypoint count.
     #[error("image pair ({image1}, {image2}): match #{match_index} refers to keypoint {point2d} of image {image}, which has only {num_points} keypoints")]
     PointOutOfRange {
+        /// The pair's first image.
         image1: u32,
+        /// The pair's second image.
         image2: u32,
+        /// 0-based index of the match in the pair's inliers.
         match_index: usize,
+        /// The image whose keypoint index is out of range (`image1` or `image2`).
         image: u32,
+        /// The keypoint index the match gives.
         point2d: u32,
+        /// Keypoints the image has.
         num_points: u32,
     },
     /// An image matched to itself.

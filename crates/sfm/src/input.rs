@@ -18,15 +18,21 @@ pub enum InputError {
     /// An image names a camera that is not in the `cameras` table.
     #[error("image {image_id} ('{name}') refers to camera {camera_id}, which is not in the cameras table")]
     UnknownCamera {
+        /// The image's id.
         image_id: u32,
+        /// The image's name.
         name: String,
+        /// The camera id it names.
         camera_id: u32,
     },
     /// A camera model without projection functions.
     #[error("camera {camera_id}: model {model} is not supported by the mapper: {reason}")]
     UnsupportedCamera {
+        /// The camera's id.
         camera_id: u32,
+        /// Its COLMAP model name.
         model: String,
+        /// Why the mapper cannot use it.
         reason: String,
     },
     /// A verified pair that contradicts the keypoints.
@@ -35,8 +41,11 @@ pub enum InputError {
     /// An image list names an image the database does not have.
     #[error("{source_name}: line {line}: no image named '{name}' in the database")]
     UnknownListedImage {
+        /// What names the list in messages (its path).
         source_name: String,
+        /// 1-based line number.
         line: usize,
+        /// The name on that line.
         name: String,
     },
 }

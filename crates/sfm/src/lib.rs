@@ -17,6 +17,8 @@
 //!
 //! Conventions are COLMAP's: poses are `cam_from_world`, pixel centres at (0.5, 0.5).
 
+#![warn(missing_docs)]
+
 pub mod absolute_pose;
 pub mod bundle_adjustment;
 pub mod correspondence;

@@ -66,25 +66,47 @@ pub enum Failure {
     /// No verified pair links the image to an image registered in a model.
     NoRegisteredNeighbour,
     /// Pairs exist but give too few keypoint ↔ 3D point correspondences.
-    TooFewCorrespondences { found: usize, min: usize },
+    TooFewCorrespondences {
+        /// Correspondences found.
+        found: usize,
+        /// The least number accepted.
+        min: usize,
+    },
     /// RANSAC found no pose hypothesis.
-    NoPose { correspondences: usize },
+    NoPose {
+        /// Correspondences RANSAC ran on.
+        correspondences: usize,
+    },
     /// Too few RANSAC inliers.
-    TooFewRansacInliers { inliers: usize, min: usize },
+    TooFewRansacInliers {
+        /// RANSAC inliers.
+        inliers: usize,
+        /// The least number accepted.
+        min: usize,
+    },
     /// RANSAC inliers are too small a fraction of the correspondences.
     LowInlierRatio {
+        /// RANSAC inliers.
         inliers: usize,
+        /// Correspondences RANSAC ran on.
         correspondences: usize,
+        /// The least inlier fraction accepted.
         min_ratio: f64,
     },
     /// After the refinement, too few correspondences reproject within `max_error_px`.
     TooFewRefinedInliers {
+        /// Correspondences within `max_error_px` after the refinement.
         inliers: usize,
+        /// The least number accepted.
         min: usize,
+        /// The reprojection threshold (pixels).
         max_error_px: f64,
     },
     /// The camera of the image has no usable projection.
-    NoCamera { camera_id: u32 },
+    NoCamera {
+        /// The image's camera.
+        camera_id: u32,
+    },
 }
 
 impl Failure {

@@ -292,8 +292,9 @@ pub struct SegmentSummary {
     pub index: usize,
     /// Registered images.
     pub num_images: usize,
-    /// First and last registered image by name (frame order).
+    /// First registered image by name (frame order).
     pub first_image: String,
+    /// Last registered image by name (frame order).
     pub last_image: String,
     /// 3D points.
     pub num_points: usize,
@@ -310,27 +311,43 @@ pub struct SegmentSummary {
 /// Wall time per stage (seconds) and counters of a whole run.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct MapperStats {
+    /// Setting up the run (bearing vectors of every keypoint).
     pub time_load_s: f64,
+    /// Choosing and reconstructing initial pairs.
     pub time_init_s: f64,
+    /// Registering images (P3P LO-RANSAC and pose refinement).
     pub time_register_s: f64,
+    /// Triangulating, continuing and retriangulating tracks.
     pub time_triangulate_s: f64,
+    /// Local bundle adjustments.
     pub time_local_ba_s: f64,
+    /// Global bundle adjustments.
     pub time_global_ba_s: f64,
+    /// Filtering observations and points.
     pub time_filter_s: f64,
+    /// Merging segments through a Sim3.
     pub time_merge_s: f64,
+    /// The whole run.
     pub time_total_s: f64,
+    /// Local bundle adjustments run.
     pub num_local_ba: usize,
+    /// Global bundle adjustments run.
     pub num_global_ba: usize,
     /// Of those, global BAs with settled images and points held constant.
     pub num_global_ba_frozen: usize,
-    /// Images / points held constant or left out, summed over the frozen global BAs.
+    /// Images held constant or left out, summed over the frozen global BAs.
     pub num_frozen_images: usize,
+    /// Points held constant or left out, summed over the frozen global BAs.
     pub num_frozen_points: usize,
-    /// LM iterations summed over all local / global BAs.
+    /// LM iterations summed over all local BAs.
     pub num_local_ba_iterations: usize,
+    /// LM iterations summed over all global BAs.
     pub num_global_ba_iterations: usize,
+    /// Registration attempts that failed (an image may fail several times).
     pub num_registration_failures: usize,
+    /// Segments dropped for having fewer than `min_model_size` images.
     pub num_dropped_segments: usize,
+    /// Segments absorbed into another one through a Sim3 on shared structure.
     pub num_merged_segments: usize,
     /// Halvings of the initialisation thresholds (up to two per segment start).
     pub num_init_relaxations: usize,

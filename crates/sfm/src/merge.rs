@@ -63,10 +63,13 @@ impl Default for MergeOptions {
 /// Why a merge failed (bad input, not a failed alignment: that is `Ok(None)`).
 #[derive(Debug, thiserror::Error)]
 pub enum MergeError {
+    /// Building the merged `Reconstruction` failed (an edit its invariants reject).
     #[error("merging models: {0}")]
     Model(#[from] endosfm_colmap::Error),
+    /// The models contradict each other (e.g. one image with different keypoint counts).
     #[error("merging models: {0}")]
     Invalid(String),
+    /// The merged model's bundle adjustment rejected its problem.
     #[error("bundle adjustment of the merged model: {0}")]
     Ba(#[from] crate::bundle_adjustment::BaError),
 }
@@ -197,14 +200,20 @@ pub fn align(
 /// model (index into `merge_models`' list) whose pose it takes when that model has it.
 #[derive(Debug, Clone)]
 pub struct MergedImage {
+    /// The image's id in the merged database.
     pub image_id: u32,
+    /// Its keypoints in that database (COLMAP pixel coordinates), the merged model's 2D points.
     pub keypoints: Vec<Vector2<f64>>,
+    /// Index (into `merge_models`' list) of the model whose pose the image takes when that model
+    /// has it (the caller picks the chunk that holds it farthest from its ends).
     pub owner: usize,
 }
 
 /// One model of the merged model's group with the similarity into the group's frame.
 pub struct GroupMember<'a> {
+    /// The chunk's model.
     pub model: &'a Reconstruction,
+    /// `x_group = s R x_model + t`: the model's points and poses into the group's frame.
     pub group_from_model: Sim3,
 }
 
@@ -350,8 +359,11 @@ pub fn merge_models(
 /// What [`refine`] did.
 #[derive(Debug, Clone, Serialize)]
 pub struct RefineReport {
+    /// LM iterations of the two bundle adjustments together.
     pub iterations: usize,
+    /// RMS reprojection error before the first adjustment (pixels).
     pub initial_rms_px: f64,
+    /// RMS reprojection error after the second adjustment (pixels).
     pub final_rms_px: f64,
     /// Observations removed between the two adjustments.
     pub removed_observations: usize,

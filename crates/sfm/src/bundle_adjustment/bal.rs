@@ -21,15 +21,21 @@ pub enum BalError {
     /// The file could not be read or written.
     #[error("{path}: {source}")]
     Io {
+        /// The BAL file.
         path: PathBuf,
+        /// The operating system's error.
         source: std::io::Error,
     },
     /// Malformed content.
     #[error("{path}: token {token} (byte {offset}): {message}")]
     Parse {
+        /// The BAL file (or the name given to [`parse_bal`]).
         path: PathBuf,
+        /// 0-based index of the whitespace-separated token.
         token: usize,
+        /// Byte offset of the token in the file.
         offset: usize,
+        /// What was expected.
         message: String,
     },
     /// The problem cannot be expressed in BAL form.

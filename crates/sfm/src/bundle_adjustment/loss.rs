@@ -13,11 +13,20 @@ pub enum LossFunction {
     #[default]
     Trivial,
     /// ρ(s) = s for s ≤ a², 2a√s − a² otherwise.
-    Huber { scale: f64 },
+    Huber {
+        /// `a`, where the loss turns linear (pixels).
+        scale: f64,
+    },
     /// ρ(s) = 2a²(√(1 + s/a²) − 1).
-    SoftL1 { scale: f64 },
+    SoftL1 {
+        /// `a`, the residual where the loss bends (pixels).
+        scale: f64,
+    },
     /// ρ(s) = a² log(1 + s/a²).
-    Cauchy { scale: f64 },
+    Cauchy {
+        /// `a`, the residual where the loss bends (pixels).
+        scale: f64,
+    },
 }
 
 impl LossFunction {

@@ -349,43 +349,69 @@ pub enum BaError {
     /// An observation names an image that does not exist.
     #[error("observation {index}: image index {image} out of range ({num_images} images)")]
     ObservationImage {
+        /// The observation's index.
         index: usize,
+        /// The image index it names.
         image: usize,
+        /// Images in the problem.
         num_images: usize,
     },
     /// An observation names a point that does not exist.
     #[error("observation {index}: point index {point} out of range ({num_points} points)")]
     ObservationPoint {
+        /// The observation's index.
         index: usize,
+        /// The point index it names.
         point: usize,
+        /// Points in the problem.
         num_points: usize,
     },
     /// An image names a camera that does not exist.
     #[error("image {index}: camera index {camera} out of range ({num_cameras} cameras)")]
     ImageCamera {
+        /// The image's index.
         index: usize,
+        /// The camera index it names.
         camera: usize,
+        /// Cameras in the problem.
         num_cameras: usize,
     },
     /// A parameter or measurement is NaN or infinite.
     #[error("{what} {index} has a non-finite value")]
-    NonFinite { what: &'static str, index: usize },
+    NonFinite {
+        /// `camera`, `image pose`, `point` or `observation`.
+        what: &'static str,
+        /// Its index.
+        index: usize,
+    },
     /// A camera's parameter vector does not match its model.
     #[error("camera {index}: {got} parameters, model {model} needs {expected}")]
     CameraParams {
+        /// The camera's index.
         index: usize,
+        /// The camera's COLMAP model name.
         model: &'static str,
+        /// Parameters given.
         got: usize,
+        /// Parameters the model takes.
         expected: usize,
     },
     /// A camera model without projection (e.g. equirectangular) was used.
     #[error("camera {index}: model {model} cannot be used in bundle adjustment")]
-    UnsupportedModel { index: usize, model: &'static str },
+    UnsupportedModel {
+        /// The camera's index.
+        index: usize,
+        /// The camera's COLMAP model name.
+        model: &'static str,
+    },
     /// Selection vectors do not match the problem sizes.
     #[error("selection has {got} {what} entries, problem has {expected}")]
     SelectionSize {
+        /// Which selection vector (`images`, `points`, `cameras`).
         what: &'static str,
+        /// Its length.
         got: usize,
+        /// The problem's count of that kind.
         expected: usize,
     },
     /// A loss scale is not finite and positive.

@@ -6,7 +6,7 @@
 //! constraints `det E = 0` and `2 E Eᵀ E − tr(E Eᵀ) E = 0` are reduced by Gauss-Jordan elimination
 //! in Nistér's (2004) monomial order, which leaves a 3x3 polynomial matrix in `z` whose
 //! determinant is a degree-10 polynomial; its real roots come from Sturm sequences
-//! ([`crate::poly`]), several times cheaper than the eigenvalues of a 10x10 action matrix.
+//! (`poly.rs`), several times cheaper than the eigenvalues of a 10x10 action matrix.
 //! Working on rays instead of normalised image points makes it valid for any central camera.
 
 use nalgebra::{Matrix3, SMatrix, Vector3};

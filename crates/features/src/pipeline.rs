@@ -1,7 +1,7 @@
 //! `endosfm extract`: frames from the video crate's [`FrameSource`] (decoded on its own thread)
-//! go through one [`Extractor`] on this thread, and the features are written to the COLMAP
-//! database by a third thread as they are produced, one transaction per frame. A killed run
-//! resumes: frames whose image already has keypoints are decoded but not extracted again.
+//! go through one [`Extractor`](crate::Extractor) on this thread, and the features are written
+//! to the COLMAP database by a third thread as they are produced, one transaction per frame. A
+//! killed run resumes: frames whose image already has keypoints are decoded but not extracted again.
 //!
 //! Besides COLMAP's tables the database gets `endosfm_feature_stats` (one row per image name:
 //! model, keypoint count, specular keypoints, scores) and `endosfm_extract_runs` (one row per run).

@@ -88,8 +88,8 @@ pub struct MapperOptions {
     /// Global BA when points grew by this ratio since the last one (COLMAP: 1.1; new points of
     /// forward motion grow fast, and the images ratio already keeps the model consistent).
     pub ba_global_points_ratio: f64,
-    /// From this model size on, global BAs during growth hold what has settled constant (see
-    /// [`GlobalBaKind::Frozen`]) and run on the schedule below instead of the growth ratios
+    /// From this model size on, global BAs during growth hold what has settled constant (a
+    /// frozen global BA) and run on the schedule below instead of the growth ratios
     /// alone; `usize::MAX` keeps every global BA full (the schedule before the freezing).
     pub ba_global_freeze_min_images: usize,
     /// The most recently registered images (and every point they observe) stay variable in a

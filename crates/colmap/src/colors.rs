@@ -1,8 +1,3 @@
-//! Point colours from the images, as COLMAP's mapper extracts them: every observation of a point
-//! samples its image bilinearly at the keypoint, and the point gets the rounded mean of its
-//! samples. Images are added one at a time, so a caller can stream frames (e.g. a second decode of
-//! a video) without holding them all.
-
 use std::collections::BTreeMap;
 
 use image::RgbImage;
@@ -36,6 +31,11 @@ pub fn sample_bilinear(image: &RgbImage, x: f64, y: f64) -> Option<[f64; 3]> {
 }
 
 /// Sums of colour samples per 3D point of one reconstruction.
+///
+/// Point colours from the images, as COLMAP's mapper extracts them: every observation of a point
+/// samples its image bilinearly at the keypoint, and the point gets the rounded mean of its
+/// samples. Images are added one at a time, so a caller can stream frames (e.g. a second decode of
+/// a video) without holding them all.
 #[derive(Debug, Clone, Default)]
 pub struct ColorAccumulator {
     sums: BTreeMap<u64, ([f64; 3], u32)>,

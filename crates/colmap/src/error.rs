@@ -1,12 +1,12 @@
-//! The crate's error type: every failure names the file and, for corrupt data, the record and the
-//! byte offset (binary files, database blobs) or the line (text files).
-
 use std::path::{Path, PathBuf};
 
 /// Result alias used throughout the crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// Everything that can go wrong reading or writing COLMAP databases, models and PLY files.
+///
+/// Every failure names the file and, for corrupt data, the record and the
+/// byte offset (binary files, database blobs) or the line (text files).
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The file could not be opened, read or written. (The I/O error is part of the message, not

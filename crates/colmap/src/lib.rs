@@ -7,7 +7,9 @@
 //!   writing. The incremental mapper works on its own `endosfm_sfm::mapper::Segment` and converts
 //!   each finished segment into a `Reconstruction` for writing; localisation, chunk merging and
 //!   the model commands read, edit and write `Reconstruction`s.
-//! - [`colors`]: point colours from the images (COLMAP's bilinear mean over observations).
+//! - [`Keypoints`], [`Descriptors`], [`Matches`], [`TwoViewGeometry`]: the feature containers
+//!   stored in the database, with their COLMAP blob layouts.
+//! - [`ColorAccumulator`]: point colours from the images (COLMAP's bilinear mean over observations).
 //! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
 //!   inspection statistics and a rendered preview.
 //! - [`fuzzing`]: the fuzz targets' bodies (cargo-fuzz in `fuzz/`, the stable harness in
@@ -19,12 +21,12 @@
 #![warn(missing_docs)]
 
 mod bytes;
-pub mod colors;
+mod colors;
 pub mod database;
-pub mod error;
-pub mod features;
+mod error;
+mod features;
 pub mod fuzzing;
-pub mod model;
+mod model;
 pub mod ply;
 pub mod reconstruction;
 

@@ -1,14 +1,3 @@
-//! COLMAP model files: `cameras`, `images`, `points3D` (and `rigs`, `frames` when present) in the
-//! binary (`.bin`, little-endian) and text (`.txt`) formats, as COLMAP 4 reads and writes them.
-//!
-//! Readers check every count against the bytes that remain, every id reference and both
-//! directions of every observation; errors name the file, the record and the byte offset (binary)
-//! or line (text). Writers emit only registered images (like COLMAP) and always write
-//! `rigs`/`frames` too: COLMAP 3.x ignores those files and COLMAP 4 needs them to match the
-//! images, which [`Reconstruction::rigs_and_frames_for_writing`] guarantees. Text numbers use 17
-//! significant digits, so text models round-trip exactly. Each file is written to a temporary
-//! name and renamed, so an interrupted write never leaves a truncated model file.
-
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -24,6 +13,17 @@ use crate::reconstruction::{
 };
 
 /// The on-disk flavour of a model.
+///
+/// COLMAP model files: `cameras`, `images`, `points3D` (and `rigs`, `frames` when present) in the
+/// binary (`.bin`, little-endian) and text (`.txt`) formats, as COLMAP 4 reads and writes them.
+///
+/// Readers check every count against the bytes that remain, every id reference and both
+/// directions of every observation; errors name the file, the record and the byte offset (binary)
+/// or line (text). Writers emit only registered images (like COLMAP) and always write
+/// `rigs`/`frames` too: COLMAP 3.x ignores those files and COLMAP 4 needs them to match the
+/// images, which [`Reconstruction::rigs_and_frames_for_writing`] guarantees. Text numbers use 17
+/// significant digits, so text models round-trip exactly. Each file is written to a temporary
+/// name and renamed, so an interrupted write never leaves a truncated model file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ModelFormat {
     /// `cameras.bin`, `images.bin`, `points3D.bin` (and `rigs.bin`, `frames.bin`).

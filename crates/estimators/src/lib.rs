@@ -5,8 +5,8 @@
 //!   camera model whose pixels unproject to rays (fisheye beyond 180° included) works.
 //! * [`fundamental`]: seven- and eight-point fundamental matrix (Hartley-normalised for pixels).
 //! * [`homography`]: four-point (and N-point) normalised DLT homography.
-//! * [`pose`]: relative pose from an essential matrix (decomposition plus cheirality on rays).
-//! * [`sim3`]: robust similarity between two 3D point sets (aligning chunk models).
+//! * [`relative_pose_from_essential`]: relative pose from an essential matrix (decomposition plus cheirality on rays).
+//! * [`Sim3Estimator`]: robust similarity between two 3D point sets (aligning chunk models).
 //! * [`ransac`]: the [`Estimator`] trait and [`LoRansac`] (confidence-driven iteration count, MSAC
 //!   scoring, local optimisation by re-estimation on the inliers, deterministic for a seed).
 //!
@@ -22,9 +22,9 @@ pub mod homography;
 mod linalg;
 pub mod p3p;
 mod poly;
-pub mod pose;
+mod pose;
 pub mod ransac;
-pub mod sim3;
+mod sim3;
 
 pub use essential::{
     essential_five_point, essential_linear, project_to_essential_matrix, EssentialEstimator,

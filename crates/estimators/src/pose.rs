@@ -1,6 +1,3 @@
-//! Relative pose from an essential matrix: the four-fold decomposition and the cheirality test on
-//! rays (depth along each ray must be positive, which also holds for fisheye rays with z <= 0).
-
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::BearingPair;
@@ -82,6 +79,9 @@ pub fn triangulate_depths(
 
 /// The decomposition of `e` that puts the most correspondences in front of both cameras, with that
 /// count. `None` if `e` is degenerate or no correspondence triangulates in front.
+///
+/// Relative pose from an essential matrix: the four-fold decomposition and the cheirality test on
+/// rays (depth along each ray must be positive, which also holds for fisheye rays with z <= 0).
 pub fn relative_pose_from_essential(
     e: &Matrix3<f64>,
     pairs: &[BearingPair],

@@ -1,14 +1,3 @@
-//! Robust similarity (Sim3) between two 3D point sets, as an [`Estimator`] for [`LoRansac`].
-//!
-//! Used to align two reconstructions of overlapping video chunks on the 3D points they share:
-//! each correspondence is one point in the source model and the same point in the target model.
-//! Models of monocular video have an unknown scale each, so the residual is relative: the
-//! distance in the target model divided by a per-datum length of that model (typically the
-//! point's depth in a camera that sees it). The inlier threshold is then a fraction ("5 % of the
-//! depth") and means the same for every pair of chunks, whatever their scales.
-//!
-//! [`LoRansac`]: crate::LoRansac
-
 use endosfm_geometry::Sim3;
 use nalgebra::Vector3;
 
@@ -27,6 +16,17 @@ pub struct PointPair {
 
 /// Sim3 from 3 point pairs (minimal) or more (least squares), both by Umeyama's method; the
 /// residual is `|S(source) - target|² / scale²`.
+///
+/// Robust similarity (Sim3) between two 3D point sets, as an [`Estimator`] for [`LoRansac`].
+///
+/// Used to align two reconstructions of overlapping video chunks on the 3D points they share:
+/// each correspondence is one point in the source model and the same point in the target model.
+/// Models of monocular video have an unknown scale each, so the residual is relative: the
+/// distance in the target model divided by a per-datum length of that model (typically the
+/// point's depth in a camera that sees it). The inlier threshold is then a fraction ("5 % of the
+/// depth") and means the same for every pair of chunks, whatever their scales.
+///
+/// [`LoRansac`]: crate::LoRansac
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Sim3Estimator;
 

@@ -1,23 +1,3 @@
-//! Camera intrinsics with COLMAP's models: projection, unprojection, analytic Jacobians, validity
-//! domains and COLMAP parameter strings.
-//!
-//! Formulas follow COLMAP's `sensor/models.h`. With `(x, y) = (X/Z, Y/Z)` and `s = x² + y²`:
-//! - `SIMPLE_PINHOLE`, `PINHOLE`: no distortion.
-//! - `SIMPLE_RADIAL` (`k`), `RADIAL` (`k1, k2`), `OPENCV` (`k1, k2, p1, p2`) and `FULL_OPENCV`
-//!   (`k1, k2, p1, p2, k3, k4, k5, k6`) are all instances of the rational radial-tangential model
-//!   `R = (1 + k1 s + k2 s² + k3 s³) / (1 + k4 s + k5 s² + k6 s³)`,
-//!   `x_d = x R + 2 p1 x y + p2 (s + 2x²)`, `y_d = y R + 2 p2 x y + p1 (s + 2y²)`.
-//! - `OPENCV_FISHEYE` (Kannala-Brandt): `θ = atan(√s)`, `θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`,
-//!   `(x_d, y_d) = (θ_d / √s) (x, y)`.
-//!
-//! Pixels are `u = fx x_d + cx`, `v = fy y_d + cy` (one `f` for the `SIMPLE_*`/`RADIAL` models); the
-//! centre of the top-left pixel is (0.5, 0.5), as in COLMAP.
-//!
-//! Validity domain: points must be in front of the camera (`Z > 0`), and the radial mapping
-//! `r -> r_d` (or `θ -> θ_d` for the fisheye) must be monotone on `[0, r]`; beyond the first turning
-//! point the distortion folds back and a pixel no longer has a unique ray. Outside the domain
-//! projection returns `None`. Projection allocates nothing: bundle adjustment calls it per residual.
-
 use crate::camera_model::{CameraModelId, UnknownCameraModel};
 use nalgebra::{Matrix2, Matrix2x3, SMatrix, Vector2, Vector3};
 use std::f64::consts::FRAC_PI_2;
@@ -27,6 +7,23 @@ pub const MAX_CAMERA_PARAMS: usize = 16;
 
 /// Intrinsics of one camera: a COLMAP model, the image size in pixels, and the model's parameters
 /// in COLMAP's order (see [`CameraModelId::param_names`]).
+///
+/// Formulas follow COLMAP's `sensor/models.h`. With `(x, y) = (X/Z, Y/Z)` and `s = x² + y²`:
+/// - `SIMPLE_PINHOLE`, `PINHOLE`: no distortion.
+/// - `SIMPLE_RADIAL` (`k`), `RADIAL` (`k1, k2`), `OPENCV` (`k1, k2, p1, p2`) and `FULL_OPENCV`
+///   (`k1, k2, p1, p2, k3, k4, k5, k6`) are all instances of the rational radial-tangential model
+///   `R = (1 + k1 s + k2 s² + k3 s³) / (1 + k4 s + k5 s² + k6 s³)`,
+///   `x_d = x R + 2 p1 x y + p2 (s + 2x²)`, `y_d = y R + 2 p2 x y + p1 (s + 2y²)`.
+/// - `OPENCV_FISHEYE` (Kannala-Brandt): `θ = atan(√s)`, `θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`,
+///   `(x_d, y_d) = (θ_d / √s) (x, y)`.
+///
+/// Pixels are `u = fx x_d + cx`, `v = fy y_d + cy` (one `f` for the `SIMPLE_*`/`RADIAL` models); the
+/// centre of the top-left pixel is (0.5, 0.5), as in COLMAP.
+///
+/// Validity domain: points must be in front of the camera (`Z > 0`), and the radial mapping
+/// `r -> r_d` (or `θ -> θ_d` for the fisheye) must be monotone on `[0, r]`; beyond the first turning
+/// point the distortion folds back and a pixel no longer has a unique ray. Outside the domain
+/// projection returns `None`. Projection allocates nothing: bundle adjustment calls it per residual.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Camera {
     /// COLMAP camera model.

@@ -1,14 +1,12 @@
-//! COLMAP camera model identifiers, names and parameter layouts.
-//!
-//! The numeric ids and parameter orders are COLMAP's (src/colmap/sensor/models.h); they are written
-//! into databases and model files verbatim, so they must never change.
-
 use std::fmt;
 use std::str::FromStr;
 
 /// Every camera model COLMAP 4.x knows. Files naming any of them can be read and written; the
-/// projection functions in [`crate::camera`] support the subset listed in
+/// projection functions in [`Camera`](crate::Camera) support the subset listed in
 /// [`CameraModelId::supports_projection`].
+///
+/// The numeric ids and parameter orders are COLMAP's (src/colmap/sensor/models.h); they are written
+/// into databases and model files verbatim, so they must never change.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
 )]
@@ -160,7 +158,7 @@ impl CameraModelId {
         self.param_names()[0] == "f"
     }
 
-    /// Whether [`crate::camera::Camera`] can project and unproject with this model.
+    /// Whether [`crate::Camera`] can project and unproject with this model.
     pub fn supports_projection(self) -> bool {
         matches!(
             self,

@@ -26,9 +26,9 @@
 /// The nalgebra version the public API uses, for crates that do not depend on it directly.
 pub use nalgebra;
 
-pub mod camera;
-pub mod camera_model;
-pub mod transform;
+mod camera;
+mod camera_model;
+mod transform;
 
 pub use camera::{format_g17, Camera, CameraError, ProjectionJacobians, MAX_CAMERA_PARAMS};
 pub use camera_model::{CameraModelId, UnknownCameraModel};

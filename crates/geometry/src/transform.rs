@@ -1,13 +1,11 @@
-//! Rigid (SE(3)) and similarity (Sim(3)) transforms with COLMAP's conventions.
-//!
-//! A pose is `cam_from_world`: `x_cam = R * x_world + t`. Quaternions are exchanged with COLMAP files
-//! in (w, x, y, z) order. [`Sim3::umeyama`] is Umeyama's closed-form least-squares alignment
-//! (IEEE PAMI 13(4), 1991).
-
 use nalgebra::{Matrix3, Matrix3x4, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use std::ops::Mul;
 
 /// A rigid transform `x' = R x + t`. As a camera pose it is `cam_from_world` (COLMAP's convention).
+///
+/// A pose is `cam_from_world`: `x_cam = R * x_world + t`. Quaternions are exchanged with COLMAP files
+/// in (w, x, y, z) order. [`Sim3::umeyama`] is Umeyama's closed-form least-squares alignment
+/// (IEEE PAMI 13(4), 1991).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rigid3 {
     /// `R`.

@@ -1,5 +1,3 @@
-//! Errors of the matching crate.
-
 use std::path::PathBuf;
 
 /// Everything that can go wrong while selecting pairs, matching, verifying or evaluating.

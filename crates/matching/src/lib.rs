@@ -3,25 +3,25 @@
 //! metrics.
 //!
 //! * [`pairs`]: sequential / quadratic / exhaustive / retrieval (VLAD) / match-list pairs.
-//! * [`matcher`]: MNN on L2-normalised descriptors as a blocked matrix product.
+//! * [`match_descriptors`]: MNN on L2-normalised descriptors as a blocked matrix product.
 //! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
 //! * [`guided`]: epipolar-guided re-matching.
 //! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
 //! * [`keyframes`]: keyframes chosen by measured motion, and the pairs they need.
-//! * [`pipeline`]: the whole `endosfm match` run on a database.
+//! * [`match_database`]: the whole `endosfm match` run on a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 
 #![warn(missing_docs)]
 
-pub mod error;
+mod error;
 pub mod guided;
 pub mod keyframes;
-pub mod matcher;
+mod matcher;
 pub mod metrics;
 mod mnn_int8;
 pub mod pairs;
-pub mod pipeline;
+mod pipeline;
 pub mod predicted;
 pub mod refine;
 pub mod verify;

@@ -1,11 +1,3 @@
-//! Mutual-nearest-neighbour matching of L2-normalised descriptors as a matrix product.
-//!
-//! Similarities `S = A Bᵀ` are computed block by block (`sgemm` from `matrixmultiply`), so memory
-//! stays at a few rows of `S`; each block updates the best and second-best match of its rows and
-//! the best row of every column. Blocks run on rayon; a match (i, j) is kept when j is i's best, i is
-//! j's best (the paper's bi-directional brute force), and the optional ratio and similarity tests
-//! pass. Ties go to the smaller index, so results do not depend on the thread count.
-
 use endosfm_colmap::{DescriptorType, Descriptors};
 use rayon::prelude::*;
 
@@ -389,6 +381,12 @@ fn comparable(a: &DescriptorSet, b: &DescriptorSet) -> Result<bool, MatchError> 
 
 /// Matches between two descriptor sets of equal dimension, as (index in `a`, index in `b`) sorted by
 /// the index in `a`.
+///
+/// Similarities `S = A Bᵀ` are computed block by block (`sgemm` from `matrixmultiply`), so memory
+/// stays at a few rows of `S`; each block updates the best and second-best match of its rows and
+/// the best row of every column. Blocks run on rayon; a match (i, j) is kept when j is i's best, i is
+/// j's best (the paper's bi-directional brute force), and the optional ratio and similarity tests
+/// pass. Ties go to the smaller index, so results do not depend on the thread count.
 pub fn match_descriptors(
     a: &DescriptorSet,
     b: &DescriptorSet,

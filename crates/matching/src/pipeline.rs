@@ -1,9 +1,3 @@
-//! The `endosfm match` pipeline on a COLMAP database: select pairs, match, verify, optionally
-//! re-match guided by the verified geometry, and write `matches` and `two_view_geometries`.
-//!
-//! Pairs are processed in chunks: each chunk is matched and verified in parallel (rayon), then
-//! written in one transaction, so an interrupted run leaves complete pairs only.
-
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -505,6 +499,12 @@ impl<'a> PairContext<'a> {
 /// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
 /// (which the refinement, run after matching, starts from). `on_progress(done, total)` is called
 /// after each written chunk.
+///
+/// The `endosfm match` pipeline on a COLMAP database: select pairs, match, verify, optionally
+/// re-match guided by the verified geometry, and write `matches` and `two_view_geometries`.
+///
+/// Pairs are processed in chunks: each chunk is matched and verified in parallel (rayon), then
+/// written in one transaction, so an interrupted run leaves complete pairs only.
 pub fn match_database(
     db: &mut Database,
     options: &MatchingOptions,

@@ -1,15 +1,3 @@
-//! The camera of a video's delivered frames.
-//!
-//! A camera is given for the **source** resolution (the video as stored, before crop and
-//! resize): by the user (`--camera MODEL --camera-params P`), by a COLMAP `cameras.txt`, or
-//! guessed. It is then cropped (principal point shift) and rescaled to the delivered frames with
-//! the geometry crate's `Camera::cropped` / `Camera::rescaled`.
-//!
-//! The default guess is COLMAP's: SIMPLE_RADIAL with `f = 1.2 * max(width, height)` of the source,
-//! principal point at the centre, no distortion. Endoscopes are much wider than that (about
-//! `f = 0.57 * width` for a 127° colonoscope), so the guess only seeds self-calibration; a warning
-//! says so.
-
 use std::path::{Path, PathBuf};
 
 use endosfm_geometry::{Camera, CameraModelId};
@@ -95,6 +83,16 @@ pub enum CameraOrigin {
 }
 
 /// The camera of the delivered frames and of the source.
+///
+/// A camera is given for the **source** resolution (the video as stored, before crop and
+/// resize): by the user (`--camera MODEL --camera-params P`), by a COLMAP `cameras.txt`, or
+/// guessed. It is then cropped (principal point shift) and rescaled to the delivered frames with
+/// the geometry crate's `Camera::cropped` / `Camera::rescaled`.
+///
+/// The default guess is COLMAP's: SIMPLE_RADIAL with `f = 1.2 * max(width, height)` of the source,
+/// principal point at the centre, no distortion. Endoscopes are much wider than that (about
+/// `f = 0.57 * width` for a 127° colonoscope), so the guess only seeds self-calibration; a warning
+/// says so.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoCamera {
     /// Intrinsics of the delivered (cropped, resized) frames.

@@ -1,9 +1,9 @@
-//! The crate's error type: every failure names the file (and where it helps, the record or byte
-//! offset) and says what to do about it.
-
 use std::path::PathBuf;
 
 /// Everything that can go wrong while reading a video, an image folder, a mask or a camera file.
+///
+/// Every failure names the file (and where it helps, the record or byte
+/// offset) and says what to do about it.
 #[derive(Debug, thiserror::Error)]
 pub enum VideoError {
     /// The input path does not exist.

@@ -46,18 +46,18 @@
 
 #![warn(missing_docs)]
 
-pub mod camera;
-pub mod error;
+mod camera;
+mod error;
 pub mod folder;
 pub mod imgproc;
 pub mod mask;
-pub mod options;
-pub mod output;
+mod options;
+mod output;
 pub mod probe;
-pub mod select;
-pub mod source;
-pub mod specular;
-pub mod tools;
+mod select;
+mod source;
+mod specular;
+mod tools;
 
 pub use camera::{camera_for_geometry, read_cameras_txt, CameraOrigin, CameraSpec, VideoCamera};
 pub use error::{Result, VideoError};

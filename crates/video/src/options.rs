@@ -1,5 +1,3 @@
-//! Decoding options and the geometry they imply (crop, then resize).
-
 use std::str::FromStr;
 
 use crate::error::{Result, VideoError};
@@ -76,6 +74,8 @@ pub fn parse_time(s: &str) -> Result<f64> {
 }
 
 /// What to decode and how to shape the frames. `Default` decodes every frame at full size, gray only.
+///
+/// The frames' geometry follows from these options: crop first, then resize.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DecodeOptions {
     /// Start time in seconds (video time line, 0 = first frame). Seeking is frame-accurate.

@@ -1,13 +1,3 @@
-//! `--save-masks`: mask PNGs for inspection and for COLMAP.
-//!
-//! Layout under the chosen folder:
-//! - `endoscope_mask.png`: the endoscope mask (255 valid, 0 ignored);
-//! - `specular/<image name>.png`: the specularity weight of each frame, `round(255 w)`;
-//! - `colmap/<image name>.png`: endoscope mask minus the (dilated) specular pixels and minus
-//!   pixels of specularity weight above [`MaskWriter::max_weight`], named as COLMAP's
-//!   `ImageReader.mask_path` expects (`<image name>.png`), so a COLMAP baseline run can use the
-//!   same masks.
-
 use std::path::{Path, PathBuf};
 
 use image::GrayImage;
@@ -53,6 +43,16 @@ pub fn combined_mask(
 }
 
 /// Writes the masks of a run into one folder (see the module docs).
+///
+/// `--save-masks`: mask PNGs for inspection and for COLMAP.
+///
+/// Layout under the chosen folder:
+/// - `endoscope_mask.png`: the endoscope mask (255 valid, 0 ignored);
+/// - `specular/<image name>.png`: the specularity weight of each frame, `round(255 w)`;
+/// - `colmap/<image name>.png`: endoscope mask minus the (dilated) specular pixels and minus
+///   pixels of specularity weight above [`MaskWriter::max_weight`], named as COLMAP's
+///   `ImageReader.mask_path` expects (`<image name>.png`), so a COLMAP baseline run can use the
+///   same masks.
 #[derive(Debug, Clone)]
 pub struct MaskWriter {
     dir: PathBuf,

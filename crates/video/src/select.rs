@@ -1,11 +1,3 @@
-//! Frame selection for structure from motion: drop badly exposed frames, blurred frames
-//! (variance of the Laplacian below a fraction of its running median) and frames that barely
-//! differ from the last kept one. Every frame gets a decision with its reason and measurements,
-//! written to `frames.csv` so that a user can see why a stretch was skipped.
-//!
-//! The checks run in this order: exposure, blur, motion. Only the masked (valid) region of the
-//! frame is measured when an endoscope mask is set.
-
 use std::collections::VecDeque;
 use std::fmt;
 use std::io::Write;
@@ -140,6 +132,14 @@ struct MaskCache {
 }
 
 /// Decides, frame by frame in decoding order, which frames to keep.
+///
+/// Frame selection for structure from motion: drop badly exposed frames, blurred frames
+/// (variance of the Laplacian below a fraction of its running median) and frames that barely
+/// differ from the last kept one. Every frame gets a decision with its reason and measurements,
+/// written to `frames.csv` so that a user can see why a stretch was skipped.
+///
+/// The checks run in this order: exposure, blur, motion. Only the masked (valid) region of the
+/// frame is measured when an endoscope mask is set.
 #[derive(Debug, Clone)]
 pub struct FrameSelector {
     opts: SelectionOptions,

@@ -1,17 +1,3 @@
-//! Frame sources: a video decoded by an ffmpeg child process, or an image folder, streamed
-//! frame by frame from a decoding thread through a bounded queue.
-//!
-//! Video frames come in their stored orientation (`-noautorotate`; the sizes are ffprobe's),
-//! audio and subtitle streams are ignored. Time stamps are the decoder's presentation time
-//! stamps, in seconds on the file's time line (0 = start of the container). The frame index is
-//! the frame's position among all decoded frames of the stream, before `step` and `target_fps`
-//! thin them out; with a start time the index of the first frame is derived from its time stamp
-//! and the average frame rate (exact for constant-rate video).
-//!
-//! A stream that breaks in the middle (truncated file, corrupt packets) keeps the frames decoded so
-//! far: the iterator ends normally, a warning is logged and [`DecodeReport::truncated`] is set. A
-//! stream without a single decodable frame yields one [`VideoError::NoFrames`].
-
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -106,6 +92,20 @@ pub struct DecodeReport {
 /// assert!(!src.report().truncated);
 /// # Ok::<(), endosfm_video::VideoError>(())
 /// ```
+///
+/// Frame sources: a video decoded by an ffmpeg child process, or an image folder, streamed
+/// frame by frame from a decoding thread through a bounded queue.
+///
+/// Video frames come in their stored orientation (`-noautorotate`; the sizes are ffprobe's),
+/// audio and subtitle streams are ignored. Time stamps are the decoder's presentation time
+/// stamps, in seconds on the file's time line (0 = start of the container). The frame index is
+/// the frame's position among all decoded frames of the stream, before `step` and `target_fps`
+/// thin them out; with a start time the index of the first frame is derived from its time stamp
+/// and the average frame rate (exact for constant-rate video).
+///
+/// A stream that breaks in the middle (truncated file, corrupt packets) keeps the frames decoded so
+/// far: the iterator ends normally, a warning is logged and [`DecodeReport::truncated`] is set. A
+/// stream without a single decodable frame yields one [`VideoError::NoFrames`].
 pub struct FrameSource {
     kind: SourceKind,
     unusable: Vec<PathBuf>,

@@ -1,11 +1,3 @@
-//! The specularity mask of E-SuperPoint (Barbed et al.): pixels brighter than 0.7 (gray on
-//! [0, 1]), dilated with a 3x3 square, then blurred with a 9x9 Gaussian of sigma 4. The result is a
-//! weight in [0, 1] per pixel, 1 on and next to highlights, 0 far from them; the feature stage
-//! drops (or down-weights) keypoints where it is high.
-//!
-//! Borders use reflect-101 (OpenCV's default for `GaussianBlur`), the threshold is strict
-//! (`v / 255 > 0.7`, i.e. gray level 179 and above).
-
 use image::{GrayImage, ImageBuffer, Luma};
 
 use crate::imgproc::{dilate3x3, gaussian_kernel, separable_blur};
@@ -69,6 +61,14 @@ pub fn specular_pixels_with(gray: &GrayImage, p: &SpecularityParams) -> GrayImag
 }
 
 /// The paper's specularity weight for every pixel of `gray`, in [0, 1].
+///
+/// The specularity mask of E-SuperPoint (Barbed et al.): pixels brighter than 0.7 (gray on
+/// [0, 1]), dilated with a 3x3 square, then blurred with a 9x9 Gaussian of sigma 4. The result is a
+/// weight in [0, 1] per pixel, 1 on and next to highlights, 0 far from them; the feature stage
+/// drops (or down-weights) keypoints where it is high.
+///
+/// Borders use reflect-101 (OpenCV's default for `GaussianBlur`), the threshold is strict
+/// (`v / 255 > 0.7`, i.e. gray level 179 and above).
 pub fn specularity_weight(gray: &GrayImage) -> WeightMap {
     specularity_weight_with(gray, &SpecularityParams::default())
 }

@@ -1,15 +1,13 @@
-//! Finding the ffmpeg and ffprobe executables.
-//!
-//! Order: the environment variables `ENDOSFM_FFMPEG` / `ENDOSFM_FFPROBE`; then `.endosfm/bin/`
-//! in the current executable's directory or any directory above it (where `scripts/setup.sh`
-//! installs a static build); then `PATH`.
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use crate::error::{Result, VideoError};
 
 /// Paths of the two ffmpeg executables this crate runs.
+///
+/// Search order: the environment variables `ENDOSFM_FFMPEG` / `ENDOSFM_FFPROBE`; then `.endosfm/bin/`
+/// in the current executable's directory or any directory above it (where `scripts/setup.sh`
+/// installs a static build); then `PATH`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FfmpegTools {
     /// The `ffmpeg` binary.

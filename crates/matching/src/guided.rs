@@ -1,9 +1,3 @@
-//! Guided matching: after verification, match again with the epipolar constraint, so that
-//! features whose unconstrained nearest neighbour was wrong can still find their partner.
-//!
-//! Candidates are the pairs within the angular threshold of each other's epipolar plane; among
-//! them each feature takes its most similar partner and only mutual choices are kept.
-
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -14,6 +8,12 @@ use crate::matcher::{DescriptorSet, MatchOptions};
 /// Mutual best matches under the epipolar constraint `x2ᵀ M x1 ≈ 0` on rays (`M` an essential
 /// matrix or a fundamental matrix on rays). `rays1[i]` is None for keypoints outside the camera's
 /// domain. `max_error_sq` is the squared angular threshold.
+///
+/// Used after verification: matching again with the epipolar constraint, so that
+/// features whose unconstrained nearest neighbour was wrong can still find their partner.
+///
+/// Candidates are the pairs within the angular threshold of each other's epipolar plane; among
+/// them each feature takes its most similar partner and only mutual choices are kept.
 pub fn guided_match(
     d1: &DescriptorSet,
     d2: &DescriptorSet,

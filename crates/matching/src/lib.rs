@@ -5,7 +5,7 @@
 //! * [`pairs`]: sequential / quadratic / exhaustive / retrieval (VLAD) / match-list pairs.
 //! * [`match_descriptors`]: MNN on L2-normalised descriptors as a blocked matrix product.
 //! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
-//! * [`guided`]: epipolar-guided re-matching.
+//! * [`guided_match`]: epipolar-guided re-matching.
 //! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
 //! * [`keyframes`]: keyframes chosen by measured motion, and the pairs they need.
 //! * [`match_database`]: the whole `endosfm match` run on a database.
@@ -15,7 +15,7 @@
 #![warn(missing_docs)]
 
 mod error;
-pub mod guided;
+mod guided;
 pub mod keyframes;
 mod matcher;
 pub mod metrics;
@@ -27,6 +27,7 @@ pub mod refine;
 pub mod verify;
 
 pub use error::MatchError;
+pub use guided::guided_match;
 pub use keyframes::{match_keyframes, KeyframeOptions, KeyframeRun, Role};
 pub use matcher::{
     match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,

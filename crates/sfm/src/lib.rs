@@ -12,14 +12,15 @@
 //!   `Reconstruction`, refined by one global bundle adjustment.
 //! - [`bundle_adjustment`]: Levenberg-Marquardt with a Schur complement on a plain
 //!   [`bundle_adjustment::BaProblem`], with an adapter for `Reconstruction`s; BAL I/O.
-//! - [`triangulation`], [`absolute_pose`]: multi-view triangulation and P3P on bearing vectors.
+//! - [`triangulation`]: multi-view triangulation on bearing vectors. Absolute pose (P3P in
+//!   LO-RANSAC) is `endosfm_estimators::p3p`.
 //! - [`tube`]: synthetic tube-shaped mapping problems with exact ground truth (tests, benchmarks).
 //!
 //! Conventions are COLMAP's: poses are `cam_from_world`, pixel centres at (0.5, 0.5).
 
 #![warn(missing_docs)]
 
-pub mod absolute_pose;
+mod absolute_pose;
 pub mod bundle_adjustment;
 pub mod correspondence;
 pub mod input;

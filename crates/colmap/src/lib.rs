@@ -2,9 +2,14 @@
 //!
 //! - [`Database`]: the COLMAP 4.x SQLite schema, typed reads, transactional batched writes;
 //!   reads COLMAP 3.x databases too.
-//! - [`Reconstruction`]: the in-memory sparse model (cameras, images with 2D points, 3D points with
-//!   tracks, rigs and frames) that the mapper edits, with COLMAP binary/text reading and writing.
-//! - [`colors`]: point colours from the images (COLMAP's bilinear mean over observations).
+//! - [`Reconstruction`]: the in-memory sparse model as COLMAP files hold it (cameras, images with
+//!   2D points, 3D points with tracks, rigs and frames), with COLMAP binary/text reading and
+//!   writing. The incremental mapper works on its own `endosfm_sfm::mapper::Segment` and converts
+//!   each finished segment into a `Reconstruction` for writing; localisation, chunk merging and
+//!   the model commands read, edit and write `Reconstruction`s.
+//! - [`Keypoints`], [`Descriptors`], [`Matches`], [`TwoViewGeometry`]: the feature containers
+//!   stored in the database, with their COLMAP blob layouts.
+//! - [`ColorAccumulator`]: point colours from the images (COLMAP's bilinear mean over observations).
 //! - [`ply`]: point clouds as COLMAP writes them (binary little-endian or ASCII), with
 //!   inspection statistics and a rendered preview.
 //! - [`fuzzing`]: the fuzz targets' bodies (cargo-fuzz in `fuzz/`, the stable harness in
@@ -13,13 +18,15 @@
 //! Conventions are COLMAP's: poses are `cam_from_world`, quaternions (w, x, y, z), image
 //! coordinates put the centre of the top-left pixel at (0.5, 0.5).
 
+#![warn(missing_docs)]
+
 mod bytes;
-pub mod colors;
+mod colors;
 pub mod database;
-pub mod error;
-pub mod features;
+mod error;
+mod features;
 pub mod fuzzing;
-pub mod model;
+mod model;
 pub mod ply;
 pub mod reconstruction;
 

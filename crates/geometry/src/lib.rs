@@ -1,6 +1,6 @@
 //! Geometry for endosfm: COLMAP camera models (projection, unprojection, analytic Jacobians,
-//! validity domains, parameter strings), rigid and similarity transforms (composition, inverse,
-//! Umeyama alignment), and minimal solvers with RANSAC.
+//! validity domains, parameter strings) and rigid and similarity transforms (composition, inverse,
+//! Umeyama alignment). The minimal solvers and RANSAC live in `endosfm-estimators`.
 //!
 //! Conventions follow COLMAP: poses are `cam_from_world` (`x_cam = R x_world + t`), quaternions are
 //! stored (w, x, y, z), image coordinates put the centre of the top-left pixel at (0.5, 0.5).
@@ -19,15 +19,16 @@
 //! # let _ = Vector2::<f64>::zeros();
 //! ```
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is used on purpose: unlike `x <= 0.0` it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 /// The nalgebra version the public API uses, for crates that do not depend on it directly.
 pub use nalgebra;
 
-pub mod camera;
-pub mod camera_model;
-pub mod transform;
+mod camera;
+mod camera_model;
+mod transform;
 
 pub use camera::{format_g17, Camera, CameraError, ProjectionJacobians, MAX_CAMERA_PARAMS};
 pub use camera_model::{CameraModelId, UnknownCameraModel};

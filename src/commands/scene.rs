@@ -10,7 +10,7 @@ use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
 #[command(
-    after_help = "Examples:\n  endosfm scene list\n  endosfm scene render easy_pinhole --out scene_out --frames 30\n  endosfm scene render scenes/c3vd_fisheye.toml --out c3vd --scale 0.5"
+    after_help = "Examples:\n  endosfm scene list\n  endosfm scene render easy_pinhole --out scene_out --frames 30\n  endosfm scene render scenes/c3vd_fisheye.toml --out c3vd --scale 0.5\n  endosfm scene render hard --deformation severe --out hard_severe --frames 120"
 )]
 pub struct Args {
     #[command(subcommand)]
@@ -41,6 +41,10 @@ pub struct RenderArgs {
     /// Override the scene's seed (default: the scene's own; the global --seed is ignored here).
     #[arg(long = "scene-seed", value_name = "SEED")]
     pub scene_seed: Option<u64>,
+    /// Render the scene's `[deformation_variants.NAME]` instead of its `[deformation]`
+    /// (bundled `hard`: off, mild, severe, contractions; `endosfm scene list` shows them).
+    #[arg(long, value_name = "VARIANT")]
+    pub deformation: Option<String>,
     /// Skip the MP4 (no ffmpeg needed).
     #[arg(long)]
     pub no_video: bool,
@@ -69,6 +73,15 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
                     format!("{w}x{h}"),
                     s.description
                 );
+                if !s.deformation_variants.is_empty() {
+                    let names: Vec<&str> =
+                        s.deformation_variants.keys().map(|k| k.as_str()).collect();
+                    println!(
+                        "{:<14} deformation variants (--deformation): {}",
+                        "",
+                        names.join(", ")
+                    );
+                }
             }
             Ok(())
         }
@@ -82,6 +95,11 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
             let mut spec = SceneSpec::load(&a.scene)?;
             if let Some(seed) = a.scene_seed {
                 spec.seed = seed;
+            }
+            if let Some(v) = &a.deformation {
+                spec = spec
+                    .with_deformation_variant(v)
+                    .with_context(|| format!("--deformation {v} of {}", a.scene))?;
             }
             let total = a.frames.unwrap_or(usize::MAX).min(spec.frame_count());
             let bar = crate::progress::bar(total as u64, "render");

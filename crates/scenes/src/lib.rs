@@ -11,6 +11,7 @@
 //! Everything is seeded: the same scene and seed give the same bytes.
 
 pub mod centerline;
+pub mod deformation;
 pub mod ground_truth;
 pub mod material;
 pub mod noise;
@@ -23,6 +24,7 @@ pub mod tube;
 
 use std::path::PathBuf;
 
+pub use deformation::DeformationTruth;
 pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
 pub use output::{render_scene, RenderOptions, RenderSummary};
 pub use render::{Frame, Renderer, Scene};

@@ -10,6 +10,9 @@
 //! - `sparse/0/`: the ground-truth COLMAP model (binary, with rigs/frames as COLMAP 4 writes
 //!   them); `sparse/0_text/`: the same model in text format.
 //! - `mesh.ply`: the wall mesh at t = 0 (binary little-endian, normals, albedo colours).
+//! - With `[deformation]`: `gt/deformation.json` (δr per ring and frame, the model and its
+//!   parameters: [`crate::deformation`]), `gt/points.csv` (ground-truth points' tissue
+//!   coordinates and rest positions), `gt/rest_mesh.ply` (the undeformed wall, with the mesh).
 //! - `scene.toml`: the scene as rendered; `summary.json`: counts and realism statistics.
 
 use std::fmt::Write as _;
@@ -122,6 +125,7 @@ pub fn render_scene(
         "# frame,name,time_s,qw,qx,qy,qz,tx,ty,tz (cam_from_world, COLMAP convention)\n",
     );
     let mut pose_list = Vec::with_capacity(n);
+    let mut times = Vec::with_capacity(n);
     let t0 = std::time::Instant::now();
     for k in 0..n {
         let frame = renderer.render(k);
@@ -175,6 +179,7 @@ pub fn render_scene(
             frame.time, q[0], q[1], q[2], q[3], t[0], t[1], t[2]
         );
         pose_list.push(frame.cam_from_world);
+        times.push(frame.time);
         progress(k);
     }
     let seconds_per_frame = t0.elapsed().as_secs_f64() / n as f64;
@@ -202,7 +207,13 @@ pub fn render_scene(
     if opts.mesh {
         write_mesh_ply(&out.join("mesh.ply"), &scene)?;
     }
-    let toml_text = toml::to_string(&scene.spec).unwrap_or_default();
+    if scene.tube.deformation_spec().is_some() {
+        write_deformation_truth(out, &scene, &times, &truth, opts.mesh)?;
+    }
+    // The scene as rendered: a chosen variant is already in `deformation`; the others are dropped.
+    let mut as_rendered = scene.spec.clone();
+    as_rendered.deformation_variants.clear();
+    let toml_text = toml::to_string(&as_rendered).unwrap_or_default();
     write_file(&out.join("scene.toml"), toml_text.as_bytes())?;
     if opts.video {
         encode_video(out, scene.spec.camera.fps)?;
@@ -306,16 +317,102 @@ pub fn write_colmap_model(
         })
 }
 
+/// Writes the deformation ground truth of a scene with `[deformation]`: `gt/deformation.json`
+/// ([`crate::deformation::DeformationTruth`]: δr per ring for each of the frames at `times`),
+/// `gt/points.csv` (each ground-truth point's id in `sparse/0`, tissue coordinates and rest
+/// position) and, with `rest_mesh`, `gt/rest_mesh.ply` (the wall with δr = 0).
+pub fn write_deformation_truth(
+    out: &Path,
+    scene: &Scene,
+    times: &[f64],
+    truth: &GroundTruth,
+    rest_mesh: bool,
+) -> Result<(), SceneError> {
+    use crate::deformation::{
+        DeformationTruth, FrameDeformation, RingFrame, MODEL_TEXT, TRUTH_FILE, TRUTH_FORMAT,
+    };
+    let tube = &scene.tube;
+    let Some(spec) = tube.deformation_spec() else {
+        return Ok(());
+    };
+    let cl = &tube.centerline;
+    let arr = |v: &nalgebra::Vector3<f64>| [v.x, v.y, v.z];
+    let frames = times
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| {
+            let dr_mm = tube.ring_displacements(t);
+            FrameDeformation {
+                frame: k,
+                time_s: t,
+                max_abs_mm: dr_mm.iter().fold(0.0, |m, d| f64::max(m, d.abs())),
+                dr_mm,
+            }
+        })
+        .collect();
+    let doc = DeformationTruth {
+        format: TRUTH_FORMAT.into(),
+        model: MODEL_TEXT.into(),
+        spec: spec.into(),
+        rings: tube.rings(),
+        segments: tube.segments,
+        step_mm: cl.step,
+        ring_frames: (0..tube.rings())
+            .map(|i| RingFrame {
+                pos: arr(&cl.pos[i]),
+                normal: arr(&cl.normal[i]),
+                binormal: arr(&cl.binormal[i]),
+            })
+            .collect(),
+        frames,
+    };
+    let path = out.join("gt").join(TRUTH_FILE);
+    let json = serde_json::to_vec(&doc).map_err(|e| SceneError::Io {
+        path: path.clone(),
+        source: std::io::Error::other(e),
+    })?;
+    write_file(&path, &json)?;
+    let rest = tube.rest_mesh();
+    let mut csv = String::from(
+        "# point3d_id,s_mm,theta_rad,x,y,z (rest position, mm; sparse/0 holds the t = 0 position)\n",
+    );
+    for (k, p) in truth.points.iter().enumerate() {
+        if let Some(x) = rest.point_at(p.s, p.theta) {
+            let _ = writeln!(csv, "{},{},{},{},{},{}", k + 1, p.s, p.theta, x.x, x.y, x.z);
+        }
+    }
+    write_file(&out.join("gt/points.csv"), csv.as_bytes())?;
+    if rest_mesh {
+        write_mesh_ply_of(&out.join("gt/rest_mesh.ply"), scene, &rest, "rest surface")?;
+    }
+    Ok(())
+}
+
 /// Writes the wall mesh at t = 0 as a binary little-endian PLY with normals and albedo colours.
 pub fn write_mesh_ply(path: &Path, scene: &Scene) -> Result<(), SceneError> {
-    let mesh = scene.mesh_at(0.0);
+    write_mesh_ply_of(path, scene, &scene.mesh_at(0.0), "")
+}
+
+/// Writes `mesh` (a wall of `scene`'s grid) as [`write_mesh_ply`] does; a non-empty `what`
+/// is added to the PLY comment.
+fn write_mesh_ply_of(
+    path: &Path,
+    scene: &Scene,
+    mesh: &crate::tube::Mesh,
+    what: &str,
+) -> Result<(), SceneError> {
     let (rings, n) = (mesh.rings, mesh.segments);
     let step = scene.tube.centerline.step;
     let nv = rings * n;
     let nf = (rings - 1) * n * 2;
     let header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment endosfm synthetic colon '{}', units mm\nelement vertex {nv}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face {nf}\nproperty list uchar int vertex_indices\nend_header\n",
-        scene.spec.name
+        "ply\nformat binary_little_endian 1.0\ncomment endosfm synthetic colon '{}'{}, units mm\nelement vertex {nv}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face {nf}\nproperty list uchar int vertex_indices\nend_header\n",
+        scene.spec.name,
+        if what.is_empty() {
+            String::new()
+        } else {
+            format!(" {what}")
+        }
     );
     let verts: Vec<u8> = (0..nv)
         .into_par_iter()

@@ -100,6 +100,19 @@ impl Scene {
                 message: format!("curvature {curv:.4}/mm at s = {at:.1} mm times radius {rmax:.1} mm is >= 0.8: the wall would fold over itself"),
             });
         }
+        if tube.is_deforming() {
+            let (ring, margin) = tube.smallest_clearance();
+            if !(margin > 1.0) {
+                return Err(SceneError::Invalid {
+                    file: spec.name.clone(),
+                    field: "deformation".into(),
+                    message: format!(
+                        "at s = {:.1} mm the wall's smallest radius minus the largest displacement there is {margin:.2} mm (need > 1 mm): the moving wall would cross the centerline",
+                        ring as f64 * tube.centerline.step
+                    ),
+                });
+            }
+        }
         let material = Material::new(&spec.material, tube.r0, spec.seed);
         let trajectory = Trajectory::new(&spec.trajectory, spec.seed);
         let static_mesh = (!tube.is_deforming()).then(|| tube.mesh(0.0));

@@ -6,6 +6,8 @@
 // `!(x > a)` is used on purpose: it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::SceneError;
@@ -33,6 +35,10 @@ pub struct SceneSpec {
     pub trajectory: TrajectorySpec,
     #[serde(default)]
     pub deformation: Option<DeformationSpec>,
+    /// Named alternatives to `[deformation]` (e.g. `off`, `mild`, `severe`), chosen with
+    /// [`SceneSpec::with_deformation_variant`] (`endosfm scene render NAME --deformation VARIANT`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub deformation_variants: BTreeMap<String, DeformationSpec>,
     #[serde(default)]
     pub ground_truth: GroundTruthSpec,
 }
@@ -294,13 +300,42 @@ pub struct ShakeSpec {
     pub frequency_hz: f64,
 }
 
-/// Peristalsis: δr = A·sin(2π(s − c·t)/λ).
+/// Wall motion: a radial displacement δr(s, t) of the tissue along the rest surface's radial
+/// direction, the sum of a travelling peristaltic wave A·sin(2π(s − c·t)/λ) and any number of
+/// segmental contractions (see [`ContractionSpec`]). Every field has a default, so
+/// `[deformation]` with no fields is a rigid wall. Evaluation: `crate::deformation`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DeformationSpec {
+    /// Wave amplitude A (mm); 0: no wave.
+    #[serde(default)]
     pub amplitude_mm: f64,
+    /// Wavelength λ (mm) of the wave.
+    #[serde(default = "d_70")]
     pub wavelength_mm: f64,
+    /// Phase speed c (mm/s) of the wave along +s (0: a standing ripple that does not move).
+    #[serde(default)]
     pub speed_mm_s: f64,
+    /// Segmental contractions, each a Gaussian bump in s and in time (not a travelling wave).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub contractions: Vec<ContractionSpec>,
+}
+
+/// One segmental contraction: a ring of circular muscle that narrows the lumen around `s_mm`
+/// and relaxes again, δr = −depth·exp(−½((s − s0)/w)²)·exp(−½((t − t0)/τ)²).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContractionSpec {
+    /// Centre s0 along the centerline (mm).
+    pub s_mm: f64,
+    /// Time t0 of the deepest contraction (s).
+    pub t_s: f64,
+    /// Inward displacement at the peak (mm): positive narrows the lumen, negative widens it.
+    pub depth_mm: f64,
+    /// Gaussian width w along s (mm, > 0).
+    pub width_mm: f64,
+    /// Gaussian width τ in time (s, > 0).
+    pub duration_s: f64,
 }
 
 /// Ground-truth point sampling.
@@ -385,6 +420,9 @@ fn d_40() -> f64 {
 }
 fn d_300() -> f64 {
     300.0
+}
+fn d_70() -> f64 {
+    70.0
 }
 fn d_100() -> f64 {
     100.0
@@ -518,6 +556,37 @@ impl SceneSpec {
             source,
         })?;
         SceneSpec::from_toml_str(&text, name_or_path)
+    }
+
+    /// The scene with `[deformation]` replaced by the variant `name` of `[deformation_variants]`;
+    /// the name becomes `NAME_VARIANT` and the variants table is dropped (the result is the scene
+    /// as rendered). An unknown variant is an error that lists the known ones.
+    pub fn with_deformation_variant(&self, name: &str) -> Result<SceneSpec, SceneError> {
+        let Some(d) = self.deformation_variants.get(name) else {
+            let known: Vec<&str> = self
+                .deformation_variants
+                .keys()
+                .map(|k| k.as_str())
+                .collect();
+            return Err(SceneError::Invalid {
+                file: self.name.clone(),
+                field: "deformation_variants".into(),
+                message: if known.is_empty() {
+                    format!("no deformation variant '{name}': the scene defines none")
+                } else {
+                    format!(
+                        "no deformation variant '{name}'; the scene defines: {}",
+                        known.join(", ")
+                    )
+                },
+            });
+        };
+        let mut spec = self.clone();
+        spec.deformation = Some(d.clone());
+        spec.deformation_variants.clear();
+        spec.name = format!("{}_{name}", self.name);
+        spec.description = format!("{} [deformation variant '{name}']", self.description);
+        Ok(spec)
     }
 
     /// Number of frames of the whole trajectory.
@@ -670,6 +739,22 @@ impl SceneSpec {
         }
         if !(t.drift_time_s > 0.0) {
             return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
+        }
+        if let Some(d) = &self.deformation {
+            d.validate("deformation").map_err(|(f, m)| bad(&f, m))?;
+        }
+        for (name, d) in &self.deformation_variants {
+            if !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+            {
+                return Err(bad(
+                    &format!("deformation_variants.{name}"),
+                    "variant names may hold only letters, digits, '_' and '-'".into(),
+                ));
+            }
+            d.validate(&format!("deformation_variants.{name}"))
+                .map_err(|(f, m)| bad(&f, m))?;
         }
         if !(self.ground_truth.point_spacing_mm > 0.05) {
             return Err(bad(

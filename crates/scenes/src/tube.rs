@@ -173,20 +173,60 @@ impl Tube {
         r
     }
 
-    /// Radial displacement of the deformation at (s, t).
+    /// Radial displacement δr(s, t) of the deformation (mm, positive outward): see
+    /// [`DeformationSpec::displacement`].
     #[inline]
     pub fn deformation(&self, s: f64, t: f64) -> f64 {
         match &self.deformation {
-            Some(d) => d.amplitude_mm * (TAU * (s - d.speed_mm_s * t) / d.wavelength_mm).sin(),
+            Some(d) => d.displacement(s, t),
             None => 0.0,
         }
     }
 
+    /// The deformation the tube carries, if any.
+    pub fn deformation_spec(&self) -> Option<&DeformationSpec> {
+        self.deformation.as_ref()
+    }
+
     /// Whether the wall moves over time.
     pub fn is_deforming(&self) -> bool {
-        self.deformation
-            .as_ref()
-            .is_some_and(|d| d.amplitude_mm != 0.0)
+        self.deformation.as_ref().is_some_and(|d| d.is_deforming())
+    }
+
+    /// δr(s_i, t) of every ring i at time `t`.
+    pub fn ring_displacements(&self, t: f64) -> Vec<f64> {
+        (0..self.rings())
+            .map(|i| self.deformation(i as f64 * self.centerline.step, t))
+            .collect()
+    }
+
+    /// An upper bound of |δr| over all times on rings `lo..=hi`.
+    fn deformation_bound(&self, lo: usize, hi: usize) -> f64 {
+        let Some(d) = &self.deformation else {
+            return 0.0;
+        };
+        if d.contractions.is_empty() {
+            return d.amplitude_mm.abs();
+        }
+        (lo..=hi)
+            .map(|i| d.bound_at(i as f64 * self.centerline.step))
+            .fold(0.0, f64::max)
+    }
+
+    /// The ring whose smallest static radius minus the deformation's bound there is smallest:
+    /// (ring, that margin in mm). A margin near zero or below means the moving wall would cross
+    /// the centerline.
+    pub fn smallest_clearance(&self) -> (usize, f64) {
+        let n = self.segments;
+        (0..self.rings())
+            .map(|i| {
+                let r = self.radii[i * n..(i + 1) * n]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min);
+                (i, r - self.deformation_bound(i, i))
+            })
+            .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
     }
 
     /// Smallest static radius of a ring (mm), for keeping the camera inside the tube.
@@ -201,15 +241,25 @@ impl Tube {
                 m = m.min(self.radii[ii * n + j]);
             }
         }
-        m - self
-            .deformation
-            .as_ref()
-            .map(|d| d.amplitude_mm.abs())
-            .unwrap_or(0.0)
+        m - self.deformation_bound(lo, hi)
     }
 
     /// The triangle mesh of the wall at time `t`, with its BVH.
     pub fn mesh(&self, t: f64) -> Mesh {
+        let dr: Vec<f64> = match &self.deformation {
+            Some(_) => self.ring_displacements(t),
+            None => vec![0.0; self.rings()],
+        };
+        self.mesh_with(&dr)
+    }
+
+    /// The rest surface: the wall without deformation (δr = 0).
+    pub fn rest_mesh(&self) -> Mesh {
+        self.mesh_with(&vec![0.0; self.rings()])
+    }
+
+    /// The mesh with radial displacement `dr[i]` on ring i.
+    fn mesh_with(&self, dr: &[f64]) -> Mesh {
         let rings = self.rings();
         let n = self.segments;
         let cl = &self.centerline;
@@ -217,9 +267,7 @@ impl Tube {
             .map(|j| (self.theta(j).cos(), self.theta(j).sin()))
             .unzip();
         let mut verts = Vec::with_capacity(rings * n);
-        for i in 0..rings {
-            let s = i as f64 * cl.step;
-            let dr = self.deformation(s, t);
+        for (i, &dr) in dr.iter().enumerate().take(rings) {
             for j in 0..n {
                 let r = self.radii[i * n + j] + dr;
                 verts.push(cl.pos[i] + (cl.normal[i] * cos[j] + cl.binormal[i] * sin[j]) * r);

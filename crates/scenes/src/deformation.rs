@@ -278,3 +278,179 @@ impl DeformationTruth {
         Ok(truth)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn contraction(s: f64, t: f64, depth: f64) -> ContractionSpec {
+        ContractionSpec {
+            s_mm: s,
+            t_s: t,
+            depth_mm: depth,
+            width_mm: 12.0,
+            duration_s: 0.5,
+        }
+    }
+
+    fn wave(a: f64, lambda: f64, c: f64) -> DeformationSpec {
+        DeformationSpec {
+            amplitude_mm: a,
+            wavelength_mm: lambda,
+            speed_mm_s: c,
+            contractions: vec![],
+        }
+    }
+
+    #[test]
+    fn wave_equals_the_formula_at_known_points() {
+        let d = wave(1.5, 70.0, 25.0);
+        // A quarter wavelength ahead of the crest's start: sin(π/2) = 1.
+        assert!((d.displacement(17.5, 0.0) - 1.5).abs() < 1e-12);
+        // The crest travels at c: at t = 1 s it is 25 mm further along.
+        assert!((d.displacement(42.5, 1.0) - 1.5).abs() < 1e-12);
+        // Three quarters: the trough.
+        assert!((d.displacement(52.5, 0.0) + 1.5).abs() < 1e-12);
+        // Nodes at s = c·t + kλ/2.
+        for k in 0..4 {
+            let s = 25.0 * 2.0 + k as f64 * 35.0;
+            assert!(d.displacement(s, 2.0).abs() < 1e-12, "node {k}");
+        }
+        assert!(d.is_deforming());
+        assert_eq!(d.bound_at(10.0), 1.5);
+    }
+
+    #[test]
+    fn contraction_equals_the_formula_at_known_points() {
+        let d = DeformationSpec {
+            contractions: vec![contraction(100.0, 2.0, 2.5)],
+            ..wave(0.0, 70.0, 0.0)
+        };
+        // At the centre and peak time: exactly −depth.
+        assert_eq!(d.displacement(100.0, 2.0), -2.5);
+        // One width away along s, or one duration away in time: −depth·e^(−1/2).
+        let e = (-0.5f64).exp();
+        assert!((d.displacement(112.0, 2.0) + 2.5 * e).abs() < 1e-12);
+        assert!((d.displacement(88.0, 2.5) + 2.5 * e * e).abs() < 1e-12);
+        assert!((d.displacement(100.0, 1.5) + 2.5 * e).abs() < 1e-12);
+        // Symmetric in s and t around the centre.
+        assert!((d.displacement(93.0, 1.7) - d.displacement(107.0, 2.3)).abs() < 1e-15);
+        // Six widths away it has vanished.
+        assert!(d.displacement(172.0, 2.0).abs() < 1e-7);
+        assert!(d.displacement(100.0, 5.0).abs() < 1e-7);
+        // A negative depth widens the lumen.
+        let w = DeformationSpec {
+            contractions: vec![contraction(100.0, 2.0, -1.0)],
+            ..wave(0.0, 70.0, 0.0)
+        };
+        assert_eq!(w.displacement(100.0, 2.0), 1.0);
+    }
+
+    #[test]
+    fn wave_and_contractions_add() {
+        let c = vec![contraction(60.0, 1.0, 2.0), contraction(140.0, 3.0, 1.0)];
+        let d = DeformationSpec {
+            contractions: c.clone(),
+            ..wave(0.75, 70.0, 12.5)
+        };
+        for &(s, t) in &[(10.0, 0.0), (60.0, 1.0), (100.0, 2.0), (150.0, 3.3)] {
+            let want = 0.75 * (TAU * (s - 12.5 * t) / 70.0).sin()
+                + c.iter().map(|c| c.displacement(s, t)).sum::<f64>();
+            assert!((d.displacement(s, t) - want).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn off_is_zero_everywhere() {
+        for d in [
+            wave(0.0, 70.0, 25.0),
+            wave(0.0, 0.0, 0.0),
+            DeformationSpec {
+                contractions: vec![contraction(50.0, 1.0, 0.0)],
+                ..wave(0.0, 70.0, 0.0)
+            },
+        ] {
+            assert!(!d.is_deforming());
+            for k in 0..200 {
+                let (s, t) = (k as f64 * 1.7, k as f64 * 0.05);
+                assert_eq!(d.displacement(s, t), 0.0);
+            }
+        }
+    }
+
+    /// The contractions are bounded by their depth, smooth (first and second differences match
+    /// the analytic derivative bounds), and not a travelling wave (the peak stays at s0).
+    #[test]
+    fn contractions_are_smooth_bounded_and_standing() {
+        let d = DeformationSpec {
+            contractions: vec![contraction(75.0, 1.0, 2.5), contraction(115.0, 2.2, 2.5)],
+            ..wave(0.0, 70.0, 0.0)
+        };
+        let (hs, ht) = (0.05, 0.005);
+        // |∂δr/∂s| ≤ depth·e^(−1/2)/w per contraction; |∂²δr/∂s²| ≤ depth/w².
+        let ds_max = 2.0 * 2.5 * (-0.5f64).exp() / 12.0;
+        let dt_max = 2.0 * 2.5 * (-0.5f64).exp() / 0.5;
+        let d2s_max = 2.0 * 2.5 / 144.0;
+        let d2t_max = 2.0 * 2.5 / 0.25;
+        for a in 0..200 {
+            for b in 0..80 {
+                let (s, t) = (a as f64, b as f64 * 0.05);
+                let v = d.displacement(s, t);
+                // Bounded by the sum of the depths' spatial profiles, and by the deepest one
+                // plus the other's tail (under 1e-3 mm at 40 mm and 1.2 s apart).
+                assert!(v.abs() <= d.bound_at(s) + 1e-12 && v.abs() <= 2.501);
+                let gs = (d.displacement(s + hs, t) - d.displacement(s - hs, t)) / (2.0 * hs);
+                let gt = (d.displacement(s, t + ht) - d.displacement(s, t - ht)) / (2.0 * ht);
+                assert!(gs.abs() <= ds_max * 1.001 && gt.abs() <= dt_max * 1.001);
+                let g2s =
+                    (d.displacement(s + hs, t) - 2.0 * v + d.displacement(s - hs, t)) / (hs * hs);
+                let g2t =
+                    (d.displacement(s, t + ht) - 2.0 * v + d.displacement(s, t - ht)) / (ht * ht);
+                assert!(g2s.abs() <= d2s_max * 1.01 && g2t.abs() <= d2t_max * 1.01);
+            }
+        }
+        // The deepest point of a contraction stays at its centre while it deepens and relaxes
+        // (a travelling wave's would move at its speed).
+        let d = DeformationSpec {
+            contractions: vec![contraction(75.0, 1.0, 2.5)],
+            ..wave(0.0, 70.0, 0.0)
+        };
+        for b in 0..20 {
+            let t = 0.2 + b as f64 * 0.08;
+            let argmin = (0..1000)
+                .map(|k| 50.0 + k as f64 * 0.05)
+                .min_by(|x, y| d.displacement(*x, t).total_cmp(&d.displacement(*y, t)))
+                .unwrap();
+            assert!((argmin - 75.0).abs() < 1e-9, "t {t}: deepest at {argmin}");
+        }
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut d = wave(1.0, 0.0, 10.0);
+        assert_eq!(
+            d.validate("deformation").unwrap_err().0,
+            "deformation.wavelength_mm"
+        );
+        d.wavelength_mm = 50.0;
+        d.speed_mm_s = f64::NAN;
+        assert_eq!(
+            d.validate("deformation").unwrap_err().0,
+            "deformation.speed_mm_s"
+        );
+        d.speed_mm_s = 1.0;
+        d.contractions = vec![contraction(1.0, 1.0, 1.0), contraction(1.0, 1.0, 1.0)];
+        d.contractions[1].duration_s = 0.0;
+        assert_eq!(
+            d.validate("v").unwrap_err().0,
+            "v.contractions[1].duration_s"
+        );
+        d.contractions[1].duration_s = 1.0;
+        d.contractions[0].width_mm = -2.0;
+        assert_eq!(d.validate("v").unwrap_err().0, "v.contractions[0].width_mm");
+        d.contractions[0].width_mm = 2.0;
+        assert!(d.validate("v").is_ok());
+        // A zero-amplitude wave needs no wavelength.
+        assert!(wave(0.0, 0.0, 0.0).validate("deformation").is_ok());
+    }
+}

@@ -841,4 +841,104 @@ mod tests {
             other => panic!("unexpected {other:?}"),
         }
     }
+
+    fn hard() -> SceneSpec {
+        let b = BUNDLED.iter().find(|b| b.name == "hard").unwrap();
+        SceneSpec::from_toml_str(b.toml, "hard.toml").unwrap()
+    }
+
+    #[test]
+    fn hard_has_graded_and_contraction_variants() {
+        let h = hard();
+        let names: Vec<&str> = h.deformation_variants.keys().map(|k| k.as_str()).collect();
+        assert_eq!(names, ["contractions", "mild", "off", "severe"]);
+        let amp = |v: &str| {
+            let s = h.with_deformation_variant(v).unwrap();
+            assert_eq!(s.name, format!("hard_{v}"));
+            assert!(s.deformation_variants.is_empty());
+            let d = s.deformation.unwrap();
+            (d.amplitude_mm, d.speed_mm_s, d.contractions.len())
+        };
+        let base = h.deformation.as_ref().unwrap();
+        assert_eq!(amp("off"), (0.0, 0.0, 0));
+        let (a_mild, c_mild, _) = amp("mild");
+        let (a_sev, c_sev, _) = amp("severe");
+        assert!(a_mild < base.amplitude_mm && base.amplitude_mm < a_sev);
+        assert!(c_mild < base.speed_mm_s && base.speed_mm_s < c_sev);
+        assert_eq!(amp("contractions"), (0.0, 0.0, 5));
+        // Everything but the deformation and the name is the bundled scene.
+        let sev = h.with_deformation_variant("severe").unwrap();
+        assert_eq!(sev.seed, h.seed);
+        assert_eq!(
+            toml::to_string(&sev.trajectory).unwrap(),
+            toml::to_string(&h.trajectory).unwrap()
+        );
+    }
+
+    #[test]
+    fn unknown_variant_lists_the_known_ones() {
+        match hard().with_deformation_variant("wild") {
+            Err(SceneError::Invalid { field, message, .. }) => {
+                assert_eq!(field, "deformation_variants");
+                assert!(message.contains("'wild'") && message.contains("mild, off, severe"));
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        let easy = SceneSpec::from_toml_str(BUNDLED[0].toml, "e").unwrap();
+        let e = easy
+            .with_deformation_variant("off")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("defines none"), "{e}");
+    }
+
+    #[test]
+    fn bad_deformation_fields_are_named() {
+        let b = BUNDLED.iter().find(|b| b.name == "hard").unwrap().toml;
+        let cases = [
+            (
+                b.replace(
+                    "speed_mm_s = 12.5",
+                    "speed_mm_s = 12.5\nwavelength_mm = 0.0",
+                ),
+                "",
+            ),
+            (
+                b.replace(
+                    "wavelength_mm = 70.0\nspeed_mm_s = 25.0",
+                    "wavelength_mm = -1.0\nspeed_mm_s = 25.0",
+                ),
+                "deformation.wavelength_mm",
+            ),
+            (
+                b.replacen(
+                    "width_mm = 12.0, duration_s = 0.5",
+                    "width_mm = 12.0, duration_s = -0.5",
+                    1,
+                ),
+                "deformation_variants.contractions.contractions[0].duration_s",
+            ),
+            (
+                b.replace(
+                    "[deformation_variants.mild]",
+                    "[deformation_variants.\"m ild\"]",
+                ),
+                "deformation_variants.m ild",
+            ),
+        ];
+        for (text, want) in cases.iter().skip(1) {
+            match SceneSpec::from_toml_str(text, "x.toml") {
+                Err(SceneError::Invalid { field, file, .. }) => {
+                    assert_eq!(&field, want);
+                    assert_eq!(file, "x.toml");
+                }
+                other => panic!("{want}: unexpected {other:?}"),
+            }
+        }
+        // A duplicate key is a parse error with its line.
+        assert!(matches!(
+            SceneSpec::from_toml_str(&cases[0].0, "x.toml"),
+            Err(SceneError::Parse { .. })
+        ));
+    }
 }

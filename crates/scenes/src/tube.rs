@@ -727,11 +727,82 @@ mod tests {
             amplitude_mm: 2.0,
             wavelength_mm: 60.0,
             speed_mm_s: 10.0,
+            contractions: vec![],
         };
         let tube = Tube::new(&geometry(false), Some(dspec), 1);
         let a = tube.mesh(0.0);
         let b = tube.mesh(1.5);
         let d = (a.verts[40 * 120] - b.verts[40 * 120]).norm();
         assert!(d > 0.1 && d <= 4.0 + 1e-9);
+    }
+
+    fn contraction_spec(depth: f64) -> DeformationSpec {
+        DeformationSpec {
+            amplitude_mm: 0.5,
+            wavelength_mm: 50.0,
+            speed_mm_s: 10.0,
+            contractions: vec![crate::spec::ContractionSpec {
+                s_mm: 60.0,
+                t_s: 1.0,
+                depth_mm: depth,
+                width_mm: 10.0,
+                duration_s: 0.4,
+            }],
+        }
+    }
+
+    #[test]
+    fn vertices_move_radially_by_the_analytic_displacement() {
+        let d = contraction_spec(3.0);
+        let tube = Tube::new(&geometry(true), Some(d.clone()), 3);
+        let rest = tube.rest_mesh();
+        let n = tube.segments;
+        let cl = &tube.centerline;
+        for &t in &[0.0, 0.7, 1.0, 1.9] {
+            let m = tube.mesh(t);
+            for i in (0..tube.rings()).step_by(7) {
+                let s = i as f64 * cl.step;
+                let dr = 0.5 * (TAU * (s - 10.0 * t) / 50.0).sin()
+                    - 3.0
+                        * (-0.5 * ((s - 60.0) / 10.0f64).powi(2)).exp()
+                        * (-0.5 * ((t - 1.0) / 0.4f64).powi(2)).exp();
+                for j in (0..n).step_by(11) {
+                    let th = tube.theta(j);
+                    let u = cl.normal[i] * th.cos() + cl.binormal[i] * th.sin();
+                    let got = m.verts[i * n + j] - rest.verts[i * n + j];
+                    assert!((got - u * dr).norm() < 1e-9, "ring {i} col {j} t {t}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn zero_deformation_is_the_rigid_wall() {
+        let off = DeformationSpec {
+            amplitude_mm: 0.0,
+            wavelength_mm: 70.0,
+            speed_mm_s: 25.0,
+            contractions: vec![],
+        };
+        let a = Tube::new(&geometry(true), Some(off), 4);
+        let b = Tube::new(&geometry(true), None, 4);
+        assert!(!a.is_deforming());
+        assert_eq!(a.mesh(2.5).verts, b.mesh(0.0).verts);
+        assert_eq!(a.rest_mesh().verts, b.mesh(0.0).verts);
+        assert_eq!(a.min_radius_near(50.0), b.min_radius_near(50.0));
+    }
+
+    #[test]
+    fn contractions_narrow_the_camera_clearance_only_nearby() {
+        let plain = Tube::new(&geometry(true), None, 6);
+        let c = Tube::new(&geometry(true), Some(contraction_spec(3.0)), 6);
+        // Near the contraction: the wave's 0.5 mm plus nearly the full 3 mm.
+        let near = plain.min_radius_near(60.0) - c.min_radius_near(60.0);
+        assert!(near > 3.45 && near <= 3.5 + 1e-12, "{near}");
+        // Far from it only the wave's amplitude counts.
+        let far = plain.min_radius_near(110.0) - c.min_radius_near(110.0);
+        assert!((far - 0.5).abs() < 1e-4, "{far}");
+        let (_, margin) = c.smallest_clearance();
+        assert!(margin > 1.0 && margin < plain.smallest_clearance().1);
     }
 }

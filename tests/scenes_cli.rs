@@ -157,3 +157,50 @@ fn scene_render_reports_bad_scene_files() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no_such_scene"));
 }
+
+#[test]
+fn scene_render_deformation_variant() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("v.toml");
+    let text = format!(
+        "{TINY}\n[deformation_variants.squeeze]\ncontractions = [{{ s_mm = 40.0, t_s = 0.2, depth_mm = 1.5, width_mm = 6.0, duration_s = 0.2 }}]\n"
+    );
+    std::fs::write(&scene, text).unwrap();
+    let out = dir.path().join("o");
+    let o = endosfm()
+        .args(["-q", "scene", "render"])
+        .arg(&scene)
+        .args([
+            "--deformation",
+            "squeeze",
+            "--frames",
+            "2",
+            "--no-video",
+            "--no-mesh",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let toml = std::fs::read_to_string(out.join("scene.toml")).unwrap();
+    assert!(toml.contains("name = \"tiny_cli_squeeze\"") && toml.contains("depth_mm = 1.5"));
+    assert!(!toml.contains("deformation_variants"), "{toml}");
+    let json = std::fs::read_to_string(out.join("gt/deformation.json")).unwrap();
+    assert!(json.contains("endosfm-deformation-v1"));
+    // An unknown variant: exit code 1, the variant and the known ones named.
+    let o = endosfm()
+        .args(["scene", "render"])
+        .arg(&scene)
+        .args(["--deformation", "wobble", "--out"])
+        .arg(dir.path().join("o2"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("'wobble'") && err.contains("squeeze"), "{err}");
+    // `scene list` names hard's variants.
+    let o = endosfm().args(["scene", "list"]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("contractions, mild, off, severe"), "{text}");
+}

@@ -1,7 +1,8 @@
 //! endosfm-scenes: procedural synthetic colonoscopy scenes with exact ground truth.
 //!
 //! A scene ([`SceneSpec`], TOML in `scenes/*.toml`) defines a colon (centerline spline, radius
-//! profile, haustral folds, taeniae, optional peristalsis), its tissue (albedo, vessels,
+//! profile, haustral folds, taeniae, optional wall motion: a peristaltic wave and segmental
+//! contractions, [`deformation`]), its tissue (albedo, vessels,
 //! micro-relief, specular), co-located spot lights, a camera (any COLMAP model through
 //! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
 //! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and

@@ -740,8 +740,25 @@ impl SceneSpec {
         if !(t.drift_time_s > 0.0) {
             return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
         }
+        self.validate_deformation(file)?;
+        if !(self.ground_truth.point_spacing_mm > 0.05) {
+            return Err(bad(
+                "ground_truth.point_spacing_mm",
+                "must be > 0.05 mm".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `[deformation]` and every `[deformation_variants.NAME]`.
+    fn validate_deformation(&self, file: &str) -> Result<(), SceneError> {
+        let bad = |field: String, message: String| SceneError::Invalid {
+            file: file.to_string(),
+            field,
+            message,
+        };
         if let Some(d) = &self.deformation {
-            d.validate("deformation").map_err(|(f, m)| bad(&f, m))?;
+            d.validate("deformation").map_err(|(f, m)| bad(f, m))?;
         }
         for (name, d) in &self.deformation_variants {
             if !name
@@ -749,18 +766,12 @@ impl SceneSpec {
                 .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
             {
                 return Err(bad(
-                    &format!("deformation_variants.{name}"),
+                    format!("deformation_variants.{name}"),
                     "variant names may hold only letters, digits, '_' and '-'".into(),
                 ));
             }
             d.validate(&format!("deformation_variants.{name}"))
-                .map_err(|(f, m)| bad(&f, m))?;
-        }
-        if !(self.ground_truth.point_spacing_mm > 0.05) {
-            return Err(bad(
-                "ground_truth.point_spacing_mm",
-                "must be > 0.05 mm".into(),
-            ));
+                .map_err(|(f, m)| bad(f, m))?;
         }
         Ok(())
     }

@@ -196,14 +196,16 @@ A sin(2 pi (s - c t) / lambda) - sum_k depth_k exp(-((s - s_k)/w_k)^2 / 2) exp(-
 contractions are [s_k mm, t_k s, depth_k mm, w_k mm, tau_k s]. Units mm and s.";
 
 impl DeformationTruth {
-    /// The radial direction u_ij of vertex (i, j).
+    /// The radial direction u_ij of vertex (i, j); i < `rings` (indexing panics otherwise, as a
+    /// slice does), j any column (taken modulo `segments`).
     pub fn radial(&self, i: usize, j: usize) -> Vector3<f64> {
         let f = &self.ring_frames[i];
         let th = (j % self.segments) as f64 * TAU / self.segments as f64;
         Vector3::from(f.normal) * th.cos() + Vector3::from(f.binormal) * th.sin()
     }
 
-    /// Displacement of vertex (i, j) from the rest surface at `frame` (an index into `frames`).
+    /// Displacement of vertex (i, j) from the rest surface at `frame` (an index into `frames`;
+    /// i and frame must be in range, see [`Self::displacement`] for the checked form).
     pub fn vertex_displacement(&self, frame: usize, i: usize, j: usize) -> Vector3<f64> {
         self.radial(i, j) * self.frames[frame].dr_mm[i]
     }

@@ -6,6 +6,8 @@
 // `!(x > a)` is used on purpose: it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::SceneError;
@@ -33,6 +35,10 @@ pub struct SceneSpec {
     pub trajectory: TrajectorySpec,
     #[serde(default)]
     pub deformation: Option<DeformationSpec>,
+    /// Named alternatives to `[deformation]` (e.g. `off`, `mild`, `severe`), chosen with
+    /// [`SceneSpec::with_deformation_variant`] (`endosfm scene render NAME --deformation VARIANT`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub deformation_variants: BTreeMap<String, DeformationSpec>,
     #[serde(default)]
     pub ground_truth: GroundTruthSpec,
 }
@@ -294,13 +300,42 @@ pub struct ShakeSpec {
     pub frequency_hz: f64,
 }
 
-/// Peristalsis: δr = A·sin(2π(s − c·t)/λ).
+/// Wall motion: a radial displacement δr(s, t) of the tissue along the rest surface's radial
+/// direction, the sum of a travelling peristaltic wave A·sin(2π(s − c·t)/λ) and any number of
+/// segmental contractions (see [`ContractionSpec`]). Every field has a default, so
+/// `[deformation]` with no fields is a rigid wall. Evaluation: `crate::deformation`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DeformationSpec {
+    /// Wave amplitude A (mm); 0: no wave.
+    #[serde(default)]
     pub amplitude_mm: f64,
+    /// Wavelength λ (mm) of the wave.
+    #[serde(default = "d_70")]
     pub wavelength_mm: f64,
+    /// Phase speed c (mm/s) of the wave along +s (0: a standing ripple that does not move).
+    #[serde(default)]
     pub speed_mm_s: f64,
+    /// Segmental contractions, each a Gaussian bump in s and in time (not a travelling wave).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub contractions: Vec<ContractionSpec>,
+}
+
+/// One segmental contraction: a ring of circular muscle that narrows the lumen around `s_mm`
+/// and relaxes again, δr = −depth·exp(−½((s − s0)/w)²)·exp(−½((t − t0)/τ)²).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContractionSpec {
+    /// Centre s0 along the centerline (mm).
+    pub s_mm: f64,
+    /// Time t0 of the deepest contraction (s).
+    pub t_s: f64,
+    /// Inward displacement at the peak (mm): positive narrows the lumen, negative widens it.
+    pub depth_mm: f64,
+    /// Gaussian width w along s (mm, > 0).
+    pub width_mm: f64,
+    /// Gaussian width τ in time (s, > 0).
+    pub duration_s: f64,
 }
 
 /// Ground-truth point sampling.
@@ -385,6 +420,9 @@ fn d_40() -> f64 {
 }
 fn d_300() -> f64 {
     300.0
+}
+fn d_70() -> f64 {
+    70.0
 }
 fn d_100() -> f64 {
     100.0
@@ -518,6 +556,37 @@ impl SceneSpec {
             source,
         })?;
         SceneSpec::from_toml_str(&text, name_or_path)
+    }
+
+    /// The scene with `[deformation]` replaced by the variant `name` of `[deformation_variants]`;
+    /// the name becomes `NAME_VARIANT` and the variants table is dropped (the result is the scene
+    /// as rendered). An unknown variant is an error that lists the known ones.
+    pub fn with_deformation_variant(&self, name: &str) -> Result<SceneSpec, SceneError> {
+        let Some(d) = self.deformation_variants.get(name) else {
+            let known: Vec<&str> = self
+                .deformation_variants
+                .keys()
+                .map(|k| k.as_str())
+                .collect();
+            return Err(SceneError::Invalid {
+                file: self.name.clone(),
+                field: "deformation_variants".into(),
+                message: if known.is_empty() {
+                    format!("no deformation variant '{name}': the scene defines none")
+                } else {
+                    format!(
+                        "no deformation variant '{name}'; the scene defines: {}",
+                        known.join(", ")
+                    )
+                },
+            });
+        };
+        let mut spec = self.clone();
+        spec.deformation = Some(d.clone());
+        spec.deformation_variants.clear();
+        spec.name = format!("{}_{name}", self.name);
+        spec.description = format!("{} [deformation variant '{name}']", self.description);
+        Ok(spec)
     }
 
     /// Number of frames of the whole trajectory.
@@ -671,11 +740,38 @@ impl SceneSpec {
         if !(t.drift_time_s > 0.0) {
             return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
         }
+        self.validate_deformation(file)?;
         if !(self.ground_truth.point_spacing_mm > 0.05) {
             return Err(bad(
                 "ground_truth.point_spacing_mm",
                 "must be > 0.05 mm".into(),
             ));
+        }
+        Ok(())
+    }
+
+    /// `[deformation]` and every `[deformation_variants.NAME]`.
+    fn validate_deformation(&self, file: &str) -> Result<(), SceneError> {
+        let bad = |field: String, message: String| SceneError::Invalid {
+            file: file.to_string(),
+            field,
+            message,
+        };
+        if let Some(d) = &self.deformation {
+            d.validate("deformation").map_err(|(f, m)| bad(f, m))?;
+        }
+        for (name, d) in &self.deformation_variants {
+            if !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+            {
+                return Err(bad(
+                    format!("deformation_variants.{name}"),
+                    "variant names may hold only letters, digits, '_' and '-'".into(),
+                ));
+            }
+            d.validate(&format!("deformation_variants.{name}"))
+                .map_err(|(f, m)| bad(f, m))?;
         }
         Ok(())
     }
@@ -755,5 +851,105 @@ mod tests {
             Err(SceneError::Invalid { field, .. }) => assert_eq!(field, "camera.fps"),
             other => panic!("unexpected {other:?}"),
         }
+    }
+
+    fn hard() -> SceneSpec {
+        let b = BUNDLED.iter().find(|b| b.name == "hard").unwrap();
+        SceneSpec::from_toml_str(b.toml, "hard.toml").unwrap()
+    }
+
+    #[test]
+    fn hard_has_graded_and_contraction_variants() {
+        let h = hard();
+        let names: Vec<&str> = h.deformation_variants.keys().map(|k| k.as_str()).collect();
+        assert_eq!(names, ["contractions", "mild", "off", "severe"]);
+        let amp = |v: &str| {
+            let s = h.with_deformation_variant(v).unwrap();
+            assert_eq!(s.name, format!("hard_{v}"));
+            assert!(s.deformation_variants.is_empty());
+            let d = s.deformation.unwrap();
+            (d.amplitude_mm, d.speed_mm_s, d.contractions.len())
+        };
+        let base = h.deformation.as_ref().unwrap();
+        assert_eq!(amp("off"), (0.0, 0.0, 0));
+        let (a_mild, c_mild, _) = amp("mild");
+        let (a_sev, c_sev, _) = amp("severe");
+        assert!(a_mild < base.amplitude_mm && base.amplitude_mm < a_sev);
+        assert!(c_mild < base.speed_mm_s && base.speed_mm_s < c_sev);
+        assert_eq!(amp("contractions"), (0.0, 0.0, 5));
+        // Everything but the deformation and the name is the bundled scene.
+        let sev = h.with_deformation_variant("severe").unwrap();
+        assert_eq!(sev.seed, h.seed);
+        assert_eq!(
+            toml::to_string(&sev.trajectory).unwrap(),
+            toml::to_string(&h.trajectory).unwrap()
+        );
+    }
+
+    #[test]
+    fn unknown_variant_lists_the_known_ones() {
+        match hard().with_deformation_variant("wild") {
+            Err(SceneError::Invalid { field, message, .. }) => {
+                assert_eq!(field, "deformation_variants");
+                assert!(message.contains("'wild'") && message.contains("mild, off, severe"));
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        let easy = SceneSpec::from_toml_str(BUNDLED[0].toml, "e").unwrap();
+        let e = easy
+            .with_deformation_variant("off")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("defines none"), "{e}");
+    }
+
+    #[test]
+    fn bad_deformation_fields_are_named() {
+        let b = BUNDLED.iter().find(|b| b.name == "hard").unwrap().toml;
+        let cases = [
+            (
+                b.replace(
+                    "speed_mm_s = 12.5",
+                    "speed_mm_s = 12.5\nwavelength_mm = 0.0",
+                ),
+                "",
+            ),
+            (
+                b.replace(
+                    "wavelength_mm = 70.0\nspeed_mm_s = 25.0",
+                    "wavelength_mm = -1.0\nspeed_mm_s = 25.0",
+                ),
+                "deformation.wavelength_mm",
+            ),
+            (
+                b.replacen(
+                    "width_mm = 12.0, duration_s = 0.5",
+                    "width_mm = 12.0, duration_s = -0.5",
+                    1,
+                ),
+                "deformation_variants.contractions.contractions[0].duration_s",
+            ),
+            (
+                b.replace(
+                    "[deformation_variants.mild]",
+                    "[deformation_variants.\"m ild\"]",
+                ),
+                "deformation_variants.m ild",
+            ),
+        ];
+        for (text, want) in cases.iter().skip(1) {
+            match SceneSpec::from_toml_str(text, "x.toml") {
+                Err(SceneError::Invalid { field, file, .. }) => {
+                    assert_eq!(&field, want);
+                    assert_eq!(file, "x.toml");
+                }
+                other => panic!("{want}: unexpected {other:?}"),
+            }
+        }
+        // A duplicate key is a parse error with its line.
+        assert!(matches!(
+            SceneSpec::from_toml_str(&cases[0].0, "x.toml"),
+            Err(SceneError::Parse { .. })
+        ));
     }
 }

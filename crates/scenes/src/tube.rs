@@ -173,20 +173,60 @@ impl Tube {
         r
     }
 
-    /// Radial displacement of the deformation at (s, t).
+    /// Radial displacement δr(s, t) of the deformation (mm, positive outward): see
+    /// [`DeformationSpec::displacement`].
     #[inline]
     pub fn deformation(&self, s: f64, t: f64) -> f64 {
         match &self.deformation {
-            Some(d) => d.amplitude_mm * (TAU * (s - d.speed_mm_s * t) / d.wavelength_mm).sin(),
+            Some(d) => d.displacement(s, t),
             None => 0.0,
         }
     }
 
+    /// The deformation the tube carries, if any.
+    pub fn deformation_spec(&self) -> Option<&DeformationSpec> {
+        self.deformation.as_ref()
+    }
+
     /// Whether the wall moves over time.
     pub fn is_deforming(&self) -> bool {
-        self.deformation
-            .as_ref()
-            .is_some_and(|d| d.amplitude_mm != 0.0)
+        self.deformation.as_ref().is_some_and(|d| d.is_deforming())
+    }
+
+    /// δr(s_i, t) of every ring i at time `t`.
+    pub fn ring_displacements(&self, t: f64) -> Vec<f64> {
+        (0..self.rings())
+            .map(|i| self.deformation(i as f64 * self.centerline.step, t))
+            .collect()
+    }
+
+    /// An upper bound of |δr| over all times on rings `lo..=hi`.
+    fn deformation_bound(&self, lo: usize, hi: usize) -> f64 {
+        let Some(d) = &self.deformation else {
+            return 0.0;
+        };
+        if d.contractions.is_empty() {
+            return d.amplitude_mm.abs();
+        }
+        (lo..=hi)
+            .map(|i| d.bound_at(i as f64 * self.centerline.step))
+            .fold(0.0, f64::max)
+    }
+
+    /// The ring whose smallest static radius minus the deformation's bound there is smallest:
+    /// (ring, that margin in mm). A margin near zero or below means the moving wall would cross
+    /// the centerline.
+    pub fn smallest_clearance(&self) -> (usize, f64) {
+        let n = self.segments;
+        (0..self.rings())
+            .map(|i| {
+                let r = self.radii[i * n..(i + 1) * n]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min);
+                (i, r - self.deformation_bound(i, i))
+            })
+            .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
     }
 
     /// Smallest static radius of a ring (mm), for keeping the camera inside the tube.
@@ -201,15 +241,25 @@ impl Tube {
                 m = m.min(self.radii[ii * n + j]);
             }
         }
-        m - self
-            .deformation
-            .as_ref()
-            .map(|d| d.amplitude_mm.abs())
-            .unwrap_or(0.0)
+        m - self.deformation_bound(lo, hi)
     }
 
     /// The triangle mesh of the wall at time `t`, with its BVH.
     pub fn mesh(&self, t: f64) -> Mesh {
+        let dr: Vec<f64> = match &self.deformation {
+            Some(_) => self.ring_displacements(t),
+            None => vec![0.0; self.rings()],
+        };
+        self.mesh_with(&dr)
+    }
+
+    /// The rest surface: the wall without deformation (δr = 0).
+    pub fn rest_mesh(&self) -> Mesh {
+        self.mesh_with(&vec![0.0; self.rings()])
+    }
+
+    /// The mesh with radial displacement `dr[i]` on ring i.
+    fn mesh_with(&self, dr: &[f64]) -> Mesh {
         let rings = self.rings();
         let n = self.segments;
         let cl = &self.centerline;
@@ -217,9 +267,7 @@ impl Tube {
             .map(|j| (self.theta(j).cos(), self.theta(j).sin()))
             .unzip();
         let mut verts = Vec::with_capacity(rings * n);
-        for i in 0..rings {
-            let s = i as f64 * cl.step;
-            let dr = self.deformation(s, t);
+        for (i, &dr) in dr.iter().enumerate().take(rings) {
             for j in 0..n {
                 let r = self.radii[i * n + j] + dr;
                 verts.push(cl.pos[i] + (cl.normal[i] * cos[j] + cl.binormal[i] * sin[j]) * r);
@@ -679,11 +727,82 @@ mod tests {
             amplitude_mm: 2.0,
             wavelength_mm: 60.0,
             speed_mm_s: 10.0,
+            contractions: vec![],
         };
         let tube = Tube::new(&geometry(false), Some(dspec), 1);
         let a = tube.mesh(0.0);
         let b = tube.mesh(1.5);
         let d = (a.verts[40 * 120] - b.verts[40 * 120]).norm();
         assert!(d > 0.1 && d <= 4.0 + 1e-9);
+    }
+
+    fn contraction_spec(depth: f64) -> DeformationSpec {
+        DeformationSpec {
+            amplitude_mm: 0.5,
+            wavelength_mm: 50.0,
+            speed_mm_s: 10.0,
+            contractions: vec![crate::spec::ContractionSpec {
+                s_mm: 60.0,
+                t_s: 1.0,
+                depth_mm: depth,
+                width_mm: 10.0,
+                duration_s: 0.4,
+            }],
+        }
+    }
+
+    #[test]
+    fn vertices_move_radially_by_the_analytic_displacement() {
+        let d = contraction_spec(3.0);
+        let tube = Tube::new(&geometry(true), Some(d.clone()), 3);
+        let rest = tube.rest_mesh();
+        let n = tube.segments;
+        let cl = &tube.centerline;
+        for &t in &[0.0, 0.7, 1.0, 1.9] {
+            let m = tube.mesh(t);
+            for i in (0..tube.rings()).step_by(7) {
+                let s = i as f64 * cl.step;
+                let dr = 0.5 * (TAU * (s - 10.0 * t) / 50.0).sin()
+                    - 3.0
+                        * (-0.5 * ((s - 60.0) / 10.0f64).powi(2)).exp()
+                        * (-0.5 * ((t - 1.0) / 0.4f64).powi(2)).exp();
+                for j in (0..n).step_by(11) {
+                    let th = tube.theta(j);
+                    let u = cl.normal[i] * th.cos() + cl.binormal[i] * th.sin();
+                    let got = m.verts[i * n + j] - rest.verts[i * n + j];
+                    assert!((got - u * dr).norm() < 1e-9, "ring {i} col {j} t {t}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn zero_deformation_is_the_rigid_wall() {
+        let off = DeformationSpec {
+            amplitude_mm: 0.0,
+            wavelength_mm: 70.0,
+            speed_mm_s: 25.0,
+            contractions: vec![],
+        };
+        let a = Tube::new(&geometry(true), Some(off), 4);
+        let b = Tube::new(&geometry(true), None, 4);
+        assert!(!a.is_deforming());
+        assert_eq!(a.mesh(2.5).verts, b.mesh(0.0).verts);
+        assert_eq!(a.rest_mesh().verts, b.mesh(0.0).verts);
+        assert_eq!(a.min_radius_near(50.0), b.min_radius_near(50.0));
+    }
+
+    #[test]
+    fn contractions_narrow_the_camera_clearance_only_nearby() {
+        let plain = Tube::new(&geometry(true), None, 6);
+        let c = Tube::new(&geometry(true), Some(contraction_spec(3.0)), 6);
+        // Near the contraction: the wave's 0.5 mm plus nearly the full 3 mm.
+        let near = plain.min_radius_near(60.0) - c.min_radius_near(60.0);
+        assert!(near > 3.45 && near <= 3.5 + 1e-12, "{near}");
+        // Far from it only the wave's amplitude counts.
+        let far = plain.min_radius_near(110.0) - c.min_radius_near(110.0);
+        assert!((far - 0.5).abs() < 1e-4, "{far}");
+        let (_, margin) = c.smallest_clearance();
+        assert!(margin > 1.0 && margin < plain.smallest_clearance().1);
     }
 }

@@ -214,26 +214,11 @@ impl DeformationTruth {
     /// barycentric mix of its triangle's vertex displacements, so `rest + displacement` is the
     /// point of the deformed mesh. None outside [0, (rings − 1)·step] or for an unknown frame.
     pub fn displacement(&self, frame: usize, s: f64, theta: f64) -> Option<Vector3<f64>> {
-        if frame >= self.frames.len() || self.rings < 2 {
+        if frame >= self.frames.len() {
             return None;
         }
-        let x = s / self.step_mm;
-        if !(x >= 0.0 && x <= (self.rings - 1) as f64) {
-            return None;
-        }
-        let i = (x.floor() as usize).min(self.rings - 2);
-        let di = x - i as f64;
-        let y = theta.rem_euclid(TAU) / TAU * self.segments as f64;
-        let j = (y.floor() as usize).min(self.segments - 1);
-        let dj = y - j as f64;
-        let d = |a: usize, b: usize| self.vertex_displacement(frame, a, b);
-        let (p00, p10, p11, p01) = (d(i, j), d(i + 1, j), d(i + 1, j + 1), d(i, j + 1));
-        Some(if di >= dj {
-            let (u, v) = (di - dj, dj);
-            p00 + (p10 - p00) * u + (p11 - p00) * v
-        } else {
-            let (u, v) = (di, dj - di);
-            p00 + (p11 - p00) * u + (p01 - p00) * v
+        crate::tube::on_grid(self.step_mm, self.rings, self.segments, s, theta, |a, b| {
+            self.vertex_displacement(frame, a, b)
         })
     }
 

@@ -552,28 +552,44 @@ impl Mesh {
     /// The surface point at grid coordinates (s, θ): the same bilinear-split triangles that
     /// rays hit, so sampled points lie exactly on the rendered surface.
     pub fn point_at(&self, s: f64, theta: f64) -> Option<Vector3<f64>> {
-        let x = s / self.step;
-        if !(x >= 0.0 && x <= (self.rings - 1) as f64) {
-            return None;
-        }
-        let i = (x.floor() as usize).min(self.rings - 2);
-        let di = x - i as f64;
-        let y = theta.rem_euclid(TAU) / TAU * self.segments as f64;
-        let j = (y.floor() as usize).min(self.segments - 1);
-        let dj = y - j as f64;
-        let p00 = self.vertex(i, j);
-        let p10 = self.vertex(i + 1, j);
-        let p11 = self.vertex(i + 1, j + 1);
-        let p01 = self.vertex(i, j + 1);
-        // Inverse of the (u, v) -> (di, dj) maps of make_hit.
-        Some(if di >= dj {
-            let (u, v) = (di - dj, dj);
-            p00 + (p10 - p00) * u + (p11 - p00) * v
-        } else {
-            let (u, v) = (di, dj - di);
-            p00 + (p11 - p00) * u + (p01 - p00) * v
+        on_grid(self.step, self.rings, self.segments, s, theta, |i, j| {
+            self.vertex(i, j)
         })
     }
+}
+
+/// `value` (a vertex quantity of the (s, θ) grid: `rings` rings `step` mm apart, `segments`
+/// around) at (s, θ), mixed barycentrically on the bilinear-split triangles that rays hit, so the
+/// result lies on the rendered surface. None outside [0, (rings − 1)·step].
+pub(crate) fn on_grid(
+    step: f64,
+    rings: usize,
+    segments: usize,
+    s: f64,
+    theta: f64,
+    value: impl Fn(usize, usize) -> Vector3<f64>,
+) -> Option<Vector3<f64>> {
+    let x = s / step;
+    if rings < 2 || !(x >= 0.0 && x <= (rings - 1) as f64) {
+        return None;
+    }
+    let i = (x.floor() as usize).min(rings - 2);
+    let di = x - i as f64;
+    let y = theta.rem_euclid(TAU) / TAU * segments as f64;
+    let j = (y.floor() as usize).min(segments - 1);
+    let dj = y - j as f64;
+    let p00 = value(i, j);
+    let p10 = value(i + 1, j);
+    let p11 = value(i + 1, j + 1);
+    let p01 = value(i, j + 1);
+    // Inverse of the (u, v) -> (di, dj) maps of make_hit.
+    Some(if di >= dj {
+        let (u, v) = (di - dj, dj);
+        p00 + (p10 - p00) * u + (p11 - p00) * v
+    } else {
+        let (u, v) = (di, dj - di);
+        p00 + (p11 - p00) * u + (p01 - p00) * v
+    })
 }
 
 /// Möller–Trumbore ray/triangle intersection: (t, u, v) with the hit at a + u(b−a) + v(c−a).

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 mod common;
-use common::{endosfm, ort_available, root};
+use common::{endosfm, ort_available};
 
 fn text(out: &Output) -> String {
     format!(
@@ -402,14 +402,19 @@ fn a_cancelled_slurm_task_shows_as_failed_not_running() {
 
 /// A rendered scene of `frames` frames: (video, camera model, parameters).
 fn render_frames(dir: &Path, seed: u32, frames: u32) -> (PathBuf, String, String) {
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(dir)
-            .args(["--frames", &frames.to_string(), "--scale", "0.5"])
-            .args(["--no-mesh", "--scene-seed", &seed.to_string()]),
+    let (frames, seed) = (frames.to_string(), seed.to_string());
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        dir,
+        &[
+            "--frames",
+            &frames,
+            "--scale",
+            "0.5",
+            "--no-mesh",
+            "--scene-seed",
+            &seed,
+        ],
     );
     let (model, params) = common::scene_camera(dir);
     (dir.join("video.mp4"), model, params)

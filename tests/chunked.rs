@@ -36,13 +36,10 @@ fn chunked_reconstruction_matches_the_whole_run() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", "96", "--scale", "0.5"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", "96", "--scale", "0.5"],
     );
     let (model, params) = common::scene_camera(&scene);
     let model = model.as_str();

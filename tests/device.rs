@@ -5,7 +5,7 @@
 use std::process::Command;
 
 mod common;
-use common::{endosfm, pipeline_tools, root, run_ok, stderr};
+use common::{endosfm, pipeline_tools, stderr};
 
 #[test]
 fn device_auto_falls_back_and_cuda_without_it_is_an_error() {
@@ -14,13 +14,10 @@ fn device_auto_falls_back_and_cuda_without_it_is_an_error() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", "4", "--scale", "0.25"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", "4", "--scale", "0.25"],
     );
     let extract = |dir: &str, device: &str| -> std::process::Output {
         let mut cmd: Command = endosfm();

@@ -8,7 +8,7 @@ mod common;
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
-use common::{endosfm, pipeline_tools, root, run_ok};
+use common::{endosfm, pipeline_tools, run_ok};
 use endosfm_colmap::Database;
 
 /// Ground-truth camera centres by image name, from the scene's images.txt.
@@ -68,13 +68,10 @@ fn keyframes_follow_the_camera_motion() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("crates/bench/scenes/static_then_moving.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--scale", "0.5", "--no-mesh"]),
+    common::render_scene(
+        "crates/bench/scenes/static_then_moving.toml",
+        &scene,
+        &["--scale", "0.5", "--no-mesh"],
     );
     let extracted = tmp.path().join("extracted.db");
     run_ok(

@@ -41,13 +41,10 @@ fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
 /// Renders, extracts and matches a short video; returns (scene dir, database).
 fn prepared_scene(tmp: &Path, frames: usize) -> (PathBuf, PathBuf) {
     let scene = tmp.join("scene");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", &frames.to_string(), "--scale", "0.5"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", &frames.to_string(), "--scale", "0.5"],
     );
     let (model, params) = common::scene_camera(&scene);
     let run = tmp.join("run");

@@ -33,13 +33,10 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
     let run = tmp.path().join("run");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", "48", "--scale", "0.5"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", "48", "--scale", "0.5"],
     );
     let (model, params) = common::scene_camera(&scene);
     let model = model.as_str();

@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{endosfm, ort_available, require, root};
+use common::{endosfm, ort_available, require};
 
 /// Runs `cmd`, fails the test unless it succeeds, and returns its stdout.
 fn run_ok(cmd: &mut Command) -> String {
@@ -108,13 +108,10 @@ fn the_run_page_draws_the_model_and_the_timeline_in_a_headless_browser() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
     let run = tmp.path().join("run");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", "32", "--scale", "0.5", "--no-mesh"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", "32", "--scale", "0.5", "--no-mesh"],
     );
     run_ok(
         endosfm()
@@ -303,13 +300,10 @@ fn the_batch_index_page_links_every_video_s_page() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
-    run_ok(
-        endosfm()
-            .args(["-q", "scene", "render"])
-            .arg(root().join("scenes/easy_pinhole.toml"))
-            .arg("--out")
-            .arg(&scene)
-            .args(["--frames", "24", "--scale", "0.5", "--no-mesh"]),
+    common::render_scene(
+        "scenes/easy_pinhole.toml",
+        &scene,
+        &["--frames", "24", "--scale", "0.5", "--no-mesh"],
     );
     let mut manifest = String::new();
     for name in ["first", "second"] {

@@ -75,3 +75,16 @@ pub fn scene_camera(scene: &std::path::Path) -> (String, String) {
     let fields: Vec<&str> = line.split_whitespace().collect();
     (fields[1].to_string(), fields[4..].join(","))
 }
+
+/// Renders the scene file `spec` (relative to the checkout) into `out` with the extra
+/// `scene render` arguments, failing the test if it does not render.
+pub fn render_scene(spec: &str, out: &std::path::Path, extra: &[&str]) {
+    run_ok(
+        endosfm()
+            .args(["-q", "scene", "render"])
+            .arg(root().join(spec))
+            .arg("--out")
+            .arg(out)
+            .args(extra),
+    );
+}

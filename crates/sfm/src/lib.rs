@@ -12,6 +12,8 @@
 //!   `Reconstruction`, refined by one global bundle adjustment.
 //! - [`bundle_adjustment`]: Levenberg-Marquardt with a Schur complement on a plain
 //!   [`bundle_adjustment::BaProblem`], with an adapter for `Reconstruction`s; BAL I/O.
+//! - [`deformation`]: a finished model refined with a wall that moves over time (a smooth,
+//!   low-dimensional displacement field), kept when it predicts held-out observations better.
 //! - [`triangulation`]: multi-view triangulation on bearing vectors. Absolute pose (P3P in
 //!   LO-RANSAC) is `endosfm_estimators::p3p`.
 //! - [`tube`]: synthetic tube-shaped mapping problems with exact ground truth (tests, benchmarks).
@@ -23,6 +25,7 @@
 mod absolute_pose;
 pub mod bundle_adjustment;
 pub mod correspondence;
+pub mod deformation;
 pub mod input;
 pub mod localise;
 pub mod mapper;

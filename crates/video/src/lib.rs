@@ -54,6 +54,7 @@ pub mod mask;
 mod options;
 mod output;
 pub mod probe;
+mod seek;
 mod select;
 mod source;
 mod specular;
@@ -69,6 +70,7 @@ pub use mask::{
 pub use options::{parse_time, CropRect, DecodeOptions, FrameGeometry};
 pub use output::{combined_mask, MaskWriter};
 pub use probe::{probe, VideoInfo};
+pub use seek::NO_SEEK_ENV;
 pub use select::{
     csv_line, write_frames_csv, DropReason, FrameDecision, FrameSelector, FramesCsvWriter,
     SelectionOptions, FRAMES_CSV_HEADER,

@@ -83,8 +83,9 @@ pub struct DecodeOptions {
     /// End time in seconds (exclusive): frames with a time stamp `>= end_s` are not decoded.
     pub end_s: Option<f64>,
     /// First frame index to deliver (position among all frames of the source, as
-    /// [`crate::Frame::index`]); frames before it are decoded and skipped, so indices, names and
-    /// `step` stay those of the whole source (chunks of one video share frame names).
+    /// [`crate::Frame::index`]); frames before it are skipped (decoded, or sought past: see
+    /// [`DecodeOptions::seek`]), so indices, names, time stamps and `step` stay those of the
+    /// whole source (chunks of one video share frame names).
     pub start_frame: Option<u64>,
     /// Frame index at which delivery stops (exclusive).
     pub end_frame: Option<u64>,
@@ -106,6 +107,12 @@ pub struct DecodeOptions {
     /// mask detection. Indices are then derived from the time stamps and the frame rate; `step`
     /// counts key frames. Ignored for image folders.
     pub keyframes_only: bool,
+    /// Reach [`DecodeOptions::start_frame`] by seeking (ffmpeg's `-ss`) instead of decoding from
+    /// frame 0, where the stream's packets show a constant frame rate up to it: the same frames,
+    /// indices and time stamps, without decoding what comes before (a chunk of a long video).
+    /// Otherwise, and when the environment variable `ENDOSFM_NO_SEEK` is set, frames are decoded
+    /// from 0. Ignored for image folders.
+    pub seek: bool,
 }
 
 impl Default for DecodeOptions {
@@ -123,6 +130,7 @@ impl Default for DecodeOptions {
             queue_len: 8,
             folder_fps: 25.0,
             keyframes_only: false,
+            seek: true,
         }
     }
 }

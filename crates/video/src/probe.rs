@@ -28,6 +28,11 @@ pub struct VideoInfo {
     pub frame_rate: Option<f64>,
     /// Average frame rate (`avg_frame_rate`), if known.
     pub avg_frame_rate: Option<f64>,
+    /// The rate of [`VideoInfo::fps`] as an exact fraction (numerator, denominator).
+    pub fps_ratio: Option<(i64, i64)>,
+    /// The container's start time in microseconds, exactly as ffmpeg holds it: ffmpeg shifts
+    /// decoded time stamps by it, so seeking must too. None when unknown.
+    pub format_start_us: Option<i64>,
     /// Stream start time in seconds (decoded time stamps are reported relative to it).
     pub start_time_s: f64,
     /// Duration in seconds (stream, else container), if known.
@@ -111,6 +116,30 @@ fn parse_f64(v: Option<&Value>) -> Option<f64> {
     .filter(|x: &f64| x.is_finite())
 }
 
+/// ffprobe prints microsecond times as `%f` (`1.466667`, `-0.033000`): read them back exactly,
+/// without a detour through floating point.
+fn parse_micros(s: &str) -> Option<i64> {
+    let s = s.trim();
+    let (neg, s) = match s.strip_prefix('-') {
+        Some(r) => (true, r),
+        None => (false, s),
+    };
+    let (int, frac) = s.split_once('.').unwrap_or((s, ""));
+    if int.is_empty()
+        || frac.len() > 6
+        || !(int.bytes().chain(frac.bytes())).all(|b| b.is_ascii_digit())
+    {
+        return None;
+    }
+    let frac_us: i64 = format!("{frac:0<6}").parse().ok()?;
+    let v = int
+        .parse::<i64>()
+        .ok()?
+        .checked_mul(1_000_000)?
+        .checked_add(frac_us)?;
+    Some(if neg { -v } else { v })
+}
+
 fn parse_probe_json(path: &Path, json: &[u8]) -> Result<VideoInfo> {
     let bad = |detail: String| VideoError::ToolOutput {
         path: path.to_path_buf(),
@@ -186,6 +215,12 @@ fn parse_probe_json(path: &Path, json: &[u8]) -> Result<VideoInfo> {
         time_base: parse_rational(stream.get("time_base")).unwrap_or((1, 1_000_000)),
         frame_rate: rate("r_frame_rate"),
         avg_frame_rate: rate("avg_frame_rate"),
+        fps_ratio: parse_rational(stream.get("avg_frame_rate"))
+            .or_else(|| parse_rational(stream.get("r_frame_rate"))),
+        format_start_us: format
+            .get("start_time")
+            .and_then(Value::as_str)
+            .and_then(parse_micros),
         start_time_s: parse_f64(stream.get("start_time"))
             .or_else(|| parse_f64(format.get("start_time")))
             .unwrap_or(0.0),
@@ -229,6 +264,19 @@ mod tests {
         assert_eq!(i.rotation_deg, -90.0);
         assert!((i.start_time_s - 0.033367).abs() < 1e-12);
         assert!(i.has_audio);
+        assert_eq!(i.fps_ratio, Some((30000, 1001)));
+        assert_eq!(i.format_start_us, None);
+    }
+
+    #[test]
+    fn microsecond_times_parse_exactly() {
+        assert_eq!(parse_micros("1.466667"), Some(1_466_667));
+        assert_eq!(parse_micros("-0.033000"), Some(-33_000));
+        assert_eq!(parse_micros("2"), Some(2_000_000));
+        assert_eq!(parse_micros("0.5"), Some(500_000));
+        for bad in ["", "N/A", "1.2345678", "1e3", "-", ".5"] {
+            assert_eq!(parse_micros(bad), None, "{bad}");
+        }
     }
 
     #[test]

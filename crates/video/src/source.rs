@@ -13,6 +13,7 @@ use crate::error::{Result, VideoError};
 use crate::folder::list_images_split;
 use crate::options::{DecodeOptions, FrameGeometry};
 use crate::probe::{last_lines, probe, VideoInfo};
+use crate::seek::{plan_seek, SeekPlan};
 use crate::tools::FfmpegTools;
 
 /// One delivered frame.
@@ -77,6 +78,9 @@ pub struct DecodeReport {
     pub finished: bool,
     /// Human-readable warnings (also logged with `tracing::warn!`).
     pub warnings: Vec<String>,
+    /// The frame the decoder sought to for [`DecodeOptions::start_frame`] (its index), or None
+    /// when it decoded from the start.
+    pub sought_to: Option<u64>,
 }
 
 /// A stream of frames from a video or an image folder; iterate it to get the frames.
@@ -178,18 +182,28 @@ impl FrameSource {
         let (tx, rx) = bounded(opts.queue_len);
         let report = Arc::new(Mutex::new(DecodeReport::default()));
         let stop = Arc::new(AtomicBool::new(false));
-        let mut child = spawn_ffmpeg(tools, &info, &geometry, opts)?;
+        let seek = plan_seek(tools, &info, opts).unwrap_or_else(|why| {
+            tracing::warn!(
+                "{}: decoding from frame 0 to reach start frame {}, no seeking: {why}",
+                path.display(),
+                opts.start_frame.unwrap_or(0)
+            );
+            Vec::new()
+        });
+        let child = spawn_ffmpeg(tools, &info, &geometry, opts, seek.first())?;
         let job = VideoJob {
+            tools: tools.clone(),
             info: info.clone(),
             geometry,
             opts: opts.clone(),
+            seek,
             tx,
             report: report.clone(),
             stop: stop.clone(),
         };
         let thread = std::thread::Builder::new()
             .name("endosfm-decode".into())
-            .spawn(move || job.run(&mut child))
+            .spawn(move || job.run(child))
             .map_err(|e| VideoError::io(path, e))?;
         Ok(FrameSource {
             kind: SourceKind::Video(info),
@@ -332,9 +346,13 @@ impl FpsThinner {
     }
 }
 
-fn filter_graph(geometry: &FrameGeometry, step: u32) -> String {
+/// The filter chain; `first_index` is the source index of the chain's first frame (non-zero
+/// after a seek), so that `step` keeps the whole source's multiples.
+fn filter_graph(geometry: &FrameGeometry, step: u32, first_index: u64) -> String {
     let mut f = vec!["showinfo=checksum=0".to_string()];
-    if step > 1 {
+    if step > 1 && first_index > 0 {
+        f.push(format!("select=not(mod(n+{first_index}\\,{step}))"));
+    } else if step > 1 {
         f.push(format!("select=not(mod(n\\,{step}))"));
     }
     let c = geometry.crop;
@@ -364,6 +382,7 @@ fn spawn_ffmpeg(
     info: &VideoInfo,
     geometry: &FrameGeometry,
     opts: &DecodeOptions,
+    seek: Option<&SeekPlan>,
 ) -> Result<Child> {
     let mut cmd = Command::new(&tools.ffmpeg);
     cmd.args([
@@ -374,7 +393,10 @@ fn spawn_ffmpeg(
         "level+info",
         "-noautorotate",
     ]);
-    if let Some(s) = opts.start_s.filter(|&s| s > 0.0) {
+    if let Some(plan) = seek {
+        // Raw time stamps: the frames' identity is checked against the demuxed packets'.
+        cmd.arg("-copyts").arg("-ss").arg(plan.ss_arg());
+    } else if let Some(s) = opts.start_s.filter(|&s| s > 0.0) {
         cmd.arg("-ss").arg(format!("{s:.6}"));
     }
     if opts.keyframes_only {
@@ -390,7 +412,9 @@ fn spawn_ffmpeg(
         "-fps_mode",
         "passthrough",
     ]);
-    cmd.arg("-vf").arg(filter_graph(geometry, opts.step));
+    let first_index = seek.map_or(0, |p| p.first_index);
+    cmd.arg("-vf")
+        .arg(filter_graph(geometry, opts.step, first_index));
     cmd.args([
         "-f",
         "rawvideo",
@@ -415,6 +439,12 @@ struct Stamp {
     n: u64,
     /// Seconds relative to the decoding start, if the frame has a pts.
     t: Option<f64>,
+    /// The frame's time stamp as ffmpeg reported it (before `pts_offset`).
+    pts: Option<i64>,
+    /// The time stamp of the chain's first frame (decoded frame 0).
+    first_pts: Option<i64>,
+    /// The time base of `pts`.
+    time_base: Option<(i64, i64)>,
 }
 
 #[derive(Debug, Default)]
@@ -425,11 +455,22 @@ struct StderrSummary {
     errors: usize,
 }
 
-/// Parses ffmpeg's stderr: showinfo frame lines become stamps, errors are collected.
-fn read_stderr(stderr: impl Read, tx: Sender<Stamp>) -> StderrSummary {
+/// Parses ffmpeg's stderr: showinfo frame lines become stamps, errors are collected. Time stamps
+/// count from `pts_offset` (in the output time base; 0 but for seeking with raw time stamps).
+/// `seeking`: errors before the first frame enters the filter chain are not collected: they
+/// come from the frames between the seek's landing point and its target, which reference
+/// frames before the seek and are dropped.
+fn read_stderr(
+    stderr: impl Read,
+    tx: Sender<Stamp>,
+    pts_offset: i64,
+    seeking: bool,
+) -> StderrSummary {
     let mut summary = StderrSummary::default();
     let mut pre: VecDeque<(i64, u64)> = VecDeque::new();
     let mut post_tb: Option<(i64, i64)> = None;
+    let mut first_pts: Option<i64> = None;
+    let mut seen_frame = false;
     let reader = BufReader::new(stderr);
     for line in reader.split(b'\n') {
         let Ok(line) = line else { break };
@@ -450,6 +491,10 @@ fn read_stderr(stderr: impl Read, tx: Sender<Stamp>) -> StderrSummary {
                 continue;
             };
             if is_pre {
+                if !seen_frame {
+                    first_pts = pts;
+                    seen_frame = true;
+                }
                 pre.push_back((pts.unwrap_or(i64::MIN), n));
             } else {
                 // Frames leave the chain in order; skip those `select` dropped.
@@ -461,13 +506,18 @@ fn read_stderr(stderr: impl Read, tx: Sender<Stamp>) -> StderrSummary {
                     }
                 }
                 let t = match (pts, post_tb) {
-                    (Some(p), Some((num, den))) => Some(p as f64 * num as f64 / den as f64),
+                    (Some(p), Some((num, den))) => {
+                        Some((p - pts_offset) as f64 * num as f64 / den as f64)
+                    }
                     _ => None,
                 };
                 if tx
                     .send(Stamp {
                         n: orig.unwrap_or(n),
                         t,
+                        pts,
+                        first_pts,
+                        time_base: post_tb,
                     })
                     .is_err()
                 {
@@ -478,7 +528,11 @@ fn read_stderr(stderr: impl Read, tx: Sender<Stamp>) -> StderrSummary {
         }
         let is_error =
             line.contains("[error]") || line.contains("[fatal]") || line.contains("[panic]");
-        if is_error || line.contains("[warning]") {
+        if seeking && !seen_frame {
+            if is_error {
+                tracing::debug!("before the seek target: {line}");
+            }
+        } else if is_error || line.contains("[warning]") {
             if is_error {
                 summary.errors += 1;
             }
@@ -520,19 +574,88 @@ fn parse_frame_line(msg: &str) -> Option<(u64, Option<i64>)> {
 }
 
 struct VideoJob {
+    tools: FfmpegTools,
     info: VideoInfo,
     geometry: FrameGeometry,
     opts: DecodeOptions,
+    /// The seeks to try in order (the first one is running); after the last failed check the
+    /// decoder restarts from frame 0.
+    seek: Vec<SeekPlan>,
     tx: Sender<Result<Frame>>,
     report: Arc<Mutex<DecodeReport>>,
     stop: Arc<AtomicBool>,
 }
 
+/// Why a seeking decode gave up (before delivering a frame), and the index of the frame the
+/// decoder started at when that is a later frame than planned.
+struct SeekMismatch(String, Option<u64>);
+
 impl VideoJob {
-    fn run(self, child: &mut Child) {
+    fn run(self, mut child: Child) {
+        let mut plans: VecDeque<SeekPlan> = self.seek.iter().cloned().collect();
+        let mut retargeted = false;
+        while let Some(plan) = plans.pop_front() {
+            tracing::debug!(
+                "{}: seeking to {} s (frame {}) for start frame {}",
+                self.info.path.display(),
+                plan.ss_arg(),
+                plan.first_index,
+                self.opts.start_frame.unwrap_or(0)
+            );
+            let Err(SeekMismatch(why, landed)) = self.decode(&mut child, Some(&plan)) else {
+                return;
+            };
+            // A seek that landed on a later key frame (MPEG-TS seeks forward) is retried
+            // just before that frame, once.
+            if let Some(p) = landed
+                .filter(|_| !retargeted)
+                .and_then(|k| plan.starting_at(k))
+            {
+                retargeted = true;
+                plans.push_front(p);
+            }
+            let next = plans.front();
+            let then = next.map_or("decoding from frame 0".to_string(), |p| {
+                format!("seeking to frame {} instead", p.first_index)
+            });
+            let msg = format!(
+                "{}: seeking to frame {} did not give the frames of decoding from 0 ({why}); {then}",
+                self.info.path.display(),
+                plan.first_index
+            );
+            if next.is_some() {
+                tracing::debug!("{msg}");
+            } else {
+                tracing::warn!("{msg}");
+            }
+            child = match spawn_ffmpeg(&self.tools, &self.info, &self.geometry, &self.opts, next) {
+                Ok(c) => c,
+                Err(e) => {
+                    let _ = self.tx.send(Err(e));
+                    if let Ok(mut r) = self.report.lock() {
+                        r.finished = true;
+                    }
+                    return;
+                }
+            };
+        }
+        let _ = self.decode(&mut child, None);
+    }
+
+    /// Decodes and delivers the frames. With a seek plan, the frames up to the start frame are
+    /// checked first (none is delivered before): a mismatch kills ffmpeg and returns the reason.
+    fn decode(
+        &self,
+        child: &mut Child,
+        seek: Option<&SeekPlan>,
+    ) -> std::result::Result<(), SeekMismatch> {
         let (stamp_tx, stamp_rx) = unbounded();
         let stderr = child.stderr.take();
-        let stderr_thread = stderr.map(|s| std::thread::spawn(move || read_stderr(s, stamp_tx)));
+        let pts_offset = seek.map_or(0, |p| p.pts_offset);
+        let stderr_thread = stderr.map(|s| {
+            let seeking = seek.is_some();
+            std::thread::spawn(move || read_stderr(s, stamp_tx, pts_offset, seeking))
+        });
         let mut stdout = child.stdout.take();
         let (w, h) = (self.geometry.width as usize, self.geometry.height as usize);
         let channels = if self.opts.rgb { 3 } else { 1 };
@@ -560,6 +683,19 @@ impl VideoJob {
                 missing_stamp = true;
                 break;
             };
+            if let Some(plan) = seek {
+                if let Err(why) = check_seek(plan, &stamp) {
+                    let _ = child.kill();
+                    drop(stdout);
+                    let _ = child.wait();
+                    let _ = stderr_thread.map(|t| t.join());
+                    let landed = stamp
+                        .first_pts
+                        .and_then(|p| plan.expected_pts.iter().position(|&q| q == p))
+                        .map(|j| plan.first_index + j as u64);
+                    return Err(SeekMismatch(why, landed));
+                }
+            }
             // Time stamps on the file's time line; without a pts, fall back to the frame rate.
             let t = match (stamp.t, fps) {
                 (Some(t), _) => start + t,
@@ -578,16 +714,22 @@ impl VideoJob {
                 stopped_early = true;
                 break;
             }
-            let index = match (self.opts.keyframes_only, fps) {
+            let index = match (self.opts.keyframes_only, fps, seek) {
                 // Key frames are counted alone: the time stamp says where they are.
-                (true, Some(fps)) => (t * fps).round().max(0.0) as u64,
+                (true, Some(fps), _) => (t * fps).round().max(0.0) as u64,
+                (_, _, Some(plan)) => plan.first_index + stamp.n,
                 _ => (stamp.n as i64 + offset).max(0) as u64,
             };
             if self.opts.end_frame.is_some_and(|e| index >= e) {
                 stopped_early = true;
                 break;
             }
-            decoded = stamp.n + 1;
+            // After a seek, as many as decoding from 0 would have decoded.
+            decoded = if seek.is_some() {
+                index + 1
+            } else {
+                stamp.n + 1
+            };
             if self.opts.start_frame.is_some_and(|s| index < s) || !thinner.keep(t) {
                 continue;
             }
@@ -604,6 +746,18 @@ impl VideoJob {
                 break;
             }
             delivered += 1;
+        }
+        if seek.is_some() && delivered == 0 && !self.stop.load(Ordering::SeqCst) {
+            // Whatever went wrong (nothing after the seek, a broken stream), decoding from 0
+            // gives the reference answer, error or not.
+            let _ = child.kill();
+            drop(stdout);
+            let _ = child.wait();
+            let _ = stderr_thread.map(|t| t.join());
+            return Err(SeekMismatch(
+                "no frame delivered after the seek".into(),
+                None,
+            ));
         }
         if stopped_early {
             let _ = child.kill();
@@ -675,8 +829,38 @@ impl VideoJob {
             r.truncated = truncated;
             r.finished = true;
             r.warnings = warnings;
+            r.sought_to = seek.map(|p| p.first_index);
+        }
+        Ok(())
+    }
+}
+
+/// The seeking decoder's frame `stamp` against the plan: the time base, the chain's first frame
+/// and every frame up to the start frame as the demuxed packets said.
+fn check_seek(plan: &SeekPlan, stamp: &Stamp) -> std::result::Result<(), String> {
+    if stamp.time_base != Some(plan.time_base) {
+        return Err(format!(
+            "output time base {:?}, stream time base {:?}",
+            stamp.time_base, plan.time_base
+        ));
+    }
+    let first = plan.expected_pts[0];
+    if stamp.first_pts != Some(first) {
+        return Err(format!(
+            "the first decoded frame has time stamp {:?}, expected {first}",
+            stamp.first_pts
+        ));
+    }
+    if let Some(&want) = plan.expected_pts.get(stamp.n as usize) {
+        if stamp.pts != Some(want) {
+            return Err(format!(
+                "decoded frame {} has time stamp {:?}, expected {want}",
+                plan.first_index + stamp.n,
+                stamp.pts
+            ));
         }
     }
+    Ok(())
 }
 
 /// Reads until `buf` is full or the stream ends; returns the bytes read.
@@ -851,18 +1035,21 @@ mod tests {
 [Parsed_showinfo_3 @ 0x2] [info] n:   1 pts:     12 pts_time:0.12
 ";
         let (tx, rx) = unbounded();
-        let s = read_stderr(log.as_bytes(), tx);
+        let s = read_stderr(log.as_bytes(), tx, 0, false);
         let stamps: Vec<Stamp> = rx.try_iter().collect();
-        assert_eq!(
-            stamps,
-            vec![
-                Stamp { n: 0, t: Some(0.0) },
-                Stamp {
-                    n: 3,
-                    t: Some(0.12)
-                }
-            ]
-        );
+        let stamp = |n, t, pts| Stamp {
+            n,
+            t: Some(t),
+            pts: Some(pts),
+            first_pts: Some(0),
+            time_base: Some((1, 100)),
+        };
+        assert_eq!(stamps, vec![stamp(0, 0.0, 0), stamp(3, 0.12, 12)]);
+        // Raw time stamps after a seek count from the container start's offset.
+        let (tx, rx) = unbounded();
+        read_stderr(log.as_bytes(), tx, 4, false);
+        let t: Vec<Option<f64>> = rx.try_iter().map(|s| s.t).collect();
+        assert_eq!(t, vec![Some(-0.04), Some(0.08)]);
         assert_eq!(s.errors, 1);
         assert_eq!(
             s.problems,
@@ -890,14 +1077,19 @@ mod tests {
         )
         .unwrap();
         assert_eq!(
-            filter_graph(&g, 3),
+            filter_graph(&g, 3, 0),
             "showinfo=checksum=0,select=not(mod(n\\,3)),crop=1000:800:100:50:exact=1,\
              scale=640:512:flags=area,showinfo=checksum=0"
         );
         let id = FrameGeometry::new(64, 48, None, None).unwrap();
         assert_eq!(
-            filter_graph(&id, 1),
+            filter_graph(&id, 1, 0),
             "showinfo=checksum=0,showinfo=checksum=0"
+        );
+        // After a seek to frame 70, n counts from there.
+        assert_eq!(
+            filter_graph(&id, 4, 70),
+            "showinfo=checksum=0,select=not(mod(n+70\\,4)),showinfo=checksum=0"
         );
     }
 

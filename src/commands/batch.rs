@@ -146,11 +146,13 @@ fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
 }
 
 /// The frames a job will decode and keep (`extract.step`), as far as a quick probe tells: a
-/// chunk's frames, a merge's whole video.
+/// chunk's frames, a merge's whole video (where its last chunk ends: the plan probed it
+/// already), a whole video's.
 fn kept_frames(job: &Job) -> Option<u64> {
-    let total = match job.chunk {
-        Some((_, (a, b))) => b - a,
-        None => decoded_frames(&job.video)?,
+    let total = match (job.chunk, job.ranges.last()) {
+        (Some((_, (a, b))), _) => b - a,
+        (None, Some(&(_, end))) => end,
+        (None, None) => decoded_frames(&job.video)?,
     };
     let step = job
         .video
@@ -929,4 +931,34 @@ fn run_job(dir: &Path, index: usize, global: &GlobalArgs) -> anyhow::Result<()> 
     }
     st.save(&dir)?;
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kept_frames_of_chunks_and_merges_need_no_probe() {
+        // No such file: a probe would find nothing, so the counts come from the plan's ranges.
+        let video = manifest::VideoJob {
+            name: "v".into(),
+            input: PathBuf::from("/nonexistent/endosfm-test.mp4"),
+            camera: None,
+            camera_params: None,
+            camera_file: None,
+            set: vec!["extract.step=2".into()],
+            chunk_frames: Some(300),
+            chunk_overlap: Some(60),
+        };
+        let batch = BatchFile::new(
+            Path::new("m.toml"),
+            0,
+            std::slice::from_ref(&video),
+            &[Some(vec![(0, 300), (240, 541)])],
+        );
+        let kept: Vec<Option<u64>> = batch.jobs.iter().map(kept_frames).collect();
+        assert_eq!(kept, vec![Some(150), Some(151), Some(271)]);
+        let whole = BatchFile::new(Path::new("m.toml"), 0, &[video], &[None]);
+        assert_eq!(kept_frames(&whole.jobs[0]), None);
+    }
 }

@@ -217,7 +217,8 @@ fn read_packet_pts(
     count: u64,
 ) -> Result<Vec<(Option<i64>, bool)>, String> {
     let out = Command::new(&tools.ffprobe)
-        .args(["-v", "error", "-select_streams", "v:0"])
+        // `V`: the stream ffmpeg decodes (`-map 0:V:0`), never an attached cover picture.
+        .args(["-v", "error", "-select_streams", "V:0"])
         .args(["-show_entries", "packet=pts,flags", "-of", "compact=p=0"])
         .arg("-read_intervals")
         .arg(format!("%+#{count}"))

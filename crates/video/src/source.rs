@@ -105,7 +105,9 @@ pub struct DecodeReport {
 /// stamps, in seconds on the file's time line (0 = start of the container). The frame index is
 /// the frame's position among all decoded frames of the stream, before `step` and `target_fps`
 /// thin them out; with a start time the index of the first frame is derived from its time stamp
-/// and the average frame rate (exact for constant-rate video).
+/// and the average frame rate (exact for constant-rate video). A start frame is reached by a
+/// checked seek where the stream allows it, else by decoding from frame 0, with the same frames
+/// either way ([`DecodeOptions::seek`]).
 ///
 /// A stream that breaks in the middle (truncated file, corrupt packets) keeps the frames decoded so
 /// far: the iterator ends normally, a warning is logged and [`DecodeReport::truncated`] is set. A
@@ -605,6 +607,9 @@ impl VideoJob {
             let Err(SeekMismatch(why, landed)) = self.decode(&mut child, Some(&plan)) else {
                 return;
             };
+            if self.stop.load(Ordering::SeqCst) {
+                return; // the consumer is gone
+            }
             // A seek that landed on a later key frame (MPEG-TS seeks forward) is retried
             // just before that frame, once.
             if let Some(p) = landed

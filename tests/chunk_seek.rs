@@ -127,6 +127,24 @@ fn seeking_chunks_deliver_the_frames_of_decoding_from_zero() {
     encode(&mkv, 150, 45, &["-bf", "2", "-output_ts_offset", "2.5"]);
     assert_eq!(same_frames(&mkv, 100, 150, 1, None), Some(70));
     assert_eq!(same_frames(&mkv, 61, 140, 3, None), Some(31));
+    // The fps thinner bins the time stamps: the same bins after a seek.
+    let thin = DecodeOptions {
+        start_frame: Some(77),
+        target_fps: Some(12.0),
+        ..Default::default()
+    };
+    let (want, _) = decode(
+        &mkv,
+        &DecodeOptions {
+            seek: false,
+            ..thin.clone()
+        },
+    );
+    let (got, sought) = decode(&mkv, &thin);
+    assert_eq!(sought, Some(47));
+    // Frames 77..150 are 0.4 bins of 1/12 s apart: bins 30..=59.
+    assert_eq!(want.len(), 30, "frames 77..150 at 12 of 30 fps");
+    assert!(got == want, "offset.mkv from frame 77 at 12 fps differs");
 
     // Variable rate: frames after 40 are 1.5 frame times apart. Time stamps no longer give
     // indices, so a chunk after the change must decode from 0.

@@ -92,12 +92,12 @@ impl Default for DeformationOptions {
             knot_spacing_s: 0.25,
             node_spacing_depths: 1.0,
             max_nodes: 200,
-            rigidity_weight: 0.05,
-            temporal_weight: 1.0,
-            spatial_weight: 0.5,
-            camera_smoothness_weight: 1.0,
+            rigidity_weight: 0.01,
+            temporal_weight: 0.1,
+            spatial_weight: 0.1,
+            camera_smoothness_weight: 0.0,
             huber_px: 1.5,
-            max_iterations: 30,
+            max_iterations: 60,
             held_out_every: 5,
             min_held_out_gain: 0.03,
             max_unknowns: 4000,
@@ -435,6 +435,7 @@ pub fn refine_with_deformation(
     fit.held_out_rigid = hr / n.max(1) as f64;
     fit.held_out_deforming = hd / n.max(1) as f64;
     tracing::info!(
+        initial_cost = rr.initial_cost,
         rigid_cost = rr.final_cost,
         deforming_cost = dr.final_cost,
         held_out_rigid = fit.held_out_rigid,

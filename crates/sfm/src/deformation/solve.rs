@@ -41,7 +41,6 @@ pub(crate) struct Problem<'a> {
 /// What a solve did.
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct SolveReport {
-    #[allow(dead_code)] // kept for logs while tuning
     pub initial_cost: f64,
     pub final_cost: f64,
     pub iterations: usize,

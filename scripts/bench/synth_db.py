@@ -9,9 +9,16 @@ no colours; timed in this process), one after the other in one run. Prints per m
 time, registered frames per model, median rotation error against the synthetic truth (after
 the best world rotation, the same measure for both), and the wall ratio, then one JSON line.
 
+With `--database DB` an existing database (e.g. one `endosfm reconstruct` extracted from a real
+video) is compared instead of a synthetic one; without a truth no rotation error is printed, and
+`--baseline-options` maps with scripts/baseline/colmap_sift.py's mapper options (intrinsics not
+refined, init_max_forward_motion 1.0, init_min_tri_angle 8, seed) instead of pycolmap's defaults.
+Both mappers' largest model's mean reprojection error is printed either way.
+
 Usage (the test venv has pycolmap 4.2.1):
   .endosfm/venv/bin/python scripts/bench/synth_db.py --out /tmp/synth80
   .endosfm/venv/bin/python scripts/bench/synth_db.py --out DIR --frames 40 --points 1000
+  .endosfm/venv/bin/python scripts/bench/synth_db.py --out DIR --database RUN/database.db --baseline-options
 """
 
 import argparse
@@ -87,6 +94,9 @@ def main():
     ap.add_argument("--endosfm", default="target/release/endosfm")
     ap.add_argument("--map-args", default="", help="extra arguments of endosfm map")
     ap.add_argument("--skip-pycolmap", action="store_true")
+    ap.add_argument("--database", help="compare on a copy of this database instead of a synthetic one")
+    ap.add_argument("--baseline-options", action="store_true",
+                    help="pycolmap with scripts/baseline/colmap_sift.py's mapper options")
     args = ap.parse_args()
 
     shutil.rmtree(args.out, ignore_errors=True)
@@ -95,11 +105,16 @@ def main():
     gt_dir = os.path.join(args.out, "gt")
     os.makedirs(gt_dir)
     t = time.time()
-    gt = make_database(args, db, gt_dir)
-    print(f"database: {args.frames} frames, {args.points} points, inlier ratio "
-          f"{args.inlier_ratio}, noise {args.noise} px ({time.time() - t:.1f} s)", flush=True)
-    result = {"frames": args.frames, "points": args.points,
-              "inlier_ratio": args.inlier_ratio, "noise_px": args.noise}
+    if args.database:
+        shutil.copy(args.database, db)
+        gt = None
+        result = {"database": args.database}
+    else:
+        gt = make_database(args, db, gt_dir)
+        print(f"database: {args.frames} frames, {args.points} points, inlier ratio "
+              f"{args.inlier_ratio}, noise {args.noise} px ({time.time() - t:.1f} s)", flush=True)
+        result = {"frames": args.frames, "points": args.points,
+                  "inlier_ratio": args.inlier_ratio, "noise_px": args.noise}
 
     ours_db = os.path.join(args.out, "endosfm.db")
     shutil.copy(db, ours_db)
@@ -115,7 +130,8 @@ def main():
     result["endosfm"] = {
         "wall_s": ours_s,
         "registered": sorted((r.num_reg_images() for r in ours), reverse=True),
-        "rot_err_p50_deg": rotation_error_deg(largest(ours), gt) if ours else None,
+        "rot_err_p50_deg": rotation_error_deg(largest(ours), gt) if ours and gt else None,
+        "reproj_px": largest(ours).compute_mean_reprojection_error() if ours else None,
     }
     with open(os.path.join(ours_out, "summary.json")) as f:
         st = json.load(f).get("stats", {})
@@ -129,6 +145,13 @@ def main():
         os.makedirs(pyc_out)
         mo = pycolmap.IncrementalPipelineOptions()
         mo.extract_colors = False
+        if args.baseline_options:
+            mo.random_seed = args.seed
+            mo.ba_refine_focal_length = False
+            mo.ba_refine_principal_point = False
+            mo.ba_refine_extra_params = False
+            mo.mapper.init_max_forward_motion = 1.0
+            mo.mapper.init_min_tri_angle = 8.0
         t = time.time()
         recs = pycolmap.incremental_mapping(pyc_db, args.out, pyc_out, mo)
         pyc_s = time.time() - t
@@ -136,7 +159,8 @@ def main():
         result["pycolmap"] = {
             "wall_s": pyc_s,
             "registered": sorted((r.num_reg_images() for r in models), reverse=True),
-            "rot_err_p50_deg": rotation_error_deg(largest(models), gt) if models else None,
+            "rot_err_p50_deg": rotation_error_deg(largest(models), gt) if models and gt else None,
+            "reproj_px": largest(models).compute_mean_reprojection_error() if models else None,
         }
         print("pycolmap:", json.dumps(result["pycolmap"]), flush=True)
         result["wall_ratio"] = ours_s / pyc_s

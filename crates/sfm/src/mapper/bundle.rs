@@ -1,0 +1,445 @@
+//! Bundle adjustment of a segment: local BA after each registration, full and frozen global BAs.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Instant;
+
+use super::settle::pose_motion_px;
+use super::{GlobalBaKind, Run, Segment};
+use crate::bundle_adjustment::{
+    solve, BaImage, BaObservation, BaOptions, BaProblem, BaSelection, BlockState, Gauge,
+    LossFunction, SolverOptions,
+};
+
+/// The blocks of one BA problem, in the problem's order.
+struct BaPlan {
+    /// The refined images.
+    var_set: BTreeSet<u32>,
+    /// Problem image `i` is segment image `image_list[i]` (variable ones and constant ones).
+    image_list: Vec<u32>,
+    /// Problem camera `i` is camera `camera_list[i]`.
+    camera_list: Vec<u32>,
+    /// Problem point `k`: (point id, refined).
+    point_list: Vec<(u64, bool)>,
+    /// Per problem camera: its intrinsics are refined.
+    refine_cams: Vec<bool>,
+}
+
+impl BaPlan {
+    /// Which blocks the solver varies.
+    fn selection(&self) -> BaSelection {
+        BaSelection {
+            images: self
+                .image_list
+                .iter()
+                .map(|id| {
+                    if self.var_set.contains(id) {
+                        BlockState::Variable
+                    } else {
+                        BlockState::Constant
+                    }
+                })
+                .collect(),
+            points: self
+                .point_list
+                .iter()
+                .map(|&(_, var)| {
+                    if var {
+                        BlockState::Variable
+                    } else {
+                        BlockState::Constant
+                    }
+                })
+                .collect(),
+            constant_cameras: self.refine_cams.iter().map(|r| !r).collect(),
+        }
+    }
+}
+
+impl Run<'_> {
+    pub(super) fn refine_intrinsics_of(&self, camera_id: u32) -> bool {
+        match self.opts.refine_intrinsics {
+            Some(v) => v,
+            None => !self.input.cameras[&camera_id].calibrated,
+        }
+    }
+
+    /// Builds a BA problem over `variable` images plus the other images that see its points
+    /// (constant), and writes the result back. `points`: the points of the problem and whether
+    /// each is refined (None: every point of the variable images, refined); constant points
+    /// contribute only their observations in variable images. `intrinsics`: refine the cameras
+    /// that are refined at all (never in local BA). Records each refined image's and point's
+    /// update in `settle`; returns the largest update (pixels) of a refined image other than
+    /// `variable[0]`.
+    pub(super) fn run_ba(
+        &mut self,
+        seg: &mut Segment,
+        variable: &[u32],
+        points: Option<&BTreeMap<u64, bool>>,
+        local: bool,
+        intrinsics: bool,
+    ) -> f64 {
+        let (plan, mut problem) = self.plan_ba(seg, variable, points, local, intrinsics);
+        let selection = plan.selection();
+        let frozen = points.is_some() && !local;
+        let options = self.ba_options(local, frozen);
+        match solve(&mut problem, &selection, &options) {
+            Ok(summary) => {
+                if local {
+                    self.stats.num_local_ba_iterations += summary.iterations;
+                } else {
+                    self.stats.num_global_ba_iterations += summary.iterations;
+                }
+                tracing::debug!(
+                    "{} BA: {} images ({} variable), {} points, {} observations, {} iterations, {:.3} s ({:?})",
+                    if local { "local" } else if frozen { "frozen global" } else { "global" },
+                    problem.images.len(),
+                    plan.var_set.len(),
+                    problem.points.len(),
+                    problem.observations.len(),
+                    summary.iterations,
+                    summary.total_time_s,
+                    summary.termination
+                )
+            }
+            Err(e) => {
+                tracing::warn!("bundle adjustment failed: {e}");
+                return 0.0;
+            }
+        }
+        // Measured before the write-back (old poses, old points).
+        let older_motion = self.record_motion(seg, &plan, &problem, variable[0]);
+        self.write_back(seg, &plan, &problem);
+        older_motion
+    }
+
+    /// The problem of [`Self::run_ba`] (same arguments) and the block lists it is indexed by.
+    fn plan_ba(
+        &self,
+        seg: &Segment,
+        variable: &[u32],
+        points: Option<&BTreeMap<u64, bool>>,
+        local: bool,
+        intrinsics: bool,
+    ) -> (BaPlan, BaProblem) {
+        let var_set: BTreeSet<u32> = variable.iter().copied().collect();
+        let mut point_ids: BTreeMap<u64, bool> = BTreeMap::new();
+        match points {
+            Some(p) => point_ids.clone_from(p),
+            None => {
+                for id in variable {
+                    for pid in seg.images[id].point3d_ids.iter().flatten() {
+                        point_ids.insert(*pid, true);
+                    }
+                }
+            }
+        }
+        // One rule for which observations take part: local BA gives long tracks a few constant
+        // views, enough to hold the point (the rest only slows the solve); a constant point
+        // counts only where a variable image sees it; global BA uses every other observation.
+        let keep = |constant_obs: &mut usize, image: u32, variable_point: bool| -> bool {
+            if var_set.contains(&image) {
+                return true;
+            }
+            if local {
+                if *constant_obs >= self.opts.ba_local_max_constant_views {
+                    return false;
+                }
+                *constant_obs += 1;
+                return true;
+            }
+            variable_point
+        };
+        let mut image_ids: BTreeSet<u32> = var_set.clone();
+        // Observations the problem will hold (same selection as below), so that its list is
+        // allocated once at its final size: the global BA's largest allocation.
+        let mut num_obs = 0usize;
+        for (pid, &var) in &point_ids {
+            let mut constant_obs = 0;
+            for o in &seg.points[pid].track {
+                if keep(&mut constant_obs, o.0, var) {
+                    image_ids.insert(o.0);
+                    num_obs += 1;
+                }
+            }
+        }
+        let image_list: Vec<u32> = image_ids.iter().copied().collect();
+        let image_index: BTreeMap<u32, usize> = image_list
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| (id, i))
+            .collect();
+        let camera_list: Vec<u32> = image_list
+            .iter()
+            .map(|id| self.input.images[id].camera_id)
+            .collect::<BTreeSet<u32>>()
+            .into_iter()
+            .collect();
+        let camera_index: BTreeMap<u32, usize> = camera_list
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| (id, i))
+            .collect();
+        let point_list: Vec<(u64, bool)> = point_ids.iter().map(|(&k, &v)| (k, v)).collect();
+        let mut problem = BaProblem {
+            cameras: camera_list
+                .iter()
+                .map(|id| self.cameras[id].clone())
+                .collect(),
+            images: image_list
+                .iter()
+                .map(|id| BaImage {
+                    camera: camera_index[&self.input.images[id].camera_id],
+                    cam_from_world: seg.images[id].cam_from_world,
+                })
+                .collect(),
+            points: point_list
+                .iter()
+                .map(|(pid, _)| seg.points[pid].xyz)
+                .collect(),
+            observations: Vec::with_capacity(num_obs),
+        };
+        for (k, (pid, var)) in point_list.iter().enumerate() {
+            let mut constant_obs = 0;
+            for &o in &seg.points[pid].track {
+                if keep(&mut constant_obs, o.0, *var) {
+                    problem.observations.push(BaObservation {
+                        image: image_index[&o.0],
+                        point: k,
+                        uv: self.input.images[&o.0].keypoints[o.1 as usize].cast::<f64>(),
+                    });
+                }
+            }
+        }
+        let refine_cams: Vec<bool> = camera_list
+            .iter()
+            .map(|&id| {
+                !local && intrinsics && self.refine_intrinsics_of(id) && seg.images.len() >= 3
+            })
+            .collect();
+        let plan = BaPlan {
+            var_set,
+            image_list,
+            camera_list,
+            point_list,
+            refine_cams,
+        };
+        (plan, problem)
+    }
+
+    /// Solver settings: local BA and each segment's last refinement use the solver's tight
+    /// tolerance, global BAs during growth the looser one.
+    fn ba_options(&self, local: bool, frozen: bool) -> BaOptions {
+        BaOptions {
+            refine_focal_length: true,
+            refine_principal_point: false,
+            refine_extra_params: true,
+            refine_poses: true,
+            refine_points: true,
+            loss: LossFunction::SoftL1 { scale: 1.0 },
+            gauge: Gauge::TwoImages,
+            solver: SolverOptions {
+                max_num_iterations: if local {
+                    self.opts.ba_local_max_iterations
+                } else if frozen {
+                    self.opts.ba_global_frozen_max_iterations
+                } else {
+                    self.opts.ba_global_max_iterations
+                },
+                function_tolerance: if local || self.final_ba {
+                    SolverOptions::default().function_tolerance
+                } else {
+                    self.opts.ba_global_function_tolerance
+                },
+                ..Default::default()
+            },
+        }
+    }
+
+    /// How far each refined block moved, in pixels (what the freezing decides on), into
+    /// `settle`; returns the largest move of a refined image other than `first`. Reads the old
+    /// poses and points, changes nothing in the result.
+    fn record_motion(
+        &mut self,
+        seg: &Segment,
+        plan: &BaPlan,
+        problem: &BaProblem,
+        first: u32,
+    ) -> f64 {
+        let mut older_motion = 0.0f64;
+        for (i, id) in plan.image_list.iter().enumerate() {
+            if !plan.var_set.contains(id) {
+                continue;
+            }
+            let old = &seg.images[id].cam_from_world;
+            let (mut sum, mut n) = (0.0, 0usize);
+            for pid in seg.images[id].point3d_ids.iter().flatten() {
+                let z = old.transform_point(&seg.points[pid].xyz).z;
+                if z > 0.0 {
+                    sum += z;
+                    n += 1;
+                }
+            }
+            let m = if n == 0 {
+                f64::INFINITY
+            } else {
+                pose_motion_px(
+                    old,
+                    &problem.images[i].cam_from_world,
+                    sum / n as f64,
+                    self.focal(*id),
+                )
+            };
+            self.settle.image_motion.insert(*id, m);
+            if *id != first {
+                older_motion = older_motion.max(m);
+            }
+        }
+        for (k, &(pid, var)) in plan.point_list.iter().enumerate() {
+            if !var {
+                continue;
+            }
+            let p = &seg.points[&pid];
+            let first = p.track[0];
+            let depth = (p.xyz - seg.images[&first.0].cam_from_world.center()).norm();
+            let m = self.focal(first.0) * (problem.points[k] - p.xyz).norm() / depth.max(1e-12);
+            self.settle.point_motion.insert(pid, m);
+        }
+        older_motion
+    }
+
+    /// Copies the solved poses, points and refined cameras into the segment (and the run's
+    /// cameras, whose images' bearings are then recomputed).
+    fn write_back(&mut self, seg: &mut Segment, plan: &BaPlan, problem: &BaProblem) {
+        for (i, id) in plan.image_list.iter().enumerate() {
+            if plan.var_set.contains(id) {
+                seg.images.get_mut(id).expect("registered").cam_from_world =
+                    problem.images[i].cam_from_world;
+            }
+        }
+        for (k, &(pid, var)) in plan.point_list.iter().enumerate() {
+            if var {
+                seg.points.get_mut(&pid).expect("exists").xyz = problem.points[k];
+            }
+        }
+        let mut changed_cams = Vec::new();
+        for (i, id) in plan.camera_list.iter().enumerate() {
+            if plan.refine_cams[i] && self.cameras[id] != problem.cameras[i] {
+                self.cameras.insert(*id, problem.cameras[i].clone());
+                seg.cameras.insert(*id, problem.cameras[i].clone());
+                changed_cams.push(*id);
+            }
+        }
+        if !changed_cams.is_empty() {
+            let ids: Vec<u32> = self
+                .input
+                .images
+                .iter()
+                .filter(|(_, im)| changed_cams.contains(&im.camera_id))
+                .map(|(&id, _)| id)
+                .collect();
+            for id in ids {
+                self.update_bearings(id);
+            }
+        }
+    }
+
+    /// A global BA of `kind`. Frozen: returns the refined images and points (what the rest of
+    /// the refinement then revisits); full: None.
+    pub(super) fn global_ba(
+        &mut self,
+        seg: &mut Segment,
+        kind: GlobalBaKind,
+    ) -> Option<(BTreeSet<u32>, BTreeSet<u64>)> {
+        let t = Instant::now();
+        let scope = match kind {
+            GlobalBaKind::Full { intrinsics } => {
+                let ids: Vec<u32> = seg.images.keys().copied().collect();
+                self.run_ba(seg, &ids, None, false, intrinsics);
+                None
+            }
+            GlobalBaKind::Frozen => {
+                let (images, points) = self.frozen_plan(seg);
+                let ids: Vec<u32> = images.iter().copied().collect();
+                self.stats.num_global_ba_frozen += 1;
+                self.stats.num_frozen_images += seg.images.len() - images.len();
+                let variable: BTreeSet<u64> =
+                    points.iter().filter(|p| *p.1).map(|p| *p.0).collect();
+                self.stats.num_frozen_points += seg.points.len() - variable.len();
+                self.run_ba(seg, &ids, Some(&points), false, false);
+                Some((images, variable))
+            }
+        };
+        self.stats.num_global_ba += 1;
+        self.stats.time_global_ba_s += t.elapsed().as_secs_f64();
+        scope
+    }
+
+    /// The problem of a frozen global BA: the images that have not settled (refined), and the
+    /// points that have not (refined) plus the settled points those images see (constant).
+    pub(super) fn frozen_plan(&self, seg: &Segment) -> (BTreeSet<u32>, BTreeMap<u64, bool>) {
+        let images: BTreeSet<u32> = seg
+            .images
+            .keys()
+            .copied()
+            .filter(|&id| !self.settle.image_settled(id, self.opts))
+            .collect();
+        let mut points: BTreeMap<u64, bool> = BTreeMap::new();
+        for (&pid, p) in &seg.points {
+            if !self.settle.point_settled(pid, &p.track, self.opts) {
+                points.insert(pid, true);
+            }
+        }
+        for id in &images {
+            for pid in seg.images[id].point3d_ids.iter().flatten() {
+                points.entry(*pid).or_insert(false);
+            }
+        }
+        (images, points)
+    }
+
+    pub(super) fn local_ba(&mut self, seg: &mut Segment, image_id: u32) {
+        let t = Instant::now();
+        // The new image and the images sharing the most points with it.
+        let mut shared: BTreeMap<u32, usize> = BTreeMap::new();
+        for pid in seg.images[&image_id].point3d_ids.iter().flatten() {
+            for o in &seg.points[pid].track {
+                if o.0 != image_id {
+                    *shared.entry(o.0).or_insert(0) += 1;
+                }
+            }
+        }
+        let mut order: Vec<(usize, u32)> = shared.into_iter().map(|(id, n)| (n, id)).collect();
+        order.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut variable = vec![image_id];
+        variable.extend(
+            order
+                .iter()
+                .take(self.opts.ba_local_num_images.saturating_sub(1))
+                .map(|x| x.1),
+        );
+        let moved = self.run_ba(seg, &variable, None, true, false);
+        if moved.is_finite() {
+            self.settle.local_motion += moved;
+        }
+        self.stats.num_local_ba += 1;
+        self.stats.time_local_ba_s += t.elapsed().as_secs_f64();
+        // Complete and merge the tracks that the registration touched (the new image's points:
+        // the other refined images' points were completed when they were registered, and global
+        // refinements complete everything), then filter all refined points. Completing every
+        // refined image's points made this step several times the local BA itself.
+        let t = Instant::now();
+        let touched: BTreeSet<u64> = seg.images[&image_id]
+            .point3d_ids
+            .iter()
+            .flatten()
+            .copied()
+            .collect();
+        self.complete_and_merge(seg, Some(&touched));
+        let mut pids: BTreeSet<u64> = BTreeSet::new();
+        for id in &variable {
+            pids.extend(seg.images[id].point3d_ids.iter().flatten().copied());
+        }
+        self.filter_points(seg, Some(&pids));
+        self.stats.time_filter_s += t.elapsed().as_secs_f64();
+    }
+}

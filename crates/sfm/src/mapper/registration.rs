@@ -1,0 +1,102 @@
+//! Registration: P3P LO-RANSAC on the 2D-3D correspondences of one image, loop detection, and
+//! its inliers joining their tracks.
+
+use std::collections::BTreeSet;
+
+use super::{Run, Segment};
+use crate::absolute_pose::{estimate_absolute_pose, AbsolutePoseOptions};
+
+impl Run<'_> {
+    pub(super) fn try_register(&mut self, seg: &mut Segment, image_id: u32) -> bool {
+        // 2D-3D correspondences: one per keypoint (its first correspondence with a 3D point).
+        let n = self.input.images[&image_id].keypoints.len();
+        let mut bearings = Vec::new();
+        let mut points = Vec::new();
+        let mut refs: Vec<(u32, u64)> = Vec::new();
+        for p in 0..n as u32 {
+            let Some(b) = self.bearing((image_id, p)) else {
+                continue;
+            };
+            let mut seen = BTreeSet::new();
+            for &(img, q) in self.input.graph.correspondences(image_id, p) {
+                let Some(si) = seg.images.get(&img) else {
+                    continue;
+                };
+                if let Some(pid) = si.point3d_ids[q as usize] {
+                    if seen.insert(pid) {
+                        bearings.push(b);
+                        points.push(seg.points[&pid].xyz);
+                        refs.push((p, pid));
+                    }
+                }
+            }
+        }
+        if bearings.len() < self.opts.abs_pose_min_num_inliers {
+            tracing::debug!(
+                "image {image_id}: {} 2D-3D correspondences, too few to register",
+                bearings.len()
+            );
+            return false;
+        }
+        let f = self.focal(image_id);
+        let opts = AbsolutePoseOptions {
+            max_angular_error: self.opts.abs_pose_max_error / f,
+            ..Default::default()
+        };
+        let Some(res) = estimate_absolute_pose(&bearings, &points, &opts, &mut self.rng) else {
+            tracing::debug!(
+                "image {image_id}: no pose from {} 2D-3D correspondences",
+                bearings.len()
+            );
+            return false;
+        };
+        if res.num_inliers < self.opts.abs_pose_min_num_inliers
+            || (res.num_inliers as f64)
+                < self.opts.abs_pose_min_inlier_ratio * bearings.len() as f64
+        {
+            tracing::debug!(
+                "image {image_id}: {} of {} 2D-3D correspondences are pose inliers, too few to register",
+                res.num_inliers,
+                bearings.len()
+            );
+            return false;
+        }
+        // Loop closure: many inliers on points that no recent image sees.
+        let old: BTreeSet<u64> = refs
+            .iter()
+            .zip(&res.inliers)
+            .filter(|&(&(_, pid), &inl)| {
+                inl && seg.points[&pid]
+                    .track
+                    .iter()
+                    .all(|o| !self.settle.is_recent(o.0, self.opts))
+            })
+            .map(|(&(_, pid), _)| pid)
+            .collect();
+        if old.len() >= self.opts.ba_global_loop_min_points {
+            tracing::debug!(
+                "image {image_id}: {} inliers on points no recent image sees (loop)",
+                old.len()
+            );
+            self.settle.loop_pending = true;
+        }
+        self.settle.register(image_id);
+        self.add_image(seg, image_id, res.pose);
+        // Inliers within the triangulation threshold join their tracks (one per keypoint).
+        for (k, &(p, pid)) in refs.iter().enumerate() {
+            if !res.inliers[k] || seg.images[&image_id].point3d_ids[p as usize].is_some() {
+                continue;
+            }
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            if pt.track.iter().any(|o| o.0 == image_id) {
+                continue;
+            }
+            if self.reproj_error(&res.pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
+                self.add_observation(seg, pid, (image_id, p));
+            }
+        }
+        true
+    }
+}

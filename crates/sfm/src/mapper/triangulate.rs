@@ -1,0 +1,298 @@
+//! Triangulation and tracks: new points and continued tracks of a registered image, COLMAP's
+//! pairwise retriangulation, track completion and merging of points linked by correspondences.
+
+use std::collections::BTreeSet;
+
+use nalgebra::{Isometry3, Vector3};
+
+use super::{iso, Run, Segment};
+use crate::correspondence::Observation;
+use crate::triangulation::{triangulate_checked, TriangulationChecks};
+
+/// Pairs with a smaller fraction of triangulated correspondences are retriangulated (COLMAP's
+/// `re_min_ratio`).
+const RETRI_MIN_RATIO: f64 = 0.2;
+
+/// Sets the flags of the images of `track` to `value`.
+fn mark(flags: &mut [bool], track: &[Observation], value: bool) {
+    for o in track {
+        flags[o.0 as usize] = value;
+    }
+}
+
+impl Run<'_> {
+    pub(super) fn tri_checks(&self, image_id: u32) -> TriangulationChecks {
+        TriangulationChecks {
+            min_angle: self.opts.tri_min_angle.to_radians(),
+            // Pixel errors are checked exactly afterwards; this only rejects gross failures.
+            max_angular_error: 4.0 * self.opts.tri_max_error / self.focal(image_id),
+        }
+    }
+
+    /// Continues tracks into `image_id` and triangulates its untriangulated correspondences.
+    /// Returns the number of observations added.
+    pub(super) fn triangulate_image(&mut self, seg: &mut Segment, image_id: u32) -> usize {
+        let n = self.input.images[&image_id].keypoints.len() as u32;
+        self.triangulate_keypoints(seg, image_id, 0..n)
+    }
+
+    /// [`Self::triangulate_image`] for some keypoints of the image only.
+    pub(super) fn triangulate_keypoints(
+        &mut self,
+        seg: &mut Segment,
+        image_id: u32,
+        keypoints: impl IntoIterator<Item = u32>,
+    ) -> usize {
+        let mut added = 0;
+        let pose = iso(&seg.images[&image_id].cam_from_world);
+        let checks = self.tri_checks(image_id);
+        for p in keypoints {
+            if seg.images[&image_id].point3d_ids[p as usize].is_some() {
+                continue;
+            }
+            if self.bearing((image_id, p)).is_none() {
+                continue;
+            }
+            let corrs = self.input.graph.correspondences(image_id, p);
+            if corrs.is_empty() {
+                continue;
+            }
+            // Continuation: join an existing point that reprojects well.
+            let mut joined = false;
+            for &(img, q) in corrs {
+                let Some(si) = seg.images.get(&img) else {
+                    continue;
+                };
+                let Some(pid) = si.point3d_ids[q as usize] else {
+                    continue;
+                };
+                let pt = &seg.points[&pid];
+                if pt.track.iter().any(|o| o.0 == image_id) {
+                    continue;
+                }
+                if self.reproj_error(&pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
+                    self.add_observation(seg, pid, (image_id, p));
+                    added += 1;
+                    joined = true;
+                    break;
+                }
+            }
+            if joined {
+                continue;
+            }
+            // New point from all untriangulated correspondences in registered images.
+            let mut track = vec![(image_id, p)];
+            for &(img, q) in corrs {
+                if let Some(si) = seg.images.get(&img) {
+                    if si.point3d_ids[q as usize].is_none()
+                        && !track.iter().any(|o| o.0 == img)
+                        && self.bearing((img, q)).is_some()
+                    {
+                        track.push((img, q));
+                    }
+                }
+            }
+            if track.len() < 2 {
+                continue;
+            }
+            if let Some(x) = self.triangulate_track(seg, &track, &checks) {
+                let good: Vec<Observation> = track
+                    .iter()
+                    .copied()
+                    .filter(|&o| {
+                        self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
+                            <= self.opts.tri_max_error
+                    })
+                    .collect();
+                if good.len() >= 2 && good[0] == (image_id, p) {
+                    added += good.len();
+                    self.create_point(seg, x, good);
+                }
+            }
+        }
+        added
+    }
+
+    /// COLMAP's retriangulation after global BA: only pairs of registered images whose
+    /// correspondences are mostly not triangulated (ratio below [`RETRI_MIN_RATIO`]), each pair
+    /// once per segment. Retriangulating every keypoint of every image instead made each global
+    /// refinement O(all keypoints x correspondences), mostly retrying the same failures.
+    /// With `only`, just the pairs with at least one image of it.
+    pub(super) fn retriangulate(
+        &mut self,
+        seg: &mut Segment,
+        only: Option<&BTreeSet<u32>>,
+    ) -> usize {
+        let pairs: Vec<(u32, u32)> = self
+            .input
+            .graph
+            .pairs()
+            .map(|(k, _)| k)
+            .filter(|(a, b)| {
+                seg.images.contains_key(a)
+                    && seg.images.contains_key(b)
+                    && only.is_none_or(|s| s.contains(a) || s.contains(b))
+                    && !self.retriangulated.contains(&(*a, *b))
+            })
+            .collect();
+        let input = self.input;
+        let mut changed = 0;
+        for (a, b) in pairs {
+            let m = input.graph.pair_matches(a, b);
+            let (ia, ib) = (&seg.images[&a].point3d_ids, &seg.images[&b].point3d_ids);
+            let tri = m
+                .iter()
+                .filter(|&&(pa, pb)| {
+                    matches!((ia[pa as usize], ib[pb as usize]), (Some(x), Some(y)) if x == y)
+                })
+                .count();
+            if tri as f64 >= RETRI_MIN_RATIO * m.len() as f64 {
+                continue;
+            }
+            self.retriangulated.insert((a, b));
+            let ka: Vec<u32> = m
+                .iter()
+                .filter(|&&(pa, _)| ia[pa as usize].is_none())
+                .map(|&(pa, _)| pa)
+                .collect();
+            let kb: Vec<u32> = m
+                .iter()
+                .filter(|&&(_, pb)| ib[pb as usize].is_none())
+                .map(|&(_, pb)| pb)
+                .collect();
+            changed += self.triangulate_keypoints(seg, a, ka);
+            changed += self.triangulate_keypoints(seg, b, kb);
+        }
+        changed
+    }
+
+    pub(super) fn triangulate_track(
+        &self,
+        seg: &Segment,
+        track: &[Observation],
+        checks: &TriangulationChecks,
+    ) -> Option<Vector3<f64>> {
+        let poses: Vec<Isometry3<f64>> = track
+            .iter()
+            .map(|o| iso(&seg.images[&o.0].cam_from_world))
+            .collect();
+        let bearings: Vec<Vector3<f64>> = track.iter().map(|&o| self.bearing(o).unwrap()).collect();
+        triangulate_checked(&poses, &bearings, checks)
+    }
+
+    /// Track completion (add untriangulated correspondences that reproject well) and merging of
+    /// points linked by correspondences. Returns the number of changes.
+    pub(super) fn complete_and_merge(
+        &mut self,
+        seg: &mut Segment,
+        only: Option<&BTreeSet<u64>>,
+    ) -> usize {
+        let ids: Vec<u64> = match only {
+            Some(s) => s.iter().copied().collect(),
+            None => seg.points.keys().copied().collect(),
+        };
+        let input = self.input;
+        let mut changes = 0;
+        let mut track = Vec::new();
+        // Which images the point's track holds. A correspondence into one of them changes
+        // nothing: it is the point's own observation, or a free keypoint of an image the point
+        // is already seen in (one observation per image), or another point's, which cannot be
+        // merged because the two share that image (`try_merge`'s first test). On long tracks
+        // nearly every correspondence is such, and this flag answers without visiting the
+        // image's keypoint slots (a cache miss each; the scan is quadratic in the track length).
+        let num_ids = seg.images.keys().next_back().map_or(0, |&k| k as usize + 1);
+        let mut in_track = vec![false; num_ids];
+        for pid in ids {
+            let Some(pt) = seg.points.get(&pid) else {
+                continue;
+            };
+            // Seen in every registered image: no correspondence can add or merge anything.
+            if pt.track.len() >= seg.images.len() {
+                continue;
+            }
+            track.clear();
+            track.extend_from_slice(&pt.track);
+            mark(&mut in_track, &track, true);
+            for &o in &track {
+                for &(img, q) in input.graph.correspondences(o.0, o.1) {
+                    if in_track.get(img as usize).copied().unwrap_or(false) {
+                        continue;
+                    }
+                    let Some(si) = seg.images.get(&img) else {
+                        continue;
+                    };
+                    // Most correspondences already observe this point: decide on the image's
+                    // entry before looking the point up.
+                    let slot = si.point3d_ids[q as usize];
+                    if slot == Some(pid) {
+                        continue;
+                    }
+                    let Some(pt) = seg.points.get(&pid) else {
+                        break;
+                    };
+                    match slot {
+                        None => {
+                            if pt.track.iter().any(|t| t.0 == img)
+                                || self.bearing((img, q)).is_none()
+                            {
+                                continue;
+                            }
+                            let pose = iso(&si.cam_from_world);
+                            if self.reproj_error(&pose, (img, q), &pt.xyz)
+                                <= self.opts.tri_max_error
+                            {
+                                self.add_observation(seg, pid, (img, q));
+                                changes += 1;
+                                in_track[img as usize] = true;
+                            }
+                        }
+                        Some(other) if other != pid => {
+                            if self.try_merge(seg, pid, other) {
+                                changes += 1;
+                                if let Some(p) = seg.points.get(&pid) {
+                                    mark(&mut in_track, &p.track, true);
+                                }
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+            }
+            mark(&mut in_track, &track, false);
+            if let Some(p) = seg.points.get(&pid) {
+                mark(&mut in_track, &p.track, false);
+            }
+        }
+        changes
+    }
+
+    pub(super) fn try_merge(&mut self, seg: &mut Segment, a: u64, b: u64) -> bool {
+        let (Some(pa), Some(pb)) = (seg.points.get(&a), seg.points.get(&b)) else {
+            return false;
+        };
+        if pb.track.iter().any(|o| pa.track.iter().any(|t| t.0 == o.0)) {
+            return false;
+        }
+        let (na, nb) = (pa.track.len() as f64, pb.track.len() as f64);
+        let x = (pa.xyz * na + pb.xyz * nb) / (na + nb);
+        let ok = pa.track.iter().chain(&pb.track).all(|&o| {
+            self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
+                <= self.opts.tri_max_error
+        });
+        if !ok {
+            return false;
+        }
+        let pb = seg.points.remove(&b).expect("exists");
+        for &o in &pb.track {
+            seg.images.get_mut(&o.0).expect("registered").point3d_ids[o.1 as usize] = Some(a);
+        }
+        self.settle.point_motion.remove(&a);
+        self.settle.point_motion.remove(&b);
+        let pa = seg.points.get_mut(&a).expect("exists");
+        pa.xyz = x;
+        pa.track.extend(pb.track);
+        let p = pa.clone();
+        seg.points.get_mut(&a).expect("exists").error = self.point_error(seg, &p);
+        true
+    }
+}

@@ -73,3 +73,77 @@ impl Run<'_> {
         removed
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use endosfm_geometry::Sim3;
+
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::MapperOptions;
+
+    #[test]
+    fn filtering_removes_points_with_large_reprojection_error_or_small_angles() {
+        let poses: Vec<(u32, _)> = (1..=3)
+            .map(|i| {
+                let c = Vector3::new(0.5 * (i - 1) as f64, 0.0, 0.0);
+                (i, camera_at(c, rot(0.0, 1.0, 0.0, -(i as f64))))
+            })
+            .collect();
+        let mut points = box_points(200, [-2.0, -2.0, 6.0], [3.0, 2.0, 9.0], 4);
+        points.extend(box_points(
+            40,
+            [-100.0, -80.0, 300.0],
+            [100.0, 80.0, 400.0],
+            6,
+        ));
+        let s = Scene::new(&poses, points);
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let mut seg = s.segment(&mut run, &[1, 2, 3], &Sim3::identity());
+        let far: BTreeSet<u64> = seg
+            .points
+            .iter()
+            .filter(|(_, p)| p.xyz.z > 100.0)
+            .map(|(&id, _)| id)
+            .collect();
+        // Moved by 0.2 at depths 6 to 9: 10 px and more in every image (limit 4 px).
+        let moved: BTreeSet<u64> = seg
+            .points
+            .keys()
+            .copied()
+            .filter(|id| !far.contains(id) && id % 10 == 0)
+            .collect();
+        assert!(far.len() > 10 && moved.len() > 10);
+        for id in &moved {
+            seg.points.get_mut(id).unwrap().xyz.x += 0.2;
+        }
+        let before = seg.clone();
+        let expected: usize = far
+            .iter()
+            .chain(&moved)
+            .map(|id| before.points[id].track.len())
+            .sum();
+        assert_eq!(run.filter_points(&mut seg, None), expected);
+        let kept: BTreeSet<u64> = seg.points.keys().copied().collect();
+        let want: BTreeSet<u64> = before
+            .points
+            .keys()
+            .copied()
+            .filter(|id| !far.contains(id) && !moved.contains(id))
+            .collect();
+        assert_eq!(kept, want);
+        for (id, p) in &seg.points {
+            assert_eq!(p.track, before.points[id].track);
+            assert!(p.error < 0.01);
+        }
+        // Their keypoints are free again.
+        for id in far.iter().chain(&moved) {
+            for o in &before.points[id].track {
+                assert_eq!(seg.images[&o.0].point3d_ids[o.1 as usize], None);
+            }
+        }
+        // Filtering again changes nothing.
+        assert_eq!(run.filter_points(&mut seg, None), 0);
+    }
+}

@@ -250,3 +250,81 @@ impl Run<'_> {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::MapperOptions;
+
+    /// Image 2 is image 1 turned by 4° about its centre (no baseline: every angle is zero);
+    /// image 3 is one unit to the side at depths 6 to 10 (angles of about 6° to 10°).
+    fn scene() -> Scene {
+        let poses = [
+            (1, camera_at(Vector3::zeros(), rot(0.0, 1.0, 0.0, 0.0))),
+            (2, camera_at(Vector3::zeros(), rot(0.0, 1.0, 0.2, 4.0))),
+            (
+                3,
+                camera_at(Vector3::new(1.0, 0.0, 0.0), rot(0.1, 1.0, 0.0, -3.0)),
+            ),
+        ];
+        let points = box_points(400, [-3.0, -2.5, 6.0], [4.0, 2.5, 10.0], 7);
+        let mut s = Scene::new(&poses, points);
+        s.add_pair(1, 2, |_| true);
+        // Fewer matches on the wide pairs (every fourth point left out).
+        s.add_pair(1, 3, |k| k % 4 != 0);
+        s.add_pair(2, 3, |k| k % 4 != 0);
+        s
+    }
+
+    #[test]
+    fn the_initial_pair_is_the_well_conditioned_one_with_its_true_relative_pose() {
+        let s = scene();
+        let g = &s.input.graph;
+        // The rotation pair has the most matches: chosen on matches alone, it would win.
+        assert!(g.num_matches_between(1, 2) > g.num_matches_between(1, 3));
+        assert!(g.num_matches_between(1, 2) > g.num_matches_between(2, 3));
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        assert!(run.evaluate_init_pair((1, 2)).is_none(), "pure rotation");
+        let c = run.evaluate_init_pair((1, 3)).expect("wide pair");
+        assert!(c.points.len() >= opts.init_min_num_inliers);
+        let (pair, seg) = run.initialize(&mut BTreeSet::new()).expect("a pair");
+        assert!(pair == (1, 3) || pair == (2, 3), "{pair:?}");
+        // Relative pose: rotation exact, translation exact up to the model's scale.
+        let (a, b) = pair;
+        let truth = s.poses[&b].compose(&s.poses[&a].inverse());
+        let est = seg.images[&b]
+            .cam_from_world
+            .compose(&seg.images[&a].cam_from_world.inverse());
+        assert!(truth.rotation.angle_to(&est.rotation) < 1e-6);
+        let dir = |v: Vector3<f64>| v.normalize();
+        assert!((dir(truth.translation) - dir(est.translation)).norm() < 1e-6);
+        // Its points are the true ones in the model's frame (first camera, scale of |t|).
+        let scale = truth.translation.norm() / est.translation.norm();
+        assert!(seg.points.len() >= opts.init_min_num_inliers);
+        for p in seg.points.values() {
+            let x = s.truth_of(p.track[0]);
+            let local = s.poses[&a].transform_point(&x);
+            let mapped = seg.images[&a].cam_from_world.transform_point(&p.xyz) * scale;
+            assert!((local - mapped).norm() < 1e-5, "{local} vs {mapped}");
+        }
+    }
+
+    #[test]
+    fn a_pair_below_the_minimum_angle_is_rejected_and_relaxation_is_counted() {
+        let s = scene();
+        // 20°: no pair of the scene reaches it, even halved twice (5°) the median angle of
+        // pair (1, 3) is about 7°, which passes.
+        let opts = MapperOptions {
+            init_min_tri_angle: 20.0,
+            ..Default::default()
+        };
+        let mut run = Run::new(&s.input, &opts);
+        assert!(run.evaluate_init_pair((1, 3)).is_none());
+        let (pair, _) = run.initialize(&mut BTreeSet::new()).expect("relaxed");
+        assert_ne!(pair, (1, 2));
+        assert_eq!(run.stats.num_init_relaxations, 2);
+        assert_eq!(run.init_min_tri_angle(), 5.0);
+    }
+}

@@ -10,7 +10,8 @@
 //! thresholds when none passes; small segments are dropped, segments that share enough 3D
 //! structure are merged through a robust Sim3.
 //!
-//! One step per (private) module:
+//! One step per (private) module, each with unit tests on small synthetic scenes of exact ground
+//! truth (`test_scene`):
 //! `initial_pair`, `next_image` (choice), `registration`, `triangulate` (new points,
 //! retriangulation, track completion and merging), `filtering`, `bundle` (local and global BA)
 //! on the schedule of `settle`, and `segment_merge` (Sim3). This module holds the public types,
@@ -39,6 +40,8 @@ mod segment_merge;
 mod settle;
 mod state;
 mod stats;
+#[cfg(test)]
+mod test_scene;
 mod triangulate;
 
 pub use options::MapperOptions;

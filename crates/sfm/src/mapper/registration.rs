@@ -100,3 +100,67 @@ impl Run<'_> {
         true
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use endosfm_geometry::Sim3;
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::MapperOptions;
+
+    #[test]
+    fn registration_recovers_a_known_pose_and_extends_the_tracks() {
+        let poses = [
+            (1, camera_at(Vector3::zeros(), rot(0.0, 1.0, 0.0, 0.0))),
+            (
+                2,
+                camera_at(Vector3::new(0.7, 0.0, 0.0), rot(0.0, 1.0, 0.0, -2.0)),
+            ),
+            (
+                3,
+                camera_at(Vector3::new(1.1, -0.3, 0.4), rot(0.3, 1.0, 0.2, -5.0)),
+            ),
+            (
+                4,
+                camera_at(Vector3::new(1.1, 0.3, 0.4), rot(0.3, 1.0, 0.2, -5.0)),
+            ),
+        ];
+        let points = box_points(300, [-2.0, -2.0, 6.0], [3.0, 2.0, 9.0], 5);
+        let mut s = Scene::new(&poses, points);
+        s.add_pair(1, 2, |_| true);
+        s.add_pair(2, 3, |_| true);
+        // Image 4: 20 correspondences, fewer than a registration needs (30).
+        s.add_pair(2, 4, |k| k % 12 == 0);
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        // The segment's world is the true one: the recovered pose must be the true pose.
+        let mut seg = s.segment(&mut run, &[1, 2], &Sim3::identity());
+        assert!(run.try_register(&mut seg, 3));
+        let est = seg.images[&3].cam_from_world;
+        let truth = s.poses[&3];
+        assert!(est.rotation.angle_to(&truth.rotation) < 1e-6);
+        assert!((est.center() - truth.center()).norm() < 1e-5);
+        // Every point that image 3 sees joined through its keypoint.
+        let mut joined = 0;
+        for p in seg.points.values() {
+            if let Some(&(_, kp)) = p.track.iter().find(|o| o.0 == 3) {
+                assert_eq!(s.truth_of((3, kp)), s.truth_of(p.track[0]));
+                joined += 1;
+            }
+        }
+        let expected = seg
+            .points
+            .values()
+            .filter(|p| {
+                s.keypoint(3, s.kp_point[&p.track[0].0][p.track[0].1 as usize])
+                    .is_some()
+            })
+            .count();
+        assert!(joined > 100);
+        assert_eq!(joined, expected);
+        assert!(!run.try_register(&mut seg, 4), "too few correspondences");
+        assert!(!seg.images.contains_key(&4));
+    }
+}

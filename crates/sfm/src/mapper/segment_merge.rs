@@ -134,3 +134,93 @@ impl Run<'_> {
         self.filter_points(a, None);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::MapperOptions;
+
+    /// Eight images 0.4 apart; a = 1..4 in the true world, b = 5..8 in the world of `world`.
+    fn setup() -> (Scene, Sim3) {
+        let poses: Vec<(u32, _)> = (1..=8)
+            .map(|i| {
+                let c = Vector3::new(0.4 * (i - 1) as f64, 0.0, 0.0);
+                (i, camera_at(c, rot(0.0, 1.0, 0.0, -(i as f64) * 0.5)))
+            })
+            .collect();
+        let points = box_points(400, [-2.0, -2.0, 6.0], [5.0, 2.0, 9.0], 12);
+        let mut s = Scene::new(&poses, points);
+        for i in 1..8 {
+            s.add_pair(i, i + 1, |_| true);
+        }
+        s.add_pair(3, 5, |_| true);
+        s.add_pair(4, 6, |_| true);
+        let world = Sim3::new(
+            0.37,
+            rot(0.2, -0.5, 1.0, 70.0),
+            Vector3::new(3.0, -1.0, 12.0),
+        );
+        (s, world)
+    }
+
+    fn assert_sim3_eq(a: &Sim3, b: &Sim3, tol: f64) {
+        assert!((a.scale - b.scale).abs() < tol * b.scale, "{a:?} vs {b:?}");
+        assert!(a.rotation.angle_to(&b.rotation) < tol, "{a:?} vs {b:?}");
+        assert!(
+            (a.translation - b.translation).norm() < tol * 10.0,
+            "{a:?} vs {b:?}"
+        );
+    }
+
+    #[test]
+    fn segment_merge_recovers_a_known_sim3_despite_wrong_points() {
+        let (s, world) = setup();
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let a = s.segment(&mut run, &[1, 2, 3, 4], &Sim3::identity());
+        let mut b = s.segment(&mut run, &[5, 6, 7, 8], &world);
+        let truth = world.inverse();
+        assert_sim3_eq(&run.segment_sim3(&a, &b).expect("linked"), &truth, 1e-9);
+        // A fifth of b's points far off: RANSAC leaves them out, the fit is still exact.
+        for (id, p) in b.points.iter_mut() {
+            if id % 5 == 0 {
+                p.xyz += Vector3::new(0.5, -0.3, 0.2);
+            }
+        }
+        assert_sim3_eq(&run.segment_sim3(&a, &b).expect("linked"), &truth, 1e-9);
+        // Too few links: not merged.
+        let strict = MapperOptions {
+            merge_min_common_points: 10_000,
+            ..Default::default()
+        };
+        let mut run = Run::new(&s.input, &strict);
+        let a = s.segment(&mut run, &[1, 2, 3, 4], &Sim3::identity());
+        assert!(run.segment_sim3(&a, &b).is_none());
+    }
+
+    #[test]
+    fn merged_segments_hold_every_image_at_its_true_pose() {
+        let (s, world) = setup();
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let a = s.segment(&mut run, &[1, 2, 3, 4], &Sim3::identity());
+        let b = s.segment(&mut run, &[5, 6, 7, 8], &world);
+        let merged = run.merge_segments(vec![(b, (5, 6)), (a, (1, 2))]);
+        assert_eq!(merged.len(), 1);
+        assert_eq!(run.stats.num_merged_segments, 1);
+        let seg = &merged[0].0;
+        assert_eq!(seg.images.len(), 8);
+        // The larger (here: first) segment absorbs the other, in its own world: b's, so the
+        // result is the true model mapped by `world`.
+        for (id, im) in &seg.images {
+            let truth = world.transform_pose(&s.poses[id]);
+            assert!(im.cam_from_world.rotation.angle_to(&truth.rotation) < 1e-6);
+            assert!((im.cam_from_world.center() - truth.center()).norm() < 1e-5 * world.scale);
+        }
+        for p in seg.points.values() {
+            let x = world.transform_point(&s.truth_of(p.track[0]));
+            assert!((p.xyz - x).norm() < 1e-4 * world.scale);
+        }
+    }
+}

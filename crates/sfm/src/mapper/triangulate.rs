@@ -296,3 +296,142 @@ impl Run<'_> {
         true
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use endosfm_geometry::Sim3;
+
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::MapperOptions;
+
+    /// Four images 0.5 apart; points 0..300 near (depths 6 to 9, angles of several degrees),
+    /// 300..400 far (depths 300 to 400: under 0.3°, below the 1.5° minimum).
+    fn scene() -> Scene {
+        let poses: Vec<(u32, _)> = (1..=4)
+            .map(|i| {
+                let c = Vector3::new(0.5 * (i - 1) as f64, 0.0, 0.0);
+                (i, camera_at(c, rot(0.0, 1.0, 0.0, -(i as f64))))
+            })
+            .collect();
+        let mut points = box_points(300, [-2.0, -2.0, 6.0], [3.0, 2.0, 9.0], 9);
+        points.extend(box_points(
+            100,
+            [-100.0, -80.0, 300.0],
+            [100.0, 80.0, 400.0],
+            10,
+        ));
+        let mut s = Scene::new(&poses, points);
+        for (a, b) in [(1, 2), (2, 3), (3, 4)] {
+            s.add_pair(a, b, |_| true);
+        }
+        s
+    }
+
+    /// A segment with `images` at their true poses and no points.
+    fn bare(s: &Scene, run: &mut Run<'_>, images: &[u32]) -> Segment {
+        let mut seg = s.segment(run, &[], &Sim3::identity());
+        for id in images {
+            run.add_image(&mut seg, *id, iso(&s.poses[id]));
+        }
+        seg
+    }
+
+    #[test]
+    fn triangulation_recovers_known_points_and_rejects_low_angle_ones() {
+        let s = scene();
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let mut seg = bare(&s, &mut run, &[1, 2]);
+        let added = run.triangulate_image(&mut seg, 2);
+        let near_in_both = (0..300)
+            .filter(|&k| s.keypoint(1, k).is_some() && s.keypoint(2, k).is_some())
+            .count();
+        let far_in_both = (300..400)
+            .filter(|&k| s.keypoint(1, k).is_some() && s.keypoint(2, k).is_some())
+            .count();
+        assert!(
+            near_in_both > 150 && far_in_both > 30,
+            "{near_in_both} {far_in_both}"
+        );
+        assert_eq!(
+            seg.points.len(),
+            near_in_both,
+            "one point per near point, none far"
+        );
+        assert_eq!(added, 2 * near_in_both);
+        for p in seg.points.values() {
+            assert_eq!(p.track.len(), 2);
+            let truth = s.truth_of(p.track[0]);
+            assert_eq!(truth, s.truth_of(p.track[1]));
+            assert!(
+                (p.xyz - truth).norm() < 1e-4 * truth.norm(),
+                "{} {truth}",
+                p.xyz
+            );
+            assert!(p.error < 0.01);
+        }
+        // Image 3: points seen by 1 and 2 continue into it; the rest of its matches with 2 are
+        // new points. Never two points of one true point.
+        run.add_image(&mut seg, 3, iso(&s.poses[&3]));
+        run.triangulate_image(&mut seg, 3);
+        let mut per_truth: BTreeMap<usize, usize> = BTreeMap::new();
+        let mut continued = 0;
+        for p in seg.points.values() {
+            let k = s.kp_point[&p.track[0].0][p.track[0].1 as usize];
+            *per_truth.entry(k).or_insert(0) += 1;
+            assert!(k < 300, "far point {k}");
+            for o in &p.track {
+                assert_eq!(s.kp_point[&o.0][o.1 as usize], k);
+            }
+            // Seen by 2 and 3: continued (or new) into 3.
+            if s.keypoint(2, k).is_some() && s.keypoint(3, k).is_some() {
+                assert!(p.track.iter().any(|o| o.0 == 3), "point {k} not in image 3");
+                if p.track.len() == 3 {
+                    continued += 1;
+                }
+            }
+        }
+        assert!(
+            per_truth.values().all(|&n| n == 1),
+            "one point per true point"
+        );
+        let in_all = (0..300)
+            .filter(|&k| (1..=3).all(|i| s.keypoint(i, k).is_some()))
+            .count();
+        assert_eq!(continued, in_all);
+    }
+
+    #[test]
+    fn track_completion_merges_two_points_of_one_true_point() {
+        let s = scene();
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let mut seg = bare(&s, &mut run, &[1, 2, 3, 4]);
+        // A near point seen by all four images, as two points of two observations each.
+        let k = (0..300)
+            .find(|&k| (1..=4).all(|i| s.keypoint(i, k).is_some()))
+            .expect("a point seen by all");
+        let obs = |i: u32| (i, s.keypoint(i, k).unwrap());
+        let x = s.points[k];
+        let a = run.create_point(&mut seg, x, vec![obs(1), obs(2)]);
+        let b = run.create_point(
+            &mut seg,
+            x + Vector3::new(1e-4, 0.0, 0.0),
+            vec![obs(3), obs(4)],
+        );
+        let changes = run.complete_and_merge(&mut seg, None);
+        assert_eq!(changes, 1);
+        assert!(!seg.points.contains_key(&b));
+        let p = &seg.points[&a];
+        let mut track = p.track.clone();
+        track.sort_unstable();
+        assert_eq!(track, vec![obs(1), obs(2), obs(3), obs(4)]);
+        assert!((p.xyz - (x + Vector3::new(0.5e-4, 0.0, 0.0))).norm() < 1e-12);
+        for i in 1..=4 {
+            assert_eq!(seg.images[&i].point3d_ids[obs(i).1 as usize], Some(a));
+        }
+    }
+}

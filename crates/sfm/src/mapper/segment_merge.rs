@@ -3,11 +3,15 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
+use endosfm_estimators::{LoRansac, PointPair, RansacOptions, Sim3Estimator};
 use endosfm_geometry::Sim3;
 use nalgebra::Vector3;
 use rand::Rng;
 
 use super::{iso, GlobalBaKind, Run, Segment, SegmentPoint};
+
+/// Inlier threshold of the segment Sim3: distance over the extent of the absorbing segment.
+const MERGE_MAX_RELATIVE_ERROR: f64 = 0.05;
 
 impl Run<'_> {
     pub(super) fn merge_segments(
@@ -60,46 +64,44 @@ impl Run<'_> {
         if src.len() < self.opts.merge_min_common_points {
             return None;
         }
-        // RANSAC over 3-point Umeyama; inliers within 5 % of the scene extent of `a`.
+        // The generic LO-RANSAC with the Sim3 estimator; inliers within 5 % of the scene extent
+        // of `a` (every pair's residual is relative to that one length).
         let centroid = dst.iter().sum::<Vector3<f64>>() / dst.len() as f64;
         let extent = (dst
             .iter()
             .map(|d| (d - centroid).norm_squared())
             .sum::<f64>()
             / dst.len() as f64)
-            .sqrt();
-        let thr = 0.05 * extent.max(1e-9);
-        let mut best: Option<(usize, Sim3)> = None;
-        for _ in 0..200 {
-            let idx: Vec<usize> = (0..3)
-                .map(|_| self.rng.random_range(0..src.len()))
-                .collect();
-            if idx[0] == idx[1] || idx[1] == idx[2] || idx[0] == idx[2] {
-                continue;
-            }
-            let s: Vec<_> = idx.iter().map(|&k| src[k]).collect();
-            let d: Vec<_> = idx.iter().map(|&k| dst[k]).collect();
-            let Some(sim) = Sim3::umeyama(&s, &d, true) else {
-                continue;
-            };
-            let n = src
-                .iter()
-                .zip(&dst)
-                .filter(|(s, d)| (sim.transform_point(s) - **d).norm() < thr)
-                .count();
-            if best.as_ref().is_none_or(|b| n > b.0) {
-                best = Some((n, sim));
-            }
-        }
-        let (n, sim) = best?;
+            .sqrt()
+            .max(1e-9);
+        let data: Vec<PointPair> = src
+            .iter()
+            .zip(&dst)
+            .map(|(s, d)| PointPair {
+                source: *s,
+                target: *d,
+                scale: extent,
+            })
+            .collect();
+        let ransac = LoRansac::new(
+            Sim3Estimator,
+            RansacOptions {
+                max_error: MERGE_MAX_RELATIVE_ERROR,
+                seed: self.rng.random(),
+                ..Default::default()
+            },
+        );
+        let report = ransac.run(&data).ok()?;
+        let n = report.num_inliers;
         if n < self.opts.merge_min_common_points || (n as f64) < 0.5 * src.len() as f64 {
             return None;
         }
-        let (s, d): (Vec<_>, Vec<_>) = src
+        // The least-squares fit on all inliers, as the result.
+        let (s, d): (Vec<_>, Vec<_>) = data
             .iter()
-            .zip(&dst)
-            .filter(|(s, d)| (sim.transform_point(s) - **d).norm() < thr)
-            .map(|(s, d)| (*s, *d))
+            .zip(&report.inliers)
+            .filter(|(_, &inlier)| inlier)
+            .map(|(p, _)| (p.source, p.target))
             .unzip();
         Sim3::umeyama(&s, &d, true)
     }

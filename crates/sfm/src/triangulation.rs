@@ -1,11 +1,12 @@
 //! Multi-view triangulation on unit bearing vectors (works for fisheye rays beyond 90°), with
 //! cheirality and triangulation-angle checks.
 //!
-//! Poses are `cam_from_world` ([`Isometry3`]: x_cam = R x_world + t). The linear solution uses, per
+//! Poses are `cam_from_world` ([`Rigid3`]: x_cam = R x_world + t). The linear solution uses, per
 //! view, the two planes through the ray (rows orthogonal to the bearing), then a few Gauss-Newton
 //! steps minimise the tangent-plane (angular) error, which is what a calibrated camera measures.
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Vector2, Vector3};
+use endosfm_geometry::Rigid3;
+use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
 
 pub use endosfm_estimators::p3p::tangent_basis;
 
@@ -49,10 +50,7 @@ pub fn max_triangulation_angle(centers: &[Vector3<f64>], point: &Vector3<f64>) -
 
 /// Linear multi-view triangulation from bearings (`bearings[i]` in the frame of `poses[i]`).
 /// Returns None with fewer than two views or a degenerate configuration. No cheirality check.
-pub fn triangulate_linear(
-    poses: &[Isometry3<f64>],
-    bearings: &[Vector3<f64>],
-) -> Option<Vector3<f64>> {
+pub fn triangulate_linear(poses: &[Rigid3], bearings: &[Vector3<f64>]) -> Option<Vector3<f64>> {
     if poses.len() < 2 || poses.len() != bearings.len() {
         return None;
     }
@@ -60,7 +58,7 @@ pub fn triangulate_linear(
     let mut ata = Matrix4::<f64>::zeros();
     for (pose, b) in poses.iter().zip(bearings) {
         let r = pose.rotation.to_rotation_matrix();
-        let t = pose.translation.vector;
+        let t = pose.translation;
         let (u, v) = tangent_basis(&b.normalize());
         for n in [u, v] {
             let rn = r.matrix().transpose() * n;
@@ -85,7 +83,7 @@ pub fn triangulate_linear(
 /// Gauss-Newton refinement of a point on the tangent-plane residuals of all views. Views where
 /// the point falls behind the ray are ignored; returns None if fewer than two remain.
 pub fn refine_point(
-    poses: &[Isometry3<f64>],
+    poses: &[Rigid3],
     bearings: &[Vector3<f64>],
     mut x: Vector3<f64>,
     iterations: usize,
@@ -95,8 +93,7 @@ pub fn refine_point(
         let mut g = Vector3::<f64>::zeros();
         let mut used = 0;
         for (pose, b) in poses.iter().zip(bearings) {
-            let p = pose * nalgebra::Point3::from(x);
-            let p = p.coords;
+            let p = pose.transform_point(&x);
             let d = b.dot(&p);
             if d <= 0.0 {
                 continue;
@@ -137,7 +134,7 @@ pub struct TriangulationChecks {
 /// Triangulates from two or more views and checks cheirality (in front of every ray), the
 /// triangulation angle and the angular error. Returns the point or None.
 pub fn triangulate_checked(
-    poses: &[Isometry3<f64>],
+    poses: &[Rigid3],
     bearings: &[Vector3<f64>],
     checks: &TriangulationChecks,
 ) -> Option<Vector3<f64>> {
@@ -145,11 +142,11 @@ pub fn triangulate_checked(
     let x = refine_point(poses, bearings, x0, 5).unwrap_or(x0);
     let mut centers = Vec::with_capacity(poses.len());
     for (pose, b) in poses.iter().zip(bearings) {
-        let p = (pose * nalgebra::Point3::from(x)).coords;
+        let p = pose.transform_point(&x);
         if b.dot(&p) <= 0.0 || angular_error(b, &p) > checks.max_angular_error {
             return None;
         }
-        centers.push(pose.inverse().translation.vector);
+        centers.push(pose.center());
     }
     (max_triangulation_angle(&centers, &x) >= checks.min_angle).then_some(x)
 }
@@ -157,24 +154,24 @@ pub fn triangulate_checked(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Point3, UnitQuaternion};
+    use nalgebra::UnitQuaternion;
 
-    fn poses() -> Vec<Isometry3<f64>> {
+    fn poses() -> Vec<Rigid3> {
         (0..4)
             .map(|i| {
                 let f = i as f64;
-                Isometry3::from_parts(
-                    Vector3::new(0.3 * f, -0.1 * f, 0.2 * f).into(),
+                Rigid3::new(
                     UnitQuaternion::from_euler_angles(0.05 * f, -0.1 * f, 0.02 * f),
+                    Vector3::new(0.3 * f, -0.1 * f, 0.2 * f),
                 )
             })
             .collect()
     }
 
-    fn bearings(poses: &[Isometry3<f64>], x: &Vector3<f64>) -> Vec<Vector3<f64>> {
+    fn bearings(poses: &[Rigid3], x: &Vector3<f64>) -> Vec<Vector3<f64>> {
         poses
             .iter()
-            .map(|p| (p * Point3::from(*x)).coords.normalize())
+            .map(|p| p.transform_point(x).normalize())
             .collect()
     }
 
@@ -239,7 +236,7 @@ mod tests {
             ps.iter()
                 .zip(&bs)
                 .map(|(pose, b)| {
-                    tangent_residual(b, &(pose * Point3::from(*p)).coords)
+                    tangent_residual(b, &pose.transform_point(p))
                         .unwrap()
                         .norm_squared()
                 })

@@ -5,7 +5,7 @@ use std::collections::BTreeSet;
 
 use nalgebra::Vector3;
 
-use super::{iso, Run, Segment};
+use super::{Run, Segment};
 use crate::triangulation::triangulation_angle;
 
 /// Whether some pair of camera centres sees `point` under at least `min_angle`.
@@ -45,7 +45,7 @@ impl Run<'_> {
             let mut sum = 0.0;
             for &o in &pt.track {
                 let pose = &seg.images[&o.0].cam_from_world;
-                let e = self.reproj_error(&iso(pose), o, &pt.xyz);
+                let e = self.reproj_error(pose, o, &pt.xyz);
                 if e > max_error {
                     bad.push(o);
                 } else {

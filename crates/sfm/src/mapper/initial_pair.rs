@@ -8,7 +8,8 @@ use endosfm_estimators::{
     relative_pose_from_essential, BearingPair, EssentialEstimator, HomographyEstimator, LoRansac,
     RansacOptions,
 };
-use nalgebra::{Isometry3, Translation3, Vector3};
+use endosfm_geometry::Rigid3;
+use nalgebra::Vector3;
 use rand::Rng;
 
 use super::{GlobalBaKind, Run, Segment, Settle};
@@ -17,7 +18,7 @@ use crate::triangulation::{triangulate_checked, triangulation_angle, Triangulati
 struct InitCandidate {
     score: f64,
     pair: (u32, u32),
-    pose2: Isometry3<f64>,
+    pose2: Rigid3,
     points: Vec<(Vector3<f64>, (u32, u32))>,
 }
 
@@ -142,7 +143,7 @@ impl Run<'_> {
             ..Default::default()
         };
         let (a, b) = best.pair;
-        self.add_image(&mut seg, a, Isometry3::identity());
+        self.add_image(&mut seg, a, Rigid3::identity());
         self.add_image(&mut seg, b, best.pose2);
         self.settle = Settle::new(&[a, b], 0);
         for (x, (pa, pb)) in &best.points {
@@ -194,14 +195,14 @@ impl Run<'_> {
             .map(|(d, _)| *d)
             .collect();
         let (rel, _) = relative_pose_from_essential(&e.model, &inl)?;
-        let pose2 = Isometry3::from_parts(Translation3::from(rel.translation), rel.rotation);
-        let poses = [Isometry3::identity(), pose2];
+        let pose2 = Rigid3::new(rel.rotation, rel.translation);
+        let poses = [Rigid3::identity(), pose2];
         let checks = TriangulationChecks {
             min_angle: 0.0,
             max_angular_error: self.opts.init_max_error / f,
         };
         let c1 = Vector3::zeros();
-        let c2 = pose2.inverse().translation.vector;
+        let c2 = pose2.center();
         let mut points = Vec::new();
         let mut angles = Vec::new();
         for (k, d) in data.iter().enumerate() {

@@ -22,7 +22,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
 
 use endosfm_geometry::{Camera, Rigid3};
-use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use nalgebra::Vector3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -275,14 +275,6 @@ impl IncrementalMapper {
     }
 }
 
-fn iso(r: &Rigid3) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::from(r.translation), r.rotation)
-}
-
-fn rigid(i: &Isometry3<f64>) -> Rigid3 {
-    Rigid3::new(i.rotation, i.translation.vector)
-}
-
 /// State shared by the segments of one run.
 struct Run<'a> {
     input: &'a MapperInput,
@@ -373,15 +365,10 @@ impl<'a> Run<'a> {
     }
 
     /// Pixel reprojection error of `xyz` at observation `obs` with pose `pose`.
-    pub(super) fn reproj_error(
-        &self,
-        pose: &Isometry3<f64>,
-        obs: Observation,
-        xyz: &Vector3<f64>,
-    ) -> f64 {
+    pub(super) fn reproj_error(&self, pose: &Rigid3, obs: Observation, xyz: &Vector3<f64>) -> f64 {
         let im = &self.input.images[&obs.0];
         let cam = &self.cameras[&im.camera_id];
-        let p = (pose * Point3::from(*xyz)).coords;
+        let p = pose.transform_point(xyz);
         match cam.project(&p) {
             Some(uv) => (uv - im.keypoints[obs.1 as usize].cast::<f64>()).norm(),
             None => f64::INFINITY,

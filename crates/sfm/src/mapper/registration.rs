@@ -3,6 +3,8 @@
 
 use std::collections::BTreeSet;
 
+use endosfm_geometry::Rigid3;
+
 use super::{Run, Segment};
 use crate::absolute_pose::{estimate_absolute_pose, AbsolutePoseOptions};
 
@@ -81,7 +83,9 @@ impl Run<'_> {
             self.settle.loop_pending = true;
         }
         self.settle.register(image_id);
-        self.add_image(seg, image_id, res.pose);
+        // P3P (endosfm-estimators) gives an nalgebra isometry; the mapper's poses are Rigid3.
+        let pose = Rigid3::new(res.pose.rotation, res.pose.translation.vector);
+        self.add_image(seg, image_id, pose);
         // Inliers within the triangulation threshold join their tracks (one per keypoint).
         for (k, &(p, pid)) in refs.iter().enumerate() {
             if !res.inliers[k] || seg.images[&image_id].point3d_ids[p as usize].is_some() {
@@ -93,7 +97,7 @@ impl Run<'_> {
             if pt.track.iter().any(|o| o.0 == image_id) {
                 continue;
             }
-            if self.reproj_error(&res.pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
+            if self.reproj_error(&pose, (image_id, p), &pt.xyz) <= self.opts.tri_max_error {
                 self.add_observation(seg, pid, (image_id, p));
             }
         }

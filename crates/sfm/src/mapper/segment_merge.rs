@@ -8,7 +8,7 @@ use endosfm_geometry::Sim3;
 use nalgebra::Vector3;
 use rand::Rng;
 
-use super::{iso, GlobalBaKind, Run, Segment, SegmentPoint};
+use super::{GlobalBaKind, Run, Segment, SegmentPoint};
 
 /// Inlier threshold of the segment Sim3: distance over the extent of the absorbing segment.
 const MERGE_MAX_RELATIVE_ERROR: f64 = 0.05;
@@ -109,7 +109,7 @@ impl Run<'_> {
     pub(super) fn absorb(&mut self, a: &mut Segment, b: Segment, sim: &Sim3) {
         let mut pid_map = BTreeMap::new();
         for (&img, si) in &b.images {
-            self.add_image(a, img, iso(&sim.transform_pose(&si.cam_from_world)));
+            self.add_image(a, img, sim.transform_pose(&si.cam_from_world));
         }
         for (pid, pt) in b.points {
             let new_id = a.next_point_id;

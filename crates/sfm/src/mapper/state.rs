@@ -1,17 +1,18 @@
 //! Edits of a segment that keep its point ids, keypoint slots and visibility counts consistent.
 
-use nalgebra::{Isometry3, Vector3};
+use endosfm_geometry::Rigid3;
+use nalgebra::Vector3;
 
-use super::{iso, rigid, Run, Segment, SegmentImage, SegmentPoint};
+use super::{Run, Segment, SegmentImage, SegmentPoint};
 use crate::correspondence::Observation;
 
 impl Run<'_> {
-    pub(super) fn add_image(&mut self, seg: &mut Segment, image_id: u32, pose: Isometry3<f64>) {
+    pub(super) fn add_image(&mut self, seg: &mut Segment, image_id: u32, pose: Rigid3) {
         let n = self.input.images[&image_id].keypoints.len();
         seg.images.insert(
             image_id,
             SegmentImage {
-                cam_from_world: rigid(&pose),
+                cam_from_world: pose,
                 point3d_ids: vec![None; n],
             },
         );
@@ -67,7 +68,7 @@ impl Run<'_> {
         }
         p.track
             .iter()
-            .map(|&o| self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &p.xyz))
+            .map(|&o| self.reproj_error(&seg.images[&o.0].cam_from_world, o, &p.xyz))
             .sum::<f64>()
             / p.track.len() as f64
     }

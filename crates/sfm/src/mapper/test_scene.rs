@@ -9,7 +9,7 @@ use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{iso, Run, Segment};
+use super::{Run, Segment};
 use crate::input::MapperInput;
 
 /// Focal length of the scene's camera (pixels); the image is 640 x 480.
@@ -123,7 +123,7 @@ impl Scene {
             ..Default::default()
         };
         for id in images {
-            run.add_image(&mut seg, *id, iso(&world.transform_pose(&self.poses[id])));
+            run.add_image(&mut seg, *id, world.transform_pose(&self.poses[id]));
         }
         for (k, x) in self.points.iter().enumerate() {
             let track: Vec<(u32, u32)> = images

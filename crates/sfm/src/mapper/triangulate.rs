@@ -3,9 +3,10 @@
 
 use std::collections::BTreeSet;
 
-use nalgebra::{Isometry3, Vector3};
+use endosfm_geometry::Rigid3;
+use nalgebra::Vector3;
 
-use super::{iso, Run, Segment};
+use super::{Run, Segment};
 use crate::correspondence::Observation;
 use crate::triangulation::{triangulate_checked, TriangulationChecks};
 
@@ -44,7 +45,7 @@ impl Run<'_> {
         keypoints: impl IntoIterator<Item = u32>,
     ) -> usize {
         let mut added = 0;
-        let pose = iso(&seg.images[&image_id].cam_from_world);
+        let pose = seg.images[&image_id].cam_from_world;
         let checks = self.tri_checks(image_id);
         for p in keypoints {
             if seg.images[&image_id].point3d_ids[p as usize].is_some() {
@@ -100,7 +101,7 @@ impl Run<'_> {
                     .iter()
                     .copied()
                     .filter(|&o| {
-                        self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
+                        self.reproj_error(&seg.images[&o.0].cam_from_world, o, &x)
                             <= self.opts.tri_max_error
                     })
                     .collect();
@@ -172,9 +173,9 @@ impl Run<'_> {
         track: &[Observation],
         checks: &TriangulationChecks,
     ) -> Option<Vector3<f64>> {
-        let poses: Vec<Isometry3<f64>> = track
+        let poses: Vec<Rigid3> = track
             .iter()
-            .map(|o| iso(&seg.images[&o.0].cam_from_world))
+            .map(|o| seg.images[&o.0].cam_from_world)
             .collect();
         let bearings: Vec<Vector3<f64>> = track.iter().map(|&o| self.bearing(o).unwrap()).collect();
         triangulate_checked(&poses, &bearings, checks)
@@ -237,7 +238,7 @@ impl Run<'_> {
                             {
                                 continue;
                             }
-                            let pose = iso(&si.cam_from_world);
+                            let pose = si.cam_from_world;
                             if self.reproj_error(&pose, (img, q), &pt.xyz)
                                 <= self.opts.tri_max_error
                             {
@@ -276,8 +277,7 @@ impl Run<'_> {
         let (na, nb) = (pa.track.len() as f64, pb.track.len() as f64);
         let x = (pa.xyz * na + pb.xyz * nb) / (na + nb);
         let ok = pa.track.iter().chain(&pb.track).all(|&o| {
-            self.reproj_error(&iso(&seg.images[&o.0].cam_from_world), o, &x)
-                <= self.opts.tri_max_error
+            self.reproj_error(&seg.images[&o.0].cam_from_world, o, &x) <= self.opts.tri_max_error
         });
         if !ok {
             return false;
@@ -334,7 +334,7 @@ mod tests {
     fn bare(s: &Scene, run: &mut Run<'_>, images: &[u32]) -> Segment {
         let mut seg = s.segment(run, &[], &Sim3::identity());
         for id in images {
-            run.add_image(&mut seg, *id, iso(&s.poses[id]));
+            run.add_image(&mut seg, *id, s.poses[id]);
         }
         seg
     }
@@ -375,7 +375,7 @@ mod tests {
         }
         // Image 3: points seen by 1 and 2 continue into it; the rest of its matches with 2 are
         // new points. Never two points of one true point.
-        run.add_image(&mut seg, 3, iso(&s.poses[&3]));
+        run.add_image(&mut seg, 3, s.poses[&3]);
         run.triangulate_image(&mut seg, 3);
         let mut per_truth: BTreeMap<usize, usize> = BTreeMap::new();
         let mut continued = 0;

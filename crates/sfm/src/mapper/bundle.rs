@@ -443,3 +443,110 @@ impl Run<'_> {
         self.stats.time_filter_s += t.elapsed().as_secs_f64();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use endosfm_geometry::{Rigid3, Sim3};
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::mapper::test_scene::{box_points, camera_at, rot, Scene};
+    use crate::mapper::{MapperOptions, Settle};
+
+    /// `n` images `spacing` apart along x, points over x in -2..`x_max`.
+    fn scene(n: u32, spacing: f64, x_max: f64) -> Scene {
+        let poses: Vec<(u32, _)> = (1..=n)
+            .map(|i| {
+                let c = Vector3::new(spacing * (i - 1) as f64, 0.05 * (i % 2) as f64, 0.0);
+                (i, camera_at(c, rot(0.0, 1.0, 0.1, -(i as f64))))
+            })
+            .collect();
+        let points = box_points(300, [-2.0, -2.0, 6.0], [x_max, 2.0, 9.0], 21);
+        let mut s = Scene::new(&poses, points);
+        for a in 1..n {
+            for b in a + 1..=n {
+                s.add_pair(a, b, |_| true);
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn local_ba_pulls_a_perturbed_image_back_to_its_true_pose() {
+        let s = scene(4, 0.4, 4.0);
+        let opts = MapperOptions::default();
+        let mut run = Run::new(&s.input, &opts);
+        let mut seg = s.segment(&mut run, &[1, 2, 3, 4], &Sim3::identity());
+        run.settle = Settle::new(&[1, 2, 3, 4], seg.points.len());
+        // 0.3° and 2 cm off (several pixels at these depths).
+        let truth = s.poses[&4];
+        let off = Rigid3::new(rot(1.0, 0.2, 0.0, 0.3), Vector3::new(0.02, -0.01, 0.0));
+        seg.images.get_mut(&4).unwrap().cam_from_world = off.compose(&truth);
+        let num_points = seg.points.len();
+        run.local_ba(&mut seg, 4);
+        let est = seg.images[&4].cam_from_world;
+        assert!(est.rotation.angle_to(&truth.rotation) < 1e-5);
+        assert!((est.center() - truth.center()).norm() < 1e-4);
+        for id in 1..=3 {
+            let p = seg.images[&id].cam_from_world;
+            assert!(
+                p.rotation.angle_to(&s.poses[&id].rotation) < 1e-5,
+                "image {id}"
+            );
+            assert!(
+                (p.center() - s.poses[&id].center()).norm() < 1e-4,
+                "image {id}"
+            );
+        }
+        // Nothing lost on exact data; the update of image 4 recorded for the freezing.
+        assert_eq!(seg.points.len(), num_points);
+        assert_eq!(run.stats.num_local_ba, 1);
+        assert!(run.settle.image_motion[&4] > 1.0);
+    }
+
+    #[test]
+    fn a_frozen_global_ba_refines_the_unsettled_images_and_points_only() {
+        // Far apart: the first images' points are not all seen by the recent ones.
+        let s = scene(6, 1.5, 10.0);
+        let opts = MapperOptions {
+            ba_global_recent_images: 2,
+            ..Default::default()
+        };
+        let mut run = Run::new(&s.input, &opts);
+        let seg = s.segment(&mut run, &[1, 2, 3, 4, 5, 6], &Sim3::identity());
+        run.settle = Settle::new(&[1, 2, 3, 4, 5, 6], seg.points.len());
+        // 1, 2, 4 settled; 3 moved too much; 5, 6 recent.
+        for (id, m) in [(1, 0.0), (2, 0.05), (3, 1.0), (4, 0.0), (5, 0.0), (6, 0.0)] {
+            run.settle.image_motion.insert(id, m);
+        }
+        // Every point settled except those with an even id.
+        for &pid in seg.points.keys() {
+            if pid % 2 == 1 {
+                run.settle.point_motion.insert(pid, 0.0);
+            }
+        }
+        let (images, points) = run.frozen_plan(&seg);
+        assert_eq!(images.into_iter().collect::<Vec<_>>(), vec![3, 5, 6]);
+        let mut kinds = [0usize; 3];
+        for (pid, p) in &seg.points {
+            let in_recent = p.track.iter().any(|o| o.0 >= 5);
+            let settled = pid % 2 == 1 && !in_recent;
+            let seen_by_variable = p.track.iter().any(|o| [3, 5, 6].contains(&o.0));
+            let want = if !settled {
+                Some(true)
+            } else if seen_by_variable {
+                Some(false)
+            } else {
+                None
+            };
+            assert_eq!(points.get(pid).copied(), want, "point {pid}");
+            kinds[match want {
+                Some(true) => 0,
+                Some(false) => 1,
+                None => 2,
+            }] += 1;
+        }
+        // Each kind occurs: refined, constant, left out.
+        assert!(kinds.iter().all(|&k| k >= 5), "{kinds:?}");
+    }
+}

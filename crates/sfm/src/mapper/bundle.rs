@@ -56,7 +56,74 @@ impl BaPlan {
 }
 
 impl Run<'_> {
+    /// A global BA that undoes a divergence of the intrinsics. Focal length and distortion are
+    /// poorly conditioned under small or forward motion (a short clip, an unknown endoscope):
+    /// when after a BA that refines them filtering would remove more than a quarter of the
+    /// observations, and more than twice as many as before it (over the error limit, or points
+    /// whose rays became too narrow as the focal length grew), the model before it is restored,
+    /// the cameras' intrinsics stay as they were for the rest of the run, and the BA is repeated
+    /// without them. Filtering after the diverged BA would otherwise delete most of the model.
+    pub(super) fn guarded_global_ba(
+        &mut self,
+        seg: &mut Segment,
+        kind: GlobalBaKind,
+    ) -> Option<(BTreeSet<u32>, BTreeSet<u64>)> {
+        let refined: BTreeSet<u32> = match kind {
+            GlobalBaKind::Full { intrinsics: true } if seg.images.len() >= 3 => seg
+                .images
+                .keys()
+                .map(|id| self.input.images[id].camera_id)
+                .filter(|&c| self.refine_intrinsics_of(c))
+                .collect(),
+            _ => BTreeSet::new(),
+        };
+        if refined.is_empty() {
+            return self.global_ba(seg, kind);
+        }
+        let before = self.observations_filtering_removes(seg);
+        let backup = (seg.clone(), self.cameras.clone());
+        let scope = self.global_ba(seg, kind);
+        let after = self.observations_filtering_removes(seg);
+        tracing::debug!(
+            "global BA with intrinsics: filtering would remove {before} -> {after} of {} observations",
+            seg.num_observations()
+        );
+        if after * 4 <= seg.num_observations() || after <= 2 * before {
+            return scope;
+        }
+        let (old_seg, old_cameras) = backup;
+        for &c in &refined {
+            tracing::warn!(
+                "refining the intrinsics of camera {c} diverged (mean focal length {:.1} -> {:.1} \
+                 px; filtering would remove {after} of {} observations, {before} before): kept \
+                 {:.1} px and the camera's other intrinsics constant from here on",
+                old_cameras[&c].mean_focal_length(),
+                self.cameras[&c].mean_focal_length(),
+                seg.num_observations(),
+                old_cameras[&c].mean_focal_length(),
+            );
+            self.diverged_intrinsics.insert(c);
+        }
+        *seg = old_seg;
+        self.cameras = old_cameras;
+        let ids: Vec<u32> = self
+            .input
+            .images
+            .iter()
+            .filter(|(_, im)| refined.contains(&im.camera_id))
+            .map(|(&id, _)| id)
+            .collect();
+        for id in ids {
+            self.update_bearings(id);
+        }
+        self.stats.num_intrinsics_diverged += refined.len();
+        self.global_ba(seg, GlobalBaKind::Full { intrinsics: false })
+    }
+
     pub(super) fn refine_intrinsics_of(&self, camera_id: u32) -> bool {
+        if self.diverged_intrinsics.contains(&camera_id) {
+            return false;
+        }
         match self.opts.refine_intrinsics {
             Some(v) => v,
             None => !self.input.cameras[&camera_id].calibrated,

@@ -6,6 +6,7 @@ use std::collections::BTreeSet;
 use nalgebra::Vector3;
 
 use super::{Run, Segment};
+use crate::correspondence::Observation;
 use crate::triangulation::triangulation_angle;
 
 /// Whether some pair of camera centres sees `point` under at least `min_angle`.
@@ -20,7 +21,51 @@ fn any_angle_at_least(centers: &[Vector3<f64>], point: &Vector3<f64>, min_angle:
     false
 }
 
+/// What filtering does to one point.
+enum Verdict {
+    /// Fewer than two good observations, or none wide enough: the point goes.
+    Delete,
+    /// These observations go; the rest keep the point at this mean error.
+    Trim(f64),
+}
+
 impl Run<'_> {
+    /// Filtering's verdict on point `pid`; `bad` receives the observations over the error limit.
+    fn verdict(
+        &self,
+        seg: &Segment,
+        pid: u64,
+        bad: &mut Vec<Observation>,
+        centers: &mut Vec<Vector3<f64>>,
+    ) -> Option<Verdict> {
+        let pt = seg.points.get(&pid)?;
+        let min_angle = self.opts.filter_min_tri_angle.to_radians();
+        let max_error = self.opts.filter_max_reproj_error;
+        bad.clear();
+        centers.clear();
+        let mut sum = 0.0;
+        for &o in &pt.track {
+            let pose = &seg.images[&o.0].cam_from_world;
+            let e = self.reproj_error(pose, o, &pt.xyz);
+            if e > max_error {
+                bad.push(o);
+            } else {
+                sum += e;
+                centers.push(pose.center());
+            }
+        }
+        let good = pt.track.len() - bad.len();
+        // Early exit on the first pair of rays that is wide enough (all pairs only for the
+        // points that fail).
+        let wide = good >= 2 && any_angle_at_least(centers, &pt.xyz, min_angle);
+        Some(if good < 2 || !wide {
+            Verdict::Delete
+        } else {
+            Verdict::Trim(sum / good as f64)
+        })
+    }
+
+    /// Removes observations over the reprojection limit and points under the angle limit, of
     /// the given points or all. Returns the number of removed observations.
     pub(super) fn filter_points(
         &mut self,
@@ -31,46 +76,44 @@ impl Run<'_> {
             Some(s) => s.iter().copied().collect(),
             None => seg.points.keys().copied().collect(),
         };
-        let min_angle = self.opts.filter_min_tri_angle.to_radians();
-        let max_error = self.opts.filter_max_reproj_error;
         let mut removed = 0;
         let mut bad = Vec::new();
         let mut centers = Vec::new();
         for pid in ids {
-            let Some(pt) = seg.points.get(&pid) else {
-                continue;
-            };
-            bad.clear();
-            centers.clear();
-            let mut sum = 0.0;
-            for &o in &pt.track {
-                let pose = &seg.images[&o.0].cam_from_world;
-                let e = self.reproj_error(pose, o, &pt.xyz);
-                if e > max_error {
-                    bad.push(o);
-                } else {
-                    sum += e;
-                    centers.push(pose.center());
+            match self.verdict(seg, pid, &mut bad, &mut centers) {
+                None => {}
+                Some(Verdict::Delete) => {
+                    removed += seg.points[&pid].track.len();
+                    self.delete_point(seg, pid);
                 }
-            }
-            let good = pt.track.len() - bad.len();
-            // Early exit on the first pair of rays that is wide enough (all pairs only for the
-            // points that fail).
-            let wide = good >= 2 && any_angle_at_least(&centers, &pt.xyz, min_angle);
-            if good < 2 || !wide {
-                removed += pt.track.len();
-                self.delete_point(seg, pid);
-                continue;
-            }
-            for &o in &bad {
-                removed += 1;
-                self.delete_observation(seg, pid, o);
-            }
-            if let Some(p) = seg.points.get_mut(&pid) {
-                p.error = sum / good as f64;
+                Some(Verdict::Trim(error)) => {
+                    for &o in &bad {
+                        removed += 1;
+                        self.delete_observation(seg, pid, o);
+                    }
+                    if let Some(p) = seg.points.get_mut(&pid) {
+                        p.error = error;
+                    }
+                }
             }
         }
         removed
+    }
+
+    /// Observations [`Self::filter_points`] would remove from the whole segment now.
+    pub(super) fn observations_filtering_removes(&self, seg: &Segment) -> usize {
+        let mut bad = Vec::new();
+        let mut centers = Vec::new();
+        seg.points
+            .iter()
+            .map(
+                |(&pid, p)| match self.verdict(seg, pid, &mut bad, &mut centers) {
+                    Some(Verdict::Delete) => p.track.len(),
+                    Some(Verdict::Trim(_)) => bad.len(),
+                    None => 0,
+                },
+            )
+            .sum()
     }
 }
 
@@ -124,7 +167,11 @@ mod tests {
             .chain(&moved)
             .map(|id| before.points[id].track.len())
             .sum();
+        // The dry run (the intrinsics guard's measure) counts what filtering then removes.
+        assert_eq!(run.observations_filtering_removes(&seg), expected);
+        assert_eq!(seg, before);
         assert_eq!(run.filter_points(&mut seg, None), expected);
+        assert_eq!(run.observations_filtering_removes(&seg), 0);
         let kept: BTreeSet<u64> = seg.points.keys().copied().collect();
         let want: BTreeSet<u64> = before
             .points

@@ -233,7 +233,8 @@ impl IncrementalMapper {
                 };
                 any_init = true;
                 let seg = run.grow(seg, progress, total_registered);
-                if seg.images.len() >= self.options.min_model_size {
+                // A segment whose points filtering removed is no model, however many images.
+                if seg.images.len() >= self.options.min_model_size && !seg.points.is_empty() {
                     segment_result = Some((seg, pair));
                     break;
                 }
@@ -303,6 +304,8 @@ struct Run<'a> {
     /// Pairs that started a segment (kept or dropped): never candidates again, also after a
     /// relaxation makes the rejected pairs candidates again.
     started: BTreeSet<(u32, u32)>,
+    /// Cameras whose intrinsics diverged in a global BA: kept constant from then on.
+    diverged_intrinsics: BTreeSet<u32>,
 }
 
 impl<'a> Run<'a> {
@@ -327,6 +330,7 @@ impl<'a> Run<'a> {
             settle: Settle::default(),
             init_relaxations: 0,
             started: BTreeSet::new(),
+            diverged_intrinsics: BTreeSet::new(),
         };
         let t = Instant::now();
         let ids: Vec<u32> = input.images.keys().copied().collect();
@@ -443,7 +447,7 @@ impl<'a> Run<'a> {
 
     pub(super) fn global_refinement(&mut self, seg: &mut Segment, kind: GlobalBaKind) {
         for _ in 0..2 {
-            let scope = self.global_ba(seg, kind);
+            let scope = self.guarded_global_ba(seg, kind);
             let t = Instant::now();
             let removed = self.filter_points(seg, scope.as_ref().map(|s| &s.1));
             self.stats.time_filter_s += t.elapsed().as_secs_f64();

@@ -65,6 +65,8 @@ pub struct MapperStats {
     pub num_global_ba_iterations: usize,
     /// Registration attempts that failed (an image may fail several times).
     pub num_registration_failures: usize,
+    /// Cameras whose intrinsics refinement diverged and was undone (kept constant after).
+    pub num_intrinsics_diverged: usize,
     /// Segments dropped for having fewer than `min_model_size` images.
     pub num_dropped_segments: usize,
     /// Segments absorbed into another one through a Sim3 on shared structure.

@@ -7,6 +7,7 @@
 //! model, keypoint count, specular keypoints, scores) and `endosfm_extract_runs` (one row per run).
 //! COLMAP ignores tables it does not know.
 
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::Instant;
@@ -16,7 +17,8 @@ use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
 use crate::extract::{
-    check_mask, open_extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions, RawOutputs,
+    check_mask, open_extractor, Extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions,
+    Postprocessor, RawOutputs,
 };
 use crate::models::ResolvedModel;
 
@@ -206,10 +208,7 @@ fn open_stats(path: &Path) -> Result<Connection, PipelineError> {
 }
 
 /// Image names whose keypoints are already stored.
-fn done_images(
-    conn: &Connection,
-    path: &Path,
-) -> Result<std::collections::HashSet<String>, PipelineError> {
+fn done_images(conn: &Connection, path: &Path) -> Result<HashSet<String>, PipelineError> {
     let mut st = conn
         .prepare(
             "SELECT images.name FROM images JOIN keypoints ON keypoints.image_id = images.image_id",
@@ -300,6 +299,24 @@ struct Produced {
     raw: RawOutputs,
 }
 
+/// What the writer thread needs besides the frames: the database, the statistics connection and
+/// the post-processing of the job's extractor.
+struct WriterContext {
+    db: Database,
+    stats: Connection,
+    db_path: PathBuf,
+    label: String,
+    post: Postprocessor,
+    mask: Option<Vec<u8>>,
+    max_gray: Option<f32>,
+    camera_id: u32,
+    kind: DescriptorType,
+    dim: usize,
+}
+
+/// Keypoints, specular keypoints and post-processing seconds the writer thread stored.
+type WriterTotals = (u64, u64, f64);
+
 /// Runs an extraction job.
 pub fn extract_to_database(
     job: &ExtractJob,
@@ -315,7 +332,6 @@ pub fn extract_to_database(
         );
     }
     let unusable_files = source.unusable_files().len() as u64;
-    let (w, h) = (geom.width, geom.height);
     // The runtime and model are checked before the database is touched.
     let mut extractor = open_extractor(&job.model.path, job.model.architecture, &job.extractor)?;
     let mut db = Database::create(&job.database)?;
@@ -334,9 +350,73 @@ pub fn extract_to_database(
     }
     let done = done_images(&stats, &job.database)?;
     let camera_id = choose_camera(&mut db, job, &geom)?;
+    let mask = job_mask(job, &geom)?;
+
+    // The writer thread post-processes each inferred frame (overlapping the next inference) and
+    // writes one stats row, then one COLMAP transaction (image, keypoints, descriptors), in order.
+    let (tx, rx) = mpsc::sync_channel::<Produced>(4);
+    let ctx = WriterContext {
+        db,
+        stats,
+        db_path: job.database.clone(),
+        label: model_label.clone(),
+        post: extractor.postprocessor(),
+        mask: mask.clone(),
+        max_gray: job.max_gray,
+        camera_id,
+        kind: DescriptorType::from_id(extractor.colmap_descriptor_type()),
+        dim: extractor.descriptor_dim(),
+    };
+    let writer = std::thread::Builder::new()
+        .name("endosfm-db-writer".into())
+        .spawn(move || -> Result<WriterTotals, PipelineError> {
+            let mut ctx = ctx;
+            let mut totals = (0u64, 0u64, 0f64);
+            for p in rx {
+                write_frame(&mut ctx, p, &mut totals)?;
+            }
+            Ok(totals)
+        })
+        .map_err(|e| PipelineError::Camera(format!("cannot start the writer thread: {e}")))?;
+
+    let mut summary = ExtractSummary {
+        camera_id,
+        unusable_files,
+        ..Default::default()
+    };
+    let failure = extract_frames(
+        job,
+        source,
+        extractor.as_mut(),
+        mask.as_deref(),
+        &done,
+        &tx,
+        progress,
+        &mut summary,
+    )?;
+    drop(tx);
+    let (nk, ns, post_secs) = writer.join().map_err(|_| PipelineError::WriterGone)??;
+    summary.keypoints = nk;
+    summary.specular_keypoints = ns;
+    summary.extract_seconds += post_secs;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    summary.seconds = start.elapsed().as_secs_f64();
+    record_run(job, &model_label, &summary)?;
+    Ok(summary)
+}
+
+/// The job's endoscope mask (row-major, the frames' size), if any: from a file, or detected from
+/// the whole source.
+fn job_mask(
+    job: &ExtractJob,
+    geom: &endosfm_video::FrameGeometry,
+) -> Result<Option<Vec<u8>>, PipelineError> {
+    let (w, h) = (geom.width, geom.height);
     let mask = match &job.mask {
         MaskSource::None => None,
-        MaskSource::File(p) => Some(load_mask(p, &geom)?),
+        MaskSource::File(p) => Some(load_mask(p, geom)?),
         MaskSource::Detect => {
             // From the whole source, not the frame range: chunks of one video then share one
             // mask, and so the keypoints of the frames they share.
@@ -371,108 +451,128 @@ pub fn extract_to_database(
             });
         }
     }
-    let dim = extractor.descriptor_dim();
-    let kind = DescriptorType::from_id(extractor.colmap_descriptor_type());
+    Ok(mask)
+}
 
-    // The writer thread post-processes each inferred frame (overlapping the next inference) and
-    // writes one stats row, then one COLMAP transaction (image, keypoints, descriptors), in order.
-    let (tx, rx) = mpsc::sync_channel::<Produced>(4);
-    let db_path = job.database.clone();
-    let label = model_label.clone();
-    let post = extractor.postprocessor();
-    let mask_w = mask.clone();
-    let max_gray = job.max_gray;
-    let writer = std::thread::Builder::new()
-        .name("endosfm-db-writer".into())
-        .spawn(move || -> Result<(u64, u64, f64), PipelineError> {
-            let (mut nk, mut ns, mut secs) = (0u64, 0u64, 0f64);
-            for mut p in rx {
-                let t = Instant::now();
-                let frame = GrayFrame::new(p.width, p.height, &p.gray)?;
-                let opts = MaskOptions {
-                    valid: mask_w.as_deref(),
-                    max_gray,
-                };
-                let features = post(&mut p.raw, &frame, &opts);
-                secs += t.elapsed().as_secs_f64();
-                nk += features.len() as u64;
-                ns += features.specular_keypoints as u64;
-                tracing::debug!(
-                    "{}: {} keypoints, {:.1}% specular",
-                    p.name,
-                    features.len(),
-                    100.0 * features.specular_fraction()
-                );
-                let scores: Vec<u8> = features.keypoints.iter().flat_map(|k| k.score.to_le_bytes()).collect();
-                stats
-                    .execute(
-                        &format!("INSERT OR REPLACE INTO {STATS_TABLE} (name, model, frame_index, timestamp_s, num_keypoints, num_specular, specular_fraction, scores) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)"),
-                        params![
-                            p.name,
-                            label,
-                            p.frame_index as i64,
-                            p.timestamp_s,
-                            features.len() as i64,
-                            features.specular_keypoints as i64,
-                            features.specular_fraction(),
-                            scores
-                        ],
-                    )
-                    .map_err(sql_err(&db_path, "writing feature statistics"))?;
-                let kps = Keypoints::from_xy(&features.colmap_keypoints());
-                let desc = Descriptors::from_f32(kind, dim, &features.descriptors)?;
-                // An image row without keypoints (added by another tool) is reused.
-                let existing = db.image_by_name(&p.name)?.map(|i| i.image_id);
-                db.write(|wr| {
-                    let id = match existing {
-                        Some(id) => id,
-                        None => wr.add_image(&p.name, camera_id)?,
-                    };
-                    wr.write_keypoints(id, &kps)?;
-                    wr.write_descriptors(id, &desc)
-                })?;
-            }
-            Ok((nk, ns, secs))
-        })
-        .map_err(|e| PipelineError::Camera(format!("cannot start the writer thread: {e}")))?;
-
-    let mut summary = ExtractSummary {
-        camera_id,
-        unusable_files,
-        ..Default::default()
+/// Post-processes one inferred frame and stores it: its statistics row, then its image,
+/// keypoints and descriptors in one COLMAP transaction; adds to `totals`.
+fn write_frame(
+    ctx: &mut WriterContext,
+    mut p: Produced,
+    totals: &mut WriterTotals,
+) -> Result<(), PipelineError> {
+    let t = Instant::now();
+    let frame = GrayFrame::new(p.width, p.height, &p.gray)?;
+    let opts = MaskOptions {
+        valid: ctx.mask.as_deref(),
+        max_gray: ctx.max_gray,
     };
-    let mut progress = progress;
-    let mut failure = None;
-    // Selection runs on every frame, resumed ones too, so that a rerun decides exactly as before.
-    let mut selector = job.selection.clone().map(|opts| {
+    let features = (ctx.post)(&mut p.raw, &frame, &opts);
+    totals.2 += t.elapsed().as_secs_f64();
+    totals.0 += features.len() as u64;
+    totals.1 += features.specular_keypoints as u64;
+    tracing::debug!(
+        "{}: {} keypoints, {:.1}% specular",
+        p.name,
+        features.len(),
+        100.0 * features.specular_fraction()
+    );
+    let scores: Vec<u8> = features
+        .keypoints
+        .iter()
+        .flat_map(|k| k.score.to_le_bytes())
+        .collect();
+    ctx.stats
+        .execute(
+            &format!("INSERT OR REPLACE INTO {STATS_TABLE} (name, model, frame_index, timestamp_s, num_keypoints, num_specular, specular_fraction, scores) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)"),
+            params![
+                p.name,
+                ctx.label,
+                p.frame_index as i64,
+                p.timestamp_s,
+                features.len() as i64,
+                features.specular_keypoints as i64,
+                features.specular_fraction(),
+                scores
+            ],
+        )
+        .map_err(sql_err(&ctx.db_path, "writing feature statistics"))?;
+    let kps = Keypoints::from_xy(&features.colmap_keypoints());
+    let desc = Descriptors::from_f32(ctx.kind, ctx.dim, &features.descriptors)?;
+    // An image row without keypoints (added by another tool) is reused.
+    let existing = ctx.db.image_by_name(&p.name)?.map(|i| i.image_id);
+    let camera_id = ctx.camera_id;
+    ctx.db.write(|wr| {
+        let id = match existing {
+            Some(id) => id,
+            None => wr.add_image(&p.name, camera_id)?,
+        };
+        wr.write_keypoints(id, &kps)?;
+        wr.write_descriptors(id, &desc)
+    })?;
+    Ok(())
+}
+
+/// The job's frame selector, if any, restricted to the mask.
+fn job_selector(
+    job: &ExtractJob,
+    mask: Option<&[u8]>,
+    (w, h): (u32, u32),
+) -> Option<endosfm_video::FrameSelector> {
+    job.selection.clone().map(|opts| {
         let selector = endosfm_video::FrameSelector::new(opts);
-        match &mask {
-            Some(m) => match image::GrayImage::from_raw(w, h, m.clone()) {
+        match mask {
+            Some(m) => match image::GrayImage::from_raw(w, h, m.to_vec()) {
                 Some(img) => selector.with_mask(img),
                 None => selector,
             },
             None => selector,
         }
-    });
-    let mask_writer = match &job.save_masks {
-        Some(dir) => {
-            let writer = endosfm_video::MaskWriter::new(dir)?;
-            let mut endoscope = endosfm_video::EndoscopeMask::full(w, h);
-            if let Some(img) = mask
-                .as_ref()
-                .and_then(|m| image::GrayImage::from_raw(w, h, m.clone()))
-            {
-                endoscope.mask = img;
-            }
-            writer.write_endoscope(&endoscope)?;
-            Some((writer, endoscope))
-        }
-        None => None,
+    })
+}
+
+/// The writer of [`ExtractJob::save_masks`], if set, with the endoscope mask already written.
+fn job_mask_writer(
+    job: &ExtractJob,
+    mask: Option<&[u8]>,
+    (w, h): (u32, u32),
+) -> Result<Option<(endosfm_video::MaskWriter, endosfm_video::EndoscopeMask)>, PipelineError> {
+    let Some(dir) = &job.save_masks else {
+        return Ok(None);
     };
+    let writer = endosfm_video::MaskWriter::new(dir)?;
+    let mut endoscope = endosfm_video::EndoscopeMask::full(w, h);
+    if let Some(img) = mask.and_then(|m| image::GrayImage::from_raw(w, h, m.to_vec())) {
+        endoscope.mask = img;
+    }
+    writer.write_endoscope(&endoscope)?;
+    Ok(Some((writer, endoscope)))
+}
+
+/// Decodes, selects and infers the frames of `source` and sends them to the writer. Returns the
+/// error that stopped the stream early (decoding, mask or network), if any; errors of the
+/// side outputs (frames CSV, masks) are returned directly.
+#[allow(clippy::too_many_arguments)]
+fn extract_frames(
+    job: &ExtractJob,
+    source: FrameSource,
+    extractor: &mut dyn Extractor,
+    mask: Option<&[u8]>,
+    done: &HashSet<String>,
+    tx: &mpsc::SyncSender<Produced>,
+    mut progress: Option<Progress<'_>>,
+    summary: &mut ExtractSummary,
+) -> Result<Option<PipelineError>, PipelineError> {
+    let geom = *source.geometry();
+    let size = (geom.width, geom.height);
+    // Selection runs on every frame, resumed ones too, so that a rerun decides exactly as before.
+    let mut selector = job_selector(job, mask, size);
+    let mask_writer = job_mask_writer(job, mask, size)?;
     let mut frames_csv = match &job.frames_csv {
         Some(path) => Some(endosfm_video::FramesCsvWriter::create(path)?),
         None => None,
     };
+    let mut failure = None;
     for frame in source {
         let frame = match frame {
             Ok(f) => f,
@@ -507,7 +607,7 @@ pub fn extract_to_database(
         let gray = frame.gray.into_raw();
         let gf = GrayFrame::new(fw, fh, &gray)?;
         let opts = MaskOptions {
-            valid: mask.as_deref(),
+            valid: mask,
             max_gray: job.max_gray,
         };
         if let Err(e) = check_mask(&gf, &opts) {
@@ -544,18 +644,18 @@ pub fn extract_to_database(
             p(summary.frames, summary.extracted);
         }
     }
-    drop(tx);
     if let Some(csv) = frames_csv {
         csv.finish()?;
     }
-    let (nk, ns, post_secs) = writer.join().map_err(|_| PipelineError::WriterGone)??;
-    summary.keypoints = nk;
-    summary.specular_keypoints = ns;
-    summary.extract_seconds += post_secs;
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    summary.seconds = start.elapsed().as_secs_f64();
+    Ok(failure)
+}
+
+/// Appends the run's row to [`RUNS_TABLE`].
+fn record_run(
+    job: &ExtractJob,
+    model_label: &str,
+    summary: &ExtractSummary,
+) -> Result<(), PipelineError> {
     let stats = open_stats(&job.database)?;
     stats
         .execute(
@@ -573,7 +673,7 @@ pub fn extract_to_database(
             ],
         )
         .map_err(sql_err(&job.database, "writing the run statistics"))?;
-    Ok(summary)
+    Ok(())
 }
 
 /// Per-image statistics as stored: (name, model, keypoints, specular keypoints).

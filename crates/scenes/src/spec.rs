@@ -602,6 +602,86 @@ impl SceneSpec {
             field: field.to_string(),
             message: why,
         };
+        self.validate_geometry(file)?;
+        if self.lights.is_empty() {
+            return Err(bad("lights", "at least one light is needed".into()));
+        }
+        let c = &self.camera;
+        if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 {
+            return Err(bad(
+                "camera.width/height",
+                format!("{}x{} is not in 1..=8192", c.width, c.height),
+            ));
+        }
+        if !(c.scale > 0.0 && c.scale <= 4.0) {
+            return Err(bad("camera.scale", format!("{} is not in (0, 4]", c.scale)));
+        }
+        if !(c.fps > 0.0 && c.fps <= 1000.0) {
+            return Err(bad("camera.fps", format!("{} is not in (0, 1000]", c.fps)));
+        }
+        self.camera_full()
+            .map_err(|e| bad("camera", e.to_string()))?;
+        let s = &self.sensor;
+        if !(1..=64).contains(&s.blur_subframes) {
+            return Err(bad(
+                "sensor.blur_subframes",
+                format!("{} is not in 1..=64", s.blur_subframes),
+            ));
+        }
+        if !(s.ae_percentile > 0.0 && s.ae_percentile <= 1.0) {
+            return Err(bad("sensor.ae_percentile", "must be in (0, 1]".into()));
+        }
+        if !(s.gamma > 0.0) {
+            return Err(bad("sensor.gamma", "must be > 0".into()));
+        }
+        let t = &self.trajectory;
+        if !(t.duration_s > 0.0 && t.duration_s < 36_000.0) {
+            return Err(bad(
+                "trajectory.duration_s",
+                "must be in (0, 36000) s".into(),
+            ));
+        }
+        if t.speed.is_empty() {
+            return Err(bad(
+                "trajectory.speed",
+                "needs at least one [t_s, mm_per_s] keyframe".into(),
+            ));
+        }
+        if t.speed.windows(2).any(|w| w[1][0] < w[0][0]) {
+            return Err(bad(
+                "trajectory.speed",
+                "keyframe times must not decrease".into(),
+            ));
+        }
+        if t.roll_deg.windows(2).any(|w| w[1][0] < w[0][0]) {
+            return Err(bad(
+                "trajectory.roll_deg",
+                "keyframe times must not decrease".into(),
+            ));
+        }
+        if !(t.offset_frac >= 0.0 && t.offset_frac <= 0.6) {
+            return Err(bad("trajectory.offset_frac", "must be in [0, 0.6]".into()));
+        }
+        if !(t.drift_time_s > 0.0) {
+            return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
+        }
+        self.validate_deformation(file)?;
+        if !(self.ground_truth.point_spacing_mm > 0.05) {
+            return Err(bad(
+                "ground_truth.point_spacing_mm",
+                "must be > 0.05 mm".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `[geometry]`: radius, mesh resolution, centre line, radius profile, folds.
+    fn validate_geometry(&self, file: &str) -> Result<(), SceneError> {
+        let bad = |field: &str, why: String| SceneError::Invalid {
+            file: file.to_string(),
+            field: field.to_string(),
+            message: why,
+        };
         let g = &self.geometry;
         if !(g.radius_mm > 1.0 && g.radius_mm < 200.0) {
             return Err(bad(
@@ -677,75 +757,6 @@ impl SceneSpec {
             if !(f.width_mm[0] > 0.0 && f.width_mm[1] >= f.width_mm[0]) {
                 return Err(bad("geometry.folds.width_mm", "need 0 < min <= max".into()));
             }
-        }
-        if self.lights.is_empty() {
-            return Err(bad("lights", "at least one light is needed".into()));
-        }
-        let c = &self.camera;
-        if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 {
-            return Err(bad(
-                "camera.width/height",
-                format!("{}x{} is not in 1..=8192", c.width, c.height),
-            ));
-        }
-        if !(c.scale > 0.0 && c.scale <= 4.0) {
-            return Err(bad("camera.scale", format!("{} is not in (0, 4]", c.scale)));
-        }
-        if !(c.fps > 0.0 && c.fps <= 1000.0) {
-            return Err(bad("camera.fps", format!("{} is not in (0, 1000]", c.fps)));
-        }
-        self.camera_full()
-            .map_err(|e| bad("camera", e.to_string()))?;
-        let s = &self.sensor;
-        if !(1..=64).contains(&s.blur_subframes) {
-            return Err(bad(
-                "sensor.blur_subframes",
-                format!("{} is not in 1..=64", s.blur_subframes),
-            ));
-        }
-        if !(s.ae_percentile > 0.0 && s.ae_percentile <= 1.0) {
-            return Err(bad("sensor.ae_percentile", "must be in (0, 1]".into()));
-        }
-        if !(s.gamma > 0.0) {
-            return Err(bad("sensor.gamma", "must be > 0".into()));
-        }
-        let t = &self.trajectory;
-        if !(t.duration_s > 0.0 && t.duration_s < 36_000.0) {
-            return Err(bad(
-                "trajectory.duration_s",
-                "must be in (0, 36000) s".into(),
-            ));
-        }
-        if t.speed.is_empty() {
-            return Err(bad(
-                "trajectory.speed",
-                "needs at least one [t_s, mm_per_s] keyframe".into(),
-            ));
-        }
-        if t.speed.windows(2).any(|w| w[1][0] < w[0][0]) {
-            return Err(bad(
-                "trajectory.speed",
-                "keyframe times must not decrease".into(),
-            ));
-        }
-        if t.roll_deg.windows(2).any(|w| w[1][0] < w[0][0]) {
-            return Err(bad(
-                "trajectory.roll_deg",
-                "keyframe times must not decrease".into(),
-            ));
-        }
-        if !(t.offset_frac >= 0.0 && t.offset_frac <= 0.6) {
-            return Err(bad("trajectory.offset_frac", "must be in [0, 0.6]".into()));
-        }
-        if !(t.drift_time_s > 0.0) {
-            return Err(bad("trajectory.drift_time_s", "must be > 0".into()));
-        }
-        self.validate_deformation(file)?;
-        if !(self.ground_truth.point_spacing_mm > 0.05) {
-            return Err(bad(
-                "ground_truth.point_spacing_mm",
-                "must be > 0.05 mm".into(),
-            ));
         }
         Ok(())
     }

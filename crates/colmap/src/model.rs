@@ -293,22 +293,7 @@ impl Reconstruction {
             )));
         }
         let g = format_g17;
-        let mut scratch = String::new();
-        let pose = |s: &mut String, p: &Rigid3| {
-            let q = p.qvec_wxyz();
-            let t = p.tvec();
-            let _ = write!(
-                s,
-                "{} {} {} {} {} {} {}",
-                g(q[0]),
-                g(q[1]),
-                g(q[2]),
-                g(q[3]),
-                g(t[0]),
-                g(t[1]),
-                g(t[2])
-            );
-        };
+        let pose = push_pose_text;
         let (rigs, frames) = self.rigs_and_frames_for_writing();
         let mut out = Vec::new();
 
@@ -367,6 +352,16 @@ impl Reconstruction {
         }
         out.push(("frames.txt", s));
 
+        out.push(("images.txt", self.images_text()));
+        out.push(("points3D.txt", self.points_text()));
+        Ok(out)
+    }
+
+    /// images.txt: the registered images, two lines each.
+    fn images_text(&self) -> String {
+        let g = format_g17;
+        let pose = push_pose_text;
+        let mut scratch = String::new();
         let mut s = String::new();
         s.push_str("# Image list with two lines of data per image:\n");
         s.push_str("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n");
@@ -406,8 +401,13 @@ impl Reconstruction {
             }
             s.push('\n');
         }
-        out.push(("images.txt", s));
+        s
+    }
 
+    /// points3D.txt: one line per point with its track.
+    fn points_text(&self) -> String {
+        let g = format_g17;
+        let mut scratch = String::new();
         let mut s = String::new();
         s.push_str("# 3D point list with one line of data per point:\n");
         s.push_str("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
@@ -430,9 +430,26 @@ impl Reconstruction {
             }
             s.push('\n');
         }
-        out.push(("points3D.txt", s));
-        Ok(out)
+        s
     }
+}
+
+/// `QW QX QY QZ TX TY TZ` of a pose as the text files write it (17 significant digits).
+fn push_pose_text(s: &mut String, p: &Rigid3) {
+    let g = format_g17;
+    let q = p.qvec_wxyz();
+    let t = p.tvec();
+    let _ = write!(
+        s,
+        "{} {} {} {} {} {} {}",
+        g(q[0]),
+        g(q[1]),
+        g(q[2]),
+        g(q[3]),
+        g(t[0]),
+        g(t[1]),
+        g(t[2])
+    );
 }
 
 fn put_pose(b: &mut Vec<u8>, p: &Rigid3) {

@@ -233,10 +233,22 @@ impl IncrementalMapper {
                 };
                 any_init = true;
                 let seg = run.grow(seg, progress, total_registered);
-                // A segment whose points filtering removed is no model, however many images.
-                if seg.images.len() >= self.options.min_model_size && !seg.points.is_empty() {
-                    segment_result = Some((seg, pair));
-                    break;
+                if seg.images.len() >= self.options.min_model_size {
+                    // A segment whose points filtering removed is no model, however many
+                    // images it registered on the way (a focal length that drifted under
+                    // near-degenerate motion, points lost to the angle limit).
+                    let per_image = seg.num_observations() as f64 / seg.images.len() as f64;
+                    if per_image >= MIN_OBSERVATIONS_PER_IMAGE {
+                        segment_result = Some((seg, pair));
+                        break;
+                    }
+                    tracing::warn!(
+                        "dropped a segment of {} images with {} points ({per_image:.1} \
+                         observations per image, fewer than {MIN_OBSERVATIONS_PER_IMAGE}); for a \
+                         camera whose intrinsics are estimated, `--refine-intrinsics no` may help",
+                        seg.images.len(),
+                        seg.points.len()
+                    );
                 }
                 run.stats.num_dropped_segments += 1;
                 progress.segment_done(seg.images.len(), false);
@@ -307,6 +319,9 @@ struct Run<'a> {
     /// Cameras whose intrinsics diverged in a global BA: kept constant from then on.
     diverged_intrinsics: BTreeSet<u32>,
 }
+
+/// A kept segment has at least this many observations per registered image on average.
+const MIN_OBSERVATIONS_PER_IMAGE: f64 = 10.0;
 
 impl<'a> Run<'a> {
     pub(super) fn new(input: &'a MapperInput, opts: &'a MapperOptions) -> Self {

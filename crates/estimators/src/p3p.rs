@@ -9,8 +9,6 @@ use nalgebra::{
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::ransac::{Estimator, LoRansac, RansacOptions};
-
 /// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane), as used by
 /// tangent-plane residuals on bearing vectors.
 pub fn tangent_basis(b: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
@@ -233,6 +231,29 @@ pub struct AbsolutePoseResult {
     pub num_inliers: usize,
 }
 
+fn msac_score(
+    pose: &Isometry3<f64>,
+    bearings: &[Vector3<f64>],
+    points: &[Vector3<f64>],
+    thr: f64,
+) -> (f64, usize) {
+    let thr2 = thr * thr;
+    let mut cost = 0.0;
+    let mut n = 0;
+    for (b, x) in bearings.iter().zip(points) {
+        let p = (pose * Point3::from(*x)).coords;
+        let e = angular_error(b, &p);
+        let e2 = e * e;
+        if e2 < thr2 {
+            cost += e2;
+            n += 1;
+        } else {
+            cost += thr2;
+        }
+    }
+    (cost, n)
+}
+
 fn inlier_flags(
     pose: &Isometry3<f64>,
     bearings: &[Vector3<f64>],
@@ -246,65 +267,8 @@ fn inlier_flags(
         .collect()
 }
 
-/// One 2D-3D correspondence: a unit bearing in the camera and the world point it sees.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BearingPoint {
-    /// Unit ray in the camera.
-    pub bearing: Vector3<f64>,
-    /// The world point.
-    pub point: Vector3<f64>,
-}
-
-/// P3P as an [`Estimator`] for [`LoRansac`]: minimal samples of three correspondences, the
-/// squared angular error as residual, and local optimisation by [`refine_pose`] (10 iterations,
-/// Cauchy scale `max_angular_error`) from the hypothesis.
-#[derive(Debug, Clone, Copy)]
-pub struct AbsolutePoseEstimator {
-    /// Inlier threshold on the angular error (radians); also the refinement's loss scale.
-    pub max_angular_error: f64,
-}
-
-impl Estimator for AbsolutePoseEstimator {
-    type Datum = BearingPoint;
-    type Model = Isometry3<f64>;
-
-    fn min_samples(&self) -> usize {
-        3
-    }
-
-    fn estimate(&self, samples: &[BearingPoint]) -> Vec<Isometry3<f64>> {
-        // Only minimal samples have a closed form; larger sets are fitted by `refine`.
-        let Ok(s) = <&[BearingPoint; 3]>::try_from(samples) else {
-            return Vec::new();
-        };
-        p3p(&s.map(|d| d.bearing), &s.map(|d| d.point))
-    }
-
-    fn residual(&self, pose: &Isometry3<f64>, d: &BearingPoint) -> f64 {
-        let e = angular_error(&d.bearing, &(pose * Point3::from(d.point)).coords);
-        e * e
-    }
-
-    fn is_valid(&self, d: &BearingPoint) -> bool {
-        d.bearing
-            .iter()
-            .chain(d.point.iter())
-            .all(|v| v.is_finite())
-    }
-
-    fn min_nonminimal_samples(&self) -> usize {
-        6
-    }
-
-    fn refine(&self, pose: &Isometry3<f64>, inliers: &[BearingPoint]) -> Vec<Isometry3<f64>> {
-        let (ib, ip): (Vec<_>, Vec<_>) = inliers.iter().map(|d| (d.bearing, d.point)).unzip();
-        vec![refine_pose(pose, &ib, &ip, self.max_angular_error, 10)]
-    }
-}
-
-/// LO-RANSAC over P3P ([`AbsolutePoseEstimator`] in [`LoRansac`], seeded from `rng`): returns the
-/// best pose refined on its inliers, or None when fewer than four correspondences, invalid data or
-/// no hypothesis. Bearings must be unit vectors.
+/// LO-RANSAC over P3P: returns the best pose (refined on its inliers) or None when fewer than four
+/// correspondences or no hypothesis exists. Bearings must be unit vectors.
 pub fn estimate_absolute_pose(
     bearings: &[Vector3<f64>],
     points: &[Vector3<f64>],
@@ -316,27 +280,49 @@ pub fn estimate_absolute_pose(
         return None;
     }
     let thr = options.max_angular_error;
-    let data: Vec<BearingPoint> = bearings
-        .iter()
-        .zip(points)
-        .map(|(&bearing, &point)| BearingPoint { bearing, point })
-        .collect();
-    let ransac = LoRansac::new(
-        AbsolutePoseEstimator {
-            max_angular_error: thr,
-        },
-        RansacOptions {
-            max_error: thr,
-            confidence: options.confidence,
-            min_iterations: options.min_iterations,
-            max_iterations: options.max_iterations,
-            // One refinement per new best model, as the pose's Cauchy refinement converges in it.
-            local_iterations: 1,
-            seed: rng.random(),
-            sprt: false,
-        },
-    );
-    let pose = ransac.run(&data).ok()?.model;
+    let mut best: Option<(f64, usize, Isometry3<f64>)> = None;
+    let mut max_iter = options.max_iterations;
+    let mut it = 0;
+    while it < max_iter.max(options.min_iterations) && it < options.max_iterations {
+        it += 1;
+        let mut idx = [0usize; 3];
+        idx[0] = rng.random_range(0..n);
+        loop {
+            idx[1] = rng.random_range(0..n);
+            if idx[1] != idx[0] {
+                break;
+            }
+        }
+        loop {
+            idx[2] = rng.random_range(0..n);
+            if idx[2] != idx[0] && idx[2] != idx[1] {
+                break;
+            }
+        }
+        let bs = idx.map(|i| bearings[i]);
+        let xs = idx.map(|i| points[i]);
+        for pose in p3p(&bs, &xs) {
+            let (cost, num) = msac_score(&pose, bearings, points, thr);
+            if best.as_ref().is_none_or(|b| cost < b.0) {
+                // Local optimisation: refine on the inliers, keep the better of both.
+                let mut cand = (cost, num, pose);
+                if num >= 6 {
+                    let flags = inlier_flags(&pose, bearings, points, thr);
+                    let (ib, ip) = select(bearings, points, &flags);
+                    let refined = refine_pose(&pose, &ib, &ip, thr, 10);
+                    let (c2, n2) = msac_score(&refined, bearings, points, thr);
+                    if c2 < cand.0 {
+                        cand = (c2, n2, refined);
+                    }
+                }
+                let ratio = cand.1 as f64 / n as f64;
+                max_iter = required_iterations(ratio, 3, options.confidence)
+                    .clamp(options.min_iterations, options.max_iterations);
+                best = Some(cand);
+            }
+        }
+    }
+    let (_, _, pose) = best?;
     let flags = inlier_flags(&pose, bearings, points, thr);
     let (ib, ip) = select(bearings, points, &flags);
     let pose = if ib.len() >= 4 {
@@ -367,6 +353,23 @@ fn select(
         }
     }
     (b, p)
+}
+
+/// Number of RANSAC iterations for the given inlier ratio, sample size and confidence.
+pub fn required_iterations(inlier_ratio: f64, sample_size: i32, confidence: f64) -> usize {
+    let good = inlier_ratio.powi(sample_size);
+    if good >= 1.0 - 1e-12 {
+        return 1;
+    }
+    if good <= 1e-12 {
+        return usize::MAX;
+    }
+    let n = (1.0 - confidence).ln() / (1.0 - good).ln();
+    if n.is_finite() {
+        n.ceil().max(1.0) as usize
+    } else {
+        usize::MAX
+    }
 }
 
 /// Levenberg-Marquardt refinement of a pose on tangent-plane residuals with a Cauchy loss of scale
@@ -544,40 +547,6 @@ mod tests {
     }
 
     #[test]
-    fn estimator_fits_minimal_samples_and_refines_from_the_hypothesis() {
-        let mut rng = ChaCha8Rng::seed_from_u64(21);
-        let (pose, bs, xs) = random_problem(&mut rng, 40);
-        let data: Vec<BearingPoint> = bs
-            .iter()
-            .zip(&xs)
-            .map(|(&bearing, &point)| BearingPoint { bearing, point })
-            .collect();
-        let est = AbsolutePoseEstimator {
-            max_angular_error: 0.01,
-        };
-        // Minimal: one of the P3P solutions is the pose, with zero residuals.
-        let models = est.estimate(&data[..3]);
-        assert!(models
-            .iter()
-            .any(|m| data.iter().all(|d| est.residual(m, d) < 1e-18)));
-        // Non-minimal sets have no closed form here; they are fitted by `refine`.
-        assert!(est.estimate(&data).is_empty());
-        let start = Isometry3::from_parts(
-            Translation3::from(pose.translation.vector + Vector3::new(0.02, 0.01, -0.02)),
-            UnitQuaternion::from_euler_angles(0.01, 0.0, -0.01) * pose.rotation,
-        );
-        let refined = est.refine(&start, &data);
-        assert_eq!(refined.len(), 1);
-        assert!(refined[0].rotation.angle_to(&pose.rotation) < 1e-6);
-        // Through LoRansac's default iteration rules, on exact data.
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let res = estimate_absolute_pose(&bs, &xs, &AbsolutePoseOptions::default(), &mut rng)
-            .expect("pose");
-        assert_eq!(res.num_inliers, 40);
-        assert!(res.pose.rotation.angle_to(&pose.rotation) < 1e-9);
-    }
-
-    #[test]
     fn refinement_converges_from_a_perturbed_pose() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (pose, bs, xs) = random_problem(&mut rng, 50);
@@ -598,7 +567,7 @@ mod tests {
             assert!((a - b).abs() < 1e-12);
         }
         assert_eq!(real_cubic_roots(1.0, 0.0, 1.0, 0.0).len(), 1);
-        assert_eq!(crate::ransac::required_iterations(1.0, 3, 0.99), 1);
-        assert!(crate::ransac::required_iterations(0.5, 3, 0.99) == 35);
+        assert_eq!(required_iterations(1.0, 3, 0.99), 1);
+        assert!(required_iterations(0.5, 3, 0.99) == 35);
     }
 }

@@ -55,13 +55,6 @@ pub trait Estimator {
     fn min_nonminimal_samples(&self) -> usize {
         self.min_samples()
     }
-
-    /// The local optimisation's re-estimate of `model` from its `inliers`: by default the
-    /// non-minimal [`Self::estimate`]; estimators whose non-minimal fit needs a starting point
-    /// (iterative refinement) start from `model`.
-    fn refine(&self, _model: &Self::Model, inliers: &[Self::Datum]) -> Vec<Self::Model> {
-        self.estimate(inliers)
-    }
 }
 
 /// RANSAC settings. Defaults follow COLMAP and the paper: confidence 0.9999.
@@ -311,7 +304,7 @@ impl<E: Estimator> LoRansac<E> {
                 break;
             }
             let mut improved = false;
-            for candidate in self.estimator.refine(&model, buffer) {
+            for candidate in self.estimator.estimate(buffer) {
                 let s = self.score(&candidate, data, t2, score);
                 if s < score {
                     score = s;
@@ -529,9 +522,6 @@ impl<E: Estimator> Estimator for &E {
     }
     fn min_nonminimal_samples(&self) -> usize {
         (**self).min_nonminimal_samples()
-    }
-    fn refine(&self, model: &Self::Model, inliers: &[Self::Datum]) -> Vec<Self::Model> {
-        (**self).refine(model, inliers)
     }
 }
 

@@ -1,11 +1,12 @@
 //! Robust similarity alignment of one trajectory onto another (camera centres), as used to compare a
-//! reconstruction with ground truth or with another reconstruction: the estimators crate's
-//! LO-RANSAC over minimal 3-point samples (Umeyama, [`Sim3Estimator`]), then least squares on the
-//! inliers, iterated until the inlier set is stable.
+//! reconstruction with ground truth or with another reconstruction: RANSAC over minimal 3-point
+//! samples (Umeyama), then least squares on the inliers, iterated until the inlier set is stable.
 
-use endosfm_estimators::{LoRansac, PointPair, RansacOptions, Sim3Estimator};
 use endosfm_geometry::Sim3;
 use nalgebra::Vector3;
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 /// Options for [`robust_sim3`].
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
@@ -44,38 +45,6 @@ impl Alignment {
     pub fn num_inliers(&self) -> usize {
         self.inliers.iter().filter(|&&b| b).count()
     }
-}
-
-/// [`AlignOptions::iterations`] LO-RANSAC samples (MSAC score, absolute threshold) over the
-/// correspondences; None without iterations or when no sample gives a model.
-fn ransac_sim3(
-    source: &[Vector3<f64>],
-    target: &[Vector3<f64>],
-    threshold: f64,
-    options: &AlignOptions,
-) -> Option<Sim3> {
-    let data: Vec<PointPair> = source
-        .iter()
-        .zip(target)
-        .map(|(&source, &target)| PointPair {
-            source,
-            target,
-            scale: 1.0,
-        })
-        .collect();
-    let ransac = LoRansac::new(
-        Sim3Estimator,
-        RansacOptions {
-            max_error: threshold,
-            // A fixed number of samples, as before the alignment used the generic RANSAC.
-            min_iterations: options.iterations,
-            max_iterations: options.iterations,
-            seed: options.seed,
-            sprt: false,
-            ..Default::default()
-        },
-    );
-    ransac.run(&data).ok().map(|r| r.model)
 }
 
 /// Aligns `source` onto `target` (same length, index-wise correspondences). `None` when there are
@@ -120,7 +89,18 @@ pub fn robust_sim3(
         best = Some((all, c, cost));
     }
     if n > 3 {
-        if let Some(candidate) = ransac_sim3(source, target, threshold, options) {
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+        let (mut src3, mut dst3) = (Vec::with_capacity(3), Vec::with_capacity(3));
+        for _ in 0..options.iterations {
+            src3.clear();
+            dst3.clear();
+            for i in sample(&mut rng, n, 3) {
+                src3.push(source[i]);
+                dst3.push(target[i]);
+            }
+            let Some(candidate) = Sim3::umeyama(&src3, &dst3, true) else {
+                continue;
+            };
             let (c, cost) = count_inliers(&candidate);
             // More inliers wins; ties go to the lower truncated cost (MSAC-style).
             if best

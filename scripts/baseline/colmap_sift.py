@@ -19,6 +19,17 @@ from pathlib import Path
 import pycolmap
 
 
+def apply_mapper_options(options, seed):
+    """The baseline's mapper options (pycolmap.IncrementalPipelineOptions), shared with
+    scripts/bench/synth_db.py: seeded, intrinsics fixed, COLMAP's video-friendly initial pair."""
+    options.random_seed = seed
+    options.ba_refine_focal_length = False
+    options.ba_refine_principal_point = False
+    options.ba_refine_extra_params = False
+    options.mapper.init_max_forward_motion = 1.0
+    options.mapper.init_min_tri_angle = 8.0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", required=True, type=Path, help="folder of frames (PNG/JPEG)")
@@ -69,12 +80,7 @@ def main() -> int:
 
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = args.threads
-    options.random_seed = args.seed
-    options.ba_refine_focal_length = False
-    options.ba_refine_principal_point = False
-    options.ba_refine_extra_params = False
-    options.mapper.init_max_forward_motion = 1.0
-    options.mapper.init_min_tri_angle = 8.0
+    apply_mapper_options(options, args.seed)
     t = time.perf_counter()
     models = pycolmap.incremental_mapping(db, args.images, sparse, options=options)
     timings["map_s"] = time.perf_counter() - t

@@ -32,6 +32,9 @@ import time
 import numpy as np
 import pycolmap
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "baseline"))
+from colmap_sift import apply_mapper_options  # noqa: E402  (the baseline's options, one place)
+
 
 def make_database(args, path, gt_dir):
     o = pycolmap.SyntheticDatasetOptions()
@@ -146,12 +149,7 @@ def main():
         mo = pycolmap.IncrementalPipelineOptions()
         mo.extract_colors = False
         if args.baseline_options:
-            mo.random_seed = args.seed
-            mo.ba_refine_focal_length = False
-            mo.ba_refine_principal_point = False
-            mo.ba_refine_extra_params = False
-            mo.mapper.init_max_forward_motion = 1.0
-            mo.mapper.init_min_tri_angle = 8.0
+            apply_mapper_options(mo, args.seed)
         t = time.time()
         recs = pycolmap.incremental_mapping(pyc_db, args.out, pyc_out, mo)
         pyc_s = time.time() - t

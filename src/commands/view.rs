@@ -91,16 +91,10 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     } else {
         args.input.clone().or_else(|| batch_input(&args.run))
     };
-    let mut options = PageOptions {
-        max_points: args.max_points,
-        max_embedded_points: args.max_embedded_points,
-        align: AlignOptions {
-            seed: global.seed,
-            ..Default::default()
-        },
-        ..Default::default()
+    let options = PageOptions {
+        references: references(&args)?,
+        ..page_options(&args, global)
     };
-    options.references = references(&args)?;
     let info = write_page_with(&args.run, &out, options, input.as_deref())?;
     tracing::info!(
         "{} segment(s), {} of {} points shown, {} timeline entries, {} thumbnails, {} reference \
@@ -115,6 +109,19 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     );
     println!("{}", out.display());
     Ok(())
+}
+
+/// The page options the flags set (no reference models).
+fn page_options(args: &Args, global: &GlobalArgs) -> PageOptions {
+    PageOptions {
+        max_points: args.max_points,
+        max_embedded_points: args.max_embedded_points,
+        align: AlignOptions {
+            seed: global.seed,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
 }
 
 /// Writes the page of the run folder `run` to `out` with the default options, thumbnails from
@@ -321,15 +328,7 @@ fn write_index(args: &Args, out: &Path, global: &GlobalArgs) -> anyhow::Result<u
         let page = run.join("report.html");
         if !page.is_file() && state == State::Done && run.is_dir() {
             let input = (!args.no_thumbnails).then_some(job.video.input.as_path());
-            let options = PageOptions {
-                max_points: args.max_points,
-                max_embedded_points: args.max_embedded_points,
-                align: AlignOptions {
-                    seed: global.seed,
-                    ..Default::default()
-                },
-                ..Default::default()
-            };
+            let options = page_options(args, global);
             if let Err(e) = write_page_with(&run, &page, options, input) {
                 tracing::warn!("{name}: no page: {e:#}");
             }

@@ -94,17 +94,39 @@ pub fn fundamental_eight_point_2d(
     p1: &[Vector2<f64>],
     p2: &[Vector2<f64>],
 ) -> Option<Matrix3<f64>> {
+    let (t1, t2, h1, h2) = hartley_normalized_pairs(p1, p2)?;
+    let fn_ = fundamental_eight_point(&h1, &h2)?;
+    unit_frobenius(t2.transpose() * fn_ * t1)
+}
+
+/// Both point sets Hartley-normalised and made homogeneous, with their normalising transforms
+/// (`None` for sets of unequal length or a degenerate set).
+pub(crate) fn hartley_normalized_pairs(
+    p1: &[Vector2<f64>],
+    p2: &[Vector2<f64>],
+) -> Option<NormalizedPairs> {
     if p1.len() != p2.len() {
         return None;
     }
     let t1 = hartley_normalization(p1)?;
     let t2 = hartley_normalization(p2)?;
-    let h1: Vec<_> = p1.iter().map(|p| t1 * p.push(1.0)).collect();
-    let h2: Vec<_> = p2.iter().map(|p| t2 * p.push(1.0)).collect();
-    let fn_ = fundamental_eight_point(&h1, &h2)?;
-    let f = t2.transpose() * fn_ * t1;
-    let n = f.norm();
-    (n > 0.0 && n.is_finite()).then(|| f / n)
+    let h1 = p1.iter().map(|p| t1 * p.push(1.0)).collect();
+    let h2 = p2.iter().map(|p| t2 * p.push(1.0)).collect();
+    Some((t1, t2, h1, h2))
+}
+
+/// The transforms T1, T2 and the normalised homogeneous points of [`hartley_normalized_pairs`].
+pub(crate) type NormalizedPairs = (
+    Matrix3<f64>,
+    Matrix3<f64>,
+    Vec<Vector3<f64>>,
+    Vec<Vector3<f64>>,
+);
+
+/// `m` scaled to unit Frobenius norm (`None` for a zero or non-finite matrix).
+pub(crate) fn unit_frobenius(m: Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let n = m.norm();
+    (n > 0.0 && n.is_finite()).then(|| m / n)
 }
 
 /// Squared Sampson distance of a pixel correspondence to `f` (pixels²).

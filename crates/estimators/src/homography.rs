@@ -5,7 +5,7 @@
 
 use nalgebra::{Matrix3, Vector2, Vector3};
 
-use crate::fundamental::hartley_normalization;
+use crate::fundamental::{hartley_normalized_pairs, unit_frobenius};
 use crate::linalg::{least_squares_null_vector_9, mat3_from_row_major, null_space_9};
 use crate::ransac::Estimator;
 use crate::BearingPair;
@@ -44,17 +44,9 @@ pub fn homography_dlt(x1: &[Vector3<f64>], x2: &[Vector3<f64>]) -> Option<Matrix
 
 /// Normalised DLT on pixel coordinates.
 pub fn homography_dlt_2d(p1: &[Vector2<f64>], p2: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    if p1.len() != p2.len() {
-        return None;
-    }
-    let t1 = hartley_normalization(p1)?;
-    let t2 = hartley_normalization(p2)?;
-    let h1: Vec<_> = p1.iter().map(|p| t1 * p.push(1.0)).collect();
-    let h2: Vec<_> = p2.iter().map(|p| t2 * p.push(1.0)).collect();
+    let (t1, t2, h1, h2) = hartley_normalized_pairs(p1, p2)?;
     let hn = homography_dlt(&h1, &h2)?;
-    let h = t2.try_inverse()? * hn * t1;
-    let n = h.norm();
-    (n > 0.0 && n.is_finite()).then(|| h / n)
+    unit_frobenius(t2.try_inverse()? * hn * t1)
 }
 
 /// Squared sine of the angle between ray `x2` and the mapped ray `H x1` (both directions allowed:

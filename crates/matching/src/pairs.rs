@@ -148,7 +148,7 @@ impl Vocabulary {
         }
         for i in 0..set.len() {
             let x = set.row(i);
-            let a = nearest_slices(&cs, x);
+            let a = nearest(&cs, x);
             for (t, (xv, cv)) in v[a * self.dim..(a + 1) * self.dim]
                 .iter_mut()
                 .zip(x.iter().zip(cs[a]))
@@ -171,21 +171,11 @@ impl Vocabulary {
     }
 }
 
-fn nearest(centres: &[Vec<f32>], x: &[f32]) -> usize {
+/// The centre of largest dot product with `x` (the first on ties).
+fn nearest<C: AsRef<[f32]>>(centres: &[C], x: &[f32]) -> usize {
     let mut best = (0, f32::NEG_INFINITY);
     for (i, c) in centres.iter().enumerate() {
-        let s = dot(c, x);
-        if s > best.1 {
-            best = (i, s);
-        }
-    }
-    best.0
-}
-
-fn nearest_slices(centres: &[&[f32]], x: &[f32]) -> usize {
-    let mut best = (0, f32::NEG_INFINITY);
-    for (i, c) in centres.iter().enumerate() {
-        let s = dot(c, x);
+        let s = dot(c.as_ref(), x);
         if s > best.1 {
             best = (i, s);
         }

@@ -391,31 +391,31 @@ fn open_network_extractor(
     arch: Architecture,
     options: &ExtractorOptions,
 ) -> Result<Box<dyn Extractor>, FeatureError> {
+    // The options a user may set override the architecture's defaults, field by field.
+    let (max_keypoints, threshold, interpolation) = (
+        options.max_keypoints,
+        options.threshold,
+        options.interpolation,
+    );
     match arch {
         Architecture::XFeat => {
-            let mut c = XFeatConfig::default();
-            if let Some(k) = options.max_keypoints {
-                c.max_keypoints = k;
-            }
-            if let Some(t) = options.threshold {
-                c.threshold = t;
-            }
-            if let Some(i) = options.interpolation {
-                c.interpolation = i;
-            }
+            let d = XFeatConfig::default();
+            let c = XFeatConfig {
+                max_keypoints: max_keypoints.unwrap_or(d.max_keypoints),
+                threshold: threshold.unwrap_or(d.threshold),
+                interpolation: interpolation.unwrap_or(d.interpolation),
+                ..d
+            };
             Ok(Box::new(XFeatExtractor::open(model, c, &options.session)?))
         }
         Architecture::SuperPoint => {
-            let mut c = SuperPointConfig::default();
-            if let Some(k) = options.max_keypoints {
-                c.max_keypoints = k;
-            }
-            if let Some(t) = options.threshold {
-                c.threshold = t;
-            }
-            if let Some(i) = options.interpolation {
-                c.interpolation = i;
-            }
+            let d = SuperPointConfig::default();
+            let c = SuperPointConfig {
+                max_keypoints: max_keypoints.unwrap_or(d.max_keypoints),
+                threshold: threshold.unwrap_or(d.threshold),
+                interpolation: interpolation.unwrap_or(d.interpolation),
+                ..d
+            };
             Ok(Box::new(SuperPointExtractor::open(
                 model,
                 c,

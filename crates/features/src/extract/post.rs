@@ -129,41 +129,8 @@ pub fn sample_map(
 ) {
     debug_assert_eq!(map.len(), channels * h * w);
     debug_assert_eq!(out.len(), channels);
-    out.iter_mut().for_each(|o| *o = 0.0);
     let plane = h * w;
-    let (x0, y0) = (u.floor(), v.floor());
-    let (tx, ty) = (u - x0, v - y0);
-    let (x0, y0) = (x0 as i64, y0 as i64);
-    let mut taps: [(usize, f32); 16] = [(0, 0.0); 16];
-    let mut n = 0;
-    match mode {
-        Interpolation::Bilinear => {
-            let wx = [1.0 - tx, tx];
-            let wy = [1.0 - ty, ty];
-            for (dy, wyv) in wy.iter().enumerate() {
-                for (dx, wxv) in wx.iter().enumerate() {
-                    let (xx, yy) = (x0 + dx as i64, y0 + dy as i64);
-                    if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h {
-                        taps[n] = (yy as usize * w + xx as usize, wxv * wyv);
-                        n += 1;
-                    }
-                }
-            }
-        }
-        Interpolation::Bicubic => {
-            let wx = cubic_weights(tx);
-            let wy = cubic_weights(ty);
-            for (dy, wyv) in wy.iter().enumerate() {
-                for (dx, wxv) in wx.iter().enumerate() {
-                    let (xx, yy) = (x0 - 1 + dx as i64, y0 - 1 + dy as i64);
-                    if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h {
-                        taps[n] = (yy as usize * w + xx as usize, wxv * wyv);
-                        n += 1;
-                    }
-                }
-            }
-        }
-    }
+    let (taps, n) = taps(h, w, u, v, mode);
     for (c, o) in out.iter_mut().enumerate() {
         let base = &map[c * plane..(c + 1) * plane];
         let mut acc = 0f32;
@@ -172,6 +139,36 @@ pub fn sample_map(
         }
         *o = acc;
     }
+}
+
+/// The interpolation taps of `mode` at the map coordinate `(u, v)` of an `h` x `w` map: (pixel
+/// index, weight) in row-major order, taps outside the map left out (they count as zero), and
+/// their number.
+fn taps(h: usize, w: usize, u: f32, v: f32, mode: Interpolation) -> ([(usize, f32); 16], usize) {
+    let (x0, y0) = (u.floor(), v.floor());
+    let (tx, ty) = (u - x0, v - y0);
+    let (x0, y0) = (x0 as i64, y0 as i64);
+    let (wx, wy, off, n): ([f32; 4], [f32; 4], i64, usize) = match mode {
+        Interpolation::Bilinear => ([1.0 - tx, tx, 0.0, 0.0], [1.0 - ty, ty, 0.0, 0.0], 0, 2),
+        Interpolation::Bicubic => (cubic_weights(tx), cubic_weights(ty), 1, 4),
+    };
+    let mut taps = [(0usize, 0f32); 16];
+    let mut count = 0;
+    for (dy, wyv) in wy.iter().enumerate().take(n) {
+        let yy = y0 - off + dy as i64;
+        if yy < 0 || yy as usize >= h {
+            continue;
+        }
+        for (dx, wxv) in wx.iter().enumerate().take(n) {
+            let xx = x0 - off + dx as i64;
+            if xx < 0 || xx as usize >= w {
+                continue;
+            }
+            taps[count] = (yy as usize * w + xx as usize, wxv * wyv);
+            count += 1;
+        }
+    }
+    (taps, count)
 }
 
 /// Transposes a (`channels`, `h`, `w`) map to pixel-major (`h`, `w`, `channels`) so that sampling
@@ -201,28 +198,10 @@ pub fn sample_map_hwc(
 ) {
     debug_assert_eq!(map.len(), channels * h * w);
     out.iter_mut().for_each(|o| *o = 0.0);
-    let (x0, y0) = (u.floor(), v.floor());
-    let (tx, ty) = (u - x0, v - y0);
-    let (x0, y0) = (x0 as i64, y0 as i64);
-    let (wx, wy, off, n): ([f32; 4], [f32; 4], i64, usize) = match mode {
-        Interpolation::Bilinear => ([1.0 - tx, tx, 0.0, 0.0], [1.0 - ty, ty, 0.0, 0.0], 0, 2),
-        Interpolation::Bicubic => (cubic_weights(tx), cubic_weights(ty), 1, 4),
-    };
-    for (dy, wyv) in wy.iter().enumerate().take(n) {
-        let yy = y0 - off + dy as i64;
-        if yy < 0 || yy as usize >= h {
-            continue;
-        }
-        for (dx, wxv) in wx.iter().enumerate().take(n) {
-            let xx = x0 - off + dx as i64;
-            if xx < 0 || xx as usize >= w {
-                continue;
-            }
-            let wt = wxv * wyv;
-            let base = (yy as usize * w + xx as usize) * channels;
-            for (o, m) in out.iter_mut().zip(&map[base..base + channels]) {
-                *o += wt * m;
-            }
+    let (taps, n) = taps(h, w, u, v, mode);
+    for &(i, wt) in &taps[..n] {
+        for (o, m) in out.iter_mut().zip(&map[i * channels..(i + 1) * channels]) {
+            *o += wt * m;
         }
     }
 }

@@ -366,7 +366,7 @@ fn iterate(
     let mut radius = opts.initial_trust_region_radius;
     let mut decrease_factor = 2.0;
     let mut invalid = 0usize;
-    loop {
+    'lm: loop {
         if solver.gradient_max_norm() <= opts.gradient_tolerance {
             break Termination::GradientTolerance;
         }
@@ -382,26 +382,26 @@ fn iterate(
             *radius /= *decrease_factor;
             *decrease_factor *= 2.0;
         };
-        let Some((delta, model_change)) = step.filter(|(_, m)| m.is_finite() && *m > 0.0) else {
-            invalid += 1;
-            summary.unsuccessful_steps += 1;
-            if invalid > opts.max_num_consecutive_invalid_steps {
-                break Termination::TooManyInvalidSteps;
+        // A step is invalid when the solve failed, its model change is not a positive number,
+        // or the cost at the candidate cannot be evaluated.
+        let evaluated = 'step: {
+            let Some((delta, model_change)) = step.filter(|(_, m)| m.is_finite() && *m > 0.0)
+            else {
+                break 'step None;
+            };
+            let step_norm = delta.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let x_norm = setup.x_norm(state);
+            if step_norm <= opts.parameter_tolerance * (x_norm + opts.parameter_tolerance) {
+                summary.unsuccessful_steps += 1;
+                break 'lm Termination::ParameterTolerance;
             }
-            reject(&mut radius, &mut decrease_factor);
-            continue;
+            let candidate = setup.apply(state, &delta);
+            let t_eval = Instant::now();
+            let new_cost = solver.cost(&candidate);
+            solver.t_eval += t_eval.elapsed().as_secs_f64();
+            new_cost.map(|c| (candidate, c, model_change))
         };
-        let step_norm = delta.iter().map(|x| x * x).sum::<f64>().sqrt();
-        let x_norm = setup.x_norm(state);
-        if step_norm <= opts.parameter_tolerance * (x_norm + opts.parameter_tolerance) {
-            summary.unsuccessful_steps += 1;
-            break Termination::ParameterTolerance;
-        }
-        let candidate = setup.apply(state, &delta);
-        let t_eval = Instant::now();
-        let new_cost = solver.cost(&candidate);
-        solver.t_eval += t_eval.elapsed().as_secs_f64();
-        let Some(new_cost) = new_cost else {
+        let Some((candidate, new_cost, model_change)) = evaluated else {
             invalid += 1;
             summary.unsuccessful_steps += 1;
             if invalid > opts.max_num_consecutive_invalid_steps {

@@ -1,7 +1,8 @@
 use super::*;
-use crate::features::f32_blob;
+use crate::features::{f32_blob, mat3_blob, u32_pairs_blob};
 use endosfm_geometry::CameraModelId;
 use nalgebra::{UnitQuaternion, Vector3};
+use rusqlite::params;
 
 fn cam() -> Camera {
     Camera::new(

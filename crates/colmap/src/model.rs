@@ -509,277 +509,347 @@ fn check_end(r: &ByteReader<'_>) -> Result<()> {
     }
 }
 
+/// A binary model: each file in the order its records reference the others (rigs before
+/// cameras and frames, cameras before images, images before points3D).
 fn parse_binary(dir: &Path, bytes: &BinaryModelBytes<'_>) -> Result<Reconstruction> {
     let mut rec = Reconstruction::new();
-
     if let Some(data) = bytes.rigs {
-        let path = dir.join("rigs.bin");
-        let mut r = ByteReader::new(data, &path);
-        let n = r.count("number of rigs", 8)?;
-        for i in 0..n {
-            r.set_record("rig", i, n);
-            let rig_id = r.u32("rig_id")?;
-            let at = r.offset();
-            let num_sensors = r.u32("number of sensors")?;
-            if num_sensors as usize > r.remaining() / 8 {
-                return Err(r.error_at(
-                    at,
-                    format!("number of sensors {num_sensors} exceeds the remaining data"),
-                ));
-            }
-            let mut rig = Rig {
-                rig_id,
-                ref_sensor: None,
-                sensors: Vec::new(),
-            };
-            if num_sensors > 0 {
-                let t = r.i32("reference sensor type")?;
-                let id = r.u32("reference sensor id")?;
-                rig.ref_sensor = Some(SensorId {
-                    sensor_type: SensorType::from_id(t),
-                    id,
-                });
-            }
-            for _ in 1..num_sensors.max(1) {
-                let t = r.i32("sensor type")?;
-                let id = r.u32("sensor id")?;
-                let has_pose = r.u8("has_pose")?;
-                let pose = if has_pose != 0 {
-                    Some(read_pose(&mut r, "sensor_from_rig")?)
-                } else {
-                    None
-                };
-                rig.sensors.push((
-                    SensorId {
-                        sensor_type: SensorType::from_id(t),
-                        id,
-                    },
-                    pose,
-                ));
-            }
-            if rec.rigs.insert(rig_id, rig).is_some() {
-                return Err(r.error(format!("duplicate rig_id {rig_id}")));
-            }
-        }
-        check_end(&r)?;
+        read_rigs_bin(&mut rec, &dir.join("rigs.bin"), data)?;
     }
+    read_cameras_bin(&mut rec, &dir.join("cameras.bin"), bytes.cameras)?;
+    if let Some(data) = bytes.frames {
+        read_frames_bin(&mut rec, &dir.join("frames.bin"), data)?;
+    }
+    let images_path = dir.join("images.bin");
+    let image_offsets = read_images_bin(&mut rec, &images_path, bytes.images)?;
+    let links_seen = read_points3d_bin(&mut rec, &dir.join("points3D.bin"), bytes.points3d)?;
+    if let Some((id, idx, pid)) = observation_missing_from_track(&rec, links_seen) {
+        let (i, off) = image_offsets[&id];
+        return Err(Error::corrupt(
+            &images_path,
+            format!("image {} of {} (image_id {id})", i + 1, image_offsets.len()),
+            off,
+            format!(
+                "2D point {idx} references 3D point {pid}, which points3D.bin does not list it in"
+            ),
+        ));
+    }
+    Ok(rec)
+}
 
-    let path = dir.join("cameras.bin");
-    let mut r = ByteReader::new(bytes.cameras, &path);
+/// rigs.bin: u64 count, then per rig: u32 rig_id, u32 num_sensors, the reference sensor
+/// (i32 type, u32 id) when num_sensors > 0, and per further sensor: i32 type, u32 id,
+/// u8 has_pose, [sensor_from_rig pose].
+fn read_rigs_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
+    let mut r = ByteReader::new(data, path);
+    let n = r.count("number of rigs", 8)?;
+    for i in 0..n {
+        r.set_record("rig", i, n);
+        let rig = read_rig_bin(&mut r)?;
+        let rig_id = rig.rig_id;
+        if rec.rigs.insert(rig_id, rig).is_some() {
+            return Err(r.error(format!("duplicate rig_id {rig_id}")));
+        }
+    }
+    check_end(&r)
+}
+
+fn read_rig_bin(r: &mut ByteReader<'_>) -> Result<Rig> {
+    let rig_id = r.u32("rig_id")?;
+    let at = r.offset();
+    let num_sensors = r.u32("number of sensors")?;
+    if num_sensors as usize > r.remaining() / 8 {
+        return Err(r.error_at(
+            at,
+            format!("number of sensors {num_sensors} exceeds the remaining data"),
+        ));
+    }
+    let mut rig = Rig {
+        rig_id,
+        ref_sensor: None,
+        sensors: Vec::new(),
+    };
+    if num_sensors > 0 {
+        let t = r.i32("reference sensor type")?;
+        let id = r.u32("reference sensor id")?;
+        rig.ref_sensor = Some(SensorId {
+            sensor_type: SensorType::from_id(t),
+            id,
+        });
+    }
+    for _ in 1..num_sensors.max(1) {
+        let t = r.i32("sensor type")?;
+        let id = r.u32("sensor id")?;
+        let has_pose = r.u8("has_pose")?;
+        let pose = if has_pose != 0 {
+            Some(read_pose(r, "sensor_from_rig")?)
+        } else {
+            None
+        };
+        rig.sensors.push((
+            SensorId {
+                sensor_type: SensorType::from_id(t),
+                id,
+            },
+            pose,
+        ));
+    }
+    Ok(rig)
+}
+
+/// cameras.bin: u64 count, then per camera: u32 camera_id, i32 model, u64 width, u64 height,
+/// f64 params (as many as the model takes).
+fn read_cameras_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
+    let mut r = ByteReader::new(data, path);
     let n = r.count("number of cameras", 24)?;
     for i in 0..n {
         r.set_record("camera", i, n);
         let start = r.offset();
-        let id = r.u32("camera_id")?;
-        let model_at = r.offset();
-        let model_id = r.i32("model")?;
-        let model = CameraModelId::from_id(model_id)
-            .ok_or_else(|| r.error_at(model_at, format!("unknown camera model id {model_id}")))?;
-        let size_at = r.offset();
-        let width = r.u64("width")?;
-        let height = r.u64("height")?;
-        if width == 0 || height == 0 {
-            return Err(r.error_at(
-                size_at,
-                format!(
-                    "camera_id {id}: image size {width}x{height} is empty (width and height must be positive)"
-                ),
-            ));
-        }
-        let mut params = Vec::with_capacity(model.num_params());
-        for _ in 0..model.num_params() {
-            params.push(r.f64("params")?);
-        }
-        let camera = Camera::new(model, width, height, params)
-            .map_err(|e| r.error_at(start, e.to_string()))?;
+        let (id, camera) = read_camera_bin(&mut r)?;
         if rec.cameras.insert(id, camera).is_some() {
             return Err(r.error_at(start, format!("duplicate camera_id {id}")));
         }
     }
-    check_end(&r)?;
+    check_end(&r)
+}
 
-    if let Some(data) = bytes.frames {
-        let path = dir.join("frames.bin");
-        let mut r = ByteReader::new(data, &path);
-        let n = r.count("number of frames", 68)?;
-        for i in 0..n {
-            r.set_record("frame", i, n);
-            let start = r.offset();
-            let frame_id = r.u32("frame_id")?;
-            let rig_id = r.u32("rig_id")?;
-            let pose = read_pose(&mut r, "rig_from_world")?;
-            let at = r.offset();
-            let nd = r.u32("number of data ids")?;
-            if nd as usize > r.remaining() / 16 {
-                return Err(r.error_at(
-                    at,
-                    format!("number of data ids {nd} exceeds the remaining data"),
-                ));
-            }
-            let mut data_ids = Vec::with_capacity(nd as usize);
-            for _ in 0..nd {
-                let t = r.i32("sensor type")?;
-                let id = r.u32("sensor id")?;
-                let data_id = r.u64("data id")?;
-                data_ids.push((
-                    SensorId {
-                        sensor_type: SensorType::from_id(t),
-                        id,
-                    },
-                    data_id,
-                ));
-            }
-            if !rec.rigs.contains_key(&rig_id) {
-                return Err(r.error_at(
-                    start,
-                    format!("frame {frame_id} references rig {rig_id}, not in rigs.bin"),
-                ));
-            }
-            if rec
-                .frames
-                .insert(
-                    frame_id,
-                    Frame {
-                        frame_id,
-                        rig_id,
-                        rig_from_world: Some(pose),
-                        data_ids,
-                    },
-                )
-                .is_some()
-            {
-                return Err(r.error_at(start, format!("duplicate frame_id {frame_id}")));
-            }
-        }
-        check_end(&r)?;
+fn read_camera_bin(r: &mut ByteReader<'_>) -> Result<(u32, Camera)> {
+    let start = r.offset();
+    let id = r.u32("camera_id")?;
+    let model_at = r.offset();
+    let model_id = r.i32("model")?;
+    let model = CameraModelId::from_id(model_id)
+        .ok_or_else(|| r.error_at(model_at, format!("unknown camera model id {model_id}")))?;
+    let size_at = r.offset();
+    let width = r.u64("width")?;
+    let height = r.u64("height")?;
+    if width == 0 || height == 0 {
+        return Err(r.error_at(
+            size_at,
+            format!(
+                "camera_id {id}: image size {width}x{height} is empty (width and height must be positive)"
+            ),
+        ));
     }
+    let mut params = Vec::with_capacity(model.num_params());
+    for _ in 0..model.num_params() {
+        params.push(r.f64("params")?);
+    }
+    let camera =
+        Camera::new(model, width, height, params).map_err(|e| r.error_at(start, e.to_string()))?;
+    Ok((id, camera))
+}
 
-    let images_path = dir.join("images.bin");
-    let mut r = ByteReader::new(bytes.images, &images_path);
+/// frames.bin: u64 count, then per frame: u32 frame_id, u32 rig_id, rig_from_world pose,
+/// u32 num_data_ids, and per data id: i32 sensor type, u32 sensor id, u64 data id.
+fn read_frames_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
+    let mut r = ByteReader::new(data, path);
+    let n = r.count("number of frames", 68)?;
+    for i in 0..n {
+        r.set_record("frame", i, n);
+        let start = r.offset();
+        let frame = read_frame_bin(&mut r)?;
+        let (frame_id, rig_id) = (frame.frame_id, frame.rig_id);
+        if !rec.rigs.contains_key(&rig_id) {
+            return Err(r.error_at(
+                start,
+                format!("frame {frame_id} references rig {rig_id}, not in rigs.bin"),
+            ));
+        }
+        if rec.frames.insert(frame_id, frame).is_some() {
+            return Err(r.error_at(start, format!("duplicate frame_id {frame_id}")));
+        }
+    }
+    check_end(&r)
+}
+
+fn read_frame_bin(r: &mut ByteReader<'_>) -> Result<Frame> {
+    let frame_id = r.u32("frame_id")?;
+    let rig_id = r.u32("rig_id")?;
+    let pose = read_pose(r, "rig_from_world")?;
+    let at = r.offset();
+    let nd = r.u32("number of data ids")?;
+    if nd as usize > r.remaining() / 16 {
+        return Err(r.error_at(
+            at,
+            format!("number of data ids {nd} exceeds the remaining data"),
+        ));
+    }
+    let mut data_ids = Vec::with_capacity(nd as usize);
+    for _ in 0..nd {
+        let t = r.i32("sensor type")?;
+        let id = r.u32("sensor id")?;
+        let data_id = r.u64("data id")?;
+        data_ids.push((
+            SensorId {
+                sensor_type: SensorType::from_id(t),
+                id,
+            },
+            data_id,
+        ));
+    }
+    Ok(Frame {
+        frame_id,
+        rig_id,
+        rig_from_world: Some(pose),
+        data_ids,
+    })
+}
+
+/// images.bin: u64 count, then per image: u32 image_id, cam_from_world pose, u32 camera_id,
+/// NUL-terminated name, u64 num_points2D, and per 2D point: f64 x, f64 y, u64 point3D_id
+/// (u64::MAX for none). Returns each image's (record index, byte offset), for later errors.
+fn read_images_bin(
+    rec: &mut Reconstruction,
+    path: &Path,
+    data: &[u8],
+) -> Result<BTreeMap<u32, (u64, u64)>> {
+    let mut r = ByteReader::new(data, path);
     let n = r.count("number of images", 73)?;
     let mut image_offsets = BTreeMap::new();
     for i in 0..n {
         r.set_record("image", i, n);
         let start = r.offset();
-        let id = r.u32("image_id")?;
-        let pose = read_pose(&mut r, "cam_from_world")?;
-        let cam_at = r.offset();
-        let camera_id = r.u32("camera_id")?;
-        if !rec.cameras.contains_key(&camera_id) {
-            return Err(r.error_at(
-                cam_at,
-                format!("image {id} references camera {camera_id}, not in cameras.bin"),
-            ));
-        }
-        let name = r.cstring("name")?;
-        let np = r.count("number of 2D points", 24)?;
-        let mut points2d = Vec::with_capacity(np as usize);
-        for _ in 0..np {
-            let x = r.f64("x")?;
-            let y = r.f64("y")?;
-            let pid = r.u64("point3D_id")?;
-            points2d.push(Point2D {
-                xy: Vector2::new(x, y),
-                point3d_id: (pid != u64::MAX).then_some(pid),
-            });
-        }
+        let image = read_image_bin(&mut r, &rec.cameras)?;
+        let id = image.image_id;
         if image_offsets.insert(id, (i, start)).is_some() {
             return Err(r.error_at(start, format!("duplicate image_id {id}")));
         }
-        rec.insert_image_unchecked(Image {
-            image_id: id,
-            camera_id,
-            name,
-            cam_from_world: Some(pose),
-            points2d,
-        });
+        rec.insert_image_unchecked(image);
     }
     check_end(&r)?;
+    Ok(image_offsets)
+}
 
-    let path = dir.join("points3D.bin");
-    let mut r = ByteReader::new(bytes.points3d, &path);
+fn read_image_bin(r: &mut ByteReader<'_>, cameras: &BTreeMap<u32, Camera>) -> Result<Image> {
+    let id = r.u32("image_id")?;
+    let pose = read_pose(r, "cam_from_world")?;
+    let cam_at = r.offset();
+    let camera_id = r.u32("camera_id")?;
+    if !cameras.contains_key(&camera_id) {
+        return Err(r.error_at(
+            cam_at,
+            format!("image {id} references camera {camera_id}, not in cameras.bin"),
+        ));
+    }
+    let name = r.cstring("name")?;
+    let np = r.count("number of 2D points", 24)?;
+    let mut points2d = Vec::with_capacity(np as usize);
+    for _ in 0..np {
+        let x = r.f64("x")?;
+        let y = r.f64("y")?;
+        let pid = r.u64("point3D_id")?;
+        points2d.push(Point2D {
+            xy: Vector2::new(x, y),
+            point3d_id: (pid != u64::MAX).then_some(pid),
+        });
+    }
+    Ok(Image {
+        image_id: id,
+        camera_id,
+        name,
+        cam_from_world: Some(pose),
+        points2d,
+    })
+}
+
+/// points3D.bin: u64 count, then per point: u64 point3D_id, f64 xyz[3], u8 rgb[3], f64 error,
+/// u64 track length, and per track element: u32 image_id, u32 point2D_idx. Returns the number
+/// of track elements read (each checked to link back to its 2D point).
+fn read_points3d_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<u64> {
+    let mut r = ByteReader::new(data, path);
     let n = r.count("number of 3D points", 51)?;
     let mut links_seen: u64 = 0;
     for i in 0..n {
         r.set_record("3D point", i, n);
         let start = r.offset();
-        let id = r.u64("point3D_id")?;
-        let mut xyz = Vector3::zeros();
-        for k in 0..3 {
-            xyz[k] = r.f64("xyz")?;
-        }
-        let mut color = [0u8; 3];
-        for c in &mut color {
-            *c = r.u8("rgb")?;
-        }
-        let error = r.f64("error")?;
-        let nt = r.count("track length", 8)?;
-        let mut track = Vec::with_capacity(nt as usize);
-        for _ in 0..nt {
-            let at = r.offset();
-            let image_id = r.u32("track image_id")?;
-            let point2d_idx = r.u32("track point2D_idx")?;
-            let linked = rec
-                .image(image_id)
-                .and_then(|im| im.points2d.get(point2d_idx as usize))
-                .is_some_and(|p| p.point3d_id == Some(id));
-            if !linked {
-                return Err(r.error_at(
-                    at,
-                    format!("3D point {id}: track element (image {image_id}, point2D {point2d_idx}) is not a 2D point of images.bin that references this point"),
-                ));
-            }
-            track.push(TrackElement {
-                image_id,
-                point2d_idx,
-            });
-        }
-        let mut sorted = track.clone();
+        let (id, point) = read_point3d_bin(&mut r, rec)?;
+        let mut sorted = point.track.clone();
         sorted.sort_unstable();
         if sorted.windows(2).any(|w| w[0] == w[1]) {
             return Err(r.error_at(start, format!("3D point {id}: duplicate track element")));
         }
-        links_seen += track.len() as u64;
+        links_seen += point.track.len() as u64;
         if rec.point3d(id).is_some() {
             return Err(r.error_at(start, format!("duplicate point3D_id {id}")));
         }
-        rec.insert_point3d_unchecked(
-            id,
-            Point3D {
-                xyz,
-                color,
-                error,
-                track,
-            },
-        );
+        rec.insert_point3d_unchecked(id, point);
     }
     check_end(&r)?;
+    Ok(links_seen)
+}
 
-    // Every track element links back (checked above); links without a track element remain.
+fn read_point3d_bin(r: &mut ByteReader<'_>, rec: &Reconstruction) -> Result<(u64, Point3D)> {
+    let id = r.u64("point3D_id")?;
+    let mut xyz = Vector3::zeros();
+    for k in 0..3 {
+        xyz[k] = r.f64("xyz")?;
+    }
+    let mut color = [0u8; 3];
+    for c in &mut color {
+        *c = r.u8("rgb")?;
+    }
+    let error = r.f64("error")?;
+    let nt = r.count("track length", 8)?;
+    let mut track = Vec::with_capacity(nt as usize);
+    for _ in 0..nt {
+        let at = r.offset();
+        let image_id = r.u32("track image_id")?;
+        let point2d_idx = r.u32("track point2D_idx")?;
+        if !links_back(rec, id, image_id, point2d_idx) {
+            return Err(r.error_at(
+                at,
+                format!("3D point {id}: track element (image {image_id}, point2D {point2d_idx}) is not a 2D point of images.bin that references this point"),
+            ));
+        }
+        track.push(TrackElement {
+            image_id,
+            point2d_idx,
+        });
+    }
+    Ok((
+        id,
+        Point3D {
+            xyz,
+            color,
+            error,
+            track,
+        },
+    ))
+}
+
+/// Whether 2D point `point2d_idx` of image `image_id` exists and references 3D point `id`.
+fn links_back(rec: &Reconstruction, id: u64, image_id: u32, point2d_idx: u32) -> bool {
+    rec.image(image_id)
+        .and_then(|im| im.points2d.get(point2d_idx as usize))
+        .is_some_and(|p| p.point3d_id == Some(id))
+}
+
+/// The first 2D point (image id, index, 3D point id) whose 3D point does not list it in its
+/// track. Every track element was checked to link back while reading, so there is one exactly
+/// when the images hold more links than the `links_seen` track elements.
+fn observation_missing_from_track(
+    rec: &Reconstruction,
+    links_seen: u64,
+) -> Option<(u32, usize, u64)> {
     let total_links: u64 = rec.images().values().map(|i| i.num_points3d() as u64).sum();
-    if total_links != links_seen {
-        for (id, image) in rec.images() {
-            for (idx, p) in image.points2d.iter().enumerate() {
-                if let Some(pid) = p.point3d_id {
-                    let in_track = rec.point3d(pid).is_some_and(|pt| {
-                        pt.track
-                            .iter()
-                            .any(|e| e.image_id == *id && e.point2d_idx as usize == idx)
-                    });
-                    if !in_track {
-                        let (i, off) = image_offsets[id];
-                        return Err(Error::corrupt(
-                            &images_path,
-                            format!("image {} of {} (image_id {id})", i + 1, image_offsets.len()),
-                            off,
-                            format!("2D point {idx} references 3D point {pid}, which points3D.bin does not list it in"),
-                        ));
-                    }
-                }
+    if total_links == links_seen {
+        return None;
+    }
+    for (&id, image) in rec.images() {
+        for (idx, p) in image.points2d.iter().enumerate() {
+            let Some(pid) = p.point3d_id else { continue };
+            let in_track = rec.point3d(pid).is_some_and(|pt| {
+                pt.track
+                    .iter()
+                    .any(|e| e.image_id == id && e.point2d_idx as usize == idx)
+            });
+            if !in_track {
+                return Some((id, idx, pid));
             }
         }
     }
-    Ok(rec)
+    None
 }
 
 struct Lines<'a> {
@@ -869,6 +939,8 @@ fn tokens<'a>(path: &'a Path, line: usize, record: String, text: &'a str) -> Tok
 
 type TextFile = (PathBuf, String);
 
+/// A text model, in the same order as [`parse_binary`]. Lines that are empty or start with `#`
+/// are comments.
 fn parse_text(
     cameras: TextFile,
     images: TextFile,
@@ -878,133 +950,156 @@ fn parse_text(
 ) -> Result<Reconstruction> {
     let mut rec = Reconstruction::new();
     if let Some((path, text)) = &rigs {
-        let mut lines = Lines::new(path, text);
-        while let Some((ln, l)) = lines.next_data() {
-            let mut t = tokens(lines.path, ln, "rig".into(), l);
-            let rig_id: u32 = t.parse("RIG_ID")?;
-            t.record = format!("rig {rig_id}");
-            let n: u32 = t.parse("NUM_SENSORS")?;
-            let mut rig = Rig {
-                rig_id,
-                ref_sensor: None,
-                sensors: Vec::new(),
-            };
-            if n > 0 {
-                rig.ref_sensor = Some(t.sensor()?);
-            }
-            for _ in 1..n.max(1) {
-                let s = t.sensor()?;
-                let has: u8 = t.parse("HAS_POSE")?;
-                let pose = if has != 0 {
-                    Some(t.pose("sensor_from_rig")?)
-                } else {
-                    None
-                };
-                rig.sensors.push((s, pose));
-            }
-            t.end()?;
-            if rec.rigs.insert(rig_id, rig).is_some() {
-                return Err(t.err(format!("duplicate rig id {rig_id}")));
-            }
+        read_rigs_txt(&mut rec, path, text)?;
+    }
+    read_cameras_txt(&mut rec, &cameras.0, &cameras.1)?;
+    if let Some((path, text)) = &frames {
+        read_frames_txt(&mut rec, path, text)?;
+    }
+    let (images_path, text) = &images;
+    let image_lines = read_images_txt(&mut rec, images_path, text)?;
+    let links_seen = read_points3d_txt(&mut rec, &points.0, &points.1)?;
+    if let Some((id, idx, pid)) = observation_missing_from_track(&rec, links_seen) {
+        return Err(Error::text(
+            images_path,
+            image_lines[&id] + 1,
+            format!("2D points of image {id}"),
+            format!(
+                "2D point {idx} references 3D point {pid}, which points3D.txt does not list it in"
+            ),
+        ));
+    }
+    Ok(rec)
+}
+
+/// rigs.txt, one line per rig: RIG_ID NUM_SENSORS [REF_SENSOR_TYPE REF_SENSOR_ID] then per
+/// further sensor SENSOR_TYPE SENSOR_ID HAS_POSE [QW QX QY QZ TX TY TZ].
+fn read_rigs_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
+    let mut lines = Lines::new(path, text);
+    while let Some((ln, l)) = lines.next_data() {
+        let mut t = tokens(path, ln, "rig".into(), l);
+        let rig = rig_txt(&mut t)?;
+        let rig_id = rig.rig_id;
+        if rec.rigs.insert(rig_id, rig).is_some() {
+            return Err(t.err(format!("duplicate rig id {rig_id}")));
         }
     }
+    Ok(())
+}
 
-    let (path, text) = &cameras;
+fn rig_txt(t: &mut Tokens<'_>) -> Result<Rig> {
+    let rig_id: u32 = t.parse("RIG_ID")?;
+    t.record = format!("rig {rig_id}");
+    let n: u32 = t.parse("NUM_SENSORS")?;
+    let mut rig = Rig {
+        rig_id,
+        ref_sensor: None,
+        sensors: Vec::new(),
+    };
+    if n > 0 {
+        rig.ref_sensor = Some(t.sensor()?);
+    }
+    for _ in 1..n.max(1) {
+        let s = t.sensor()?;
+        let has: u8 = t.parse("HAS_POSE")?;
+        let pose = if has != 0 {
+            Some(t.pose("sensor_from_rig")?)
+        } else {
+            None
+        };
+        rig.sensors.push((s, pose));
+    }
+    t.end()?;
+    Ok(rig)
+}
+
+/// cameras.txt, one line per camera: CAMERA_ID MODEL WIDTH HEIGHT PARAMS[].
+fn read_cameras_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
     let mut lines = Lines::new(path, text);
     while let Some((ln, l)) = lines.next_data() {
         let mut t = tokens(path, ln, "camera".into(), l);
-        let id: u32 = t.parse("CAMERA_ID")?;
-        t.record = format!("camera {id}");
-        let model_name = t.next_str("MODEL")?;
-        let model: CameraModelId = model_name
-            .parse()
-            .map_err(|_| t.err(format!("unknown camera model '{model_name}'")))?;
-        let width: u64 = t.parse("WIDTH")?;
-        let height: u64 = t.parse("HEIGHT")?;
-        if width == 0 || height == 0 {
-            return Err(t.err(format!(
-                "image size {width}x{height} is empty (width and height must be positive)"
-            )));
-        }
-        let mut params = Vec::new();
-        for _ in 0..model.num_params() {
-            params.push(t.parse::<f64>("PARAMS")?);
-        }
-        t.end()?;
-        let camera = Camera::new(model, width, height, params).map_err(|e| t.err(e.to_string()))?;
+        let (id, camera) = camera_txt(&mut t)?;
         if rec.cameras.insert(id, camera).is_some() {
             return Err(t.err(format!("duplicate camera id {id}")));
         }
     }
+    Ok(())
+}
 
-    if let Some((path, text)) = &frames {
-        let mut lines = Lines::new(path, text);
-        while let Some((ln, l)) = lines.next_data() {
-            let mut t = tokens(path, ln, "frame".into(), l);
-            let frame_id: u32 = t.parse("FRAME_ID")?;
-            t.record = format!("frame {frame_id}");
-            let rig_id: u32 = t.parse("RIG_ID")?;
-            let pose = t.pose("RIG_FROM_WORLD")?;
-            let n: u32 = t.parse("NUM_DATA_IDS")?;
-            let mut data_ids = Vec::new();
-            for _ in 0..n {
-                let s = t.sensor()?;
-                data_ids.push((s, t.parse::<u64>("DATA_ID")?));
-            }
-            t.end()?;
-            if !rec.rigs.contains_key(&rig_id) {
-                return Err(t.err(format!("rig {rig_id} is not in rigs.txt")));
-            }
-            if rec
-                .frames
-                .insert(
-                    frame_id,
-                    Frame {
-                        frame_id,
-                        rig_id,
-                        rig_from_world: Some(pose),
-                        data_ids,
-                    },
-                )
-                .is_some()
-            {
-                return Err(t.err(format!("duplicate frame id {frame_id}")));
-            }
+fn camera_txt(t: &mut Tokens<'_>) -> Result<(u32, Camera)> {
+    let id: u32 = t.parse("CAMERA_ID")?;
+    t.record = format!("camera {id}");
+    let model_name = t.next_str("MODEL")?;
+    let model: CameraModelId = model_name
+        .parse()
+        .map_err(|_| t.err(format!("unknown camera model '{model_name}'")))?;
+    let width: u64 = t.parse("WIDTH")?;
+    let height: u64 = t.parse("HEIGHT")?;
+    if width == 0 || height == 0 {
+        return Err(t.err(format!(
+            "image size {width}x{height} is empty (width and height must be positive)"
+        )));
+    }
+    let mut params = Vec::new();
+    for _ in 0..model.num_params() {
+        params.push(t.parse::<f64>("PARAMS")?);
+    }
+    t.end()?;
+    let camera = Camera::new(model, width, height, params).map_err(|e| t.err(e.to_string()))?;
+    Ok((id, camera))
+}
+
+/// frames.txt, one line per frame: FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS then per
+/// data id SENSOR_TYPE SENSOR_ID DATA_ID.
+fn read_frames_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
+    let mut lines = Lines::new(path, text);
+    while let Some((ln, l)) = lines.next_data() {
+        let mut t = tokens(path, ln, "frame".into(), l);
+        let frame = frame_txt(&mut t)?;
+        let (frame_id, rig_id) = (frame.frame_id, frame.rig_id);
+        if !rec.rigs.contains_key(&rig_id) {
+            return Err(t.err(format!("rig {rig_id} is not in rigs.txt")));
+        }
+        if rec.frames.insert(frame_id, frame).is_some() {
+            return Err(t.err(format!("duplicate frame id {frame_id}")));
         }
     }
+    Ok(())
+}
 
-    let (path, text) = &images;
+fn frame_txt(t: &mut Tokens<'_>) -> Result<Frame> {
+    let frame_id: u32 = t.parse("FRAME_ID")?;
+    t.record = format!("frame {frame_id}");
+    let rig_id: u32 = t.parse("RIG_ID")?;
+    let pose = t.pose("RIG_FROM_WORLD")?;
+    let n: u32 = t.parse("NUM_DATA_IDS")?;
+    let mut data_ids = Vec::new();
+    for _ in 0..n {
+        let s = t.sensor()?;
+        data_ids.push((s, t.parse::<u64>("DATA_ID")?));
+    }
+    t.end()?;
+    Ok(Frame {
+        frame_id,
+        rig_id,
+        rig_from_world: Some(pose),
+        data_ids,
+    })
+}
+
+/// images.txt, two lines per image: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, then the
+/// 2D points as (X Y POINT3D_ID) triples (POINT3D_ID -1 for none; the line may be empty).
+/// Returns each image's line number, for later errors.
+fn read_images_txt(
+    rec: &mut Reconstruction,
+    path: &Path,
+    text: &str,
+) -> Result<BTreeMap<u32, usize>> {
     let mut lines = Lines::new(path, text);
     let mut image_lines = BTreeMap::new();
     while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(path, ln, "image".into(), l);
-        let id: u32 = t.parse("IMAGE_ID")?;
-        t.record = format!("image {id}");
-        let pose = t.pose("QW QX QY QZ TX TY TZ")?;
-        let camera_id: u32 = t.parse("CAMERA_ID")?;
-        // COLMAP reads the name up to the first whitespace.
-        let name = t.next_str("NAME")?.to_string();
-
-        if !rec.cameras.contains_key(&camera_id) {
-            return Err(t.err(format!("camera {camera_id} is not in cameras.txt")));
-        }
-        let (pln, pl) = lines.next_raw().unwrap_or((ln + 1, ""));
-        let mut t = tokens(path, pln, format!("2D points of image {id}"), pl);
-        let mut points2d = Vec::new();
-        while let Some(xs) = t.it.next() {
-            let x: f64 = xs.parse().map_err(|_| t.err(format!("bad X '{xs}'")))?;
-            let y: f64 = t.parse("Y")?;
-            let pid: i64 = t.parse("POINT3D_ID")?;
-            let point3d_id = match pid {
-                -1 => None,
-                p if p >= 0 => Some(p as u64),
-                p => return Err(t.err(format!("bad POINT3D_ID {p}"))),
-            };
-            points2d.push(Point2D {
-                xy: Vector2::new(x, y),
-                point3d_id,
-            });
-        }
+        let image = image_txt(&mut lines, ln, l, &rec.cameras)?;
+        let id = image.image_id;
         if image_lines.insert(id, ln).is_some() {
             return Err(Error::text(
                 path,
@@ -1013,86 +1108,105 @@ fn parse_text(
                 "duplicate image id",
             ));
         }
-        rec.insert_image_unchecked(Image {
-            image_id: id,
-            camera_id,
-            name,
-            cam_from_world: Some(pose),
-            points2d,
+        rec.insert_image_unchecked(image);
+    }
+    Ok(image_lines)
+}
+
+/// One image from its first line `l` (line `ln`) and the 2D-point line that follows it.
+fn image_txt(
+    lines: &mut Lines<'_>,
+    ln: usize,
+    l: &str,
+    cameras: &BTreeMap<u32, Camera>,
+) -> Result<Image> {
+    let path = lines.path;
+    let mut t = tokens(path, ln, "image".into(), l);
+    let id: u32 = t.parse("IMAGE_ID")?;
+    t.record = format!("image {id}");
+    let pose = t.pose("QW QX QY QZ TX TY TZ")?;
+    let camera_id: u32 = t.parse("CAMERA_ID")?;
+    // COLMAP reads the name up to the first whitespace.
+    let name = t.next_str("NAME")?.to_string();
+    if !cameras.contains_key(&camera_id) {
+        return Err(t.err(format!("camera {camera_id} is not in cameras.txt")));
+    }
+    let (pln, pl) = lines.next_raw().unwrap_or((ln + 1, ""));
+    let mut t = tokens(path, pln, format!("2D points of image {id}"), pl);
+    let mut points2d = Vec::new();
+    while let Some(xs) = t.it.next() {
+        let x: f64 = xs.parse().map_err(|_| t.err(format!("bad X '{xs}'")))?;
+        let y: f64 = t.parse("Y")?;
+        let pid: i64 = t.parse("POINT3D_ID")?;
+        let point3d_id = match pid {
+            -1 => None,
+            p if p >= 0 => Some(p as u64),
+            p => return Err(t.err(format!("bad POINT3D_ID {p}"))),
+        };
+        points2d.push(Point2D {
+            xy: Vector2::new(x, y),
+            point3d_id,
         });
     }
+    Ok(Image {
+        image_id: id,
+        camera_id,
+        name,
+        cam_from_world: Some(pose),
+        points2d,
+    })
+}
 
-    let (ppath, text) = &points;
-    let mut lines = Lines::new(ppath, text);
+/// points3D.txt, one line per point: POINT3D_ID X Y Z R G B ERROR then the track as
+/// (IMAGE_ID POINT2D_IDX) pairs. Returns the number of track elements read (each checked to
+/// link back to its 2D point).
+fn read_points3d_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<u64> {
+    let mut lines = Lines::new(path, text);
     let mut links_seen = 0u64;
     while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(ppath, ln, "3D point".into(), l);
-        let id: u64 = t.parse("POINT3D_ID")?;
-        t.record = format!("3D point {id}");
-        let xyz = Vector3::new(t.parse("X")?, t.parse("Y")?, t.parse("Z")?);
-        let color = [t.parse("R")?, t.parse("G")?, t.parse("B")?];
-        let error: f64 = t.parse("ERROR")?;
-        let mut track = Vec::new();
-        while let Some(s) = t.it.next() {
-            let image_id: u32 = s
-                .parse()
-                .map_err(|_| t.err(format!("bad IMAGE_ID '{s}'")))?;
-            let point2d_idx: u32 = t.parse("POINT2D_IDX")?;
-            let linked = rec
-                .image(image_id)
-                .and_then(|im| im.points2d.get(point2d_idx as usize))
-                .is_some_and(|p| p.point3d_id == Some(id));
-            if !linked
-                || track.contains(&TrackElement {
-                    image_id,
-                    point2d_idx,
-                })
-            {
-                return Err(t.err(format!(
-                    "track element (image {image_id}, point2D {point2d_idx}) is duplicated or not a 2D point of images.txt that references this point"
-                )));
-            }
-            track.push(TrackElement {
-                image_id,
-                point2d_idx,
-            });
-        }
+        let mut t = tokens(path, ln, "3D point".into(), l);
+        let (id, point) = point3d_txt(&mut t, rec)?;
         if rec.point3d(id).is_some() {
             return Err(t.err("duplicate 3D point id"));
         }
-        links_seen += track.len() as u64;
-        rec.insert_point3d_unchecked(
-            id,
-            Point3D {
-                xyz,
-                color,
-                error,
-                track,
-            },
-        );
+        links_seen += point.track.len() as u64;
+        rec.insert_point3d_unchecked(id, point);
     }
-    let total_links: u64 = rec.images().values().map(|i| i.num_points3d() as u64).sum();
-    if total_links != links_seen {
-        for (id, image) in rec.images() {
-            for (idx, p) in image.points2d.iter().enumerate() {
-                if let Some(pid) = p.point3d_id {
-                    if !rec.point3d(pid).is_some_and(|pt| {
-                        pt.track
-                            .iter()
-                            .any(|e| e.image_id == *id && e.point2d_idx as usize == idx)
-                    }) {
-                        return Err(Error::text(
-                            path,
-                            image_lines[id] + 1,
-                            format!("2D points of image {id}"),
-                            format!("2D point {idx} references 3D point {pid}, which points3D.txt does not list it in"),
-                        ));
-                    }
-                }
-            }
+    Ok(links_seen)
+}
+
+fn point3d_txt(t: &mut Tokens<'_>, rec: &Reconstruction) -> Result<(u64, Point3D)> {
+    let id: u64 = t.parse("POINT3D_ID")?;
+    t.record = format!("3D point {id}");
+    let xyz = Vector3::new(t.parse("X")?, t.parse("Y")?, t.parse("Z")?);
+    let color = [t.parse("R")?, t.parse("G")?, t.parse("B")?];
+    let error: f64 = t.parse("ERROR")?;
+    let mut track = Vec::new();
+    while let Some(s) = t.it.next() {
+        let image_id: u32 = s
+            .parse()
+            .map_err(|_| t.err(format!("bad IMAGE_ID '{s}'")))?;
+        let point2d_idx: u32 = t.parse("POINT2D_IDX")?;
+        let element = TrackElement {
+            image_id,
+            point2d_idx,
+        };
+        if !links_back(rec, id, image_id, point2d_idx) || track.contains(&element) {
+            return Err(t.err(format!(
+                "track element (image {image_id}, point2D {point2d_idx}) is duplicated or not a 2D point of images.txt that references this point"
+            )));
         }
+        track.push(element);
     }
-    Ok(rec)
+    Ok((
+        id,
+        Point3D {
+            xyz,
+            color,
+            error,
+            track,
+        },
+    ))
 }
 
 #[cfg(test)]

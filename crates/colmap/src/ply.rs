@@ -579,6 +579,27 @@ fn check_ascii_element(line: &str, def: &ElementDef) -> std::result::Result<(), 
 
 /// Parses PLY bytes; `path` is used in errors.
 pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
+    let parser = Parser::<DefaultElement>::new();
+    let (header, header_len) = read_header(path, data, &parser)?;
+    let info = ply_info(&header, header_len);
+    let mut cloud = empty_cloud(path, &header)?;
+    match header.encoding {
+        Encoding::Ascii => {
+            read_ascii_payload(path, data, header_len, &header, &parser, &mut cloud)?
+        }
+        Encoding::BinaryLittleEndian | Encoding::BinaryBigEndian => {
+            read_binary_payload(path, data, header_len, &header, &parser, &mut cloud)?
+        }
+    }
+    Ok((cloud, info))
+}
+
+/// The header (`ply` magic through `end_header`), checked line by line, and its length in bytes.
+fn read_header(
+    path: &Path,
+    data: &[u8],
+    parser: &Parser<DefaultElement>,
+) -> Result<(Header, usize)> {
     if !data.starts_with(b"ply") {
         return Err(Error::corrupt(
             path,
@@ -590,7 +611,6 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
     let header_len = find_header_end(data)
         .ok_or_else(|| Error::corrupt(path, "header", data.len() as u64, "no 'end_header' line"))?;
     check_header(path, &data[..header_len])?;
-    let parser = Parser::<DefaultElement>::new();
     let header: Header = parser
         .read_header(&mut Reader::new(&data[..header_len]))
         .map_err(|e| {
@@ -601,12 +621,16 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
                 format!("bad PLY header: {}", parser_message(&e)),
             )
         })?;
+    Ok((header, header_len))
+}
+
+fn ply_info(header: &Header, header_len: usize) -> PlyInfo {
     let encoding = match header.encoding {
         Encoding::Ascii => PlyEncoding::Ascii,
         Encoding::BinaryLittleEndian => PlyEncoding::BinaryLittleEndian,
         Encoding::BinaryBigEndian => PlyEncoding::BinaryBigEndian,
     };
-    let info = PlyInfo {
+    PlyInfo {
         encoding,
         elements: header
             .elements
@@ -623,184 +647,203 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
             .collect(),
         comments: header.comments.clone(),
         header_len,
-    };
+    }
+}
+
+/// A cloud with normals and colours exactly when the vertex element has all three scalar
+/// properties of each; the vertex element must have scalar x, y, z.
+fn empty_cloud(path: &Path, header: &Header) -> Result<PointCloud> {
     let vertex_def = header
         .elements
         .get("vertex")
         .ok_or_else(|| Error::corrupt(path, "header", 0, "no 'vertex' element"))?;
-    for c in ["x", "y", "z"] {
-        match vertex_def.properties.get(c).map(|p| &p.data_type) {
-            Some(PropertyType::Scalar(_)) => {}
-            _ => {
-                return Err(Error::corrupt(
-                    path,
-                    "header",
-                    0,
-                    format!("vertex element has no scalar property '{c}'"),
-                ))
-            }
-        }
+    let is_scalar = |name: &str| {
+        matches!(
+            vertex_def.properties.get(name).map(|p| &p.data_type),
+            Some(PropertyType::Scalar(_))
+        )
+    };
+    if let Some(c) = ["x", "y", "z"].into_iter().find(|c| !is_scalar(c)) {
+        return Err(Error::corrupt(
+            path,
+            "header",
+            0,
+            format!("vertex element has no scalar property '{c}'"),
+        ));
     }
-    let has = |names: [&str; 3]| {
-        names.iter().all(|n| {
-            matches!(
-                vertex_def.properties.get(*n).map(|p| &p.data_type),
-                Some(PropertyType::Scalar(_))
-            )
-        })
-    };
-    let with_normals = has(["nx", "ny", "nz"]);
-    let with_colors = has(["red", "green", "blue"]);
-    let mut cloud = PointCloud {
+    let has = |names: [&str; 3]| names.iter().all(|n| is_scalar(n));
+    Ok(PointCloud {
         xyz: Vec::new(),
-        normals: with_normals.then(Vec::new),
-        colors: with_colors.then(Vec::new),
-    };
-    let mut take_vertex = |e: &DefaultElement| {
+        normals: has(["nx", "ny", "nz"]).then(Vec::new),
+        colors: has(["red", "green", "blue"]).then(Vec::new),
+    })
+}
+
+impl PointCloud {
+    /// Appends one vertex element (absent properties read as 0, colours clamped to 0-255).
+    fn push_vertex(&mut self, e: &DefaultElement) {
         let g = |n: &str| e.get(n).and_then(number).unwrap_or(0.0);
-        cloud.xyz.push([g("x"), g("y"), g("z")]);
-        if let Some(v) = cloud.normals.as_mut() {
+        self.xyz.push([g("x"), g("y"), g("z")]);
+        if let Some(v) = self.normals.as_mut() {
             v.push([g("nx") as f32, g("ny") as f32, g("nz") as f32]);
         }
-        if let Some(v) = cloud.colors.as_mut() {
+        if let Some(v) = self.colors.as_mut() {
             v.push([
                 g("red").clamp(0.0, 255.0) as u8,
                 g("green").clamp(0.0, 255.0) as u8,
                 g("blue").clamp(0.0, 255.0) as u8,
             ]);
         }
-    };
-    let payload = &data[header_len..];
-    match header.encoding {
-        Encoding::Ascii => {
-            let text = std::str::from_utf8(payload).map_err(|e| {
+    }
+}
+
+/// The ASCII payload: one element per non-blank line, each checked against its definition
+/// (errors give the byte offset, line and column), nothing after the last declared element.
+fn read_ascii_payload(
+    path: &Path,
+    data: &[u8],
+    header_len: usize,
+    header: &Header,
+    parser: &Parser<DefaultElement>,
+    cloud: &mut PointCloud,
+) -> Result<()> {
+    let text = std::str::from_utf8(&data[header_len..]).map_err(|e| {
+        Error::corrupt(
+            path,
+            "payload",
+            (header_len + e.valid_up_to()) as u64,
+            "ASCII payload is not UTF-8",
+        )
+    })?;
+    // Lines with their byte offsets and 1-based line numbers in the file; blank lines
+    // carry no element.
+    let header_lines = data[..header_len].iter().filter(|&&b| b == b'\n').count();
+    let mut lines = text
+        .split('\n')
+        .enumerate()
+        .scan(header_len, |off, (n, l)| {
+            let start = *off;
+            *off += l.len() + 1;
+            Some((start, header_lines + n + 1, l.trim()))
+        });
+    for def in header.elements.values() {
+        for i in 0..def.count {
+            let record = || format!("element '{}' {} of {}", def.name, i + 1, def.count);
+            let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty()) else {
+                return Err(Error::corrupt(
+                    path,
+                    record(),
+                    data.len() as u64,
+                    format!(
+                        "file ends after {i} of the {} '{}' elements the header declares",
+                        def.count, def.name
+                    ),
+                ));
+            };
+            check_ascii_element(line, def).map_err(|(col, message)| {
                 Error::corrupt(
                     path,
-                    "payload",
-                    (header_len + e.valid_up_to()) as u64,
-                    "ASCII payload is not UTF-8",
+                    record(),
+                    off as u64,
+                    format!("line {line_no}, column {col}: {message}"),
                 )
             })?;
-            // Lines with their byte offsets and 1-based line numbers in the file; blank lines
-            // carry no element.
-            let header_lines = data[..header_len].iter().filter(|&&b| b == b'\n').count();
-            let mut lines = text
-                .split('\n')
-                .enumerate()
-                .scan(header_len, |off, (n, l)| {
-                    let start = *off;
-                    *off += l.len() + 1;
-                    Some((start, header_lines + n + 1, l.trim()))
-                });
-            for def in header.elements.values() {
-                for i in 0..def.count {
-                    let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty())
-                    else {
-                        return Err(Error::corrupt(
-                            path,
-                            format!("element '{}' {} of {}", def.name, i + 1, def.count),
-                            data.len() as u64,
-                            format!(
-                                "file ends after {i} of the {} '{}' elements the header declares",
-                                def.count, def.name
-                            ),
-                        ));
-                    };
-                    let record = || format!("element '{}' {} of {}", def.name, i + 1, def.count);
-                    check_ascii_element(line, def).map_err(|(col, message)| {
-                        Error::corrupt(
-                            path,
-                            record(),
-                            off as u64,
-                            format!("line {line_no}, column {col}: {message}"),
-                        )
-                    })?;
-                    let e = parser.read_ascii_element(line, def).map_err(|err| {
-                        Error::corrupt(
-                            path,
-                            record(),
-                            off as u64,
-                            format!("line {line_no}: {}", parser_message(&err)),
-                        )
-                    })?;
-                    if def.name == "vertex" {
-                        take_vertex(&e);
-                    }
-                }
-            }
-            if let Some((off, _, l)) = lines.find(|(_, _, l)| !l.is_empty()) {
-                return Err(Error::corrupt(
+            let e = parser.read_ascii_element(line, def).map_err(|err| {
+                Error::corrupt(
                     path,
-                    "payload",
+                    record(),
                     off as u64,
-                    format!(
-                        "data after the last declared element (header counts too small?): '{}'",
-                        l.chars().take(40).collect::<String>()
-                    ),
-                ));
-            }
-        }
-        Encoding::BinaryLittleEndian | Encoding::BinaryBigEndian => {
-            let mut cursor = Cursor::new(payload);
-            for def in header.elements.values() {
-                let min_size: usize = def
-                    .properties
-                    .values()
-                    .map(|p| match &p.data_type {
-                        PropertyType::Scalar(s) => scalar_size(s),
-                        PropertyType::List(i, _) => scalar_size(i),
-                    })
-                    .sum();
-                let remaining = payload.len() - cursor.position() as usize;
-                let at = header_len as u64 + cursor.position();
-                if (min_size == 0 && def.count > 1 << 20)
-                    || (min_size > 0 && def.count > remaining / min_size)
-                {
-                    return Err(Error::corrupt(
-                        path,
-                        format!("element '{}'", def.name),
-                        at,
-                        format!(
-                            "header declares {} '{}' elements of at least {min_size} bytes but only {remaining} bytes follow",
-                            def.count, def.name
-                        ),
-                    ));
-                }
-                for i in 0..def.count {
-                    let at = header_len as u64 + cursor.position();
-                    let r = if header.encoding == Encoding::BinaryLittleEndian {
-                        parser.read_little_endian_element(&mut cursor, def)
-                    } else {
-                        parser.read_big_endian_element(&mut cursor, def)
-                    };
-                    let e = r.map_err(|err| {
-                        Error::corrupt(
-                            path,
-                            format!("element '{}' {} of {}", def.name, i + 1, def.count),
-                            at,
-                            parser_message(&err),
-                        )
-                    })?;
-                    if def.name == "vertex" {
-                        take_vertex(&e);
-                    }
-                }
-            }
-            let used = cursor.position() as usize;
-            if used != payload.len() {
-                return Err(Error::corrupt(
-                    path,
-                    "payload",
-                    (header_len + used) as u64,
-                    format!(
-                        "{} bytes after the last declared element (header counts too small?)",
-                        payload.len() - used
-                    ),
-                ));
+                    format!("line {line_no}: {}", parser_message(&err)),
+                )
+            })?;
+            if def.name == "vertex" {
+                cloud.push_vertex(&e);
             }
         }
     }
-    Ok((cloud, info))
+    if let Some((off, _, l)) = lines.find(|(_, _, l)| !l.is_empty()) {
+        return Err(Error::corrupt(
+            path,
+            "payload",
+            off as u64,
+            format!(
+                "data after the last declared element (header counts too small?): '{}'",
+                l.chars().take(40).collect::<String>()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The binary payload (either byte order): each element's declared count checked against the
+/// bytes left before reading it, nothing after the last declared element.
+fn read_binary_payload(
+    path: &Path,
+    data: &[u8],
+    header_len: usize,
+    header: &Header,
+    parser: &Parser<DefaultElement>,
+    cloud: &mut PointCloud,
+) -> Result<()> {
+    let payload = &data[header_len..];
+    let mut cursor = Cursor::new(payload);
+    for def in header.elements.values() {
+        let min_size: usize = def
+            .properties
+            .values()
+            .map(|p| match &p.data_type {
+                PropertyType::Scalar(s) => scalar_size(s),
+                PropertyType::List(i, _) => scalar_size(i),
+            })
+            .sum();
+        let remaining = payload.len() - cursor.position() as usize;
+        let at = header_len as u64 + cursor.position();
+        if (min_size == 0 && def.count > 1 << 20)
+            || (min_size > 0 && def.count > remaining / min_size)
+        {
+            return Err(Error::corrupt(
+                path,
+                format!("element '{}'", def.name),
+                at,
+                format!(
+                    "header declares {} '{}' elements of at least {min_size} bytes but only {remaining} bytes follow",
+                    def.count, def.name
+                ),
+            ));
+        }
+        for i in 0..def.count {
+            let at = header_len as u64 + cursor.position();
+            let r = if header.encoding == Encoding::BinaryLittleEndian {
+                parser.read_little_endian_element(&mut cursor, def)
+            } else {
+                parser.read_big_endian_element(&mut cursor, def)
+            };
+            let e = r.map_err(|err| {
+                Error::corrupt(
+                    path,
+                    format!("element '{}' {} of {}", def.name, i + 1, def.count),
+                    at,
+                    parser_message(&err),
+                )
+            })?;
+            if def.name == "vertex" {
+                cloud.push_vertex(&e);
+            }
+        }
+    }
+    let used = cursor.position() as usize;
+    if used != payload.len() {
+        return Err(Error::corrupt(
+            path,
+            "payload",
+            (header_len + used) as u64,
+            format!(
+                "{} bytes after the last declared element (header counts too small?)",
+                payload.len() - used
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Per-channel colour statistics.

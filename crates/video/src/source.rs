@@ -1,7 +1,7 @@
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -662,6 +662,49 @@ impl VideoJob {
             std::thread::spawn(move || read_stderr(s, stamp_tx, pts_offset, seeking))
         });
         let mut stdout = child.stdout.take();
+        let pass = match self.deliver_frames(stdout.as_mut(), &stamp_rx, seek) {
+            Ok(pass) => pass,
+            Err(mismatch) => {
+                let _ = child.kill();
+                drop(stdout);
+                let _ = child.wait();
+                let _ = stderr_thread.map(|t| t.join());
+                return Err(mismatch);
+            }
+        };
+        if seek.is_some() && pass.delivered == 0 && !self.stop.load(Ordering::SeqCst) {
+            // Whatever went wrong (nothing after the seek, a broken stream), decoding from 0
+            // gives the reference answer, error or not.
+            let _ = child.kill();
+            drop(stdout);
+            let _ = child.wait();
+            let _ = stderr_thread.map(|t| t.join());
+            return Err(SeekMismatch(
+                "no frame delivered after the seek".into(),
+                None,
+            ));
+        }
+        if pass.stopped_early {
+            let _ = child.kill();
+        }
+        drop(stdout);
+        let status = child.wait().ok();
+        let summary = stderr_thread
+            .and_then(|t| t.join().ok())
+            .unwrap_or_default();
+        self.finish(seek, &pass, status, &summary);
+        Ok(())
+    }
+
+    /// The frame loop: reads each raw frame from ffmpeg's stdout with its time stamp, numbers it,
+    /// thins it and sends it, until the stream ends, a limit is reached or the consumer is gone.
+    /// With a seek plan, a frame whose stamp disagrees with the plan ends it with the mismatch.
+    fn deliver_frames(
+        &self,
+        mut stdout: Option<&mut ChildStdout>,
+        stamp_rx: &Receiver<Stamp>,
+        seek: Option<&SeekPlan>,
+    ) -> std::result::Result<DecodePass, SeekMismatch> {
         let (w, h) = (self.geometry.width as usize, self.geometry.height as usize);
         let channels = if self.opts.rgb { 3 } else { 1 };
         let frame_bytes = w * h * channels;
@@ -669,31 +712,26 @@ impl VideoJob {
         let fps = self.info.fps();
         let mut thinner = FpsThinner::new(self.opts.target_fps);
         let mut index_offset: Option<i64> = None;
-        let mut decoded = 0u64;
-        let mut delivered = 0u64;
-        let mut partial_tail = 0usize;
-        let mut stopped_early = false;
-        let mut missing_stamp = false;
+        let mut pass = DecodePass {
+            frame_bytes,
+            ..DecodePass::default()
+        };
         while let Some(out) = stdout.as_mut() {
             let mut buf = vec![0u8; frame_bytes];
             match read_full(out, &mut buf) {
                 Ok(n) if n == frame_bytes => {}
                 Ok(n) => {
-                    partial_tail = n;
+                    pass.partial_tail = n;
                     break;
                 }
                 Err(_) => break,
             }
             let Ok(stamp) = stamp_rx.recv() else {
-                missing_stamp = true;
+                pass.missing_stamp = true;
                 break;
             };
             if let Some(plan) = seek {
                 if let Err(why) = check_seek(plan, &stamp) {
-                    let _ = child.kill();
-                    drop(stdout);
-                    let _ = child.wait();
-                    let _ = stderr_thread.map(|t| t.join());
                     let landed = stamp
                         .first_pts
                         .and_then(|p| plan.expected_pts.iter().position(|&q| q == p))
@@ -716,7 +754,7 @@ impl VideoJob {
                 }
             });
             if self.opts.end_s.is_some_and(|e| t >= e - 1e-9) {
-                stopped_early = true;
+                pass.stopped_early = true;
                 break;
             }
             let index = match (self.opts.keyframes_only, fps, seek) {
@@ -726,11 +764,11 @@ impl VideoJob {
                 _ => (stamp.n as i64 + offset).max(0) as u64,
             };
             if self.opts.end_frame.is_some_and(|e| index >= e) {
-                stopped_early = true;
+                pass.stopped_early = true;
                 break;
             }
             // After a seek, as many as decoding from 0 would have decoded.
-            decoded = if seek.is_some() {
+            pass.decoded = if seek.is_some() {
                 index + 1
             } else {
                 stamp.n + 1
@@ -747,37 +785,36 @@ impl VideoJob {
                 None => break,
             };
             if self.stop.load(Ordering::SeqCst) || self.tx.send(Ok(frame)).is_err() {
-                stopped_early = true;
+                pass.stopped_early = true;
                 break;
             }
-            delivered += 1;
+            pass.delivered += 1;
         }
-        if seek.is_some() && delivered == 0 && !self.stop.load(Ordering::SeqCst) {
-            // Whatever went wrong (nothing after the seek, a broken stream), decoding from 0
-            // gives the reference answer, error or not.
-            let _ = child.kill();
-            drop(stdout);
-            let _ = child.wait();
-            let _ = stderr_thread.map(|t| t.join());
-            return Err(SeekMismatch(
-                "no frame delivered after the seek".into(),
-                None,
-            ));
-        }
-        if stopped_early {
-            let _ = child.kill();
-        }
-        drop(stdout);
-        let status = child.wait().ok();
-        let summary = stderr_thread
-            .and_then(|t| t.join().ok())
-            .unwrap_or_default();
+        Ok(pass)
+    }
+
+    /// After ffmpeg has exited: the warnings (a broken stream, a clear shortfall against the
+    /// container's frame count), the no-frames error when nothing was delivered, and the report.
+    fn finish(
+        &self,
+        seek: Option<&SeekPlan>,
+        pass: &DecodePass,
+        status: Option<ExitStatus>,
+        summary: &StderrSummary,
+    ) {
+        let DecodePass {
+            decoded,
+            delivered,
+            partial_tail,
+            frame_bytes,
+            ..
+        } = *pass;
         let path = self.info.path.display().to_string();
         let mut warnings = Vec::new();
         let mut truncated = false;
-        if !stopped_early {
+        if !pass.stopped_early {
             let failed = status.is_some_and(|s| !s.success());
-            if summary.errors > 0 || failed || partial_tail > 0 || missing_stamp {
+            if summary.errors > 0 || failed || partial_tail > 0 || pass.missing_stamp {
                 truncated = true;
                 let mut why = last_lines(&summary.problems.join("\n"), 2);
                 if partial_tail > 0 {
@@ -836,8 +873,24 @@ impl VideoJob {
             r.warnings = warnings;
             r.sought_to = seek.map(|p| p.first_index);
         }
-        Ok(())
     }
+}
+
+/// What one pass of [`VideoJob::deliver_frames`] saw.
+#[derive(Debug, Default)]
+struct DecodePass {
+    /// Bytes of one raw frame.
+    frame_bytes: usize,
+    /// Frames decoded (after a seek, as many as decoding from 0 would have decoded).
+    decoded: u64,
+    /// Frames sent to the consumer.
+    delivered: u64,
+    /// Bytes of an incomplete last frame (0 when the stream ended on a frame boundary).
+    partial_tail: usize,
+    /// Stopped before the stream ended (end time or frame reached, consumer gone).
+    stopped_early: bool,
+    /// A frame came without its time stamp.
+    missing_stamp: bool,
 }
 
 /// The seeking decoder's frame `stamp` against the plan: the time base, the chain's first frame

@@ -238,322 +238,252 @@ impl<'a> Unpickler<'a> {
         Ok(Val::Object(Box::new(f), Box::new(args)))
     }
 
+    /// Runs the pickle to its STOP opcode and returns the object it leaves.
     fn run(&mut self) -> PResult<Val> {
         loop {
             let op = self.take(1)?[0];
             match op {
+                b'.' => return self.pop(),
+                // PROTO (1-byte version), FRAME (8-byte length): framing only.
                 0x80 => {
                     self.take(1)?;
                 }
                 0x95 => {
                     self.take(8)?;
                 }
-                b'}' => self.stack.push(Val::Dict(Vec::new())),
-                b']' => self.stack.push(Val::List(Vec::new())),
-                b')' => self.stack.push(Val::Tuple(Vec::new())),
-                b'(' => self.stack.push(Val::Mark),
-                b'N' => self.stack.push(Val::None),
-                0x88 => self.stack.push(Val::Bool(true)),
-                0x89 => self.stack.push(Val::Bool(false)),
-                b'J' => {
-                    let v = self.u32le()? as i32;
-                    self.stack.push(Val::Int(v as i64));
+                b'q' | b'r' | 0x94 | b'h' | b'j' => self.memo_op(op)?,
+                b't' | 0x85..=0x87 | b'l' | b'd' | b's' | b'u' | b'a' | b'e' | 0x90 => {
+                    self.collection_op(op)?
                 }
-                b'K' => {
-                    let v = self.take(1)?[0];
-                    self.stack.push(Val::Int(v as i64));
-                }
-                b'M' => {
-                    let s = self.take(2)?;
-                    self.stack
-                        .push(Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64));
-                }
-                0x8a => {
-                    let n = self.take(1)?[0] as usize;
-                    let s = self.take(n)?;
-                    let mut v: i128 = 0;
-                    for (i, b) in s.iter().enumerate().take(16) {
-                        v |= (*b as i128) << (8 * i);
-                    }
-                    if n > 0 && n < 16 && s[n - 1] & 0x80 != 0 {
-                        v -= 1i128 << (8 * n);
-                    }
-                    self.stack.push(Val::Int(v as i64));
-                }
-                b'G' => {
-                    let s = self.take(8)?;
-                    let mut a = [0u8; 8];
-                    a.copy_from_slice(s);
-                    self.stack.push(Val::Float(f64::from_be_bytes(a)));
-                }
-                b'X' => {
-                    let n = self.u32le()? as usize;
-                    let v = self.str_val(n)?;
-                    self.stack.push(v);
-                }
-                0x8c => {
-                    let n = self.take(1)?[0] as usize;
-                    let v = self.str_val(n)?;
-                    self.stack.push(v);
-                }
-                0x8d => {
-                    let s = self.take(8)?;
-                    let n = u64::from_le_bytes(s.try_into().unwrap()) as usize;
-                    let v = self.str_val(n)?;
-                    self.stack.push(v);
-                }
-                b'T' => {
-                    let n = self.u32le()? as usize;
-                    let v = self.str_val(n)?;
-                    self.stack.push(v);
-                }
-                b'U' => {
-                    let n = self.take(1)?[0] as usize;
-                    let v = self.str_val(n)?;
-                    self.stack.push(v);
-                }
-                b'B' => {
-                    let n = self.u32le()? as usize;
-                    let s = self.take(n)?.to_vec();
-                    self.stack.push(Val::Bytes(s));
-                }
-                b'C' => {
-                    let n = self.take(1)?[0] as usize;
-                    let s = self.take(n)?.to_vec();
-                    self.stack.push(Val::Bytes(s));
-                }
-                b'q' => {
-                    let k = self.take(1)?[0] as u64;
-                    let v = self.top_mut()?.clone();
-                    self.memo.insert(k, v);
-                }
-                b'r' => {
-                    let k = self.u32le()? as u64;
-                    let v = self.top_mut()?.clone();
-                    self.memo.insert(k, v);
-                }
-                0x94 => {
-                    let k = self.memo.len() as u64;
-                    let v = self.top_mut()?.clone();
-                    self.memo.insert(k, v);
-                }
-                b'h' | b'j' => {
-                    let k = if op == b'h' {
-                        self.take(1)?[0] as u64
-                    } else {
-                        self.u32le()? as u64
-                    };
-                    let v = self
-                        .memo
-                        .get(&k)
-                        .cloned()
-                        .ok_or_else(|| (format!("memo key {k} missing"), self.pos))?;
-                    self.stack.push(v);
-                }
-                b'c' => {
-                    let m = self.line()?;
-                    let n = self.line()?;
-                    self.stack.push(Val::Global(m, n));
-                }
-                0x93 => {
-                    let n = self.pop()?;
-                    let m = self.pop()?;
-                    match (m, n) {
-                        (Val::Str(m), Val::Str(n)) => self.stack.push(Val::Global(m, n)),
-                        _ => return Err(("STACK_GLOBAL needs two strings".into(), self.pos)),
-                    }
-                }
-                b't' => {
-                    let items = self.pop_mark()?;
-                    self.stack.push(Val::Tuple(items));
-                }
-                0x85..=0x87 => {
-                    let n = (op - 0x84) as usize;
-                    if self.stack.len() < n {
-                        return Err(("pickle stack underflow".into(), self.pos));
-                    }
-                    let items = self.stack.split_off(self.stack.len() - n);
-                    self.stack.push(Val::Tuple(items));
-                }
-                b'l' => {
-                    let items = self.pop_mark()?;
-                    self.stack.push(Val::List(items));
-                }
-                b'd' => {
-                    let items = self.pop_mark()?;
-                    let mut d = Vec::new();
-                    for kv in items.chunks(2) {
-                        if let [k, v] = kv {
-                            d.push((k.clone(), v.clone()));
-                        }
-                    }
-                    self.stack.push(Val::Dict(d));
-                }
-                b'R' | 0x81 => {
-                    let args = self.pop()?;
-                    let f = self.pop()?;
-                    let v = self.reduce(f, args)?;
-                    self.stack.push(v);
-                }
-                b'b' => {
-                    // BUILD: object state (e.g. an OrderedDict's _metadata) is not needed.
-                    self.pop()?;
-                }
-                b'Q' => {
-                    let pid = self.pop()?;
-                    let v = self.persistent(pid)?;
-                    self.stack.push(v);
-                }
-                b's' => {
-                    let v = self.pop()?;
-                    let k = self.pop()?;
-                    if let Val::Dict(d) = self.top_mut()? {
-                        d.push((k, v));
-                    }
-                }
-                b'u' => {
-                    let items = self.pop_mark()?;
-                    let pos = self.pos;
-                    match self.top_mut()? {
-                        Val::Dict(d) => {
-                            for kv in items.chunks(2) {
-                                if let [k, v] = kv {
-                                    d.push((k.clone(), v.clone()));
-                                }
-                            }
-                        }
-                        Val::Object(..) => {}
-                        _ => return Err(("SETITEMS on a non-dict".into(), pos)),
-                    }
-                }
-                b'a' => {
-                    let v = self.pop()?;
-                    if let Val::List(l) = self.top_mut()? {
-                        l.push(v);
-                    }
-                }
-                b'e' => {
-                    let items = self.pop_mark()?;
-                    if let Val::List(l) = self.top_mut()? {
-                        l.extend(items);
-                    }
-                }
-                0x8f => self.stack.push(Val::List(Vec::new())),
-                0x90 => {
-                    let items = self.pop_mark()?;
-                    if let Val::List(l) = self.top_mut()? {
-                        l.extend(items);
-                    }
-                }
-                b'.' => return self.pop(),
+                b'c' | 0x93 | b'R' | 0x81 | b'b' | b'Q' => self.object_op(op)?,
                 _ => {
-                    return Err((
-                        format!("unsupported pickle opcode 0x{op:02x}"),
-                        self.pos - 1,
-                    ))
+                    let v = self.literal(op)?;
+                    self.stack.push(v);
                 }
             }
         }
+    }
+
+    fn unsupported(&self, op: u8) -> (String, usize) {
+        (
+            format!("unsupported pickle opcode 0x{op:02x}"),
+            self.pos - 1,
+        )
+    }
+
+    /// The opcodes that push one new value read from the pickle: empty containers, MARK,
+    /// None, booleans, integers, floats, strings and bytes.
+    fn literal(&mut self, op: u8) -> PResult<Val> {
+        Ok(match op {
+            b'}' => Val::Dict(Vec::new()),
+            b']' | 0x8f => Val::List(Vec::new()),
+            b')' => Val::Tuple(Vec::new()),
+            b'(' => Val::Mark,
+            b'N' => Val::None,
+            0x88 => Val::Bool(true),
+            0x89 => Val::Bool(false),
+            b'J' => Val::Int(self.u32le()? as i32 as i64),
+            b'K' => Val::Int(self.take(1)?[0] as i64),
+            b'M' => {
+                let s = self.take(2)?;
+                Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64)
+            }
+            0x8a => {
+                // LONG1: little-endian two's complement of n bytes.
+                let n = self.take(1)?[0] as usize;
+                let s = self.take(n)?;
+                let mut v: i128 = 0;
+                for (i, b) in s.iter().enumerate().take(16) {
+                    v |= (*b as i128) << (8 * i);
+                }
+                if n > 0 && n < 16 && s[n - 1] & 0x80 != 0 {
+                    v -= 1i128 << (8 * n);
+                }
+                Val::Int(v as i64)
+            }
+            b'G' => {
+                let s = self.take(8)?;
+                let mut a = [0u8; 8];
+                a.copy_from_slice(s);
+                Val::Float(f64::from_be_bytes(a))
+            }
+            b'X' | b'T' => {
+                let n = self.u32le()? as usize;
+                self.str_val(n)?
+            }
+            0x8c | b'U' => {
+                let n = self.take(1)?[0] as usize;
+                self.str_val(n)?
+            }
+            0x8d => {
+                let s = self.take(8)?;
+                let n = u64::from_le_bytes(s.try_into().unwrap()) as usize;
+                self.str_val(n)?
+            }
+            b'B' => {
+                let n = self.u32le()? as usize;
+                Val::Bytes(self.take(n)?.to_vec())
+            }
+            b'C' => {
+                let n = self.take(1)?[0] as usize;
+                Val::Bytes(self.take(n)?.to_vec())
+            }
+            _ => return Err(self.unsupported(op)),
+        })
+    }
+
+    /// PUT (BINPUT, LONG_BINPUT, MEMOIZE) and GET (BINGET, LONG_BINGET).
+    fn memo_op(&mut self, op: u8) -> PResult<()> {
+        let key = match op {
+            b'q' | b'h' => self.take(1)?[0] as u64,
+            b'r' | b'j' => self.u32le()? as u64,
+            0x94 => self.memo.len() as u64,
+            _ => return Err(self.unsupported(op)),
+        };
+        if matches!(op, b'h' | b'j') {
+            let v = self
+                .memo
+                .get(&key)
+                .cloned()
+                .ok_or_else(|| (format!("memo key {key} missing"), self.pos))?;
+            self.stack.push(v);
+        } else {
+            let v = self.top_mut()?.clone();
+            self.memo.insert(key, v);
+        }
+        Ok(())
+    }
+
+    /// Tuples, lists and dicts built from the stack, and items appended to them.
+    fn collection_op(&mut self, op: u8) -> PResult<()> {
+        match op {
+            b't' => {
+                let items = self.pop_mark()?;
+                self.stack.push(Val::Tuple(items));
+            }
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                if self.stack.len() < n {
+                    return Err(("pickle stack underflow".into(), self.pos));
+                }
+                let items = self.stack.split_off(self.stack.len() - n);
+                self.stack.push(Val::Tuple(items));
+            }
+            b'l' => {
+                let items = self.pop_mark()?;
+                self.stack.push(Val::List(items));
+            }
+            b'd' => {
+                let items = self.pop_mark()?;
+                self.stack.push(Val::Dict(key_value_pairs(&items)));
+            }
+            b's' => {
+                let v = self.pop()?;
+                let k = self.pop()?;
+                if let Val::Dict(d) = self.top_mut()? {
+                    d.push((k, v));
+                }
+            }
+            b'u' => {
+                let items = self.pop_mark()?;
+                let pos = self.pos;
+                match self.top_mut()? {
+                    Val::Dict(d) => d.extend(key_value_pairs(&items)),
+                    Val::Object(..) => {}
+                    _ => return Err(("SETITEMS on a non-dict".into(), pos)),
+                }
+            }
+            b'a' => {
+                let v = self.pop()?;
+                if let Val::List(l) = self.top_mut()? {
+                    l.push(v);
+                }
+            }
+            // APPENDS; ADDITEMS (0x90) on a set, which is read as a list.
+            b'e' | 0x90 => {
+                let items = self.pop_mark()?;
+                if let Val::List(l) = self.top_mut()? {
+                    l.extend(items);
+                }
+            }
+            _ => return Err(self.unsupported(op)),
+        }
+        Ok(())
+    }
+
+    /// Globals, calls (REDUCE, NEWOBJ), BUILD and persistent ids: where tensors come from.
+    fn object_op(&mut self, op: u8) -> PResult<()> {
+        match op {
+            b'c' => {
+                let m = self.line()?;
+                let n = self.line()?;
+                self.stack.push(Val::Global(m, n));
+            }
+            0x93 => {
+                let n = self.pop()?;
+                let m = self.pop()?;
+                match (m, n) {
+                    (Val::Str(m), Val::Str(n)) => self.stack.push(Val::Global(m, n)),
+                    _ => return Err(("STACK_GLOBAL needs two strings".into(), self.pos)),
+                }
+            }
+            b'R' | 0x81 => {
+                let args = self.pop()?;
+                let f = self.pop()?;
+                let v = self.reduce(f, args)?;
+                self.stack.push(v);
+            }
+            b'b' => {
+                // BUILD: object state (e.g. an OrderedDict's _metadata) is not needed.
+                self.pop()?;
+            }
+            b'Q' => {
+                let pid = self.pop()?;
+                let v = self.persistent(pid)?;
+                self.stack.push(v);
+            }
+            _ => return Err(self.unsupported(op)),
+        }
+        Ok(())
     }
 }
 
-/// Entries of a zip archive that are stored uncompressed (as torch.save writes them).
+/// Consecutive (key, value) items as pairs; an odd last item is dropped.
+fn key_value_pairs(items: &[Val]) -> Vec<(Val, Val)> {
+    items
+        .chunks_exact(2)
+        .map(|kv| (kv[0].clone(), kv[1].clone()))
+        .collect()
+}
+
+/// Entries of a zip archive that are stored uncompressed (as torch.save writes them): name →
+/// (data offset, length) in `b`. The zip crate reads the central directory (ZIP64 included).
 fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usize)> {
-    let u16at = |i: usize| -> Option<usize> {
-        b.get(i..i + 2)
-            .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
-    };
-    let u32at = |i: usize| -> Option<usize> {
-        b.get(i..i + 4)
-            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
-    };
-    let eocd = (0..b.len().saturating_sub(21))
-        .rev()
-        .take(70_000)
-        .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])
-        .ok_or_else(|| {
-            (
-                "zip end-of-central-directory record not found".to_string(),
-                b.len(),
-            )
-        })?;
-    let mut n = u16at(eocd + 10).unwrap_or(0);
-    let mut cd = u32at(eocd + 16).unwrap_or(0);
-    // ZIP64: torch writes it for large files; the counts are then in the ZIP64 record.
-    if n == 0xffff || cd == 0xffff_ffff {
-        let loc = eocd
-            .checked_sub(20)
-            .filter(|&l| b[l..l + 4] == [0x50, 0x4b, 0x06, 0x07]);
-        let rec = loc
-            .and_then(|l| b.get(l + 8..l + 16))
-            .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize)
-            .ok_or_else(|| ("zip64 locator missing".to_string(), eocd))?;
-        let r64 = |i: usize| {
-            b.get(rec + i..rec + i + 8)
-                .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize)
-        };
-        n = r64(32).ok_or_else(|| ("zip64 record truncated".to_string(), rec))?;
-        cd = r64(48).ok_or_else(|| ("zip64 record truncated".to_string(), rec))?;
-    }
+    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(b))
+        .map_err(|e| (format!("unreadable zip central directory: {e}"), b.len()))?;
     let mut out = HashMap::new();
-    let mut p = cd;
-    for _ in 0..n {
-        if b.get(p..p + 4) != Some(&[0x50, 0x4b, 0x01, 0x02]) {
-            return Err(("bad zip central directory entry".into(), p));
+    for i in 0..archive.len() {
+        let entry = archive
+            .by_index_raw(i)
+            .map_err(|e| (format!("zip entry {}: {e}", i + 1), b.len()))?;
+        let at = entry.header_start() as usize;
+        let name = entry
+            .name()
+            .map_err(|e| (format!("zip entry {}: bad name: {e}", i + 1), at))?
+            .into_owned();
+        let method = entry.compression();
+        if method != zip::CompressionMethod::Stored {
+            return Err((format!("zip entry '{name}' is compressed ({method}); torch.save stores entries uncompressed"), at));
         }
-        let bad = || ("truncated zip central directory".to_string(), p);
-        let method = u16at(p + 10).ok_or_else(bad)?;
-        let mut csize = u32at(p + 20).ok_or_else(bad)?;
-        let mut usize_ = u32at(p + 24).ok_or_else(bad)?;
-        let nlen = u16at(p + 28).ok_or_else(bad)?;
-        let xlen = u16at(p + 30).ok_or_else(bad)?;
-        let clen = u16at(p + 32).ok_or_else(bad)?;
-        let mut local = u32at(p + 42).ok_or_else(bad)?;
-        let name =
-            String::from_utf8_lossy(b.get(p + 46..p + 46 + nlen).ok_or_else(bad)?).into_owned();
-        // ZIP64 extra field (id 1): 8-byte sizes / offset replace the 0xffffffff markers, in order.
-        let extra = b.get(p + 46 + nlen..p + 46 + nlen + xlen).ok_or_else(bad)?;
-        let mut e = 0;
-        while e + 4 <= extra.len() {
-            let id = u16::from_le_bytes([extra[e], extra[e + 1]]);
-            let len = u16::from_le_bytes([extra[e + 2], extra[e + 3]]) as usize;
-            if id == 1 {
-                let mut q = e + 4;
-                let mut next = || {
-                    let v = extra
-                        .get(q..q + 8)
-                        .map(|s| u64::from_le_bytes(s.try_into().unwrap()) as usize);
-                    q += 8;
-                    v
-                };
-                if usize_ == 0xffff_ffff {
-                    usize_ = next().unwrap_or(usize_);
-                }
-                if csize == 0xffff_ffff {
-                    csize = next().unwrap_or(csize);
-                }
-                if local == 0xffff_ffff {
-                    local = next().unwrap_or(local);
-                }
-            }
-            e += 4 + len;
-        }
-        if method != 0 {
-            return Err((format!("zip entry '{name}' is compressed (method {method}); torch.save stores entries uncompressed"), p));
-        }
-        let lh_n =
-            u16at(local + 26).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
-        let lh_x =
-            u16at(local + 28).ok_or_else(|| ("truncated zip local header".to_string(), local))?;
-        let start = local + 30 + lh_n + lh_x;
-        if start + csize > b.len() {
+        let start = entry.data_start().map_or(at, |s| s as usize);
+        let len = entry.compressed_size() as usize;
+        if start.checked_add(len).is_none_or(|end| end > b.len()) {
             return Err((
                 format!("zip entry '{name}' runs past the end of the file"),
                 start,
             ));
         }
-        out.insert(name, (start, csize));
-        p += 46 + nlen + xlen + clen;
+        out.insert(name, (start, len));
     }
     Ok(out)
 }
@@ -570,34 +500,12 @@ fn elem_size(dtype: &str) -> Option<usize> {
     })
 }
 
-fn f16_to_f32(h: u16) -> f32 {
-    let s = ((h >> 15) & 1) as u32;
-    let e = ((h >> 10) & 0x1f) as i32;
-    let m = (h & 0x3ff) as f32;
-    let v = match e {
-        0 => m * 2f32.powi(-24),
-        31 => {
-            if m == 0.0 {
-                f32::INFINITY
-            } else {
-                f32::NAN
-            }
-        }
-        _ => (1.0 + m / 1024.0) * 2f32.powi(e - 15),
-    };
-    if s == 1 {
-        -v
-    } else {
-        v
-    }
-}
-
 fn decode_elem(dtype: &str, s: &[u8]) -> f32 {
     match dtype {
         "FloatStorage" => f32::from_le_bytes([s[0], s[1], s[2], s[3]]),
         "DoubleStorage" => f64::from_le_bytes(s.try_into().unwrap()) as f32,
-        "HalfStorage" => f16_to_f32(u16::from_le_bytes([s[0], s[1]])),
-        "BFloat16Storage" => f32::from_bits((u16::from_le_bytes([s[0], s[1]]) as u32) << 16),
+        "HalfStorage" => half::f16::from_le_bytes([s[0], s[1]]).to_f32(),
+        "BFloat16Storage" => half::bf16::from_le_bytes([s[0], s[1]]).to_f32(),
         "LongStorage" => i64::from_le_bytes(s.try_into().unwrap()) as f32,
         "IntStorage" => i32::from_le_bytes([s[0], s[1], s[2], s[3]]) as f32,
         "CharStorage" => s[0] as i8 as f32,
@@ -921,10 +829,16 @@ mod tests {
 
     #[test]
     fn half_precision() {
-        assert_eq!(f16_to_f32(0x3c00), 1.0);
-        assert_eq!(f16_to_f32(0xc000), -2.0);
-        assert_eq!(f16_to_f32(0x3555), 0.33325195);
-        assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
+        let half = |h: u16| decode_elem("HalfStorage", &h.to_le_bytes());
+        assert_eq!(half(0x3c00), 1.0);
+        assert_eq!(half(0xc000), -2.0);
+        assert_eq!(half(0x3555), 0.33325195);
+        assert_eq!(half(0x0001), 2f32.powi(-24));
+        assert_eq!(half(0x7c00), f32::INFINITY);
+        assert!(half(0x7e00).is_nan());
+        let bf16 = |h: u16| decode_elem("BFloat16Storage", &h.to_le_bytes());
+        assert_eq!(bf16(0x3f80), 1.0);
+        assert_eq!(bf16(0xc040), -3.0);
     }
 
     #[test]

@@ -537,21 +537,37 @@ fn parse_binary(dir: &Path, bytes: &BinaryModelBytes<'_>) -> Result<Reconstructi
     Ok(rec)
 }
 
+/// One binary model file: a u64 record count, the records, nothing after them. `record` reads
+/// record `i`; the reader names it in errors as `kind` i + 1 of the count.
+fn for_each_record(
+    path: &Path,
+    data: &[u8],
+    count_what: &str,
+    min_record_bytes: usize,
+    kind: &'static str,
+    mut record: impl FnMut(&mut ByteReader<'_>, u64) -> Result<()>,
+) -> Result<()> {
+    let mut r = ByteReader::new(data, path);
+    let n = r.count(count_what, min_record_bytes)?;
+    for i in 0..n {
+        r.set_record(kind, i, n);
+        record(&mut r, i)?;
+    }
+    check_end(&r)
+}
+
 /// rigs.bin: u64 count, then per rig: u32 rig_id, u32 num_sensors, the reference sensor
 /// (i32 type, u32 id) when num_sensors > 0, and per further sensor: i32 type, u32 id,
 /// u8 has_pose, [sensor_from_rig pose].
 fn read_rigs_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
-    let mut r = ByteReader::new(data, path);
-    let n = r.count("number of rigs", 8)?;
-    for i in 0..n {
-        r.set_record("rig", i, n);
-        let rig = read_rig_bin(&mut r)?;
+    for_each_record(path, data, "number of rigs", 8, "rig", |r, _| {
+        let rig = read_rig_bin(r)?;
         let rig_id = rig.rig_id;
         if rec.rigs.insert(rig_id, rig).is_some() {
             return Err(r.error(format!("duplicate rig_id {rig_id}")));
         }
-    }
-    check_end(&r)
+        Ok(())
+    })
 }
 
 fn read_rig_bin(r: &mut ByteReader<'_>) -> Result<Rig> {
@@ -600,17 +616,14 @@ fn read_rig_bin(r: &mut ByteReader<'_>) -> Result<Rig> {
 /// cameras.bin: u64 count, then per camera: u32 camera_id, i32 model, u64 width, u64 height,
 /// f64 params (as many as the model takes).
 fn read_cameras_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
-    let mut r = ByteReader::new(data, path);
-    let n = r.count("number of cameras", 24)?;
-    for i in 0..n {
-        r.set_record("camera", i, n);
+    for_each_record(path, data, "number of cameras", 24, "camera", |r, _| {
         let start = r.offset();
-        let (id, camera) = read_camera_bin(&mut r)?;
+        let (id, camera) = read_camera_bin(r)?;
         if rec.cameras.insert(id, camera).is_some() {
             return Err(r.error_at(start, format!("duplicate camera_id {id}")));
         }
-    }
-    check_end(&r)
+        Ok(())
+    })
 }
 
 fn read_camera_bin(r: &mut ByteReader<'_>) -> Result<(u32, Camera)> {
@@ -643,12 +656,9 @@ fn read_camera_bin(r: &mut ByteReader<'_>) -> Result<(u32, Camera)> {
 /// frames.bin: u64 count, then per frame: u32 frame_id, u32 rig_id, rig_from_world pose,
 /// u32 num_data_ids, and per data id: i32 sensor type, u32 sensor id, u64 data id.
 fn read_frames_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<()> {
-    let mut r = ByteReader::new(data, path);
-    let n = r.count("number of frames", 68)?;
-    for i in 0..n {
-        r.set_record("frame", i, n);
+    for_each_record(path, data, "number of frames", 68, "frame", |r, _| {
         let start = r.offset();
-        let frame = read_frame_bin(&mut r)?;
+        let frame = read_frame_bin(r)?;
         let (frame_id, rig_id) = (frame.frame_id, frame.rig_id);
         if !rec.rigs.contains_key(&rig_id) {
             return Err(r.error_at(
@@ -659,8 +669,8 @@ fn read_frames_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result
         if rec.frames.insert(frame_id, frame).is_some() {
             return Err(r.error_at(start, format!("duplicate frame_id {frame_id}")));
         }
-    }
-    check_end(&r)
+        Ok(())
+    })
 }
 
 fn read_frame_bin(r: &mut ByteReader<'_>) -> Result<Frame> {
@@ -704,20 +714,17 @@ fn read_images_bin(
     path: &Path,
     data: &[u8],
 ) -> Result<BTreeMap<u32, (u64, u64)>> {
-    let mut r = ByteReader::new(data, path);
-    let n = r.count("number of images", 73)?;
     let mut image_offsets = BTreeMap::new();
-    for i in 0..n {
-        r.set_record("image", i, n);
+    for_each_record(path, data, "number of images", 73, "image", |r, i| {
         let start = r.offset();
-        let image = read_image_bin(&mut r, &rec.cameras)?;
+        let image = read_image_bin(r, &rec.cameras)?;
         let id = image.image_id;
         if image_offsets.insert(id, (i, start)).is_some() {
             return Err(r.error_at(start, format!("duplicate image_id {id}")));
         }
         rec.insert_image_unchecked(image);
-    }
-    check_end(&r)?;
+        Ok(())
+    })?;
     Ok(image_offsets)
 }
 
@@ -757,13 +764,10 @@ fn read_image_bin(r: &mut ByteReader<'_>, cameras: &BTreeMap<u32, Camera>) -> Re
 /// u64 track length, and per track element: u32 image_id, u32 point2D_idx. Returns the number
 /// of track elements read (each checked to link back to its 2D point).
 fn read_points3d_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Result<u64> {
-    let mut r = ByteReader::new(data, path);
-    let n = r.count("number of 3D points", 51)?;
     let mut links_seen: u64 = 0;
-    for i in 0..n {
-        r.set_record("3D point", i, n);
+    for_each_record(path, data, "number of 3D points", 51, "3D point", |r, _| {
         let start = r.offset();
-        let (id, point) = read_point3d_bin(&mut r, rec)?;
+        let (id, point) = read_point3d_bin(r, rec)?;
         let mut sorted = point.track.clone();
         sorted.sort_unstable();
         if sorted.windows(2).any(|w| w[0] == w[1]) {
@@ -774,8 +778,8 @@ fn read_points3d_bin(rec: &mut Reconstruction, path: &Path, data: &[u8]) -> Resu
             return Err(r.error_at(start, format!("duplicate point3D_id {id}")));
         }
         rec.insert_point3d_unchecked(id, point);
-    }
-    check_end(&r)?;
+        Ok(())
+    })?;
     Ok(links_seen)
 }
 
@@ -900,6 +904,12 @@ impl<'a> Tokens<'a> {
         let s = self.next_str(what)?;
         s.parse().map_err(|_| self.err(format!("bad {what} '{s}'")))
     }
+    /// Parses the record's id and adds it to the record's name (`rig` becomes `rig 3`).
+    fn record_id<T: std::str::FromStr + std::fmt::Display>(&mut self, what: &str) -> Result<T> {
+        let id: T = self.parse(what)?;
+        self.record = format!("{} {id}", self.record);
+        Ok(id)
+    }
     fn pose(&mut self, what: &str) -> Result<Rigid3> {
         let mut q = [0.0; 4];
         for v in &mut q {
@@ -972,24 +982,36 @@ fn parse_text(
     Ok(rec)
 }
 
-/// rigs.txt, one line per rig: RIG_ID NUM_SENSORS [REF_SENSOR_TYPE REF_SENSOR_ID] then per
-/// further sensor SENSOR_TYPE SENSOR_ID HAS_POSE [QW QX QY QZ TX TY TZ].
-fn read_rigs_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
+/// A text model file of one record per data line (all but images.txt): `record` parses the
+/// tokens of each, which name the record `kind` until it has read the record's id.
+fn for_each_line(
+    path: &Path,
+    text: &str,
+    kind: &str,
+    mut record: impl FnMut(&mut Tokens<'_>) -> Result<()>,
+) -> Result<()> {
     let mut lines = Lines::new(path, text);
     while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(path, ln, "rig".into(), l);
-        let rig = rig_txt(&mut t)?;
-        let rig_id = rig.rig_id;
-        if rec.rigs.insert(rig_id, rig).is_some() {
-            return Err(t.err(format!("duplicate rig id {rig_id}")));
-        }
+        record(&mut tokens(path, ln, kind.into(), l))?;
     }
     Ok(())
 }
 
+/// rigs.txt, one line per rig: RIG_ID NUM_SENSORS [REF_SENSOR_TYPE REF_SENSOR_ID] then per
+/// further sensor SENSOR_TYPE SENSOR_ID HAS_POSE [QW QX QY QZ TX TY TZ].
+fn read_rigs_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
+    for_each_line(path, text, "rig", |t| {
+        let rig = rig_txt(t)?;
+        let rig_id = rig.rig_id;
+        if rec.rigs.insert(rig_id, rig).is_some() {
+            return Err(t.err(format!("duplicate rig id {rig_id}")));
+        }
+        Ok(())
+    })
+}
+
 fn rig_txt(t: &mut Tokens<'_>) -> Result<Rig> {
-    let rig_id: u32 = t.parse("RIG_ID")?;
-    t.record = format!("rig {rig_id}");
+    let rig_id: u32 = t.record_id("RIG_ID")?;
     let n: u32 = t.parse("NUM_SENSORS")?;
     let mut rig = Rig {
         rig_id,
@@ -1015,20 +1037,17 @@ fn rig_txt(t: &mut Tokens<'_>) -> Result<Rig> {
 
 /// cameras.txt, one line per camera: CAMERA_ID MODEL WIDTH HEIGHT PARAMS[].
 fn read_cameras_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
-    let mut lines = Lines::new(path, text);
-    while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(path, ln, "camera".into(), l);
-        let (id, camera) = camera_txt(&mut t)?;
+    for_each_line(path, text, "camera", |t| {
+        let (id, camera) = camera_txt(t)?;
         if rec.cameras.insert(id, camera).is_some() {
             return Err(t.err(format!("duplicate camera id {id}")));
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 fn camera_txt(t: &mut Tokens<'_>) -> Result<(u32, Camera)> {
-    let id: u32 = t.parse("CAMERA_ID")?;
-    t.record = format!("camera {id}");
+    let id: u32 = t.record_id("CAMERA_ID")?;
     let model_name = t.next_str("MODEL")?;
     let model: CameraModelId = model_name
         .parse()
@@ -1052,10 +1071,8 @@ fn camera_txt(t: &mut Tokens<'_>) -> Result<(u32, Camera)> {
 /// frames.txt, one line per frame: FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS then per
 /// data id SENSOR_TYPE SENSOR_ID DATA_ID.
 fn read_frames_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<()> {
-    let mut lines = Lines::new(path, text);
-    while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(path, ln, "frame".into(), l);
-        let frame = frame_txt(&mut t)?;
+    for_each_line(path, text, "frame", |t| {
+        let frame = frame_txt(t)?;
         let (frame_id, rig_id) = (frame.frame_id, frame.rig_id);
         if !rec.rigs.contains_key(&rig_id) {
             return Err(t.err(format!("rig {rig_id} is not in rigs.txt")));
@@ -1063,13 +1080,12 @@ fn read_frames_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<
         if rec.frames.insert(frame_id, frame).is_some() {
             return Err(t.err(format!("duplicate frame id {frame_id}")));
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 fn frame_txt(t: &mut Tokens<'_>) -> Result<Frame> {
-    let frame_id: u32 = t.parse("FRAME_ID")?;
-    t.record = format!("frame {frame_id}");
+    let frame_id: u32 = t.record_id("FRAME_ID")?;
     let rig_id: u32 = t.parse("RIG_ID")?;
     let pose = t.pose("RIG_FROM_WORLD")?;
     let n: u32 = t.parse("NUM_DATA_IDS")?;
@@ -1122,8 +1138,7 @@ fn image_txt(
 ) -> Result<Image> {
     let path = lines.path;
     let mut t = tokens(path, ln, "image".into(), l);
-    let id: u32 = t.parse("IMAGE_ID")?;
-    t.record = format!("image {id}");
+    let id: u32 = t.record_id("IMAGE_ID")?;
     let pose = t.pose("QW QX QY QZ TX TY TZ")?;
     let camera_id: u32 = t.parse("CAMERA_ID")?;
     // COLMAP reads the name up to the first whitespace.
@@ -1161,23 +1176,21 @@ fn image_txt(
 /// (IMAGE_ID POINT2D_IDX) pairs. Returns the number of track elements read (each checked to
 /// link back to its 2D point).
 fn read_points3d_txt(rec: &mut Reconstruction, path: &Path, text: &str) -> Result<u64> {
-    let mut lines = Lines::new(path, text);
     let mut links_seen = 0u64;
-    while let Some((ln, l)) = lines.next_data() {
-        let mut t = tokens(path, ln, "3D point".into(), l);
-        let (id, point) = point3d_txt(&mut t, rec)?;
+    for_each_line(path, text, "3D point", |t| {
+        let (id, point) = point3d_txt(t, rec)?;
         if rec.point3d(id).is_some() {
             return Err(t.err("duplicate 3D point id"));
         }
         links_seen += point.track.len() as u64;
         rec.insert_point3d_unchecked(id, point);
-    }
+        Ok(())
+    })?;
     Ok(links_seen)
 }
 
 fn point3d_txt(t: &mut Tokens<'_>, rec: &Reconstruction) -> Result<(u64, Point3D)> {
-    let id: u64 = t.parse("POINT3D_ID")?;
-    t.record = format!("3D point {id}");
+    let id: u64 = t.record_id("POINT3D_ID")?;
     let xyz = Vector3::new(t.parse("X")?, t.parse("Y")?, t.parse("Z")?);
     let color = [t.parse("R")?, t.parse("G")?, t.parse("B")?];
     let error: f64 = t.parse("ERROR")?;

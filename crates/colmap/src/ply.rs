@@ -583,12 +583,17 @@ pub fn parse_ply(path: &Path, data: &[u8]) -> Result<(PointCloud, PlyInfo)> {
     let (header, header_len) = read_header(path, data, &parser)?;
     let info = ply_info(&header, header_len);
     let mut cloud = empty_cloud(path, &header)?;
+    let file = PlyFile {
+        path,
+        data,
+        header_len,
+        header: &header,
+        parser: &parser,
+    };
     match header.encoding {
-        Encoding::Ascii => {
-            read_ascii_payload(path, data, header_len, &header, &parser, &mut cloud)?
-        }
+        Encoding::Ascii => file.read_ascii_payload(&mut cloud)?,
         Encoding::BinaryLittleEndian | Encoding::BinaryBigEndian => {
-            read_binary_payload(path, data, header_len, &header, &parser, &mut cloud)?
+            file.read_binary_payload(&mut cloud)?
         }
     }
     Ok((cloud, info))
@@ -697,153 +702,155 @@ impl PointCloud {
     }
 }
 
-/// The ASCII payload: one element per non-blank line, each checked against its definition
-/// (errors give the byte offset, line and column), nothing after the last declared element.
-fn read_ascii_payload(
-    path: &Path,
-    data: &[u8],
+/// A PLY file being read: its bytes, where the payload starts, and the parsed header.
+#[derive(Clone, Copy)]
+struct PlyFile<'a> {
+    path: &'a Path,
+    data: &'a [u8],
     header_len: usize,
-    header: &Header,
-    parser: &Parser<DefaultElement>,
-    cloud: &mut PointCloud,
-) -> Result<()> {
-    let text = std::str::from_utf8(&data[header_len..]).map_err(|e| {
-        Error::corrupt(
-            path,
-            "payload",
-            (header_len + e.valid_up_to()) as u64,
-            "ASCII payload is not UTF-8",
-        )
-    })?;
-    // Lines with their byte offsets and 1-based line numbers in the file; blank lines
-    // carry no element.
-    let header_lines = data[..header_len].iter().filter(|&&b| b == b'\n').count();
-    let mut lines = text
-        .split('\n')
-        .enumerate()
-        .scan(header_len, |off, (n, l)| {
-            let start = *off;
-            *off += l.len() + 1;
-            Some((start, header_lines + n + 1, l.trim()))
-        });
-    for def in header.elements.values() {
-        for i in 0..def.count {
-            let record = || format!("element '{}' {} of {}", def.name, i + 1, def.count);
-            let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty()) else {
-                return Err(Error::corrupt(
-                    path,
-                    record(),
-                    data.len() as u64,
-                    format!(
-                        "file ends after {i} of the {} '{}' elements the header declares",
-                        def.count, def.name
-                    ),
-                ));
-            };
-            check_ascii_element(line, def).map_err(|(col, message)| {
-                Error::corrupt(
-                    path,
-                    record(),
-                    off as u64,
-                    format!("line {line_no}, column {col}: {message}"),
-                )
-            })?;
-            let e = parser.read_ascii_element(line, def).map_err(|err| {
-                Error::corrupt(
-                    path,
-                    record(),
-                    off as u64,
-                    format!("line {line_no}: {}", parser_message(&err)),
-                )
-            })?;
-            if def.name == "vertex" {
-                cloud.push_vertex(&e);
-            }
-        }
-    }
-    if let Some((off, _, l)) = lines.find(|(_, _, l)| !l.is_empty()) {
-        return Err(Error::corrupt(
-            path,
-            "payload",
-            off as u64,
-            format!(
-                "data after the last declared element (header counts too small?): '{}'",
-                l.chars().take(40).collect::<String>()
-            ),
-        ));
-    }
-    Ok(())
+    header: &'a Header,
+    parser: &'a Parser<DefaultElement>,
 }
 
-/// The binary payload (either byte order): each element's declared count checked against the
-/// bytes left before reading it, nothing after the last declared element.
-fn read_binary_payload(
-    path: &Path,
-    data: &[u8],
-    header_len: usize,
-    header: &Header,
-    parser: &Parser<DefaultElement>,
-    cloud: &mut PointCloud,
-) -> Result<()> {
-    let payload = &data[header_len..];
-    let mut cursor = Cursor::new(payload);
-    for def in header.elements.values() {
-        let min_size: usize = def
-            .properties
-            .values()
-            .map(|p| match &p.data_type {
-                PropertyType::Scalar(s) => scalar_size(s),
-                PropertyType::List(i, _) => scalar_size(i),
-            })
-            .sum();
-        let remaining = payload.len() - cursor.position() as usize;
-        let at = header_len as u64 + cursor.position();
-        if (min_size == 0 && def.count > 1 << 20)
-            || (min_size > 0 && def.count > remaining / min_size)
-        {
+impl PlyFile<'_> {
+    /// The ASCII payload: one element per non-blank line, each checked against its definition
+    /// (errors give the byte offset, line and column), nothing after the last declared element.
+    fn read_ascii_payload(&self, cloud: &mut PointCloud) -> Result<()> {
+        let text = std::str::from_utf8(&self.data[self.header_len..]).map_err(|e| {
+            Error::corrupt(
+                self.path,
+                "payload",
+                (self.header_len + e.valid_up_to()) as u64,
+                "ASCII payload is not UTF-8",
+            )
+        })?;
+        // Lines with their byte offsets and 1-based line numbers in the file; blank lines
+        // carry no element.
+        let header_lines = self.data[..self.header_len]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count();
+        let mut lines = text
+            .split('\n')
+            .enumerate()
+            .scan(self.header_len, |off, (n, l)| {
+                let start = *off;
+                *off += l.len() + 1;
+                Some((start, header_lines + n + 1, l.trim()))
+            });
+        for def in self.header.elements.values() {
+            for i in 0..def.count {
+                let record = || format!("element '{}' {} of {}", def.name, i + 1, def.count);
+                let Some((off, line_no, line)) = lines.by_ref().find(|(_, _, l)| !l.is_empty())
+                else {
+                    return Err(Error::corrupt(
+                        self.path,
+                        record(),
+                        self.data.len() as u64,
+                        format!(
+                            "file ends after {i} of the {} '{}' elements the header declares",
+                            def.count, def.name
+                        ),
+                    ));
+                };
+                check_ascii_element(line, def).map_err(|(col, message)| {
+                    Error::corrupt(
+                        self.path,
+                        record(),
+                        off as u64,
+                        format!("line {line_no}, column {col}: {message}"),
+                    )
+                })?;
+                let e = self.parser.read_ascii_element(line, def).map_err(|err| {
+                    Error::corrupt(
+                        self.path,
+                        record(),
+                        off as u64,
+                        format!("line {line_no}: {}", parser_message(&err)),
+                    )
+                })?;
+                if def.name == "vertex" {
+                    cloud.push_vertex(&e);
+                }
+            }
+        }
+        if let Some((off, _, l)) = lines.find(|(_, _, l)| !l.is_empty()) {
             return Err(Error::corrupt(
-                path,
-                format!("element '{}'", def.name),
-                at,
+                self.path,
+                "payload",
+                off as u64,
                 format!(
-                    "header declares {} '{}' elements of at least {min_size} bytes but only {remaining} bytes follow",
-                    def.count, def.name
+                    "data after the last declared element (header counts too small?): '{}'",
+                    l.chars().take(40).collect::<String>()
                 ),
             ));
         }
-        for i in 0..def.count {
-            let at = header_len as u64 + cursor.position();
-            let r = if header.encoding == Encoding::BinaryLittleEndian {
-                parser.read_little_endian_element(&mut cursor, def)
-            } else {
-                parser.read_big_endian_element(&mut cursor, def)
-            };
-            let e = r.map_err(|err| {
-                Error::corrupt(
-                    path,
-                    format!("element '{}' {} of {}", def.name, i + 1, def.count),
+        Ok(())
+    }
+
+    /// The binary payload (either byte order): each element's declared count checked against the
+    /// bytes left before reading it, nothing after the last declared element.
+    fn read_binary_payload(&self, cloud: &mut PointCloud) -> Result<()> {
+        let payload = &self.data[self.header_len..];
+        let mut cursor = Cursor::new(payload);
+        for def in self.header.elements.values() {
+            let min_size: usize = def
+                .properties
+                .values()
+                .map(|p| match &p.data_type {
+                    PropertyType::Scalar(s) => scalar_size(s),
+                    PropertyType::List(i, _) => scalar_size(i),
+                })
+                .sum();
+            let remaining = payload.len() - cursor.position() as usize;
+            let at = self.header_len as u64 + cursor.position();
+            if (min_size == 0 && def.count > 1 << 20)
+                || (min_size > 0 && def.count > remaining / min_size)
+            {
+                return Err(Error::corrupt(
+                    self.path,
+                    format!("element '{}'", def.name),
                     at,
-                    parser_message(&err),
-                )
-            })?;
-            if def.name == "vertex" {
-                cloud.push_vertex(&e);
+                    format!(
+                        "header declares {} '{}' elements of at least {min_size} bytes but only {remaining} bytes follow",
+                        def.count, def.name
+                    ),
+                ));
+            }
+            for i in 0..def.count {
+                let at = self.header_len as u64 + cursor.position();
+                let r = if self.header.encoding == Encoding::BinaryLittleEndian {
+                    self.parser.read_little_endian_element(&mut cursor, def)
+                } else {
+                    self.parser.read_big_endian_element(&mut cursor, def)
+                };
+                let e = r.map_err(|err| {
+                    Error::corrupt(
+                        self.path,
+                        format!("element '{}' {} of {}", def.name, i + 1, def.count),
+                        at,
+                        parser_message(&err),
+                    )
+                })?;
+                if def.name == "vertex" {
+                    cloud.push_vertex(&e);
+                }
             }
         }
+        let used = cursor.position() as usize;
+        if used != payload.len() {
+            return Err(Error::corrupt(
+                self.path,
+                "payload",
+                (self.header_len + used) as u64,
+                format!(
+                    "{} bytes after the last declared element (header counts too small?)",
+                    payload.len() - used
+                ),
+            ));
+        }
+        Ok(())
     }
-    let used = cursor.position() as usize;
-    if used != payload.len() {
-        return Err(Error::corrupt(
-            path,
-            "payload",
-            (header_len + used) as u64,
-            format!(
-                "{} bytes after the last declared element (header counts too small?)",
-                payload.len() - used
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// Per-channel colour statistics.

@@ -2,7 +2,7 @@
 //! trivial rigs and frames, keypoints, descriptors, matches, two-view geometries, and keeping or
 //! restoring the originals that keypoint refinement replaces).
 
-use rusqlite::params;
+use rusqlite::{params, ToSql};
 
 use super::*;
 use crate::features::{mat3_blob, u32_pairs_blob};
@@ -348,39 +348,20 @@ impl Writer<'_> {
         let m3 = |m: &Option<Matrix3<f64>>| m.as_ref().map(mat3_blob);
         let pid = pair_id(image_id1, image_id2);
         let data = u32_pairs_blob(&g.inlier_matches);
-        if self.schema.has_two_view_cameras {
-            let mut st = self.sql(self.tx.prepare_cached(
-                "INSERT OR REPLACE INTO two_view_geometries (pair_id, rows, cols, data, config, F, E, H, qvec, tvec, camera1, camera2) VALUES (?1, ?2, 2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
-            ))?;
-            self.sql(st.execute(params![
-                pid,
-                g.inlier_matches.len() as i64,
-                data,
-                g.config.id(),
-                m3(&g.f),
-                m3(&g.e),
-                m3(&g.h),
-                qvec,
-                tvec,
-                cam(&g.camera1),
-                cam(&g.camera2)
-            ]))?;
+        let (num_inliers, config) = (g.inlier_matches.len() as i64, g.config.id());
+        let (f, e, h) = (m3(&g.f), m3(&g.e), m3(&g.h));
+        let (camera1, camera2) = (cam(&g.camera1), cam(&g.camera2));
+        let mut values: Vec<&dyn ToSql> =
+            vec![&pid, &num_inliers, &data, &config, &f, &e, &h, &qvec, &tvec];
+        // COLMAP 4.2 added the pair's cameras; databases of earlier 4.x releases lack the columns.
+        let sql = if self.schema.has_two_view_cameras {
+            values.extend([&camera1 as &dyn ToSql, &camera2]);
+            "INSERT OR REPLACE INTO two_view_geometries (pair_id, rows, cols, data, config, F, E, H, qvec, tvec, camera1, camera2) VALUES (?1, ?2, 2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)"
         } else {
-            let mut st = self.sql(self.tx.prepare_cached(
-                "INSERT OR REPLACE INTO two_view_geometries (pair_id, rows, cols, data, config, F, E, H, qvec, tvec) VALUES (?1, ?2, 2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
-            ))?;
-            self.sql(st.execute(params![
-                pid,
-                g.inlier_matches.len() as i64,
-                data,
-                g.config.id(),
-                m3(&g.f),
-                m3(&g.e),
-                m3(&g.h),
-                qvec,
-                tvec
-            ]))?;
-        }
+            "INSERT OR REPLACE INTO two_view_geometries (pair_id, rows, cols, data, config, F, E, H, qvec, tvec) VALUES (?1, ?2, 2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)"
+        };
+        let mut st = self.sql(self.tx.prepare_cached(sql))?;
+        self.sql(st.execute(values.as_slice()))?;
         Ok(())
     }
 

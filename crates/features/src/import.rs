@@ -459,14 +459,18 @@ fn key_value_pairs(items: &[Val]) -> Vec<(Val, Val)> {
 /// Entries of a zip archive that are stored uncompressed (as torch.save writes them): name →
 /// (data offset, length) in `b`. The zip crate reads the central directory (ZIP64 included).
 fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usize)> {
-    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(b))
-        .map_err(|e| (format!("unreadable zip central directory: {e}"), b.len()))?;
+    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(b)).map_err(|e| {
+        (
+            format!("zip end-of-central-directory record or central directory unreadable ({e})"),
+            b.len(),
+        )
+    })?;
     let mut out = HashMap::new();
     for i in 0..archive.len() {
         let entry = archive
             .by_index_raw(i)
             .map_err(|e| (format!("zip entry {}: {e}", i + 1), b.len()))?;
-        let at = entry.header_start() as usize;
+        let at = entry.central_header_start() as usize;
         let name = entry
             .name()
             .map_err(|e| (format!("zip entry {}: bad name: {e}", i + 1), at))?
@@ -475,7 +479,11 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, (usize, usize)>, (String, usi
         if method != zip::CompressionMethod::Stored {
             return Err((format!("zip entry '{name}' is compressed ({method}); torch.save stores entries uncompressed"), at));
         }
-        let start = entry.data_start().map_or(at, |s| s as usize);
+        // by_index_raw has read the local header, so the data offset is known.
+        let start = entry
+            .data_start()
+            .ok_or_else(|| (format!("zip entry '{name}': local header unreadable"), at))?
+            as usize;
         let len = entry.compressed_size() as usize;
         if start.checked_add(len).is_none_or(|end| end > b.len()) {
             return Err((

@@ -3,9 +3,8 @@
 //! score on angular errors, and Gauss-Newton refinement with a Cauchy-weighted tangent-plane cost.
 
 use crate::linalg::{real_cubic_roots, real_quadratic_roots};
-use nalgebra::{
-    Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
-};
+use endosfm_geometry::Rigid3;
+use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -29,27 +28,100 @@ pub fn angular_error(b: &Vector3<f64>, p_cam: &Vector3<f64>) -> f64 {
     b.cross(p_cam).norm().atan2(b.dot(p_cam))
 }
 
-/// Lambda Twist P3P: all camera poses (cam_from_world) such that the world points lie on the three
-/// bearing rays. Bearings need not be normalised. Returns up to four poses.
-pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Isometry3<f64>> {
-    let y = bearings.map(|b| b.normalize());
-    let x = points;
-    let b12 = -2.0 * y[0].dot(&y[1]);
-    let b13 = -2.0 * y[0].dot(&y[2]);
-    let b23 = -2.0 * y[1].dot(&y[2]);
-    let a12 = (x[0] - x[1]).norm_squared();
-    let a13 = (x[0] - x[2]).norm_squared();
-    let a23 = (x[1] - x[2]).norm_squared();
-    if a12 < 1e-18 || a13 < 1e-18 || a23 < 1e-18 {
-        return Vec::new();
+/// The three P3P depth equations `λᵢ² + λⱼ² + bᵢⱼ λᵢ λⱼ = aᵢⱼ` for the pairs (1,2), (1,3), (2,3)
+/// (the law of cosines on the triangle camera, point i, point j): `aᵢⱼ = |xᵢ - xⱼ|²` from the
+/// world points, `bᵢⱼ = -2 yᵢ·yⱼ` from the unit bearings; as quadratic forms `λᵀ Mᵢⱼ λ = aᵢⱼ`.
+struct DepthEquations {
+    a12: f64,
+    a13: f64,
+    a23: f64,
+    b12: f64,
+    b13: f64,
+    b23: f64,
+    m12: Matrix3<f64>,
+}
+
+impl DepthEquations {
+    /// `None` when two world points coincide.
+    fn new(y: &[Vector3<f64>; 3], x: &[Vector3<f64>; 3]) -> Option<Self> {
+        let a12 = (x[0] - x[1]).norm_squared();
+        let a13 = (x[0] - x[2]).norm_squared();
+        let a23 = (x[1] - x[2]).norm_squared();
+        if a12 < 1e-18 || a13 < 1e-18 || a23 < 1e-18 {
+            return None;
+        }
+        let b12 = -2.0 * y[0].dot(&y[1]);
+        let m12 = Matrix3::new(1.0, b12 / 2.0, 0.0, b12 / 2.0, 1.0, 0.0, 0.0, 0.0, 0.0);
+        Some(Self {
+            a12,
+            a13,
+            a23,
+            b12,
+            b13: -2.0 * y[0].dot(&y[2]),
+            b23: -2.0 * y[1].dot(&y[2]),
+            m12,
+        })
     }
-    // λᵀ M λ = a for each pair.
-    let m12 = Matrix3::new(1.0, b12 / 2.0, 0.0, b12 / 2.0, 1.0, 0.0, 0.0, 0.0, 0.0);
-    let m13 = Matrix3::new(1.0, 0.0, b13 / 2.0, 0.0, 0.0, 0.0, b13 / 2.0, 0.0, 1.0);
-    let m23 = Matrix3::new(0.0, 0.0, 0.0, 0.0, 1.0, b23 / 2.0, 0.0, b23 / 2.0, 1.0);
-    let d1 = m12 * a23 - m23 * a12;
-    let d2 = m13 * a23 - m23 * a13;
-    // det(D1 + γ D2) is a cubic in γ: interpolate it exactly from four samples.
+
+    /// `D₁ = M₁₂ a₂₃ - M₂₃ a₁₂` and `D₂ = M₁₃ a₂₃ - M₂₃ a₁₃`: the two conics through which every
+    /// solution passes (the scale `aᵢⱼ` eliminated pairwise).
+    fn conics(&self) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (b13, b23) = (self.b13, self.b23);
+        let m13 = Matrix3::new(1.0, 0.0, b13 / 2.0, 0.0, 0.0, 0.0, b13 / 2.0, 0.0, 1.0);
+        let m23 = Matrix3::new(0.0, 0.0, 0.0, 0.0, 1.0, b23 / 2.0, 0.0, b23 / 2.0, 1.0);
+        (
+            self.m12 * self.a23 - m23 * self.a12,
+            m13 * self.a23 - m23 * self.a13,
+        )
+    }
+
+    /// The equations' residuals at depths `l`.
+    fn residuals(&self, l: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(
+            l.x * l.x + l.y * l.y + self.b12 * l.x * l.y - self.a12,
+            l.x * l.x + l.z * l.z + self.b13 * l.x * l.z - self.a13,
+            l.y * l.y + l.z * l.z + self.b23 * l.y * l.z - self.a23,
+        )
+    }
+
+    /// The residuals' Jacobian in `l`.
+    fn jacobian(&self, l: &Vector3<f64>) -> Matrix3<f64> {
+        let (b12, b13, b23) = (self.b12, self.b13, self.b23);
+        Matrix3::new(
+            2.0 * l.x + b12 * l.y,
+            2.0 * l.y + b12 * l.x,
+            0.0,
+            2.0 * l.x + b13 * l.z,
+            0.0,
+            2.0 * l.z + b13 * l.x,
+            0.0,
+            2.0 * l.y + b23 * l.z,
+            2.0 * l.z + b23 * l.y,
+        )
+    }
+
+    /// Newton steps on the three equations from `l`; `None` when the depths end non-positive or
+    /// the equations are not met (a spurious root from an ill-conditioned γ).
+    fn polish(&self, mut l: Vector3<f64>) -> Option<Vector3<f64>> {
+        for _ in 0..5 {
+            match self.jacobian(&l).try_inverse() {
+                Some(ji) => l -= ji * self.residuals(&l),
+                None => break,
+            }
+        }
+        if l.iter().any(|&c| !(c > 0.0) || !c.is_finite()) {
+            return None;
+        }
+        let r = self.residuals(&l);
+        let relative = r.x.abs() / self.a12 + r.y.abs() / self.a13 + r.z.abs() / self.a23;
+        (relative <= 1e-6).then_some(l)
+    }
+}
+
+/// The roots γ of the cubic `det(D₁ + γ D₂) = 0`, where the conic `D₁ + γ D₂` degenerates into
+/// two planes; largest |γ| first (the best conditioned in practice, the others fallbacks).
+fn degenerate_conic_roots(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> Vec<f64> {
+    // The cubic's coefficients interpolated exactly from four samples.
     let f = |g: f64| (d1 + d2 * g).determinant();
     let (f0, f1, fm1, f2) = (f(0.0), f(1.0), f(-1.0), f(2.0));
     let c0 = f0;
@@ -58,139 +130,133 @@ pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Isom
     let c3 = (f2 - f0 - 4.0 * c2 - 2.0 * s) / 6.0;
     let c1 = s - c3;
     let mut gammas = real_cubic_roots(c3, c2, c1, c0);
-    if gammas.is_empty() {
-        return Vec::new();
-    }
-    // The largest root is the best conditioned in practice; others are fallbacks.
     gammas.sort_by(|a, b| b.abs().total_cmp(&a.abs()));
-    let mut lambdas: Vec<Vector3<f64>> = Vec::new();
-    for &gamma in &gammas {
-        let d0 = d1 + d2 * gamma;
-        let eig = d0.symmetric_eigen();
-        let mut idx = [0usize, 1, 2];
-        idx.sort_by(|&i, &j| {
-            eig.eigenvalues[i]
-                .abs()
-                .total_cmp(&eig.eigenvalues[j].abs())
-        });
-        // idx[0] is the (near-)null direction of the degenerate conic.
-        let (ia, ib) = (idx[1], idx[2]);
-        let (mut sa, mut sb) = (eig.eigenvalues[ia], eig.eigenvalues[ib]);
-        let (mut va, mut vb) = (
-            eig.eigenvectors.column(ia).into_owned(),
-            eig.eigenvectors.column(ib).into_owned(),
-        );
-        if sa < 0.0 {
-            std::mem::swap(&mut sa, &mut sb);
-            std::mem::swap(&mut va, &mut vb);
+    gammas
+}
+
+/// The positive depth vectors on the degenerate conic `D₀ = D₁ + γ D₂` (before polishing): its
+/// two planes `n·λ = 0` from the eigenvectors of its nonzero eigenvalues (of opposite signs),
+/// each intersected with a non-degenerate conic of the pencil and scaled to meet `λᵀ M₁₂ λ = a₁₂`.
+fn depths_on_planes(
+    eq: &DepthEquations,
+    d1: &Matrix3<f64>,
+    d2: &Matrix3<f64>,
+    gamma: f64,
+) -> Vec<Vector3<f64>> {
+    let d0 = d1 + d2 * gamma;
+    let eig = d0.symmetric_eigen();
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&i, &j| {
+        eig.eigenvalues[i]
+            .abs()
+            .total_cmp(&eig.eigenvalues[j].abs())
+    });
+    // idx[0] is the (near-)null direction of the degenerate conic.
+    let (ia, ib) = (idx[1], idx[2]);
+    let (mut sa, mut sb) = (eig.eigenvalues[ia], eig.eigenvalues[ib]);
+    let (mut va, mut vb) = (
+        eig.eigenvectors.column(ia).into_owned(),
+        eig.eigenvectors.column(ib).into_owned(),
+    );
+    if sa < 0.0 {
+        std::mem::swap(&mut sa, &mut sb);
+        std::mem::swap(&mut va, &mut vb);
+    }
+    let mut out = Vec::new();
+    if !(sa > 0.0 && sb < 0.0) {
+        return out;
+    }
+    let s = (-sb / sa).sqrt();
+    // Restricted quadratic form: use whichever of D1, D2 does not vanish on the planes.
+    let dq = if gamma.abs() < 1.0 { d1 } else { d2 };
+    for sign in [1.0, -1.0] {
+        let n = va - vb * (sign * s);
+        // λ = α u + β v in the plane n·λ = 0; the quadratic form in t = α/β, plus β = 0 when
+        // its leading coefficient vanishes.
+        let (u, v) = tangent_basis(&n.normalize());
+        let quu = u.dot(&(dq * u));
+        let quv = u.dot(&(dq * v));
+        let qvv = v.dot(&(dq * v));
+        let mut dirs: Vec<Vector3<f64>> = real_quadratic_roots(quu, 2.0 * quv, qvv)
+            .into_iter()
+            .map(|t| u * t + v)
+            .collect();
+        if quu.abs() < 1e-14 * (quv.abs() + qvv.abs()) {
+            dirs.push(u);
         }
-        if !(sa > 0.0 && sb < 0.0) {
-            continue;
-        }
-        let s = (-sb / sa).sqrt();
-        // Restricted quadratic form: use whichever of D1, D2 does not vanish on the planes.
-        let dq = if gamma.abs() < 1.0 { d1 } else { d2 };
-        for sign in [1.0, -1.0] {
-            let n = va - vb * (sign * s);
-            // Basis of the plane n·λ = 0.
-            let (u, v) = tangent_basis(&n.normalize());
-            // λ = α u + β v; quadratic form in (α, β).
-            let quu = u.dot(&(dq * u));
-            let quv = u.dot(&(dq * v));
-            let qvv = v.dot(&(dq * v));
-            let mut dirs = Vec::new();
-            // quu t² + 2 quv t + qvv = 0 with t = α/β; plus β = 0 when quu = 0.
-            for t in real_quadratic_roots(quu, 2.0 * quv, qvv) {
-                dirs.push(u * t + v);
+        for d in dirs {
+            let q12 = d.dot(&(eq.m12 * d));
+            if q12 <= 0.0 {
+                continue;
             }
-            if quu.abs() < 1e-14 * (quv.abs() + qvv.abs()) {
-                dirs.push(u);
+            let mut l = d * (eq.a12 / q12).sqrt();
+            if l.x < 0.0 {
+                l = -l;
             }
-            for d in dirs {
-                let q12 = d.dot(&(m12 * d));
-                if q12 <= 0.0 {
-                    continue;
-                }
-                let mut l = d * (a12 / q12).sqrt();
-                if l.x < 0.0 {
-                    l = -l;
-                }
-                if l.iter().any(|&c| c <= 0.0) {
-                    continue;
-                }
-                lambdas.push(l);
+            if l.iter().all(|&c| c > 0.0) {
+                out.push(l);
             }
         }
     }
-    let mut poses: Vec<Isometry3<f64>> = Vec::new();
-    for mut l in lambdas {
-        // Newton steps on the three original equations.
-        for _ in 0..5 {
-            let r = Vector3::new(
-                l.x * l.x + l.y * l.y + b12 * l.x * l.y - a12,
-                l.x * l.x + l.z * l.z + b13 * l.x * l.z - a13,
-                l.y * l.y + l.z * l.z + b23 * l.y * l.z - a23,
-            );
-            let j = Matrix3::new(
-                2.0 * l.x + b12 * l.y,
-                2.0 * l.y + b12 * l.x,
-                0.0,
-                2.0 * l.x + b13 * l.z,
-                0.0,
-                2.0 * l.z + b13 * l.x,
-                0.0,
-                2.0 * l.y + b23 * l.z,
-                2.0 * l.z + b23 * l.y,
-            );
-            match j.try_inverse() {
-                Some(ji) => l -= ji * r,
-                None => break,
+    out
+}
+
+/// The pose that puts the world points at depths `l` along the bearings `y`: the rotation from the
+/// triangles' edge frames (projected onto SO(3)), the translation from the first point.
+fn pose_from_depths(
+    y: &[Vector3<f64>; 3],
+    x: &[Vector3<f64>; 3],
+    l: &Vector3<f64>,
+) -> Option<Rigid3> {
+    let c = [y[0] * l.x, y[1] * l.y, y[2] * l.z];
+    let yc = Matrix3::from_columns(&[
+        c[0] - c[1],
+        c[0] - c[2],
+        (c[0] - c[1]).cross(&(c[0] - c[2])),
+    ]);
+    let xw = Matrix3::from_columns(&[
+        x[0] - x[1],
+        x[0] - x[2],
+        (x[0] - x[1]).cross(&(x[0] - x[2])),
+    ]);
+    let r = yc * xw.try_inverse()?;
+    let svd = r.svd(true, true);
+    let rot = svd.u? * svd.v_t?;
+    if rot.determinant() < 0.0 || !rot.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let q = UnitQuaternion::from_matrix(&rot);
+    Some(Rigid3::new(q, c[0] - q * x[0]))
+}
+
+/// Lambda Twist P3P (Persson & Nordberg, "Lambda Twist: An Accurate Fast Robust Perspective
+/// Three Point (P3P) Solver", ECCV 2018): all camera poses (cam_from_world) such that the world
+/// points lie on the three bearing rays. Bearings need not be normalised. Returns up to four poses.
+///
+/// The depths λ solve three quadratic equations ([`DepthEquations`]); two of their differences
+/// span a pencil of conics, one of which is degenerate (a root γ of a cubic) and factors into two
+/// planes; on each plane a quadratic gives the depths, which Newton steps polish. The pose then
+/// follows from the two triangles (camera frame, world frame).
+pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Rigid3> {
+    let y = bearings.map(|b| b.normalize());
+    let Some(eq) = DepthEquations::new(&y, points) else {
+        return Vec::new();
+    };
+    let (d1, d2) = eq.conics();
+    let mut poses: Vec<Rigid3> = Vec::new();
+    for gamma in degenerate_conic_roots(&d1, &d2) {
+        for l in depths_on_planes(&eq, &d1, &d2, gamma) {
+            let Some(pose) = eq.polish(l).and_then(|l| pose_from_depths(&y, points, &l)) else {
+                continue;
+            };
+            let t = pose.translation;
+            let dup = poses.iter().any(|p| {
+                p.rotation.angle_to(&pose.rotation) < 1e-9
+                    && (p.translation - t).norm() < 1e-9 * (1.0 + t.norm())
+            });
+            if !dup {
+                poses.push(pose);
             }
-        }
-        if l.iter().any(|&c| !(c > 0.0) || !c.is_finite()) {
-            continue;
-        }
-        // Spurious roots (from an ill-conditioned γ) do not satisfy the original equations.
-        let res = (l.x * l.x + l.y * l.y + b12 * l.x * l.y - a12).abs() / a12
-            + (l.x * l.x + l.z * l.z + b13 * l.x * l.z - a13).abs() / a13
-            + (l.y * l.y + l.z * l.z + b23 * l.y * l.z - a23).abs() / a23;
-        if res > 1e-6 {
-            continue;
-        }
-        let c = [y[0] * l.x, y[1] * l.y, y[2] * l.z];
-        let yc = Matrix3::from_columns(&[
-            c[0] - c[1],
-            c[0] - c[2],
-            (c[0] - c[1]).cross(&(c[0] - c[2])),
-        ]);
-        let xw = Matrix3::from_columns(&[
-            x[0] - x[1],
-            x[0] - x[2],
-            (x[0] - x[1]).cross(&(x[0] - x[2])),
-        ]);
-        let Some(xi) = xw.try_inverse() else { continue };
-        let r = yc * xi;
-        // Project onto SO(3).
-        let svd = r.svd(true, true);
-        let (Some(uu), Some(vt)) = (svd.u, svd.v_t) else {
-            continue;
-        };
-        let rot = uu * vt;
-        if rot.determinant() < 0.0 {
-            continue;
-        }
-        if !rot.iter().all(|v| v.is_finite()) {
-            continue;
-        }
-        let q = UnitQuaternion::from_matrix(&rot);
-        let t = c[0] - q * x[0];
-        let pose = Isometry3::from_parts(Translation3::from(t), q);
-        let dup = poses.iter().any(|p| {
-            p.rotation.angle_to(&pose.rotation) < 1e-9
-                && (p.translation.vector - pose.translation.vector).norm() < 1e-9 * (1.0 + t.norm())
-        });
-        if !dup {
-            poses.push(pose);
         }
     }
     poses
@@ -224,7 +290,7 @@ impl Default for AbsolutePoseOptions {
 #[derive(Debug, Clone)]
 pub struct AbsolutePoseResult {
     /// cam_from_world.
-    pub pose: Isometry3<f64>,
+    pub pose: Rigid3,
     /// One flag per correspondence.
     pub inliers: Vec<bool>,
     /// Number of `true` flags.
@@ -232,7 +298,7 @@ pub struct AbsolutePoseResult {
 }
 
 fn msac_score(
-    pose: &Isometry3<f64>,
+    pose: &Rigid3,
     bearings: &[Vector3<f64>],
     points: &[Vector3<f64>],
     thr: f64,
@@ -241,7 +307,7 @@ fn msac_score(
     let mut cost = 0.0;
     let mut n = 0;
     for (b, x) in bearings.iter().zip(points) {
-        let p = (pose * Point3::from(*x)).coords;
+        let p = pose.transform_point(x);
         let e = angular_error(b, &p);
         let e2 = e * e;
         if e2 < thr2 {
@@ -255,7 +321,7 @@ fn msac_score(
 }
 
 fn inlier_flags(
-    pose: &Isometry3<f64>,
+    pose: &Rigid3,
     bearings: &[Vector3<f64>],
     points: &[Vector3<f64>],
     thr: f64,
@@ -263,7 +329,7 @@ fn inlier_flags(
     bearings
         .iter()
         .zip(points)
-        .map(|(b, x)| angular_error(b, &(pose * Point3::from(*x)).coords) < thr)
+        .map(|(b, x)| angular_error(b, &pose.transform_point(x)) < thr)
         .collect()
 }
 
@@ -280,7 +346,7 @@ pub fn estimate_absolute_pose(
         return None;
     }
     let thr = options.max_angular_error;
-    let mut best: Option<(f64, usize, Isometry3<f64>)> = None;
+    let mut best: Option<(f64, usize, Rigid3)> = None;
     let mut max_iter = options.max_iterations;
     let mut it = 0;
     while it < max_iter.max(options.min_iterations) && it < options.max_iterations {
@@ -375,19 +441,19 @@ pub fn required_iterations(inlier_ratio: f64, sample_size: i32, confidence: f64)
 /// Levenberg-Marquardt refinement of a pose on tangent-plane residuals with a Cauchy loss of scale
 /// `loss_scale` (radians). Returns the input pose when no step improves the cost.
 pub fn refine_pose(
-    pose: &Isometry3<f64>,
+    pose: &Rigid3,
     bearings: &[Vector3<f64>],
     points: &[Vector3<f64>],
     loss_scale: f64,
     iterations: usize,
-) -> Isometry3<f64> {
+) -> Rigid3 {
     let s2 = loss_scale * loss_scale;
-    let cost = |p: &Isometry3<f64>| -> f64 {
+    let cost = |p: &Rigid3| -> f64 {
         bearings
             .iter()
             .zip(points)
             .map(|(b, x)| {
-                let e = angular_error(b, &(p * Point3::from(*x)).coords);
+                let e = angular_error(b, &p.transform_point(x));
                 s2 * (1.0 + e * e / s2).ln()
             })
             .sum()
@@ -400,7 +466,7 @@ pub fn refine_pose(
         let mut g = Vector6::<f64>::zeros();
         for (b, x) in bearings.iter().zip(points) {
             let rx = current.rotation * x;
-            let p = rx + current.translation.vector;
+            let p = rx + current.translation;
             let d = b.dot(&p);
             if d <= 0.0 {
                 continue;
@@ -434,10 +500,7 @@ pub fn refine_pose(
             let w = Vector3::new(step[0], step[1], step[2]);
             let dt = Vector3::new(step[3], step[4], step[5]);
             let dq = UnitQuaternion::from_scaled_axis(w);
-            let cand = Isometry3::from_parts(
-                Translation3::from(current.translation.vector + dt),
-                dq * current.rotation,
-            );
+            let cand = Rigid3::new(dq * current.rotation, current.translation + dt);
             let c = cost(&cand);
             if c < current_cost {
                 let small = step.norm() < 1e-12;
@@ -464,19 +527,18 @@ mod tests {
     fn random_problem(
         rng: &mut ChaCha8Rng,
         n: usize,
-    ) -> (Isometry3<f64>, Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
-        let pose = Isometry3::from_parts(
-            Translation3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            ),
-            UnitQuaternion::from_euler_angles(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-3.0..3.0),
-            ),
+    ) -> (Rigid3, Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        let translation = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
         );
+        let rotation = UnitQuaternion::from_euler_angles(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-3.0..3.0),
+        );
+        let pose = Rigid3::new(rotation, translation);
         let mut bs = Vec::new();
         let mut xs = Vec::new();
         while bs.len() < n {
@@ -492,7 +554,7 @@ mod tests {
             let depth = rng.random_range(1.0..8.0);
             let pc = dir.normalize() * depth;
             bs.push(pc.normalize());
-            xs.push((pose.inverse() * Point3::from(pc)).coords);
+            xs.push(pose.inverse().transform_point(&pc));
         }
         (pose, bs, xs)
     }
@@ -508,8 +570,7 @@ mod tests {
             let err = sols
                 .iter()
                 .map(|s| {
-                    s.rotation.angle_to(&pose.rotation)
-                        + (s.translation.vector - pose.translation.vector).norm()
+                    s.rotation.angle_to(&pose.rotation) + (s.translation - pose.translation).norm()
                 })
                 .fold(f64::INFINITY, f64::min);
             worst = worst.max(err);
@@ -537,7 +598,7 @@ mod tests {
         let mut rng2 = ChaCha8Rng::seed_from_u64(3);
         let res = estimate_absolute_pose(&bs, &xs, &opts, &mut rng2).unwrap();
         assert!(res.pose.rotation.angle_to(&pose.rotation) < 1e-8);
-        assert!((res.pose.translation.vector - pose.translation.vector).norm() < 1e-8);
+        assert!((res.pose.translation - pose.translation).norm() < 1e-8);
         assert!(res.num_inliers >= 120);
         assert!(res.inliers[80..].iter().all(|&f| f));
         // Deterministic: same seed, same pose.
@@ -550,13 +611,13 @@ mod tests {
     fn refinement_converges_from_a_perturbed_pose() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (pose, bs, xs) = random_problem(&mut rng, 50);
-        let start = Isometry3::from_parts(
-            Translation3::from(pose.translation.vector + Vector3::new(0.05, -0.03, 0.02)),
+        let start = Rigid3::new(
             UnitQuaternion::from_euler_angles(0.02, -0.01, 0.03) * pose.rotation,
+            pose.translation + Vector3::new(0.05, -0.03, 0.02),
         );
         let r = refine_pose(&start, &bs, &xs, 0.01, 50);
         assert!(r.rotation.angle_to(&pose.rotation) < 1e-9);
-        assert!((r.translation.vector - pose.translation.vector).norm() < 1e-9);
+        assert!((r.translation - pose.translation).norm() < 1e-9);
     }
 
     #[test]

@@ -11,15 +11,7 @@ pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
     Some(percentile_sorted(&sorted, q))
 }
 
-/// [`percentile`] on values already sorted ascending.
-pub fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
-    let q = q.clamp(0.0, 100.0) / 100.0;
-    let pos = q * (sorted.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    let frac = pos - lo as f64;
-    sorted[lo] + (sorted[hi] - sorted[lo]) * frac
-}
+pub use endosfm_geometry::stats::percentile_sorted;
 
 /// The median, see [`percentile`].
 pub fn median(values: &[f64]) -> Option<f64> {

@@ -28,6 +28,7 @@ pub use nalgebra;
 
 mod camera;
 mod camera_model;
+pub mod stats;
 mod transform;
 
 pub use camera::{format_g17, Camera, CameraError, ProjectionJacobians, MAX_CAMERA_PARAMS};

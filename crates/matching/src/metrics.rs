@@ -15,6 +15,7 @@ use endosfm_colmap::{
     Database, DbCamera, Keypoints, Reconstruction, TwoViewConfig, TwoViewGeometry,
 };
 use endosfm_estimators::essential::angular_epipolar_error_sq;
+use endosfm_geometry::stats::percentile_sorted;
 use endosfm_geometry::Rigid3;
 
 use crate::error::MatchError;
@@ -95,16 +96,6 @@ pub fn specular_flags(
         out.insert(im.image_id, flags);
     }
     Ok(out)
-}
-
-/// Percentile by linear interpolation between closest ranks (`p` in 0..=100) of sorted values.
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = p / 100.0 * (sorted.len() - 1) as f64;
-    let (lo, hi) = (rank.floor() as usize, rank.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (rank - lo as f64)
 }
 
 /// % of `GRID x GRID` cells of a `width x height` image containing at least one of `points`.
@@ -330,7 +321,7 @@ impl Ctx<'_> {
             grid_coverage_pct: mean(grid_sum, np),
             pgt_inliers_per_pair: has_ref.then(|| mean(pgt_sum as f64, have_ref_pairs)),
             rotation_error_deg: (has_ref && !rot_err.is_empty())
-                .then(|| PERCENTILES.map(|p| percentile(&rot_err, p))),
+                .then(|| PERCENTILES.map(|p| percentile_sorted(&rot_err, p))),
             rotation_under_30_pct: (has_ref && !rot_err.is_empty()).then(|| {
                 100.0 * rot_err.iter().filter(|&&e| e < 30.0).count() as f64 / rot_err.len() as f64
             }),
@@ -415,7 +406,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn grid_and_percentiles_by_hand() {
+    fn grid_coverage_by_hand() {
         // 160x160 image: 10 px cells. Points in cells (0,0), (0,0), (15,15), (3,2): 3 of 256.
         let pts = [
             [0.5, 0.5],
@@ -426,10 +417,5 @@ mod tests {
         ];
         assert!((grid_coverage(&pts, 160, 160) - 300.0 / 256.0).abs() < 1e-12);
         assert_eq!(grid_coverage(&pts, 0, 160), 0.0);
-        let v = [1.0, 2.0, 3.0, 4.0, 5.0];
-        assert_eq!(percentile(&v, 50.0), 3.0);
-        assert_eq!(percentile(&v, 10.0), 1.4);
-        assert_eq!(percentile(&v, 0.0), 1.0);
-        assert!(percentile(&[], 50.0).is_nan());
     }
 }

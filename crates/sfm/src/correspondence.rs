@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
 use petgraph::graph::{NodeIndex, UnGraph};
+use petgraph::unionfind::UnionFind;
 
 /// One observation: (image id, keypoint index in that image).
 pub type Observation = (u32, u32);
@@ -321,7 +322,7 @@ impl CorrespondenceGraph {
     /// Connected components of the image graph (images without matches are singletons), each
     /// sorted, largest first (ties: smallest first id).
     pub fn connected_components(&self) -> Vec<Vec<u32>> {
-        let mut uf = UnionFind::new(self.graph.node_count());
+        let mut uf = UnionFind::<usize>::new(self.graph.node_count());
         for e in self.graph.edge_indices() {
             let (a, b) = self.graph.edge_endpoints(e).expect("edge exists");
             uf.union(a.index(), b.index());
@@ -329,7 +330,7 @@ impl CorrespondenceGraph {
         let mut groups: BTreeMap<usize, Vec<u32>> = BTreeMap::new();
         for (id, entry) in &self.images {
             groups
-                .entry(uf.find(entry.node.index()))
+                .entry(uf.find_mut(entry.node.index()))
                 .or_default()
                 .push(*id);
         }
@@ -349,7 +350,7 @@ impl CorrespondenceGraph {
             offsets.insert(*id, total);
             total += e.num_points as usize;
         }
-        let mut uf = UnionFind::new(total);
+        let mut uf = UnionFind::<usize>::new(total);
         for (&(i1, i2), matches) in &self.pairs {
             let (o1, o2) = (offsets[&i1], offsets[&i2]);
             for &(a, b) in matches {
@@ -362,7 +363,7 @@ impl CorrespondenceGraph {
             for p in 0..e.num_points {
                 if !self.correspondences(*id, p).is_empty() {
                     groups
-                        .entry(uf.find(o + p as usize))
+                        .entry(uf.find_mut(o + p as usize))
                         .or_default()
                         .push((*id, p));
                 }
@@ -379,46 +380,6 @@ impl CorrespondenceGraph {
             .collect();
         tracks.sort_unstable();
         tracks
-    }
-}
-
-/// Disjoint-set forest with path halving and union by size.
-#[derive(Debug, Clone)]
-pub struct UnionFind {
-    parent: Vec<usize>,
-    size: Vec<usize>,
-}
-
-impl UnionFind {
-    /// `n` singletons.
-    pub fn new(n: usize) -> Self {
-        Self {
-            parent: (0..n).collect(),
-            size: vec![1; n],
-        }
-    }
-
-    /// The representative of `x`'s set.
-    pub fn find(&mut self, mut x: usize) -> usize {
-        while self.parent[x] != x {
-            self.parent[x] = self.parent[self.parent[x]];
-            x = self.parent[x];
-        }
-        x
-    }
-
-    /// Merges the sets of `a` and `b`; returns whether they were different.
-    pub fn union(&mut self, a: usize, b: usize) -> bool {
-        let (mut ra, mut rb) = (self.find(a), self.find(b));
-        if ra == rb {
-            return false;
-        }
-        if self.size[ra] < self.size[rb] {
-            std::mem::swap(&mut ra, &mut rb);
-        }
-        self.parent[rb] = ra;
-        self.size[ra] += self.size[rb];
-        true
     }
 }
 

@@ -16,7 +16,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use endosfm_colmap::{Image, Point2D, Reconstruction, TrackElement};
 use endosfm_geometry::{Camera, Rigid3};
-use nalgebra::{Isometry3, Point3, Translation3, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -279,10 +279,6 @@ pub fn localise_image(
     outcome
 }
 
-fn iso(r: &Rigid3) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::from(r.translation), r.rotation)
-}
-
 /// The camera an image is localised with: the model's (refined) copy, else the database's.
 fn camera_for<'a>(
     input: &'a MapperInput,
@@ -356,7 +352,6 @@ fn estimate(
             min_ratio: options.min_inlier_ratio,
         });
     }
-    let initial = Rigid3::new(res.pose.rotation, res.pose.translation.vector);
     let inlier_obs: Vec<(Vector3<f64>, Vector2<f64>)> = refs
         .iter()
         .zip(&points)
@@ -364,16 +359,15 @@ fn estimate(
         .filter(|(_, &f)| f)
         .map(|((r, x), _)| (*x, r.2))
         .collect();
-    let pose = refine_pose_only(camera, initial, &inlier_obs, options.loss_scale_px);
+    let pose = refine_pose_only(camera, res.pose, &inlier_obs, options.loss_scale_px);
 
     // Final inliers under the refined pose, one-to-one (a keypoint observes one point, a point
     // is observed once per image), smallest error first.
-    let pose_iso = iso(&pose);
     let mut scored: Vec<(f64, u32, u64)> = refs
         .iter()
         .zip(&points)
         .filter_map(|(&(k, pid, uv), x)| {
-            let uv_hat = camera.project(&(pose_iso * Point3::from(*x)).coords)?;
+            let uv_hat = camera.project(&pose.transform_point(x))?;
             let e = (uv_hat - uv).norm();
             (e <= options.max_error_px).then_some((e, k, pid))
         })

@@ -3,8 +3,6 @@
 
 use std::collections::BTreeSet;
 
-use endosfm_geometry::Rigid3;
-
 use super::{Run, Segment};
 use crate::absolute_pose::{estimate_absolute_pose, AbsolutePoseOptions};
 
@@ -83,8 +81,7 @@ impl Run<'_> {
             self.settle.loop_pending = true;
         }
         self.settle.register(image_id);
-        // P3P (endosfm-estimators) gives an nalgebra isometry; the mapper's poses are Rigid3.
-        let pose = Rigid3::new(res.pose.rotation, res.pose.translation.vector);
+        let pose = res.pose;
         self.add_image(seg, image_id, pose);
         // Inliers within the triangulation threshold join their tracks (one per keypoint).
         for (k, &(p, pid)) in refs.iter().enumerate() {

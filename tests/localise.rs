@@ -359,18 +359,7 @@ fn a_database_the_models_do_not_belong_to_fails_and_changes_nothing() {
     assert!(!out_dir.join("sparse.old").exists());
     let rec = Reconstruction::read_binary(out_dir.join("sparse/0")).unwrap();
     assert_eq!(rec.num_registered_images(), 16);
-    let mut seg = endosfm_sfm::mapper::Segment::default();
-    for (&id, im) in rec.images() {
-        seg.images.insert(
-            id,
-            endosfm_sfm::mapper::SegmentImage {
-                cam_from_world: im.cam_from_world.unwrap(),
-                point3d_ids: vec![],
-            },
-        );
-    }
-    let (rot, ate, path) =
-        endosfm_sfm::mapper::eval::align_to_ground_truth(&seg, &problem.poses).unwrap();
+    let (rot, ate, path) = common::accuracy(&common::poses(&rec), &problem.poses).unwrap();
     assert!(
         rot < 0.2 && ate < 0.005 * path,
         "rot {rot} ate {ate} path {path}"

@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use endosfm_colmap::Reconstruction;
-use endosfm_sfm::mapper::{Segment, SegmentImage};
 use endosfm_sfm::tube::{generate, TubeSpec};
+
+mod common;
 
 fn python() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("ENDOSFM_PYTHON") {
@@ -74,18 +75,7 @@ fn map_tube_database_and_compare_with_pycolmap() {
     // Read back through the colmap crate and check the poses against ground truth.
     let rec = Reconstruction::read_binary(out.join("sparse/0")).unwrap();
     assert_eq!(rec.num_registered_images(), 16);
-    let mut seg = Segment::default();
-    for (&id, im) in rec.images() {
-        seg.images.insert(
-            id,
-            SegmentImage {
-                cam_from_world: im.cam_from_world.unwrap(),
-                point3d_ids: vec![],
-            },
-        );
-    }
-    let (rot, ate, path) =
-        endosfm_sfm::mapper::eval::align_to_ground_truth(&seg, &problem.poses).unwrap();
+    let (rot, ate, path) = common::accuracy(&common::poses(&rec), &problem.poses).unwrap();
     assert!(
         rot < 0.5 && ate < 0.01 * path,
         "rot {rot} ate {ate} path {path}"

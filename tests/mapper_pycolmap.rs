@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use endosfm_colmap::Reconstruction;
-use endosfm_sfm::mapper::{eval::align_to_ground_truth, Segment, SegmentImage};
+
+mod common;
 
 fn python() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("ENDOSFM_PYTHON") {
@@ -90,17 +91,7 @@ fn registers_at_least_as_many_as_pycolmap_on_synthesized_databases() {
             .iter()
             .filter_map(|(&id, im)| im.cam_from_world.map(|p| (id, p)))
             .collect();
-        let mut seg = Segment::default();
-        for (&id, im) in ours.images() {
-            seg.images.insert(
-                id,
-                SegmentImage {
-                    cam_from_world: im.cam_from_world.unwrap(),
-                    point3d_ids: vec![],
-                },
-            );
-        }
-        let (rot, ate, path) = align_to_ground_truth(&seg, &truth).unwrap();
+        let (rot, ate, path) = common::accuracy(&common::poses(&ours), &truth).unwrap();
         eprintln!("rotation error {rot:.4} deg, ATE {ate:.5}, path {path:.3}");
         assert!(rot < 0.5, "rotation error {rot}");
         assert!(ate < 0.01 * path, "ATE {ate} on path {path}");

@@ -3,8 +3,13 @@
 //! scripts/test.sh). Each test file includes it with `mod common;` and uses what it needs.
 #![allow(dead_code)]
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::{Command, Output};
+
+use endosfm_colmap::Reconstruction;
+use endosfm_eval::{pose_pairs_by_id, stats, trajectory_errors, AlignOptions};
+use endosfm_geometry::Rigid3;
 
 /// The `endosfm` binary of this build.
 pub fn endosfm() -> Command {
@@ -87,4 +92,23 @@ pub fn render_scene(spec: &str, out: &std::path::Path, extra: &[&str]) {
             .arg(out)
             .args(extra),
     );
+}
+
+/// The registered images' poses of `rec` by image id.
+pub fn poses(rec: &Reconstruction) -> BTreeMap<u32, Rigid3> {
+    rec.images()
+        .iter()
+        .filter_map(|(&id, im)| im.cam_from_world.map(|p| (id, p)))
+        .collect()
+}
+
+/// (median rotation error in degrees, ATE RMSE, ground-truth path length) of the `estimate` poses
+/// (cam_from_world by image id) against `truth`, as the eval crate measures every run.
+pub fn accuracy(
+    estimate: &BTreeMap<u32, Rigid3>,
+    truth: &BTreeMap<u32, Rigid3>,
+) -> Option<(f64, f64, f64)> {
+    let t = trajectory_errors(&pose_pairs_by_id(estimate, truth), &AlignOptions::default())?;
+    let rot = stats::median(&t.rotation_errors_deg)?;
+    Some((rot, t.ate_rmse, t.reference_path_length))
 }

@@ -19,7 +19,9 @@ use std::path::PathBuf;
 pub use align::{robust_sim3, AlignOptions, Alignment};
 pub use compare::{compare, load_segments, Comparison, ModelStats, Segment, SegmentComparison};
 pub use ground_truth::{evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport};
-pub use trajectory::{errors_given_alignment, trajectory_errors, PosePair, TrajectoryErrors};
+pub use trajectory::{
+    errors_given_alignment, pose_pairs_by_id, trajectory_errors, PosePair, TrajectoryErrors,
+};
 
 /// What can go wrong loading what is to be evaluated.
 #[derive(Debug, thiserror::Error)]

@@ -10,6 +10,8 @@
 //! - ROT: mean, over the same pairs, of the angle between the relative rotations (degrees).
 //! - Rotation error per frame: angle between the reference orientation and the aligned estimate's.
 
+use std::collections::BTreeMap;
+
 use endosfm_geometry::{rotation_angle_between, Rigid3, Sim3};
 use nalgebra::Vector3;
 
@@ -46,6 +48,23 @@ pub struct TrajectoryErrors {
     pub position_errors: Vec<f64>,
     /// Per-frame rotation errors after alignment (degrees), in frame order.
     pub rotation_errors_deg: Vec<f64>,
+}
+
+/// The frames of `estimate` that `reference` has too (cam_from_world poses by image id), in id
+/// order.
+pub fn pose_pairs_by_id(
+    estimate: &BTreeMap<u32, Rigid3>,
+    reference: &BTreeMap<u32, Rigid3>,
+) -> Vec<PosePair> {
+    estimate
+        .iter()
+        .filter_map(|(id, &estimate)| {
+            reference.get(id).map(|&reference| PosePair {
+                reference,
+                estimate,
+            })
+        })
+        .collect()
 }
 
 /// Aligns `pairs`' estimates onto their references and measures the errors. `None` when fewer than
@@ -184,6 +203,23 @@ mod tests {
                 world_from_cam.inverse()
             })
             .collect()
+    }
+
+    #[test]
+    fn pose_pairs_by_id_keep_the_shared_ids_in_order() {
+        let poses = reference_poses(4);
+        let estimate: BTreeMap<u32, Rigid3> = [(3, poses[0]), (1, poses[1]), (7, poses[2])].into();
+        let reference: BTreeMap<u32, Rigid3> = [(1, poses[3]), (3, poses[2])].into();
+        let pairs = pose_pairs_by_id(&estimate, &reference);
+        assert_eq!(pairs.len(), 2);
+        assert_eq!(
+            (pairs[0].estimate, pairs[0].reference),
+            (poses[1], poses[3])
+        );
+        assert_eq!(
+            (pairs[1].estimate, pairs[1].reference),
+            (poses[0], poses[2])
+        );
     }
 
     #[test]

@@ -7,10 +7,11 @@
 //! The 60 linked point pairs are enough for the merge, which must map one segment into the other
 //! by a Sim3 so that the single result matches the ground truth over all 40 frames.
 
-use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress,
-};
+use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, NoProgress};
 use endosfm_sfm::tube::{generate, TubeProblem, TubeSpec};
+
+mod common;
+use common::{accuracy, poses};
 
 const SEAM: u32 = 20;
 /// The only pairs across the seam, each with this many true matches.
@@ -58,7 +59,7 @@ fn seam_problem() -> TubeProblem {
 }
 
 fn check_accuracy(seg: &endosfm_sfm::mapper::Segment, problem: &TubeProblem) {
-    let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    let (rot, ate, path) = accuracy(&poses(seg), &problem.poses).unwrap();
     eprintln!(
         "{} images: median rotation error {rot:.4} deg, ATE {ate:.5} on path {path:.3}",
         seg.images.len()

@@ -1,9 +1,10 @@
 //! End-to-end mapper runs on synthetic forward-moving tube problems with exact ground truth.
 
-use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions, NoProgress,
-};
+use endosfm_sfm::mapper::{EmptyReason, IncrementalMapper, MapperOptions, NoProgress};
 use endosfm_sfm::tube::{generate, TubeSpec};
+
+mod common;
+use common::{accuracy, poses};
 
 fn check(spec: &TubeSpec) {
     let problem = generate(spec);
@@ -19,7 +20,7 @@ fn check(spec: &TubeSpec) {
     assert_eq!(out.segments.len(), 1, "{:?}", out.empty_reason);
     let seg = &out.segments[0];
     assert_eq!(seg.images.len(), spec.num_frames, "every frame registers");
-    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    let (rot, rms, path) = accuracy(&poses(seg), &problem.poses).unwrap();
     eprintln!("median rotation error {rot:.4} deg, ATE {rms:.5} on path {path:.3}");
     assert!(rot < 0.5, "rotation error {rot}");
     assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
@@ -139,7 +140,7 @@ fn broken_sequence_gives_two_segments() {
     assert_eq!(out.summaries[1].first_image, "frame_000001.png");
     assert_eq!(out.summaries[1].last_image, "frame_000014.png");
     for seg in &out.segments {
-        let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+        let (rot, ate, path) = accuracy(&poses(seg), &problem.poses).unwrap();
         assert!(
             rot < 0.5 && ate < 0.01 * path,
             "rot {rot} ate {ate} path {path}"
@@ -174,7 +175,7 @@ fn a_later_segment_starts_under_relaxed_thresholds() {
     assert_eq!(out.summaries[0].first_image, "frame_000015.png");
     assert!(out.stats.num_init_relaxations >= 1);
     for seg in &out.segments {
-        let (rot, ate, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+        let (rot, ate, path) = accuracy(&poses(seg), &problem.poses).unwrap();
         assert!(
             rot < 0.5 && ate < 0.01 * path,
             "rot {rot} ate {ate} path {path}"
@@ -286,7 +287,7 @@ fn one_point_per_keypoint_with_duplicate_matches() {
     }
     seg.to_reconstruction(&input)
         .expect("a consistent COLMAP reconstruction");
-    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    let (rot, rms, path) = accuracy(&poses(seg), &problem.poses).unwrap();
     assert!(rot < 0.5, "rotation error {rot} deg");
     assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");
 }
@@ -321,7 +322,7 @@ fn estimates_the_focal_length_of_an_uncalibrated_camera() {
         (focal / truth - 1.0).abs() < 0.01,
         "focal {focal} vs {truth}"
     );
-    let (rot, rms, path) = align_to_ground_truth(seg, &problem.poses).unwrap();
+    let (rot, rms, path) = accuracy(&poses(seg), &problem.poses).unwrap();
     eprintln!("median rotation error {rot:.4} deg, ATE {rms:.5} on path {path:.3}");
     assert!(rot < 0.5, "rotation error {rot}");
     assert!(rms < 0.01 * path, "ATE {rms} vs path {path}");

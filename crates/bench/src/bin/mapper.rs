@@ -22,11 +22,10 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use endosfm_colmap::{Database, Reconstruction};
+use endosfm_eval::{pose_pairs_by_id, stats, trajectory_errors, AlignOptions};
 use endosfm_geometry::Rigid3;
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, MapperProgress, NoProgress,
-};
+use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperProgress, NoProgress, Segment};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
@@ -153,6 +152,22 @@ fn main() -> Result<()> {
 }
 
 /// Ground-truth poses by image id of `input`, from the scene's model, matched by image name.
+/// (median rotation error in degrees, ATE RMSE, ground-truth path length) of a segment against
+/// ground-truth poses, as `endosfm eval gt` measures them.
+fn accuracy(segment: &Segment, truth: &BTreeMap<u32, Rigid3>) -> Option<(f64, f64, f64)> {
+    let estimate: BTreeMap<u32, Rigid3> = segment
+        .images
+        .iter()
+        .map(|(&id, image)| (id, image.cam_from_world))
+        .collect();
+    let t = trajectory_errors(
+        &pose_pairs_by_id(&estimate, truth),
+        &AlignOptions::default(),
+    )?;
+    let rot = stats::median(&t.rotation_errors_deg)?;
+    Some((rot, t.ate_rmse, t.reference_path_length))
+}
+
 fn ground_truth(scene: &Path, input: &MapperInput) -> Result<BTreeMap<u32, Rigid3>> {
     let dir = scene.join("sparse/0");
     let model = Reconstruction::read(&dir)
@@ -279,7 +294,7 @@ fn bench_database(
     if let Some(scene) = gt {
         let truth = ground_truth(scene, &input)?;
         for (k, s) in out.segments.iter().enumerate() {
-            match align_to_ground_truth(s, &truth) {
+            match accuracy(s, &truth) {
                 Some((rot, ate, path)) => println!(
                     "segment {k}: {} images, median rot err {rot:.4} deg, ATE {:.4} % of path",
                     s.images.len(),
@@ -342,7 +357,7 @@ fn bench_tubes(frames: usize, python: Option<&Path>, work: &Path) -> Result<()> 
         let (rot, ate_pct) = out
             .segments
             .first()
-            .and_then(|s| align_to_ground_truth(s, &problem.poses))
+            .and_then(|s| accuracy(s, &problem.poses))
             .map_or((f64::NAN, f64::NAN), |(r, a, p)| (r, 100.0 * a / p));
         let copy = work.join(format!("{name}-pycolmap.db"));
         std::fs::copy(&db_path, &copy)?;

@@ -30,7 +30,6 @@ use crate::correspondence::Observation;
 use crate::input::MapperInput;
 
 mod bundle;
-pub mod eval;
 mod filtering;
 mod initial_pair;
 mod next_image;

@@ -54,6 +54,38 @@ pub fn spinner(what: &str) -> ProgressBar {
     bar
 }
 
+/// A bar (or spinner) that a stage reports to through [`endosfm_progress::Progress`].
+pub struct StageBar(ProgressBar);
+
+impl StageBar {
+    /// A bar whose length the stage sets.
+    pub fn bar(what: &str) -> Self {
+        Self(bar(0, what))
+    }
+
+    /// A spinner, for a stage that never knows its length.
+    pub fn spinner(what: &str) -> Self {
+        Self(spinner(what))
+    }
+
+    /// Removes the bar once the stage is over.
+    pub fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
+
+impl endosfm_progress::Progress for StageBar {
+    fn set_total(&self, total: u64) {
+        self.0.set_length(total);
+    }
+    fn set_done(&self, done: u64) {
+        self.0.set_position(done);
+    }
+    fn set_note(&self, note: &str) {
+        self.0.set_message(note.to_string());
+    }
+}
+
 /// Log output goes through the MultiProgress so that bars are redrawn below it, not torn.
 #[derive(Default)]
 pub struct LogWriter;

@@ -16,6 +16,7 @@ use endosfm_video::{
 };
 
 use crate::commands::UsageError;
+use crate::progress::StageBar;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -332,14 +333,10 @@ pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         job.model.path.display(),
         args.database.display()
     );
-    let bar = crate::progress::spinner("extract");
-    let mut on_progress = |frames: u64, extracted: u64| {
-        bar.set_position(frames);
-        bar.set_message(format!("{extracted} extracted"));
-    };
-    let summary = extract_to_database(&job, Some(&mut on_progress))
+    let bar = StageBar::spinner("extract");
+    let summary = extract_to_database(&job, &bar)
         .with_context(|| format!("extracting features from {}", args.input.display()))?;
-    bar.finish_and_clear();
+    bar.finish();
     write_device_record(&args)?;
     let per_frame = if summary.extracted > 0 {
         summary.keypoints as f64 / summary.extracted as f64

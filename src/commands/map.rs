@@ -6,12 +6,11 @@ use std::time::Instant;
 use anyhow::Context;
 use endosfm_colmap::{ColorAccumulator, Database, Reconstruction};
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{
-    EmptyReason, IncrementalMapper, MapperOptions, MapperOutput, MapperProgress,
-};
+use endosfm_sfm::mapper::{EmptyReason, IncrementalMapper, MapperOptions, MapperOutput};
 
 use crate::commands::UsageError;
 use crate::lock::{Access, Lock};
+use crate::progress::StageBar;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -70,24 +69,6 @@ pub enum Refine {
     Auto,
     Yes,
     No,
-}
-
-struct Bar(indicatif::ProgressBar);
-
-impl MapperProgress for Bar {
-    fn start(&self, n: usize) {
-        self.0.set_length(n as u64);
-    }
-    fn registered(&self, total: usize) {
-        self.0.set_position(total as u64);
-    }
-    fn segment_done(&self, n: usize, kept: bool) {
-        self.0.set_message(if kept {
-            format!("segment of {n} frames kept")
-        } else {
-            format!("segment of {n} frames dropped")
-        });
-    }
 }
 
 /// No model could be built; summary.json was still written.
@@ -212,9 +193,9 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
                 ..Default::default()
             }
         } else {
-            let bar = Bar(crate::progress::bar(input.images.len() as u64, "map"));
+            let bar = StageBar::bar("map");
             let output = IncrementalMapper::new(options.clone()).run(&input, &bar);
-            bar.0.finish_and_clear();
+            bar.finish();
             output
         };
     output.stats.time_load_s += load_s;

@@ -12,6 +12,7 @@ use endosfm_matching::{
 
 use crate::commands::UsageError;
 use crate::lock::{Access, Lock};
+use crate::progress::StageBar;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -270,13 +271,10 @@ pub fn execute(args: &Args, opts: MatchingOptions) -> anyhow::Result<()> {
     if opts.pairs.mode == PairMode::Keyframes {
         return execute_keyframes(args, &mut db, &opts);
     }
-    let bar = crate::progress::bar(0, "match");
-    let summary = match_database(&mut db, &opts, |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    })
-    .with_context(|| format!("matching {}", args.database.display()))?;
-    bar.finish_and_clear();
+    let bar = StageBar::bar("match");
+    let summary = match_database(&mut db, &opts, &bar)
+        .with_context(|| format!("matching {}", args.database.display()))?;
+    bar.finish();
     let configs: Vec<String> = summary
         .configs
         .iter()
@@ -304,13 +302,10 @@ fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> 
         min_inliers: args.keyframe_min_inliers,
         overlap: args.overlap,
     };
-    let bar = crate::progress::bar(0, "match");
-    let run = match_keyframes(db, opts, &kf, |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    })
-    .with_context(|| format!("matching keyframes in {}", args.database.display()))?;
-    bar.finish_and_clear();
+    let bar = StageBar::bar("match");
+    let run = match_keyframes(db, opts, &kf, &bar)
+        .with_context(|| format!("matching keyframes in {}", args.database.display()))?;
+    bar.finish();
     let (list, csv) = keyframe_outputs(args);
     let mut text = String::new();
     for name in run.keyframe_names() {

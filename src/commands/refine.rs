@@ -11,6 +11,7 @@ use endosfm_video::{CropRect, DecodeOptions, EndoscopeMask, FrameSource};
 
 use crate::commands::UsageError;
 use crate::lock::{Access, Lock};
+use crate::progress::StageBar;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -203,10 +204,10 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         opts.only_images = Some(read_image_list(list)?);
     }
     let opts = &opts;
-    let bar = crate::progress::bar(db.images()?.len() as u64, "refine");
-    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, Some(&bar))
+    let bar = StageBar::bar("refine");
+    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, &bar)
         .with_context(|| format!("refining the keypoints of {}", args.database.display()))?;
-    bar.finish_and_clear();
+    bar.finish();
     let rejected: Vec<String> = summary
         .rejections
         .iter()

@@ -13,6 +13,7 @@ use std::sync::mpsc;
 use std::time::Instant;
 
 use endosfm_colmap::{Database, DescriptorType, Descriptors, Keypoints};
+use endosfm_progress::Progress;
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
@@ -165,9 +166,6 @@ impl ExtractSummary {
     }
 }
 
-/// Progress callback: (frames delivered so far, frames extracted so far).
-pub type Progress<'a> = &'a mut dyn FnMut(u64, u64);
-
 fn sql_err<'a>(path: &'a Path, what: &str) -> impl FnOnce(rusqlite::Error) -> PipelineError + 'a {
     let what = what.to_string();
     move |source| PipelineError::Sqlite {
@@ -317,10 +315,10 @@ struct WriterContext {
 /// Keypoints, specular keypoints and post-processing seconds the writer thread stored.
 type WriterTotals = (u64, u64, f64);
 
-/// Runs an extraction job.
+/// Runs an extraction job; progress counts the frames delivered, its note the frames extracted.
 pub fn extract_to_database(
     job: &ExtractJob,
-    progress: Option<Progress<'_>>,
+    progress: &dyn Progress,
 ) -> Result<ExtractSummary, PipelineError> {
     let start = Instant::now();
     let source = FrameSource::open(&job.input, &job.decode)?;
@@ -560,7 +558,7 @@ fn extract_frames(
     mask: Option<&[u8]>,
     done: &HashSet<String>,
     tx: &mpsc::SyncSender<Produced>,
-    mut progress: Option<Progress<'_>>,
+    progress: &dyn Progress,
     summary: &mut ExtractSummary,
 ) -> Result<Option<PipelineError>, PipelineError> {
     let geom = *source.geometry();
@@ -640,9 +638,8 @@ fn extract_frames(
         {
             break; // the writer failed; its error is reported below
         }
-        if let Some(p) = progress.as_mut() {
-            p(summary.frames, summary.extracted);
-        }
+        progress.set_done(summary.frames);
+        progress.set_note(&format!("{} extracted", summary.extracted));
     }
     if let Some(csv) = frames_csv {
         csv.finish()?;

@@ -8,6 +8,7 @@ use std::path::Path;
 use endosfm_colmap::Database;
 use endosfm_features::pipeline::{extract_to_database, read_stats, ExtractJob, MaskSource};
 use endosfm_features::{resolve_model, Architecture, ExtractorOptions, SessionOptions};
+use endosfm_progress::NoProgress;
 
 /// Writes `n` frames (the fixture image shifted right by 3 px per frame) into `dir`.
 fn write_frames(dir: &Path, range: std::ops::Range<usize>) {
@@ -68,13 +69,13 @@ fn extract_resume_and_read_back() {
     let db_path = tmp.path().join("database.db");
     let j = job(&frames, &db_path);
     assert_eq!(j.model.architecture, Architecture::XFeat);
-    let s1 = extract_to_database(&j, None).unwrap();
+    let s1 = extract_to_database(&j, &NoProgress).unwrap();
     assert_eq!((s1.frames, s1.extracted, s1.resumed), (2, 2, 0));
     assert!(s1.keypoints > 100);
 
     // "Interrupted" run: a third frame appears; only it is extracted.
     write_frames(&frames, 2..3);
-    let s2 = extract_to_database(&j, None).unwrap();
+    let s2 = extract_to_database(&j, &NoProgress).unwrap();
     assert_eq!((s2.frames, s2.extracted, s2.resumed), (3, 1, 2));
 
     // Read back with our COLMAP reader: keypoints are the extractor's + 0.5, descriptors f32.
@@ -111,7 +112,9 @@ fn extract_resume_and_read_back() {
     other.model.info = None;
     other.model.path = tmp.path().join("copy.onnx");
     std::fs::copy(common::xfeat_model(), &other.model.path).unwrap();
-    let e = extract_to_database(&other, None).unwrap_err().to_string();
+    let e = extract_to_database(&other, &NoProgress)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("holds features of model"), "{e}");
 
     // pycolmap reads what we wrote.
@@ -161,10 +164,10 @@ fn detected_mask_drops_border_keypoints() {
     std::fs::create_dir(&frames).unwrap();
     write_frames(&frames, 0..3);
     let mut j = job(&frames, &tmp.path().join("a.db"));
-    let all = extract_to_database(&j, None).unwrap();
+    let all = extract_to_database(&j, &NoProgress).unwrap();
     j.database = tmp.path().join("b.db");
     j.mask = MaskSource::Detect;
-    let masked = extract_to_database(&j, None).unwrap();
+    let masked = extract_to_database(&j, &NoProgress).unwrap();
     assert_eq!(masked.extracted, 3);
     assert!(masked.keypoints <= all.keypoints);
     // Every stored keypoint lies on a non-black pixel inside the fixture's image circle
@@ -185,6 +188,8 @@ fn detected_mask_drops_border_keypoints() {
         .unwrap();
     j.database = tmp.path().join("c.db");
     j.mask = MaskSource::File(tmp.path().join("m.png"));
-    let e = extract_to_database(&j, None).unwrap_err().to_string();
+    let e = extract_to_database(&j, &NoProgress)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("m.png"), "{e}");
 }

@@ -22,6 +22,7 @@ use std::collections::{BTreeSet, HashMap};
 use std::time::Instant;
 
 use endosfm_colmap::{Database, DbCamera, Keypoints};
+use endosfm_progress::Progress;
 use rayon::prelude::*;
 
 use crate::error::MatchError;
@@ -376,13 +377,13 @@ fn measurement_of(ctx: &PairContext, a: usize, b: usize, r: &PairResult) -> Meas
 /// Selects keyframes on `db` and writes the keyframe pairs' `matches` and `two_view_geometries`
 /// (replacing earlier results of those pairs; an earlier refinement is undone first, as in
 /// [`crate::match_database`]). `options.pairs.mode` is not consulted; the matcher, verification,
-/// predicted search, guided matching and seed are `options`'. `on_progress(done, total)` is
-/// called after each written chunk.
+/// predicted search, guided matching and seed are `options`'. `progress` counts the pairs to
+/// write, updated after each written chunk.
 pub fn match_keyframes(
     db: &mut Database,
     options: &MatchingOptions,
     kf: &KeyframeOptions,
-    mut on_progress: impl FnMut(usize, usize),
+    progress: &dyn Progress,
 ) -> Result<KeyframeRun, MatchError> {
     let start = Instant::now();
     let (images, cameras) = prepare(db)?;
@@ -474,6 +475,7 @@ pub fn match_keyframes(
         .collect();
     let refs: Vec<&[(usize, usize)]> = match_chunks.iter().map(|c| c.as_slice()).collect();
     let mut cache = DescriptorCache::new(images.len(), &refs);
+    progress.set_total(pairs.len() as u64);
     let mut done = 0;
     for (c, chunk) in chunks.iter().enumerate() {
         cache.prepare(refs[c], |i| load_descriptors(db, &images[i], format))?;
@@ -492,7 +494,7 @@ pub fn match_keyframes(
         write_pair_results(db, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
-        on_progress(done, pairs.len());
+        progress.set_done(done as u64);
     }
     debug_assert_eq!(to_match.len() + reused_pairs, pairs.len());
     summary.seconds = start.elapsed().as_secs_f64();

@@ -3,6 +3,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use endosfm_colmap::{Database, DbCamera, DbImage, Keypoints};
+use endosfm_progress::Progress;
 use rayon::prelude::*;
 
 use crate::error::MatchError;
@@ -497,7 +498,7 @@ impl<'a> PairContext<'a> {
 
 /// Runs matching and verification on `db`, replacing existing results of the selected pairs.
 /// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
-/// (which the refinement, run after matching, starts from). `on_progress(done, total)` is called
+/// (which the refinement, run after matching, starts from). `progress` counts the pairs, updated
 /// after each written chunk.
 ///
 /// The `endosfm match` pipeline on a COLMAP database: select pairs, match, verify, optionally
@@ -508,7 +509,7 @@ impl<'a> PairContext<'a> {
 pub fn match_database(
     db: &mut Database,
     options: &MatchingOptions,
-    mut on_progress: impl FnMut(usize, usize),
+    progress: &dyn Progress,
 ) -> Result<MatchingSummary, MatchError> {
     let start = Instant::now();
     let (images, cameras) = prepare(db)?;
@@ -526,6 +527,7 @@ pub fn match_database(
         ..Default::default()
     };
     let ctx = PairContext::new(&images, &cameras, options);
+    progress.set_total(pairs.len() as u64);
     let mut done = 0;
     let chunks: Vec<&[(usize, usize)]> = pairs.chunks(options.chunk_size.max(1)).collect();
     let mut cache = DescriptorCache::new(images.len(), &chunks);
@@ -549,7 +551,7 @@ pub fn match_database(
         write_pair_results(db, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
-        on_progress(done, pairs.len());
+        progress.set_done(done as u64);
     }
     tracing::debug!("at most {max_loaded} images' descriptors were loaded at once");
     summary.seconds = start.elapsed().as_secs_f64();

@@ -7,6 +7,7 @@
 use endosfm_colmap::{Database, DbCamera, Keypoints, TwoViewConfig, TwoViewGeometry};
 use endosfm_geometry::{Camera, CameraModelId};
 use endosfm_matching::{refine_keypoints, RefineOptions};
+use endosfm_progress::NoProgress;
 use image::GrayImage;
 use rand::{Rng, SeedableRng};
 
@@ -145,7 +146,14 @@ fn refinement_makes_biased_tracks_consistent_and_removes_wrong_matches() {
     .unwrap();
 
     let frames = (0..FRAMES).map(|k| Ok((format!("frame_{k:06}.png"), render(&tex, k))));
-    let summary = refine_keypoints(&mut db, frames, None, &RefineOptions::default(), None).unwrap();
+    let summary = refine_keypoints(
+        &mut db,
+        frames,
+        None,
+        &RefineOptions::default(),
+        &NoProgress,
+    )
+    .unwrap();
     eprintln!("{summary:#?}");
     assert_eq!(summary.pairs, 6);
     assert_eq!(summary.pairs_aligned, 6);

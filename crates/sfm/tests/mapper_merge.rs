@@ -7,9 +7,8 @@
 //! The 60 linked point pairs are enough for the merge, which must map one segment into the other
 //! by a Sim3 so that the single result matches the ground truth over all 40 frames.
 
-use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, NoProgress,
-};
+use endosfm_progress::NoProgress;
+use endosfm_sfm::mapper::{eval::align_to_ground_truth, IncrementalMapper, MapperOptions};
 use endosfm_sfm::tube::{generate, TubeProblem, TubeSpec};
 
 const SEAM: u32 = 20;

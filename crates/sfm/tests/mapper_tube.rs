@@ -1,7 +1,8 @@
 //! End-to-end mapper runs on synthetic forward-moving tube problems with exact ground truth.
 
+use endosfm_progress::NoProgress;
 use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions, NoProgress,
+    eval::align_to_ground_truth, EmptyReason, IncrementalMapper, MapperOptions,
 };
 use endosfm_sfm::tube::{generate, TubeSpec};
 

@@ -15,6 +15,7 @@ use endosfm_features::pipeline::{extract_to_database, ExtractJob};
 use endosfm_features::{
     open_extractor, resolve_model, ExtractorOptions, GrayFrame, MaskOptions, SessionOptions,
 };
+use endosfm_progress::NoProgress;
 
 fn arg(args: &[String], name: &str) -> Option<String> {
     args.iter()
@@ -303,7 +304,7 @@ fn main() -> Result<()> {
             model: model.clone(),
             extractor: opts.clone(),
         };
-        let s = extract_to_database(&job, None)?;
+        let s = extract_to_database(&job, &NoProgress)?;
         let fps = s.extracted as f64 / s.seconds;
         let sift = colmap_sift_seconds(&frames_dir, work.path(), threads)?;
         let (sift_s, ratio) = match sift {

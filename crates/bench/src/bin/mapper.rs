@@ -23,10 +23,9 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use endosfm_colmap::{Database, Reconstruction};
 use endosfm_geometry::Rigid3;
+use endosfm_progress::{NoProgress, Progress};
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{
-    eval::align_to_ground_truth, IncrementalMapper, MapperOptions, MapperProgress, NoProgress,
-};
+use endosfm_sfm::mapper::{eval::align_to_ground_truth, IncrementalMapper, MapperOptions};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
@@ -172,15 +171,14 @@ fn ground_truth(scene: &Path, input: &MapperInput) -> Result<BTreeMap<u32, Rigid
 /// Wall time at every 100th registration (all segments together): the mapper's growth rate.
 struct Windows {
     t0: Instant,
-    marks: std::cell::RefCell<Vec<f64>>,
+    marks: std::sync::Mutex<Vec<f64>>,
 }
 
-impl MapperProgress for Windows {
-    fn registered(&self, total: usize) {
-        if total % 100 == 0 {
-            self.marks
-                .borrow_mut()
-                .push(self.t0.elapsed().as_secs_f64());
+impl Progress for Windows {
+    fn set_done(&self, registered: u64) {
+        if registered % 100 == 0 {
+            let mut marks = self.marks.lock().unwrap_or_else(|e| e.into_inner());
+            marks.push(self.t0.elapsed().as_secs_f64());
         }
     }
 }
@@ -255,7 +253,10 @@ fn bench_database(
     };
     let out = IncrementalMapper::new(options).run(&input, &windows);
     let ours_s = t.elapsed().as_secs_f64();
-    let marks = windows.marks.borrow();
+    let marks = windows
+        .marks
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner());
     let per100: Vec<String> = marks
         .iter()
         .enumerate()

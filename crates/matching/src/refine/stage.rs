@@ -14,6 +14,7 @@ use super::{
     Constraint, FrameError, Intensity, RefineOptions, RefineSummary, Rejection, Template,
 };
 use crate::MatchError;
+use endosfm_progress::Progress;
 
 /// A frame waiting for its later partners.
 struct Cached {
@@ -75,13 +76,13 @@ impl Solved {
 /// inliers removed when [`RefineOptions::drop_unconfirmed`]; the detections and the verified
 /// geometries they replace are kept aside by the database (`Writer::write_refined_keypoints`), so
 /// callers undo an earlier refinement first (`Writer::undo_refinement`) to refine from the
-/// detections again.
+/// detections again. `progress` counts the paired frames decoded, out of the database's images.
 pub fn refine_keypoints<I>(
     db: &mut Database,
     frames: I,
     mask: Option<&GrayImage>,
     opts: &RefineOptions,
-    progress: Option<&indicatif::ProgressBar>,
+    progress: &dyn Progress,
 ) -> Result<RefineSummary, MatchError>
 where
     I: IntoIterator<Item = Result<(String, GrayImage), FrameError>>,
@@ -100,6 +101,7 @@ where
         return Ok(summary);
     }
     let paired = load_paired(db, &images, &pairs, mask)?;
+    progress.set_total(images.len() as u64);
 
     let t_align = Instant::now();
     let aligned = align_stream(
@@ -235,7 +237,7 @@ fn align_stream<I>(
     paired: &Paired,
     mask: Option<&GrayImage>,
     opts: &RefineOptions,
-    progress: Option<&indicatif::ProgressBar>,
+    progress: &dyn Progress,
     summary: &mut RefineSummary,
 ) -> Result<Aligned, MatchError>
 where
@@ -272,9 +274,7 @@ where
         out.arrived.insert(id, arrival);
         let image = Intensity::from(&image);
         summary.images_decoded += 1;
-        if let Some(p) = progress {
-            p.inc(1);
-        }
+        progress.set_done(summary.images_decoded as u64);
         let mut later = 0;
         for &other in mine {
             if !out.arrived.contains_key(&other) {

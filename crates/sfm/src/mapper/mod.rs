@@ -22,6 +22,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
 
 use endosfm_geometry::{Camera, Rigid3};
+use endosfm_progress::Progress;
 use nalgebra::Vector3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -177,19 +178,11 @@ pub struct MapperOutput {
     pub empty_reason: Option<EmptyReason>,
 }
 
-/// Progress callbacks (e.g. a progress bar); every method has a no-op default.
-pub trait MapperProgress {
-    /// Total number of images to consider.
-    fn start(&self, _num_images: usize) {}
-    /// An image was registered (total registered over all segments so far).
-    fn registered(&self, _total: usize) {}
-    /// A segment was closed.
-    fn segment_done(&self, _num_images: usize, _kept: bool) {}
+/// A closed segment's note for the progress report.
+fn segment_note(progress: &dyn Progress, num_images: usize, kept: bool) {
+    let verdict = if kept { "kept" } else { "dropped" };
+    progress.set_note(&format!("segment of {num_images} frames {verdict}"));
 }
-
-/// A progress sink that ignores everything.
-pub struct NoProgress;
-impl MapperProgress for NoProgress {}
 
 /// The incremental mapper.
 #[derive(Debug, Clone, Default)]
@@ -205,11 +198,12 @@ impl IncrementalMapper {
     }
 
     /// Builds every segment the input supports. Never panics on degenerate input; an empty
-    /// result carries its reason.
-    pub fn run(&self, input: &MapperInput, progress: &dyn MapperProgress) -> MapperOutput {
+    /// result carries its reason. `progress` counts the images registered (all segments
+    /// together) out of the input's, its note says what became of the last closed segment.
+    pub fn run(&self, input: &MapperInput, progress: &dyn Progress) -> MapperOutput {
         let t0 = Instant::now();
         let mut run = Run::new(input, &self.options);
-        progress.start(input.images.len());
+        progress.set_total(input.images.len() as u64);
         let mut out = MapperOutput::default();
         if input.images.len() < 2 {
             out.empty_reason = Some(EmptyReason::TooFewImages);
@@ -251,7 +245,7 @@ impl IncrementalMapper {
                     );
                 }
                 run.stats.num_dropped_segments += 1;
-                progress.segment_done(seg.images.len(), false);
+                segment_note(progress, seg.images.len(), false);
             }
             let Some((seg, pair)) = segment_result else {
                 break;
@@ -260,7 +254,7 @@ impl IncrementalMapper {
                 run.used.insert(id);
             }
             total_registered += seg.images.len();
-            progress.segment_done(seg.images.len(), true);
+            segment_note(progress, seg.images.len(), true);
             kept.push((seg, pair));
             if run.used.len() + 2 > input.images.len() {
                 break;
@@ -397,7 +391,7 @@ impl<'a> Run<'a> {
     pub(super) fn grow(
         &mut self,
         mut seg: Segment,
-        progress: &dyn MapperProgress,
+        progress: &dyn Progress,
         base: usize,
     ) -> Segment {
         self.settle.last_images = seg.images.len();
@@ -423,7 +417,7 @@ impl<'a> Run<'a> {
                 continue;
             };
             refined_since_failure = false;
-            progress.registered(base + seg.images.len());
+            progress.set_done((base + seg.images.len()) as u64);
             if seg.images.len() % 50 == 0 {
                 // The cost curve of long videos: cumulative stage times against the model size.
                 let s = &self.stats;

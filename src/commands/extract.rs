@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use endosfm_features::pipeline::{extract_to_database, ExtractJob, MaskSource};
+use endosfm_controllers::extract::{extract_to_database, ExtractJob, MaskSource};
 use endosfm_features::{
     resolve_model, Architecture, ExtractorOptions, Interpolation, SessionOptions, DEFAULT_MODEL,
 };

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use endosfm_colmap::Database;
-use endosfm_matching::{refine_keypoints, RefineOptions};
+use endosfm_controllers::refine::{decoded_frames, refine_keypoints};
+use endosfm_matching::RefineOptions;
 use endosfm_video::{CropRect, DecodeOptions, EndoscopeMask, FrameSource};
 
 use crate::commands::UsageError;
@@ -190,15 +191,8 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
     let mut db = Database::open(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
     let mask = load_mask(args, &decode)?;
-    let source = FrameSource::open(&args.input, &decode)
+    let frames = decoded_frames(&args.input, &decode)
         .with_context(|| format!("decoding {}", args.input.display()))?;
-    let input = args.input.clone();
-    let frames = source.map(move |f| {
-        f.map(|f| (f.image_name(), f.gray)).map_err(|e| {
-            Box::new(std::io::Error::other(format!("{}: {e}", input.display())))
-                as endosfm_matching::refine::FrameError
-        })
-    });
     let mut opts = opts.clone();
     if let Some(list) = &args.image_list {
         opts.only_images = Some(read_image_list(list)?);

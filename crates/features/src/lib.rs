@@ -5,10 +5,11 @@
 //! - [`extract`]: the [`Extractor`] interface, XFeat (the shipped default) and the SuperPoint
 //!   family, with their post-processing in Rust.
 //! - [`models`]: named models, where their files are found, identifying user files.
-//! - [`pipeline`]: `endosfm extract` — decode, extract, write the COLMAP database, resumable.
 //! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
 //!
-//! Matching and geometric verification are `endosfm-matching`'s.
+//! The extraction stage over a video and a database (`endosfm extract`: decode, extract, write,
+//! resumable) is `endosfm-controllers`' `extract`; matching and geometric verification are
+//! `endosfm-matching`'s.
 
 #![warn(missing_docs)]
 
@@ -16,7 +17,6 @@ pub mod extract;
 pub mod import;
 pub mod models;
 pub mod onnx;
-pub mod pipeline;
 pub mod runtime;
 
 pub use extract::{

@@ -37,5 +37,7 @@ pub use pipeline::{
     match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
 pub use predicted::{match_predicted, PredictedOptions};
-pub use refine::{refine_keypoints, RefineOptions, RefineSummary};
+pub use refine::{
+    pairs_to_refine, refine_pairs, RefineInput, RefineOptions, RefineSummary, Refinement,
+};
 pub use verify::{verify_pair, Verification, VerifyOptions};

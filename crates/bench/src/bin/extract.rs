@@ -11,7 +11,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use endosfm_features::pipeline::{extract_to_database, ExtractJob};
+use endosfm_controllers::extract::{extract_to_database, ExtractJob};
 use endosfm_features::{
     open_extractor, resolve_model, ExtractorOptions, GrayFrame, MaskOptions, SessionOptions,
 };
@@ -298,7 +298,7 @@ fn main() -> Result<()> {
             camera_file: None,
             selection: None,
             frames_csv: None,
-            mask: endosfm_features::pipeline::MaskSource::None,
+            mask: endosfm_controllers::extract::MaskSource::None,
             save_masks: None,
             max_gray: None,
             model: model.clone(),

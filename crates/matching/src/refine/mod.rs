@@ -17,8 +17,9 @@
 //! COLMAP's database model (one position per keypoint) requires. The idea is the keypoint adjustment
 //! of pixel-perfect SfM (Lindenberger et al., ICCV 2021), here on image intensities.
 //!
-//! The stage itself (database reads, frame streaming, the solve, filtering and the one write
-//! transaction) is in `stage`; this module holds the alignment and the displacement solver.
+//! The stage itself on in-memory pairs and keypoints (frame streaming, the solve, filtering) is in
+//! `stage`; this module holds the alignment and the displacement solver. The database reads and
+//! the one write transaction are `endosfm-controllers`' refine.
 //!
 //! Frames are streamed in decode order and kept only until their last pair has been aligned (or
 //! for at most [`RefineOptions::max_frame_gap`] further frames), so memory does not grow with the
@@ -32,12 +33,12 @@ use nalgebra::{SMatrix, SVector, Vector2, Vector6};
 use crate::MatchError;
 
 mod stage;
-pub use stage::refine_keypoints;
+pub use stage::{pairs_to_refine, refine_pairs, RefineInput, Refinement};
 
 /// An error of the frame source, passed through unchanged.
 pub type FrameError = Box<dyn std::error::Error + Send + Sync>;
 
-/// Settings of [`refine_keypoints`].
+/// Settings of [`refine_pairs`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineOptions {
     /// Half-size of the aligned patch in pixels (the patch has 2r+1 pixels a side).

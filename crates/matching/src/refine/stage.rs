@@ -1,11 +1,12 @@
-//! The refinement stage over a database: reads the verified pairs and keypoints, aligns the
-//! pairs' inliers as the frames stream past, solves the displacements, filters the unconfirmed
-//! inliers and writes the refined keypoints.
+//! The refinement stage on in-memory data: aligns the pairs' inliers as the frames stream past,
+//! solves the displacements, filters the unconfirmed inliers and returns the refined keypoints.
+//! The database reads and the one write are the caller's (`endosfm-controllers`' refine).
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
-use endosfm_colmap::{Database, DbImage as Image, Keypoints, TwoViewGeometry};
+use endosfm_colmap::{DbImage as Image, Keypoints, TwoViewGeometry};
 use image::GrayImage;
 use rayon::prelude::*;
 
@@ -23,7 +24,34 @@ struct Cached {
     pending: usize,
 }
 
-/// The images of the pairs to refine: partners, keypoints, first unknown and camera size of each.
+/// What refining a database's verified pairs reads from it (see [`refine_pairs`]).
+#[derive(Debug, Clone, Default)]
+pub struct RefineInput {
+    /// Every image of the database, in id order.
+    pub images: Vec<Image>,
+    /// The pairs to refine ([`pairs_to_refine`]) as (smaller id, larger id), each with its
+    /// verified geometry from the smaller id to the larger.
+    pub pairs: Vec<((u32, u32), TwoViewGeometry)>,
+    /// The keypoints of every image in `pairs`.
+    pub keypoints: HashMap<u32, Keypoints>,
+    /// The camera size (width, height) of every image in `pairs`.
+    pub sizes: HashMap<u32, (u32, u32)>,
+}
+
+/// What [`refine_pairs`] produced, for the caller to write in one transaction.
+#[derive(Debug, Default)]
+pub struct Refinement {
+    /// The counters and timings of the run.
+    pub summary: RefineSummary,
+    /// The refined keypoints of every image whose keypoints moved, by image id.
+    pub keypoints: Vec<(u32, Keypoints)>,
+    /// The pairs whose unconfirmed inliers were removed, as (earlier frame, later frame, the
+    /// geometry oriented so).
+    pub geometries: Vec<(u32, u32, TwoViewGeometry)>,
+}
+
+/// The images of the pairs to refine: partners, keypoints, first unknown and camera size of each,
+/// and the pairs' geometries.
 struct Paired {
     partners: HashMap<u32, Vec<u32>>,
     keypoints: HashMap<u32, Keypoints>,
@@ -31,6 +59,22 @@ struct Paired {
     sizes: HashMap<u32, (u32, u32)>,
     /// Number of keypoints (unknowns) over all paired images.
     num: usize,
+    /// Verified geometry by (smaller id, larger id).
+    geometries: HashMap<(u32, u32), TwoViewGeometry>,
+}
+
+impl Paired {
+    /// The verified geometry of pair (`a`, `b`), oriented from `a` to `b`.
+    fn geometry(&self, a: u32, b: u32) -> Result<Cow<'_, TwoViewGeometry>, MatchError> {
+        let g = self.geometries.get(&(a.min(b), a.max(b))).ok_or_else(|| {
+            MatchError::Invalid(format!("pair ({a}, {b}) has no two-view geometry"))
+        })?;
+        Ok(if a > b {
+            Cow::Owned(g.inverted())
+        } else {
+            Cow::Borrowed(g)
+        })
+    }
 }
 
 /// What the alignment pass produced: one constraint per converged alignment, the aligned pairs,
@@ -69,51 +113,45 @@ impl Solved {
     }
 }
 
-/// Refines the keypoints of every image of `db` that takes part in a verified pair, using the
-/// frames delivered by `frames` as (database image name, gray image) in stream order; frames the
-/// database does not name are skipped. `mask` (non-zero = valid, the frames' size) excludes the
-/// endoscope's border. The keypoints are rewritten in one transaction, with the pairs' unconfirmed
-/// inliers removed when [`RefineOptions::drop_unconfirmed`]; the detections and the verified
-/// geometries they replace are kept aside by the database (`Writer::write_refined_keypoints`), so
-/// callers undo an earlier refinement first (`Writer::undo_refinement`) to refine from the
-/// detections again. `progress` counts the paired frames decoded, out of the database's images.
-pub fn refine_keypoints<I>(
-    db: &mut Database,
+/// Refines the keypoints of every image of `input`'s pairs, using the frames delivered by
+/// `frames` as (database image name, gray image) in stream order; frames no image names are
+/// skipped. `mask` (non-zero = valid, the frames' size) excludes the endoscope's border. With
+/// [`RefineOptions::drop_unconfirmed`] the pairs' unconfirmed inliers are removed. `progress`
+/// counts the paired frames decoded, out of the database's images.
+pub fn refine_pairs<I>(
+    input: RefineInput,
     frames: I,
     mask: Option<&GrayImage>,
     opts: &RefineOptions,
     progress: &dyn Progress,
-) -> Result<RefineSummary, MatchError>
+) -> Result<Refinement, MatchError>
 where
     I: IntoIterator<Item = Result<(String, GrayImage), FrameError>>,
 {
     opts.validate()?;
-    // From the detections and the verified inliers, never from an earlier refinement's output.
-    db.write(|w| w.undo_refinement())?;
-    let images = db.images()?;
+    let images = &input.images;
     let mut summary = RefineSummary {
         images: images.len(),
+        pairs: input.pairs.len(),
         ..Default::default()
     };
-    let pairs = selected_pairs(db, &images, opts)?;
-    summary.pairs = pairs.len();
-    if pairs.is_empty() {
-        return Ok(summary);
+    if input.pairs.is_empty() {
+        return Ok(Refinement {
+            summary,
+            ..Default::default()
+        });
     }
-    let paired = load_paired(db, &images, &pairs, mask)?;
+    let paired = paired_images(
+        &input.images,
+        input.pairs,
+        input.keypoints,
+        input.sizes,
+        mask,
+    )?;
     progress.set_total(images.len() as u64);
 
     let t_align = Instant::now();
-    let aligned = align_stream(
-        db,
-        frames,
-        &images,
-        &paired,
-        mask,
-        opts,
-        progress,
-        &mut summary,
-    )?;
+    let aligned = align_stream(frames, images, &paired, mask, opts, progress, &mut summary)?;
     summary.images_missing = images
         .iter()
         .filter(|im| {
@@ -133,23 +171,26 @@ where
     let solved = solve_constraints(aligned.constraints, paired.num, opts, &mut summary);
     summary.solve_s = t_solve.elapsed().as_secs_f64();
 
-    let filtered = if opts.drop_unconfirmed {
-        filter_unconfirmed(db, &aligned.pairs, &paired, &solved, opts, &mut summary)?
+    let geometries = if opts.drop_unconfirmed {
+        filter_unconfirmed(&aligned.pairs, &paired, &solved, opts, &mut summary)?
     } else {
         Vec::new()
     };
-    write_refinement(db, &paired, &solved, &filtered, opts, &mut summary)?;
-    Ok(summary)
+    let keypoints = refined_keypoints(paired, &solved, opts, &mut summary)?;
+    Ok(Refinement {
+        summary,
+        keypoints,
+        geometries,
+    })
 }
 
-/// The verified pairs to refine: all, or those whose two images are in
+/// The verified pairs to refine: all of `pairs`, or those whose two images are in
 /// [`RefineOptions::only_images`].
-fn selected_pairs(
-    db: &Database,
+pub fn pairs_to_refine(
+    mut pairs: Vec<(u32, u32)>,
     images: &[Image],
     opts: &RefineOptions,
-) -> Result<Vec<(u32, u32)>, MatchError> {
-    let mut pairs = db.verified_pairs()?;
+) -> Vec<(u32, u32)> {
     if let Some(only) = &opts.only_images {
         let listed: HashSet<u32> = images
             .iter()
@@ -158,49 +199,44 @@ fn selected_pairs(
             .collect();
         pairs.retain(|(i, j)| listed.contains(i) && listed.contains(j));
     }
-    Ok(pairs)
+    pairs
 }
 
-/// Keypoints, first unknown and camera size of every image in `pairs`; checks that the keypoints
-/// fit the solver's u32 indices and that `mask` has the cameras' size.
-fn load_paired(
-    db: &Database,
+/// Partners and first unknown of every image in `pairs`, in `images`' order; checks that each
+/// has keypoints and a camera size, that the keypoints fit the solver's u32 indices and that
+/// `mask` has the cameras' size.
+fn paired_images(
     images: &[Image],
-    pairs: &[(u32, u32)],
+    pairs: Vec<((u32, u32), TwoViewGeometry)>,
+    keypoints: HashMap<u32, Keypoints>,
+    sizes: HashMap<u32, (u32, u32)>,
     mask: Option<&GrayImage>,
 ) -> Result<Paired, MatchError> {
     let mut partners: HashMap<u32, Vec<u32>> = HashMap::new();
-    for &(i, j) in pairs {
+    for &((i, j), _) in &pairs {
         partners.entry(i).or_default().push(j);
         partners.entry(j).or_default().push(i);
     }
-    let mut keypoints: HashMap<u32, Keypoints> = HashMap::new();
     let mut offsets: HashMap<u32, u32> = HashMap::new();
-    let mut sizes: HashMap<u32, (u32, u32)> = HashMap::new();
     let mut num = 0usize;
     for im in images {
         if !partners.contains_key(&im.image_id) {
             continue;
         }
-        let kp = db.keypoints(im.image_id)?.ok_or_else(|| {
+        let kp = keypoints.get(&im.image_id).ok_or_else(|| {
             MatchError::Invalid(format!(
                 "image '{}' (id {}) is in a verified pair but has no keypoints",
                 im.name, im.image_id
             ))
         })?;
-        let cam = db.camera(im.camera_id)?.ok_or_else(|| {
-            MatchError::Invalid(format!(
+        if !sizes.contains_key(&im.image_id) {
+            return Err(MatchError::Invalid(format!(
                 "image '{}' refers to missing camera {}",
                 im.name, im.camera_id
-            ))
-        })?;
-        sizes.insert(
-            im.image_id,
-            (cam.camera.width as u32, cam.camera.height as u32),
-        );
+            )));
+        }
         offsets.insert(im.image_id, num as u32);
         num += kp.len();
-        keypoints.insert(im.image_id, kp);
     }
     if num > u32::MAX as usize {
         return Err(MatchError::Invalid(format!(
@@ -224,14 +260,13 @@ fn load_paired(
         offsets,
         sizes,
         num,
+        geometries: pairs.into_iter().collect(),
     })
 }
 
 /// Streams the frames and aligns each pair's inliers when its later frame arrives, keeping each
 /// frame until its last later partner (or [`RefineOptions::max_frame_gap`] frames).
-#[allow(clippy::too_many_arguments)]
 fn align_stream<I>(
-    db: &Database,
     frames: I,
     images: &[Image],
     paired: &Paired,
@@ -287,7 +322,6 @@ where
             };
             let pair = (other, id);
             align_pair(
-                db,
                 pair,
                 &earlier.image,
                 &image,
@@ -322,7 +356,6 @@ where
 /// constraint per converged alignment into `out`, the rejections counted in `summary`.
 #[allow(clippy::too_many_arguments)]
 fn align_pair(
-    db: &Database,
     (other, id): (u32, u32),
     a_img: &Intensity,
     image: &Intensity,
@@ -332,9 +365,7 @@ fn align_pair(
     summary: &mut RefineSummary,
     out: &mut Aligned,
 ) -> Result<(), MatchError> {
-    let geometry = db.two_view_geometry(other, id)?.ok_or_else(|| {
-        MatchError::Invalid(format!("pair ({other}, {id}) has no two-view geometry"))
-    })?;
+    let geometry = paired.geometry(other, id)?;
     let (kpa, kpb) = (&paired.keypoints[&other], &paired.keypoints[&id]);
     let mut pa = Vec::with_capacity(geometry.inlier_matches.len());
     let mut pb = Vec::with_capacity(geometry.inlier_matches.len());
@@ -466,10 +497,8 @@ fn solve_constraints(
 }
 
 /// The pairs' inliers without the unconfirmed matches (those whose constraint did not survive
-/// or whose keypoint moved too far), except for bridging pairs and pairs of weak images; read
-/// before the one write transaction.
+/// or whose keypoint moved too far), except for bridging pairs and pairs of weak images.
 fn filter_unconfirmed(
-    db: &Database,
     aligned_pairs: &[AlignedPair],
     paired: &Paired,
     solved: &Solved,
@@ -483,15 +512,12 @@ fn filter_unconfirmed(
             paired.offsets[&p.earlier] as usize,
             paired.offsets[&p.later] as usize,
         );
-        let g = db.two_view_geometry(p.earlier, p.later)?;
-        let g = g
-            .filter(|g| g.inlier_matches.len() == p.len as usize)
-            .ok_or_else(|| {
-                MatchError::Invalid(format!(
-                    "pair ({}, {}) changed during refinement",
-                    p.earlier, p.later
-                ))
-            })?;
+        let g = paired.geometry(p.earlier, p.later)?;
+        debug_assert_eq!(
+            g.inlier_matches.len(),
+            p.len as usize,
+            "one edge per inlier"
+        );
         keeps.push(
             g.inlier_matches
                 .iter()
@@ -535,9 +561,7 @@ fn filter_unconfirmed(
         if bridge || n == keep.len() {
             continue;
         }
-        let Some(mut g) = db.two_view_geometry(p.earlier, p.later)? else {
-            continue;
-        };
+        let mut g = paired.geometry(p.earlier, p.later)?.into_owned();
         let mut k = keep.iter();
         g.inlier_matches
             .retain(|_| *k.next().expect("one flag per match"));
@@ -548,56 +572,51 @@ fn filter_unconfirmed(
     Ok(filtered)
 }
 
-/// Writes the moved keypoints and the filtered geometries in one transaction, and the shift
-/// statistics into `summary`.
-fn write_refinement(
-    db: &mut Database,
-    paired: &Paired,
+/// The moved keypoints of every paired image (those that moved at all, by image id), and the
+/// shift statistics into `summary`.
+fn refined_keypoints(
+    mut paired: Paired,
     solved: &Solved,
-    filtered: &[(u32, u32, TwoViewGeometry)],
     opts: &RefineOptions,
     summary: &mut RefineSummary,
-) -> Result<(), MatchError> {
+) -> Result<Vec<(u32, Keypoints)>, MatchError> {
     let max_shift = opts.max_shift as f64;
     let mut shifts = Vec::new();
     let mut ids: Vec<u32> = paired.keypoints.keys().copied().collect();
     ids.sort_unstable();
-    db.write(|w| {
-        for &id in &ids {
-            let kp = &paired.keypoints[&id];
-            let start = paired.offsets[&id] as usize;
-            let cols = kp.cols();
-            let mut data = kp.data().to_vec();
-            let mut changed = false;
-            for k in 0..kp.len() {
-                let d = solved.displacement(start + k);
-                let len = d[0].hypot(d[1]);
-                if len == 0.0 {
-                    continue;
-                }
-                if len > max_shift {
-                    summary.keypoints_rejected += 1;
-                    continue;
-                }
-                data[k * cols] += d[0] as f32;
-                data[k * cols + 1] += d[1] as f32;
-                shifts.push(len);
-                changed = true;
+    let mut refined = Vec::new();
+    for id in ids {
+        // Taken out of `paired` as it is replaced: the keypoints are held once, not twice.
+        let kp = paired.keypoints.remove(&id).expect("listed above");
+        let start = paired.offsets[&id] as usize;
+        let cols = kp.cols();
+        let mut data = kp.data().to_vec();
+        drop(kp);
+        let mut changed = false;
+        for k in 0..data.len() / cols {
+            let d = solved.displacement(start + k);
+            let len = d[0].hypot(d[1]);
+            if len == 0.0 {
+                continue;
             }
-            if changed {
-                w.write_refined_keypoints(id, &Keypoints::new(cols, data)?)?;
+            if len > max_shift {
+                summary.keypoints_rejected += 1;
+                continue;
             }
+            data[k * cols] += d[0] as f32;
+            data[k * cols + 1] += d[1] as f32;
+            shifts.push(len);
+            changed = true;
         }
-        for (i, j, g) in filtered {
-            w.write_filtered_two_view_geometry(*i, *j, g)?;
+        if changed {
+            refined.push((id, Keypoints::new(cols, data)?));
         }
-        Ok(())
-    })?;
+    }
     summary.keypoints_moved = shifts.len() as u64;
     if !shifts.is_empty() {
         shifts.sort_by(f64::total_cmp);
         summary.shift_median_px = shifts[shifts.len() / 2];
         summary.shift_p95_px = shifts[(shifts.len() * 95 / 100).min(shifts.len() - 1)];
     }
-    Ok(())
+    Ok(refined)
 }

@@ -5,8 +5,9 @@
 //! matches must be gone from the two-view geometries.
 
 use endosfm_colmap::{Database, DbCamera, Keypoints, TwoViewConfig, TwoViewGeometry};
+use endosfm_controllers::refine::refine_keypoints;
 use endosfm_geometry::{Camera, CameraModelId};
-use endosfm_matching::{refine_keypoints, RefineOptions};
+use endosfm_matching::RefineOptions;
 use endosfm_progress::NoProgress;
 use image::GrayImage;
 use rand::{Rng, SeedableRng};

@@ -1,21 +1,24 @@
 //! The extraction pipeline end to end: a folder of frames into a COLMAP database, resumed after
 //! an interruption, read back by our colmap crate and by pycolmap (the reference client).
 
+// The features crate's helpers (ONNX Runtime, the shipped model), shared rather than copied.
+#[path = "../../features/tests/common/mod.rs"]
 mod common;
 
 use std::path::Path;
 
 use endosfm_colmap::Database;
-use endosfm_features::pipeline::{extract_to_database, read_stats, ExtractJob, MaskSource};
+use endosfm_controllers::extract::{extract_to_database, read_stats, ExtractJob, MaskSource};
 use endosfm_features::{resolve_model, Architecture, ExtractorOptions, SessionOptions};
 use endosfm_progress::NoProgress;
 
 /// Writes `n` frames (the fixture image shifted right by 3 px per frame) into `dir`.
 fn write_frames(dir: &Path, range: std::ops::Range<usize>) {
-    let src =
-        image::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/xfeat_fixture.png"))
-            .unwrap()
-            .to_luma8();
+    let src = image::open(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../features/tests/data/xfeat_fixture.png"),
+    )
+    .unwrap()
+    .to_luma8();
     let (w, h) = src.dimensions();
     for i in range {
         let img = image::GrayImage::from_fn(w, h, |x, y| {

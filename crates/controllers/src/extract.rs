@@ -1,5 +1,5 @@
 //! `endosfm extract`: frames from the video crate's [`FrameSource`] (decoded on its own thread)
-//! go through one [`Extractor`](crate::Extractor) on this thread, and the features are written
+//! go through one [`Extractor`] (`endosfm-features`) on this thread, and the features are written
 //! to the COLMAP database by a third thread as they are produced, one transaction per frame. A
 //! killed run resumes: frames whose image already has keypoints are decoded but not extracted again.
 //!
@@ -17,11 +17,11 @@ use endosfm_progress::Progress;
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
-use crate::extract::{
+use endosfm_features::extract::{
     check_mask, open_extractor, Extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions,
     Postprocessor, RawOutputs,
 };
-use crate::models::ResolvedModel;
+use endosfm_features::ResolvedModel;
 
 /// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
 pub const STATS_TABLE: &str = "endosfm_feature_stats";

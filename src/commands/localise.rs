@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use endosfm_colmap::{Database, Reconstruction};
+use endosfm_controllers::mapper_input::mapper_input;
 use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::localise::{apply, localise_all, registered_images, LocaliseOptions, Outcome};
 
@@ -244,7 +245,7 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
     let mut models = read_models(&plan.sparse)?;
     let db = Database::open_read_only(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
-    let input = MapperInput::from_database(&db, args.min_num_matches)
+    let input = mapper_input(&db, args.min_num_matches)
         .with_context(|| format!("loading {}", args.database.display()))?;
     // Models and database must belong together: same ids, same names.
     for (_, dir, rec) in &models {

@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use endosfm_colmap::{ColorAccumulator, Database, Reconstruction};
+use endosfm_controllers::mapper_input::mapper_input_subset;
 use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{EmptyReason, IncrementalMapper, MapperOptions, MapperOutput};
 
@@ -164,7 +165,7 @@ pub fn execute(args: &Args, options: MapperOptions) -> anyhow::Result<()> {
         Some(list) => Some(read_image_list(list, &db)?),
         None => None,
     };
-    let input = MapperInput::from_database_subset(&db, options.min_num_matches, only.as_ref())
+    let input = mapper_input_subset(&db, options.min_num_matches, only.as_ref())
         .with_context(|| format!("loading {}", args.database.display()))?;
     let load_s = t0.elapsed().as_secs_f64();
     tracing::info!(

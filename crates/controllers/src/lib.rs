@@ -7,10 +7,12 @@
 //!
 //! * [`extract`]: feature extraction (frames decoded, the extractor run on each, the features,
 //!   masks, frames.csv and the run record written; resumable).
+//! * [`mapper_input`]: the mapper's input (cameras, images, keypoints, verified inliers).
 //! * [`refine`]: sub-pixel keypoint refinement (pairs and keypoints read, frames streamed, the
 //!   solve, one write).
 
 #![warn(missing_docs)]
 
 pub mod extract;
+pub mod mapper_input;
 pub mod refine;

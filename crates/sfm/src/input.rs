@@ -1,9 +1,9 @@
 //! What the mapper reads: cameras, images with keypoints, and the correspondence graph of the
-//! verified image pairs, loaded from any COLMAP database (ours or COLMAP's own) or built in memory.
+//! verified image pairs, built in memory (`endosfm-controllers`' `mapper_input` reads it from any
+//! COLMAP database, ours or COLMAP's own).
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use endosfm_colmap::{Database, TwoViewConfig};
 use endosfm_geometry::Camera;
 use nalgebra::Vector2;
 
@@ -175,57 +175,6 @@ impl MapperInput {
         matches: &[(u32, u32)],
     ) -> Result<(), InputError> {
         Ok(self.graph.add_pair(image1, image2, matches)?)
-    }
-
-    /// Loads cameras, images, keypoints and the verified two-view geometries with at least
-    /// `min_num_matches` inliers (degenerate and watermark pairs are left out, as in COLMAP).
-    pub fn from_database(db: &Database, min_num_matches: usize) -> Result<Self, InputError> {
-        Self::from_database_subset(db, min_num_matches, None)
-    }
-
-    /// [`Self::from_database`] restricted to the images in `only` (all when None): the others
-    /// and their pairs are left out, as COLMAP's mapper does with an image list.
-    pub fn from_database_subset(
-        db: &Database,
-        min_num_matches: usize,
-        only: Option<&BTreeSet<u32>>,
-    ) -> Result<Self, InputError> {
-        let mut input = MapperInput::new();
-        for c in db.cameras()? {
-            if let Err(e) = c.camera.check_projection() {
-                return Err(InputError::UnsupportedCamera {
-                    camera_id: c.camera_id,
-                    model: c.camera.model.name().to_string(),
-                    reason: e.to_string(),
-                });
-            }
-            input.add_camera(c.camera_id, c.camera, c.has_prior_focal_length);
-        }
-        for im in db.images()? {
-            if only.is_some_and(|o| !o.contains(&im.image_id)) {
-                continue;
-            }
-            let keypoints = db
-                .keypoints(im.image_id)?
-                .map(|k| k.iter_xy().map(|[x, y]| Vector2::new(x, y)).collect())
-                .unwrap_or_default();
-            input.add_image_f32(im.image_id, &im.name, im.camera_id, keypoints)?;
-        }
-        for ((id1, id2), tvg) in db.all_two_view_geometries()? {
-            let usable = !matches!(
-                tvg.config,
-                TwoViewConfig::Undefined | TwoViewConfig::Degenerate | TwoViewConfig::Watermark
-            ) && tvg.inlier_matches.len() >= min_num_matches
-                && input.images.contains_key(&id1)
-                && input.images.contains_key(&id2);
-            if !usable {
-                input.num_skipped_pairs += 1;
-                continue;
-            }
-            let m: Vec<(u32, u32)> = tvg.inlier_matches.iter().map(|&[a, b]| (a, b)).collect();
-            input.add_pair(id1, id2, &m)?;
-        }
-        Ok(input)
     }
 
     /// Number of image pairs with verified correspondences.

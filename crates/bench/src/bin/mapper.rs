@@ -22,6 +22,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use endosfm_colmap::{Database, Reconstruction};
+use endosfm_controllers::mapper_input::mapper_input;
 use endosfm_geometry::Rigid3;
 use endosfm_progress::{NoProgress, Progress};
 use endosfm_sfm::input::MapperInput;
@@ -227,7 +228,7 @@ fn bench_database(
     std::fs::copy(db_path, &theirs_db)?;
     let t = Instant::now();
     let db = Database::open_read_only(&ours_db)?;
-    let input = MapperInput::from_database(&db, 15)?;
+    let input = mapper_input(&db, 15)?;
     // The options of `endosfm map` (its --ba-global-ratio sets both global-BA ratios).
     let defaults = MapperOptions::default();
     let mut options = MapperOptions {
@@ -335,7 +336,7 @@ fn bench_tubes(frames: usize, python: Option<&Path>, work: &Path) -> Result<()> 
         problem.write_database(&db_path)?;
         let t = Instant::now();
         let db = Database::open_read_only(&db_path)?;
-        let input = MapperInput::from_database(&db, 15)?;
+        let input = mapper_input(&db, 15)?;
         let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
         let ours_s = t.elapsed().as_secs_f64();
         eprintln!("{name}: {:?}", out.stats);

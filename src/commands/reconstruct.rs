@@ -536,15 +536,15 @@ fn remove_outputs(out: &Path, database: &Path, with_database: bool) -> anyhow::R
     Ok(())
 }
 
-/// Every stage's arguments, parsed and checked.
+/// Every stage's arguments, parsed and checked (those a stage consumes are taken when it runs).
 struct Checked {
-    extract_args: extract::Args,
+    extract_args: Option<extract::Args>,
     match_args: matching::Args,
-    match_opts: endosfm_matching::MatchingOptions,
+    match_opts: Option<endosfm_matching::MatchingOptions>,
     refine_args: refine::Args,
     refine_opts: endosfm_matching::RefineOptions,
     map_args: map::Args,
-    map_opts: endosfm_sfm::mapper::MapperOptions,
+    map_opts: Option<endosfm_sfm::mapper::MapperOptions>,
     localise_args: localise::Args,
 }
 
@@ -583,13 +583,13 @@ fn check_stages(
     // Last, as it probes the input.
     extract::check(&extract_args)?;
     Ok(Checked {
-        extract_args,
+        extract_args: Some(extract_args),
         match_args,
-        match_opts,
+        match_opts: Some(match_opts),
         refine_args,
         refine_opts,
         map_args,
-        map_opts,
+        map_opts: Some(map_opts),
         localise_args,
     })
 }
@@ -598,6 +598,63 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     if let Some(ranges) = crate::commands::chunked::plan(&args)? {
         return crate::commands::chunked::run(args, ranges, global);
     }
+    check_input(&args)?;
+    let flags = stage_flags(&args)?;
+    tracing::info!("preset {}", args.preset.name());
+    let database = args.out.join("database.db");
+    let checked = check_stages_in_out(&args, &stage_argv(&args, &flags, &database), global)?;
+
+    let _out_lock = Lock::folder(&args.out)?;
+    let _db_lock = Lock::database(&database, Access::Exclusive)?;
+
+    let (source, records) = stage_records(&args.input, &flags, global.seed)?;
+    let log_path = args.out.join("stages.json");
+    let (mut log, mut restart) = previous_log(&args, &database, &log_path, &records)?;
+    let summary_path = args.out.join("summary.json");
+    let mut first = first_stage_to_run(&args, &log, &records, &summary_path);
+    if restart.is_none() && first > 0 {
+        check_database_unchanged(&log, first, &database)?;
+    }
+    if let Some(why) = restart.take() {
+        tracing::info!("{why}: starting over from extraction with a new database");
+        remove_outputs(&args.out, &database, true)?;
+        log = StageLog::default();
+        first = 0;
+    } else if first < STAGES.len() {
+        rerun_from(&args, &log, &records, first, &database)?;
+    }
+    log.version = LOG_VERSION;
+    log.endosfm = crate::VERSION.to_string();
+    log.input = Some(args.input.to_string_lossy().into_owned());
+    log.source = Some(source);
+
+    let run = StageRun {
+        database: &database,
+        log_path: &log_path,
+        summary_path: &summary_path,
+        localise_json: args.out.join("localise.json"),
+        records: &records,
+        global,
+    };
+    run.stages(checked, first, &mut log)?;
+    let page = crate::commands::view::write_page(
+        &args.out,
+        &args.out.join("report.html"),
+        Some(&args.input),
+    )
+    .context("writing the run's page")?;
+    tracing::info!(
+        "done: {} (COLMAP database), {} (models), {} (the run's page: open it in a browser)",
+        database.display(),
+        args.out.join("sparse").display(),
+        page.display()
+    );
+    println!("report: {}", page.display());
+    Ok(())
+}
+
+/// The input exists and the camera flags go together.
+fn check_input(args: &Args) -> anyhow::Result<()> {
     if !args.input.exists() {
         bail!(
             "{}: no such video file or frame folder",
@@ -610,16 +667,22 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         )
         .into());
     }
-    let flags = stage_flags(&args)?;
-    tracing::info!("preset {}", args.preset.name());
-    let database = args.out.join("database.db");
+    Ok(())
+}
+
+/// Each stage's command line: its flags plus the input, database and output it works on.
+fn stage_argv(
+    args: &Args,
+    flags: &BTreeMap<&'static str, StageFlags>,
+    database: &Path,
+) -> BTreeMap<&'static str, Vec<OsString>> {
     let (input, db, out) = (
         args.input.as_os_str(),
         database.as_os_str(),
         args.out.as_os_str(),
     );
     let dash_db = OsStr::new("--database");
-    let argv: BTreeMap<&str, Vec<OsString>> = [
+    [
         ("extract", flags["extract"].argv(&[input, dash_db, db])),
         ("match", flags["match"].argv(&[dash_db, db])),
         ("refine", flags["refine"].argv(&[input, dash_db, db])),
@@ -633,39 +696,40 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         ),
     ]
     .into_iter()
-    .collect();
-    // Every stage's arguments are parsed and checked before anything runs, so that a typo or an
-    // impossible value fails at once, not after an hour of extraction. The checks see OUT as the
-    // stages will (some name files in it); a folder made only for them goes again if they fail.
+    .collect()
+}
+
+/// Every stage's arguments are parsed and checked before anything runs, so that a typo or an
+/// impossible value fails at once, not after an hour of extraction. The checks see OUT as the
+/// stages will (some name files in it); a folder made only for them goes again if they fail.
+fn check_stages_in_out(
+    args: &Args,
+    argv: &BTreeMap<&'static str, Vec<OsString>>,
+    global: &GlobalArgs,
+) -> anyhow::Result<Checked> {
     let made_out = !args.out.exists();
     if made_out {
         std::fs::create_dir_all(&args.out)
             .with_context(|| format!("creating {}", args.out.display()))?;
     }
-    let checked = check_stages(&args, &argv, global);
+    let checked = check_stages(args, argv, global);
     if checked.is_err() && made_out {
         let _ = std::fs::remove_dir(&args.out);
     }
-    let Checked {
-        extract_args,
-        match_args,
-        match_opts,
-        refine_args,
-        refine_opts,
-        map_args,
-        map_opts,
-        localise_args,
-    } = checked?;
+    checked
+}
 
-    let _out_lock = Lock::folder(&args.out)?;
-    let _db_lock = Lock::database(&database, Access::Exclusive)?;
-
-    let (source, records) = stage_records(&args.input, &flags, global.seed)?;
-
-    let log_path = args.out.join("stages.json");
+/// The stage log of the last run in OUT, and why everything must be recomputed if it must (the
+/// reason, for the log line).
+fn previous_log(
+    args: &Args,
+    database: &Path,
+    log_path: &Path,
+    records: &[StageRecord],
+) -> anyhow::Result<(StageLog, Option<String>)> {
     let db_exists = database.is_file();
     let mut restart: Option<String> = None;
-    let mut log = match load_log(&log_path) {
+    let log = match load_log(log_path) {
         _ if args.force => {
             restart = Some("--force".into());
             StageLog::default()
@@ -702,18 +766,25 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
             }
         }
     }
-    // The first stage that must run: unrecorded, unfinished or changed.
-    // The models are the mapper's as long as summary.json, written last, is (a `map` run by hand
-    // into OUT replaces both).
-    let summary_path = args.out.join("summary.json");
+    Ok((log, restart))
+}
+
+/// The first stage that must run: unrecorded, unfinished or changed. The models are the mapper's
+/// as long as summary.json, written last, is (a `map` run by hand into OUT replaces both).
+fn first_stage_to_run(
+    args: &Args,
+    log: &StageLog,
+    records: &[StageRecord],
+    summary_path: &Path,
+) -> usize {
     let models_unchanged = |r: &StageRecord| {
         args.out.join("sparse").is_dir()
             && r.summary.is_some()
-            && r.summary == FileIdentity::of(&summary_path)
+            && r.summary == FileIdentity::of(summary_path)
     };
-    let mut first = STAGES
+    let first = STAGES
         .iter()
-        .zip(&records)
+        .zip(records)
         .position(|(stage, new)| {
             !log.stages.get(*stage).is_some_and(|old| {
                 old.state == "finished"
@@ -725,143 +796,166 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
     if STAGES.get(first) == Some(&"localise") && log.stages.contains_key("localise") {
         // Localisation added its frames to the mapper's models in place: with other options it
         // must start from the mapper's models again, not from its own earlier result.
-        first -= 1;
+        return first - 1;
     }
-    if restart.is_none() && first > 0 {
-        // The database must still be the one the last reused stage left: a stage interrupted in
-        // the last run changed it itself (and runs again), anything else means another program
-        // wrote it, and what depends on it can no longer be trusted.
-        let interrupted = DATABASE_STAGES
-            .get(first)
-            .and_then(|s| log.stages.get(*s))
-            .is_some_and(|r| r.state == "started");
-        let left = STAGES[..first]
-            .iter()
-            .rev()
-            .find_map(|s| log.stages.get(*s).and_then(|r| r.database));
-        if !interrupted && left.is_some() && left != FileIdentity::of(&database) {
-            bail!(
-                "{} changed after endosfm's stage '{}' wrote it (by another program?): rerun with \
-                 --force to recompute everything from the input, or use another --out",
-                database.display(),
-                STAGES[..first]
-                    .iter()
-                    .rev()
-                    .find(|s| log.stages.get(**s).is_some_and(|r| r.database.is_some()))
-                    .unwrap_or(&"extract")
-            );
-        }
-    }
-    if let Some(why) = &restart {
-        tracing::info!("{why}: starting over from extraction with a new database");
-        remove_outputs(&args.out, &database, true)?;
-        log = StageLog::default();
-        first = 0;
-    } else if first < STAGES.len() {
-        let stage = STAGES[first];
-        let why = match log.stages.get(stage) {
-            None => None,
-            Some(old) if old.state != "finished" => Some(format!(
-                "{stage}: interrupted or failed in the last run, running it again"
-            )),
-            Some(old) if old.fingerprint == records[first].fingerprint => Some(format!(
-                "{stage}: its outputs are missing or were replaced, running it again"
-            )),
-            Some(old) => Some(format!(
-                "{stage}: {}; running it and the stages after it again",
-                what_changed(old, &records[first], STAGES[first.saturating_sub(1)])
-            )),
-        };
-        if let Some(why) = why {
-            tracing::info!("{why}");
-        }
-        if DATABASE_STAGES.contains(&STAGES[first]) {
-            // Models of the old inputs must not outlive this run's changes, even if it fails.
-            remove_outputs(&args.out, &database, false)?;
-        }
-    }
-    log.version = LOG_VERSION;
-    log.endosfm = crate::VERSION.to_string();
-    log.input = Some(args.input.to_string_lossy().into_owned());
-    log.source = Some(source);
+    first
+}
 
-    let mut times = BTreeMap::new();
-    for stage in STAGES.iter().take(first) {
-        tracing::info!("{stage}: finished earlier with the same inputs, skipped");
-        times.insert(
-            format!("{stage}_s"),
-            log.stages[*stage].seconds.unwrap_or(0.0),
+/// The database must still be the one the last reused stage left: a stage interrupted in the
+/// last run changed it itself (and runs again), anything else means another program wrote it,
+/// and what depends on it can no longer be trusted.
+fn check_database_unchanged(log: &StageLog, first: usize, database: &Path) -> anyhow::Result<()> {
+    let interrupted = DATABASE_STAGES
+        .get(first)
+        .and_then(|s| log.stages.get(*s))
+        .is_some_and(|r| r.state == "started");
+    let left = STAGES[..first]
+        .iter()
+        .rev()
+        .find_map(|s| log.stages.get(*s).and_then(|r| r.database));
+    if !interrupted && left.is_some() && left != FileIdentity::of(database) {
+        bail!(
+            "{} changed after endosfm's stage '{}' wrote it (by another program?): rerun with \
+             --force to recompute everything from the input, or use another --out",
+            database.display(),
+            STAGES[..first]
+                .iter()
+                .rev()
+                .find(|s| log.stages.get(**s).is_some_and(|r| r.database.is_some()))
+                .unwrap_or(&"extract")
         );
     }
-    let mut extract_args = Some(extract_args);
-    let mut match_opts = Some(match_opts);
-    let mut map_opts = Some(map_opts);
-    let localise_json = args.out.join("localise.json");
-    let mut mapped = Ok(());
-    for k in first..STAGES.len() {
-        let stage = STAGES[k];
-        for later in &STAGES[k..] {
-            log.stages.remove(*later);
+    Ok(())
+}
+
+/// Says why stage `first` runs again, and removes the models of the old inputs when it changes
+/// the database.
+fn rerun_from(
+    args: &Args,
+    log: &StageLog,
+    records: &[StageRecord],
+    first: usize,
+    database: &Path,
+) -> anyhow::Result<()> {
+    let stage = STAGES[first];
+    let why = match log.stages.get(stage) {
+        None => None,
+        Some(old) if old.state != "finished" => Some(format!(
+            "{stage}: interrupted or failed in the last run, running it again"
+        )),
+        Some(old) if old.fingerprint == records[first].fingerprint => Some(format!(
+            "{stage}: its outputs are missing or were replaced, running it again"
+        )),
+        Some(old) => Some(format!(
+            "{stage}: {}; running it and the stages after it again",
+            what_changed(old, &records[first], STAGES[first.saturating_sub(1)])
+        )),
+    };
+    if let Some(why) = why {
+        tracing::info!("{why}");
+    }
+    if DATABASE_STAGES.contains(&STAGES[first]) {
+        // Models of the old inputs must not outlive this run's changes, even if it fails.
+        remove_outputs(&args.out, database, false)?;
+    }
+    Ok(())
+}
+
+/// What running the stages in order needs besides their checked arguments.
+struct StageRun<'a> {
+    database: &'a Path,
+    log_path: &'a Path,
+    summary_path: &'a Path,
+    localise_json: PathBuf,
+    records: &'a [StageRecord],
+    global: &'a GlobalArgs,
+}
+
+impl StageRun<'_> {
+    /// Runs the stages from `first` on in order (extract, match, refine, map, localise),
+    /// recording each in the log as it starts and finishes; a mapper that found no model still
+    /// leaves the stage times in summary.json.
+    fn stages(&self, mut checked: Checked, first: usize, log: &mut StageLog) -> anyhow::Result<()> {
+        let mut times = BTreeMap::new();
+        for stage in STAGES.iter().take(first) {
+            tracing::info!("{stage}: finished earlier with the same inputs, skipped");
+            times.insert(
+                format!("{stage}_s"),
+                log.stages[*stage].seconds.unwrap_or(0.0),
+            );
         }
-        log.stages.insert(stage.to_string(), records[k].clone());
-        save_log(&log, &log_path)?;
-        let t = Instant::now();
-        let result = match stage {
-            "extract" => extract::execute(extract_args.take().expect("runs once"), global),
-            "match" => clear_matches(&database).and_then(|()| {
-                matching::execute(&match_args, match_opts.take().expect("runs once"))
-            }),
-            "refine" => refine::execute(&refine_args, &refine_opts),
-            "map" => map::execute(&map_args, map_opts.take().expect("runs once")),
-            _ => localise::prepare(&localise_args, global)
-                .and_then(|plan| localise::execute(&localise_args, &plan)),
-        }
-        .with_context(|| format!("stage '{stage}'"));
-        let seconds = t.elapsed().as_secs_f64();
-        times.insert(format!("{stage}_s"), seconds);
-        if let Err(e) = result {
-            if stage == "map" {
-                // The time per stage goes into summary.json also when mapping found no model.
-                mapped = Err(e);
-                break;
+        let mut mapped = Ok(());
+        for k in first..STAGES.len() {
+            let stage = STAGES[k];
+            for later in &STAGES[k..] {
+                log.stages.remove(*later);
             }
-            return Err(e);
+            log.stages
+                .insert(stage.to_string(), self.records[k].clone());
+            save_log(log, self.log_path)?;
+            let t = Instant::now();
+            let result = self
+                .stage(stage, &mut checked)
+                .with_context(|| format!("stage '{stage}'"));
+            let seconds = t.elapsed().as_secs_f64();
+            times.insert(format!("{stage}_s"), seconds);
+            if let Err(e) = result {
+                if stage == "map" {
+                    // The time per stage goes into summary.json also when mapping found no model.
+                    mapped = Err(e);
+                    break;
+                }
+                return Err(e);
+            }
+            self.finished(stage, seconds, &times, log)?;
         }
+        if mapped.is_err() {
+            add_stage_times(self.summary_path, &times, &self.localise_json)?;
+        }
+        mapped
+    }
+
+    /// Runs one stage with its checked arguments (each stage runs once: what it consumes is
+    /// taken from `checked`).
+    fn stage(&self, stage: &str, c: &mut Checked) -> anyhow::Result<()> {
+        match stage {
+            "extract" => extract::execute(c.extract_args.take().expect("runs once"), self.global),
+            "match" => clear_matches(self.database).and_then(|()| {
+                matching::execute(&c.match_args, c.match_opts.take().expect("runs once"))
+            }),
+            "refine" => refine::execute(&c.refine_args, &c.refine_opts),
+            "map" => map::execute(&c.map_args, c.map_opts.take().expect("runs once")),
+            _ => localise::prepare(&c.localise_args, self.global)
+                .and_then(|plan| localise::execute(&c.localise_args, &plan)),
+        }
+    }
+
+    /// Records a finished stage: its time, and what it left (the database, or summary.json for
+    /// the stages that write models).
+    fn finished(
+        &self,
+        stage: &str,
+        seconds: f64,
+        times: &BTreeMap<String, f64>,
+        log: &mut StageLog,
+    ) -> anyhow::Result<()> {
         let record = log.stages.get_mut(stage).expect("inserted above");
         record.state = "finished".into();
         record.seconds = Some(seconds);
         if writes_models(stage) {
-            add_stage_times(&summary_path, &times, &localise_json)?;
+            add_stage_times(self.summary_path, times, &self.localise_json)?;
             // summary.json changed: every stage that is recognised by it is recorded anew.
-            let summary = FileIdentity::of(&summary_path);
+            let summary = FileIdentity::of(self.summary_path);
             for (name, r) in log.stages.iter_mut() {
                 if writes_models(name) {
                     r.summary = summary;
                 }
             }
         } else {
-            record.database = FileIdentity::of(&database);
+            record.database = FileIdentity::of(self.database);
         }
-        save_log(&log, &log_path)?;
+        save_log(log, self.log_path)
     }
-    if mapped.is_err() {
-        add_stage_times(&summary_path, &times, &localise_json)?;
-    }
-    mapped?;
-    let page = crate::commands::view::write_page(
-        &args.out,
-        &args.out.join("report.html"),
-        Some(&args.input),
-    )
-    .context("writing the run's page")?;
-    tracing::info!(
-        "done: {} (COLMAP database), {} (models), {} (the run's page: open it in a browser)",
-        database.display(),
-        args.out.join("sparse").display(),
-        page.display()
-    );
-    println!("report: {}", page.display());
-    Ok(())
 }
 
 /// Before matching again: no pair of an earlier matching survives (the new options may select

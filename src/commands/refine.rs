@@ -6,11 +6,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use endosfm_colmap::Database;
-use endosfm_matching::{refine_keypoints, RefineOptions};
+use endosfm_controllers::refine::{decoded_frames, refine_keypoints};
+use endosfm_matching::RefineOptions;
 use endosfm_video::{CropRect, DecodeOptions, EndoscopeMask, FrameSource};
 
 use crate::commands::UsageError;
 use crate::lock::{Access, Lock};
+use crate::progress::StageBar;
 use crate::GlobalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -189,24 +191,17 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
     let mut db = Database::open(&args.database)
         .with_context(|| format!("opening database {}", args.database.display()))?;
     let mask = load_mask(args, &decode)?;
-    let source = FrameSource::open(&args.input, &decode)
+    let frames = decoded_frames(&args.input, &decode)
         .with_context(|| format!("decoding {}", args.input.display()))?;
-    let input = args.input.clone();
-    let frames = source.map(move |f| {
-        f.map(|f| (f.image_name(), f.gray)).map_err(|e| {
-            Box::new(std::io::Error::other(format!("{}: {e}", input.display())))
-                as endosfm_matching::refine::FrameError
-        })
-    });
     let mut opts = opts.clone();
     if let Some(list) = &args.image_list {
         opts.only_images = Some(read_image_list(list)?);
     }
     let opts = &opts;
-    let bar = crate::progress::bar(db.images()?.len() as u64, "refine");
-    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, Some(&bar))
+    let bar = StageBar::bar("refine");
+    let summary = refine_keypoints(&mut db, frames, mask.as_ref(), opts, &bar)
         .with_context(|| format!("refining the keypoints of {}", args.database.display()))?;
-    bar.finish_and_clear();
+    bar.finish();
     let rejected: Vec<String> = summary
         .rejections
         .iter()

@@ -1,6 +1,7 @@
 //! End-to-end mapper runs on synthetic forward-moving tube problems with exact ground truth.
 
-use endosfm_sfm::mapper::{EmptyReason, IncrementalMapper, MapperOptions, NoProgress};
+use endosfm_progress::NoProgress;
+use endosfm_sfm::mapper::{EmptyReason, IncrementalMapper, MapperOptions};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 mod common;

@@ -11,10 +11,11 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use endosfm_features::pipeline::{extract_to_database, ExtractJob};
+use endosfm_controllers::extract::{extract_to_database, ExtractJob};
 use endosfm_features::{
     open_extractor, resolve_model, ExtractorOptions, GrayFrame, MaskOptions, SessionOptions,
 };
+use endosfm_progress::NoProgress;
 
 fn arg(args: &[String], name: &str) -> Option<String> {
     args.iter()
@@ -297,13 +298,13 @@ fn main() -> Result<()> {
             camera_file: None,
             selection: None,
             frames_csv: None,
-            mask: endosfm_features::pipeline::MaskSource::None,
+            mask: endosfm_controllers::extract::MaskSource::None,
             save_masks: None,
             max_gray: None,
             model: model.clone(),
             extractor: opts.clone(),
         };
-        let s = extract_to_database(&job, None)?;
+        let s = extract_to_database(&job, &NoProgress)?;
         let fps = s.extracted as f64 / s.seconds;
         let sift = colmap_sift_seconds(&frames_dir, work.path(), threads)?;
         let (sift_s, ratio) = match sift {

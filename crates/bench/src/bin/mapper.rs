@@ -22,10 +22,12 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use endosfm_colmap::{Database, Reconstruction};
+use endosfm_controllers::mapper_input::mapper_input;
 use endosfm_eval::{pose_pairs_by_id, stats, trajectory_errors, AlignOptions};
 use endosfm_geometry::Rigid3;
+use endosfm_progress::{NoProgress, Progress};
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, MapperProgress, NoProgress, Segment};
+use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, Segment};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
 const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
@@ -187,15 +189,14 @@ fn ground_truth(scene: &Path, input: &MapperInput) -> Result<BTreeMap<u32, Rigid
 /// Wall time at every 100th registration (all segments together): the mapper's growth rate.
 struct Windows {
     t0: Instant,
-    marks: std::cell::RefCell<Vec<f64>>,
+    marks: std::sync::Mutex<Vec<f64>>,
 }
 
-impl MapperProgress for Windows {
-    fn registered(&self, total: usize) {
-        if total % 100 == 0 {
-            self.marks
-                .borrow_mut()
-                .push(self.t0.elapsed().as_secs_f64());
+impl Progress for Windows {
+    fn set_done(&self, registered: u64) {
+        if registered % 100 == 0 {
+            let mut marks = self.marks.lock().unwrap_or_else(|e| e.into_inner());
+            marks.push(self.t0.elapsed().as_secs_f64());
         }
     }
 }
@@ -244,7 +245,7 @@ fn bench_database(
     std::fs::copy(db_path, &theirs_db)?;
     let t = Instant::now();
     let db = Database::open_read_only(&ours_db)?;
-    let input = MapperInput::from_database(&db, 15)?;
+    let input = mapper_input(&db, 15)?;
     // The options of `endosfm map` (its --ba-global-ratio sets both global-BA ratios).
     let defaults = MapperOptions::default();
     let mut options = MapperOptions {
@@ -270,7 +271,10 @@ fn bench_database(
     };
     let out = IncrementalMapper::new(options).run(&input, &windows);
     let ours_s = t.elapsed().as_secs_f64();
-    let marks = windows.marks.borrow();
+    let marks = windows
+        .marks
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner());
     let per100: Vec<String> = marks
         .iter()
         .enumerate()
@@ -349,7 +353,7 @@ fn bench_tubes(frames: usize, python: Option<&Path>, work: &Path) -> Result<()> 
         problem.write_database(&db_path)?;
         let t = Instant::now();
         let db = Database::open_read_only(&db_path)?;
-        let input = MapperInput::from_database(&db, 15)?;
+        let input = mapper_input(&db, 15)?;
         let out = IncrementalMapper::new(MapperOptions::default()).run(&input, &NoProgress);
         let ours_s = t.elapsed().as_secs_f64();
         eprintln!("{name}: {:?}", out.stats);

@@ -1,5 +1,5 @@
 //! `endosfm extract`: frames from the video crate's [`FrameSource`] (decoded on its own thread)
-//! go through one [`Extractor`](crate::Extractor) on this thread, and the features are written
+//! go through one [`Extractor`] (`endosfm-features`) on this thread, and the features are written
 //! to the COLMAP database by a third thread as they are produced, one transaction per frame. A
 //! killed run resumes: frames whose image already has keypoints are decoded but not extracted again.
 //!
@@ -13,14 +13,15 @@ use std::sync::mpsc;
 use std::time::Instant;
 
 use endosfm_colmap::{Database, DescriptorType, Descriptors, Keypoints};
+use endosfm_progress::Progress;
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
-use crate::extract::{
+use endosfm_features::extract::{
     check_mask, open_extractor, Extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions,
     Postprocessor, RawOutputs,
 };
-use crate::models::ResolvedModel;
+use endosfm_features::ResolvedModel;
 
 /// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
 pub const STATS_TABLE: &str = "endosfm_feature_stats";
@@ -164,9 +165,6 @@ impl ExtractSummary {
         }
     }
 }
-
-/// Progress callback: (frames delivered so far, frames extracted so far).
-pub type Progress<'a> = &'a mut dyn FnMut(u64, u64);
 
 fn sql_err<'a>(path: &'a Path, what: &str) -> impl FnOnce(rusqlite::Error) -> PipelineError + 'a {
     let what = what.to_string();
@@ -317,10 +315,10 @@ struct WriterContext {
 /// Keypoints, specular keypoints and post-processing seconds the writer thread stored.
 type WriterTotals = (u64, u64, f64);
 
-/// Runs an extraction job.
+/// Runs an extraction job; progress counts the frames delivered, its note the frames extracted.
 pub fn extract_to_database(
     job: &ExtractJob,
-    progress: Option<Progress<'_>>,
+    progress: &dyn Progress,
 ) -> Result<ExtractSummary, PipelineError> {
     let start = Instant::now();
     let source = FrameSource::open(&job.input, &job.decode)?;
@@ -560,7 +558,7 @@ fn extract_frames(
     mask: Option<&[u8]>,
     done: &HashSet<String>,
     tx: &mpsc::SyncSender<Produced>,
-    mut progress: Option<Progress<'_>>,
+    progress: &dyn Progress,
     summary: &mut ExtractSummary,
 ) -> Result<Option<PipelineError>, PipelineError> {
     let geom = *source.geometry();
@@ -640,9 +638,8 @@ fn extract_frames(
         {
             break; // the writer failed; its error is reported below
         }
-        if let Some(p) = progress.as_mut() {
-            p(summary.frames, summary.extracted);
-        }
+        progress.set_done(summary.frames);
+        progress.set_note(&format!("{} extracted", summary.extracted));
     }
     if let Some(csv) = frames_csv {
         csv.finish()?;

@@ -85,16 +85,90 @@ pub fn merge_chunks(
     if chunks.is_empty() {
         bail!("no chunks to merge");
     }
-    let dbs: Vec<Database> = chunks
+    let dbs = open_chunk_databases(chunks)?;
+    let camera = common_camera(chunks, &dbs)?;
+    let index = ImageIndex::build(&dbs)?;
+
+    // The merged database, beside the final name until complete.
+    let db_path = out.join("database.db");
+    let tmp_path = out.join(format!("database.db.merge-{}", std::process::id()));
+    let _ = std::fs::remove_file(&tmp_path);
+    let (merged_images, num_verified_pairs) = {
+        let mut db = Database::create(&tmp_path)
+            .with_context(|| format!("creating {}", tmp_path.display()))?;
+        db.write(|w| w.write_camera(&camera))?;
+        let merged_images = write_images(&mut db, chunks, &dbs, &index, &camera)?;
+        let num_pairs = write_pairs(&mut db, &dbs, &index)?;
+        (merged_images, num_pairs)
+    };
+
+    let nodes = read_chunk_models(chunks)?;
+    let label = |n: usize| format!("{:03}/{}", chunks[nodes[n].0].index, nodes[n].1);
+    let (edges, alignments) = align_neighbours(&nodes, &label, options)?;
+    let (group_of, groups) = connected_groups(nodes.len(), &edges);
+    let mut models = Vec::new();
+    for members in &groups {
+        let (rec, refinement) = merge_group(
+            members,
+            &nodes,
+            &group_of,
+            &merged_images,
+            &camera,
+            &label,
+            options,
+        )?;
+        let merged_from = members.iter().map(|&n| label(n)).collect();
+        models.push((rec, merged_from, refinement));
+    }
+    models.sort_by_key(|m| std::cmp::Reverse(m.0.num_registered_images()));
+    models.retain(|m| m.0.num_registered_images() > 0);
+
+    // Models beside sparse/ first, then everything swapped in.
+    let staging = out.join(format!("sparse.merge-{}", std::process::id()));
+    let segments = write_models(&staging, models)?;
+    swap_in(out, &tmp_path, &db_path, &staging)?;
+
+    let seconds = t0.elapsed().as_secs_f64();
+    let registered: usize = segments.iter().map(|s| s.num_images).sum();
+    let json = serde_json::json!({
+        "database": db_path.display().to_string(),
+        "num_images": index.names.len(),
+        "num_verified_pairs": num_verified_pairs,
+        "num_registered_images": registered,
+        "segments": segments,
+        "empty_reason": if segments.is_empty() { Some("no chunk produced a model") } else { None },
+        "chunks": chunk_reports(chunks),
+        "alignments": alignments,
+        "time_merge_s": seconds,
+        // The device of the chunks' extraction (the same options for all).
+        "extract": crate::commands::extract::device_record(&chunks[0].dir.join("database.db")),
+    });
+    crate::commands::write_atomically(
+        &out.join("summary.json"),
+        (serde_json::to_string_pretty(&json)? + "\n").as_bytes(),
+    )?;
+    Ok(MergeReport {
+        num_registered_images: registered,
+        num_segments: segments.len(),
+        seconds,
+    })
+}
+
+/// Every chunk's database, read only.
+fn open_chunk_databases(chunks: &[Chunk]) -> anyhow::Result<Vec<Database>> {
+    chunks
         .iter()
         .map(|c| {
             let p = c.dir.join("database.db");
             Database::open_read_only(&p).with_context(|| format!("opening {}", p.display()))
         })
-        .collect::<anyhow::Result<_>>()?;
-    // One camera, the same in every chunk (same source, same options).
+        .collect()
+}
+
+/// The one camera, the same in every chunk (same source, same options).
+fn common_camera(chunks: &[Chunk], dbs: &[Database]) -> anyhow::Result<DbCamera> {
     let mut camera: Option<DbCamera> = None;
-    for (c, db) in chunks.iter().zip(&dbs) {
+    for (c, db) in chunks.iter().zip(dbs) {
         let cams = db.cameras()?;
         let [cam] = cams.as_slice() else {
             bail!(
@@ -115,167 +189,191 @@ pub fn merge_chunks(
             ),
         }
     }
-    let camera = camera.expect("at least one chunk");
+    Ok(camera.expect("at least one chunk"))
+}
 
-    // Images by name: in which chunks (with their ids there), in frame order.
-    let mut per_name: BTreeMap<String, Vec<(usize, u32)>> = BTreeMap::new();
-    let mut chunk_names: Vec<Vec<String>> = Vec::new();
-    for (k, db) in dbs.iter().enumerate() {
-        let mut names = Vec::new();
-        for img in db.images()? {
-            per_name
-                .entry(img.name.clone())
-                .or_default()
-                .push((k, img.image_id));
-            names.push(img.name);
-        }
-        names.sort_by(|a, b| name_cmp(a, b));
-        chunk_names.push(names);
-    }
-    let mut names: Vec<String> = per_name.keys().cloned().collect();
-    names.sort_by(|a, b| name_cmp(a, b));
-    let rank_in: Vec<BTreeMap<&str, usize>> = chunk_names
-        .iter()
-        .map(|v| v.iter().enumerate().map(|(i, n)| (n.as_str(), i)).collect())
-        .collect();
-    // The owner of a frame: the chunk that holds it farthest from its ends.
-    let owner = |name: &str| -> usize {
-        per_name[name]
-            .iter()
-            .map(|&(k, _)| {
-                let r = rank_in[k][name];
-                (r.min(chunk_names[k].len() - 1 - r), std::cmp::Reverse(k))
-            })
-            .max()
-            .map(|(_, std::cmp::Reverse(k))| k)
-            .expect("a name is in some chunk")
-    };
-    let new_id: BTreeMap<&str, u32> = names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| (n.as_str(), i as u32 + 1))
-        .collect();
+/// The chunks' images by name: where each is, its owner and its id in the merged database.
+struct ImageIndex {
+    /// Per name, the chunks that hold it with its id there.
+    per_name: BTreeMap<String, Vec<(usize, u32)>>,
+    /// All names, in frame order.
+    names: Vec<String>,
+    /// Per name, the chunk that holds it farthest from its ends.
+    owners: BTreeMap<String, usize>,
+    /// Per name, its id in the merged database (1, 2, ... in frame order).
+    new_id: BTreeMap<String, u32>,
+    /// Per chunk, its image ids' names.
+    id_name: Vec<BTreeMap<u32, String>>,
+}
 
-    // The merged database, beside the final name until complete.
-    let db_path = out.join("database.db");
-    let tmp_path = out.join(format!("database.db.merge-{}", std::process::id()));
-    let _ = std::fs::remove_file(&tmp_path);
-    let mut merged_images: BTreeMap<String, MergedImage> = BTreeMap::new();
-    let mut owners: BTreeMap<String, usize> = BTreeMap::new();
-    let mut num_pairs = 0usize;
-    {
-        let mut db = Database::create(&tmp_path)
-            .with_context(|| format!("creating {}", tmp_path.display()))?;
-        db.write(|w| w.write_camera(&camera))?;
-        for name in &names {
-            let places = &per_name[name];
-            let own = owner(name);
-            let own_id = places
-                .iter()
-                .find(|p| p.0 == own)
-                .expect("owner holds it")
-                .1;
-            let keypoints = dbs[own].keypoints(own_id)?;
-            let descriptors = dbs[own].descriptors(own_id)?;
-            for &(k, id) in places.iter().filter(|p| p.0 != own) {
-                let (kp, ds) = (dbs[k].keypoints(id)?, dbs[k].descriptors(id)?);
-                let same_count =
-                    kp.as_ref().map(|x| x.len()) == keypoints.as_ref().map(|x| x.len());
-                if !same_count || ds != descriptors {
-                    bail!(
-                        "frame {name}: chunks {} and {} extracted it differently ({} vs {} \
-                         keypoints{}); extraction must be deterministic for a merge — were the \
-                         chunks made with different options or endosfm versions?",
-                        chunks[own].index,
-                        chunks[k].index,
-                        keypoints.as_ref().map_or(0, |x| x.len()),
-                        kp.as_ref().map_or(0, |x| x.len()),
-                        if ds != descriptors {
-                            ", other descriptors"
-                        } else {
-                            ""
-                        }
-                    );
-                }
-            }
-            let id = new_id[name.as_str()];
-            db.write(|w| {
-                w.add_image_with_id(id, name, camera.camera_id)?;
-                if let Some(k) = &keypoints {
-                    w.write_keypoints(id, k)?;
-                }
-                if let Some(d) = &descriptors {
-                    w.write_descriptors(id, d)?;
-                }
-                Ok(())
-            })?;
-            merged_images.insert(
-                name.clone(),
-                MergedImage {
-                    image_id: id,
-                    keypoints: keypoints
-                        .as_ref()
-                        .map(|k| {
-                            k.iter_xy()
-                                .map(|[x, y]| Vector2::new(x as f64, y as f64))
-                                .collect()
-                        })
-                        .unwrap_or_default(),
-                    owner: own,
-                },
-            );
-            owners.insert(name.clone(), own);
-        }
-        // Pairs: from the chunk that owns one of the two frames when it has the pair, else from
-        // the first chunk that has it.
-        let id_name: Vec<BTreeMap<u32, String>> = dbs
-            .iter()
-            .map(|db| {
-                Ok(db
-                    .images()?
-                    .into_iter()
-                    .map(|i| (i.image_id, i.name))
-                    .collect())
-            })
-            .collect::<anyhow::Result<_>>()?;
-        let mut matches = BTreeMap::new();
-        let mut geometries = BTreeMap::new();
+impl ImageIndex {
+    fn build(dbs: &[Database]) -> anyhow::Result<Self> {
+        let mut per_name: BTreeMap<String, Vec<(usize, u32)>> = BTreeMap::new();
+        let mut chunk_names: Vec<Vec<String>> = Vec::new();
+        let mut id_name = Vec::new();
         for (k, db) in dbs.iter().enumerate() {
-            let key = |(a, b): (u32, u32)| -> (u32, u32, bool) {
-                let (na, nb) = (&id_name[k][&a], &id_name[k][&b]);
-                let owned = owners[na] == k || owners[nb] == k;
-                (new_id[na.as_str()], new_id[nb.as_str()], owned)
-            };
-            for (pair, m) in db.all_matches()? {
-                let (a, b, owned) = key(pair);
-                let k = (a.min(b), a.max(b));
-                if owned || !matches.contains_key(&k) {
-                    matches.insert(k, (a, b, m));
-                }
+            let mut names = Vec::new();
+            let mut ids = BTreeMap::new();
+            for img in db.images()? {
+                per_name
+                    .entry(img.name.clone())
+                    .or_default()
+                    .push((k, img.image_id));
+                ids.insert(img.image_id, img.name.clone());
+                names.push(img.name);
             }
-            for (pair, g) in db.all_two_view_geometries()? {
-                let (a, b, owned) = key(pair);
-                let k = (a.min(b), a.max(b));
-                if owned || !geometries.contains_key(&k) {
-                    geometries.insert(k, (a, b, g));
-                }
+            names.sort_by(|a, b| name_cmp(a, b));
+            chunk_names.push(names);
+            id_name.push(ids);
+        }
+        let mut names: Vec<String> = per_name.keys().cloned().collect();
+        names.sort_by(|a, b| name_cmp(a, b));
+        let rank_in: Vec<BTreeMap<&str, usize>> = chunk_names
+            .iter()
+            .map(|v| v.iter().enumerate().map(|(i, n)| (n.as_str(), i)).collect())
+            .collect();
+        let owners = per_name
+            .iter()
+            .map(|(name, places)| {
+                let owner = places
+                    .iter()
+                    .map(|&(k, _)| {
+                        let r = rank_in[k][name.as_str()];
+                        (r.min(chunk_names[k].len() - 1 - r), std::cmp::Reverse(k))
+                    })
+                    .max()
+                    .map(|(_, std::cmp::Reverse(k))| k)
+                    .expect("a name is in some chunk");
+                (name.clone(), owner)
+            })
+            .collect();
+        let new_id = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), i as u32 + 1))
+            .collect();
+        Ok(Self {
+            per_name,
+            names,
+            owners,
+            new_id,
+            id_name,
+        })
+    }
+}
+
+/// Writes every image with its owner's keypoints and descriptors, after checking that the other
+/// chunks holding it extracted it alike; returns the images as the model merge takes them.
+fn write_images(
+    db: &mut Database,
+    chunks: &[Chunk],
+    dbs: &[Database],
+    index: &ImageIndex,
+    camera: &DbCamera,
+) -> anyhow::Result<BTreeMap<String, MergedImage>> {
+    let mut merged_images = BTreeMap::new();
+    for name in &index.names {
+        let places = &index.per_name[name];
+        let own = index.owners[name];
+        let own_id = places
+            .iter()
+            .find(|p| p.0 == own)
+            .expect("owner holds it")
+            .1;
+        let keypoints = dbs[own].keypoints(own_id)?;
+        let descriptors = dbs[own].descriptors(own_id)?;
+        for &(k, id) in places.iter().filter(|p| p.0 != own) {
+            let (kp, ds) = (dbs[k].keypoints(id)?, dbs[k].descriptors(id)?);
+            let same_count = kp.as_ref().map(|x| x.len()) == keypoints.as_ref().map(|x| x.len());
+            if !same_count || ds != descriptors {
+                bail!(
+                    "frame {name}: chunks {} and {} extracted it differently ({} vs {} \
+                     keypoints{}); extraction must be deterministic for a merge — were the \
+                     chunks made with different options or endosfm versions?",
+                    chunks[own].index,
+                    chunks[k].index,
+                    keypoints.as_ref().map_or(0, |x| x.len()),
+                    kp.as_ref().map_or(0, |x| x.len()),
+                    if ds != descriptors {
+                        ", other descriptors"
+                    } else {
+                        ""
+                    }
+                );
             }
         }
-        num_pairs = geometries.len().max(num_pairs);
+        let id = index.new_id[name];
         db.write(|w| {
-            for (a, b, m) in matches.values() {
-                w.write_matches(*a, *b, m)?;
+            w.add_image_with_id(id, name, camera.camera_id)?;
+            if let Some(k) = &keypoints {
+                w.write_keypoints(id, k)?;
             }
-            for (a, b, g) in geometries.values() {
-                w.write_two_view_geometry(*a, *b, g)?;
+            if let Some(d) = &descriptors {
+                w.write_descriptors(id, d)?;
             }
             Ok(())
         })?;
+        merged_images.insert(
+            name.clone(),
+            MergedImage {
+                image_id: id,
+                keypoints: keypoints
+                    .as_ref()
+                    .map(|k| {
+                        k.iter_xy()
+                            .map(|[x, y]| Vector2::new(x as f64, y as f64))
+                            .collect()
+                    })
+                    .unwrap_or_default(),
+                owner: own,
+            },
+        );
     }
-    let num_verified_pairs = num_pairs;
+    Ok(merged_images)
+}
 
-    // The chunk models: nodes (chunk, segment).
-    let mut nodes: Vec<(usize, usize, Reconstruction)> = Vec::new();
+/// Writes every chunk's matches and two-view geometries under the merged ids: a pair from the
+/// chunk that owns one of its two frames when it has the pair, else from the first chunk that has
+/// it. Returns the number of verified pairs.
+fn write_pairs(db: &mut Database, dbs: &[Database], index: &ImageIndex) -> anyhow::Result<usize> {
+    let mut matches = BTreeMap::new();
+    let mut geometries = BTreeMap::new();
+    for (k, chunk_db) in dbs.iter().enumerate() {
+        let key = |(a, b): (u32, u32)| -> (u32, u32, bool) {
+            let (na, nb) = (&index.id_name[k][&a], &index.id_name[k][&b]);
+            let owned = index.owners[na] == k || index.owners[nb] == k;
+            (index.new_id[na], index.new_id[nb], owned)
+        };
+        for (pair, m) in chunk_db.all_matches()? {
+            let (a, b, owned) = key(pair);
+            let k = (a.min(b), a.max(b));
+            if owned || !matches.contains_key(&k) {
+                matches.insert(k, (a, b, m));
+            }
+        }
+        for (pair, g) in chunk_db.all_two_view_geometries()? {
+            let (a, b, owned) = key(pair);
+            let k = (a.min(b), a.max(b));
+            if owned || !geometries.contains_key(&k) {
+                geometries.insert(k, (a, b, g));
+            }
+        }
+    }
+    db.write(|w| {
+        for (a, b, m) in matches.values() {
+            w.write_matches(*a, *b, m)?;
+        }
+        for (a, b, g) in geometries.values() {
+            w.write_two_view_geometry(*a, *b, g)?;
+        }
+        Ok(())
+    })?;
+    Ok(geometries.len())
+}
+
+/// The chunk models: (chunk position, segment, model), chunk by chunk.
+fn read_chunk_models(chunks: &[Chunk]) -> anyhow::Result<Vec<(usize, usize, Reconstruction)>> {
+    let mut nodes = Vec::new();
     for (k, c) in chunks.iter().enumerate() {
         for seg in 0.. {
             let dir = c.dir.join("sparse").join(seg.to_string());
@@ -287,9 +385,19 @@ pub fn merge_chunks(
             nodes.push((k, seg, rec));
         }
     }
-    let label = |n: usize| format!("{:03}/{}", chunks[nodes[n].0].index, nodes[n].1);
-    // Edges between models of neighbouring chunks.
-    let mut edges: Vec<(usize, usize, Sim3)> = Vec::new();
+    Ok(nodes)
+}
+
+/// An alignment between two chunk models: (target, source, target_from_source).
+type Edge = (usize, usize, Sim3);
+
+/// Aligns every model to the models of the previous chunk it shares registered frames with.
+fn align_neighbours(
+    nodes: &[(usize, usize, Reconstruction)],
+    label: &dyn Fn(usize) -> String,
+    options: &MergeOptions,
+) -> anyhow::Result<(Vec<Edge>, Vec<AlignmentReport>)> {
+    let mut edges = Vec::new();
     let mut alignments = Vec::new();
     for t in 0..nodes.len() {
         for s in 0..nodes.len() {
@@ -341,10 +449,18 @@ pub fn merge_chunks(
             });
         }
     }
-    // Groups: connected components, each in the frame of its first model (breadth first).
-    let mut group_of: Vec<Option<(usize, Sim3)>> = vec![None; nodes.len()];
+    Ok((edges, alignments))
+}
+
+/// The connected components of the alignment graph, each in the frame of its first model
+/// (breadth first): per node its group and group_from_model, and per group its sorted nodes.
+fn connected_groups(
+    num_nodes: usize,
+    edges: &[Edge],
+) -> (Vec<Option<(usize, Sim3)>>, Vec<Vec<usize>>) {
+    let mut group_of: Vec<Option<(usize, Sim3)>> = vec![None; num_nodes];
     let mut groups: Vec<Vec<usize>> = Vec::new();
-    for root in 0..nodes.len() {
+    for root in 0..num_nodes {
         if group_of[root].is_some() {
             continue;
         }
@@ -354,7 +470,7 @@ pub fn merge_chunks(
         let mut queue = std::collections::VecDeque::from([root]);
         while let Some(n) = queue.pop_front() {
             let to_group = group_of[n].expect("visited").1;
-            for &(t, s, sim) in &edges {
+            for &(t, s, sim) in edges {
                 // sim maps s into t.
                 let (next, next_to_group) = if t == n {
                     (s, to_group.compose(&sim))
@@ -373,49 +489,61 @@ pub fn merge_chunks(
         members.sort_unstable();
         groups.push(members);
     }
-    let mut models = Vec::new();
-    for members in &groups {
-        let group: Vec<GroupMember> = members
-            .iter()
-            .map(|&n| GroupMember {
-                model: &nodes[n].2,
-                group_from_model: group_of[n].expect("grouped").1,
-            })
-            .collect();
-        // Owners as member indices: the member of the owner chunk that registered the frame.
-        let mut images = BTreeMap::new();
-        for (m, &n) in members.iter().enumerate() {
-            for img in nodes[n].2.images().values().filter(|i| i.is_registered()) {
-                let Some(mi) = merged_images.get(&img.name) else {
-                    bail!("{}: image {} is not in its database", label(n), img.name);
-                };
-                let entry = images.entry(img.name.clone()).or_insert(MergedImage {
-                    owner: m,
-                    ..mi.clone()
-                });
-                if mi.owner == nodes[n].0 && nodes[members[entry.owner]].0 != mi.owner {
-                    entry.owner = m;
-                }
+    (group_of, groups)
+}
+
+/// One group's models fused into one model and globally adjusted (when it has two images and
+/// points).
+fn merge_group(
+    members: &[usize],
+    nodes: &[(usize, usize, Reconstruction)],
+    group_of: &[Option<(usize, Sim3)>],
+    merged_images: &BTreeMap<String, MergedImage>,
+    camera: &DbCamera,
+    label: &dyn Fn(usize) -> String,
+    options: &MergeOptions,
+) -> anyhow::Result<(Reconstruction, Option<RefineReport>)> {
+    let group: Vec<GroupMember> = members
+        .iter()
+        .map(|&n| GroupMember {
+            model: &nodes[n].2,
+            group_from_model: group_of[n].expect("grouped").1,
+        })
+        .collect();
+    // Owners as member indices: the member of the owner chunk that registered the frame.
+    let mut images = BTreeMap::new();
+    for (m, &n) in members.iter().enumerate() {
+        for img in nodes[n].2.images().values().filter(|i| i.is_registered()) {
+            let Some(mi) = merged_images.get(&img.name) else {
+                bail!("{}: image {} is not in its database", label(n), img.name);
+            };
+            let entry = images.entry(img.name.clone()).or_insert(MergedImage {
+                owner: m,
+                ..mi.clone()
+            });
+            if mi.owner == nodes[n].0 && nodes[members[entry.owner]].0 != mi.owner {
+                entry.owner = m;
             }
         }
-        let mut rec = merge_models(&group, &images, (camera.camera_id, camera.camera.clone()))?;
-        let refinement = if rec.num_registered_images() >= 2 && !rec.points3d().is_empty() {
-            Some(refine(&mut rec, options)?)
-        } else {
-            None
-        };
-        let merged_from = members.iter().map(|&n| label(n)).collect();
-        models.push((rec, merged_from, refinement));
     }
-    models.sort_by_key(|m| std::cmp::Reverse(m.0.num_registered_images()));
-    models.retain(|m| m.0.num_registered_images() > 0);
+    let mut rec = merge_models(&group, &images, (camera.camera_id, camera.camera.clone()))?;
+    let refinement = if rec.num_registered_images() >= 2 && !rec.points3d().is_empty() {
+        Some(refine(&mut rec, options)?)
+    } else {
+        None
+    };
+    Ok((rec, refinement))
+}
 
-    // Models beside sparse/ first, then everything swapped in.
-    let staging = out.join(format!("sparse.merge-{}", std::process::id()));
+/// Writes each model (binary files and points.ply) into `staging`/i/ and describes it.
+fn write_models(
+    staging: &Path,
+    models: Vec<(Reconstruction, Vec<String>, Option<RefineReport>)>,
+) -> anyhow::Result<Vec<SegmentReport>> {
     if staging.exists() {
-        std::fs::remove_dir_all(&staging)?;
+        std::fs::remove_dir_all(staging)?;
     }
-    std::fs::create_dir_all(&staging)?;
+    std::fs::create_dir_all(staging)?;
     let mut segments = Vec::new();
     for (i, (rec, merged_from, refinement)) in models.into_iter().enumerate() {
         let dir = staging.join(i.to_string());
@@ -446,7 +574,12 @@ pub fn merge_chunks(
             refinement,
         });
     }
-    std::fs::rename(&tmp_path, &db_path)
+    Ok(segments)
+}
+
+/// Moves the merged database and the staged models to their final names.
+fn swap_in(out: &Path, tmp_path: &Path, db_path: &Path, staging: &Path) -> anyhow::Result<()> {
+    std::fs::rename(tmp_path, db_path)
         .with_context(|| format!("moving the merged database to {}", db_path.display()))?;
     let sparse = out.join("sparse");
     let old = out.join("sparse.old");
@@ -456,14 +589,16 @@ pub fn merge_chunks(
     if sparse.exists() {
         std::fs::rename(&sparse, &old)?;
     }
-    std::fs::rename(&staging, &sparse)?;
+    std::fs::rename(staging, &sparse)?;
     if old.exists() {
         std::fs::remove_dir_all(&old)?;
     }
+    Ok(())
+}
 
-    let seconds = t0.elapsed().as_secs_f64();
-    let registered: usize = segments.iter().map(|s| s.num_images).sum();
-    let chunk_reports: Vec<serde_json::Value> = chunks
+/// Each chunk as summary.json lists it, with figures from its own summary.json.
+fn chunk_reports(chunks: &[Chunk]) -> Vec<serde_json::Value> {
+    chunks
         .iter()
         .map(|c| {
             let summary: serde_json::Value = std::fs::read_to_string(c.dir.join("summary.json"))
@@ -480,27 +615,5 @@ pub fn merge_chunks(
                 "stages": summary.get("stages"),
             })
         })
-        .collect();
-    let json = serde_json::json!({
-        "database": db_path.display().to_string(),
-        "num_images": names.len(),
-        "num_verified_pairs": num_verified_pairs,
-        "num_registered_images": registered,
-        "segments": segments,
-        "empty_reason": if segments.is_empty() { Some("no chunk produced a model") } else { None },
-        "chunks": chunk_reports,
-        "alignments": alignments,
-        "time_merge_s": seconds,
-        // The device of the chunks' extraction (the same options for all).
-        "extract": crate::commands::extract::device_record(&chunks[0].dir.join("database.db")),
-    });
-    crate::commands::write_atomically(
-        &out.join("summary.json"),
-        (serde_json::to_string_pretty(&json)? + "\n").as_bytes(),
-    )?;
-    Ok(MergeReport {
-        num_registered_images: registered,
-        num_segments: segments.len(),
-        seconds,
-    })
+        .collect()
 }

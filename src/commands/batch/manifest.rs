@@ -101,15 +101,42 @@ fn line_of(text: &str, offset: usize) -> usize {
 /// Names that would collide with the batch's own files in DIR.
 const RESERVED: [&str; 3] = ["slurm", "batch.json", "logs"];
 
+/// A usage error (exit code 2) with `msg`.
+fn usage(msg: String) -> anyhow::Error {
+    UsageError(msg).into()
+}
+
+/// The manifest's text and folder, for locating errors and resolving paths.
+struct Source<'a> {
+    path: &'a Path,
+    text: &'a str,
+    /// Absolute folder of the manifest, against which relative paths resolve.
+    folder: PathBuf,
+}
+
+impl Source<'_> {
+    /// "manifest:line" of a span.
+    fn at(&self, span: std::ops::Range<usize>) -> String {
+        format!("{}:{}", self.path.display(), line_of(self.text, span.start))
+    }
+
+    /// `p` against the manifest's folder unless absolute.
+    fn resolve(&self, p: &str) -> PathBuf {
+        let p = Path::new(p);
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.folder.join(p)
+        }
+    }
+}
+
 /// Reads and checks the manifest at `path`: its syntax and keys, every path (relative ones against
 /// the manifest's folder), unique names, the camera options and every `set` string (parsed as
 /// `reconstruct` parses its stage options). Nothing is run or written.
 pub fn read(path: &Path) -> anyhow::Result<Manifest> {
-    let usage = |msg: String| -> anyhow::Error { UsageError(msg).into() };
     let text = std::fs::read_to_string(path)
         .map_err(|e| usage(format!("manifest {}: {e}", path.display())))?;
-    let at =
-        |span: std::ops::Range<usize>| format!("{}:{}", path.display(), line_of(&text, span.start));
     let file: File = toml::from_str(&text).map_err(|e| {
         let line = e
             .span()
@@ -129,140 +156,181 @@ pub fn read(path: &Path) -> anyhow::Result<Manifest> {
         .unwrap_or(Path::new("."));
     let folder =
         std::path::absolute(folder).map_err(|e| usage(format!("{}: {e}", folder.display())))?;
-    let resolve = |p: &str| -> PathBuf {
-        let p = Path::new(p);
-        if p.is_absolute() {
-            p.to_path_buf()
-        } else {
-            folder.join(p)
-        }
+    let source = Source {
+        path,
+        text: &text,
+        folder,
     };
 
+    // Job name -> line of its [[video]] table.
     let mut names: BTreeMap<String, usize> = BTreeMap::new();
     let mut videos = Vec::with_capacity(file.video.len());
     for entry in &file.video {
-        let table_line = line_of(&text, entry.span().start);
-        let v = entry.get_ref();
-        let input = resolve(v.path.get_ref());
-        if !input.exists() {
-            return Err(usage(format!(
-                "{}: path: no such video file or frame folder: {}",
-                at(v.path.span()),
-                input.display()
-            )));
-        }
-        let (name, name_at) = match &v.name {
-            Some(n) => (n.get_ref().clone(), at(n.span())),
-            None => (
-                input
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-                at(v.path.span()),
-            ),
-        };
-        if name.is_empty()
-            || name.starts_with('.')
-            || name.contains(['/', '\\'])
-            || RESERVED.contains(&name.as_str())
-        {
-            return Err(usage(format!(
-                "{name_at}: name: '{name}' cannot be a job's folder name (no '/', no leading '.', \
-                 not {})",
-                RESERVED.join(", ")
-            )));
-        }
-        if let Some(first) = names.insert(name.clone(), table_line) {
-            return Err(usage(format!(
-                "{name_at}: name: '{name}' is also the name of the video at line {first} (names \
-                 must be unique: set `name = \"...\"`)"
-            )));
-        }
-        if let (Some(p), None) = (&v.camera_params, &v.camera) {
-            return Err(usage(format!(
-                "{}: camera-params needs camera (the COLMAP model the parameters belong to)",
-                at(p.span())
-            )));
-        }
-        let camera_file = match &v.camera_file {
-            None => None,
-            Some(f) => {
-                if v.camera.is_some() || v.camera_params.is_some() {
-                    return Err(usage(format!(
-                        "{}: camera-file excludes camera and camera-params",
-                        at(f.span())
-                    )));
-                }
-                let p = resolve(f.get_ref());
-                if !p.is_file() {
-                    return Err(usage(format!(
-                        "{}: camera-file: no such file: {}",
-                        at(f.span()),
-                        p.display()
-                    )));
-                }
-                Some(p)
-            }
-        };
-        let job = VideoJob {
-            name,
-            input,
-            camera: v.camera.as_ref().map(|c| c.get_ref().clone()),
-            camera_params: v.camera_params.as_ref().map(|c| c.get_ref().clone()),
-            camera_file,
-            set: v.set.iter().map(|s| s.get_ref().clone()).collect(),
-            chunk_frames: v.chunk_frames.as_ref().map(|c| *c.get_ref()),
-            chunk_overlap: v.chunk_overlap.as_ref().map(|c| *c.get_ref()),
-        };
-        if let Some(o) = &v.chunk_overlap {
-            match job.chunk_frames {
-                None | Some(0) => {
-                    return Err(usage(format!(
-                        "{}: chunk-overlap needs chunk-frames (the chunk length)",
-                        at(o.span())
-                    )))
-                }
-                Some(n) => {
-                    if let Err(e) = crate::commands::chunked::overlap_of(n, job.chunk_overlap) {
-                        return Err(usage(format!("{}: {}", at(o.span()), e.0)));
-                    }
-                }
-            }
-        } else if let (Some(c), Some(n)) = (&v.chunk_frames, job.chunk_frames) {
-            if n > 0 {
-                if let Err(e) = crate::commands::chunked::overlap_of(n, None) {
-                    return Err(usage(format!("{}: chunk-frames: {}", at(c.span()), e.0)));
-                }
-            }
-        }
-        // Each `set` string alone, so that the error names its line; then all together.
-        for s in &v.set {
-            let mut one = job.clone();
-            one.set = vec![s.get_ref().clone()];
-            one.camera_file = None;
-            if let Err(e) =
-                crate::commands::reconstruct::check_options(&one.reconstruct_args(Path::new(".")))
-            {
-                return Err(usage(format!("{}: set: {}", at(s.span()), first_line(&e))));
-            }
-        }
-        if let Err(e) =
-            crate::commands::reconstruct::check_options(&job.reconstruct_args(Path::new(".")))
-        {
-            return Err(usage(format!(
-                "{}:{table_line}: video '{}': {}",
-                path.display(),
-                job.name,
-                first_line(&e)
-            )));
-        }
-        videos.push(job);
+        videos.push(read_video(&source, entry, &mut names)?);
     }
     Ok(Manifest {
         path: path.to_path_buf(),
         videos,
         slurm: file.slurm.unwrap_or_default(),
     })
+}
+
+/// One `[[video]]` table checked into its job; `names` holds the names taken so far.
+fn read_video(
+    source: &Source,
+    entry: &Spanned<Video>,
+    names: &mut BTreeMap<String, usize>,
+) -> anyhow::Result<VideoJob> {
+    let table_line = line_of(source.text, entry.span().start);
+    let v = entry.get_ref();
+    let input = source.resolve(v.path.get_ref());
+    if !input.exists() {
+        return Err(usage(format!(
+            "{}: path: no such video file or frame folder: {}",
+            source.at(v.path.span()),
+            input.display()
+        )));
+    }
+    let name = job_name(source, v, &input, table_line, names)?;
+    let camera_file = camera_file(source, v)?;
+    let job = VideoJob {
+        name,
+        input,
+        camera: v.camera.as_ref().map(|c| c.get_ref().clone()),
+        camera_params: v.camera_params.as_ref().map(|c| c.get_ref().clone()),
+        camera_file,
+        set: v.set.iter().map(|s| s.get_ref().clone()).collect(),
+        chunk_frames: v.chunk_frames.as_ref().map(|c| *c.get_ref()),
+        chunk_overlap: v.chunk_overlap.as_ref().map(|c| *c.get_ref()),
+    };
+    check_chunking(source, v, &job)?;
+    check_sets(source, v, &job, table_line)?;
+    Ok(job)
+}
+
+/// The job's name (`name`, else the input's file stem), checked as a folder name and unique.
+fn job_name(
+    source: &Source,
+    v: &Video,
+    input: &Path,
+    table_line: usize,
+    names: &mut BTreeMap<String, usize>,
+) -> anyhow::Result<String> {
+    let (name, name_at) = match &v.name {
+        Some(n) => (n.get_ref().clone(), source.at(n.span())),
+        None => (
+            input
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            source.at(v.path.span()),
+        ),
+    };
+    if name.is_empty()
+        || name.starts_with('.')
+        || name.contains(['/', '\\'])
+        || RESERVED.contains(&name.as_str())
+    {
+        return Err(usage(format!(
+            "{name_at}: name: '{name}' cannot be a job's folder name (no '/', no leading '.', \
+             not {})",
+            RESERVED.join(", ")
+        )));
+    }
+    if let Some(first) = names.insert(name.clone(), table_line) {
+        return Err(usage(format!(
+            "{name_at}: name: '{name}' is also the name of the video at line {first} (names \
+             must be unique: set `name = \"...\"`)"
+        )));
+    }
+    Ok(name)
+}
+
+/// The camera options checked together; returns the resolved `camera-file`, if any.
+fn camera_file(source: &Source, v: &Video) -> anyhow::Result<Option<PathBuf>> {
+    if let (Some(p), None) = (&v.camera_params, &v.camera) {
+        return Err(usage(format!(
+            "{}: camera-params needs camera (the COLMAP model the parameters belong to)",
+            source.at(p.span())
+        )));
+    }
+    let Some(f) = &v.camera_file else {
+        return Ok(None);
+    };
+    if v.camera.is_some() || v.camera_params.is_some() {
+        return Err(usage(format!(
+            "{}: camera-file excludes camera and camera-params",
+            source.at(f.span())
+        )));
+    }
+    let p = source.resolve(f.get_ref());
+    if !p.is_file() {
+        return Err(usage(format!(
+            "{}: camera-file: no such file: {}",
+            source.at(f.span()),
+            p.display()
+        )));
+    }
+    Ok(Some(p))
+}
+
+/// `chunk-overlap` needs `chunk-frames`, and both must make valid chunks.
+fn check_chunking(source: &Source, v: &Video, job: &VideoJob) -> anyhow::Result<()> {
+    if let Some(o) = &v.chunk_overlap {
+        match job.chunk_frames {
+            None | Some(0) => {
+                return Err(usage(format!(
+                    "{}: chunk-overlap needs chunk-frames (the chunk length)",
+                    source.at(o.span())
+                )))
+            }
+            Some(n) => {
+                if let Err(e) = crate::commands::chunked::overlap_of(n, job.chunk_overlap) {
+                    return Err(usage(format!("{}: {}", source.at(o.span()), e.0)));
+                }
+            }
+        }
+    } else if let (Some(c), Some(n)) = (&v.chunk_frames, job.chunk_frames) {
+        if n > 0 {
+            if let Err(e) = crate::commands::chunked::overlap_of(n, None) {
+                return Err(usage(format!(
+                    "{}: chunk-frames: {}",
+                    source.at(c.span()),
+                    e.0
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Each `set` string alone, so that the error names its line; then the job's options together.
+fn check_sets(source: &Source, v: &Video, job: &VideoJob, table_line: usize) -> anyhow::Result<()> {
+    for s in &v.set {
+        let mut one = job.clone();
+        one.set = vec![s.get_ref().clone()];
+        one.camera_file = None;
+        if let Err(e) =
+            crate::commands::reconstruct::check_options(&one.reconstruct_args(Path::new(".")))
+        {
+            return Err(usage(format!(
+                "{}: set: {}",
+                source.at(s.span()),
+                first_line(&e)
+            )));
+        }
+    }
+    if let Err(e) =
+        crate::commands::reconstruct::check_options(&job.reconstruct_args(Path::new(".")))
+    {
+        return Err(usage(format!(
+            "{}:{table_line}: video '{}': {}",
+            source.path.display(),
+            job.name,
+            first_line(&e)
+        )));
+    }
+    Ok(())
 }
 
 /// An error and its causes on one line (the first line of each).

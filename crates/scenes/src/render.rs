@@ -284,8 +284,6 @@ impl<'a> Renderer<'a> {
     /// a full render (rendering a prefix gives the same bytes as the full run's first frames).
     pub fn render(&mut self, k: usize) -> Frame {
         let sc = self.scene;
-        let cam = &sc.camera;
-        let (w, h) = (cam.width as usize, cam.height as usize);
         let t_mid = sc.frame_time(k);
         let sensor = &sc.spec.sensor;
         let m = sensor.blur_subframes.max(1);
@@ -294,88 +292,42 @@ impl<'a> Renderer<'a> {
             .collect();
         let pose_mid = sc.pose(t_mid);
         let mid_mesh = sc.mesh_at(t_mid);
-        // Ground-truth pass: pixel centres at mid-exposure.
-        let gt_wc = (pose_mid.rotation.inverse(), pose_mid.center());
+        let (w, h) = (sc.camera.width as usize, sc.camera.height as usize);
         let mut depth = vec![0f32; w * h];
         let mut surface_s = vec![f32::NAN; w * h];
         // With one sub-frame the radiance pass traces exactly these rays and fills depth itself.
         if m > 1 {
-            depth
-                .par_chunks_mut(w)
-                .zip(surface_s.par_chunks_mut(w))
-                .enumerate()
-                .for_each(|(y, (drow, srow))| {
-                    for x in 0..w {
-                        let idx = y * w + x;
-                        if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
-                            continue;
-                        }
-                        let Some(b) = sc.rays[idx] else { continue };
-                        let dir = gt_wc.0 * b;
-                        if let Some(hit) = mid_mesh.intersect(&gt_wc.1, &dir, 1e-6) {
-                            drow[x] = (hit.t * b.z) as f32;
-                            srow[x] = hit.s as f32;
-                        }
-                    }
-                });
+            ground_truth_pass(sc, &mid_mesh, &pose_mid, &mut depth, &mut surface_s);
         }
-        // Radiance: average of the sub-frames (jittered within the pixel for anti-aliasing).
-        let mut radiance = vec![[0f32; 4]; w * h]; // r, g, b, specular
-        for (i, &ti) in times.iter().enumerate() {
-            let pose = sc.pose(ti);
-            let wc = (pose.rotation.inverse(), pose.center());
-            let mesh = if sc.tube.is_deforming() && (ti - t_mid).abs() > 0.0 {
-                sc.mesh_at(ti)
-            } else {
-                Cow::Borrowed(mid_mesh.as_ref())
-            };
-            let (jx, jy) = if m == 1 { (0.5, 0.5) } else { r2(i) };
-            let weight = 1.0 / m as f32;
-            radiance
-                .par_chunks_mut(w)
-                .zip(depth.par_chunks_mut(w))
-                .zip(surface_s.par_chunks_mut(w))
-                .enumerate()
-                .for_each(|(y, ((row, drow), srow))| {
-                    for (x, px) in row.iter_mut().enumerate() {
-                        let idx = y * w + x;
-                        if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
-                            continue;
-                        }
-                        let b = if m == 1 {
-                            sc.rays[idx]
-                        } else {
-                            cam.unproject(&Vector2::new(x as f64 + jx, y as f64 + jy))
-                                .filter(|b| b.z > 1e-6)
-                        };
-                        let Some(b) = b else { continue };
-                        let dir = wc.0 * b;
-                        if let Some((rgb, spec, t_hit, s_hit)) =
-                            sc.shade(&mesh, &wc, &dir, sc.pixel_angle[idx] as f64)
-                        {
-                            if m == 1 {
-                                drow[x] = (t_hit * b.z) as f32;
-                                srow[x] = s_hit as f32;
-                            }
-                            px[0] += rgb[0] as f32 * weight;
-                            px[1] += rgb[1] as f32 * weight;
-                            px[2] += rgb[2] as f32 * weight;
-                            px[3] += spec as f32 * weight;
-                        }
-                    }
-                });
+        let mut radiance = radiance_pass(sc, &times, t_mid, &mid_mesh, &mut depth, &mut surface_s);
+        vignette(sc, &mut radiance);
+        let log_e = self.auto_exposure(&radiance, &depth);
+        let mut frame_rng = ChaCha8Rng::seed_from_u64(
+            sc.spec.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0xf11c,
+        );
+        let flicker = if sensor.flicker > 0.0 {
+            (sensor.flicker * normal_sample(&mut frame_rng)).exp()
+        } else {
+            1.0
+        };
+        let exposure = log_e.exp() * flicker;
+        let (image, specular) = sensor_readout(sc, k, exposure, &radiance);
+        Frame {
+            index: k,
+            time: t_mid,
+            cam_from_world: pose_mid,
+            image,
+            depth,
+            surface_s,
+            specular,
+            exposure,
         }
-        // Vignetting.
-        let k_v = sensor.vignetting_k;
-        radiance.par_iter_mut().enumerate().for_each(|(idx, px)| {
-            if let Some(b) = sc.rays[idx] {
-                let v = b.z.max(0.0).powf(k_v) as f32;
-                for c in px.iter_mut() {
-                    *c *= v;
-                }
-            }
-        });
-        // Auto-exposure on the in-circle percentile of the brightest channel, smoothed in log space.
+    }
+
+    /// Auto-exposure on the in-circle percentile of the brightest channel, smoothed in log space
+    /// over the frames rendered so far; returns this frame's log exposure.
+    fn auto_exposure(&mut self, radiance: &[[f32; 4]], depth: &[f32]) -> f64 {
+        let sensor = &self.scene.spec.sensor;
         let mut lum: Vec<f32> = radiance
             .iter()
             .enumerate()
@@ -396,65 +348,163 @@ impl<'a> Renderer<'a> {
             Some(prev) => prev + sensor.ae_smoothing * (log_target - prev),
         };
         self.log_exposure = Some(log_e);
-        let mut frame_rng = ChaCha8Rng::seed_from_u64(
-            sc.spec.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0xf11c,
-        );
-        let flicker = if sensor.flicker > 0.0 {
-            (sensor.flicker * normal_sample(&mut frame_rng)).exp()
+        log_e
+    }
+}
+
+/// Ground truth: depth and arc length at the pixel centres at mid-exposure.
+fn ground_truth_pass(
+    sc: &Scene,
+    mid_mesh: &Mesh,
+    pose_mid: &Rigid3,
+    depth: &mut [f32],
+    surface_s: &mut [f32],
+) {
+    let w = sc.camera.width as usize;
+    let gt_wc = (pose_mid.rotation.inverse(), pose_mid.center());
+    depth
+        .par_chunks_mut(w)
+        .zip(surface_s.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (drow, srow))| {
+            for x in 0..w {
+                let idx = y * w + x;
+                if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
+                    continue;
+                }
+                let Some(b) = sc.rays[idx] else { continue };
+                let dir = gt_wc.0 * b;
+                if let Some(hit) = mid_mesh.intersect(&gt_wc.1, &dir, 1e-6) {
+                    drow[x] = (hit.t * b.z) as f32;
+                    srow[x] = hit.s as f32;
+                }
+            }
+        });
+}
+
+/// Radiance (r, g, b, specular per pixel): the average of the sub-frames at `times`, jittered
+/// within the pixel for anti-aliasing. With one sub-frame its rays are the pixel centres and it
+/// fills `depth` and `surface_s` too.
+fn radiance_pass(
+    sc: &Scene,
+    times: &[f64],
+    t_mid: f64,
+    mid_mesh: &Mesh,
+    depth: &mut [f32],
+    surface_s: &mut [f32],
+) -> Vec<[f32; 4]> {
+    let cam = &sc.camera;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let m = times.len();
+    let mut radiance = vec![[0f32; 4]; w * h];
+    for (i, &ti) in times.iter().enumerate() {
+        let pose = sc.pose(ti);
+        let wc = (pose.rotation.inverse(), pose.center());
+        let mesh = if sc.tube.is_deforming() && (ti - t_mid).abs() > 0.0 {
+            sc.mesh_at(ti)
         } else {
-            1.0
+            Cow::Borrowed(mid_mesh)
         };
-        let exposure = log_e.exp() * flicker;
-        // Sensor: Poisson-Gaussian noise, clip, gamma, 8 bits.
-        let mut image = RgbImage::new(w as u32, h as u32);
-        let mut specular = GrayImage::new(w as u32, h as u32);
-        let gain = sensor.shot_gain;
-        let read = sensor.read_noise;
-        let inv_gamma = 1.0 / sensor.gamma;
-        let seed = sc.spec.seed;
-        image
-            .par_chunks_mut(3 * w)
-            .zip(specular.par_chunks_mut(w))
+        let (jx, jy) = if m == 1 { (0.5, 0.5) } else { r2(i) };
+        let weight = 1.0 / m as f32;
+        radiance
+            .par_chunks_mut(w)
+            .zip(depth.par_chunks_mut(w))
+            .zip(surface_s.par_chunks_mut(w))
             .enumerate()
-            .for_each(|(y, (irow, srow))| {
-                let mut rng = ChaCha8Rng::seed_from_u64(
-                    seed ^ ((k as u64) << 32) ^ (y as u64).wrapping_mul(0x2545_f491_4f6c_dd1d),
-                );
-                for x in 0..w {
+            .for_each(|(y, ((row, drow), srow))| {
+                for (x, px) in row.iter_mut().enumerate() {
                     let idx = y * w + x;
                     if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
                         continue;
                     }
-                    let px = radiance[idx];
-                    let mut sat = false;
-                    for c in 0..3 {
-                        let mut v = exposure * px[c] as f64;
-                        sat |= v >= 1.0;
-                        if gain > 0.0 {
-                            v = poisson(&mut rng, v.min(4.0) * gain) / gain;
+                    let b = if m == 1 {
+                        sc.rays[idx]
+                    } else {
+                        cam.unproject(&Vector2::new(x as f64 + jx, y as f64 + jy))
+                            .filter(|b| b.z > 1e-6)
+                    };
+                    let Some(b) = b else { continue };
+                    let dir = wc.0 * b;
+                    if let Some((rgb, spec, t_hit, s_hit)) =
+                        sc.shade(&mesh, &wc, &dir, sc.pixel_angle[idx] as f64)
+                    {
+                        if m == 1 {
+                            drow[x] = (t_hit * b.z) as f32;
+                            srow[x] = s_hit as f32;
                         }
-                        if read > 0.0 {
-                            v += read * normal_sample(&mut rng);
-                        }
-                        let enc = v.clamp(0.0, 1.0).powf(inv_gamma);
-                        irow[3 * x + c] = (enc * 255.0 + 0.5) as u8;
-                    }
-                    // A highlight: the specular reflection alone reaches half of full scale and
-                    // the pixel clips (these are the pixels E-SuperPoint-style masks target).
-                    if sat && exposure * px[3] as f64 >= 0.5 {
-                        srow[x] = 255;
+                        px[0] += rgb[0] as f32 * weight;
+                        px[1] += rgb[1] as f32 * weight;
+                        px[2] += rgb[2] as f32 * weight;
+                        px[3] += spec as f32 * weight;
                     }
                 }
             });
-        Frame {
-            index: k,
-            time: t_mid,
-            cam_from_world: pose_mid,
-            image,
-            depth,
-            surface_s,
-            specular,
-            exposure,
-        }
     }
+    radiance
+}
+
+/// Vignetting: radiance scaled by cos^k of the ray's angle to the optical axis.
+fn vignette(sc: &Scene, radiance: &mut [[f32; 4]]) {
+    let k_v = sc.spec.sensor.vignetting_k;
+    radiance.par_iter_mut().enumerate().for_each(|(idx, px)| {
+        if let Some(b) = sc.rays[idx] {
+            let v = b.z.max(0.0).powf(k_v) as f32;
+            for c in px.iter_mut() {
+                *c *= v;
+            }
+        }
+    });
+}
+
+/// The sensor: Poisson-Gaussian noise, clip, gamma, 8 bits; and the saturated highlights.
+fn sensor_readout(
+    sc: &Scene,
+    k: usize,
+    exposure: f64,
+    radiance: &[[f32; 4]],
+) -> (RgbImage, GrayImage) {
+    let sensor = &sc.spec.sensor;
+    let (w, h) = (sc.camera.width as usize, sc.camera.height as usize);
+    let mut image = RgbImage::new(w as u32, h as u32);
+    let mut specular = GrayImage::new(w as u32, h as u32);
+    let gain = sensor.shot_gain;
+    let read = sensor.read_noise;
+    let inv_gamma = 1.0 / sensor.gamma;
+    let seed = sc.spec.seed;
+    image
+        .par_chunks_mut(3 * w)
+        .zip(specular.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (irow, srow))| {
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                seed ^ ((k as u64) << 32) ^ (y as u64).wrapping_mul(0x2545_f491_4f6c_dd1d),
+            );
+            for x in 0..w {
+                let idx = y * w + x;
+                if !sc.in_mask(x as f64 + 0.5, y as f64 + 0.5) {
+                    continue;
+                }
+                let px = radiance[idx];
+                let mut sat = false;
+                for c in 0..3 {
+                    let mut v = exposure * px[c] as f64;
+                    sat |= v >= 1.0;
+                    if gain > 0.0 {
+                        v = poisson(&mut rng, v.min(4.0) * gain) / gain;
+                    }
+                    if read > 0.0 {
+                        v += read * normal_sample(&mut rng);
+                    }
+                    let enc = v.clamp(0.0, 1.0).powf(inv_gamma);
+                    irow[3 * x + c] = (enc * 255.0 + 0.5) as u8;
+                }
+                // A highlight: the specular reflection alone reaches half of full scale and
+                // the pixel clips (these are the pixels E-SuperPoint-style masks target).
+                if sat && exposure * px[3] as f64 >= 0.5 {
+                    srow[x] = 255;
+                }
+            }
+        });
+    (image, specular)
 }

@@ -25,7 +25,7 @@ use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometr
 use endosfm_estimators::{
     essential::angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
     relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
-    HomographyEstimator, LoRansac, RansacOptions, RelativePose,
+    HomographyEstimator, LoRansac, RansacOptions, RansacReport, RelativePose,
 };
 use endosfm_geometry::{Camera, Rigid3};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -160,18 +160,7 @@ pub fn verify_pair(
     seed: u64,
 ) -> Result<Verification, MatchError> {
     check_matches(matches, kp1.len(), kp2.len(), "verification")?;
-    let mut data = Vec::with_capacity(matches.len());
-    let mut index = Vec::with_capacity(matches.len());
-    for (k, m) in matches.iter().enumerate() {
-        let (Some(a), Some(b)) = (
-            keypoint_ray(&cam1.camera, kp1, m[0] as usize),
-            keypoint_ray(&cam2.camera, kp2, m[1] as usize),
-        ) else {
-            continue;
-        };
-        data.push(BearingPair { x1: a, x2: b });
-        index.push(k);
-    }
+    let (data, index) = match_rays(cam1, kp1, cam2, kp2, matches);
     let mut geometry = TwoViewGeometry::new(TwoViewConfig::Degenerate, Vec::new());
     geometry.camera1 = Some(cam1.clone());
     geometry.camera2 = Some(cam2.clone());
@@ -193,6 +182,97 @@ pub fn verify_pair(
             cam1.camera_id, cam2.camera_id
         )));
     }
+    let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
+    let models = estimate_models(&data, options, f, seed, calibrated);
+    let (ne, nf, nh) = (
+        num_inliers(&models.e),
+        num_inliers(&models.f),
+        num_inliers(&models.h),
+    );
+    out.num_e_inliers = ne;
+    out.num_f_inliers = nf;
+    out.num_h_inliers = nh;
+    let Some((config, choice)) = select_model([ne, nf, nh], min_inl, options) else {
+        return Ok(out);
+    };
+
+    let t2 = (options.max_error_px / f).powi(2);
+    let epipolar = epipolar_model(choice, &models, &data, t2);
+    let mut chosen = pose_and_inliers(config, choice, &models, epipolar.as_ref(), &data, options)?;
+    if options.refine {
+        refine_pose(
+            &mut chosen,
+            epipolar.as_ref(),
+            &data,
+            options.max_error_px / f,
+            t2,
+        );
+    }
+    out.epipolar_on_rays = fill_geometry(
+        &mut out.geometry,
+        &chosen,
+        choice,
+        &models,
+        &PixelFrames::new(&cam1.camera, &cam2.camera),
+        calibrated,
+    );
+    out.geometry.inlier_matches = chosen
+        .inlier_mask
+        .iter()
+        .zip(&index)
+        .filter(|(b, _)| **b)
+        .map(|(_, &k)| matches[k])
+        .collect::<Matches>();
+    Ok(out)
+}
+
+/// The matches both of whose keypoints unproject, as ray pairs, with their indices in `matches`.
+fn match_rays(
+    cam1: &DbCamera,
+    kp1: &Keypoints,
+    cam2: &DbCamera,
+    kp2: &Keypoints,
+    matches: &[[u32; 2]],
+) -> (Vec<BearingPair>, Vec<usize>) {
+    let mut data = Vec::with_capacity(matches.len());
+    let mut index = Vec::with_capacity(matches.len());
+    for (k, m) in matches.iter().enumerate() {
+        let (Some(a), Some(b)) = (
+            keypoint_ray(&cam1.camera, kp1, m[0] as usize),
+            keypoint_ray(&cam2.camera, kp2, m[1] as usize),
+        ) else {
+            continue;
+        };
+        data.push(BearingPair { x1: a, x2: b });
+        index.push(k);
+    }
+    (data, index)
+}
+
+/// The three RANSAC estimates on rays (each None when it found nothing).
+struct Models {
+    /// The essential matrix, estimated only for a calibrated pair.
+    e: Option<RansacReport<Matrix3<f64>>>,
+    /// The fundamental matrix on rays.
+    f: Option<RansacReport<Matrix3<f64>>>,
+    /// The homography on rays.
+    h: Option<RansacReport<Matrix3<f64>>>,
+}
+
+/// A report's inlier count, 0 without one.
+fn num_inliers(report: &Option<RansacReport<Matrix3<f64>>>) -> usize {
+    report.as_ref().map_or(0, |r| r.num_inliers)
+}
+
+/// E (calibrated pairs only), then F and H in parallel, each by LO-RANSAC with its own seed salt;
+/// `f` converts the pixel threshold into an angle.
+fn estimate_models(
+    data: &[BearingPair],
+    options: &VerifyOptions,
+    f: f64,
+    seed: u64,
+    calibrated: bool,
+) -> Models {
     let ropts = |salt: u64| RansacOptions {
         max_error: options.max_error_px / f,
         confidence: options.confidence,
@@ -202,10 +282,9 @@ pub fn verify_pair(
         sprt: true,
         seed: seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15),
     };
-    let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
     let e_rep = if calibrated {
         LoRansac::new(EssentialEstimator, ropts(1))
-            .run_chains(&data, options.ransac_chains)
+            .run_chains(data, options.ransac_chains)
             .ok()
     } else {
         None
@@ -229,30 +308,38 @@ pub fn verify_pair(
     let (f_rep, h_rep) = rayon::join(
         || {
             LoRansac::new(FundamentalEstimator, f_opts)
-                .run_chains(&data, options.ransac_chains)
+                .run_chains(data, options.ransac_chains)
                 .ok()
         },
         || {
             LoRansac::new(HomographyEstimator, h_opts)
-                .run_chains(&data, options.ransac_chains)
+                .run_chains(data, options.ransac_chains)
                 .ok()
         },
     );
-    let ne = e_rep.as_ref().map_or(0, |r| r.num_inliers);
-    let nf = f_rep.as_ref().map_or(0, |r| r.num_inliers);
-    let nh = h_rep.as_ref().map_or(0, |r| r.num_inliers);
-    out.num_e_inliers = ne;
-    out.num_f_inliers = nf;
-    out.num_h_inliers = nh;
-
-    // Model selection (COLMAP's rules).
-    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
-    enum Choice {
-        E,
-        F,
-        H,
+    Models {
+        e: e_rep,
+        f: f_rep,
+        h: h_rep,
     }
-    let (mut config, choice) = if ne >= min_inl && ratio(ne, nf) > options.min_e_f_inlier_ratio {
+}
+
+/// The model the pair's inliers and pose come from.
+#[derive(Debug, Clone, Copy)]
+enum Choice {
+    E,
+    F,
+    H,
+}
+
+/// COLMAP's model selection on the inlier counts `[E, F, H]`; None: degenerate.
+fn select_model(
+    [ne, nf, nh]: [usize; 3],
+    min_inl: usize,
+    options: &VerifyOptions,
+) -> Option<(TwoViewConfig, Choice)> {
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    let selected = if ne >= min_inl && ratio(ne, nf) > options.min_e_f_inlier_ratio {
         if ratio(nh, ne) > options.max_h_inlier_ratio {
             (TwoViewConfig::PlanarOrPanoramic, Choice::E)
         } else {
@@ -267,35 +354,31 @@ pub fn verify_pair(
     } else if nh >= min_inl {
         (TwoViewConfig::PlanarOrPanoramic, Choice::H)
     } else {
-        return Ok(out);
+        return None;
     };
+    Some(selected)
+}
 
-    let k1 = pinhole_k(&cam1.camera);
-    let k2 = pinhole_k(&cam2.camera);
-    let k1_inv = k1.try_inverse();
-    let k2_inv = k2.try_inverse();
-    let to_pixel_f = |fb: &Matrix3<f64>| -> Option<Matrix3<f64>> {
-        let fp = k2_inv?.transpose() * fb * k1_inv?;
-        let n = fp.norm();
-        (n > 0.0 && n.is_finite()).then(|| fp / n)
-    };
-    let to_pixel_h = |hb: &Matrix3<f64>| -> Option<Matrix3<f64>> {
-        let hp = k2 * hb * k1_inv?;
-        (hp[(2, 2)].abs() > 1e-300).then(|| hp / hp[(2, 2)])
-    };
-    let t2 = (options.max_error_px / f).powi(2);
-    let select = |mask: &[bool]| -> Vec<BearingPair> {
-        data.iter()
-            .zip(mask)
-            .filter(|(_, &b)| b)
-            .map(|(d, _)| *d)
-            .collect()
-    };
+/// The data under `mask`.
+fn select(data: &[BearingPair], mask: &[bool]) -> Vec<BearingPair> {
+    data.iter()
+        .zip(mask)
+        .filter(|(_, &b)| b)
+        .map(|(d, _)| *d)
+        .collect()
+}
 
-    // The epipolar model used for the pose (E, or the closest essential matrix to F on rays).
-    let epipolar: Option<(Matrix3<f64>, Vec<bool>)> = match choice {
-        Choice::E => e_rep.as_ref().map(|r| (r.model, r.inliers.clone())),
-        Choice::F | Choice::H => f_rep.as_ref().and_then(|r| {
+/// The epipolar model used for the pose (E, or the closest essential matrix to F on rays) with
+/// its inliers (squared angular threshold `t2`).
+fn epipolar_model(
+    choice: Choice,
+    models: &Models,
+    data: &[BearingPair],
+    t2: f64,
+) -> Option<(Matrix3<f64>, Vec<bool>)> {
+    match choice {
+        Choice::E => models.e.as_ref().map(|r| (r.model, r.inliers.clone())),
+        Choice::F | Choice::H => models.f.as_ref().and_then(|r| {
             let e = project_to_essential_matrix(&r.model)?;
             let mask: Vec<bool> = data
                 .iter()
@@ -303,114 +386,198 @@ pub fn verify_pair(
                 .collect();
             Some((e, mask))
         }),
-    };
+    }
+}
 
-    let mut inlier_mask: Vec<bool>;
-    let mut pose: Option<RelativePose> = None;
+/// The outcome of the selection: the final configuration, the inliers and the relative pose.
+struct Chosen {
+    config: TwoViewConfig,
+    inlier_mask: Vec<bool>,
+    pose: Option<RelativePose>,
+}
+
+/// The inliers and the pose of the selected model; PLANAR_OR_PANORAMIC is split here.
+fn pose_and_inliers(
+    config: TwoViewConfig,
+    choice: Choice,
+    models: &Models,
+    epipolar: Option<&(Matrix3<f64>, Vec<bool>)>,
+    data: &[BearingPair],
+    options: &VerifyOptions,
+) -> Result<Chosen, MatchError> {
     if config == TwoViewConfig::PlanarOrPanoramic {
-        let h = h_rep.as_ref().expect("nh >= min_inl implies an H report");
-        // COLMAP's inliers: the epipolar model's with the most (E, or F when it has more),
-        // H's when it has strictly more than that.
-        let epi = match choice {
-            Choice::E if nf > ne => f_rep.as_ref().map(|r| &r.inliers),
-            Choice::E => e_rep.as_ref().map(|r| &r.inliers),
-            Choice::F => f_rep.as_ref().map(|r| &r.inliers),
-            Choice::H => None,
-        };
-        inlier_mask = match epi {
-            Some(m) if count(m) >= nh => m.clone(),
-            _ => h.inliers.clone(),
-        };
-        if let Some(rotation) = homography_rotation(&h.model, options.panoramic_max_deviation) {
-            config = TwoViewConfig::Panoramic;
-            pose = Some(RelativePose {
+        return Ok(planar_or_panoramic(choice, models, epipolar, data, options));
+    }
+    let (e, mask) = epipolar
+        .cloned()
+        .ok_or_else(|| MatchError::Invalid("internal: no epipolar model".into()))?;
+    let inlier_mask = match choice {
+        Choice::F => models
+            .f
+            .as_ref()
+            .map(|r| r.inliers.clone())
+            .unwrap_or(mask.clone()),
+        _ => mask.clone(),
+    };
+    let inl = select(data, &mask);
+    let pose = relative_pose_from_essential(&e, &inl).map(|(p, _)| p);
+    Ok(Chosen {
+        config,
+        inlier_mask,
+        pose,
+    })
+}
+
+/// A PLANAR_OR_PANORAMIC pair: PANORAMIC (pose from H, zero translation) when H is a rotation,
+/// else PLANAR (pose from the epipolar model). COLMAP's inliers: the epipolar model's with the
+/// most (E, or F when it has more), H's when it has strictly more than that.
+fn planar_or_panoramic(
+    choice: Choice,
+    models: &Models,
+    epipolar: Option<&(Matrix3<f64>, Vec<bool>)>,
+    data: &[BearingPair],
+    options: &VerifyOptions,
+) -> Chosen {
+    let h = models
+        .h
+        .as_ref()
+        .expect("nh >= min_inl implies an H report");
+    let nh = h.num_inliers;
+    let epi = match choice {
+        Choice::E if num_inliers(&models.f) > num_inliers(&models.e) => {
+            models.f.as_ref().map(|r| &r.inliers)
+        }
+        Choice::E => models.e.as_ref().map(|r| &r.inliers),
+        Choice::F => models.f.as_ref().map(|r| &r.inliers),
+        Choice::H => None,
+    };
+    let inlier_mask = match epi {
+        Some(m) if count(m) >= nh => m.clone(),
+        _ => h.inliers.clone(),
+    };
+    if let Some(rotation) = homography_rotation(&h.model, options.panoramic_max_deviation) {
+        return Chosen {
+            config: TwoViewConfig::Panoramic,
+            inlier_mask,
+            pose: Some(RelativePose {
                 rotation,
                 translation: Vector3::zeros(),
-            });
-        } else {
-            config = TwoViewConfig::Planar;
-            if let Some((e, mask)) = &epipolar {
-                let inl = select(mask);
-                pose = relative_pose_from_essential(e, &inl).map(|(p, _)| p);
-            }
-        }
-        out.geometry.h = to_pixel_h(&h.model);
-    } else {
-        let (e, mask) = epipolar
-            .clone()
-            .ok_or_else(|| MatchError::Invalid("internal: no epipolar model".into()))?;
-        inlier_mask = match choice {
-            Choice::F => f_rep
-                .as_ref()
-                .map(|r| r.inliers.clone())
-                .unwrap_or(mask.clone()),
-            _ => mask.clone(),
+            }),
         };
-        let inl = select(&mask);
-        pose = relative_pose_from_essential(&e, &inl).map(|(p, _)| p);
     }
+    let pose = epipolar.and_then(|(e, mask)| {
+        let inl = select(data, mask);
+        relative_pose_from_essential(e, &inl).map(|(p, _)| p)
+    });
+    Chosen {
+        config: TwoViewConfig::Planar,
+        inlier_mask,
+        pose,
+    }
+}
 
-    // Refinement on the epipolar inliers, then re-collect them with the refined essential matrix.
-    if let (Some(p), true) = (pose, options.refine) {
-        if p.translation.norm() > 0.5 {
-            if let Some((_, mask)) = &epipolar {
-                let inl = select(mask);
-                // Cauchy scale: a third of the threshold.
-                let (refined, _) =
-                    refine_relative_pose(&p, &inl, 10, Some(options.max_error_px / f / 3.0));
-                let e = refined.essential();
-                let new_mask: Vec<bool> = data
-                    .iter()
-                    .map(|d| EssentialEstimator.residual(&e, d) <= t2)
-                    .collect();
-                if count(&new_mask) >= count(mask) {
-                    pose = Some(refined);
-                    if matches!(config, TwoViewConfig::Calibrated) {
-                        inlier_mask = new_mask;
-                    }
-                }
-            }
+/// Refines a pose with a baseline on the epipolar inliers (Levenberg-Marquardt, Cauchy scale a
+/// third of the angular threshold `max_error`), then re-collects those inliers with the refined
+/// essential matrix; the refinement is kept when it loses none.
+fn refine_pose(
+    chosen: &mut Chosen,
+    epipolar: Option<&(Matrix3<f64>, Vec<bool>)>,
+    data: &[BearingPair],
+    max_error: f64,
+    t2: f64,
+) {
+    let (Some(p), Some((_, mask))) = (chosen.pose, epipolar) else {
+        return;
+    };
+    if p.translation.norm() <= 0.5 {
+        return;
+    }
+    let inl = select(data, mask);
+    let (refined, _) = refine_relative_pose(&p, &inl, 10, Some(max_error / 3.0));
+    let e = refined.essential();
+    let new_mask: Vec<bool> = data
+        .iter()
+        .map(|d| EssentialEstimator.residual(&e, d) <= t2)
+        .collect();
+    if count(&new_mask) >= count(mask) {
+        chosen.pose = Some(refined);
+        if matches!(chosen.config, TwoViewConfig::Calibrated) {
+            chosen.inlier_mask = new_mask;
+        }
+    }
+}
+
+/// Maps from rays to pixels for F and H (the undistorted-pinhole equivalents of the two cameras).
+struct PixelFrames {
+    k2: Matrix3<f64>,
+    k1_inv: Option<Matrix3<f64>>,
+    k2_inv: Option<Matrix3<f64>>,
+}
+
+impl PixelFrames {
+    fn new(cam1: &Camera, cam2: &Camera) -> Self {
+        let k2 = pinhole_k(cam2);
+        Self {
+            k2,
+            k1_inv: pinhole_k(cam1).try_inverse(),
+            k2_inv: k2.try_inverse(),
         }
     }
 
-    out.epipolar_on_rays = match (&pose, config) {
+    /// `K2⁻ᵀ F K1⁻¹`, unit Frobenius norm.
+    fn fundamental(&self, fb: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+        let fp = self.k2_inv?.transpose() * fb * self.k1_inv?;
+        let n = fp.norm();
+        (n > 0.0 && n.is_finite()).then(|| fp / n)
+    }
+
+    /// `K2 H K1⁻¹`, unit (2, 2) entry.
+    fn homography(&self, hb: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+        let hp = self.k2 * hb * self.k1_inv?;
+        (hp[(2, 2)].abs() > 1e-300).then(|| hp / hp[(2, 2)])
+    }
+}
+
+/// E, F, H, the relative pose and the configuration of `chosen` into `geometry` as COLMAP stores
+/// them; returns the epipolar model on rays for guided matching.
+fn fill_geometry(
+    geometry: &mut TwoViewGeometry,
+    chosen: &Chosen,
+    choice: Choice,
+    models: &Models,
+    pixel: &PixelFrames,
+    calibrated: bool,
+) -> Option<Matrix3<f64>> {
+    let config = chosen.config;
+    let epipolar_on_rays = match (&chosen.pose, config) {
         (Some(p), TwoViewConfig::Calibrated | TwoViewConfig::Planar)
             if p.translation.norm() > 0.5 =>
         {
             Some(p.essential())
         }
-        (_, TwoViewConfig::Uncalibrated) => f_rep.as_ref().map(|r| r.model),
+        (_, TwoViewConfig::Uncalibrated) => models.f.as_ref().map(|r| r.model),
         _ => None,
     };
-    if let Some(p) = &pose {
+    if let Some(p) = &chosen.pose {
         if p.translation.norm() > 0.5 {
             let e = p.essential();
-            out.geometry.e = Some(e / e.norm());
+            geometry.e = Some(e / e.norm());
         }
-        out.geometry.cam2_from_cam1 = Some(Rigid3::new(p.rotation, p.translation));
+        geometry.cam2_from_cam1 = Some(Rigid3::new(p.rotation, p.translation));
     }
-    out.geometry.f = match (&out.geometry.e, choice, &f_rep) {
-        (_, Choice::F, Some(r)) | (None, Choice::H, Some(r)) => to_pixel_f(&r.model),
-        (Some(e), _, _) => to_pixel_f(e),
+    geometry.f = match (&geometry.e, choice, &models.f) {
+        (_, Choice::F, Some(r)) | (None, Choice::H, Some(r)) => pixel.fundamental(&r.model),
+        (Some(e), _, _) => pixel.fundamental(e),
         _ => None,
     };
-    if config != TwoViewConfig::Planar && config != TwoViewConfig::Panoramic {
-        out.geometry.h = h_rep.as_ref().and_then(|r| to_pixel_h(&r.model));
+    // A PLANAR or PANORAMIC pair has an H report (it was selected on it).
+    geometry.h = models.h.as_ref().and_then(|r| pixel.homography(&r.model));
+    // COLMAP stores no E for uncalibrated pairs.
+    if !calibrated && config == TwoViewConfig::Uncalibrated {
+        geometry.e = None;
     }
-    if !calibrated {
-        // COLMAP stores no E for uncalibrated pairs.
-        if config == TwoViewConfig::Uncalibrated {
-            out.geometry.e = None;
-        }
-    }
-    out.geometry.config = config;
-    out.geometry.inlier_matches = inlier_mask
-        .iter()
-        .zip(&index)
-        .filter(|(b, _)| **b)
-        .map(|(_, &k)| matches[k])
-        .collect::<Matches>();
-    Ok(out)
+    geometry.config = config;
+    epipolar_on_rays
 }
 
 #[cfg(test)]

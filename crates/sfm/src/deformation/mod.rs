@@ -21,6 +21,7 @@ mod solve;
 pub use field::{DisplacementField, Node};
 
 use endosfm_colmap::Reconstruction;
+use endosfm_geometry::{Camera, Rigid3};
 use field::{bind, normal_at, num_control, sample_nodes, Binding};
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -380,54 +381,126 @@ pub fn refine_with_deformation(
         .iter()
         .map(|id| rec.cameras[&rec.images()[id].camera_id].clone())
         .collect();
-    let cameras: Vec<_> = owned.iter().collect();
-    let poses: Vec<_> = c
-        .image_ids
-        .iter()
-        .map(|id| rec.images()[id].cam_from_world.expect("registered"))
-        .collect();
-    let (train, held) = split_tracks(&c.tracks, opts.held_out_every);
-    let base = |tracks: Vec<Vec<Obs>>, deforming: bool| Problem {
-        cameras: cameras.clone(),
-        poses: poses.clone(),
-        times: image_times.clone(),
-        points: c.points.clone(),
-        tracks,
-        bindings: if deforming {
-            f.bindings.clone()
-        } else {
-            Vec::new()
-        },
-        normals: if deforming {
-            f.normals.clone()
-        } else {
-            Vec::new()
-        },
-        control: if deforming {
-            vec![0.0; f.positions.len() * m]
-        } else {
-            Vec::new()
-        },
-        num_control: m,
-        t0: t_min,
-        knot_spacing: opts.knot_spacing_s,
-        prior_rows: if deforming {
-            f.prior_rows.clone()
-        } else {
-            Vec::new()
-        },
-        camera_smoothness: if deforming {
-            opts.camera_smoothness_weight * c.mean_focal / c.median_depth
-        } else {
-            0.0
-        },
-        huber_px: opts.huber_px,
-        fixed_image: 0,
+    let setup = ProblemSetup {
+        c: &c,
+        f: &f,
+        cameras: owned.iter().collect(),
+        poses: c
+            .image_ids
+            .iter()
+            .map(|id| rec.images()[id].cam_from_world.expect("registered"))
+            .collect(),
+        image_times,
+        num_knots: m,
+        t_min,
+        opts,
     };
-    let mut rigid = base(train.clone(), false);
+    let (deform, keep) = compare_on_held_out(&setup, &mut fit);
+    if !keep {
+        fit.field = Some(setup.field(&deform));
+        return Ok(fit);
+    }
+    let full = solve_deforming(&setup, &deform);
+    for (i, id) in c.image_ids.iter().enumerate() {
+        *rec.image_pose_mut(*id).expect("registered image") = Some(full.poses[i]);
+    }
+    for (p, pid) in c.point_ids.iter().enumerate() {
+        *rec.point3d_xyz_mut(*pid).expect("point") = full.points[p];
+    }
+    let field = setup.field(&full);
+    fit.max_displacement = field.max_displacement(&setup.image_times);
+    fit.deforming = true;
+    fit.mean_reprojection_error_px = mean_error(&full);
+    fit.field = Some(field);
+    Ok(fit)
+}
+
+/// What the rigid and the deforming problems of one model are built from.
+struct ProblemSetup<'a> {
+    c: &'a Collected,
+    f: &'a FieldSetup,
+    cameras: Vec<&'a Camera>,
+    /// The input model's poses, where every fit starts.
+    poses: Vec<Rigid3>,
+    image_times: Vec<f64>,
+    num_knots: usize,
+    t_min: f64,
+    opts: &'a DeformationOptions,
+}
+
+impl<'a> ProblemSetup<'a> {
+    /// The problem on `tracks` from the input model, with the field (at zero) when `deforming`.
+    fn problem(&self, tracks: Vec<Vec<Obs>>, deforming: bool) -> Problem<'a> {
+        let (c, f, opts, m) = (self.c, self.f, self.opts, self.num_knots);
+        Problem {
+            cameras: self.cameras.clone(),
+            poses: self.poses.clone(),
+            times: self.image_times.clone(),
+            points: c.points.clone(),
+            tracks,
+            bindings: if deforming {
+                f.bindings.clone()
+            } else {
+                Vec::new()
+            },
+            normals: if deforming {
+                f.normals.clone()
+            } else {
+                Vec::new()
+            },
+            control: if deforming {
+                vec![0.0; f.positions.len() * m]
+            } else {
+                Vec::new()
+            },
+            num_control: m,
+            t0: self.t_min,
+            knot_spacing: opts.knot_spacing_s,
+            prior_rows: if deforming {
+                f.prior_rows.clone()
+            } else {
+                Vec::new()
+            },
+            camera_smoothness: if deforming {
+                opts.camera_smoothness_weight * c.mean_focal / c.median_depth
+            } else {
+                0.0
+            },
+            huber_px: opts.huber_px,
+            fixed_image: 0,
+        }
+    }
+
+    /// The displacement field of a solved deforming problem.
+    fn field(&self, p: &Problem) -> DisplacementField {
+        let (f, m) = (self.f, self.num_knots);
+        DisplacementField {
+            nodes: (0..f.positions.len())
+                .map(|i| Node {
+                    position: f.positions[i].into(),
+                    normal: f.normals[i].into(),
+                    control: p.control[i * m..(i + 1) * m].to_vec(),
+                })
+                .collect(),
+            sigma: f.sigma,
+            t0: self.t_min,
+            knot_spacing: self.opts.knot_spacing_s,
+        }
+    }
+}
+
+/// Fits the rigid and the deforming problem on the training observations, both from the input
+/// model, and compares their costs on the held-out ones (into `fit`). Returns the deforming fit
+/// and whether it is kept.
+fn compare_on_held_out<'a>(
+    setup: &ProblemSetup<'a>,
+    fit: &mut DeformationFit,
+) -> (Problem<'a>, bool) {
+    let opts = setup.opts;
+    let (train, held) = split_tracks(&setup.c.tracks, opts.held_out_every);
+    let mut rigid = setup.problem(train.clone(), false);
     let rr = rigid.solve(opts.max_iterations);
-    // Both fits start from the input model.
-    let mut deform = base(train, true);
+    let mut deform = setup.problem(train, true);
     let dr = deform.solve(opts.max_iterations);
     let (hr, n) = rigid.held_out_cost(&held);
     let (hd, _) = deform.held_out_cost(&held);
@@ -441,7 +514,7 @@ pub fn refine_with_deformation(
         held_out_rigid = fit.held_out_rigid,
         held_out_deforming = fit.held_out_deforming,
         nodes = fit.num_nodes,
-        knots = m,
+        knots = setup.num_knots,
         "deformation: fitted"
     );
     let gain = 1.0 - fit.held_out_deforming / fit.held_out_rigid.max(1e-300);
@@ -456,39 +529,17 @@ pub fn refine_with_deformation(
         -100.0 * gain,
         if keep { "deforming kept" } else { "rigid kept" }
     );
-    let to_field = |p: &Problem| DisplacementField {
-        nodes: (0..f.positions.len())
-            .map(|i| Node {
-                position: f.positions[i].into(),
-                normal: f.normals[i].into(),
-                control: p.control[i * m..(i + 1) * m].to_vec(),
-            })
-            .collect(),
-        sigma: f.sigma,
-        t0: t_min,
-        knot_spacing: opts.knot_spacing_s,
-    };
-    if !keep {
-        fit.field = Some(to_field(&deform));
-        return Ok(fit);
-    }
-    let mut full = base(c.tracks.clone(), true);
+    (deform, keep)
+}
+
+/// The deforming problem on every observation, started from the training fit `deform`.
+fn solve_deforming<'a>(setup: &ProblemSetup<'a>, deform: &Problem) -> Problem<'a> {
+    let mut full = setup.problem(setup.c.tracks.clone(), true);
     full.poses = deform.poses.clone();
     full.points = deform.points.clone();
     full.control = deform.control.clone();
-    full.solve(opts.max_iterations);
-    for (i, id) in c.image_ids.iter().enumerate() {
-        *rec.image_pose_mut(*id).expect("registered image") = Some(full.poses[i]);
-    }
-    for (p, pid) in c.point_ids.iter().enumerate() {
-        *rec.point3d_xyz_mut(*pid).expect("point") = full.points[p];
-    }
-    let field = to_field(&full);
-    fit.max_displacement = field.max_displacement(&image_times);
-    fit.deforming = true;
-    fit.mean_reprojection_error_px = mean_error(&full);
-    fit.field = Some(field);
-    Ok(fit)
+    full.solve(setup.opts.max_iterations);
+    full
 }
 
 fn mean_error(p: &Problem) -> f64 {

@@ -18,7 +18,7 @@ use endosfm_geometry::CameraModelId;
 use endosfm_sfm::bundle_adjustment::bal::{read_bal, to_bal_form, write_bal};
 use endosfm_sfm::bundle_adjustment::synthetic::{generate, SyntheticSpec};
 use endosfm_sfm::bundle_adjustment::{
-    global_bundle_adjustment, BaOptions, Gauge, LinearSolverType, LossFunction,
+    global_bundle_adjustment, BaOptions, BaSummary, Gauge, LinearSolverType, LossFunction,
 };
 
 const USAGE: &str = "\
@@ -136,8 +136,41 @@ fn main() -> Result<()> {
     if let Some(d) = &args.solution_dir {
         std::fs::create_dir_all(d)?;
     }
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench/ba_ceres.py");
-    // (row name, BAL file) per problem: the synthetic sizes first, then the given files.
+    let problems = problems(&args)?;
+    println!(
+        "| problem | obs | solver | initial cost | final cost | iterations (succ.) | time/iter s | total s | termination |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut breakdown = Vec::new();
+    let mut exact = Vec::new();
+    for (name, path) in &problems {
+        let (opts, s, nobs) = solve_endosfm(&args, name, path, &mut breakdown, &mut exact)?;
+        if !args.ceres {
+            continue;
+        }
+        let j = run_ceres(&args, path, &opts)?;
+        print_ceres(name, nobs, &s, &j, &mut exact);
+    }
+    println!();
+    println!("endosfm time breakdown (seconds, whole solve):");
+    println!();
+    println!(
+        "| problem | camera params | total | evaluation | Schur + back-substitution | Cholesky |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for line in breakdown {
+        println!("{line}");
+    }
+    println!();
+    for line in exact {
+        println!("{line}");
+    }
+    Ok(())
+}
+
+/// (row name, BAL file) per problem: the synthetic sizes first (their files written into
+/// `--out-dir`), then the given files.
+fn problems(args: &Args) -> Result<Vec<(String, PathBuf)>> {
     let mut problems: Vec<(String, PathBuf)> = Vec::new();
     let (tmin, tmax) = args.track;
     let default_track = args.track == (5, 15);
@@ -180,134 +213,137 @@ fn main() -> Result<()> {
             .unwrap_or_else(|| path.display().to_string());
         problems.push((name, path.clone()));
     }
+    Ok(problems)
+}
+
+/// Solves one BAL file with endosfm: prints its row, adds its time breakdown and exact figures,
+/// writes the solution when asked. Returns the options (Ceres gets the same tolerances), the
+/// summary and the number of observations.
+fn solve_endosfm(
+    args: &Args,
+    name: &str,
+    path: &Path,
+    breakdown: &mut Vec<String>,
+    exact: &mut Vec<String>,
+) -> Result<(BaOptions, BaSummary, usize)> {
+    let mut problem = read_bal(path).with_context(|| format!("reading {}", path.display()))?;
+    let nobs = problem.observations.len();
+    let mut opts = BaOptions {
+        refine_focal_length: true,
+        refine_principal_point: false,
+        refine_extra_params: true,
+        loss: LossFunction::Trivial,
+        gauge: Gauge::Unfixed,
+        ..Default::default()
+    };
+    opts.solver.linear_solver = LinearSolverType::SparseSchur;
+    let s = global_bundle_adjustment(&mut problem, &opts)?;
+    breakdown.push(format!(
+        "| {name} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+        s.num_camera_parameters,
+        s.total_time_s,
+        s.time_evaluation_s,
+        s.time_schur_s,
+        s.time_factorization_s
+    ));
+    exact.push(format!(
+        "{name}: final cost {:?}, {} iterations",
+        s.final_cost, s.iterations
+    ));
+    if let Some(d) = &args.solution_dir {
+        let stem = path
+            .file_stem()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "problem".into());
+        write_bal(&d.join(format!("{stem}.solved.bal")), &problem)?;
+    }
     println!(
-        "| problem | obs | solver | initial cost | final cost | iterations (succ.) | time/iter s | total s | termination |"
+        "| {name} | {nobs} | endosfm | {:.6e} | {:.6e} | {} ({}) | {:.4} | {:.3} | {:?} |",
+        s.initial_cost,
+        s.final_cost,
+        s.iterations,
+        s.successful_steps,
+        s.time_per_iteration_s,
+        s.total_time_s,
+        s.termination
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
-    let mut breakdown = Vec::new();
-    let mut exact = Vec::new();
-    for (name, path) in &problems {
-        let mut problem = read_bal(path).with_context(|| format!("reading {}", path.display()))?;
-        let nobs = problem.observations.len();
-        let mut opts = BaOptions {
-            refine_focal_length: true,
-            refine_principal_point: false,
-            refine_extra_params: true,
-            loss: LossFunction::Trivial,
-            gauge: Gauge::Unfixed,
-            ..Default::default()
-        };
-        opts.solver.linear_solver = LinearSolverType::SparseSchur;
-        let s = global_bundle_adjustment(&mut problem, &opts)?;
-        breakdown.push(format!(
-            "| {name} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
-            s.num_camera_parameters,
-            s.total_time_s,
-            s.time_evaluation_s,
-            s.time_schur_s,
-            s.time_factorization_s
-        ));
-        exact.push(format!(
-            "{name}: final cost {:?}, {} iterations",
-            s.final_cost, s.iterations
-        ));
-        if let Some(d) = &args.solution_dir {
-            let stem = path
-                .file_stem()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "problem".into());
-            write_bal(&d.join(format!("{stem}.solved.bal")), &problem)?;
-        }
-        println!(
-            "| {name} | {nobs} | endosfm | {:.6e} | {:.6e} | {} ({}) | {:.4} | {:.3} | {:?} |",
-            s.initial_cost,
-            s.final_cost,
-            s.iterations,
-            s.successful_steps,
-            s.time_per_iteration_s,
-            s.total_time_s,
-            s.termination
+    Ok((opts, s, nobs))
+}
+
+/// Ceres on the same file with the same tolerances (scripts/bench/ba_ceres.py); its JSON report.
+fn run_ceres(args: &Args, path: &Path, opts: &BaOptions) -> Result<serde_json::Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench/ba_ceres.py");
+    let out = Command::new(&args.python)
+        .arg(&script)
+        .arg(path)
+        .args(["--threads", &args.threads.to_string()])
+        .args([
+            "--max-iterations",
+            &opts.solver.max_num_iterations.to_string(),
+        ])
+        .args([
+            "--function-tolerance",
+            &opts.solver.function_tolerance.to_string(),
+        ])
+        .args([
+            "--gradient-tolerance",
+            &opts.solver.gradient_tolerance.to_string(),
+        ])
+        .args([
+            "--parameter-tolerance",
+            &opts.solver.parameter_tolerance.to_string(),
+        ])
+        .output()
+        .with_context(|| format!("running {}", args.python.display()))?;
+    if !out.status.success() {
+        bail!(
+            "ceres side failed: {}",
+            String::from_utf8_lossy(&out.stderr)
         );
-        if !args.ceres {
-            continue;
-        }
-        let out = Command::new(&args.python)
-            .arg(&script)
-            .arg(path)
-            .args(["--threads", &args.threads.to_string()])
-            .args([
-                "--max-iterations",
-                &opts.solver.max_num_iterations.to_string(),
-            ])
-            .args([
-                "--function-tolerance",
-                &opts.solver.function_tolerance.to_string(),
-            ])
-            .args([
-                "--gradient-tolerance",
-                &opts.solver.gradient_tolerance.to_string(),
-            ])
-            .args([
-                "--parameter-tolerance",
-                &opts.solver.parameter_tolerance.to_string(),
-            ])
-            .output()
-            .with_context(|| format!("running {}", args.python.display()))?;
-        if !out.status.success() {
-            bail!(
-                "ceres side failed: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        let j: serde_json::Value = serde_json::from_slice(&out.stdout).context("ceres JSON")?;
-        let f = |k: &str| j[k].as_f64().unwrap_or(f64::NAN);
-        println!(
-            "| {name} | {nobs} | Ceres {} | {:.6e} | {:.6e} | {} ({}) | {:.4} | {:.3} | {} |",
-            j["linear_solver"]
-                .as_str()
-                .unwrap_or("?")
-                .replace("LinearSolverType.", ""),
-            f("initial_cost"),
-            f("final_cost"),
-            j["iterations"],
-            j["successful_steps"],
-            f("time_per_iteration_s"),
-            f("wall_time_s"),
-            j["termination"]
-                .as_str()
-                .unwrap_or("?")
-                .replace("TerminationType.", "")
-        );
-        println!(
-            "| {name} | | ratio endosfm/Ceres | | {:.5} | | {:.3} | {:.3} | |",
-            s.final_cost / f("final_cost"),
-            s.time_per_iteration_s / f("time_per_iteration_s"),
-            s.total_time_s / f("wall_time_s")
-        );
-        exact.push(format!(
-            "{name}: Ceres final cost {:?}, relative difference {:.2e}; Ceres minimizer {:.3} s \
-             (linear solver {:.3} s, residual evaluation {:.3} s, Jacobian evaluation {:.3} s)",
-            f("final_cost"),
-            (s.final_cost - f("final_cost")).abs() / f("final_cost"),
-            f("minimizer_time_s"),
-            f("linear_solver_time_s"),
-            f("residual_evaluation_time_s"),
-            f("jacobian_evaluation_time_s"),
-        ));
     }
-    println!();
-    println!("endosfm time breakdown (seconds, whole solve):");
-    println!();
+    serde_json::from_slice(&out.stdout).context("ceres JSON")
+}
+
+/// Ceres' row and the endosfm/Ceres ratios; Ceres' exact figures into `exact`.
+fn print_ceres(
+    name: &str,
+    nobs: usize,
+    s: &BaSummary,
+    j: &serde_json::Value,
+    exact: &mut Vec<String>,
+) {
+    let f = |k: &str| j[k].as_f64().unwrap_or(f64::NAN);
     println!(
-        "| problem | camera params | total | evaluation | Schur + back-substitution | Cholesky |"
+        "| {name} | {nobs} | Ceres {} | {:.6e} | {:.6e} | {} ({}) | {:.4} | {:.3} | {} |",
+        j["linear_solver"]
+            .as_str()
+            .unwrap_or("?")
+            .replace("LinearSolverType.", ""),
+        f("initial_cost"),
+        f("final_cost"),
+        j["iterations"],
+        j["successful_steps"],
+        f("time_per_iteration_s"),
+        f("wall_time_s"),
+        j["termination"]
+            .as_str()
+            .unwrap_or("?")
+            .replace("TerminationType.", "")
     );
-    println!("|---|---|---|---|---|---|");
-    for line in breakdown {
-        println!("{line}");
-    }
-    println!();
-    for line in exact {
-        println!("{line}");
-    }
-    Ok(())
+    println!(
+        "| {name} | | ratio endosfm/Ceres | | {:.5} | | {:.3} | {:.3} | |",
+        s.final_cost / f("final_cost"),
+        s.time_per_iteration_s / f("time_per_iteration_s"),
+        s.total_time_s / f("wall_time_s")
+    );
+    exact.push(format!(
+        "{name}: Ceres final cost {:?}, relative difference {:.2e}; Ceres minimizer {:.3} s \
+         (linear solver {:.3} s, residual evaluation {:.3} s, Jacobian evaluation {:.3} s)",
+        f("final_cost"),
+        (s.final_cost - f("final_cost")).abs() / f("final_cost"),
+        f("minimizer_time_s"),
+        f("linear_solver_time_s"),
+        f("residual_evaluation_time_s"),
+        f("jacobian_evaluation_time_s"),
+    ));
 }

@@ -77,50 +77,9 @@ fn main() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!("threads: {threads}, runs: {runs}");
     for d in [256usize, 64] {
-        let (a, b) = descriptors(&mut rng, 4096, d);
-        let opts = MatchOptions::default();
-        // The default path (int8 AVX-512 VNNI with exact re-scoring where the CPU has it) and the
-        // portable f32 path side by side; their matches must agree.
-        type Matcher =
-            fn(&DescriptorSet, &DescriptorSet, &MatchOptions) -> Result<Vec<[u32; 2]>, MatchError>;
-        let mut results = Vec::new();
-        for (name, f) in [
-            ("default", match_descriptors as Matcher),
-            ("f32", match_descriptors_f32 as Matcher),
-        ] {
-            let mut times = Vec::new();
-            let mut found = Vec::new();
-            let c0 = cpu_seconds();
-            for _ in 0..runs {
-                let t = Instant::now();
-                found = f(&a, &b, &opts)?;
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-            let cpu = (cpu_seconds() - c0) * 1e3 / runs as f64;
-            let (med, min) = stats(times);
-            println!(
-                "mnn 4096x4096 d={d} {name}: median {med:.2} ms, min {min:.2} ms wall; {cpu:.1} ms CPU per run ({} matches)",
-                found.len()
-            );
-            results.push((med, found));
-        }
-        let differ = results[0]
-            .1
-            .iter()
-            .filter(|m| !results[1].1.contains(m))
-            .count()
-            + results[1]
-                .1
-                .iter()
-                .filter(|m| !results[0].1.contains(m))
-                .count();
-        println!(
-            "  default / f32 median time ratio {:.3}; matches differing between the paths: {differ}",
-            results[0].0 / results[1].0
-        );
+        bench_mnn(&mut rng, d, runs)?;
     }
 
-    // Verification: 500 true correspondences with 0.5 px noise + 500 random matches.
     let cam = DbCamera {
         camera_id: 1,
         camera: Camera::new(
@@ -131,51 +90,10 @@ fn main() -> anyhow::Result<()> {
         )?,
         has_prior_focal_length: true,
     };
-    let mut times = Vec::new();
-    let mut inliers = Vec::new();
-    let mut times_one_chain = Vec::new();
-    let mut inliers_one_chain = Vec::new();
+    let mut latency = [(Vec::new(), Vec::new()), (Vec::new(), Vec::new())];
     let mut jobs = Vec::new();
     for run in 0..runs.max(20) {
-        let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
-        let t = Vector3::new(0.6, -0.2, 0.3).normalize();
-        let (mut p1, mut p2) = (Vec::new(), Vec::new());
-        while p1.len() < 500 {
-            let x = Vector3::new(
-                rng.random_range(-2.5..2.5),
-                rng.random_range(-2.0..2.0),
-                rng.random_range(2.0..8.0),
-            );
-            let (Some(a), Some(b)) = (cam.camera.project(&x), cam.camera.project(&(r * x + t)))
-            else {
-                continue;
-            };
-            if a.x < 0.0
-                || a.y < 0.0
-                || a.x > 640.0
-                || a.y > 480.0
-                || b.x < 0.0
-                || b.y < 0.0
-                || b.x > 640.0
-                || b.y > 480.0
-            {
-                continue;
-            }
-            let n = || rng.random_range(-0.5f64..0.5);
-            let _ = n;
-            p1.push([
-                (a.x + rng.random_range(-0.5..0.5)) as f32,
-                (a.y + rng.random_range(-0.5..0.5)) as f32,
-            ]);
-            p2.push([
-                (b.x + rng.random_range(-0.5..0.5)) as f32,
-                (b.y + rng.random_range(-0.5..0.5)) as f32,
-            ]);
-        }
-        for _ in 0..500 {
-            p1.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
-            p2.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
-        }
+        let (p1, p2) = synthetic_pair(&mut rng, &cam, run);
         let m: Vec<[u32; 2]> = (0..1000u32).map(|i| [i, i]).collect();
         let (k1, k2) = (Keypoints::from_xy(&p1), Keypoints::from_xy(&p2));
         if run == 0 {
@@ -183,59 +101,25 @@ fn main() -> anyhow::Result<()> {
         }
         // One pair on its own with two RANSAC chains per model (both threads), then with the
         // default single chain (one thread but F || H).
-        let timed = |chains: usize| -> anyhow::Result<(f64, usize)> {
+        for (chains, (times, inliers)) in [2usize, 1].into_iter().zip(latency.iter_mut()) {
             let options = VerifyOptions {
                 ransac_chains: chains,
                 ..Default::default()
             };
             let t0 = Instant::now();
             let v = verify_pair(&cam, &k1, &cam, &k2, &m, &options, run as u64)?;
-            Ok((
-                t0.elapsed().as_secs_f64() * 1e3,
-                v.geometry.inlier_matches.len(),
-            ))
-        };
-        let (t2, n2) = timed(2)?;
-        times.push(t2);
-        inliers.push(n2);
-        let (t1, n1) = timed(1)?;
-        times_one_chain.push(t1);
-        inliers_one_chain.push(n1);
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            inliers.push(v.geometry.inlier_matches.len());
+        }
         jobs.push((k1, k2, m));
     }
-    // Throughput as in `endosfm match`: pairs verified in parallel on the thread pool.
     for chains in [2usize, 1] {
-        let options = VerifyOptions {
-            ransac_chains: chains,
-            ..Default::default()
-        };
-        let t0 = Instant::now();
-        let c0 = cpu_seconds();
-        let reps = 3;
-        for _ in 0..reps {
-            use rayon::prelude::*;
-            let n: usize = jobs
-                .par_iter()
-                .enumerate()
-                .map(|(i, (k1, k2, m))| {
-                    verify_pair(&cam, k1, &cam, k2, m, &options, i as u64)
-                        .map(|v| v.geometry.inlier_matches.len())
-                        .unwrap_or(0)
-                })
-                .sum();
-            std::hint::black_box(n);
-        }
-        let per_pair = t0.elapsed().as_secs_f64() * 1e3 / (reps * jobs.len()) as f64;
-        let cpu = (cpu_seconds() - c0) * 1e3 / (reps * jobs.len()) as f64;
-        println!(
-            "verify throughput ({} pairs in parallel) [ransac_chains {chains}]: {per_pair:.2} ms wall per pair, {cpu:.2} ms CPU per pair",
-            jobs.len()
-        );
+        bench_verify_throughput(&cam, &jobs, chains);
     }
-    for (label, times, mut inliers) in [
-        (" [ransac_chains 2]", times, inliers),
-        (" [ransac_chains 1]", times_one_chain, inliers_one_chain),
-    ] {
+    for (label, (times, mut inliers)) in [" [ransac_chains 2]", " [ransac_chains 1]"]
+        .into_iter()
+        .zip(latency)
+    {
         let (med, min) = stats(times);
         inliers.sort();
         println!(
@@ -244,6 +128,126 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Mutual nearest neighbour of 4,096 x 4,096 descriptors of dimension `d`: the default path
+/// (int8 AVX-512 VNNI with exact re-scoring where the CPU has it) and the portable f32 path side
+/// by side; their matches must agree.
+fn bench_mnn(rng: &mut ChaCha8Rng, d: usize, runs: usize) -> anyhow::Result<()> {
+    let (a, b) = descriptors(rng, 4096, d);
+    let opts = MatchOptions::default();
+    type Matcher =
+        fn(&DescriptorSet, &DescriptorSet, &MatchOptions) -> Result<Vec<[u32; 2]>, MatchError>;
+    let mut results = Vec::new();
+    for (name, f) in [
+        ("default", match_descriptors as Matcher),
+        ("f32", match_descriptors_f32 as Matcher),
+    ] {
+        let mut times = Vec::new();
+        let mut found = Vec::new();
+        let c0 = cpu_seconds();
+        for _ in 0..runs {
+            let t = Instant::now();
+            found = f(&a, &b, &opts)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let cpu = (cpu_seconds() - c0) * 1e3 / runs as f64;
+        let (med, min) = stats(times);
+        println!(
+            "mnn 4096x4096 d={d} {name}: median {med:.2} ms, min {min:.2} ms wall; {cpu:.1} ms CPU per run ({} matches)",
+            found.len()
+        );
+        results.push((med, found));
+    }
+    let differ = results[0]
+        .1
+        .iter()
+        .filter(|m| !results[1].1.contains(m))
+        .count()
+        + results[1]
+            .1
+            .iter()
+            .filter(|m| !results[0].1.contains(m))
+            .count();
+    println!(
+        "  default / f32 median time ratio {:.3}; matches differing between the paths: {differ}",
+        results[0].0 / results[1].0
+    );
+    Ok(())
+}
+
+/// Keypoints of one synthetic pair: 500 true correspondences with 0.5 px noise (a rotation that
+/// varies with `run`), then 500 random matches.
+fn synthetic_pair(
+    rng: &mut ChaCha8Rng,
+    cam: &DbCamera,
+    run: usize,
+) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
+    let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
+    let t = Vector3::new(0.6, -0.2, 0.3).normalize();
+    let outside =
+        |p: &nalgebra::Vector2<f64>| p.x < 0.0 || p.y < 0.0 || p.x > 640.0 || p.y > 480.0;
+    let (mut p1, mut p2) = (Vec::new(), Vec::new());
+    while p1.len() < 500 {
+        let x = Vector3::new(
+            rng.random_range(-2.5..2.5),
+            rng.random_range(-2.0..2.0),
+            rng.random_range(2.0..8.0),
+        );
+        let (Some(a), Some(b)) = (cam.camera.project(&x), cam.camera.project(&(r * x + t))) else {
+            continue;
+        };
+        if outside(&a) || outside(&b) {
+            continue;
+        }
+        p1.push([
+            (a.x + rng.random_range(-0.5..0.5)) as f32,
+            (a.y + rng.random_range(-0.5..0.5)) as f32,
+        ]);
+        p2.push([
+            (b.x + rng.random_range(-0.5..0.5)) as f32,
+            (b.y + rng.random_range(-0.5..0.5)) as f32,
+        ]);
+    }
+    for _ in 0..500 {
+        p1.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+        p2.push([rng.random_range(1.0..639.0), rng.random_range(1.0..479.0)]);
+    }
+    (p1, p2)
+}
+
+/// Throughput as in `endosfm match`: the pairs verified in parallel on the thread pool.
+fn bench_verify_throughput(
+    cam: &DbCamera,
+    jobs: &[(Keypoints, Keypoints, Vec<[u32; 2]>)],
+    chains: usize,
+) {
+    use rayon::prelude::*;
+    let options = VerifyOptions {
+        ransac_chains: chains,
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let c0 = cpu_seconds();
+    let reps = 3;
+    for _ in 0..reps {
+        let n: usize = jobs
+            .par_iter()
+            .enumerate()
+            .map(|(i, (k1, k2, m))| {
+                verify_pair(cam, k1, cam, k2, m, &options, i as u64)
+                    .map(|v| v.geometry.inlier_matches.len())
+                    .unwrap_or(0)
+            })
+            .sum();
+        std::hint::black_box(n);
+    }
+    let per_pair = t0.elapsed().as_secs_f64() * 1e3 / (reps * jobs.len()) as f64;
+    let cpu = (cpu_seconds() - c0) * 1e3 / (reps * jobs.len()) as f64;
+    println!(
+        "verify throughput ({} pairs in parallel) [ransac_chains {chains}]: {per_pair:.2} ms wall per pair, {cpu:.2} ms CPU per pair",
+        jobs.len()
+    );
 }
 
 /// Time of each stage of one verification, to see where the time goes.

@@ -165,24 +165,13 @@ fn aligned_centres(
 }
 
 fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> {
-    let root = workspace_root();
     let dir = o.out.join(name);
     let scene_dir = dir.join("scene");
     if !scene_dir.join("summary.json").is_file() {
-        let mut cmd = Command::new(endosfm_exe());
-        cmd.args(["-q", "scene", "render"])
-            .arg(root.join(format!("scenes/{name}.toml")))
-            .arg("--out")
-            .arg(&scene_dir);
-        if let Some(n) = o.frames {
-            cmd.args(["--frames", &n.to_string()]);
-        }
-        if let Some(s) = o.scale {
-            cmd.args(["--scale", &s.to_string()]);
-        }
-        run(&mut cmd, "render")?;
+        render_scene(o, name, &scene_dir)?;
     }
     let (model, params) = camera_of(&scene_dir)?;
+    let camera = [model.as_str(), params.as_str()];
     let truth = endosfm_eval::load_ground_truth(&scene_dir)?;
     let options = AlignOptions::default();
 
@@ -212,64 +201,153 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         .len();
     let ours = Some(evaluate_ground_truth(&ours_segments, &truth, &options));
 
-    let (mut colmap, mut colmap_time, mut comparison, mut colmap_segments) =
-        (None, BTreeMap::new(), None, vec![]);
-    let mut ours_on_sift = None;
-    if let Some(py) = python {
-        // The same frames endosfm kept: link them into a folder of their own.
-        let frames = dir.join("colmap_frames");
-        let _ = std::fs::remove_dir_all(&frames);
-        std::fs::create_dir_all(&frames)?;
-        let db = endosfm_colmap::Database::open_read_only(ours_dir.join("database.db"))?;
-        for image in db.images()? {
-            let src = scene_dir.join("images").join(&image.name);
-            std::os::unix::fs::symlink(src.canonicalize()?, frames.join(&image.name))?;
-        }
-        let colmap_dir = dir.join("colmap");
-        let mut cmd = Command::new(py);
-        cmd.arg(root.join("scripts/baseline/colmap_sift.py"))
-            .arg("--images")
-            .arg(&frames)
-            .arg("--out")
-            .arg(&colmap_dir)
-            .args([
-                "--camera",
-                &model,
-                "--camera-params",
-                &params,
-                "--overlap",
-                &o.overlap.to_string(),
-            ])
-            .stdout(std::process::Stdio::null());
-        let wall = run(&mut cmd, "COLMAP SIFT baseline")?;
-        colmap_time = stage_times(&colmap_dir);
-        colmap_time.insert("total".into(), wall);
-        colmap_segments = load_segments(&colmap_dir).unwrap_or_default();
-        colmap = Some(evaluate_ground_truth(&colmap_segments, &truth, &options));
-        let c = compare(&ours_segments, &colmap_segments, &options);
-        comparison = Some(report::comparison_table(&c, "endosfm", "colmap"));
+    let baseline = match python {
+        Some(py) => Some(colmap_baseline(
+            o,
+            py,
+            &dir,
+            &scene_dir,
+            camera,
+            &ours_segments,
+            &truth,
+        )?),
+        None => None,
+    };
+    let colmap_segments = baseline.as_ref().map_or(&[][..], |b| &b.segments);
+    let colmap_time = baseline
+        .as_ref()
+        .map(|b| b.time.clone())
+        .unwrap_or_default();
+    let colmap = baseline.as_ref().map(|b| b.report.clone());
 
-        // The mapper alone on COLMAP's SIFT database (a copy: map writes nothing to it, but the
-        // baseline's folder stays as COLMAP left it).
-        let sift_dir = dir.join("endosfm_on_sift");
-        let _ = std::fs::remove_dir_all(&sift_dir);
-        std::fs::create_dir_all(&sift_dir)?;
-        let sift_db = sift_dir.join("database.db");
-        std::fs::copy(colmap_dir.join("database.db"), &sift_db)?;
-        let mut cmd = Command::new(endosfm_exe());
-        cmd.args(["-q", "map", "--database"])
-            .arg(&sift_db)
-            .arg("--out")
-            .arg(&sift_dir);
-        let wall = run(&mut cmd, "endosfm map on COLMAP's SIFT database")?;
-        let segments = load_segments(&sift_dir).unwrap_or_default();
-        ours_on_sift = Some((evaluate_ground_truth(&segments, &truth, &options), wall));
-    }
-
-    // Figures.
     let fig = o.out.join("figures");
     std::fs::create_dir_all(&fig)?;
-    let gt_centres: Vec<_> = endosfm_eval::compare::registered_names(&truth)
+    trajectory_figure(&fig, name, &truth, &ours_segments, colmap_segments)?;
+    rotation_cdf_figure(&fig, name, &ours, &colmap)?;
+    time_figure(&fig, name, &ours_time, &colmap_time)?;
+    let (comparison, ours_on_sift) = match baseline {
+        Some(b) => (Some(b.comparison), Some(b.ours_on_sift)),
+        None => (None, None),
+    };
+    Ok(SceneResult {
+        name: name.into(),
+        ours,
+        colmap,
+        ours_time,
+        colmap_time,
+        comparison,
+        ours_on_sift,
+        frames,
+    })
+}
+
+/// `endosfm scene render` of the bundled scene `name` into `scene_dir`.
+fn render_scene(o: &Options, name: &str, scene_dir: &Path) -> Result<()> {
+    let mut cmd = Command::new(endosfm_exe());
+    cmd.args(["-q", "scene", "render"])
+        .arg(workspace_root().join(format!("scenes/{name}.toml")))
+        .arg("--out")
+        .arg(scene_dir);
+    if let Some(n) = o.frames {
+        cmd.args(["--frames", &n.to_string()]);
+    }
+    if let Some(s) = o.scale {
+        cmd.args(["--scale", &s.to_string()]);
+    }
+    run(&mut cmd, "render")?;
+    Ok(())
+}
+
+/// What the COLMAP SIFT baseline gave on one scene.
+struct Baseline {
+    segments: Vec<Segment>,
+    report: GroundTruthReport,
+    /// Per-stage seconds and "total".
+    time: BTreeMap<String, f64>,
+    /// The endosfm-vs-COLMAP comparison table.
+    comparison: String,
+    /// endosfm's mapper on COLMAP's SIFT database, and its wall time.
+    ours_on_sift: (GroundTruthReport, f64),
+}
+
+/// COLMAP's SIFT pipeline (`python` running scripts/baseline/colmap_sift.py) on the frames
+/// endosfm kept, compared with endosfm's segments; then endosfm's mapper on its database.
+fn colmap_baseline(
+    o: &Options,
+    python: &Path,
+    dir: &Path,
+    scene_dir: &Path,
+    [model, params]: [&str; 2],
+    ours_segments: &[Segment],
+    truth: &Reconstruction,
+) -> Result<Baseline> {
+    let options = AlignOptions::default();
+    // The same frames endosfm kept: link them into a folder of their own.
+    let frames = dir.join("colmap_frames");
+    let _ = std::fs::remove_dir_all(&frames);
+    std::fs::create_dir_all(&frames)?;
+    let db = endosfm_colmap::Database::open_read_only(dir.join("endosfm").join("database.db"))?;
+    for image in db.images()? {
+        let src = scene_dir.join("images").join(&image.name);
+        std::os::unix::fs::symlink(src.canonicalize()?, frames.join(&image.name))?;
+    }
+    let colmap_dir = dir.join("colmap");
+    let mut cmd = Command::new(python);
+    cmd.arg(workspace_root().join("scripts/baseline/colmap_sift.py"))
+        .arg("--images")
+        .arg(&frames)
+        .arg("--out")
+        .arg(&colmap_dir)
+        .args([
+            "--camera",
+            model,
+            "--camera-params",
+            params,
+            "--overlap",
+            &o.overlap.to_string(),
+        ])
+        .stdout(std::process::Stdio::null());
+    let wall = run(&mut cmd, "COLMAP SIFT baseline")?;
+    let mut time = stage_times(&colmap_dir);
+    time.insert("total".into(), wall);
+    let segments = load_segments(&colmap_dir).unwrap_or_default();
+    let report = evaluate_ground_truth(&segments, truth, &options);
+    let c = compare(ours_segments, &segments, &options);
+    let comparison = report::comparison_table(&c, "endosfm", "colmap");
+
+    // The mapper alone on COLMAP's SIFT database (a copy: map writes nothing to it, but the
+    // baseline's folder stays as COLMAP left it).
+    let sift_dir = dir.join("endosfm_on_sift");
+    let _ = std::fs::remove_dir_all(&sift_dir);
+    std::fs::create_dir_all(&sift_dir)?;
+    let sift_db = sift_dir.join("database.db");
+    std::fs::copy(colmap_dir.join("database.db"), &sift_db)?;
+    let mut cmd = Command::new(endosfm_exe());
+    cmd.args(["-q", "map", "--database"])
+        .arg(&sift_db)
+        .arg("--out")
+        .arg(&sift_dir);
+    let wall = run(&mut cmd, "endosfm map on COLMAP's SIFT database")?;
+    let on_sift = load_segments(&sift_dir).unwrap_or_default();
+    Ok(Baseline {
+        segments,
+        report,
+        time,
+        comparison,
+        ours_on_sift: (evaluate_ground_truth(&on_sift, truth, &options), wall),
+    })
+}
+
+/// figures/NAME_trajectory.png: the ground-truth camera centres and each segment's, aligned.
+fn trajectory_figure(
+    fig: &Path,
+    name: &str,
+    truth: &Reconstruction,
+    ours_segments: &[Segment],
+    colmap_segments: &[Segment],
+) -> Result<()> {
+    let options = AlignOptions::default();
+    let gt_centres: Vec<_> = endosfm_eval::compare::registered_names(truth)
         .iter()
         .filter_map(|n| {
             truth
@@ -284,7 +362,7 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         color: PALETTE[0],
         points: gt_centres,
     }];
-    for (k, c) in aligned_centres(&ours_segments, &truth, &options)
+    for (k, c) in aligned_centres(ours_segments, truth, &options)
         .into_iter()
         .enumerate()
     {
@@ -294,7 +372,7 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
             points: c,
         });
     }
-    for (k, c) in aligned_centres(&colmap_segments, &truth, &options)
+    for (k, c) in aligned_centres(colmap_segments, truth, &options)
         .into_iter()
         .enumerate()
     {
@@ -311,10 +389,20 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         520,
     )
     .save(&fig.join(format!("{name}_trajectory.png")))?;
+    Ok(())
+}
+
+/// figures/NAME_rotation_cdf.png: the rotation errors of both methods.
+fn rotation_cdf_figure(
+    fig: &Path,
+    name: &str,
+    ours: &Option<GroundTruthReport>,
+    colmap: &Option<GroundTruthReport>,
+) -> Result<()> {
     let mut cdfs = Vec::new();
     for (label, color, r) in [
-        ("endosfm", PALETTE[1], &ours),
-        ("COLMAP SIFT", PALETTE[4], &colmap),
+        ("endosfm", PALETTE[1], ours),
+        ("COLMAP SIFT", PALETTE[4], colmap),
     ] {
         if let Some(r) = r {
             let errs: Vec<f64> = r
@@ -340,6 +428,16 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         450,
     )
     .save(&fig.join(format!("{name}_rotation_cdf.png")))?;
+    Ok(())
+}
+
+/// figures/NAME_time.png: seconds per stage of both methods.
+fn time_figure(
+    fig: &Path,
+    name: &str,
+    ours_time: &BTreeMap<String, f64>,
+    colmap_time: &BTreeMap<String, f64>,
+) -> Result<()> {
     let stages: Vec<String> = ours_time
         .keys()
         .chain(colmap_time.keys())
@@ -358,23 +456,14 @@ fn scene(o: &Options, name: &str, python: Option<&Path>) -> Result<SceneResult> 
         "s",
         &stages,
         &[
-            ("endosfm".into(), PALETTE[1], values(&ours_time)),
-            ("COLMAP".into(), PALETTE[4], values(&colmap_time)),
+            ("endosfm".into(), PALETTE[1], values(ours_time)),
+            ("COLMAP".into(), PALETTE[4], values(colmap_time)),
         ],
         800,
         420,
     )
     .save(&fig.join(format!("{name}_time.png")))?;
-    Ok(SceneResult {
-        name: name.into(),
-        ours,
-        colmap,
-        ours_time,
-        colmap_time,
-        comparison,
-        ours_on_sift,
-        frames,
-    })
+    Ok(())
 }
 
 fn row(label: &str, r: &GroundTruthReport) -> String {

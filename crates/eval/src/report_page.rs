@@ -201,6 +201,30 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         escape(&run.display().to_string())
     );
 
+    model_section(&mut html, &data, segments.len(), options);
+    timeline_section(&mut html, &data, frames.as_deref());
+    stats_section(
+        &mut html,
+        summary.as_ref(),
+        frames.as_ref().map(|f| f.len()),
+    );
+    references_section(&mut html, &data);
+    data_blocks(&mut html, &json, &more_json);
+
+    let info = PageInfo {
+        segments: segments.len(),
+        total_points: data.total_points,
+        shown_points: data.shown_points,
+        timeline_entries: frames.as_ref().map_or(0, |f| f.len()),
+        thumbnails: data.thumbs.len(),
+        reference_paths: data.references.iter().map(|r| r.paths.len()).sum(),
+        bytes: html.len(),
+    };
+    Ok((html, info))
+}
+
+/// The model section: what is drawn, the references' legend, the controls and the canvas.
+fn model_section(html: &mut String, data: &PageData, num_segments: usize, options: &PageOptions) {
     html.push_str("<section id=\"model\">\n<h2>Sparse model</h2>\n");
     let _ = writeln!(
         html,
@@ -208,7 +232,7 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
          are not registered to each other): each is centred, scaled to unit radius and placed \
          beside the previous one. Drag to rotate, shift-drag or right-drag to pan, wheel to \
          zoom, click a point for its track length and reprojection error.</p>",
-        segments.len(),
+        num_segments,
         data.total_points,
         if data.shown_points < data.total_points {
             format!(
@@ -249,9 +273,12 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
          <div id=\"view-wrap\"><canvas id=\"view\"></canvas><div id=\"pick\"></div></div>\n\
          <div id=\"seg-legend\" class=\"legend\"></div>\n</section>\n",
     );
+}
 
+/// The timeline section: one cell per decoded frame of frames.csv.
+fn timeline_section(html: &mut String, data: &PageData, frames: Option<&[FrameRow]>) {
     html.push_str("<section id=\"timeline-section\">\n<h2>Video timeline</h2>\n");
-    match &frames {
+    match frames {
         Some(rows) => {
             let _ = writeln!(
                 html,
@@ -278,11 +305,18 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         "<div id=\"timeline-wrap\"><canvas id=\"timeline\"></canvas><div id=\"tip\"></div></div>\n\
          <div id=\"timeline-legend\" class=\"legend\"></div>\n</section>\n",
     );
+}
 
+/// The stage times and mapper statistics of summary.json.
+fn stats_section(
+    html: &mut String,
+    summary: Option<&serde_json::Value>,
+    num_frames: Option<usize>,
+) {
     html.push_str("<section id=\"stats\">\n<h2>Stages and mapper statistics</h2>\n");
-    match &summary {
+    match summary {
         Some(s) => {
-            html.push_str(&summary_tables(s, frames.as_ref().map(|f| f.len())));
+            html.push_str(&summary_tables(s, num_frames));
             if let Some(fig) = stage_figure(s) {
                 html.push_str(&figure_html("fig-stages", &fig));
             }
@@ -290,7 +324,10 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         None => html.push_str("<p class=\"note\">No summary.json in this run folder.</p>\n"),
     }
     html.push_str("</section>\n");
+}
 
+/// The tables and figures against the references, when there are any.
+fn references_section(html: &mut String, data: &PageData) {
     if !data.references.is_empty() {
         html.push_str("<section id=\"references\">\n<h2>Against the references</h2>\n");
         html.push_str(&reference_tables(&data.references));
@@ -301,27 +338,19 @@ pub fn build_page(run: &Path, options: &PageOptions) -> Result<(String, PageInfo
         }
         html.push_str("</section>\n");
     }
+}
 
+/// The data blocks and the renderer.
+fn data_blocks(html: &mut String, json: &str, more_json: &str) {
     html.push_str("<script type=\"application/json\" id=\"run-data\">");
-    html.push_str(&json);
+    html.push_str(json);
     html.push_str("</script>\n");
     // Parsed only on demand ("all points").
     html.push_str("<script type=\"application/json\" id=\"run-data-more\">");
-    html.push_str(&more_json);
+    html.push_str(more_json);
     html.push_str("</script>\n<script>\n");
     html.push_str(SCRIPT);
     html.push_str("</script>\n</body>\n</html>\n");
-
-    let info = PageInfo {
-        segments: segments.len(),
-        total_points: data.total_points,
-        shown_points: data.shown_points,
-        timeline_entries: frames.as_ref().map_or(0, |f| f.len()),
-        thumbnails: data.thumbs.len(),
-        reference_paths: data.references.iter().map(|r| r.paths.len()).sum(),
-        bytes: html.len(),
-    };
-    Ok((html, info))
 }
 
 /// Writes the page of `run` to `out` (through a temporary file and a rename).
@@ -733,29 +762,7 @@ impl PageData {
                 .copied()
                 .or_else(|| index_in_name(name))
         };
-        // Which points to embed: the `max_points` smallest hashes of (segment, point id).
-        let mut all: Vec<(u64, usize, u64)> = Vec::new();
-        for (k, s) in segments.iter().enumerate() {
-            for &id in s.model.points3d().keys() {
-                all.push((splitmix64(((k as u64) << 48) ^ id), k, id));
-            }
-        }
-        let total_points = all.len();
-        let embedded = options.max_embedded_points.max(options.max_points);
-        if all.len() > embedded {
-            all.select_nth_unstable(embedded);
-            all.truncate(embedded);
-        }
-        // The display subset: the smallest hashes; the rest of the embedded ones on demand.
-        let mut more: Vec<(u64, usize, u64)> = if all.len() > options.max_points {
-            all.select_nth_unstable(options.max_points);
-            all.split_off(options.max_points)
-        } else {
-            Vec::new()
-        };
-        all.sort_by_key(|&(_, k, id)| (k, id));
-        more.sort_by_key(|&(_, k, id)| (k, id));
-
+        let (total_points, all, more) = point_subsets(segments, options);
         let mut data = PageData {
             total_points,
             shown_points: all.len(),
@@ -771,122 +778,17 @@ impl PageData {
         let mut display = Vec::new();
         let mut x_next = 0.0;
         for (k, s) in segments.iter().enumerate() {
-            // The camera path in frame order (by decoded frame index, else by name).
-            let mut cams: Vec<(&str, Option<u64>, Vector3<f64>, Matrix3<f64>, u32)> = s
-                .model
-                .images()
-                .values()
-                .filter_map(|im| {
-                    let pose = im.cam_from_world.as_ref()?;
-                    let r = pose.rotation.to_rotation_matrix().into_inner();
-                    Some((
-                        im.name.as_str(),
-                        frame_of(&im.name),
-                        pose.center(),
-                        r,
-                        im.camera_id,
-                    ))
-                })
-                .collect();
-            cams.sort_by(|a, b| (a.1, a.0).cmp(&(b.1, b.0)));
-            let path: Vec<(Vector3<f64>, Matrix3<f64>)> = cams.iter().map(|c| (c.2, c.3)).collect();
-            let mut frame = DisplayFrame::of(&s.model, &path);
-            // Side by side along x: this segment's left edge 0.5 after the previous one's right.
-            let xs = s
-                .model
-                .points3d()
-                .values()
-                .map(|p| p.xyz)
-                .chain(path.iter().map(|c| c.0))
-                .map(|p| (frame.rotation * (p - frame.center) / frame.scale).x);
-            let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
-                (lo.min(x), hi.max(x))
-            });
-            let (lo, hi) = if lo.is_finite() {
-                (lo.max(-3.0), hi.min(3.0))
-            } else {
-                (-1.0, 1.0)
-            };
-            frame.offset = Vector3::new(x_next - lo, 0.0, 0.0);
-            x_next += hi - lo + 0.5;
-
-            let frustum_depth = 0.06 * frame.scale;
-            let cameras = cams
-                .iter()
-                .map(|&(name, index, c, r, camera_id)| {
-                    if let Some(i) = index {
-                        registered.insert(i, k);
-                    }
-                    let corners = frustum_corners(&s.model, camera_id);
-                    let world = |xy: Vector2<f64>| {
-                        let p_cam = Vector3::new(xy.x, xy.y, 1.0) * frustum_depth;
-                        frame.apply(&(r.transpose() * p_cam + c))
-                    };
-                    PathCamera {
-                        center: frame.apply(&c),
-                        corners: corners.map(world),
-                        frame: index,
-                        name: name.to_string(),
-                    }
-                })
-                .collect();
-            data.segments.push(SegmentData {
-                label: s.label.clone(),
-                color: PALETTE[k % PALETTE.len()],
-                num_points: s.model.points3d().len(),
-                cameras,
-            });
+            let (segment, frame) = segment_display(k, s, &frame_of, &mut x_next, &mut registered);
+            data.segments.push(segment);
             display.push(frame);
         }
-        let ids = |v: &[(u64, usize, u64)]| v.iter().map(|&(_, k, id)| (k, id)).collect::<Vec<_>>();
-        data.points = PointsBlock::of(segments, &display, &ids(&all));
-        data.more = PointsBlock::of(segments, &display, &ids(&more));
-        let nseg = segments.len() as i64;
-        data.frame_segment = data
-            .frames
-            .iter()
-            .map(|f| {
-                if f.reason != "kept" {
-                    return -2;
-                }
-                if let Some(&k) = registered.get(&f.index) {
-                    return k as i64;
-                }
-                // The mapper's own record, when frames.csv has it and no model says otherwise.
-                match (f.status.as_deref(), f.segment) {
-                    (Some("keyframe" | "localised"), Some(g)) if (0..nseg).contains(&g) => g,
-                    _ => -1,
-                }
-            })
-            .collect();
+        data.points = PointsBlock::of(segments, &display, &all);
+        data.more = PointsBlock::of(segments, &display, &more);
+        data.frame_segment = frame_segments(&data.frames, &registered, segments.len());
         for (r, reference) in options.references.iter().enumerate() {
-            let (color, figure_color) = REF_COLORS[r % REF_COLORS.len()];
-            let mut rd = RefData {
-                label: reference.label.clone(),
-                color,
-                figure_color,
-                paths: Vec::new(),
-                segments: Vec::new(),
-                segment_labels: segments.iter().map(|s| s.label.clone()).collect(),
-            };
-            for (k, s) in segments.iter().enumerate() {
-                let Some(aligned) = align_segment(&s.model, reference, &frame_of, &options.align)
-                else {
-                    continue;
-                };
-                let inv = aligned.errors.sim3.inverse();
-                let path = aligned
-                    .reference_centres
-                    .iter()
-                    .map(|c| display[k].apply(&inv.transform_point(c)))
-                    .collect();
-                rd.paths.push((k, path));
-                rd.segments.push(RefSegment {
-                    segment: k,
-                    ..aligned
-                });
-            }
-            data.references.push(rd);
+            data.references.push(reference_data(
+                r, reference, segments, &display, &frame_of, options,
+            ));
         }
         data
     }
@@ -983,6 +885,177 @@ impl PageData {
             },
         })
     }
+}
+
+/// The points to embed, as (segment, point id) in that order: the display subset (the
+/// `max_points` smallest hashes of (segment, point id)) and the rest of the `max_embedded_points`
+/// smallest, loaded on demand; with the number of points in all.
+fn point_subsets(
+    segments: &[Segment],
+    options: &PageOptions,
+) -> (usize, Vec<(usize, u64)>, Vec<(usize, u64)>) {
+    let mut all: Vec<(u64, usize, u64)> = Vec::new();
+    for (k, s) in segments.iter().enumerate() {
+        for &id in s.model.points3d().keys() {
+            all.push((splitmix64(((k as u64) << 48) ^ id), k, id));
+        }
+    }
+    let total_points = all.len();
+    let embedded = options.max_embedded_points.max(options.max_points);
+    if all.len() > embedded {
+        all.select_nth_unstable(embedded);
+        all.truncate(embedded);
+    }
+    // The display subset: the smallest hashes; the rest of the embedded ones on demand.
+    let mut more: Vec<(u64, usize, u64)> = if all.len() > options.max_points {
+        all.select_nth_unstable(options.max_points);
+        all.split_off(options.max_points)
+    } else {
+        Vec::new()
+    };
+    all.sort_by_key(|&(_, k, id)| (k, id));
+    more.sort_by_key(|&(_, k, id)| (k, id));
+    let ids = |v: &[(u64, usize, u64)]| v.iter().map(|&(_, k, id)| (k, id)).collect::<Vec<_>>();
+    (total_points, ids(&all), ids(&more))
+}
+
+/// Segment `k`'s camera path and display frame, placed at `x_next` (advanced past it); its
+/// registered frames go into `registered` (decoded frame index -> segment).
+fn segment_display(
+    k: usize,
+    s: &Segment,
+    frame_of: &dyn Fn(&str) -> Option<u64>,
+    x_next: &mut f64,
+    registered: &mut BTreeMap<u64, usize>,
+) -> (SegmentData, DisplayFrame) {
+    // The camera path in frame order (by decoded frame index, else by name).
+    let mut cams: Vec<(&str, Option<u64>, Vector3<f64>, Matrix3<f64>, u32)> = s
+        .model
+        .images()
+        .values()
+        .filter_map(|im| {
+            let pose = im.cam_from_world.as_ref()?;
+            let r = pose.rotation.to_rotation_matrix().into_inner();
+            Some((
+                im.name.as_str(),
+                frame_of(&im.name),
+                pose.center(),
+                r,
+                im.camera_id,
+            ))
+        })
+        .collect();
+    cams.sort_by(|a, b| (a.1, a.0).cmp(&(b.1, b.0)));
+    let path: Vec<(Vector3<f64>, Matrix3<f64>)> = cams.iter().map(|c| (c.2, c.3)).collect();
+    let mut frame = DisplayFrame::of(&s.model, &path);
+    // Side by side along x: this segment's left edge 0.5 after the previous one's right.
+    let xs = s
+        .model
+        .points3d()
+        .values()
+        .map(|p| p.xyz)
+        .chain(path.iter().map(|c| c.0))
+        .map(|p| (frame.rotation * (p - frame.center) / frame.scale).x);
+    let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+        (lo.min(x), hi.max(x))
+    });
+    let (lo, hi) = if lo.is_finite() {
+        (lo.max(-3.0), hi.min(3.0))
+    } else {
+        (-1.0, 1.0)
+    };
+    frame.offset = Vector3::new(*x_next - lo, 0.0, 0.0);
+    *x_next += hi - lo + 0.5;
+
+    let frustum_depth = 0.06 * frame.scale;
+    let cameras = cams
+        .iter()
+        .map(|&(name, index, c, r, camera_id)| {
+            if let Some(i) = index {
+                registered.insert(i, k);
+            }
+            let corners = frustum_corners(&s.model, camera_id);
+            let world = |xy: Vector2<f64>| {
+                let p_cam = Vector3::new(xy.x, xy.y, 1.0) * frustum_depth;
+                frame.apply(&(r.transpose() * p_cam + c))
+            };
+            PathCamera {
+                center: frame.apply(&c),
+                corners: corners.map(world),
+                frame: index,
+                name: name.to_string(),
+            }
+        })
+        .collect();
+    let segment = SegmentData {
+        label: s.label.clone(),
+        color: PALETTE[k % PALETTE.len()],
+        num_points: s.model.points3d().len(),
+        cameras,
+    };
+    (segment, frame)
+}
+
+/// Per row of frames.csv: the segment that registered it, -1 kept but unregistered, -2 dropped.
+fn frame_segments(
+    frames: &[FrameRow],
+    registered: &BTreeMap<u64, usize>,
+    num_segments: usize,
+) -> Vec<i64> {
+    let nseg = num_segments as i64;
+    frames
+        .iter()
+        .map(|f| {
+            if f.reason != "kept" {
+                return -2;
+            }
+            if let Some(&k) = registered.get(&f.index) {
+                return k as i64;
+            }
+            // The mapper's own record, when frames.csv has it and no model says otherwise.
+            match (f.status.as_deref(), f.segment) {
+                (Some("keyframe" | "localised"), Some(g)) if (0..nseg).contains(&g) => g,
+                _ => -1,
+            }
+        })
+        .collect()
+}
+
+/// Reference `r` aligned onto every segment it aligns to, its paths in their display frames.
+fn reference_data(
+    r: usize,
+    reference: &Reference,
+    segments: &[Segment],
+    display: &[DisplayFrame],
+    frame_of: &dyn Fn(&str) -> Option<u64>,
+    options: &PageOptions,
+) -> RefData {
+    let (color, figure_color) = REF_COLORS[r % REF_COLORS.len()];
+    let mut rd = RefData {
+        label: reference.label.clone(),
+        color,
+        figure_color,
+        paths: Vec::new(),
+        segments: Vec::new(),
+        segment_labels: segments.iter().map(|s| s.label.clone()).collect(),
+    };
+    for (k, s) in segments.iter().enumerate() {
+        let Some(aligned) = align_segment(&s.model, reference, frame_of, &options.align) else {
+            continue;
+        };
+        let inv = aligned.errors.sim3.inverse();
+        let path = aligned
+            .reference_centres
+            .iter()
+            .map(|c| display[k].apply(&inv.transform_point(c)))
+            .collect();
+        rd.paths.push((k, path));
+        rd.segments.push(RefSegment {
+            segment: k,
+            ..aligned
+        });
+    }
+    rd
 }
 
 /// The image corners of `camera_id` in normalised camera coordinates (z = 1), clamped for wide
@@ -1315,20 +1388,58 @@ fn fmt_num(v: Option<&serde_json::Value>, decimals: usize) -> String {
 /// The stage and mapper tables from summary.json (as `reconstruct` and `map` write it).
 fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
     let mut h = String::new();
-    // After `localise` (reconstruct's last stage) the models hold the mapper's images and the
-    // localised ones; the mapper's own counts are those of the images it was given.
-    let localise = s.get("localise");
-    let count = |v: Option<&serde_json::Value>, k: &str| {
-        v.and_then(|v| v.get(k)).and_then(serde_json::Value::as_u64)
-    };
-    let localised = count(localise, "num_localised")
-        .map(|n| n + count(localise, "num_localised_earlier").unwrap_or(0));
-    let kept = count(localise, "num_images").or(count(Some(s), "num_images"));
-    let mapped = count(Some(s), "num_registered_images");
-    let registered = match (mapped, localised) {
-        (Some(m), Some(l)) => Some(m + l),
-        (m, _) => m,
-    };
+    let counts = FrameCounts::of(s);
+    stage_table(&mut h, s, decoded, &counts);
+    run_table(&mut h, s, decoded, &counts);
+    segment_table(&mut h, s);
+    h
+}
+
+/// The frame counts of summary.json.
+struct FrameCounts {
+    /// Database images.
+    kept: Option<u64>,
+    /// Registered by the mapper.
+    mapped: Option<u64>,
+    /// Localised afterwards.
+    localised: Option<u64>,
+    /// Mapped and localised.
+    registered: Option<u64>,
+}
+
+impl FrameCounts {
+    fn of(s: &serde_json::Value) -> Self {
+        // After `localise` (reconstruct's last stage) the models hold the mapper's images and the
+        // localised ones; the mapper's own counts are those of the images it was given.
+        let localise = s.get("localise");
+        let count = |v: Option<&serde_json::Value>, k: &str| {
+            v.and_then(|v| v.get(k)).and_then(serde_json::Value::as_u64)
+        };
+        let localised = count(localise, "num_localised")
+            .map(|n| n + count(localise, "num_localised_earlier").unwrap_or(0));
+        let kept = count(localise, "num_images").or(count(Some(s), "num_images"));
+        let mapped = count(Some(s), "num_registered_images");
+        let registered = match (mapped, localised) {
+            (Some(m), Some(l)) => Some(m + l),
+            (m, _) => m,
+        };
+        FrameCounts {
+            kept,
+            mapped,
+            localised,
+            registered,
+        }
+    }
+}
+
+/// The stage table: time, share and throughput per stage.
+fn stage_table(
+    h: &mut String,
+    s: &serde_json::Value,
+    decoded: Option<usize>,
+    counts: &FrameCounts,
+) {
+    let (kept, mapped, localised) = (counts.kept, counts.mapped, counts.localised);
     let stages = s.get("stages").and_then(serde_json::Value::as_object);
     h.push_str("<table id=\"stage-table\"><thead><tr><th>stage</th><th>time (s)</th><th>share</th><th>throughput</th></tr></thead><tbody>\n");
     match stages {
@@ -1364,7 +1475,16 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
         ),
     }
     h.push_str("</tbody></table>\n");
+}
 
+/// The run table: frame counts, pairs, the mapper's statistics.
+fn run_table(h: &mut String, s: &serde_json::Value, decoded: Option<usize>, counts: &FrameCounts) {
+    let (kept, mapped, localised, registered) = (
+        counts.kept,
+        counts.mapped,
+        counts.localised,
+        counts.registered,
+    );
     // Totals.
     h.push_str("<table id=\"run-table\"><tbody>\n");
     let mut row = |k: &str, v: String| {
@@ -1437,7 +1557,10 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
         );
     }
     h.push_str("</tbody></table>\n");
+}
 
+/// The segment table, as the mapper left them (localised frames are counted in the run table).
+fn segment_table(h: &mut String, s: &serde_json::Value) {
     // Segments, as the mapper left them (localised frames are counted above).
     h.push_str("<table id=\"segment-table\"><thead><tr><th>segment</th><th>mapped frames</th><th>first .. last</th><th>points</th><th>observations</th><th>mean track length</th><th>mean reprojection error (px)</th></tr></thead><tbody>\n");
     let segs = s
@@ -1465,7 +1588,6 @@ fn summary_tables(s: &serde_json::Value, decoded: Option<usize>) -> String {
         );
     }
     h.push_str("</tbody></table>\n");
-    h
 }
 
 #[cfg(test)]

@@ -185,8 +185,7 @@ fn synthetic_pair(
 ) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
     let r = UnitQuaternion::from_euler_angles(0.05, -0.1 + 0.01 * run as f64, 0.08);
     let t = Vector3::new(0.6, -0.2, 0.3).normalize();
-    let outside =
-        |p: &nalgebra::Vector2<f64>| p.x < 0.0 || p.y < 0.0 || p.x > 640.0 || p.y > 480.0;
+    let outside = |p: &nalgebra::Vector2<f64>| p.x < 0.0 || p.y < 0.0 || p.x > 640.0 || p.y > 480.0;
     let (mut p1, mut p2) = (Vec::new(), Vec::new());
     while p1.len() < 500 {
         let x = Vector3::new(

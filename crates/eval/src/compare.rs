@@ -17,8 +17,11 @@ use crate::EvalError;
 /// One sparse model (a colon segment) with where it came from.
 #[derive(Debug, Clone)]
 pub struct Segment {
+    /// Its name: "0" for a single model, else N of its N/ folder.
     pub label: String,
+    /// The model folder it was read from.
     pub path: PathBuf,
+    /// The model.
     pub model: Reconstruction,
 }
 
@@ -67,18 +70,26 @@ pub fn load_segments(path: &Path) -> Result<Vec<Segment>, EvalError> {
 /// Size and quality figures of one model.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ModelStats {
+    /// The segment's label.
     pub label: String,
+    /// Registered images.
     pub registered_images: usize,
+    /// 3D points.
     pub points3d: usize,
+    /// Observations (2D points with a 3D point).
     pub observations: usize,
+    /// Mean observations per 3D point.
     pub mean_track_length: f64,
+    /// Mean reprojection error (pixels).
     pub mean_reprojection_error_px: f64,
     /// First and last registered image names in frame order.
     pub first_image: Option<String>,
+    /// See `first_image`.
     pub last_image: Option<String>,
 }
 
 impl ModelStats {
+    /// The figures of `segment`.
     pub fn of(segment: &Segment) -> Self {
         let names = registered_names(&segment.model);
         let m = &segment.model;
@@ -98,8 +109,11 @@ impl ModelStats {
 /// One segment of A against its best-overlapping segment of B.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct SegmentComparison {
+    /// Label of the segment of A.
     pub a: String,
+    /// Label of its best-overlapping segment of B.
     pub b: String,
+    /// Images registered in both.
     pub shared_images: usize,
     /// Pose errors of A after aligning it onto B (B's units); `None` when fewer than three shared
     /// images or a degenerate (straight-line) shared trajectory.
@@ -109,17 +123,24 @@ pub struct SegmentComparison {
     /// Median distance from each aligned point of A to the nearest point of B, and the reverse,
     /// in units of B's trajectory length over the shared images.
     pub cloud_a_to_b_median: Option<f64>,
+    /// See `cloud_a_to_b_median`.
     pub cloud_b_to_a_median: Option<f64>,
 }
 
 /// The full comparison of A against B.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Comparison {
+    /// Every model of A.
     pub a_models: Vec<ModelStats>,
+    /// Every model of B.
     pub b_models: Vec<ModelStats>,
+    /// Images registered in some model of A.
     pub images_registered_a: usize,
+    /// Images registered in some model of B.
     pub images_registered_b: usize,
+    /// Images registered in both.
     pub images_registered_both: usize,
+    /// Each segment of A against its best-overlapping segment of B.
     pub segments: Vec<SegmentComparison>,
 }
 

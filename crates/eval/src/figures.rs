@@ -13,6 +13,7 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::Color as _;
 
+/// An sRGB colour.
 pub type Color = [u8; 3];
 
 /// A palette that stays distinguishable in print: ground truth first (black), then segments.
@@ -50,10 +51,12 @@ fn rgb(c: Color) -> RGBColor {
 
 /// A drawn figure.
 pub struct Canvas {
+    /// The figure's pixels.
     pub image: RgbImage,
 }
 
 impl Canvas {
+    /// Writes the figure as an image file (format from the extension).
     pub fn save(&self, path: &Path) -> image::ImageResult<()> {
         self.image.save(path)
     }
@@ -95,7 +98,9 @@ fn draw(
 /// How a series is drawn.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Style {
+    /// A line through the points.
     Line,
+    /// A dot on each point.
     Dots,
     /// A line through the points plus a dot on each.
     LineDots,
@@ -104,9 +109,13 @@ pub enum Style {
 /// One named series of a plot.
 #[derive(Debug, Clone)]
 pub struct Series {
+    /// The legend's name.
     pub label: String,
+    /// Its colour.
     pub color: Color,
+    /// How it is drawn.
     pub style: Style,
+    /// (x, y) in data units.
     pub points: Vec<(f64, f64)>,
 }
 
@@ -371,8 +380,11 @@ pub fn bar_chart(
 /// A named 3D trajectory (camera centres in frame order) or point set for [`trajectory_views`].
 #[derive(Debug, Clone)]
 pub struct Trajectory3 {
+    /// The legend's name.
     pub label: String,
+    /// Its colour.
     pub color: Color,
+    /// Camera centres or points, in the reference's frame.
     pub points: Vec<Vector3<f64>>,
 }
 

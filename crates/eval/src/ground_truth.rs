@@ -18,10 +18,15 @@ pub const ROTATION_PERCENTILES: [f64; 5] = [10.0, 20.0, 30.0, 40.0, 50.0];
 /// One reconstructed segment against ground truth.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct SegmentAccuracy {
+    /// The segment's label.
     pub label: String,
+    /// Its registered frames present in the ground truth.
     pub frames: usize,
+    /// First of those frames in frame (natural name) order.
     pub first_image: Option<String>,
+    /// Last of those frames in frame (natural name) order.
     pub last_image: Option<String>,
+    /// Pose errors after the robust Sim3 alignment; None when it could not be aligned.
     pub trajectory: Option<TrajectoryErrors>,
     /// Per-frame rotation error after alignment at [`ROTATION_PERCENTILES`], degrees.
     pub rotation_error_percentiles_deg: Vec<f64>,
@@ -30,15 +35,21 @@ pub struct SegmentAccuracy {
 /// The whole evaluation.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct GroundTruthReport {
+    /// Registered frames of the ground truth.
     pub ground_truth_frames: usize,
     /// Frames registered in at least one segment (and present in the ground truth).
     pub registered_frames: usize,
+    /// `registered_frames / ground_truth_frames`.
     pub registered_fraction: f64,
+    /// Frames of the largest segment.
     pub largest_segment_frames: usize,
+    /// `largest_segment_frames / ground_truth_frames`.
     pub largest_segment_fraction: f64,
+    /// Every segment, in the order given.
     pub segments: Vec<SegmentAccuracy>,
     /// Frame-weighted means over segments with a trajectory.
     pub mean_ate_fraction_of_path: Option<f64>,
+    /// Frame-weighted mean of the segments' mean relative rotation errors (degrees).
     pub mean_rot_deg: Option<f64>,
 }
 

@@ -4,6 +4,8 @@
 //! the run page (`report_page`: one self-contained HTML file) and robust statistics shared by every
 //! report.
 
+#![warn(missing_docs)]
+
 pub mod align;
 pub mod compare;
 pub mod figures;
@@ -25,11 +27,15 @@ pub use trajectory::{errors_given_alignment, trajectory_errors, PosePair, Trajec
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error("{}: no such file or folder", .0.display())]
+    /// The file or folder does not exist.
     NotFound(PathBuf),
     #[error("{}: no COLMAP model here (expected cameras.bin/.txt, or sparse/N/ or N/ subfolders holding models)", .0.display())]
+    /// No COLMAP model where one was expected.
     NoModel(PathBuf),
     #[error(transparent)]
+    /// Reading a COLMAP file failed.
     Colmap(#[from] endosfm_colmap::Error),
     #[error("{0}")]
+    /// Input that cannot be evaluated, with why.
     Invalid(String),
 }

@@ -20,7 +20,9 @@ use crate::stats;
 /// One frame present in both trajectories.
 #[derive(Debug, Clone, Copy)]
 pub struct PosePair {
+    /// The reference pose (cam_from_world).
     pub reference: Rigid3,
+    /// The estimated pose (cam_from_world).
     pub estimate: Rigid3,
 }
 
@@ -30,17 +32,25 @@ pub struct TrajectoryErrors {
     /// The alignment `reference ≈ sim3(estimate)` the errors were measured under.
     #[serde(skip)]
     pub sim3: Sim3,
+    /// Frames in both trajectories.
     pub frames: usize,
     /// Frames within the alignment's inlier threshold.
     pub alignment_inliers: usize,
+    /// Scale of the alignment (reference units per estimate unit).
     pub alignment_scale: f64,
+    /// Length of the reference camera path over the frames, in frame order.
     pub reference_path_length: f64,
+    /// Absolute trajectory error: RMS of the aligned camera-centre errors (reference units).
     pub ate_rmse: f64,
+    /// Median of the aligned camera-centre errors.
     pub ate_median: f64,
+    /// Largest aligned camera-centre error.
     pub ate_max: f64,
     /// `ate_rmse / reference_path_length` (0 when the path has no length).
     pub ate_fraction_of_path: f64,
+    /// Relative translation error: mean over consecutive frames of the relative translations' difference (reference units, the estimate scaled).
     pub rte_mean: f64,
+    /// Relative rotation error: mean over consecutive frames of the relative rotations' angle (degrees).
     pub rot_mean_deg: f64,
     /// Per-frame position errors after alignment (reference units), in frame order.
     pub position_errors: Vec<f64>,

@@ -29,9 +29,13 @@ pub struct Centerline {
 /// A frame on the centerline at some arc length.
 #[derive(Debug, Clone, Copy)]
 pub struct Frame {
+    /// Position on the centerline (mm).
     pub pos: Vector3<f64>,
+    /// Unit tangent.
     pub tangent: Vector3<f64>,
+    /// Unit normal of the rotation-minimising frame.
     pub normal: Vector3<f64>,
+    /// Unit binormal, `tangent × normal`.
     pub binormal: Vector3<f64>,
 }
 

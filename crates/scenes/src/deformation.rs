@@ -164,8 +164,11 @@ pub struct DeformationTruth {
 /// [`DeformationSpec`] as written into the JSON file (plain numbers, no defaults).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct DeformationSpecJson {
+    /// Travelling-wave amplitude (mm).
     pub amplitude_mm: f64,
+    /// Its wavelength (mm).
     pub wavelength_mm: f64,
+    /// Its speed along the centerline (mm/s).
     pub speed_mm_s: f64,
     /// Each as `{s_mm, t_s, depth_mm, width_mm, duration_s}`.
     pub contractions: Vec<[f64; 5]>,

@@ -34,6 +34,7 @@ pub struct TrackedPoint {
     pub xyz: Vector3<f64>,
     /// Tissue coordinates (arc length mm, angle rad).
     pub s: f64,
+    /// See `s`.
     pub theta: f64,
     /// sRGB colour of the tissue albedo.
     pub color: [u8; 3],
@@ -44,6 +45,7 @@ pub struct TrackedPoint {
 /// All ground-truth points with at least the minimum track length.
 #[derive(Debug, Clone, Default)]
 pub struct GroundTruth {
+    /// The points, each with its track.
     pub points: Vec<TrackedPoint>,
 }
 

@@ -11,6 +11,8 @@
 //!
 //! Everything is seeded: the same scene and seed give the same bytes.
 
+#![warn(missing_docs)]
+
 pub mod centerline;
 pub mod deformation;
 pub mod ground_truth;
@@ -37,28 +39,39 @@ pub enum SceneError {
     /// The TOML does not parse or does not match the schema.
     #[error("{file}:{line}:{column}: {message}")]
     Parse {
+        /// The TOML file.
         file: String,
+        /// Line of the error (1-based).
         line: usize,
+        /// Column of the error (1-based).
         column: usize,
+        /// What is wrong.
         message: String,
     },
     /// A field has a value the renderer cannot use.
     #[error("{file}: field '{field}': {message}")]
     Invalid {
+        /// The TOML file.
         file: String,
+        /// The field.
         field: String,
+        /// What is wrong with its value.
         message: String,
     },
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
     /// Encoding an image failed.
     #[error("{path}: {source}")]
     Image {
+        /// The image file.
         path: PathBuf,
+        /// The encoder's error.
         source: image::ImageError,
     },
     /// The ffmpeg CLI failed or is missing.
@@ -66,5 +79,10 @@ pub enum SceneError {
     Ffmpeg(String),
     /// Writing the ground-truth COLMAP model failed.
     #[error("COLMAP model {path}: {message}")]
-    Colmap { path: PathBuf, message: String },
+    Colmap {
+        /// The model folder.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
 }

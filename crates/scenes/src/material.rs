@@ -26,10 +26,12 @@ pub struct SurfaceSample {
     pub albedo: [f64; 3],
     /// Gradient of the micro-relief height (mm per mm) along s and around (at radius R0).
     pub bump_du: f64,
+    /// See `bump_du`.
     pub bump_dv: f64,
 }
 
 impl Material {
+    /// The material of `spec` on a tube of reference radius `r0` (mm), its noise seeded by `seed`.
     pub fn new(spec: &MaterialSpec, r0: f64, seed: u64) -> Material {
         Material {
             spec: spec.clone(),

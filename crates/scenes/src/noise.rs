@@ -171,8 +171,11 @@ pub fn band_weight(lambda: f64, footprint: f64) -> f64 {
 /// (mm at the reference radius), with circumference `circ` so that lattices wrap exactly.
 #[derive(Debug, Clone, Copy)]
 pub struct TubeCoords {
+    /// Along the centerline (mm).
     pub u: f64,
+    /// Around it (mm at the reference radius).
     pub v: f64,
+    /// Circumference (mm) at which `v` wraps.
     pub circ: f64,
 }
 

@@ -37,6 +37,7 @@ pub const DEPTH_UNIT_MM: f64 = 0.01;
 /// What to render and where.
 #[derive(Debug, Clone)]
 pub struct RenderOptions {
+    /// The output folder.
     pub out: PathBuf,
     /// Render only the first N frames.
     pub frames: Option<usize>,
@@ -51,17 +52,29 @@ pub struct RenderOptions {
 /// What a render produced.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RenderSummary {
+    /// The scene's name.
     pub scene: String,
+    /// Frames rendered.
     pub frames: usize,
+    /// Image width (pixels).
     pub width: u64,
+    /// Image height (pixels).
     pub height: u64,
+    /// COLMAP camera model name.
     pub camera_model: String,
+    /// The camera's COLMAP parameters at render resolution.
     pub camera_params: Vec<f64>,
+    /// Ground-truth 3D points written.
     pub points3d: usize,
+    /// Their observations.
     pub observations: usize,
+    /// Mean observations per point.
     pub mean_track_length: f64,
+    /// Millimetres per unit of the 16-bit depth images.
     pub depth_unit_mm: f64,
+    /// Realism statistics of the sequence.
     pub stats: SequenceStats,
+    /// Render wall time per frame (s).
     pub seconds_per_frame: f64,
 }
 

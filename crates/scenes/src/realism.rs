@@ -15,6 +15,7 @@ use crate::render::{Frame, Scene};
 /// Statistics of one image (inside its mask).
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct ImageStats {
+    /// Pixels inside the mask.
     pub pixels: usize,
     /// Mean luminance (0-255).
     pub mean_luma: f64,
@@ -26,7 +27,9 @@ pub struct ImageStats {
     pub specular_fraction: f64,
     /// Sobel gradient magnitude of the luminance: 50th, 90th, 99th percentiles.
     pub gradient_p50: f64,
+    /// See `gradient_p50`.
     pub gradient_p90: f64,
+    /// See `gradient_p50`.
     pub gradient_p99: f64,
 }
 
@@ -110,6 +113,7 @@ pub fn image_stats(img: &RgbImage, mask: Option<&[bool]>) -> ImageStats {
 /// Statistics of a rendered sequence.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct SequenceStats {
+    /// Frames rendered.
     pub frames: usize,
     /// Mean over frames of the in-circle saturated-pixel fraction.
     pub saturated_fraction: f64,
@@ -132,7 +136,9 @@ pub struct SequenceStats {
     pub actual_speed_mm_per_frame: f64,
     /// Mean image statistics over the frames.
     pub mean_luma: f64,
+    /// Sobel gradient magnitude of the luminance, 50th percentile, mean over frames.
     pub gradient_p50: f64,
+    /// The same, 90th percentile.
     pub gradient_p90: f64,
 }
 
@@ -250,6 +256,7 @@ fn lk_track(a: &Pyramid, b: &Pyramid, p: Vector2<f64>) -> Option<Vector2<f64>> {
 }
 
 impl SequenceAccumulator {
+    /// An empty accumulator for the frames of `scene`.
     pub fn new(scene: &Scene) -> SequenceAccumulator {
         let (w, h) = (scene.camera.width as usize, scene.camera.height as usize);
         let mask = (0..w * h)
@@ -345,6 +352,7 @@ impl SequenceAccumulator {
         self.prev = Some((g, frame.clone()));
     }
 
+    /// The statistics of the frames added.
     pub fn finish(mut self) -> SequenceStats {
         let n = self.st.frames.max(1) as f64;
         let st = &mut self.st;

@@ -25,9 +25,13 @@ use crate::SceneError;
 
 /// A scene ready to render: geometry, material, trajectory and the (scaled) camera.
 pub struct Scene {
+    /// The scene definition.
     pub spec: SceneSpec,
+    /// The wall geometry.
     pub tube: Tube,
+    /// The tissue material.
     pub material: Material,
+    /// The camera path.
     pub trajectory: Trajectory,
     /// The camera at render resolution.
     pub camera: Camera,
@@ -273,6 +277,7 @@ fn poisson(rng: &mut ChaCha8Rng, lambda: f64) -> f64 {
 }
 
 impl<'a> Renderer<'a> {
+    /// A renderer of `scene` with no exposure history yet.
     pub fn new(scene: &'a Scene) -> Renderer<'a> {
         Renderer {
             scene,

@@ -24,22 +24,30 @@ pub struct SceneSpec {
     /// Seed of every random choice (geometry, texture, trajectory drift, sensor noise).
     #[serde(default)]
     pub seed: u64,
+    /// The colon's shape.
     pub geometry: GeometrySpec,
     #[serde(default)]
+    /// The tissue.
     pub material: MaterialSpec,
     #[serde(default = "default_lights")]
+    /// Spot lights at the camera.
     pub lights: Vec<LightSpec>,
+    /// The camera model and frame rate.
     pub camera: CameraSpec,
     #[serde(default)]
+    /// Noise, exposure and blur.
     pub sensor: SensorSpec,
+    /// The camera path.
     pub trajectory: TrajectorySpec,
     #[serde(default)]
+    /// Wall motion; None: a rigid colon.
     pub deformation: Option<DeformationSpec>,
     /// Named alternatives to `[deformation]` (e.g. `off`, `mild`, `severe`), chosen with
     /// [`SceneSpec::with_deformation_variant`] (`endosfm scene render NAME --deformation VARIANT`).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub deformation_variants: BTreeMap<String, DeformationSpec>,
     #[serde(default)]
+    /// How ground-truth points are sampled.
     pub ground_truth: GroundTruthSpec,
 }
 
@@ -47,6 +55,7 @@ pub struct SceneSpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GeometrySpec {
+    /// The colon's axis.
     pub centerline: CenterlineSpec,
     /// Reference radius R0 (mm); texture coordinates around the tube use it.
     pub radius_mm: f64,
@@ -64,8 +73,10 @@ pub struct GeometrySpec {
     #[serde(default = "d_360")]
     pub segments_around: usize,
     #[serde(default)]
+    /// Haustral folds.
     pub folds: Option<FoldSpec>,
     #[serde(default)]
+    /// Taeniae coli (longitudinal bands).
     pub taeniae: Option<TaeniaeSpec>,
 }
 
@@ -116,8 +127,10 @@ pub struct FoldSpec {
 #[serde(deny_unknown_fields)]
 pub struct TaeniaeSpec {
     #[serde(default = "d_10")]
+    /// Band width (mm).
     pub width_mm: f64,
     #[serde(default = "d_2")]
+    /// Band depth (mm).
     pub depth_mm: f64,
     /// Angle of the first band around the tube.
     #[serde(default = "d_30")]
@@ -138,8 +151,10 @@ pub struct MaterialSpec {
     #[serde(default = "d_8")]
     pub albedo_scale_mm: f64,
     #[serde(default = "d_vessels_large")]
+    /// Large vessels.
     pub vessels_large: VesselSpec,
     #[serde(default = "d_vessels_small")]
+    /// Small vessels.
     pub vessels_small: VesselSpec,
     /// Micro-relief bump height (mm), on normals only.
     #[serde(default = "d_0_1")]
@@ -159,7 +174,9 @@ pub struct MaterialSpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VesselSpec {
+    /// Worley cell size (mm).
     pub cell_mm: f64,
+    /// Vessel width (mm).
     pub width_mm: f64,
     /// Darkening strength k in albedo *= 1 − k·v·(0.3, 0.8, 0.9).
     pub strength: f64,
@@ -191,6 +208,7 @@ pub struct CameraSpec {
     pub model: String,
     /// Full-resolution width and height (pixels) that `params` refer to.
     pub width: u64,
+    /// See `width`.
     pub height: u64,
     /// COLMAP parameter vector at full resolution.
     pub params: Vec<f64>,
@@ -246,6 +264,7 @@ pub struct SensorSpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectorySpec {
+    /// Length of the path in time (s).
     pub duration_s: f64,
     /// Arc length at t = 0 (mm).
     pub start_mm: f64,
@@ -278,8 +297,11 @@ pub struct TrajectorySpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExcursionSpec {
+    /// Start (s).
     pub t_s: f64,
+    /// Length (s).
     pub duration_s: f64,
+    /// Turn angle (degrees).
     pub angle_deg: f64,
     /// Direction of the turn in the image plane (0 = +x, 90 = +y).
     #[serde(default)]
@@ -294,9 +316,13 @@ pub struct ExcursionSpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ShakeSpec {
+    /// Start (s).
     pub t_s: f64,
+    /// Length (s).
     pub duration_s: f64,
+    /// Oscillation amplitude (degrees).
     pub amplitude_deg: f64,
+    /// Oscillation frequency (Hz).
     pub frequency_hz: f64,
 }
 

@@ -61,6 +61,7 @@ fn base_axes(f: &crate::centerline::Frame, z: &Vector3<f64>) -> (Vector3<f64>, V
 }
 
 impl Trajectory {
+    /// The camera path of `spec`, its random parts seeded by `seed`.
     pub fn new(spec: &TrajectorySpec, seed: u64) -> Trajectory {
         let mut s_at_key = vec![spec.start_mm];
         for w in spec.speed.windows(2) {

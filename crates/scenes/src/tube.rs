@@ -25,6 +25,7 @@ struct Fold {
 /// The analytic tube: centerline plus radius field.
 #[derive(Debug, Clone)]
 pub struct Tube {
+    /// The tube's axis.
     pub centerline: Centerline,
     /// Reference radius R0 (mm), used for texture coordinates around the tube.
     pub r0: f64,
@@ -324,7 +325,9 @@ pub struct Mesh {
     pub verts: Vec<Vector3<f64>>,
     /// Unit vertex normals into the lumen.
     pub normals: Vec<Vector3<f64>>,
+    /// Rings along the centerline.
     pub rings: usize,
+    /// Vertices around each ring.
     pub segments: usize,
     step: f64,
     nodes: Vec<Node>,

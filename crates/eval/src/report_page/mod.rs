@@ -56,6 +56,7 @@ pub const THUMBNAIL_SIDE: u32 = 96;
 pub struct Reference {
     /// As the page names it ("ground truth", "COLMAP").
     pub label: String,
+    /// Its segments (one model, or one per segment of another run).
     pub segments: Vec<Segment>,
 }
 
@@ -69,6 +70,7 @@ pub struct PageOptions {
     /// Frames by decoded frame index (any size: shrunk to [`THUMBNAIL_SIDE`]); see
     /// [`thumbnail_frames`] for which to decode.
     pub thumbnails: Vec<(u64, RgbImage)>,
+    /// Trajectories to draw beside ours and measure against.
     pub references: Vec<Reference>,
     /// The alignment onto the references (as `endosfm eval gt` / `endosfm compare` run it).
     pub align: AlignOptions,
@@ -352,14 +354,19 @@ pub fn write_page(run: &Path, out: &Path, options: &PageOptions) -> Result<PageI
 /// One video of a batch on its index page.
 #[derive(Debug, Clone, Default)]
 pub struct IndexRow {
+    /// The video's job name.
     pub name: String,
     /// pending / running / done / failed.
     pub status: String,
     /// The error, or where it ran.
     pub detail: String,
+    /// Frames kept (database images), once known.
     pub frames_kept: Option<u64>,
+    /// Frames registered in a model, once known.
     pub frames_registered: Option<u64>,
+    /// Models written, once known.
     pub segments: Option<usize>,
+    /// Wall time of its run, once done.
     pub seconds: Option<f64>,
     /// The video's page, relative to the index page.
     pub report: Option<String>,

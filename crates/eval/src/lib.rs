@@ -9,8 +9,8 @@
 pub mod align;
 pub mod compare;
 pub mod figures;
-pub mod ground_truth;
-pub mod nearest;
+mod ground_truth;
+mod nearest;
 pub mod report;
 pub mod report_page;
 pub mod stats;
@@ -20,7 +20,10 @@ use std::path::PathBuf;
 
 pub use align::{robust_sim3, AlignOptions, Alignment};
 pub use compare::{compare, load_segments, Comparison, ModelStats, Segment, SegmentComparison};
-pub use ground_truth::{evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport};
+pub use ground_truth::{
+    evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport, SegmentAccuracy,
+    ROTATION_PERCENTILES,
+};
 pub use trajectory::{errors_given_alignment, trajectory_errors, PosePair, TrajectoryErrors};
 
 /// What can go wrong loading what is to be evaluated.

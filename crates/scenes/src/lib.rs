@@ -6,7 +6,7 @@
 //! micro-relief, specular), co-located spot lights, a camera (any COLMAP model through
 //! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
 //! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and
-//! highlight masks, [`ground_truth`] samples 3D points with their true tracks, and [`output`]
+//! highlight masks, [`GroundTruth`] holds 3D points sampled with their true tracks, and [`output`]
 //! writes everything (PNG, MP4, depth, poses, COLMAP model, PLY mesh).
 //!
 //! Everything is seeded: the same scene and seed give the same bytes.
@@ -15,12 +15,12 @@
 
 pub mod centerline;
 pub mod deformation;
-pub mod ground_truth;
+mod ground_truth;
 pub mod material;
 pub mod noise;
 pub mod output;
 pub mod realism;
-pub mod render;
+mod render;
 pub mod spec;
 pub mod trajectory;
 pub mod tube;

@@ -452,13 +452,16 @@ fn align_neighbours(
     Ok((edges, alignments))
 }
 
+/// A model's group and its group_from_model.
+type GroupPlace = (usize, Sim3);
+
 /// The connected components of the alignment graph, each in the frame of its first model
 /// (breadth first): per node its group and group_from_model, and per group its sorted nodes.
 fn connected_groups(
     num_nodes: usize,
     edges: &[Edge],
-) -> (Vec<Option<(usize, Sim3)>>, Vec<Vec<usize>>) {
-    let mut group_of: Vec<Option<(usize, Sim3)>> = vec![None; num_nodes];
+) -> (Vec<Option<GroupPlace>>, Vec<Vec<usize>>) {
+    let mut group_of: Vec<Option<GroupPlace>> = vec![None; num_nodes];
     let mut groups: Vec<Vec<usize>> = Vec::new();
     for root in 0..num_nodes {
         if group_of[root].is_some() {
@@ -497,7 +500,7 @@ fn connected_groups(
 fn merge_group(
     members: &[usize],
     nodes: &[(usize, usize, Reconstruction)],
-    group_of: &[Option<(usize, Sim3)>],
+    group_of: &[Option<GroupPlace>],
     merged_images: &BTreeMap<String, MergedImage>,
     camera: &DbCamera,
     label: &dyn Fn(usize) -> String,

@@ -351,13 +351,16 @@ impl PageData {
     }
 }
 
+/// A point of the page: (segment, point id).
+type PointId = (usize, u64);
+
 /// The points to embed, as (segment, point id) in that order: the display subset (the
 /// `max_points` smallest hashes of (segment, point id)) and the rest of the `max_embedded_points`
 /// smallest, loaded on demand; with the number of points in all.
 pub(super) fn point_subsets(
     segments: &[Segment],
     options: &PageOptions,
-) -> (usize, Vec<(usize, u64)>, Vec<(usize, u64)>) {
+) -> (usize, Vec<PointId>, Vec<PointId>) {
     let mut all: Vec<(u64, usize, u64)> = Vec::new();
     for (k, s) in segments.iter().enumerate() {
         for &id in s.model.points3d().keys() {

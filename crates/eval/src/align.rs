@@ -34,6 +34,7 @@ impl Default for AlignOptions {
 /// A similarity `target ≈ sim3(source)` with the correspondences it explains.
 #[derive(Debug, Clone)]
 pub struct Alignment {
+    /// The similarity that maps source points onto target points.
     pub sim3: Sim3,
     /// Per correspondence: whether it is within the inlier threshold after the final fit.
     pub inliers: Vec<bool>,
@@ -42,6 +43,7 @@ pub struct Alignment {
 }
 
 impl Alignment {
+    /// How many correspondences are inliers.
     pub fn num_inliers(&self) -> usize {
         self.inliers.iter().filter(|&&b| b).count()
     }

@@ -4,11 +4,13 @@
 //! the run page (`report_page`: one self-contained HTML file) and robust statistics shared by every
 //! report.
 
+#![warn(missing_docs)]
+
 pub mod align;
 pub mod compare;
 pub mod figures;
-pub mod ground_truth;
-pub mod nearest;
+mod ground_truth;
+mod nearest;
 pub mod report;
 pub mod report_page;
 pub mod stats;
@@ -18,7 +20,10 @@ use std::path::PathBuf;
 
 pub use align::{robust_sim3, AlignOptions, Alignment};
 pub use compare::{compare, load_segments, Comparison, ModelStats, Segment, SegmentComparison};
-pub use ground_truth::{evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport};
+pub use ground_truth::{
+    evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport, SegmentAccuracy,
+    ROTATION_PERCENTILES,
+};
 pub use trajectory::{
     errors_given_alignment, pose_pairs_by_id, trajectory_errors, PosePair, TrajectoryErrors,
 };
@@ -27,11 +32,15 @@ pub use trajectory::{
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error("{}: no such file or folder", .0.display())]
+    /// The file or folder does not exist.
     NotFound(PathBuf),
     #[error("{}: no COLMAP model here (expected cameras.bin/.txt, or sparse/N/ or N/ subfolders holding models)", .0.display())]
+    /// No COLMAP model where one was expected.
     NoModel(PathBuf),
     #[error(transparent)]
+    /// Reading a COLMAP file failed.
     Colmap(#[from] endosfm_colmap::Error),
     #[error("{0}")]
+    /// Input that cannot be evaluated, with why.
     Invalid(String),
 }

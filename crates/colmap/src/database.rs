@@ -214,6 +214,9 @@ pub struct DbStats {
     pub refined_images: u64,
 }
 
+/// A blob table's row: its `rows`, `cols` and `data` columns.
+type BlobRow = (i64, i64, Option<Vec<u8>>);
+
 /// An open COLMAP database.
 pub struct Database {
     conn: Connection,
@@ -346,6 +349,15 @@ impl Database {
         r.map_err(|e| Error::sqlite(&self.path, e))
     }
 
+    /// The (rows, cols, data) of the one blob row that `sql` (with `?1` for `key`) selects, if any.
+    fn blob_row(&self, sql: &str, key: impl rusqlite::ToSql) -> Result<Option<BlobRow>> {
+        let mut st = self.sql(self.conn.prepare_cached(sql))?;
+        self.sql(
+            st.query_row([key], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+                .optional(),
+        )
+    }
+
     /// All cameras, by id.
     pub fn cameras(&self) -> Result<Vec<DbCamera>> {
         let mut st = self.sql(self.conn.prepare_cached(
@@ -405,19 +417,9 @@ impl Database {
 
     /// The keypoints of an image (None when it has no keypoints row).
     pub fn keypoints(&self, image_id: u32) -> Result<Option<Keypoints>> {
-        let mut st = self.sql(
-            self.conn
-                .prepare_cached("SELECT rows, cols, data FROM keypoints WHERE image_id = ?1"),
-        )?;
-        let row = self.sql(
-            st.query_row([image_id], |r| {
-                Ok((
-                    r.get::<_, i64>(0)?,
-                    r.get::<_, i64>(1)?,
-                    r.get::<_, Option<Vec<u8>>>(2)?,
-                ))
-            })
-            .optional(),
+        let row = self.blob_row(
+            "SELECT rows, cols, data FROM keypoints WHERE image_id = ?1",
+            image_id,
         )?;
         let Some((rows, cols, data)) = row else {
             return Ok(None);
@@ -478,19 +480,9 @@ impl Database {
     /// Raw matches of a pair, oriented (index in `image_id1`, index in `image_id2`).
     pub fn matches(&self, image_id1: u32, image_id2: u32) -> Result<Option<Matches>> {
         let pid = pair_id(image_id1, image_id2);
-        let mut st = self.sql(
-            self.conn
-                .prepare_cached("SELECT rows, cols, data FROM matches WHERE pair_id = ?1"),
-        )?;
-        let row = self.sql(
-            st.query_row([pid], |r| {
-                Ok((
-                    r.get::<_, i64>(0)?,
-                    r.get::<_, i64>(1)?,
-                    r.get::<_, Option<Vec<u8>>>(2)?,
-                ))
-            })
-            .optional(),
+        let row = self.blob_row(
+            "SELECT rows, cols, data FROM matches WHERE pair_id = ?1",
+            pid,
         )?;
         let Some((rows, cols, data)) = row else {
             return Ok(None);

@@ -151,6 +151,21 @@ fn fmt_detail(detail: &str) -> String {
 }
 
 impl VideoError {
+    /// `path` is `found` (width, height) where the source's frames are `expected`.
+    pub(crate) fn size_mismatch(
+        path: &std::path::Path,
+        found: (u32, u32),
+        expected: (u32, u32),
+    ) -> Self {
+        VideoError::SizeMismatch {
+            path: path.to_path_buf(),
+            found_w: found.0,
+            found_h: found.1,
+            expected_w: expected.0,
+            expected_h: expected.1,
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         VideoError::Io {
             path: path.into(),

@@ -252,13 +252,11 @@ impl EndoscopeMask {
                 image::Luma([if p != 0 { 255 } else { 0 }])
             })
         } else {
-            return Err(VideoError::SizeMismatch {
-                path: path.to_path_buf(),
-                found_w: img.width(),
-                found_h: img.height(),
-                expected_w: g.source_width,
-                expected_h: g.source_height,
-            });
+            return Err(VideoError::size_mismatch(
+                path,
+                img.dimensions(),
+                (g.source_width, g.source_height),
+            ));
         };
         Ok(EndoscopeMask {
             mask,

@@ -1033,13 +1033,11 @@ impl FolderJob {
         })?;
         let g = &self.geometry;
         if img.width() != g.source_width || img.height() != g.source_height {
-            return Err(VideoError::SizeMismatch {
-                path: path.to_path_buf(),
-                found_w: img.width(),
-                found_h: img.height(),
-                expected_w: g.source_width,
-                expected_h: g.source_height,
-            });
+            return Err(VideoError::size_mismatch(
+                path,
+                (img.width(), img.height()),
+                (g.source_width, g.source_height),
+            ));
         }
         let c = g.crop;
         let img = if g.crop.width != g.source_width || g.crop.height != g.source_height {

@@ -264,38 +264,32 @@ impl Database {
 
     /// Opens an existing database for reading and writing.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        require_file(path)?;
-        let conn = Connection::open_with_flags(
-            path,
-            OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-        )
-        .map_err(|e| Error::sqlite(path, e))?;
-        let schema = detect_schema(&conn, path)?;
-        Self::set_write_pragmas(&conn, path)?;
-        Ok(Database {
-            conn,
-            path: path.to_path_buf(),
-            schema,
-            writable: true,
-        })
+        Self::open_existing(path.as_ref(), true)
     }
 
     /// Opens an existing database read-only (COLMAP 3.x and 4.x).
     pub fn open_read_only(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
+        Self::open_existing(path.as_ref(), false)
+    }
+
+    fn open_existing(path: &Path, writable: bool) -> Result<Self> {
         require_file(path)?;
-        let conn = Connection::open_with_flags(
-            path,
-            OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-        )
-        .map_err(|e| Error::sqlite(path, e))?;
+        let mode = if writable {
+            OpenFlags::SQLITE_OPEN_READ_WRITE
+        } else {
+            OpenFlags::SQLITE_OPEN_READ_ONLY
+        };
+        let conn = Connection::open_with_flags(path, mode | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+            .map_err(|e| Error::sqlite(path, e))?;
         let schema = detect_schema(&conn, path)?;
+        if writable {
+            Self::set_write_pragmas(&conn, path)?;
+        }
         Ok(Database {
             conn,
             path: path.to_path_buf(),
             schema,
-            writable: false,
+            writable,
         })
     }
 

@@ -28,7 +28,7 @@ pub struct Centerline {
 
 /// A frame on the centerline at some arc length.
 #[derive(Debug, Clone, Copy)]
-pub struct Frame {
+pub struct AxisFrame {
     /// Position on the centerline (mm).
     pub pos: Vector3<f64>,
     /// Unit tangent.
@@ -192,13 +192,13 @@ impl Centerline {
 
     /// The frame at arc length `s` (clamped to the curve), interpolated between samples:
     /// cubic Hermite for the position (C1), normalised linear blend for the axes.
-    pub fn frame(&self, s: f64) -> Frame {
+    pub fn frame(&self, s: f64) -> AxisFrame {
         let n = self.pos.len();
         let x = (s / self.step).clamp(0.0, (n - 1) as f64);
         let k = (x.floor() as usize).min(n.saturating_sub(2));
         let t = x - k as f64;
         if n < 2 {
-            return Frame {
+            return AxisFrame {
                 pos: self.pos[0],
                 tangent: self.tangent[0],
                 normal: self.normal[0],
@@ -217,7 +217,7 @@ impl Centerline {
         let nrm = self.normal[k] * (1.0 - t) + self.normal[k + 1] * t;
         let normal = (nrm - tangent * nrm.dot(&tangent)).normalize();
         let binormal = tangent.cross(&normal);
-        Frame {
+        AxisFrame {
             pos,
             tangent,
             normal,

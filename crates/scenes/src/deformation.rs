@@ -143,7 +143,7 @@ pub struct RingFrame {
 /// directions, and δr per ring for every rendered frame.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct DeformationTruth {
-    /// [`TRUTH_FORMAT`].
+    /// The file format tag, `endosfm-deformation-v1`.
     pub format: String,
     /// The displacement model in words (the same as this module's documentation).
     pub model: String,

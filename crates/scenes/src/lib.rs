@@ -2,7 +2,7 @@
 //!
 //! A scene ([`SceneSpec`], TOML in `scenes/*.toml`) defines a colon (centerline spline, radius
 //! profile, haustral folds, taeniae, optional wall motion: a peristaltic wave and segmental
-//! contractions, [`deformation`]), its tissue (albedo, vessels,
+//! contractions, [`DeformationTruth`]), its tissue (albedo, vessels,
 //! micro-relief, specular), co-located spot lights, a camera (any COLMAP model through
 //! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
 //! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and
@@ -13,25 +13,28 @@
 
 #![warn(missing_docs)]
 
-pub mod centerline;
-pub mod deformation;
+mod centerline;
+mod deformation;
 mod ground_truth;
-pub mod material;
-pub mod noise;
+mod material;
+mod noise;
 pub mod output;
 pub mod realism;
 mod render;
 pub mod spec;
-pub mod trajectory;
+mod trajectory;
 pub mod tube;
 
 use std::path::PathBuf;
 
-pub use deformation::DeformationTruth;
+pub use centerline::{AxisFrame, Centerline};
+pub use deformation::{DeformationSpecJson, DeformationTruth, FrameDeformation, RingFrame};
 pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
+pub use material::{Material, SurfaceSample};
 pub use output::{render_scene, RenderOptions, RenderSummary};
 pub use render::{Frame, Renderer, Scene};
 pub use spec::{SceneSpec, BUNDLED};
+pub use trajectory::Trajectory;
 
 /// Errors of scene loading, rendering and writing.
 #[derive(Debug, thiserror::Error)]

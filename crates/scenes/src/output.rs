@@ -11,7 +11,7 @@
 //!   them); `sparse/0_text/`: the same model in text format.
 //! - `mesh.ply`: the wall mesh at t = 0 (binary little-endian, normals, albedo colours).
 //! - With `[deformation]`: `gt/deformation.json` (δr per ring and frame, the model and its
-//!   parameters: [`crate::deformation`]), `gt/points.csv` (ground-truth points' tissue
+//!   parameters: [`crate::DeformationTruth`]), `gt/points.csv` (ground-truth points' tissue
 //!   coordinates and rest positions), `gt/rest_mesh.ply` (the undeformed wall, with the mesh).
 //! - `scene.toml`: the scene as rendered; `summary.json`: counts and realism statistics.
 

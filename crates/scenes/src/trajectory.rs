@@ -51,7 +51,7 @@ fn bump(x: f64) -> f64 {
 }
 
 /// Image x and y axes (world) for a view direction z, x aligned with the centerline normal.
-fn base_axes(f: &crate::centerline::Frame, z: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+fn base_axes(f: &crate::centerline::AxisFrame, z: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     let mut xa = f.normal - z * f.normal.dot(z);
     if xa.norm() < 1e-6 {
         xa = f.binormal - z * f.binormal.dot(z);

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use endosfm_colmap::reconstruction::Image;
+use endosfm_colmap::Image;
 use endosfm_colmap::{
     Database, DescriptorType, Descriptors, Keypoints, Reconstruction, TwoViewConfig,
 };

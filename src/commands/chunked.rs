@@ -54,7 +54,7 @@ pub fn ranges(total: u64, chunk: u64, overlap: u64) -> Vec<(u64, u64)> {
 /// Decoded frames of the input: an image folder's images, a video's frame count from ffprobe.
 fn frame_count(input: &Path) -> anyhow::Result<Option<u64>> {
     if input.is_dir() {
-        return Ok(Some(endosfm_video::folder::list_images(input)?.len() as u64));
+        return Ok(Some(endosfm_video::list_images(input)?.len() as u64));
     }
     let tools = endosfm_video::FfmpegTools::locate()?;
     Ok(endosfm_video::probe(&tools, input)

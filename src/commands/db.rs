@@ -111,7 +111,7 @@ fn info(args: InfoArgs) -> anyhow::Result<()> {
         println!(
             "keypoints refined (endosfm refine): {} images; their detections are kept in {}",
             s.refined_images,
-            endosfm_colmap::database::DETECTED_KEYPOINTS_TABLE
+            endosfm_colmap::DETECTED_KEYPOINTS_TABLE
         );
     }
     let d = &s.descriptors;

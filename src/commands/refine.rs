@@ -119,7 +119,7 @@ fn load_mask(
             let m = EndoscopeMask::detect_in_source(
                 input,
                 decode,
-                &endosfm_video::mask::MaskOptions::default(),
+                &endosfm_video::MaskOptions::default(),
                 32,
             )
             .with_context(|| format!("detecting the endoscope mask of {}", input.display()))?;

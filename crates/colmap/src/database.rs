@@ -722,8 +722,7 @@ impl Drop for Database {
 /// with rows/cols/type/config and blobs taken from `data` in an in-memory database with the
 /// COLMAP schema, then reads them through every typed reader. Returns the first error; must
 /// never panic.
-#[doc(hidden)]
-pub fn fuzz_read_raw_rows(data: &[u8]) -> Result<()> {
+pub(crate) fn fuzz_read_raw_rows(data: &[u8]) -> Result<()> {
     let path = Path::new(":memory:");
     let conn = Connection::open_in_memory().map_err(|e| Error::sqlite(path, e))?;
     for sql in SCHEMA {

@@ -92,8 +92,8 @@ pub fn ply(data: &[u8]) -> bool {
 
 /// `fuzz_targets/db_blobs.rs`: rows/cols/type/config values and one blob taken from the input
 /// are stored raw in an in-memory COLMAP database, then read back through every typed reader
-/// ([`crate::database::fuzz_read_raw_rows`] describes the layout: eight bytes of small signed
-/// values, each `byte - 8`, then the blob).
+/// (the layout, as [`db_blobs_input`] builds it: eight bytes of small signed values, each
+/// `byte - 8`, then the blob).
 pub fn db_blobs(data: &[u8]) -> bool {
     crate::database::fuzz_read_raw_rows(data).is_ok()
 }

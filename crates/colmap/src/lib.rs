@@ -22,18 +22,19 @@
 
 mod bytes;
 mod colors;
-pub mod database;
+mod database;
 mod error;
 mod features;
 pub mod fuzzing;
 mod model;
 pub mod ply;
-pub mod reconstruction;
+mod reconstruction;
 
 pub use colors::{sample_bilinear, ColorAccumulator};
 pub use database::{
     image_ids_from_pair_id, pair_id, CountStats, Database, DbImage, DbStats, RigFrameState,
-    SchemaInfo, SchemaLayout, Writer, MAX_NUM_IMAGES,
+    SchemaInfo, SchemaLayout, Writer, COLMAP_USER_VERSION, DETECTED_KEYPOINTS_TABLE,
+    MAX_NUM_IMAGES, VERIFIED_GEOMETRIES_TABLE,
 };
 pub use error::{Error, IoError, Result, SqliteError};
 pub use features::{

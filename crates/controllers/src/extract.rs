@@ -426,7 +426,7 @@ fn job_mask(
             let m = endosfm_video::EndoscopeMask::detect_in_source(
                 &job.input,
                 &whole,
-                &endosfm_video::mask::MaskOptions::default(),
+                &endosfm_video::MaskOptions::default(),
                 32,
             )?;
             tracing::info!(

@@ -6,7 +6,7 @@
 //! micro-relief, specular), co-located spot lights, a camera (any COLMAP model through
 //! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
 //! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and
-//! highlight masks, [`GroundTruth`] holds 3D points sampled with their true tracks, and [`output`]
+//! highlight masks, [`GroundTruth`] holds 3D points sampled with their true tracks, and [`render_scene`]
 //! writes everything (PNG, MP4, depth, poses, COLMAP model, PLY mesh).
 //!
 //! Everything is seeded: the same scene and seed give the same bytes.
@@ -18,12 +18,12 @@ mod deformation;
 mod ground_truth;
 mod material;
 mod noise;
-pub mod output;
+mod output;
 pub mod realism;
 mod render;
 pub mod spec;
 mod trajectory;
-pub mod tube;
+mod tube;
 
 use std::path::PathBuf;
 
@@ -31,10 +31,11 @@ pub use centerline::{AxisFrame, Centerline};
 pub use deformation::{DeformationSpecJson, DeformationTruth, FrameDeformation, RingFrame};
 pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
 pub use material::{Material, SurfaceSample};
-pub use output::{render_scene, RenderOptions, RenderSummary};
+pub use output::{render_scene, RenderOptions, RenderSummary, DEPTH_UNIT_MM};
 pub use render::{Frame, Renderer, Scene};
 pub use spec::{SceneSpec, BUNDLED};
 pub use trajectory::Trajectory;
+pub use tube::{Hit, Mesh, Tube};
 
 /// Errors of scene loading, rendering and writing.
 #[derive(Debug, thiserror::Error)]

@@ -8,7 +8,7 @@ mod common;
 use std::collections::HashMap;
 
 use endosfm_geometry::{Camera, Rigid3};
-use endosfm_scenes::output::DEPTH_UNIT_MM;
+use endosfm_scenes::DEPTH_UNIT_MM;
 use endosfm_scenes::{render_scene, RenderOptions, Renderer, Scene};
 use nalgebra::{Vector2, Vector3};
 
@@ -183,11 +183,7 @@ fn check_model(model: &str) {
     assert!(compared > 30);
 }
 
-fn brute_force(
-    mesh: &endosfm_scenes::tube::Mesh,
-    o: &Vector3<f64>,
-    d: &Vector3<f64>,
-) -> Option<f64> {
+fn brute_force(mesh: &endosfm_scenes::Mesh, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<f64> {
     let n = mesh.segments;
     let mut best = f64::INFINITY;
     for i in 0..mesh.rings - 1 {

@@ -1,7 +1,7 @@
 //! BA on a colmap Reconstruction through the adapter matches BA on the plain problem.
 
-use endosfm_colmap::reconstruction::{Image, Point2D, TrackElement};
 use endosfm_colmap::Reconstruction;
+use endosfm_colmap::{Image, Point2D, TrackElement};
 use endosfm_sfm::bundle_adjustment::synthetic::{generate, SyntheticSpec};
 use endosfm_sfm::bundle_adjustment::{
     global_bundle_adjustment, global_bundle_adjustment_reconstruction,

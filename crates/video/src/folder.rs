@@ -114,7 +114,7 @@ pub fn list_images_split(dir: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
 }
 
 /// The usable PNG/JPEG files directly inside `dir`, naturally sorted (hidden files and files
-/// whose names are not UTF-8 skipped; [`list_images_split`] lists the latter).
+/// whose names are not UTF-8 skipped; the crate's frame source reports the latter).
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     list_images_split(dir).map(|(files, _)| files)
 }

@@ -4,7 +4,9 @@ use image::GrayImage;
 
 /// Variance of the 4-neighbour Laplacian `[0 1 0; 1 -4 1; 0 1 0]` over interior pixels; with a
 /// mask, only pixels whose whole 3x3 neighbourhood is valid (non-zero) count. Returns 0 when no
-/// pixel counts.
+/// pixel counts. (Tests call it; production code passes the eroded 0/1 mask to
+/// `laplacian_variance01`.)
+#[cfg(test)]
 pub fn laplacian_variance(gray: &GrayImage, mask: Option<&GrayImage>) -> f64 {
     // The eroded mask ("whole neighbourhood valid") keeps the scope's border edge out of the sum.
     let valid = mask.map(|m| to01(&erode3x3(m)));
@@ -16,7 +18,8 @@ pub(crate) fn to01(mask: &GrayImage) -> Vec<u8> {
     mask.as_raw().iter().map(|&v| (v != 0) as u8).collect()
 }
 
-/// [`laplacian_variance`] with the (already eroded) validity as 0/1 bytes.
+/// Variance of the 4-neighbour Laplacian over interior pixels whose (already eroded) validity,
+/// as 0/1 bytes, is set; 0 when no pixel counts.
 pub(crate) fn laplacian_variance01(gray: &GrayImage, valid: Option<&[u8]>) -> f64 {
     let (w, h) = (gray.width() as usize, gray.height() as usize);
     if w < 3 || h < 3 {
@@ -205,13 +208,17 @@ pub fn separable_blur(src: &[f32], w: usize, h: usize, k: &[f32]) -> Vec<f32> {
 
 /// Box-averaged thumbnail: each cell of `f x f` pixels becomes its mean; with a mask, the mean
 /// of the valid pixels and a cell weight (fraction valid). Partial cells at the right and
-/// bottom edges are dropped.
+/// bottom edges are dropped. (Tests call it; production code passes 0/1 masks to
+/// `thumbnail01`.)
+#[cfg(test)]
 pub fn thumbnail(gray: &GrayImage, mask: Option<&GrayImage>, f: usize) -> Thumbnail {
     let m01 = mask.map(to01);
     thumbnail01(gray, m01.as_deref(), f)
 }
 
-/// [`thumbnail`] with the mask as 0/1 bytes.
+/// Box-averaged thumbnail with the mask as 0/1 bytes: each cell of `f x f` pixels becomes the
+/// mean of its valid pixels, with a cell weight (fraction valid); partial cells at the right and
+/// bottom edges are dropped.
 pub(crate) fn thumbnail01(gray: &GrayImage, mask: Option<&[u8]>, f: usize) -> Thumbnail {
     let (w, h) = (gray.width() as usize, gray.height() as usize);
     let f = f.max(1);
@@ -267,7 +274,7 @@ pub(crate) fn thumbnail01(gray: &GrayImage, mask: Option<&[u8]>, f: usize) -> Th
     }
 }
 
-/// A block-averaged image (see [`thumbnail`]).
+/// A block-averaged image (see `thumbnail01`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Thumbnail {
     /// Cells across.

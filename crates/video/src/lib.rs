@@ -48,12 +48,12 @@
 
 mod camera;
 mod error;
-pub mod folder;
-pub mod imgproc;
-pub mod mask;
+mod folder;
+mod imgproc;
+mod mask;
 mod options;
 mod output;
-pub mod probe;
+mod probe;
 mod seek;
 mod select;
 mod source;
@@ -62,7 +62,7 @@ mod tools;
 
 pub use camera::{camera_for_geometry, read_cameras_txt, CameraOrigin, CameraSpec, VideoCamera};
 pub use error::{Result, VideoError};
-pub use folder::natural_cmp;
+pub use folder::{list_images, natural_cmp};
 pub use mask::{
     mask_iou, save_gray_png, Circle, EndoscopeMask, MaskAccumulator, MaskOptions, MaskOrigin,
     MaskShape,

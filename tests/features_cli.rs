@@ -12,7 +12,7 @@ fn endosfm() -> Command {
 }
 
 fn have_runtime() -> bool {
-    match endosfm_features::runtime::find_library(None) {
+    match endosfm_features::find_library(None) {
         Ok(_) => true,
         Err(e) => {
             if std::env::var("ENDOSFM_REQUIRE_ORACLES").as_deref() == Ok("1") {

@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
-use endosfm_features::models::{find_model_file, known_model, model_dirs, KNOWN_MODELS};
 use endosfm_features::onnx::read_graph_io;
+use endosfm_features::{find_model_file, known_model, model_dirs, KNOWN_MODELS};
 use endosfm_features::{resolve_model, Architecture};
 
 use crate::GlobalArgs;
@@ -103,7 +103,7 @@ pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
         } => {
             match arch {
                 Architecture::SuperPoint => {
-                    let layout = endosfm_features::import::import_superpoint(&checkpoint, &out)?;
+                    let layout = endosfm_features::import_superpoint(&checkpoint, &out)?;
                     println!(
                         "wrote {} from {} ({layout:?} layout); use it with --model {}",
                         out.display(),

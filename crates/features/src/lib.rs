@@ -1,10 +1,11 @@
 //! endosfm-features: learned local features through ONNX Runtime.
 //!
-//! - [`runtime`]: finding and loading the ONNX Runtime library, one environment per process,
-//!   one session per model.
+//! - The runtime ([`find_library`], [`environment`], [`create_session`]): finding and loading
+//!   the ONNX Runtime library, one environment per process, one session per model.
 //! - [`extract`]: the [`Extractor`] interface, XFeat (the shipped default) and the SuperPoint
 //!   family, with their post-processing in Rust.
-//! - [`models`]: named models, where their files are found, identifying user files.
+//! - Models ([`KNOWN_MODELS`], [`resolve_model`]): named models, where their files are found,
+//!   identifying user files; [`import_superpoint`] converts a user's PyTorch checkpoint.
 //! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
 //!
 //! The extraction stage over a video and a database (`endosfm extract`: decode, extract, write,
@@ -14,14 +15,24 @@
 #![warn(missing_docs)]
 
 pub mod extract;
-pub mod import;
-pub mod models;
+mod import;
+mod models;
 pub mod onnx;
-pub mod runtime;
+mod runtime;
 
 pub use extract::{
     open_extractor, Architecture, Extractor, ExtractorOptions, FeatureError, Features, GrayFrame,
     Interpolation, Keypoint, MaskOptions, SPECULAR_THRESHOLD,
 };
-pub use models::{resolve_model, ModelInfo, ResolvedModel, DEFAULT_MODEL, KNOWN_MODELS};
-pub use runtime::{provider_used, Device, RuntimeError, SessionOptions};
+pub use import::{
+    import_superpoint, read_state_dict, superpoint_convs, ImportError, SuperPointLayout,
+    TorchTensor,
+};
+pub use models::{
+    detect_architecture, find_model_file, known_model, model_dirs, resolve_model, ModelInfo,
+    ResolvedModel, DEFAULT_MODEL, KNOWN_MODELS,
+};
+pub use runtime::{
+    create_session, create_session_from_memory, environment, find_library, provider_used,
+    search_locations, Device, RuntimeError, SessionOptions, RUNTIME_HINT,
+};

@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use endosfm_features::extract::superpoint::{SuperPointConfig, SuperPointExtractor};
-use endosfm_features::import::{import_superpoint, read_state_dict, SuperPointLayout};
+use endosfm_features::{import_superpoint, read_state_dict, SuperPointLayout};
 use endosfm_features::{GrayFrame, SessionOptions};
 
 const SCRIPT: &str = r#"

@@ -11,7 +11,7 @@ pub fn workspace() -> PathBuf {
 /// True when ONNX Runtime can be found. When it cannot: fails if ENDOSFM_REQUIRE_ORACLES=1 (CI),
 /// else prints "skipped: ..." and the caller returns.
 pub fn runtime_available(test: &str) -> bool {
-    match endosfm_features::runtime::find_library(None) {
+    match endosfm_features::find_library(None) {
         Ok(_) => true,
         Err(e) => {
             if std::env::var("ENDOSFM_REQUIRE_ORACLES").as_deref() == Ok("1") {

@@ -18,7 +18,7 @@
 //! Conventions are COLMAP's: poses are `cam_from_world`, quaternions (w, x, y, z), image
 //! coordinates put the centre of the top-left pixel at (0.5, 0.5).
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 mod bytes;
 mod colors;

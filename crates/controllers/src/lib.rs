@@ -11,7 +11,7 @@
 //! * [`refine`]: sub-pixel keypoint refinement (pairs and keypoints read, frames streamed, the
 //!   solve, one write).
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 pub mod extract;
 pub mod mapper_input;

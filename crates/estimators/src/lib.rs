@@ -14,7 +14,7 @@
 //! matrices satisfy `x2ᵀ E x1 = 0`; relative poses are `cam2_from_cam1` (`x2 = R x1 + t`), as in
 //! COLMAP's `two_view_geometries`.
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 pub mod essential;
 pub mod fundamental;

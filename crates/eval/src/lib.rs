@@ -4,7 +4,7 @@
 //! the run page (`report_page`: one self-contained HTML file) and robust statistics shared by every
 //! report.
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 pub mod align;
 pub mod compare;

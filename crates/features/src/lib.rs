@@ -12,7 +12,7 @@
 //! resumable) is `endosfm-controllers`' `extract`; matching and geometric verification are
 //! `endosfm-matching`'s.
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 pub mod extract;
 mod import;

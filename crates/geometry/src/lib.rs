@@ -1,6 +1,7 @@
 //! Geometry for endosfm: COLMAP camera models (projection, unprojection, analytic Jacobians,
 //! validity domains, parameter strings) and rigid and similarity transforms (composition, inverse,
-//! Umeyama alignment). The minimal solvers and RANSAC live in `endosfm-estimators`.
+//! Umeyama alignment), and [`stats`], the one percentile and median of the workspace. The minimal
+//! solvers and RANSAC live in `endosfm-estimators`.
 //!
 //! Conventions follow COLMAP: poses are `cam_from_world` (`x_cam = R x_world + t`), quaternions are
 //! stored (w, x, y, z), image coordinates put the centre of the top-left pixel at (0.5, 0.5).
@@ -19,7 +20,7 @@
 //! # let _ = Vector2::<f64>::zeros();
 //! ```
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 // `!(x > 0.0)` is used on purpose: unlike `x <= 0.0` it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 

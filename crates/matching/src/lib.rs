@@ -12,7 +12,7 @@
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 mod error;
 mod guided;

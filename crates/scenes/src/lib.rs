@@ -7,11 +7,12 @@
 //! [`endosfm_geometry::Camera`]) and sensor, and a trajectory. [`Scene`] tessellates the wall
 //! into the mesh that is both rendered and exported, [`Renderer`] renders frames with depth and
 //! highlight masks, [`GroundTruth`] holds 3D points sampled with their true tracks, and [`render_scene`]
-//! writes everything (PNG, MP4, depth, poses, COLMAP model, PLY mesh).
+//! writes everything (PNG, MP4, depth, poses, COLMAP model, PLY mesh). [`realism`] measures how
+//! close renders come to real endoscopy frames (image statistics per frame and per sequence).
 //!
 //! Everything is seeded: the same scene and seed give the same bytes.
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 mod centerline;
 mod deformation;
@@ -21,7 +22,7 @@ mod noise;
 mod output;
 pub mod realism;
 mod render;
-pub mod spec;
+mod spec;
 mod trajectory;
 mod tube;
 
@@ -33,7 +34,11 @@ pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
 pub use material::{Material, SurfaceSample};
 pub use output::{render_scene, RenderOptions, RenderSummary, DEPTH_UNIT_MM};
 pub use render::{Frame, Renderer, Scene};
-pub use spec::{SceneSpec, BUNDLED};
+pub use spec::{
+    BundledScene, CameraSpec, CenterlineSpec, ContractionSpec, DeformationSpec, ExcursionSpec,
+    FoldSpec, GeometrySpec, GroundTruthSpec, LightSpec, MaterialSpec, SceneSpec, SensorSpec,
+    ShakeSpec, TaeniaeSpec, TrajectorySpec, VesselSpec, BUNDLED,
+};
 pub use trajectory::Trajectory;
 pub use tube::{Hit, Mesh, Tube};
 

@@ -6,8 +6,8 @@
 mod common;
 
 use endosfm_colmap::Reconstruction;
-use endosfm_scenes::spec::{ContractionSpec, DeformationSpec};
 use endosfm_scenes::{render_scene, DeformationTruth, RenderOptions, Scene, SceneSpec};
+use endosfm_scenes::{ContractionSpec, DeformationSpec};
 use nalgebra::{Vector2, Vector3};
 
 fn deforming_tiny() -> SceneSpec {

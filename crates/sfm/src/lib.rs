@@ -20,7 +20,7 @@
 //!
 //! Conventions are COLMAP's: poses are `cam_from_world`, pixel centres at (0.5, 0.5).
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 mod absolute_pose;
 pub mod bundle_adjustment;

@@ -44,7 +44,7 @@
 //! # let _ = camera; Ok(()) }
 //! ```
 
-#![warn(missing_docs)]
+#![deny(missing_docs)]
 
 mod camera;
 mod error;

@@ -17,11 +17,11 @@ use endosfm_progress::Progress;
 use endosfm_video::{DecodeOptions, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
-use endosfm_features::extract::{
+use endosfm_features::ResolvedModel;
+use endosfm_features::{
     check_mask, open_extractor, Extractor, ExtractorOptions, FeatureError, GrayFrame, MaskOptions,
     Postprocessor, RawOutputs,
 };
-use endosfm_features::ResolvedModel;
 
 /// The statistics table (keyed by image name, written before the COLMAP rows of the same frame).
 pub const STATS_TABLE: &str = "endosfm_feature_stats";

@@ -15,7 +15,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::extract::superpoint::{superpoint_graph, ConvParams, SUPERPOINT_LAYERS};
+use crate::extract::{superpoint_graph, ConvParams, SUPERPOINT_LAYERS};
 
 /// Errors of reading a checkpoint or converting it.
 #[derive(Debug, thiserror::Error)]

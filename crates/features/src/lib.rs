@@ -2,8 +2,9 @@
 //!
 //! - The runtime ([`find_library`], [`environment`], [`create_session`]): finding and loading
 //!   the ONNX Runtime library, one environment per process, one session per model.
-//! - [`extract`]: the [`Extractor`] interface, XFeat (the shipped default) and the SuperPoint
-//!   family, with their post-processing in Rust.
+//! - Extraction: the [`Extractor`] interface, XFeat ([`XFeatExtractor`], the shipped default) and
+//!   the SuperPoint family ([`SuperPointExtractor`]), with their post-processing in Rust
+//!   ([`post`]: heatmaps, non-maximum suppression, map sampling).
 //! - Models ([`KNOWN_MODELS`], [`resolve_model`]): named models, where their files are found,
 //!   identifying user files; [`import_superpoint`] converts a user's PyTorch checkpoint.
 //! - [`onnx`]: a minimal ONNX protobuf writer/reader (model import, test networks).
@@ -14,15 +15,19 @@
 
 #![deny(missing_docs)]
 
-pub mod extract;
+mod extract;
 mod import;
 mod models;
 pub mod onnx;
 mod runtime;
 
 pub use extract::{
-    open_extractor, Architecture, Extractor, ExtractorOptions, FeatureError, Features, GrayFrame,
-    Interpolation, Keypoint, MaskOptions, SPECULAR_THRESHOLD,
+    check_mask, open_extractor, post, superpoint_graph, superpoint_postprocess, upsample_gray,
+    upsample_mask, xfeat_postprocess, Architecture, ConvParams, Extractor, ExtractorOptions,
+    FeatureError, Features, GrayFrame, Interpolation, Keypoint, MaskOptions, Postprocessor,
+    RawOutputs, SuperPointConfig, SuperPointExtractor, Upscaled, XFeatConfig, XFeatExtractor,
+    XFeatRaw, SPECULAR_THRESHOLD, SUPERPOINT_DIM, SUPERPOINT_LAYERS, SUPERPOINT_STRIDE, XFEAT_DIM,
+    XFEAT_STRIDE,
 };
 pub use import::{
     import_superpoint, read_state_dict, superpoint_convs, ImportError, SuperPointLayout,

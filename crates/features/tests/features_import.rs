@@ -9,9 +9,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use endosfm_features::extract::superpoint::{SuperPointConfig, SuperPointExtractor};
 use endosfm_features::{import_superpoint, read_state_dict, SuperPointLayout};
 use endosfm_features::{GrayFrame, SessionOptions};
+use endosfm_features::{SuperPointConfig, SuperPointExtractor};
 
 const SCRIPT: &str = r#"
 import sys, torch, torch.nn as nn, numpy as np

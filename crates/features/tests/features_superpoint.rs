@@ -5,7 +5,7 @@
 
 mod common;
 
-use endosfm_features::extract::superpoint::{
+use endosfm_features::{
     superpoint_graph, superpoint_postprocess, ConvParams, SuperPointConfig, SuperPointExtractor,
     SUPERPOINT_LAYERS,
 };

@@ -4,8 +4,8 @@
 
 mod common;
 
-use endosfm_features::extract::xfeat::{XFeatConfig, XFeatExtractor};
 use endosfm_features::{Extractor, GrayFrame, MaskOptions, SessionOptions};
+use endosfm_features::{XFeatConfig, XFeatExtractor};
 
 fn fixture() -> (image::GrayImage, serde_json::Value) {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
@@ -172,7 +172,7 @@ fn wrong_model_is_a_clear_error() {
         return;
     }
     // The XFeat file opened as SuperPoint names the missing output.
-    let e = endosfm_features::extract::superpoint::SuperPointExtractor::open(
+    let e = endosfm_features::SuperPointExtractor::open(
         &common::xfeat_model(),
         Default::default(),
         &SessionOptions::default(),
@@ -196,7 +196,7 @@ fn wrong_model_is_a_clear_error() {
 /// same keypoints, scores and descriptors as XFeat on a frame upsampled by hand, in frame pixels.
 #[test]
 fn upscaled_extraction_maps_keypoints_back() {
-    use endosfm_features::extract::upscale::{upsample_gray, Upscaled};
+    use endosfm_features::{upsample_gray, Upscaled};
     if !common::runtime_available("xfeat upscale") {
         return;
     }

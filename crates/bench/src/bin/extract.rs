@@ -102,8 +102,8 @@ fn colmap_sift_seconds(
 
 /// Time of each XFeat post-processing step on one frame's raw outputs (to stderr).
 fn post_breakdown(model: &Path, frame: &GrayFrame<'_>, session: &SessionOptions) -> Result<()> {
-    use endosfm_features::extract::post;
-    use endosfm_features::extract::xfeat::{xfeat_postprocess, XFeatExtractor};
+    use endosfm_features::post;
+    use endosfm_features::{xfeat_postprocess, XFeatExtractor};
     let mut x = XFeatExtractor::open(model, Default::default(), session)?;
     let raw = x.run_raw(frame)?;
     let (w, h) = (raw.width, raw.height);
@@ -126,7 +126,7 @@ fn post_breakdown(model: &Path, frame: &GrayFrame<'_>, session: &SessionOptions)
         std::hint::black_box(post::nms(&heat, w, h, 2, 0.05, w, h));
     });
     let t_all = time(&mut || {
-        let mut r = endosfm_features::extract::xfeat::XFeatRaw {
+        let mut r = endosfm_features::XFeatRaw {
             width: w,
             height: h,
             feats: raw.feats.clone(),
@@ -149,7 +149,7 @@ fn post_breakdown(model: &Path, frame: &GrayFrame<'_>, session: &SessionOptions)
 
 /// SuperPoint's graph with deterministic pseudo-random weights (an LCG; He-scaled).
 fn random_superpoint() -> Result<Vec<u8>> {
-    use endosfm_features::extract::superpoint::{superpoint_graph, ConvParams, SUPERPOINT_LAYERS};
+    use endosfm_features::{superpoint_graph, ConvParams, SUPERPOINT_LAYERS};
     let mut state = 0x2545_f491_4f6c_dd1du64;
     let mut next = move || {
         state = state
@@ -258,7 +258,7 @@ fn main() -> Result<()> {
         // Network alone, through the same session type.
         let net_ms = match model.architecture {
             endosfm_features::Architecture::XFeat => {
-                let mut x = endosfm_features::extract::XFeatExtractor::open(
+                let mut x = endosfm_features::XFeatExtractor::open(
                     &model.path,
                     Default::default(),
                     &opts.session,
@@ -271,7 +271,7 @@ fn main() -> Result<()> {
                 t.elapsed().as_secs_f64() * 1e3 / reps as f64
             }
             endosfm_features::Architecture::SuperPoint => {
-                let mut x = endosfm_features::extract::SuperPointExtractor::open(
+                let mut x = endosfm_features::SuperPointExtractor::open(
                     &model.path,
                     Default::default(),
                     &opts.session,

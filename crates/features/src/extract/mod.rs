@@ -7,15 +7,43 @@
 
 mod net;
 pub mod post;
-pub mod superpoint;
-pub mod upscale;
-pub mod xfeat;
+mod superpoint;
+mod upscale;
+mod xfeat;
 
 use std::path::PathBuf;
 
-pub use post::Interpolation;
-pub use superpoint::{SuperPointConfig, SuperPointExtractor};
-pub use xfeat::{XFeatConfig, XFeatExtractor};
+pub use superpoint::{
+    superpoint_graph, superpoint_postprocess, ConvParams, SuperPointConfig, SuperPointExtractor,
+    SUPERPOINT_DIM, SUPERPOINT_LAYERS, SUPERPOINT_STRIDE,
+};
+pub use upscale::{upsample_gray, upsample_mask, Upscaled};
+pub use xfeat::{
+    xfeat_postprocess, XFeatConfig, XFeatExtractor, XFeatRaw, XFEAT_DIM, XFEAT_STRIDE,
+};
+
+/// Interpolation used to sample a coarse map at sparse positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum Interpolation {
+    /// Bilinear (4 taps).
+    Bilinear,
+    /// Bicubic cubic convolution, a = -0.75 (16 taps), as PyTorch's `grid_sample(mode='bicubic')`.
+    #[default]
+    Bicubic,
+}
+
+impl std::str::FromStr for Interpolation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "bilinear" => Ok(Interpolation::Bilinear),
+            "bicubic" => Ok(Interpolation::Bicubic),
+            _ => Err(format!(
+                "unknown interpolation '{s}' (expected bilinear or bicubic)"
+            )),
+        }
+    }
+}
 
 /// Gray pixels above this (on a 0..1 scale) count as specular, as in the E-SuperPoint paper's "w/o S".
 pub const SPECULAR_THRESHOLD: f32 = 0.7;
@@ -369,7 +397,7 @@ pub struct ExtractorOptions {
     /// Descriptor interpolation (None: bicubic).
     pub interpolation: Option<Interpolation>,
     /// Run the network on frames upsampled by this integer factor (1..=4; 0 and 1 mean none):
-    /// finer keypoint localisation at about factor² the inference cost (see [`upscale`]).
+    /// finer keypoint localisation at about factor² the inference cost (see [`Upscaled`]).
     pub upscale: usize,
 }
 

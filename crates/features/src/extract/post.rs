@@ -2,6 +2,8 @@
 //! logits, max-pool non-maximum suppression, and sparse sampling of coarse maps (bilinear and
 //! bicubic with PyTorch `grid_sample` semantics: zero padding, cubic convolution a = -0.75).
 
+use super::Interpolation;
+
 /// Softmax over the 65 channels of each cell, the dustbin (channel 64) dropped, and the 64
 /// remaining channels laid out as an 8x8 block (depth-to-space: channel `i * 8 + j` is the
 /// pixel at row `i`, column `j` of the cell). `logits` is (65, hc, wc) row-major; the result is
@@ -80,29 +82,6 @@ pub fn nms(
         }
     }
     out
-}
-
-/// Interpolation used to sample a coarse map at sparse positions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-pub enum Interpolation {
-    /// Bilinear (4 taps).
-    Bilinear,
-    /// Bicubic cubic convolution, a = -0.75 (16 taps), as PyTorch's `grid_sample(mode='bicubic')`.
-    #[default]
-    Bicubic,
-}
-
-impl std::str::FromStr for Interpolation {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s.to_ascii_lowercase().as_str() {
-            "bilinear" => Ok(Interpolation::Bilinear),
-            "bicubic" => Ok(Interpolation::Bicubic),
-            _ => Err(format!(
-                "unknown interpolation '{s}' (expected bilinear or bicubic)"
-            )),
-        }
-    }
 }
 
 fn cubic_weights(t: f32) -> [f32; 4] {

@@ -13,11 +13,11 @@
 use std::path::Path;
 
 use super::net::{Network, OutputSpec};
-use super::post::{self, Interpolation};
 use super::{
     count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features, GrayFrame,
     Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
+use super::{post, Interpolation};
 use crate::onnx::{AttrValue, Dim, Graph, Initializer};
 use crate::runtime::SessionOptions;
 

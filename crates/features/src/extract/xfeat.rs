@@ -7,11 +7,11 @@
 use std::path::Path;
 
 use super::net::{Network, OutputSpec};
-use super::post::{self, Interpolation};
 use super::{
     count_specular, keep_pixel, padded_input, top_k, Extractor, FeatureError, Features, GrayFrame,
     Keypoint, MaskOptions, Postprocessor, RawOutputs,
 };
+use super::{post, Interpolation};
 use crate::runtime::SessionOptions;
 
 /// The network's stride requirement: H and W must be multiples of 32.

@@ -113,8 +113,8 @@ fn extract_into_database_and_runtime_errors() {
             "none",
             "--max-keypoints",
             "100",
-            // Two test frames: the motion check would drop the second one.
-            "--keep-all-frames",
+            // Two identical frames in a folder: a curated set keeps both (no --keep-all-frames
+            // needed); the motion check of a video would drop the second one.
         ])
         .arg("--save-masks")
         .arg(tmp.path().join("masks"))
@@ -157,8 +157,8 @@ fn extract_into_database_and_runtime_errors() {
             );
         }
     }
-    // Selection off still measures and logs every frame: the identical second frame shows zero
-    // motion, and both are kept.
+    // A folder's selection is off, yet every frame is measured and logged: the identical second
+    // frame shows zero motion, and both are kept.
     let csv = std::fs::read_to_string(tmp.path().join("frames.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv
         .lines()
@@ -168,6 +168,41 @@ fn extract_into_database_and_runtime_errors() {
     assert_eq!(rows.len(), 2, "{csv}");
     assert!(rows.iter().all(|r| r[2] == "1" && r[3] == "kept"), "{csv}");
     assert_eq!(rows[1][8], "0.000", "{csv}");
+    // Asking for selection on a folder (--min-motion) drops the static frame, with its reason.
+    let db2 = tmp.path().join("db2.db");
+    let csv2 = tmp.path().join("frames2.csv");
+    let out = endosfm()
+        .args(["--threads", "2", "extract"])
+        .arg(&frames)
+        .arg("--database")
+        .arg(&db2)
+        .arg("--frames-csv")
+        .arg(&csv2)
+        .args(["--camera", "SIMPLE_PINHOLE", "--camera-params", "180,80,64"])
+        .args([
+            "--mask",
+            "none",
+            "--max-keypoints",
+            "100",
+            "--min-motion",
+            "1",
+        ])
+        .env_remove("ORT_DYLIB_PATH")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let images = endosfm_colmap::Database::open_read_only(&db2)
+        .unwrap()
+        .images()
+        .unwrap();
+    assert_eq!(images.len(), 1);
+    let csv2 = std::fs::read_to_string(&csv2).unwrap();
+    let row2: Vec<&str> = csv2.lines().nth(2).unwrap().split(',').collect();
+    assert_eq!((row2[2], row2[3]), ("0", "too_little_motion"), "{csv2}");
     // Usage error: a selection threshold out of range.
     let out = endosfm()
         .arg("extract")

@@ -43,7 +43,9 @@ pub struct Args {
     /// The calibration as a COLMAP cameras.txt (one camera) instead of --camera/--camera-params.
     #[arg(long, value_name = "FILE", conflicts_with_all = ["camera", "camera_params"])]
     pub camera_file: Option<PathBuf>,
-    /// Keep every decoded frame (frame selection off: no blur, exposure or motion checks).
+    /// Keep every decoded frame (frame selection off: no blur, exposure or motion checks). An
+    /// image folder is a curated set and keeps every image by default; a selection option
+    /// (--blur-ratio, --min-motion, --max-static-run) turns selection on for it.
     #[arg(long)]
     pub keep_all_frames: bool,
     /// Frame selection: a frame is blurred when its sharpness (variance of the Laplacian) is
@@ -160,6 +162,25 @@ pub fn decode_options(args: &Args) -> anyhow::Result<DecodeOptions> {
         }
     }
     Ok(opts)
+}
+
+/// The frame-selection policy of a run. Keeping every frame still measures each one, so
+/// frames.csv shows what a policy would have dropped. An image folder is a curated set (issue
+/// #19: none of its images silently left out), so it keeps every image unless the user asks for
+/// selection with one of its options.
+fn selection_policy(args: &Args) -> anyhow::Result<endosfm_video::SelectionOptions> {
+    let asked =
+        args.blur_ratio.is_some() || args.min_motion.is_some() || args.max_static_run.is_some();
+    if args.keep_all_frames || (args.input.is_dir() && !asked) {
+        if !args.keep_all_frames {
+            tracing::info!(
+                "{}: an image folder keeps every image (give --min-motion or --blur-ratio to select)",
+                args.input.display()
+            );
+        }
+        return Ok(endosfm_video::SelectionOptions::keep_all());
+    }
+    selection_options(args)
 }
 
 /// The frame-selection policy: the tuned defaults (docs/BENCHMARKS.md, "Frame selection") with
@@ -289,13 +310,7 @@ pub fn execute(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         camera_model: args.camera.clone(),
         camera_params: args.camera_params.clone(),
         camera_file: args.camera_file.clone(),
-        // Keeping every frame still measures each one, so frames.csv shows what a policy
-        // would have dropped.
-        selection: Some(if args.keep_all_frames {
-            endosfm_video::SelectionOptions::keep_all()
-        } else {
-            selection_options(&args)?
-        }),
+        selection: Some(selection_policy(&args)?),
         frames_csv: Some(args.frames_csv.clone().unwrap_or_else(|| {
             args.database
                 .parent()

@@ -45,7 +45,7 @@ pub struct Args {
     pub camera_file: Option<PathBuf>,
     /// Keep every decoded frame (frame selection off: no blur, exposure or motion checks). An
     /// image folder is a curated set and keeps every image by default; a selection option
-    /// (--blur-ratio, --min-motion, --max-static-run) turns selection on for it.
+    /// (--blur-ratio, --min-motion above 0, --max-static-run) turns selection on for it.
     #[arg(long)]
     pub keep_all_frames: bool,
     /// Frame selection: a frame is blurred when its sharpness (variance of the Laplacian) is

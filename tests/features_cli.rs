@@ -1,5 +1,6 @@
 //! `endosfm extract` and `endosfm model` through the binary.
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -73,6 +74,27 @@ fn write_frames(dir: &Path) {
     }
 }
 
+/// `endosfm extract FRAMES --database DB` with the test camera, no mask and 100 keypoints, plus
+/// `extra`; asserts success.
+fn extract_ok(frames: &Path, db: &Path, extra: &[&OsStr]) {
+    let out = endosfm()
+        .args(["--threads", "2", "extract"])
+        .arg(frames)
+        .arg("--database")
+        .arg(db)
+        .args(["--camera", "SIMPLE_PINHOLE", "--camera-params", "180,80,64"])
+        .args(["--mask", "none", "--max-keypoints", "100"])
+        .args(extra)
+        .env_remove("ORT_DYLIB_PATH")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 #[test]
 fn extract_into_database_and_runtime_errors() {
     let tmp = tempfile::tempdir().unwrap();
@@ -99,32 +121,13 @@ fn extract_into_database_and_runtime_errors() {
     if !have_runtime() {
         return;
     }
-    let out = endosfm()
-        .args(["--threads", "2", "extract"])
-        .arg(&frames)
-        .arg("--database")
-        .arg(&db)
-        .args([
-            "--camera",
-            "SIMPLE_PINHOLE",
-            "--camera-params",
-            "180,80,64",
-            "--mask",
-            "none",
-            "--max-keypoints",
-            "100",
-            // Two identical frames in a folder: a curated set keeps both (no --keep-all-frames
-            // needed); the motion check of a video would drop the second one.
-        ])
-        .arg("--save-masks")
-        .arg(tmp.path().join("masks"))
-        .env_remove("ORT_DYLIB_PATH")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    // Two identical frames in a folder: a curated set keeps both (no --keep-all-frames needed);
+    // the motion check of a video would drop the second one.
+    let save_masks = tmp.path().join("masks");
+    extract_ok(
+        &frames,
+        &db,
+        &[OsStr::new("--save-masks"), save_masks.as_os_str()],
     );
     let d = endosfm_colmap::Database::open_read_only(&db).unwrap();
     let images = d.images().unwrap();
@@ -171,29 +174,15 @@ fn extract_into_database_and_runtime_errors() {
     // Asking for selection on a folder (--min-motion) drops the static frame, with its reason.
     let db2 = tmp.path().join("db2.db");
     let csv2 = tmp.path().join("frames2.csv");
-    let out = endosfm()
-        .args(["--threads", "2", "extract"])
-        .arg(&frames)
-        .arg("--database")
-        .arg(&db2)
-        .arg("--frames-csv")
-        .arg(&csv2)
-        .args(["--camera", "SIMPLE_PINHOLE", "--camera-params", "180,80,64"])
-        .args([
-            "--mask",
-            "none",
-            "--max-keypoints",
-            "100",
-            "--min-motion",
-            "1",
-        ])
-        .env_remove("ORT_DYLIB_PATH")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    extract_ok(
+        &frames,
+        &db2,
+        &[
+            OsStr::new("--frames-csv"),
+            csv2.as_os_str(),
+            OsStr::new("--min-motion"),
+            OsStr::new("1"),
+        ],
     );
     let images = endosfm_colmap::Database::open_read_only(&db2)
         .unwrap()

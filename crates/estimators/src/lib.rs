@@ -38,7 +38,7 @@ pub use pose::{
     decompose_essential, refine_relative_pose, relative_pose_from_essential, triangulate_depths,
     RelativePose,
 };
-pub use ransac::{Estimator, LoRansac, RansacError, RansacOptions, RansacReport};
+pub use ransac::{Estimator, LoRansac, Ranking, RansacError, RansacOptions, RansacReport};
 pub use sim3::{PointPair, Sim3Estimator};
 
 use nalgebra::Vector3;

@@ -1,12 +1,16 @@
 //! Absolute camera pose from 2D-3D correspondences on unit bearing vectors (fisheye-safe):
-//! Lambda Twist P3P (Persson & Nordberg, ECCV 2018) as minimal solver, LO-RANSAC with an MSAC
-//! score on angular errors, and Gauss-Newton refinement with a Cauchy-weighted tangent-plane cost.
+//! Lambda Twist P3P (Persson & Nordberg, ECCV 2018) as minimal solver, the crate's [`LoRansac`]
+//! with an MSAC score on angular errors ([`AbsolutePoseEstimator`]), and Levenberg-Marquardt
+//! refinement with a Cauchy-weighted tangent-plane cost, iterated with the inlier set to a fixed
+//! point.
 
 use crate::linalg::{real_cubic_roots, real_quadratic_roots};
 use endosfm_geometry::Rigid3;
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+
+use crate::ransac::{Estimator, LoRansac, RansacOptions};
 
 /// Two unit vectors orthogonal to `b` and to each other (a basis of its tangent plane), as used by
 /// tangent-plane residuals on bearing vectors.
@@ -297,44 +301,101 @@ pub struct AbsolutePoseResult {
     pub num_inliers: usize,
 }
 
-fn msac_score(
-    pose: &Rigid3,
-    bearings: &[Vector3<f64>],
-    points: &[Vector3<f64>],
-    thr: f64,
-) -> (f64, usize) {
-    let thr2 = thr * thr;
-    let mut cost = 0.0;
-    let mut n = 0;
-    for (b, x) in bearings.iter().zip(points) {
-        let p = pose.transform_point(x);
-        let e = angular_error(b, &p);
-        let e2 = e * e;
-        if e2 < thr2 {
-            cost += e2;
-            n += 1;
-        } else {
-            cost += thr2;
-        }
-    }
-    (cost, n)
-}
-
-fn inlier_flags(
-    pose: &Rigid3,
-    bearings: &[Vector3<f64>],
-    points: &[Vector3<f64>],
-    thr: f64,
-) -> Vec<bool> {
-    bearings
-        .iter()
-        .zip(points)
-        .map(|(b, x)| angular_error(b, &pose.transform_point(x)) < thr)
+fn inlier_flags(pose: &Rigid3, data: &[BearingPoint], thr: f64) -> Vec<bool> {
+    data.iter()
+        .map(|d| angular_error(&d.bearing, &pose.transform_point(&d.point)) < thr)
         .collect()
 }
 
-/// LO-RANSAC over P3P: returns the best pose (refined on its inliers) or None when fewer than four
-/// correspondences or no hypothesis exists. Bearings must be unit vectors.
+/// One 2D-3D correspondence: a unit bearing in the camera and the world point it sees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BearingPoint {
+    /// Unit ray in the camera.
+    pub bearing: Vector3<f64>,
+    /// The world point.
+    pub point: Vector3<f64>,
+}
+
+/// P3P as an [`Estimator`] for [`LoRansac`]: minimal samples of three correspondences, the squared
+/// angular error (radians²) as residual, and as local optimisation [`refine_pose`] from the
+/// hypothesis on its inliers (10 iterations, Cauchy scale `max_angular_error`).
+#[derive(Debug, Clone, Copy)]
+pub struct AbsolutePoseEstimator {
+    /// Inlier threshold on the angular error (radians); also the refinement's loss scale.
+    pub max_angular_error: f64,
+}
+
+impl Estimator for AbsolutePoseEstimator {
+    type Datum = BearingPoint;
+    type Model = Rigid3;
+
+    fn min_samples(&self) -> usize {
+        3
+    }
+
+    fn estimate(&self, samples: &[BearingPoint]) -> Vec<Rigid3> {
+        // Only minimal samples have a closed form; larger sets are fitted by `refine`.
+        let Ok(s) = <&[BearingPoint; 3]>::try_from(samples) else {
+            return Vec::new();
+        };
+        p3p(&s.map(|d| d.bearing), &s.map(|d| d.point))
+    }
+
+    fn residual(&self, pose: &Rigid3, d: &BearingPoint) -> f64 {
+        angular_error(&d.bearing, &pose.transform_point(&d.point)).powi(2)
+    }
+
+    fn is_valid(&self, d: &BearingPoint) -> bool {
+        d.bearing
+            .iter()
+            .chain(d.point.iter())
+            .all(|v| v.is_finite())
+    }
+
+    fn min_nonminimal_samples(&self) -> usize {
+        6
+    }
+
+    fn refine(&self, pose: &Rigid3, inliers: &[BearingPoint]) -> Vec<Rigid3> {
+        let (b, p): (Vec<_>, Vec<_>) = inliers.iter().map(|d| (d.bearing, d.point)).unzip();
+        vec![refine_pose(pose, &b, &p, self.max_angular_error, 10)]
+    }
+}
+
+/// Most rounds of [`converge_on_inliers`]; the inlier set is stable after two or three.
+const MAX_INLIER_ROUNDS: usize = 10;
+/// Levenberg-Marquardt iterations per round: enough to converge (it stops once no step helps).
+const REFINE_ITERATIONS: usize = 50;
+
+/// Refines `pose` on its inliers, re-selects the inliers under the refined pose and repeats until
+/// the inlier set stops changing: the result is the fixed point of the inlier set, not the winning
+/// hypothesis, so that two random streams that find the same inliers register the same pose.
+fn converge_on_inliers(mut pose: Rigid3, data: &[BearingPoint], thr: f64) -> (Rigid3, Vec<bool>) {
+    let mut flags = inlier_flags(&pose, data, thr);
+    for _ in 0..MAX_INLIER_ROUNDS {
+        let (b, p): (Vec<_>, Vec<_>) = data
+            .iter()
+            .zip(&flags)
+            .filter(|(_, &f)| f)
+            .map(|(d, _)| (d.bearing, d.point))
+            .unzip();
+        if b.len() < 4 {
+            break;
+        }
+        pose = refine_pose(&pose, &b, &p, thr, REFINE_ITERATIONS);
+        let next = inlier_flags(&pose, data, thr);
+        if next == flags {
+            break;
+        }
+        flags = next;
+    }
+    let flags = inlier_flags(&pose, data, thr);
+    (pose, flags)
+}
+
+/// LO-RANSAC over P3P ([`AbsolutePoseEstimator`] in [`LoRansac`], seeded from `rng`), then the
+/// best pose refined with its inlier set to a fixed point. None when fewer than four
+/// correspondences, non-finite data or no hypothesis. Bearings must be unit vectors.
 pub fn estimate_absolute_pose(
     bearings: &[Vector3<f64>],
     points: &[Vector3<f64>],
@@ -346,96 +407,35 @@ pub fn estimate_absolute_pose(
         return None;
     }
     let thr = options.max_angular_error;
-    let mut best: Option<(f64, usize, Rigid3)> = None;
-    let mut max_iter = options.max_iterations;
-    let mut it = 0;
-    while it < max_iter.max(options.min_iterations) && it < options.max_iterations {
-        it += 1;
-        let mut idx = [0usize; 3];
-        idx[0] = rng.random_range(0..n);
-        loop {
-            idx[1] = rng.random_range(0..n);
-            if idx[1] != idx[0] {
-                break;
-            }
-        }
-        loop {
-            idx[2] = rng.random_range(0..n);
-            if idx[2] != idx[0] && idx[2] != idx[1] {
-                break;
-            }
-        }
-        let bs = idx.map(|i| bearings[i]);
-        let xs = idx.map(|i| points[i]);
-        for pose in p3p(&bs, &xs) {
-            let (cost, num) = msac_score(&pose, bearings, points, thr);
-            if best.as_ref().is_none_or(|b| cost < b.0) {
-                // Local optimisation: refine on the inliers, keep the better of both.
-                let mut cand = (cost, num, pose);
-                if num >= 6 {
-                    let flags = inlier_flags(&pose, bearings, points, thr);
-                    let (ib, ip) = select(bearings, points, &flags);
-                    let refined = refine_pose(&pose, &ib, &ip, thr, 10);
-                    let (c2, n2) = msac_score(&refined, bearings, points, thr);
-                    if c2 < cand.0 {
-                        cand = (c2, n2, refined);
-                    }
-                }
-                let ratio = cand.1 as f64 / n as f64;
-                max_iter = required_iterations(ratio, 3, options.confidence)
-                    .clamp(options.min_iterations, options.max_iterations);
-                best = Some(cand);
-            }
-        }
-    }
-    let (_, _, pose) = best?;
-    let flags = inlier_flags(&pose, bearings, points, thr);
-    let (ib, ip) = select(bearings, points, &flags);
-    let pose = if ib.len() >= 4 {
-        refine_pose(&pose, &ib, &ip, thr, 20)
-    } else {
-        pose
-    };
-    let inliers = inlier_flags(&pose, bearings, points, thr);
+    let data: Vec<BearingPoint> = bearings
+        .iter()
+        .zip(points)
+        .map(|(&bearing, &point)| BearingPoint { bearing, point })
+        .collect();
+    let ransac = LoRansac::new(
+        AbsolutePoseEstimator {
+            max_angular_error: thr,
+        },
+        RansacOptions {
+            max_error: thr,
+            confidence: options.confidence,
+            min_iterations: options.min_iterations,
+            max_iterations: options.max_iterations,
+            // One refinement per new best model; the fixed point below does the rest.
+            local_iterations: 1,
+            seed: rng.random(),
+            sprt: false,
+            ..Default::default()
+        },
+    );
+    let best = ransac.run(&data).ok()?.model;
+    let (pose, inliers) = converge_on_inliers(best, &data, thr);
     let num_inliers = inliers.iter().filter(|&&f| f).count();
     Some(AbsolutePoseResult {
         pose,
         inliers,
         num_inliers,
     })
-}
-
-fn select(
-    bearings: &[Vector3<f64>],
-    points: &[Vector3<f64>],
-    flags: &[bool],
-) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
-    let mut b = Vec::new();
-    let mut p = Vec::new();
-    for ((bb, pp), &f) in bearings.iter().zip(points).zip(flags) {
-        if f {
-            b.push(*bb);
-            p.push(*pp);
-        }
-    }
-    (b, p)
-}
-
-/// Number of RANSAC iterations for the given inlier ratio, sample size and confidence.
-pub fn required_iterations(inlier_ratio: f64, sample_size: i32, confidence: f64) -> usize {
-    let good = inlier_ratio.powi(sample_size);
-    if good >= 1.0 - 1e-12 {
-        return 1;
-    }
-    if good <= 1e-12 {
-        return usize::MAX;
-    }
-    let n = (1.0 - confidence).ln() / (1.0 - good).ln();
-    if n.is_finite() {
-        n.ceil().max(1.0) as usize
-    } else {
-        usize::MAX
-    }
 }
 
 /// Levenberg-Marquardt refinement of a pose on tangent-plane residuals with a Cauchy loss of scale
@@ -608,6 +608,86 @@ mod tests {
     }
 
     #[test]
+    fn estimator_fits_minimal_samples_and_refines_from_the_hypothesis() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let (pose, bs, xs) = random_problem(&mut rng, 40);
+        let data: Vec<BearingPoint> = bs
+            .iter()
+            .zip(&xs)
+            .map(|(&bearing, &point)| BearingPoint { bearing, point })
+            .collect();
+        let est = AbsolutePoseEstimator {
+            max_angular_error: 0.01,
+        };
+        // Minimal: one of the P3P solutions is the pose, with zero residuals.
+        let models = est.estimate(&data[..3]);
+        assert!(models
+            .iter()
+            .any(|m| data.iter().all(|d| est.residual(m, d) < 1e-18)));
+        // Larger sets have no closed form here; local optimisation fits them through `refine`.
+        assert!(est.estimate(&data).is_empty());
+        let start = Rigid3::new(
+            UnitQuaternion::from_euler_angles(0.01, 0.0, -0.01) * pose.rotation,
+            pose.translation + Vector3::new(0.02, 0.01, -0.02),
+        );
+        let refined = est.refine(&start, &data);
+        assert_eq!(refined.len(), 1);
+        assert!(refined[0].rotation.angle_to(&pose.rotation) < 1e-6);
+        assert!(!est.is_valid(&BearingPoint {
+            bearing: Vector3::new(f64::NAN, 0.0, 1.0),
+            point: Vector3::zeros(),
+        }));
+        // Exact data: every correspondence an inlier, the exact pose.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let res = estimate_absolute_pose(&bs, &xs, &AbsolutePoseOptions::default(), &mut rng)
+            .expect("pose");
+        assert_eq!(res.num_inliers, 40);
+        assert!(res.pose.rotation.angle_to(&pose.rotation) < 1e-9);
+    }
+
+    #[test]
+    fn the_registered_pose_does_not_depend_on_the_random_stream() {
+        // Noisy bearings (about 1 mrad) and 30 % outliers: different seeds win with different
+        // hypotheses, but the inlier set's fixed point is one pose.
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let (pose, mut bs, xs) = random_problem(&mut rng, 150);
+        for (i, b) in bs.iter_mut().enumerate() {
+            let noise = Vector3::new(
+                rng.random_range(-1e-3..1e-3),
+                rng.random_range(-1e-3..1e-3),
+                rng.random_range(-1e-3..1e-3),
+            );
+            *b = if i % 10 < 3 {
+                Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    1.0,
+                )
+                .normalize()
+            } else {
+                (*b + noise).normalize()
+            };
+        }
+        let opts = AbsolutePoseOptions {
+            max_angular_error: 0.01,
+            ..Default::default()
+        };
+        let runs: Vec<AbsolutePoseResult> = (0..6)
+            .map(|seed| {
+                estimate_absolute_pose(&bs, &xs, &opts, &mut ChaCha8Rng::seed_from_u64(seed))
+                    .expect("pose")
+            })
+            .collect();
+        for r in &runs {
+            assert!(r.pose.rotation.angle_to(&pose.rotation) < 2e-3);
+            assert_eq!(r.inliers, runs[0].inliers);
+            assert!(r.pose.rotation.angle_to(&runs[0].pose.rotation) < 1e-9);
+            assert!((r.pose.translation - runs[0].pose.translation).norm() < 1e-9);
+        }
+        assert!(runs[0].num_inliers >= 100);
+    }
+
+    #[test]
     fn refinement_converges_from_a_perturbed_pose() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (pose, bs, xs) = random_problem(&mut rng, 50);
@@ -628,7 +708,7 @@ mod tests {
             assert!((a - b).abs() < 1e-12);
         }
         assert_eq!(real_cubic_roots(1.0, 0.0, 1.0, 0.0).len(), 1);
-        assert_eq!(required_iterations(1.0, 3, 0.99), 1);
-        assert!(required_iterations(0.5, 3, 0.99) == 35);
+        assert_eq!(crate::ransac::required_iterations(1.0, 3, 0.99), 1);
+        assert_eq!(crate::ransac::required_iterations(0.5, 3, 0.99), 35);
     }
 }

@@ -1,9 +1,10 @@
 //! A generic, seeded LO-RANSAC.
 //!
 //! Hypotheses come from random minimal samples; each is scored with MSAC (truncated squared
-//! residuals), which ranks models more stably than plain inlier counts. Whenever a new best model
-//! appears, local optimisation re-estimates it from all its inliers (non-minimal solver) until the
-//! score stops improving (Chum et al., "Locally optimized RANSAC"). The number of iterations follows
+//! residuals), which ranks models more stably than plain inlier counts ([`Ranking::InlierCount`]
+//! ranks by count first, for callers whose result is defined by it). Whenever a new best model
+//! appears, local optimisation re-estimates it from all its inliers ([`Estimator::refine`]) until
+//! the score stops improving (Chum et al., "Locally optimized RANSAC"). The number of iterations follows
 //! the usual confidence bound `log(1 - p) / log(1 - wᵐ)` on the best inlier ratio `w`.
 //! Hypotheses are evaluated with Wald's sequential probability ratio test (Matas and Chum,
 //! "Randomized RANSAC with sequential probability ratio test"): a model stops being evaluated as
@@ -55,6 +56,43 @@ pub trait Estimator {
     fn min_nonminimal_samples(&self) -> usize {
         self.min_samples()
     }
+
+    /// Local optimisation's re-estimate of `model` from its `inliers`: by default the non-minimal
+    /// [`Self::estimate`]; an estimator whose non-minimal fit is iterative starts from `model`.
+    fn refine(&self, _model: &Self::Model, inliers: &[Self::Datum]) -> Vec<Self::Model> {
+        self.estimate(inliers)
+    }
+}
+
+/// How RANSAC ranks two models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Ranking {
+    /// The lower MSAC score wins.
+    #[default]
+    Msac,
+    /// More inliers win; equal counts go to the lower MSAC score. For results defined by their
+    /// inlier count (e.g. an evaluation's alignment); SPRT is not used with it, and every score
+    /// is computed in full.
+    InlierCount,
+}
+
+/// A model's standing: its MSAC score and inlier count.
+#[derive(Debug, Clone, Copy)]
+struct Quality {
+    score: f64,
+    inliers: usize,
+}
+
+impl Ranking {
+    /// Whether `a` ranks strictly above `b`.
+    fn better(self, a: Quality, b: Quality) -> bool {
+        match self {
+            Ranking::Msac => a.score < b.score,
+            Ranking::InlierCount => {
+                a.inliers > b.inliers || (a.inliers == b.inliers && a.score < b.score)
+            }
+        }
+    }
 }
 
 /// RANSAC settings. Defaults follow COLMAP and the paper: confidence 0.9999.
@@ -73,7 +111,10 @@ pub struct RansacOptions {
     /// Seed of the sampler.
     pub seed: u64,
     /// Sequential probability ratio test of hypotheses (faster; exact scores for good models).
+    /// Only with [`Ranking::Msac`].
     pub sprt: bool,
+    /// How models are ranked.
+    pub ranking: Ranking,
 }
 
 impl Default for RansacOptions {
@@ -86,6 +127,7 @@ impl Default for RansacOptions {
             local_iterations: 4,
             seed: 0,
             sprt: true,
+            ranking: Ranking::Msac,
         }
     }
 }
@@ -93,7 +135,7 @@ impl Default for RansacOptions {
 /// The best model found, its inliers and bookkeeping.
 #[derive(Debug, Clone)]
 pub struct RansacReport<M> {
-    /// Best model by MSAC score.
+    /// Best model by [`RansacOptions::ranking`].
     pub model: M,
     /// `inliers[i]`: residual of datum `i` within the threshold.
     pub inliers: Vec<bool>,
@@ -240,21 +282,30 @@ impl<E: Estimator> LoRansac<E> {
         Self { estimator, options }
     }
 
-    /// MSAC score of `model`, stopping early once it exceeds `bound`.
-    fn score(&self, model: &E::Model, data: &[E::Datum], t2: f64, bound: f64) -> f64 {
-        let mut s = 0.0;
+    /// MSAC score and inlier count of `model`; under [`Ranking::Msac`] the score stops early
+    /// (infinite) once it exceeds `bound`, the score of the best model so far.
+    fn score(&self, model: &E::Model, data: &[E::Datum], t2: f64, bound: f64) -> Quality {
+        let bound = match self.options.ranking {
+            Ranking::Msac => bound,
+            Ranking::InlierCount => f64::INFINITY,
+        };
+        let (mut s, mut inliers) = (0.0, 0);
         let mut buf = [0f64; BLOCK];
         for chunk in data.chunks(BLOCK) {
             let rs = &mut buf[..chunk.len()];
             self.estimator.residuals(model, chunk, rs);
             for &r in rs.iter() {
+                inliers += (r <= t2) as usize;
                 s += if r < t2 { r } else { t2 };
                 if s > bound {
-                    return f64::INFINITY;
+                    return Quality {
+                        score: f64::INFINITY,
+                        inliers,
+                    };
                 }
             }
         }
-        s
+        Quality { score: s, inliers }
     }
 
     /// Calls `keep(i, inlier)` for every datum, in order.
@@ -282,15 +333,15 @@ impl<E: Estimator> LoRansac<E> {
         (mask, n)
     }
 
-    /// Re-estimates from inliers while the score improves.
+    /// Re-estimates from inliers while the model's rank improves.
     fn local_optimize(
         &self,
         mut model: E::Model,
-        mut score: f64,
+        mut quality: Quality,
         data: &[E::Datum],
         t2: f64,
         buffer: &mut Vec<E::Datum>,
-    ) -> (E::Model, f64) {
+    ) -> (E::Model, Quality) {
         for _ in 0..self.options.local_iterations {
             buffer.clear();
             self.for_each_inlier(&model, data, t2, |i, inlier| {
@@ -304,10 +355,10 @@ impl<E: Estimator> LoRansac<E> {
                 break;
             }
             let mut improved = false;
-            for candidate in self.estimator.estimate(buffer) {
-                let s = self.score(&candidate, data, t2, score);
-                if s < score {
-                    score = s;
+            for candidate in self.estimator.refine(&model, buffer) {
+                let q = self.score(&candidate, data, t2, quality.score);
+                if self.options.ranking.better(q, quality) {
+                    quality = q;
                     model = candidate;
                     improved = true;
                 }
@@ -316,7 +367,7 @@ impl<E: Estimator> LoRansac<E> {
                 break;
             }
         }
-        (model, score)
+        (model, quality)
     }
 
     /// Runs RANSAC on `data`.
@@ -336,6 +387,11 @@ impl<E: Estimator> LoRansac<E> {
                 "need 0 < max_iterations and min_iterations <= max_iterations",
             ));
         }
+        if o.sprt && o.ranking != Ranking::Msac {
+            return Err(RansacError::InvalidOptions(
+                "SPRT needs the MSAC ranking (it rejects models by their score)",
+            ));
+        }
         if data.len() < m {
             return Err(RansacError::NotEnoughData {
                 needed: m,
@@ -350,7 +406,7 @@ impl<E: Estimator> LoRansac<E> {
         let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
         let mut sample: Vec<E::Datum> = Vec::with_capacity(m);
         let mut buffer: Vec<E::Datum> = Vec::new();
-        let mut best: Option<(E::Model, f64)> = None;
+        let mut best: Option<(E::Model, Quality)> = None;
         let mut max_iter = o.max_iterations;
         let mut iterations = 0;
         // SPRT starts pessimistic (10% inliers) and learns the inlier ratio from the best model.
@@ -375,12 +431,13 @@ impl<E: Estimator> LoRansac<E> {
             );
             for model in self.estimator.estimate(&sample) {
                 models_seen += 1;
-                let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
+                let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1.score);
                 // The first model is scored in full so that a best model (and an iteration
                 // bound) exists even when no model would pass the test.
-                let s = if o.sprt && best.is_some() {
+                let q = if o.sprt && best.is_some() {
                     match self.score_sprt(&model, &shuffled, t2, &sprt) {
-                        Some(s) => s,
+                        // The count is not needed under the MSAC ranking, the only one with SPRT.
+                        Some(score) => Quality { score, inliers: 0 },
                         None => {
                             sprt.rejections += 1;
                             continue;
@@ -389,10 +446,10 @@ impl<E: Estimator> LoRansac<E> {
                 } else {
                     self.score(&model, data, t2, bound)
                 };
-                if s < bound {
-                    let (model, s) = self.local_optimize(model, s, data, t2, &mut buffer);
+                if best.as_ref().is_none_or(|b| o.ranking.better(q, b.1)) {
+                    let (model, q) = self.local_optimize(model, q, data, t2, &mut buffer);
                     let (_, count) = self.inliers(&model, data, t2);
-                    best = Some((model, s));
+                    best = Some((model, q));
                     let w = count as f64 / n as f64;
                     if o.sprt && w > sprt.epsilon {
                         sprt.epsilon = w.clamp(1e-3, 0.999);
@@ -409,7 +466,7 @@ impl<E: Estimator> LoRansac<E> {
                 }
             }
         }
-        let (model, score) = best.ok_or(RansacError::NoModel)?;
+        let (model, quality) = best.ok_or(RansacError::NoModel)?;
         let (inliers, num_inliers) = self.inliers(&model, data, t2);
         if num_inliers < m {
             return Err(RansacError::NoModel);
@@ -419,7 +476,7 @@ impl<E: Estimator> LoRansac<E> {
             inliers,
             num_inliers,
             iterations,
-            score,
+            score: quality.score,
         })
     }
 }
@@ -430,8 +487,9 @@ where
     E::Datum: Sync,
     E::Model: Send,
 {
-    /// Runs `chains` independent RANSAC chains and returns the best of their models (lowest MSAC
-    /// score; the first chain wins ties), so that one problem uses several threads.
+    /// Runs `chains` independent RANSAC chains and returns the best of their models (by
+    /// [`RansacOptions::ranking`]; the first chain wins ties), so that one problem uses several
+    /// threads.
     ///
     /// Chain `c` samples with its own seed (derived from [`RansacOptions::seed`] and `c`) and stops
     /// at confidence `1 - (1 - p)^(1/chains)`, so that the probability that no chain drew an
@@ -482,7 +540,14 @@ where
         for r in reports {
             match r {
                 Ok(r) => {
-                    if best.as_ref().is_none_or(|b| r.score < b.score) {
+                    let quality = |r: &RansacReport<E::Model>| Quality {
+                        score: r.score,
+                        inliers: r.num_inliers,
+                    };
+                    if best
+                        .as_ref()
+                        .is_none_or(|b| o.ranking.better(quality(&r), quality(b)))
+                    {
                         best = Some(r);
                     }
                 }
@@ -522,6 +587,9 @@ impl<E: Estimator> Estimator for &E {
     }
     fn min_nonminimal_samples(&self) -> usize {
         (**self).min_nonminimal_samples()
+    }
+    fn refine(&self, model: &Self::Model, inliers: &[Self::Datum]) -> Vec<Self::Model> {
+        (**self).refine(model, inliers)
     }
 }
 
@@ -660,6 +728,65 @@ mod tests {
             (single.model, single.iterations),
             (plain.model, plain.iterations)
         );
+    }
+
+    /// A constant y = c from one or more values (their mean); residual the squared difference.
+    struct Constant;
+    impl Estimator for Constant {
+        type Datum = f64;
+        type Model = f64;
+        fn min_samples(&self) -> usize {
+            1
+        }
+        fn estimate(&self, s: &[f64]) -> Vec<f64> {
+            vec![s.iter().sum::<f64>() / s.len() as f64]
+        }
+        fn residual(&self, c: &f64, y: &f64) -> f64 {
+            (y - c).powi(2)
+        }
+    }
+
+    #[test]
+    fn inlier_count_ranking_prefers_more_inliers_over_a_tighter_fit() {
+        // 50 values at 0 and 60 spread over 9.4, 10 and 10.6, threshold 1: c = 0 has 50 exact
+        // inliers (MSAC 0 + 60 outliers x 1 = 60); c = 10 has 60 inliers (MSAC 40 x 0.36 + 50 =
+        // 64.4). MSAC ranks the first higher, the count the second.
+        let mut data = vec![0.0; 50];
+        for y in [9.4, 10.0, 10.6] {
+            data.extend(std::iter::repeat_n(y, 20));
+        }
+        let run = |ranking: Ranking, chains: usize| {
+            let options = RansacOptions {
+                max_error: 1.0,
+                sprt: false,
+                ranking,
+                ..Default::default()
+            };
+            LoRansac::new(Constant, options)
+                .run_chains(&data, chains)
+                .unwrap()
+        };
+        for chains in [1, 3] {
+            let msac = run(Ranking::Msac, chains);
+            assert_eq!((msac.model, msac.num_inliers), (0.0, 50), "chains {chains}");
+            assert!((msac.score - 60.0).abs() < 1e-9);
+            let count = run(Ranking::InlierCount, chains);
+            assert!((count.model - 10.0).abs() < 1e-12, "chains {chains}");
+            assert_eq!(count.num_inliers, 60);
+            assert!((count.score - 64.4).abs() < 1e-9);
+        }
+        // SPRT rejects models by their score: not with the count ranking.
+        let bad = LoRansac::new(
+            Constant,
+            RansacOptions {
+                ranking: Ranking::InlierCount,
+                ..Default::default()
+            },
+        );
+        assert!(matches!(
+            bad.run(&data),
+            Err(RansacError::InvalidOptions(_))
+        ));
     }
 
     #[test]

@@ -1,12 +1,11 @@
 //! Robust similarity alignment of one trajectory onto another (camera centres), as used to compare a
-//! reconstruction with ground truth or with another reconstruction: RANSAC over minimal 3-point
-//! samples (Umeyama), then least squares on the inliers, iterated until the inlier set is stable.
+//! reconstruction with ground truth or with another reconstruction: the estimators crate's
+//! [`LoRansac`] over minimal 3-point samples (Umeyama, [`Sim3Estimator`]), ranked by inlier count,
+//! then least squares on the inliers, iterated until the inlier set is stable.
 
+use endosfm_estimators::{LoRansac, PointPair, Ranking, RansacOptions, Sim3Estimator};
 use endosfm_geometry::Sim3;
 use nalgebra::Vector3;
-use rand::seq::index::sample;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 /// Options for [`robust_sim3`].
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
@@ -47,6 +46,44 @@ impl Alignment {
     pub fn num_inliers(&self) -> usize {
         self.inliers.iter().filter(|&&b| b).count()
     }
+}
+
+/// The best of [`AlignOptions::iterations`] minimal samples at the absolute `threshold`: most
+/// inliers, ties to the lower truncated cost, no local optimisation (the caller's refit is it).
+/// None when no sample gives a model.
+fn ransac_sim3(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    threshold: f64,
+    options: &AlignOptions,
+) -> Option<Sim3> {
+    let data: Vec<PointPair> = source
+        .iter()
+        .zip(target)
+        .map(|(&source, &target)| PointPair {
+            source,
+            target,
+            scale: 1.0,
+        })
+        .collect();
+    let ransac = LoRansac::new(
+        Sim3Estimator,
+        RansacOptions {
+            max_error: threshold,
+            // A fixed number of samples: the confidence bound would stop early on clean data,
+            // where the extra samples cost little.
+            min_iterations: options.iterations,
+            max_iterations: options.iterations,
+            local_iterations: 0,
+            seed: options.seed,
+            sprt: false,
+            // The alignment is judged by how many frames it explains: a tighter fit of fewer
+            // frames (MSAC's choice on a drifting model) would raise the ATE over all frames.
+            ranking: Ranking::InlierCount,
+            ..Default::default()
+        },
+    );
+    ransac.run(&data).ok().map(|r| r.model)
 }
 
 /// Aligns `source` onto `target` (same length, index-wise correspondences). `None` when there are
@@ -90,19 +127,8 @@ pub fn robust_sim3(
         let (c, cost) = count_inliers(&all);
         best = Some((all, c, cost));
     }
-    if n > 3 {
-        let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-        let (mut src3, mut dst3) = (Vec::with_capacity(3), Vec::with_capacity(3));
-        for _ in 0..options.iterations {
-            src3.clear();
-            dst3.clear();
-            for i in sample(&mut rng, n, 3) {
-                src3.push(source[i]);
-                dst3.push(target[i]);
-            }
-            let Some(candidate) = Sim3::umeyama(&src3, &dst3, true) else {
-                continue;
-            };
+    if n > 3 && options.iterations > 0 {
+        if let Some(candidate) = ransac_sim3(source, target, threshold, options) {
             let (c, cost) = count_inliers(&candidate);
             // More inliers wins; ties go to the lower truncated cost (MSAC-style).
             if best

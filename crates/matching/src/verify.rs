@@ -25,7 +25,7 @@ use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometr
 use endosfm_estimators::{
     essential::angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
     relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
-    HomographyEstimator, LoRansac, RansacOptions, RansacReport, RelativePose,
+    HomographyEstimator, LoRansac, Ranking, RansacOptions, RansacReport, RelativePose,
 };
 use endosfm_geometry::{Camera, Rigid3};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -281,6 +281,7 @@ fn estimate_models(
         local_iterations: 4,
         sprt: true,
         seed: seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        ranking: Ranking::Msac,
     };
     let e_rep = if calibrated {
         LoRansac::new(EssentialEstimator, ropts(1))

@@ -362,7 +362,7 @@ impl Estimator for AbsolutePoseEstimator {
     }
 }
 
-/// Most rounds of [`converge_on_inliers`]; the inlier set is stable after two or three.
+/// Most rounds of [`converge_on_inliers`] (a cap: it ends as soon as the inlier set repeats).
 const MAX_INLIER_ROUNDS: usize = 10;
 /// Levenberg-Marquardt iterations per round: enough to converge (it stops once no step helps).
 const REFINE_ITERATIONS: usize = 50;

@@ -22,7 +22,6 @@
 
 #![deny(missing_docs)]
 
-mod absolute_pose;
 pub mod bundle_adjustment;
 pub mod correspondence;
 pub mod deformation;

@@ -22,12 +22,12 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::absolute_pose::{estimate_absolute_pose, AbsolutePoseOptions};
 use crate::bundle_adjustment::{
     solve, BaImage, BaObservation, BaOptions, BaProblem, BaSelection, BlockState, Gauge,
     LossFunction, SolverOptions,
 };
 use crate::input::MapperInput;
+use endosfm_estimators::p3p::{estimate_absolute_pose, AbsolutePoseOptions};
 
 /// Acceptance rules and estimator settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -9,9 +9,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use endosfm_colmap::{Database, Reconstruction};
-use endosfm_eval::align::AlignOptions;
-use endosfm_eval::compare::shared_pose_pairs;
-use endosfm_eval::trajectory::trajectory_errors;
+use endosfm_eval::shared_pose_pairs;
+use endosfm_eval::trajectory_errors;
+use endosfm_eval::AlignOptions;
 
 mod common;
 use common::{endosfm, pipeline_tools, require, root, run_ok, stderr};

@@ -183,9 +183,7 @@ fn match_verify_and_evaluate() {
                     1.0,
                 )
                 .normalize();
-                endosfm_estimators::essential::angular_epipolar_error_sq(&e, &r1, &r2).sqrt()
-                    * 500.0
-                    > 3.0
+                endosfm_estimators::angular_epipolar_error_sq(&e, &r1, &r2).sqrt() * 500.0 > 3.0
             })
             .count();
         assert!(

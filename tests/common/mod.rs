@@ -8,7 +8,8 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 use endosfm_colmap::Reconstruction;
-use endosfm_eval::{pose_pairs_by_id, stats, trajectory_errors, AlignOptions};
+use endosfm_eval::{pose_pairs_by_id, trajectory_errors, AlignOptions};
+use endosfm_geometry::stats;
 use endosfm_geometry::Rigid3;
 
 /// The `endosfm` binary of this build.

@@ -1,13 +1,15 @@
 //! endosfm-estimators: native minimal solvers and a generic, seeded LO-RANSAC.
 //!
-//! * [`essential`]: five-point essential matrix (Stewénius' Gröbner-basis formulation of Nistér's
+//! * Essential matrices ([`essential_five_point`]): five-point essential matrix (Stewénius' Gröbner-basis formulation of Nistér's
 //!   constraints) and the linear N-point essential matrix, both on unit bearing vectors, so any
 //!   camera model whose pixels unproject to rays (fisheye beyond 180° included) works.
-//! * [`fundamental`]: seven- and eight-point fundamental matrix (Hartley-normalised for pixels).
-//! * [`homography`]: four-point (and N-point) normalised DLT homography.
+//! * Fundamental matrices ([`fundamental_seven_point`], [`fundamental_eight_point`]): seven- and eight-point fundamental matrix (Hartley-normalised for pixels).
+//! * Homographies ([`homography_dlt`]): four-point (and N-point) normalised DLT homography.
 //! * [`relative_pose_from_essential`]: relative pose from an essential matrix (decomposition plus cheirality on rays).
 //! * [`Sim3Estimator`]: robust similarity between two 3D point sets (aligning chunk models).
-//! * [`ransac`]: the [`Estimator`] trait and [`LoRansac`] (confidence-driven iteration count, MSAC
+//! * Absolute pose ([`estimate_absolute_pose`]): Lambda Twist P3P in [`LoRansac`], the pose then
+//!   refined with its inlier set to a fixed point.
+//! * RANSAC: the [`Estimator`] trait and [`LoRansac`] (confidence-driven iteration count, MSAC
 //!   scoring, local optimisation by re-estimation on the inliers, deterministic for a seed).
 //!
 //! Conventions: correspondences are (x1 in camera 1, x2 in camera 2); essential and fundamental
@@ -16,29 +18,38 @@
 
 #![deny(missing_docs)]
 
-pub mod essential;
-pub mod fundamental;
-pub mod homography;
+mod essential;
+mod fundamental;
+mod homography;
 mod linalg;
-pub mod p3p;
+mod p3p;
 mod poly;
 mod pose;
-pub mod ransac;
+mod ransac;
 mod sim3;
 
 pub use essential::{
-    essential_five_point, essential_linear, project_to_essential_matrix, EssentialEstimator,
+    angular_epipolar_error_sq, essential_five_point, essential_linear, project_to_essential_matrix,
+    EssentialEstimator,
 };
 pub use fundamental::{
     fundamental_eight_point, fundamental_eight_point_2d, fundamental_seven_point,
-    FundamentalEstimator,
+    hartley_normalization, sampson_error_sq, FundamentalEstimator,
 };
-pub use homography::{homography_dlt, homography_dlt_2d, HomographyEstimator};
+pub use homography::{
+    angular_transfer_error_sq, homography_dlt, homography_dlt_2d, HomographyEstimator,
+};
+pub use p3p::{
+    angular_error, estimate_absolute_pose, p3p, refine_pose, tangent_basis, AbsolutePoseEstimator,
+    AbsolutePoseOptions, AbsolutePoseResult, BearingPoint,
+};
 pub use pose::{
     decompose_essential, refine_relative_pose, relative_pose_from_essential, triangulate_depths,
     RelativePose,
 };
-pub use ransac::{Estimator, LoRansac, Ranking, RansacError, RansacOptions, RansacReport};
+pub use ransac::{
+    required_iterations, Estimator, LoRansac, Ranking, RansacError, RansacOptions, RansacReport,
+};
 pub use sim3::{PointPair, Sim3Estimator};
 
 use nalgebra::Vector3;

@@ -237,7 +237,7 @@ fn pose_from_depths(
 /// Three Point (P3P) Solver", ECCV 2018): all camera poses (cam_from_world) such that the world
 /// points lie on the three bearing rays. Bearings need not be normalised. Returns up to four poses.
 ///
-/// The depths λ solve three quadratic equations ([`DepthEquations`]); two of their differences
+/// The depths λ solve three quadratic equations (`DepthEquations`); two of their differences
 /// span a pencil of conics, one of which is degenerate (a root γ of a cubic) and factors into two
 /// planes; on each plane a quadratic gives the depths, which Newton steps polish. The pose then
 /// follows from the two triangles (camera frame, world frame).

@@ -10,9 +10,9 @@ use nalgebra::Vector3;
 
 use crate::align::AlignOptions;
 use crate::nearest::nearest_distances;
-use crate::stats;
 use crate::trajectory::{trajectory_errors, PosePair, TrajectoryErrors};
 use crate::EvalError;
+use endosfm_geometry::stats;
 
 /// One sparse model (a colon segment) with where it came from.
 #[derive(Debug, Clone)]

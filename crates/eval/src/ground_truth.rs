@@ -8,9 +8,9 @@ use endosfm_colmap::Reconstruction;
 
 use crate::align::AlignOptions;
 use crate::compare::{load_segments, registered_names, shared_pose_pairs, Segment};
-use crate::stats;
 use crate::trajectory::{trajectory_errors, TrajectoryErrors};
 use crate::EvalError;
+use endosfm_geometry::stats;
 
 /// The percentiles reported for rotation errors (the paper's Table 3).
 pub const ROTATION_PERCENTILES: [f64; 5] = [10.0, 20.0, 30.0, 40.0, 50.0];

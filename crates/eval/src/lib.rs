@@ -2,30 +2,34 @@
 //! comparison (e.g. endosfm against a COLMAP SIFT run), ground-truth metrics (ATE, RTE, ROT as
 //! SimCol3D defines them; rotation-error percentiles as in the E-SuperPoint paper), text reports,
 //! the run page (`report_page`: one self-contained HTML file) and robust statistics shared by every
-//! report.
+//! report ([`endosfm_geometry::stats`]). [`report`], [`report_page`] and [`figures`] are namespaces of
+//! their own: text tables, the HTML page and the PNG charts.
 
 #![deny(missing_docs)]
 
-pub mod align;
-pub mod compare;
+mod align;
+mod compare;
 pub mod figures;
 mod ground_truth;
 mod nearest;
 pub mod report;
 pub mod report_page;
-pub mod stats;
-pub mod trajectory;
+mod trajectory;
 
 use std::path::PathBuf;
 
 pub use align::{robust_sim3, AlignOptions, Alignment};
-pub use compare::{compare, load_segments, Comparison, ModelStats, Segment, SegmentComparison};
+pub use compare::{
+    compare, load_segments, registered_names, shared_pose_pairs, Comparison, ModelStats, Segment,
+    SegmentComparison,
+};
 pub use ground_truth::{
     evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport, SegmentAccuracy,
     ROTATION_PERCENTILES,
 };
 pub use trajectory::{
-    errors_given_alignment, pose_pairs_by_id, trajectory_errors, PosePair, TrajectoryErrors,
+    errors_given_alignment, pose_alignment, pose_pairs_by_id, trajectory_errors, PosePair,
+    TrajectoryErrors,
 };
 
 /// What can go wrong loading what is to be evaluated.

@@ -69,7 +69,7 @@ pub fn comparison_table(c: &Comparison, name_a: &str, name_b: &str) -> String {
             opt(t.map(|t| t.ate_rmse), 5),
             opt(t.map(|t| 100.0 * t.ate_fraction_of_path), 3),
             opt(
-                t.and_then(|t| crate::stats::median(&t.rotation_errors_deg)),
+                t.and_then(|t| endosfm_geometry::stats::median(&t.rotation_errors_deg)),
                 3
             ),
             opt(t.map(|t| t.rot_mean_deg), 3),

@@ -17,7 +17,7 @@ use nalgebra::Vector3;
 
 use crate::align::{robust_sim3, AlignOptions, Alignment};
 
-use crate::stats;
+use endosfm_geometry::stats;
 
 /// One frame present in both trajectories.
 #[derive(Debug, Clone, Copy)]

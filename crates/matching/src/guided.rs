@@ -1,7 +1,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use endosfm_estimators::essential::angular_epipolar_error_sq;
+use endosfm_estimators::angular_epipolar_error_sq;
 
 use crate::matcher::{DescriptorSet, MatchOptions};
 

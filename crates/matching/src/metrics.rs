@@ -14,7 +14,7 @@ use std::path::Path;
 use endosfm_colmap::{
     Database, DbCamera, Keypoints, Reconstruction, TwoViewConfig, TwoViewGeometry,
 };
-use endosfm_estimators::essential::angular_epipolar_error_sq;
+use endosfm_estimators::angular_epipolar_error_sq;
 use endosfm_geometry::stats::percentile_sorted;
 use endosfm_geometry::Rigid3;
 

@@ -23,7 +23,7 @@
 
 use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometry};
 use endosfm_estimators::{
-    essential::angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
+    angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
     relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
     HomographyEstimator, LoRansac, Ranking, RansacOptions, RansacReport, RelativePose,
 };
@@ -299,7 +299,7 @@ fn estimate_models(
         let mut o = ropts(salt);
         if ne0 > 0.0 {
             let w = (ne0 * ratio / n).min(1.0);
-            let it = endosfm_estimators::ransac::required_iterations(w, m, options.confidence);
+            let it = endosfm_estimators::required_iterations(w, m, options.confidence);
             o.max_iterations = it.clamp(o.min_iterations.max(1), options.max_iterations);
         }
         o
@@ -691,7 +691,7 @@ mod tests {
                 for mm in g.inlier_matches.iter().filter(|m| m[0] < 300).take(20) {
                     let a = k1.xy(mm[0] as usize);
                     let b = k2.xy(mm[1] as usize);
-                    let s = endosfm_estimators::fundamental::sampson_error_sq(
+                    let s = endosfm_estimators::sampson_error_sq(
                         &f,
                         &Vector2::new(a[0] as f64, a[1] as f64),
                         &Vector2::new(b[0] as f64, b[1] as f64),

@@ -27,7 +27,7 @@ use crate::bundle_adjustment::{
     LossFunction, SolverOptions,
 };
 use crate::input::MapperInput;
-use endosfm_estimators::p3p::{estimate_absolute_pose, AbsolutePoseOptions};
+use endosfm_estimators::{estimate_absolute_pose, AbsolutePoseOptions};
 
 /// Acceptance rules and estimator settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -313,7 +313,7 @@ fn breakdown(cam: &DbCamera, p1: &[[f32; 2]], p2: &[[f32; 2]]) {
     let capped = |ratio: f64, m: usize| {
         let w = (e_rep.num_inliers as f64 * ratio / data.len() as f64).min(1.0);
         RansacOptions {
-            max_iterations: endosfm_estimators::ransac::required_iterations(w, m, vo.confidence)
+            max_iterations: endosfm_estimators::required_iterations(w, m, vo.confidence)
                 .clamp(vo.min_iterations, vo.max_iterations),
             ..vopts.clone()
         }

@@ -152,7 +152,7 @@ fn aligned_centres(
     segments
         .iter()
         .filter_map(|s| {
-            let pairs = endosfm_eval::compare::shared_pose_pairs(&s.model, truth);
+            let pairs = endosfm_eval::shared_pose_pairs(&s.model, truth);
             let t = endosfm_eval::trajectory_errors(&pairs, options)?;
             Some(
                 pairs
@@ -347,7 +347,7 @@ fn trajectory_figure(
     colmap_segments: &[Segment],
 ) -> Result<()> {
     let options = AlignOptions::default();
-    let gt_centres: Vec<_> = endosfm_eval::compare::registered_names(truth)
+    let gt_centres: Vec<_> = endosfm_eval::registered_names(truth)
         .iter()
         .filter_map(|n| {
             truth

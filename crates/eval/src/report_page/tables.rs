@@ -61,7 +61,7 @@ pub(super) fn reference_tables(refs: &[RefData]) -> String {
                 100.0 * e.ate_fraction_of_path,
                 e.rte_mean,
                 e.rot_mean_deg,
-                crate::stats::median(&e.rotation_errors_deg)
+                endosfm_geometry::stats::median(&e.rotation_errors_deg)
                     .map_or("–".into(), |m| format!("{m:.3}")),
             );
         }

@@ -20,7 +20,7 @@ pub struct Node {
 
 /// The displacement field of one model: `D(x, t) = Σ_n w_n(x) · d_n(t) · normal_n`, where
 /// `d_n` is a uniform cubic B-spline over time and `w_n` Gaussian weights of the
-/// [`NODES_PER_POINT`] nearest nodes, normalised to sum to one.
+/// `NODES_PER_POINT` nearest nodes, normalised to sum to one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DisplacementField {
     /// The nodes.

@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 
 use super::{Run, Segment};
-use endosfm_estimators::p3p::{estimate_absolute_pose, AbsolutePoseOptions};
+use endosfm_estimators::{estimate_absolute_pose, AbsolutePoseOptions};
 
 impl Run<'_> {
     pub(super) fn try_register(&mut self, seg: &mut Segment, image_id: u32) -> bool {

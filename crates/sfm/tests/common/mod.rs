@@ -2,7 +2,8 @@
 
 use std::collections::BTreeMap;
 
-use endosfm_eval::{pose_pairs_by_id, stats, trajectory_errors, AlignOptions};
+use endosfm_eval::{pose_pairs_by_id, trajectory_errors, AlignOptions};
+use endosfm_geometry::stats;
 use endosfm_geometry::Rigid3;
 use endosfm_sfm::mapper::Segment;
 

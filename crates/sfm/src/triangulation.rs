@@ -8,7 +8,7 @@
 use endosfm_geometry::Rigid3;
 use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
 
-pub use endosfm_estimators::tangent_basis;
+use endosfm_estimators::tangent_basis;
 
 /// Tangent-plane residual of point `p_cam` (camera frame) against unit bearing `b`:
 /// (u·p, v·p) / (b·p), the tangent of the angular error along u and v. None when behind the ray.

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use endosfm_colmap::{Database, Reconstruction};
-use endosfm_matching::metrics::{evaluate_matches, reference_poses, specular_flags};
+use endosfm_controllers::matching::{metrics_input, specular_flags};
+use endosfm_matching::metrics::{evaluate_matches, reference_poses};
 use endosfm_matching::VerifyOptions;
 
 use crate::commands::UsageError;
@@ -69,8 +70,10 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         )),
         None => None,
     };
+    let input =
+        metrics_input(&db).with_context(|| format!("reading {}", args.database.display()))?;
     let specular = match &args.images {
-        Some(dir) => Some(specular_flags(&db, dir, args.specular_threshold)?),
+        Some(dir) => Some(specular_flags(&input, dir, args.specular_threshold)?),
         None => None,
     };
     let verify = VerifyOptions {
@@ -78,7 +81,7 @@ pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let report = evaluate_matches(
-        &db,
+        input,
         reference.as_ref(),
         specular.as_ref(),
         &verify,

@@ -5,9 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use endosfm_colmap::Database;
+use endosfm_controllers::matching::{match_database, match_keyframes, select_pairs};
 use endosfm_matching::{
-    match_database, match_keyframes, select_pairs, DescriptorFormat, KeyframeOptions, KeyframeRun,
-    MatchOptions, MatchingOptions, PairMode, PairOptions, Role, VerifyOptions,
+    DescriptorFormat, KeyframeOptions, KeyframeRun, MatchOptions, MatchingOptions, PairMode,
+    PairOptions, Role, VerifyOptions,
 };
 
 use crate::commands::UsageError;

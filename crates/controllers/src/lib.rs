@@ -8,6 +8,9 @@
 //! * [`extract`]: feature extraction (frames decoded, the extractor run on each, the features,
 //!   masks, frames.csv and the run record written; resumable).
 //! * [`mapper_input`]: the mapper's input (cameras, images, keypoints, verified inliers).
+//! * [`matching`]: matching (a database as the stage's feature source and match store: one
+//!   image's descriptors read at a time, a chunk of pairs written per transaction) and what its
+//!   metrics evaluate.
 //! * [`refine`]: sub-pixel keypoint refinement (pairs and keypoints read, frames streamed, the
 //!   solve, one write).
 
@@ -15,4 +18,5 @@
 
 pub mod extract;
 pub mod mapper_input;
+pub mod matching;
 pub mod refine;

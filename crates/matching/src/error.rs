@@ -3,7 +3,7 @@ use std::path::PathBuf;
 /// Everything that can go wrong while selecting pairs, matching, verifying or evaluating.
 #[derive(Debug, thiserror::Error)]
 pub enum MatchError {
-    /// Database access failed.
+    /// Reading or writing a COLMAP database failed (the stores of `endosfm-controllers`).
     #[error(transparent)]
     Database(#[from] endosfm_colmap::Error),
     /// Unusable descriptors (wrong size, non-finite values, dimension mismatch).

@@ -12,25 +12,27 @@
 //! without a reference, with its reason. Every frame gets a decision in one pass.
 //!
 //! [`select_keyframes`] is the decision logic on measurements alone (unit-tested on synthetic
-//! motion); [`match_keyframes`] runs it on a database, matching each measured pair once, and
-//! writes the pairs the mapper and the localisation of non-keyframes need:
+//! motion); [`match_keyframes`] runs it on a [`MatchStore`], matching each measured pair once,
+//! and writes the pairs the mapper and the localisation of non-keyframes need:
 //! * keyframe ↔ keyframe within a window of `overlap` over the keyframe sequence;
 //! * every tracked non-keyframe ↔ its previous keyframe (the pair measured during selection,
 //!   written as it was computed, not matched again) and ↔ its next keyframe.
 
+use std::collections::hash_map::Entry;
 use std::collections::{BTreeSet, HashMap};
 use std::time::Instant;
 
-use endosfm_colmap::{Database, DbCamera, Keypoints};
+use endosfm_colmap::{DbCamera, Keypoints};
 use endosfm_progress::Progress;
 use rayon::prelude::*;
 
 use crate::error::MatchError;
 use crate::matcher::DescriptorSet;
 use crate::pipeline::{
-    load_descriptors, prepare, write_pair_results, DescriptorCache, MatchingOptions,
-    MatchingSummary, PairContext, PairResult,
+    load_descriptors, load_images_and_cameras, write_pair_results, DescriptorCache,
+    MatchingOptions, MatchingSummary, PairContext, PairResult,
 };
+use crate::store::MatchStore;
 use crate::verify::keypoint_ray;
 
 /// Keyframe selection settings.
@@ -374,19 +376,19 @@ fn measurement_of(ctx: &PairContext, a: usize, b: usize, r: &PairResult) -> Meas
     }
 }
 
-/// Selects keyframes on `db` and writes the keyframe pairs' `matches` and `two_view_geometries`
-/// (replacing earlier results of those pairs; an earlier refinement is undone first, as in
-/// [`crate::match_database`]). `options.pairs.mode` is not consulted; the matcher, verification,
+/// Selects keyframes on `store` and writes the keyframe pairs' matches and geometries
+/// (replacing earlier results of those pairs; verified on the keypoints `store` gives, as in
+/// [`crate::match_images`]). `options.pairs.mode` is not consulted; the matcher, verification,
 /// predicted search, guided matching and seed are `options`'. `progress` counts the pairs to
 /// write, updated after each written chunk.
-pub fn match_keyframes(
-    db: &mut Database,
+pub fn match_keyframes<S: MatchStore + ?Sized>(
+    store: &mut S,
     options: &MatchingOptions,
     kf: &KeyframeOptions,
     progress: &dyn Progress,
 ) -> Result<KeyframeRun, MatchError> {
     let start = Instant::now();
-    let (images, cameras) = prepare(db)?;
+    let (images, cameras) = load_images_and_cameras(store)?;
     let ctx = PairContext::new(&images, &cameras, options);
     let format = options.descriptor_format;
     let num_keypoints: Vec<usize> = images.iter().map(|d| d.keypoints.len()).collect();
@@ -399,8 +401,8 @@ pub fn match_keyframes(
     let decisions = select_keyframes(&num_keypoints, kf, batch, |k, frames| {
         held.retain(|&i, _| i == k || frames.contains(&i));
         for &i in std::iter::once(&k).chain(frames) {
-            if !held.contains_key(&i) {
-                held.insert(i, load_descriptors(db, &images[i], format)?);
+            if let Entry::Vacant(slot) = held.entry(i) {
+                slot.insert(load_descriptors(store, &images[i], format)?);
             }
         }
         let results: Vec<PairResult> = frames
@@ -478,7 +480,7 @@ pub fn match_keyframes(
     progress.set_total(pairs.len() as u64);
     let mut done = 0;
     for (c, chunk) in chunks.iter().enumerate() {
-        cache.prepare(refs[c], |i| load_descriptors(db, &images[i], format))?;
+        cache.prepare(refs[c], |i| load_descriptors(store, &images[i], format))?;
         let fresh: Vec<PairResult> = refs[c]
             .par_iter()
             .map(|&(a, b)| ctx.match_pair(a, b, cache.get(a), cache.get(b), true))
@@ -491,7 +493,7 @@ pub fn match_keyframes(
                 None => fresh.next().expect("one fresh result per pair to match"),
             })
             .collect();
-        write_pair_results(db, &results, &mut summary)?;
+        write_pair_results(store, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
         progress.set_done(done as u64);

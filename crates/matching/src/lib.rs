@@ -8,9 +8,14 @@
 //! * [`guided_match`]: epipolar-guided re-matching.
 //! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
 //! * [`keyframes`]: keyframes chosen by measured motion, and the pairs they need.
-//! * [`match_database`]: the whole `endosfm match` run on a database.
+//! * [`match_images`]: the whole `endosfm match` run on a [`MatchStore`].
+//! * [`store`]: what the stage reads ([`FeatureSource`]) and writes ([`MatchStore`]), one image
+//!   or one chunk of pairs at a time; `endosfm-controllers` implements them over a database.
 //! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
 //! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
+//!
+//! The crate does no database I/O: it uses `endosfm-colmap`'s plain data types (cameras,
+//! images, keypoints, descriptors, two-view geometries, the reference `Reconstruction`) only.
 
 #![warn(missing_docs)]
 
@@ -24,6 +29,7 @@ pub mod pairs;
 mod pipeline;
 pub mod predicted;
 pub mod refine;
+pub mod store;
 pub mod verify;
 
 pub use error::MatchError;
@@ -32,12 +38,13 @@ pub use keyframes::{match_keyframes, KeyframeOptions, KeyframeRun, Role};
 pub use matcher::{
     match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
 };
-pub use metrics::{evaluate_matches, MatchMetrics, MetricsReport};
+pub use metrics::{evaluate_matches, MatchMetrics, MetricsInput, MetricsReport};
 pub use pipeline::{
-    match_database, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
+    match_images, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
 pub use predicted::{match_predicted, PredictedOptions};
 pub use refine::{
     pairs_to_refine, refine_pairs, RefineInput, RefineOptions, RefineSummary, Refinement,
 };
+pub use store::{FeatureSource, MatchStore, PairRecord};
 pub use verify::{verify_pair, Verification, VerifyOptions};

@@ -1,4 +1,5 @@
-//! The paper's matching metrics (E-SuperPoint, Tables 1–3) on a verified database.
+//! The paper's matching metrics (E-SuperPoint, Tables 1–3) on a verified run ([`MetricsInput`],
+//! read from a database by `endosfm-controllers`).
 //!
 //! Per run: features per image; inliers per matched pair (0 for pairs that failed); % of a 16x16
 //! grid over each image with at least one inlier (mean over both images of every pair);
@@ -9,10 +10,9 @@
 //! and re-verifying the remaining raw matches with the same options and seeds.
 
 use std::collections::HashMap;
-use std::path::Path;
 
 use endosfm_colmap::{
-    Database, DbCamera, Keypoints, Reconstruction, TwoViewConfig, TwoViewGeometry,
+    DbCamera, DbImage, Keypoints, Matches, Reconstruction, TwoViewConfig, TwoViewGeometry,
 };
 use endosfm_estimators::essential::angular_epipolar_error_sq;
 use endosfm_geometry::stats::percentile_sorted;
@@ -65,37 +65,40 @@ pub fn reference_poses(model: &Reconstruction) -> HashMap<String, Rigid3> {
         .collect()
 }
 
-/// Per-keypoint specular flags: gray value (0..1, mean of RGB) above `threshold` at the
-/// keypoint's pixel, for every database image found under `dir` by name.
+/// A verified run as the metrics read it.
+#[derive(Debug, Clone, Default)]
+pub struct MetricsInput {
+    /// Every image.
+    pub images: Vec<DbImage>,
+    /// Every camera.
+    pub cameras: Vec<DbCamera>,
+    /// Keypoints by image id (an image without an entry has none).
+    pub keypoints: HashMap<u32, Keypoints>,
+    /// The matched pairs, ((smaller id, larger id), raw matches): the pairs evaluated.
+    pub matches: Vec<((u32, u32), Matches)>,
+    /// The verified geometries by pair (a matched pair without one counts as failed).
+    pub geometries: HashMap<(u32, u32), TwoViewGeometry>,
+}
+
+/// Per-keypoint specular flags of one image: gray value (0..1, mean of RGB) above `threshold`
+/// at the keypoint's pixel of `gray`.
 pub fn specular_flags(
-    db: &Database,
-    dir: &Path,
+    keypoints: &Keypoints,
+    gray: &image::ImageBuffer<image::Luma<f32>, Vec<f32>>,
     threshold: f32,
-) -> Result<HashMap<u32, Vec<bool>>, MatchError> {
-    let mut out = HashMap::new();
-    for im in db.images()? {
-        let path = dir.join(&im.name);
-        let img = image::open(&path)
-            .map_err(|e| MatchError::Invalid(format!("{}: {e}", path.display())))?
-            .to_luma32f();
-        let kp = db
-            .keypoints(im.image_id)?
-            .unwrap_or_else(|| Keypoints::from_xy(&[]));
-        let flags = kp
-            .iter_xy()
-            .map(|[x, y]| {
-                // COLMAP coordinates: pixel (c, r) spans [c, c+1) x [r, r+1).
-                let (c, r) = (x.floor(), y.floor());
-                c >= 0.0
-                    && r >= 0.0
-                    && (c as u32) < img.width()
-                    && (r as u32) < img.height()
-                    && img.get_pixel(c as u32, r as u32).0[0] > threshold
-            })
-            .collect();
-        out.insert(im.image_id, flags);
-    }
-    Ok(out)
+) -> Vec<bool> {
+    keypoints
+        .iter_xy()
+        .map(|[x, y]| {
+            // COLMAP coordinates: pixel (c, r) spans [c, c+1) x [r, r+1).
+            let (c, r) = (x.floor(), y.floor());
+            c >= 0.0
+                && r >= 0.0
+                && (c as u32) < gray.width()
+                && (r as u32) < gray.height()
+                && gray.get_pixel(c as u32, r as u32).0[0] > threshold
+        })
+        .collect()
 }
 
 /// % of `GRID x GRID` cells of a `width x height` image containing at least one of `points`.
@@ -120,30 +123,33 @@ struct PairInput<'a> {
     geometry: Option<&'a TwoViewGeometry>,
 }
 
-/// Computes the metrics of `db` (its `matches` define the pairs, its `two_view_geometries` the
-/// verified inliers and poses). `reference` maps image names to reference poses; `specular`
-/// (per image id, per keypoint) enables the "w/o S" column, re-verified with `verify` and `seed`
-/// as `endosfm match` does.
+/// Computes the metrics of `input` (its matches define the pairs, its geometries the verified
+/// inliers and poses). `reference` maps image names to reference poses; `specular` (per image
+/// id, per keypoint) enables the "w/o S" column, re-verified with `verify` and `seed` as
+/// `endosfm match` does.
 pub fn evaluate_matches(
-    db: &Database,
+    input: MetricsInput,
     reference: Option<&HashMap<String, Rigid3>>,
     specular: Option<&HashMap<u32, Vec<bool>>>,
     verify: &VerifyOptions,
     seed: u64,
 ) -> Result<MetricsReport, MatchError> {
-    let images = db.images()?;
-    let cameras: HashMap<u32, DbCamera> = db
-        .cameras()?
-        .into_iter()
-        .map(|c| (c.camera_id, c))
-        .collect();
+    let MetricsInput {
+        images,
+        cameras,
+        keypoints: mut given_keypoints,
+        matches: raw,
+        geometries: geoms,
+    } = input;
+    let cameras: HashMap<u32, DbCamera> = cameras.into_iter().map(|c| (c.camera_id, c)).collect();
     let mut kps: HashMap<u32, Keypoints> = HashMap::new();
     let mut name_of = HashMap::new();
     let mut cam_of = HashMap::new();
     for im in &images {
         kps.insert(
             im.image_id,
-            db.keypoints(im.image_id)?
+            given_keypoints
+                .remove(&im.image_id)
                 .unwrap_or_else(|| Keypoints::from_xy(&[])),
         );
         name_of.insert(im.image_id, im.name.clone());
@@ -155,9 +161,16 @@ pub fn evaluate_matches(
         })?;
         cam_of.insert(im.image_id, cam.clone());
     }
-    let raw = db.all_matches()?;
-    let geoms: HashMap<(u32, u32), TwoViewGeometry> =
-        db.all_two_view_geometries()?.into_iter().collect();
+    drop(given_keypoints);
+    if let Some(((a, b), _)) = raw
+        .iter()
+        .find(|((a, b), _)| !kps.contains_key(a) || !kps.contains_key(b))
+    {
+        return Err(MatchError::Invalid(format!(
+            "pair ({a}, {b}) has matches but image {} does not exist",
+            if kps.contains_key(a) { b } else { a }
+        )));
+    }
     let pairs: Vec<PairInput> = raw
         .iter()
         .map(|(ids, _)| PairInput {

@@ -2,7 +2,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use endosfm_colmap::{Database, DbCamera, DbImage, Keypoints};
+use endosfm_colmap::{DbCamera, DbImage, Keypoints};
 use endosfm_progress::Progress;
 use rayon::prelude::*;
 
@@ -13,6 +13,7 @@ use crate::pairs::{
     exhaustive_pairs, read_match_list, retrieval_pairs, sequential_pairs, Vocabulary,
 };
 use crate::predicted::{match_predicted, Frame, PredictedOptions};
+use crate::store::{FeatureSource, MatchStore, PairRecord};
 use crate::verify::{keypoint_ray, verify_pair, VerifyOptions};
 
 /// How pairs are chosen.
@@ -125,13 +126,13 @@ pub(crate) struct ImageData {
 }
 
 /// Images sorted by name (time order for extracted video frames), with their keypoints.
-fn load_images(db: &Database) -> Result<Vec<ImageData>, MatchError> {
-    let mut images = db.images()?;
+fn load_images<S: FeatureSource + ?Sized>(source: &S) -> Result<Vec<ImageData>, MatchError> {
+    let mut images = source.images()?;
     images.sort_by(|a, b| a.name.cmp(&b.name));
     images
         .into_iter()
         .map(|image| {
-            let keypoints = db
+            let keypoints = source
                 .keypoints(image.image_id)?
                 .unwrap_or_else(|| Keypoints::from_xy(&[]));
             Ok(ImageData { image, keypoints })
@@ -140,12 +141,12 @@ fn load_images(db: &Database) -> Result<Vec<ImageData>, MatchError> {
 }
 
 /// The descriptors of one image, checked against its keypoint count.
-pub(crate) fn load_descriptors(
-    db: &Database,
+pub(crate) fn load_descriptors<S: FeatureSource + ?Sized>(
+    source: &S,
     d: &ImageData,
     format: DescriptorFormat,
 ) -> Result<DescriptorSet, MatchError> {
-    let descriptors = match db.descriptors(d.image.image_id)? {
+    let descriptors = match source.descriptors(d.image.image_id)? {
         Some(x) => DescriptorSet::from_db(&x, format, d.image.image_id)?,
         None => DescriptorSet::from_f32(1, Vec::new())?,
     };
@@ -219,8 +220,8 @@ impl DescriptorCache {
 }
 
 /// Pairs of positions into the name-sorted image list.
-fn select_pairs_of(
-    db: &Database,
+fn select_pairs_of<S: FeatureSource + ?Sized>(
+    source: &S,
     images: &[ImageData],
     options: &PairOptions,
     format: DescriptorFormat,
@@ -236,7 +237,7 @@ fn select_pairs_of(
             // are dropped before matching.
             let all: Vec<DescriptorSet> = images
                 .iter()
-                .map(|d| load_descriptors(db, d, format))
+                .map(|d| load_descriptors(source, d, format))
                 .collect::<Result<_, _>>()?;
             let sets: Vec<&DescriptorSet> = all.iter().collect();
             if let Some(voc) = Vocabulary::train(&sets, options.vocabulary_size, 50_000, 10, seed) {
@@ -269,14 +270,14 @@ fn select_pairs_of(
     })
 }
 
-/// The image-id pairs that `options` selects on `db` (for `--dry-run` style listings).
-pub fn select_pairs(
-    db: &Database,
+/// The image-id pairs that `options` selects on `source` (for `--dry-run` style listings).
+pub fn select_pairs<S: FeatureSource + ?Sized>(
+    source: &S,
     options: &MatchingOptions,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
-    let images = load_images(db)?;
+    let images = load_images(source)?;
     Ok(select_pairs_of(
-        db,
+        source,
         &images,
         &options.pairs,
         options.descriptor_format,
@@ -296,15 +297,13 @@ pub(crate) fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
     x ^ (x >> 31)
 }
 
-/// Undoes an earlier keypoint refinement (pairs are verified on the detector's keypoints, which
-/// the refinement, run after matching, starts from), then loads the name-sorted images with
-/// their keypoints and the cameras, checking that every image's camera exists.
-pub(crate) fn prepare(
-    db: &mut Database,
+/// Loads the name-sorted images with their keypoints and the cameras, checking that every
+/// image's camera exists.
+pub(crate) fn load_images_and_cameras<S: FeatureSource + ?Sized>(
+    source: &S,
 ) -> Result<(Vec<ImageData>, HashMap<u32, DbCamera>), MatchError> {
-    db.write(|w| w.undo_refinement())?;
-    let images = load_images(db)?;
-    let cameras: HashMap<u32, DbCamera> = db
+    let images = load_images(source)?;
+    let cameras: HashMap<u32, DbCamera> = source
         .cameras()?
         .into_iter()
         .map(|c| (c.camera_id, c))
@@ -342,20 +341,23 @@ impl PairResult {
     }
 }
 
-/// Writes one window's matched pairs (raw matches and verified geometry) in one transaction
-/// and counts them in `summary`.
-pub(crate) fn write_pair_results(
-    db: &mut Database,
+/// Writes one window's matched pairs (raw matches and verified geometry) as one chunk and
+/// counts them in `summary`.
+pub(crate) fn write_pair_results<S: MatchStore + ?Sized>(
+    store: &mut S,
     results: &[PairResult],
     summary: &mut MatchingSummary,
 ) -> Result<(), MatchError> {
-    db.write(|w| {
-        for r in results {
-            w.write_matches(r.ia, r.ib, &r.raw)?;
-            w.write_two_view_geometry(r.ia, r.ib, &r.verification.geometry)?;
-        }
-        Ok(())
-    })?;
+    let records: Vec<PairRecord> = results
+        .iter()
+        .map(|r| PairRecord {
+            image_id1: r.ia,
+            image_id2: r.ib,
+            matches: &r.raw,
+            geometry: &r.verification.geometry,
+        })
+        .collect();
+    store.write_pairs(&records)?;
     for r in results {
         summary.add(r);
     }
@@ -496,25 +498,24 @@ impl<'a> PairContext<'a> {
     }
 }
 
-/// Runs matching and verification on `db`, replacing existing results of the selected pairs.
-/// An earlier keypoint refinement is undone first: pairs are verified on the detector's keypoints
-/// (which the refinement, run after matching, starts from). `progress` counts the pairs, updated
+/// The `endosfm match` run on `store`: select pairs, match, verify, optionally re-match guided
+/// by the verified geometry, and write each pair's matches and geometry, replacing existing
+/// results of the selected pairs. Pairs are verified on the keypoints `store` gives (the
+/// detector's: the caller undoes an earlier refinement). `progress` counts the pairs, updated
 /// after each written chunk.
 ///
-/// The `endosfm match` pipeline on a COLMAP database: select pairs, match, verify, optionally
-/// re-match guided by the verified geometry, and write `matches` and `two_view_geometries`.
-///
-/// Pairs are processed in chunks: each chunk is matched and verified in parallel (rayon), then
-/// written in one transaction, so an interrupted run leaves complete pairs only.
-pub fn match_database(
-    db: &mut Database,
+/// Pairs are processed in chunks of `options.chunk_size`: each image's descriptors are read
+/// before its first chunk and dropped after its last ([`DescriptorCache`]), each chunk is
+/// matched and verified in parallel (rayon), then written as one [`MatchStore::write_pairs`].
+pub fn match_images<S: MatchStore + ?Sized>(
+    store: &mut S,
     options: &MatchingOptions,
     progress: &dyn Progress,
 ) -> Result<MatchingSummary, MatchError> {
     let start = Instant::now();
-    let (images, cameras) = prepare(db)?;
+    let (images, cameras) = load_images_and_cameras(store)?;
     let pairs = select_pairs_of(
-        db,
+        store,
         &images,
         &options.pairs,
         options.descriptor_format,
@@ -534,7 +535,7 @@ pub fn match_database(
     let mut max_loaded = 0;
     for (c, chunk) in chunks.iter().enumerate() {
         cache.prepare(chunk, |i| {
-            load_descriptors(db, &images[i], options.descriptor_format)
+            load_descriptors(store, &images[i], options.descriptor_format)
         })?;
         max_loaded = max_loaded.max(cache.len());
         let results: Vec<_> = chunk
@@ -548,7 +549,7 @@ pub fn match_database(
             })
             .collect();
         let results: Vec<_> = results.into_iter().collect::<Result<_, _>>()?;
-        write_pair_results(db, &results, &mut summary)?;
+        write_pair_results(store, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
         progress.set_done(done as u64);
@@ -561,6 +562,157 @@ pub fn match_database(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use endosfm_colmap::{DescriptorType, Descriptors, TwoViewGeometry};
+    use endosfm_geometry::{Camera, CameraModelId};
+    use std::cell::RefCell;
+
+    /// What a store saw, in order: a descriptor read (image id) or a chunk write (its pairs).
+    #[derive(Debug, Clone, PartialEq)]
+    enum Event {
+        Read(u32),
+        Write(Vec<(u32, u32)>),
+    }
+
+    /// An in-memory store of `n` images of 40 random keypoints and descriptors each.
+    struct MemoryStore {
+        n: u32,
+        events: RefCell<Vec<Event>>,
+        written: Vec<((u32, u32), usize, TwoViewGeometry)>,
+    }
+
+    impl MemoryStore {
+        fn value(image_id: u32, k: usize, salt: u32) -> f32 {
+            let x = (image_id as u64 * 7919 + k as u64 * 104_729 + salt as u64 * 15_485_863)
+                .wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    impl FeatureSource for MemoryStore {
+        fn cameras(&self) -> Result<Vec<DbCamera>, MatchError> {
+            let camera = Camera::new(
+                CameraModelId::Pinhole,
+                200,
+                100,
+                vec![150.0, 150.0, 100.0, 50.0],
+            )
+            .unwrap();
+            Ok(vec![DbCamera {
+                camera_id: 1,
+                camera,
+                has_prior_focal_length: true,
+            }])
+        }
+
+        fn images(&self) -> Result<Vec<DbImage>, MatchError> {
+            // Reverse id order: the stage sorts by name.
+            Ok((1..=self.n)
+                .rev()
+                .map(|id| DbImage {
+                    image_id: id,
+                    name: format!("frame_{id:04}.png"),
+                    camera_id: 1,
+                })
+                .collect())
+        }
+
+        fn keypoints(&self, image_id: u32) -> Result<Option<Keypoints>, MatchError> {
+            let xy: Vec<[f32; 2]> = (0..40)
+                .map(|k| {
+                    [
+                        200.0 * Self::value(image_id, k, 1),
+                        100.0 * Self::value(image_id, k, 2),
+                    ]
+                })
+                .collect();
+            Ok(Some(Keypoints::from_xy(&xy)))
+        }
+
+        fn descriptors(&self, image_id: u32) -> Result<Option<Descriptors>, MatchError> {
+            self.events.borrow_mut().push(Event::Read(image_id));
+            let data: Vec<f32> = (0..40 * 8)
+                .map(|k| Self::value(image_id, k, 3) - 0.5)
+                .collect();
+            Ok(Some(
+                Descriptors::from_f32(DescriptorType::Undefined, 8, &data).unwrap(),
+            ))
+        }
+    }
+
+    impl MatchStore for MemoryStore {
+        fn write_pairs(&mut self, pairs: &[PairRecord<'_>]) -> Result<(), MatchError> {
+            self.events.borrow_mut().push(Event::Write(
+                pairs.iter().map(|p| (p.image_id1, p.image_id2)).collect(),
+            ));
+            for p in pairs {
+                self.written.push((
+                    (p.image_id1, p.image_id2),
+                    p.matches.len(),
+                    p.geometry.clone(),
+                ));
+            }
+            Ok(())
+        }
+    }
+
+    /// Through the store: each image's descriptors are read once, just before the first chunk
+    /// that needs them (never all up front), and each chunk of pairs is one write, in pair order.
+    #[test]
+    fn match_images_reads_per_window_and_writes_per_chunk() {
+        let mut store = MemoryStore {
+            n: 30,
+            events: RefCell::new(Vec::new()),
+            written: Vec::new(),
+        };
+        let options = MatchingOptions {
+            pairs: PairOptions {
+                overlap: 3,
+                ..Default::default()
+            },
+            descriptor_format: DescriptorFormat::Float32,
+            chunk_size: 8,
+            ..Default::default()
+        };
+        let summary = match_images(&mut store, &options, &endosfm_progress::NoProgress).unwrap();
+        let expected: Vec<(u32, u32)> = sequential_pairs(30, 3, false)
+            .into_iter()
+            .map(|(a, b)| (a as u32 + 1, b as u32 + 1))
+            .collect();
+        assert_eq!(summary.num_pairs, expected.len());
+        let events = store.events.borrow().clone();
+        let mut read = vec![0; 31];
+        let mut writes = Vec::new();
+        for e in &events {
+            match e {
+                Event::Read(id) => {
+                    read[*id as usize] += 1;
+                    // Only images of the chunk being prepared are read.
+                    let chunk =
+                        &expected[writes.len() * 8..(writes.len() * 8 + 8).min(expected.len())];
+                    assert!(
+                        chunk.iter().any(|&(a, b)| a == *id || b == *id),
+                        "image {id} read before chunk {}",
+                        writes.len()
+                    );
+                }
+                Event::Write(pairs) => writes.push(pairs.clone()),
+            }
+        }
+        assert!(read[1..].iter().all(|&k| k == 1), "{read:?}");
+        let chunks: Vec<Vec<(u32, u32)>> = expected.chunks(8).map(|c| c.to_vec()).collect();
+        assert_eq!(writes, chunks);
+        assert_eq!(store.written.len(), expected.len());
+        let matches: usize = store.written.iter().map(|w| w.1).sum();
+        assert_eq!(summary.num_matches, matches);
+        // Deterministic: the same store and options give the same geometries.
+        let mut again = MemoryStore {
+            n: 30,
+            events: RefCell::new(Vec::new()),
+            written: Vec::new(),
+        };
+        match_images(&mut again, &options, &endosfm_progress::NoProgress).unwrap();
+        assert_eq!(again.written, store.written);
+    }
 
     /// Sequential pairs hold a window of images, never all; every pair finds both images loaded,
     /// and each image is loaded exactly once.

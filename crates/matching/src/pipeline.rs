@@ -590,13 +590,8 @@ mod tests {
 
     impl FeatureSource for MemoryStore {
         fn cameras(&self) -> Result<Vec<DbCamera>, MatchError> {
-            let camera = Camera::new(
-                CameraModelId::Pinhole,
-                200,
-                100,
-                vec![150.0, 150.0, 100.0, 50.0],
-            )
-            .unwrap();
+            let params = vec![150.0, 150.0, 100.0, 50.0];
+            let camera = Camera::new(CameraModelId::Pinhole, 200, 100, params).unwrap();
             Ok(vec![DbCamera {
                 camera_id: 1,
                 camera,

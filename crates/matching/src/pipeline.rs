@@ -505,7 +505,7 @@ impl<'a> PairContext<'a> {
 /// after each written chunk.
 ///
 /// Pairs are processed in chunks of `options.chunk_size`: each image's descriptors are read
-/// before its first chunk and dropped after its last ([`DescriptorCache`]), each chunk is
+/// before its first chunk and dropped after its last (`DescriptorCache`), each chunk is
 /// matched and verified in parallel (rayon), then written as one [`MatchStore::write_pairs`].
 pub fn match_images<S: MatchStore + ?Sized>(
     store: &mut S,

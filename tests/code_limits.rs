@@ -1,5 +1,6 @@
-//! The size limits of docs/ARCHITECTURE.md, enforced: no production function over 150 lines and
-//! no production file over 1,500 lines, in the binary (`src/`) and every crate's `src/`.
+//! Rules of docs/ARCHITECTURE.md, enforced: no production function over 150 lines and no
+//! production file over 1,500 lines, in the binary (`src/`) and every crate's `src/`; and no
+//! database I/O in the stage crates (the controllers own it).
 //!
 //! Test code is exempt: `#[cfg(test)]` modules inside a file, and whole files that only tests
 //! compile (`tests.rs`, `*_tests.rs`, `test_*.rs`). Lines are counted from a function's `fn` line
@@ -259,6 +260,84 @@ fn production_files() -> Vec<PathBuf> {
     }
     files.sort();
     files
+}
+
+/// The stage crates compute on in-memory data: none opens a database. sfm's synthetic-problem
+/// generator (`tube.rs`, fixtures for tests and benchmarks) is the one declared exception.
+const STAGE_CRATES: [&str; 5] = ["geometry", "estimators", "features", "matching", "sfm"];
+const DATABASE_IO_EXCEPTIONS: [&str; 1] = ["crates/sfm/src/tube.rs"];
+
+/// Uses of the database type or of SQLite in code (comments and strings already blanked):
+/// `rusqlite`, or `Database` as a type (not an error variant's name, `Database(` / `Error::Database`).
+fn database_uses(code: &str) -> Vec<usize> {
+    let mut hits = Vec::new();
+    for (n, line) in code.lines().enumerate() {
+        let b = line.as_bytes();
+        let mut found = line.contains("rusqlite");
+        let mut from = 0;
+        while let Some(k) = line[from..].find("Database") {
+            let i = from + k;
+            let end = i + "Database".len();
+            let whole = !ident_before(b, i)
+                && !b
+                    .get(end)
+                    .is_some_and(|c| c.is_ascii_alphanumeric() || *c == b'_');
+            let variant = b.get(end) == Some(&b'(') || line[..i].ends_with("Error::");
+            found |= whole && !variant;
+            from = end;
+        }
+        if found {
+            hits.push(n + 1);
+        }
+    }
+    hits
+}
+
+#[test]
+fn stage_crates_do_no_database_io() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut offenders = Vec::new();
+    for krate in STAGE_CRATES {
+        let manifest = std::fs::read_to_string(root.join("crates").join(krate).join("Cargo.toml"))
+            .expect("stage crate manifest");
+        if manifest.contains("rusqlite") {
+            offenders.push(format!("crates/{krate}/Cargo.toml: depends on rusqlite"));
+        }
+        let mut files = Vec::new();
+        rust_files(&root.join("crates").join(krate).join("src"), &mut files);
+        for path in files {
+            let shown = path
+                .strip_prefix(root)
+                .unwrap_or(&path)
+                .display()
+                .to_string();
+            if DATABASE_IO_EXCEPTIONS.contains(&shown.as_str()) {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).expect("source is UTF-8");
+            for line in database_uses(&code_only(&text)) {
+                offenders.push(format!("{shown}:{line}: uses the database"));
+            }
+        }
+    }
+    assert!(
+        offenders.is_empty(),
+        "database I/O in a stage crate (move it to endosfm-controllers):\n{}",
+        offenders.join("\n")
+    );
+}
+
+#[test]
+fn the_database_scan_finds_types_not_variant_names() {
+    assert_eq!(
+        database_uses("let db = Database::open(p)?;\nfn f(d: &mut Database) {}"),
+        [1, 2]
+    );
+    assert_eq!(database_uses("use rusqlite::Connection;"), [1]);
+    assert!(database_uses(
+        "Database(#[from] Error),\nMatchError::Database(e) => 1,\nMyDatabase, DatabaseStore"
+    )
+    .is_empty());
 }
 
 #[test]

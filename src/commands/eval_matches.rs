@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use endosfm_colmap::{Database, Reconstruction};
 use endosfm_controllers::matching::{metrics_input, specular_flags};
-use endosfm_matching::metrics::{evaluate_matches, reference_poses};
 use endosfm_matching::VerifyOptions;
+use endosfm_matching::{evaluate_matches, reference_poses};
 
 use crate::commands::UsageError;
 use crate::GlobalArgs;

@@ -101,7 +101,7 @@ pub fn metrics_input(db: &Database) -> Result<MetricsInput, MatchError> {
     })
 }
 
-/// Per-keypoint specular flags ([`endosfm_matching::metrics::specular_flags`]) of every image
+/// Per-keypoint specular flags ([`endosfm_matching::specular_flags`]) of every image
 /// of `input`, its file found under `dir` by name.
 pub fn specular_flags(
     input: &MetricsInput,
@@ -116,7 +116,7 @@ pub fn specular_flags(
             .map_err(|e| MatchError::Invalid(format!("{}: {e}", path.display())))?
             .to_luma32f();
         let keypoints = input.keypoints.get(&im.image_id).unwrap_or(&none);
-        let flags = endosfm_matching::metrics::specular_flags(keypoints, &gray, threshold);
+        let flags = endosfm_matching::specular_flags(keypoints, &gray, threshold);
         out.insert(im.image_id, flags);
     }
     Ok(out)

@@ -6,7 +6,7 @@ use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
 use endosfm_colmap::Database;
-use endosfm_matching::refine::FrameError;
+use endosfm_matching::FrameError;
 use endosfm_matching::{
     pairs_to_refine, refine_pairs, MatchError, RefineInput, RefineOptions, RefineSummary,
 };

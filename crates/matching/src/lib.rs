@@ -2,17 +2,17 @@
 //! verification into COLMAP `two_view_geometries`, guided matching and the paper's matching
 //! metrics.
 //!
-//! * [`pairs`]: sequential / quadratic / exhaustive / retrieval (VLAD) / match-list pairs.
+//! * Pair selection ([`PairMode`], [`select_pairs`]): sequential / quadratic / exhaustive / retrieval (VLAD) / match-list pairs.
 //! * [`match_descriptors`]: MNN on L2-normalised descriptors as a blocked matrix product.
-//! * [`verify`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
+//! * [`verify_pair`]: E/F/H LO-RANSAC on rays with COLMAP's model selection and config codes.
 //! * [`guided_match`]: epipolar-guided re-matching.
-//! * [`predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
-//! * [`keyframes`]: keyframes chosen by measured motion, and the pairs they need.
+//! * [`match_predicted`]: mutual NN searched around positions predicted by a measured flow (video pairs).
+//! * [`match_keyframes`]: keyframes chosen by measured motion, and the pairs they need.
 //! * [`match_images`]: the whole `endosfm match` run on a [`MatchStore`].
-//! * [`store`]: what the stage reads ([`FeatureSource`]) and writes ([`MatchStore`]), one image
+//! * The store traits: what the stage reads ([`FeatureSource`]) and writes ([`MatchStore`]), one image
 //!   or one chunk of pairs at a time; `endosfm-controllers` implements them over a database.
-//! * [`metrics`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
-//! * [`refine`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
+//! * [`evaluate_matches`]: features per image, inliers, grid coverage, pGT inliers, rotation errors.
+//! * [`refine_pairs`]: sub-pixel keypoint refinement by patch alignment over all verified pairs.
 //!
 //! The crate does no database I/O: it uses `endosfm-colmap`'s plain data types (cameras,
 //! images, keypoints, descriptors, two-view geometries, the reference `Reconstruction`) only.
@@ -21,16 +21,16 @@
 
 mod error;
 mod guided;
-pub mod keyframes;
+mod keyframes;
 mod matcher;
-pub mod metrics;
+mod metrics;
 mod mnn_int8;
-pub mod pairs;
+mod pairs;
 mod pipeline;
-pub mod predicted;
-pub mod refine;
-pub mod store;
-pub mod verify;
+mod predicted;
+mod refine;
+mod store;
+mod verify;
 
 pub use error::MatchError;
 pub use guided::guided_match;
@@ -38,13 +38,16 @@ pub use keyframes::{match_keyframes, KeyframeOptions, KeyframeRun, Role};
 pub use matcher::{
     match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
 };
-pub use metrics::{evaluate_matches, MatchMetrics, MetricsInput, MetricsReport};
+pub use metrics::{
+    evaluate_matches, reference_poses, specular_flags, MatchMetrics, MetricsInput, MetricsReport,
+};
 pub use pipeline::{
     match_images, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
 pub use predicted::{match_predicted, PredictedOptions};
 pub use refine::{
-    pairs_to_refine, refine_pairs, RefineInput, RefineOptions, RefineSummary, Refinement,
+    pairs_to_refine, refine_pairs, FrameError, RefineInput, RefineOptions, RefineSummary,
+    Refinement,
 };
 pub use store::{FeatureSource, MatchStore, PairRecord};
 pub use verify::{verify_pair, Verification, VerifyOptions};

@@ -27,7 +27,7 @@ pub enum PairMode {
     Retrieval,
     /// COLMAP match-list file ("NAME1 NAME2" per line).
     File(PathBuf),
-    /// Keyframes chosen by measured motion ([`crate::keyframes`]); the pairs depend on the
+    /// Keyframes chosen by measured motion ([`crate::match_keyframes`]); the pairs depend on the
     /// matches, so they are chosen by [`crate::keyframes::match_keyframes`], not here.
     Keyframes,
 }
@@ -77,7 +77,7 @@ pub struct MatchingOptions {
     /// Pairs per write transaction.
     pub chunk_size: usize,
     /// Pairs within the sequential window (sequential and retrieval modes) are searched around
-    /// positions predicted from their measured motion ([`crate::predicted`]); `None` matches
+    /// positions predicted from their measured motion ([`crate::match_predicted`]); `None` matches
     /// every pair exhaustively. Retrieval, quadratic, exhaustive and match-list pairs are always
     /// matched exhaustively.
     pub predicted: Option<PredictedOptions>,

@@ -272,7 +272,9 @@ pub enum Rejection {
 /// Aligns the patch of `a` around `pa` in `b`, starting at `pb` with the affine `affine`
 /// (row-major, d b / d a). Fails when the patch leaves an image or the mask, is saturated or
 /// textureless, or the alignment does not converge or fails the checks of `opts`. For many
-/// alignments in the same images, convert them once ([`Intensity`]) and use [`Template`].
+/// alignments in the same images, convert them once (`Intensity`) and use `Template`, as the
+/// stage does; the tests use this one-off form.
+#[cfg(test)]
 pub fn align_patch(
     a: &GrayImage,
     b: &GrayImage,
@@ -316,7 +318,7 @@ const HOPELESS_AFTER_STEPS: usize = 3;
 const HOPELESS_NCC_MARGIN: f64 = 0.3;
 
 /// The patch of an image around a keypoint, prepared for alignment in any other image: what
-/// [`align_patch`] computes from `a` alone. The refine stage builds one per alignment; a keypoint
+/// `align_patch` computes from `a` alone. The refine stage builds one per alignment; a keypoint
 /// matched in several later frames could share one (822 k templates for 995 k alignments on
 /// long's 120 frames), which is not done.
 pub struct Template {

@@ -597,22 +597,25 @@ impl Database {
         } else {
             None
         };
-        let mut camera_models = BTreeMap::new();
-        {
-            let mut st =
-                self.sql(c.prepare("SELECT model, count(*) FROM cameras GROUP BY model"))?;
+        // (key, count) rows of a `SELECT key, count(*) ... GROUP BY key` query.
+        let grouped = |sql: &str| -> Result<Vec<(i64, u64)>> {
+            let mut st = self.sql(c.prepare(sql))?;
             let rows =
                 self.sql(st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?))))?;
-            for r in rows {
-                let (m, n) = self.sql(r)?;
+            rows.map(|r| self.sql(r).map(|(k, n)| (k, n as u64)))
+                .collect()
+        };
+        let camera_models = grouped("SELECT model, count(*) FROM cameras GROUP BY model")?
+            .into_iter()
+            .map(|(m, n)| {
                 let name = i32::try_from(m)
                     .ok()
                     .and_then(CameraModelId::from_id)
                     .map(|m| m.name().to_string())
                     .unwrap_or_else(|| format!("unknown model {m}"));
-                camera_models.insert(name, n as u64);
-            }
-        }
+                (name, n)
+            })
+            .collect::<BTreeMap<_, _>>();
         let agg = |sql: &str| -> Result<CountStats> {
             self.sql(c.query_row(sql, [], |r| {
                 Ok(CountStats {
@@ -628,17 +631,10 @@ impl Database {
         let matches = agg("SELECT count(*), sum(rows), min(rows), max(rows) FROM matches")?;
         let inliers =
             agg("SELECT count(*), sum(rows), min(rows), max(rows) FROM two_view_geometries")?;
-        let mut keypoint_widths = BTreeMap::new();
-        {
-            let mut st =
-                self.sql(c.prepare("SELECT cols, count(*) FROM keypoints GROUP BY cols"))?;
-            let rows =
-                self.sql(st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?))))?;
-            for r in rows {
-                let (k, n) = self.sql(r)?;
-                keypoint_widths.insert(k, n as u64);
-            }
-        }
+        let keypoint_widths: BTreeMap<i64, u64> =
+            grouped("SELECT cols, count(*) FROM keypoints GROUP BY cols")?
+                .into_iter()
+                .collect();
         let mut descriptor_formats = BTreeMap::new();
         {
             let sql = if self.schema.has_descriptor_type {
@@ -659,18 +655,11 @@ impl Database {
                 descriptor_formats.insert((DescriptorType::from_id(t), k), n as u64);
             }
         }
-        let mut two_view_configs = BTreeMap::new();
-        {
-            let mut st = self.sql(
-                c.prepare("SELECT config, count(*) FROM two_view_geometries GROUP BY config"),
-            )?;
-            let rows =
-                self.sql(st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?))))?;
-            for r in rows {
-                let (k, n) = self.sql(r)?;
-                two_view_configs.insert(TwoViewConfig::from_id(k), n as u64);
-            }
-        }
+        let two_view_configs =
+            grouped("SELECT config, count(*) FROM two_view_geometries GROUP BY config")?
+                .into_iter()
+                .map(|(k, n)| (TwoViewConfig::from_id(k), n))
+                .collect::<BTreeMap<_, _>>();
         Ok(DbStats {
             num_cameras,
             num_images,

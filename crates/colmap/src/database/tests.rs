@@ -138,6 +138,13 @@ fn everything_round_trips() {
         (2, 3, Some(2), Some(3))
     );
     assert_eq!(s.keypoints.total, 2);
+    assert_eq!(
+        s.camera_models.into_iter().collect::<Vec<_>>(),
+        [
+            ("OPENCV_FISHEYE".to_string(), 1),
+            ("SIMPLE_RADIAL".to_string(), 1)
+        ]
+    );
     assert_eq!(s.keypoint_widths[&4], 1);
     assert_eq!(s.descriptor_formats[&(DescriptorType::AlikedN32, 12)], 1);
     assert_eq!(s.inliers.total, 6);

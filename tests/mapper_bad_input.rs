@@ -75,7 +75,7 @@ impl SplitMix {
     }
 }
 
-const NO_PAIRS: &str = "the database has no verified image pairs (run 'endosfm match' first)";
+const NO_PAIRS: &str = "the database has no verified image pairs (no two images share enough geometrically verified matches, or 'endosfm match' has not run)";
 const NO_INIT: &str = "no image pair gives a usable initialisation (too few inliers, or every pair is degenerate: pure rotation or a plane)";
 const TOO_FEW: &str = "fewer than two images in the database";
 

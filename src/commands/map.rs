@@ -248,7 +248,7 @@ fn read_image_list(list: &Path, db: &Database) -> anyhow::Result<std::collection
         .collect();
     let ids = endosfm_sfm::input::parse_image_list(&text, &list.display().to_string(), &images)?;
     if ids.is_empty() {
-        anyhow::bail!("--image-list {}: lists no image", list.display());
+        return Err(NoModel(format!("--image-list {}: lists no image", list.display())).into());
     }
     tracing::info!(
         "--image-list {}: {} of {} images",

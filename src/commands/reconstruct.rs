@@ -924,7 +924,8 @@ impl StageRun<'_> {
                 matching::execute(&c.match_args, c.match_opts.take().expect("runs once"))
             }),
             "refine" => refine::execute(&c.refine_args, &c.refine_opts),
-            "map" => map::execute(&c.map_args, c.map_opts.take().expect("runs once")),
+            "map" => map::execute(&c.map_args, c.map_opts.take().expect("runs once"))
+                .map_err(|e| with_frames_note(e, self.database)),
             _ => localise::prepare(&c.localise_args, self.global)
                 .and_then(|plan| localise::execute(&c.localise_args, &plan)),
         }
@@ -1061,4 +1062,52 @@ pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
         && args.out.join("sparse").is_dir()
         && summary.is_some()
         && summary == FileIdentity::of(&args.out.join("summary.json")))
+}
+
+/// A mapper that found no model, explained by the run's frame files: how many frames frame
+/// selection kept and why it dropped the others (and with keyframes, how many were chosen), so
+/// that a black, static or featureless video ends with its reason, not just "no model".
+fn with_frames_note(e: anyhow::Error, database: &Path) -> anyhow::Error {
+    let out = database.parent().unwrap_or(Path::new("."));
+    match frames_note(out) {
+        Some(note) if e.chain().any(|c| c.is::<map::NoModel>()) => e.context(note),
+        _ => e,
+    }
+}
+
+fn frames_note(out: &Path) -> Option<String> {
+    let csv = std::fs::read_to_string(out.join("frames.csv")).ok()?;
+    let (mut decoded, mut kept) = (0usize, 0usize);
+    let mut dropped: BTreeMap<String, usize> = BTreeMap::new();
+    for row in csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+    {
+        if let [_, _, k, reason, ..] = row[..] {
+            decoded += 1;
+            if k == "1" {
+                kept += 1;
+            } else {
+                *dropped.entry(reason.to_string()).or_default() += 1;
+            }
+        }
+    }
+    let mut note = format!("frame selection kept {kept} of {decoded} decoded frames");
+    if !dropped.is_empty() {
+        let why: Vec<String> = dropped.iter().map(|(r, n)| format!("{n} {r}")).collect();
+        note += &format!(" (dropped: {})", why.join(", "));
+    }
+    let files = match std::fs::read_to_string(out.join("keyframes.txt")) {
+        Ok(list) => {
+            let n = list.lines().filter(|l| !l.trim().is_empty()).count();
+            note += &format!("; {n} keyframes");
+            if n == 0 {
+                note += " (matching verified no pair of frames)";
+            }
+            "frames.csv and keyframes.csv give each frame's reason and role"
+        }
+        Err(_) => "frames.csv gives each frame's reason",
+    };
+    Some(format!("{note}; {files} in {}", out.display()))
 }

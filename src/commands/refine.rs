@@ -115,16 +115,14 @@ fn load_mask(
     let input = &args.input;
     Ok(match args.mask.as_str() {
         "none" => None,
-        "auto" => {
-            let m = EndoscopeMask::detect_in_source(
-                input,
-                decode,
-                &endosfm_video::MaskOptions::default(),
-                32,
-            )
-            .with_context(|| format!("detecting the endoscope mask of {}", input.display()))?;
-            Some(m.mask)
-        }
+        "auto" => EndoscopeMask::detect_in_source_if_lit(
+            input,
+            decode,
+            &endosfm_video::MaskOptions::default(),
+            32,
+        )
+        .with_context(|| format!("detecting the endoscope mask of {}", input.display()))?
+        .map(|m| m.mask),
         file => {
             let geometry = *FrameSource::open(input, decode)
                 .with_context(|| format!("opening {}", input.display()))?

@@ -423,18 +423,20 @@ fn job_mask(
                 end_frame: None,
                 ..job.decode.clone()
             };
-            let m = endosfm_video::EndoscopeMask::detect_in_source(
+            let detected = endosfm_video::EndoscopeMask::detect_in_source_if_lit(
                 &job.input,
                 &whole,
                 &endosfm_video::MaskOptions::default(),
                 32,
             )?;
-            tracing::info!(
-                "endoscope mask detected from {} frames: {:.1}% of the image valid",
-                m.frames_used,
-                100.0 * m.valid_fraction()
-            );
-            Some(m.mask.into_raw())
+            detected.map(|m| {
+                tracing::info!(
+                    "endoscope mask detected from {} frames: {:.1}% of the image valid",
+                    m.frames_used,
+                    100.0 * m.valid_fraction()
+                );
+                m.mask.into_raw()
+            })
         }
     };
     if let Some(m) = &mask {

@@ -101,6 +101,16 @@ pub enum VideoError {
         expected_h: u32,
     },
 
+    /// Endoscope-mask detection found no lit pixel: every pixel of the sampled frames is dark (a
+    /// black video, or a scope not yet lit).
+    #[error("mask detection: every pixel of the {frames} sampled frames is darker than gray level {level}")]
+    NoLitPixels {
+        /// Frames sampled.
+        frames: usize,
+        /// The dark level (gray 0..255).
+        level: u8,
+    },
+
     /// Options that contradict each other or the input (crop outside the frame, end before start...).
     #[error("invalid option: {0}")]
     InvalidOption(String),

@@ -145,6 +145,28 @@ impl EndoscopeMask {
         .finish(opts)
     }
 
+    /// [`Self::detect_in_source`], except that a source without a lit pixel (a black video, a
+    /// scope not yet lit) has no mask: `Ok(None)`, with a warning, so that frame selection gives
+    /// each of its frames a reason (underexposed) instead of the run ending here.
+    pub fn detect_in_source_if_lit(
+        path: &Path,
+        decode: &DecodeOptions,
+        opts: &MaskOptions,
+        max_frames: usize,
+    ) -> Result<Option<Self>> {
+        match Self::detect_in_source(path, decode, opts, max_frames) {
+            Ok(m) => Ok(Some(m)),
+            Err(e @ VideoError::NoLitPixels { .. }) => {
+                tracing::warn!(
+                    "{}: {e}: no endoscope mask (a black video?)",
+                    path.display()
+                );
+                Ok(None)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
     /// Detects the mask from frames spread over a video or image folder, decoded with `decode` (so
     /// crop and resize match the frames the pipeline will see). For videos it first decodes only
     /// the key frames of the requested range (fast; up to `4 * max_frames` of them); when there
@@ -388,10 +410,10 @@ impl MaskAccumulator {
         let region = largest_component(&candidate, w, h);
         let region_px = region.iter().filter(|&&v| v).count();
         if region_px == 0 {
-            return Err(VideoError::InvalidOption(format!(
-                "mask detection: every pixel of the {} frames is darker than gray level {}",
-                self.frames, opts.dark_level
-            )));
+            return Err(VideoError::NoLitPixels {
+                frames: self.frames,
+                level: opts.dark_level,
+            });
         }
         let fit = fit_border_circle(&region, w, h);
         let use_circle = match (opts.shape, fit) {

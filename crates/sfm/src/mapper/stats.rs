@@ -103,7 +103,7 @@ impl std::fmt::Display for EmptyReason {
         match self {
             EmptyReason::TooFewImages => f.write_str("fewer than two images in the database"),
             EmptyReason::NoVerifiedPairs => f.write_str(
-                "the database has no verified image pairs (run 'endosfm match' first)",
+                "the database has no verified image pairs (no two images share enough geometrically verified matches, or 'endosfm match' has not run)",
             ),
             EmptyReason::NoInitialPair => f.write_str(
                 "no image pair gives a usable initialisation (too few inliers, or every pair is degenerate: pure rotation or a plane)",

@@ -159,6 +159,29 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
         rot_median < 0.5,
         "median rotation error {rot_median:.3} deg (target < 0.5)"
     );
+    // The points against the true wall (rebuilt from the scene's scene.toml): the ground truth's
+    // own points lie on it, the reconstruction's within a few per cent of their depth.
+    let surface = &seg["surface"];
+    let depth_fraction = surface["median_relative"].as_f64().unwrap();
+    assert!(surface["points"].as_u64().unwrap() > 100, "{surface:#}");
+    assert!(depth_fraction < 0.03, "surface error {surface:#}");
+    let truth_json = tmp.path().join("gt_truth.json");
+    run_ok(
+        endosfm()
+            .args(["eval", "gt"])
+            .arg(scene.join("sparse/0"))
+            .arg("--scene-gt")
+            .arg(&scene)
+            .arg("--json")
+            .arg(&truth_json),
+    );
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&truth_json).unwrap()).unwrap();
+    let own = &truth["segments"][0]["surface"];
+    assert!(
+        own["p90"].as_f64().unwrap() < 1e-6,
+        "the truth against its own wall: {own:#}"
+    );
 
     // The default matcher (the int8 AVX-512 VNNI kernel with exact re-scoring, where the CPU has
     // it) finds exactly the f32 path's matches on real XFeat descriptors of neighbouring frames,

@@ -1,10 +1,17 @@
 //! `endosfm eval`: `gt` (reconstructions against a synthetic scene's ground truth) and `matches`
 //! (the paper's matching metrics on a database; in eval_matches.rs).
 
-use std::path::PathBuf;
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use endosfm_eval::{evaluate_ground_truth, load_ground_truth, load_segments, report, AlignOptions};
+use endosfm_eval::{
+    add_surface_errors, evaluate_ground_truth, load_ground_truth, load_segments, report,
+    AlignOptions, WallTruth,
+};
+use endosfm_geometry::nalgebra::Vector3;
+use endosfm_scenes::{frame_name, Mesh, Scene, SceneSpec};
 
 use crate::commands::eval_matches;
 use crate::GlobalArgs;
@@ -21,7 +28,7 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 pub enum EvalCommand {
-    /// Reconstructed segments against a rendered scene's exact ground truth: % registered, segments, ATE/RTE/ROT.
+    /// Reconstructed segments against a rendered scene's exact ground truth: % registered, segments, ATE/RTE/ROT, and the points' distance to the true (deformed) wall.
     Gt(GtArgs),
     /// The paper's matching metrics on a database (features, inliers, grid coverage, pGT inliers, rotation errors).
     Matches(eval_matches::Args),
@@ -63,11 +70,76 @@ fn run_gt(args: GtArgs, global: &GlobalArgs) -> anyhow::Result<()> {
         seed: global.seed,
         ..Default::default()
     };
-    let report = evaluate_ground_truth(&segments, &truth, &options);
+    let mut report = evaluate_ground_truth(&segments, &truth, &options);
+    if let Some(root) = scene_root(&args.scene_gt) {
+        let wall = SceneWall::load(&root)?;
+        add_surface_errors(&mut report, &segments, &truth, &wall);
+    }
     print!("{}", report::ground_truth_table(&report));
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// The rendered scene folder holding `scene.toml` for `--scene-gt` (the folder itself, its `gt/`
+/// or its `sparse/0`); None for a bare ground-truth model, which has no wall to compare with.
+fn scene_root(scene_gt: &Path) -> Option<PathBuf> {
+    scene_gt
+        .ancestors()
+        .take(3)
+        .find(|d| d.join("scene.toml").is_file() && d.join("gt").is_dir())
+        .map(Path::to_path_buf)
+}
+
+/// The true wall of a rendered scene, rebuilt from its `scene.toml` (the geometry is seeded, so
+/// it is the rendered wall): rays meet the mesh of their frame's time, one mesh kept at a time.
+struct SceneWall {
+    scene: Scene,
+    frames: HashMap<String, usize>,
+    mesh: RefCell<Option<(usize, Mesh)>>,
+}
+
+impl SceneWall {
+    fn load(root: &Path) -> anyhow::Result<SceneWall> {
+        let path = root.join("scene.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let spec = SceneSpec::from_toml_str(&text, &path.display().to_string())?;
+        let scene =
+            Scene::new(spec, 1.0).with_context(|| format!("rebuilding {}", path.display()))?;
+        let frames = (0..scene.frame_count())
+            .map(|k| (frame_name(k), k))
+            .collect();
+        Ok(SceneWall {
+            scene,
+            frames,
+            mesh: RefCell::new(None),
+        })
+    }
+}
+
+impl WallTruth for SceneWall {
+    fn ray_hit(
+        &self,
+        image: &str,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+    ) -> Option<(f64, Vector3<f64>)> {
+        let k = *self.frames.get(image)?;
+        if !self.scene.tube.is_deforming() {
+            // One shared wall: borrowed, not rebuilt.
+            let hit = self.scene.mesh_at(0.0).intersect(origin, dir, 1e-9)?;
+            return Some((hit.t, hit.face_normal));
+        }
+        let mut cached = self.mesh.borrow_mut();
+        if cached.as_ref().is_none_or(|(f, _)| *f != k) {
+            let mesh = self.scene.mesh_at(self.scene.frame_time(k)).into_owned();
+            *cached = Some((k, mesh));
+        }
+        let (_, mesh) = cached.as_ref()?;
+        mesh.intersect(origin, dir, 1e-9)
+            .map(|hit| (hit.t, hit.face_normal))
+    }
 }

@@ -8,6 +8,7 @@ use endosfm_colmap::Reconstruction;
 
 use crate::align::AlignOptions;
 use crate::compare::{load_segments, registered_names, shared_pose_pairs, Segment};
+use crate::surface::{surface_errors, SurfaceErrors, WallTruth};
 use crate::trajectory::{trajectory_errors, TrajectoryErrors};
 use crate::EvalError;
 use endosfm_geometry::stats;
@@ -30,6 +31,9 @@ pub struct SegmentAccuracy {
     pub trajectory: Option<TrajectoryErrors>,
     /// Per-frame rotation error after alignment at [`ROTATION_PERCENTILES`], degrees.
     pub rotation_error_percentiles_deg: Vec<f64>,
+    /// The points' distances to the true wall ([`add_surface_errors`]); None without a wall
+    /// truth or an alignment.
+    pub surface: Option<SurfaceErrors>,
 }
 
 /// The whole evaluation.
@@ -72,6 +76,21 @@ pub fn load_ground_truth(path: &Path) -> Result<Reconstruction, EvalError> {
     Ok(segments.remove(0).model)
 }
 
+/// Adds each aligned segment's surface errors against `wall` (the segments of `report` are those
+/// of `estimate`, in order, as [`evaluate`] made them).
+pub fn add_surface_errors(
+    report: &mut GroundTruthReport,
+    estimate: &[Segment],
+    truth: &Reconstruction,
+    wall: &dyn WallTruth,
+) {
+    for (accuracy, segment) in report.segments.iter_mut().zip(estimate) {
+        if let Some(t) = &accuracy.trajectory {
+            accuracy.surface = surface_errors(&segment.model, truth, &t.sim3, wall);
+        }
+    }
+}
+
 /// Evaluates `estimate`'s segments against `truth`.
 pub fn evaluate(
     estimate: &[Segment],
@@ -107,6 +126,7 @@ pub fn evaluate(
             last_image: names.last().cloned(),
             trajectory,
             rotation_error_percentiles_deg,
+            surface: None,
         });
     }
     let largest = segments.iter().map(|s| s.frames).max().unwrap_or(0);

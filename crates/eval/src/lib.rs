@@ -14,6 +14,7 @@ mod ground_truth;
 mod nearest;
 pub mod report;
 pub mod report_page;
+mod surface;
 mod trajectory;
 
 use std::path::PathBuf;
@@ -24,9 +25,10 @@ pub use compare::{
     SegmentComparison,
 };
 pub use ground_truth::{
-    evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport, SegmentAccuracy,
-    ROTATION_PERCENTILES,
+    add_surface_errors, evaluate as evaluate_ground_truth, load_ground_truth, GroundTruthReport,
+    SegmentAccuracy, ROTATION_PERCENTILES,
 };
+pub use surface::{surface_errors, SurfaceErrors, WallTruth};
 pub use trajectory::{
     errors_given_alignment, pose_alignment, pose_pairs_by_id, trajectory_errors, PosePair,
     TrajectoryErrors,

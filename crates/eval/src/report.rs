@@ -137,6 +137,27 @@ pub fn ground_truth_table(r: &GroundTruthReport) -> String {
             seg.last_image.as_deref().unwrap_or("-"),
         );
     }
+    if r.segments.iter().any(|seg| seg.surface.is_some()) {
+        let _ = writeln!(
+            s,
+            "\nsurface error: each point's distance to the true wall along its first observation's ray, at that frame's time\n{:<7} {:>8} {:>11} {:>10} {:>10} {:>14}",
+            "segment", "points", "unmeasured", "median", "p90", "median % depth"
+        );
+        for seg in &r.segments {
+            if let Some(e) = &seg.surface {
+                let _ = writeln!(
+                    s,
+                    "{:<7} {:>8} {:>11} {:>10.4} {:>10.4} {:>14.3}",
+                    seg.label,
+                    e.points,
+                    e.unmeasured,
+                    e.median,
+                    e.p90,
+                    100.0 * e.median_relative
+                );
+            }
+        }
+    }
     s
 }
 

@@ -32,7 +32,7 @@ pub use centerline::{AxisFrame, Centerline};
 pub use deformation::{DeformationSpecJson, DeformationTruth, FrameDeformation, RingFrame};
 pub use ground_truth::{GroundTruth, Observation, TrackedPoint};
 pub use material::{Material, SurfaceSample};
-pub use output::{render_scene, RenderOptions, RenderSummary, DEPTH_UNIT_MM};
+pub use output::{frame_name, render_scene, RenderOptions, RenderSummary, DEPTH_UNIT_MM};
 pub use render::{Frame, Renderer, Scene};
 pub use spec::{
     BundledScene, CameraSpec, CenterlineSpec, ContractionSpec, DeformationSpec, ExcursionSpec,

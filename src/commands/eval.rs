@@ -72,8 +72,12 @@ fn run_gt(args: GtArgs, global: &GlobalArgs) -> anyhow::Result<()> {
     };
     let mut report = evaluate_ground_truth(&segments, &truth, &options);
     if let Some(root) = scene_root(&args.scene_gt) {
-        let wall = SceneWall::load(&root)?;
-        add_surface_errors(&mut report, &segments, &truth, &wall);
+        // The surface error is an extra: a scene.toml this build cannot rebuild (an older
+        // schema, an edited file) costs it, not the pose evaluation.
+        match SceneWall::load(&root) {
+            Ok(wall) => add_surface_errors(&mut report, &segments, &truth, &wall),
+            Err(e) => tracing::warn!("no surface error: {e:#}"),
+        }
     }
     print!("{}", report::ground_truth_table(&report));
     if let Some(path) = &args.json {

@@ -925,7 +925,7 @@ impl StageRun<'_> {
             }),
             "refine" => refine::execute(&c.refine_args, &c.refine_opts),
             "map" => map::execute(&c.map_args, c.map_opts.take().expect("runs once"))
-                .map_err(|e| with_frames_note(e, self.database)),
+                .map_err(|e| with_frames_note(e, self.database, c.map_args.image_list.as_deref())),
             _ => localise::prepare(&c.localise_args, self.global)
                 .and_then(|plan| localise::execute(&c.localise_args, &plan)),
         }
@@ -1065,17 +1065,18 @@ pub fn is_up_to_date(args: &Args, global: &GlobalArgs) -> anyhow::Result<bool> {
 }
 
 /// A mapper that found no model, explained by the run's frame files: how many frames frame
-/// selection kept and why it dropped the others (and with keyframes, how many were chosen), so
-/// that a black, static or featureless video ends with its reason, not just "no model".
-fn with_frames_note(e: anyhow::Error, database: &Path) -> anyhow::Error {
+/// selection kept and why it dropped the others (and, when the mapper was given an image list,
+/// the keyframes, how many it named), so that a black, static or featureless video ends with its
+/// reason, not just "no model".
+fn with_frames_note(e: anyhow::Error, database: &Path, image_list: Option<&Path>) -> anyhow::Error {
     let out = database.parent().unwrap_or(Path::new("."));
-    match frames_note(out) {
+    match frames_note(out, image_list) {
         Some(note) if e.chain().any(|c| c.is::<map::NoModel>()) => e.context(note),
         _ => e,
     }
 }
 
-fn frames_note(out: &Path) -> Option<String> {
+fn frames_note(out: &Path, image_list: Option<&Path>) -> Option<String> {
     let csv = std::fs::read_to_string(out.join("frames.csv")).ok()?;
     let (mut decoded, mut kept) = (0usize, 0usize);
     let mut dropped: BTreeMap<String, usize> = BTreeMap::new();
@@ -1098,8 +1099,9 @@ fn frames_note(out: &Path) -> Option<String> {
         let why: Vec<String> = dropped.iter().map(|(r, n)| format!("{n} {r}")).collect();
         note += &format!(" (dropped: {})", why.join(", "));
     }
-    let files = match std::fs::read_to_string(out.join("keyframes.txt")) {
-        Ok(list) => {
+    let keyframes = image_list.filter(|l| *l == keyframe_list(out));
+    let files = match keyframes.map(std::fs::read_to_string) {
+        Some(Ok(list)) => {
             let n = list.lines().filter(|l| !l.trim().is_empty()).count();
             note += &format!("; {n} keyframes");
             if n == 0 {
@@ -1107,7 +1109,7 @@ fn frames_note(out: &Path) -> Option<String> {
             }
             "frames.csv and keyframes.csv give each frame's reason and role"
         }
-        Err(_) => "frames.csv gives each frame's reason",
+        _ => "frames.csv gives each frame's reason",
     };
     Some(format!("{note}; {files} in {}", out.display()))
 }

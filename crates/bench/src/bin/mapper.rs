@@ -1,6 +1,6 @@
 //! Mapper benchmark: endosfm's incremental mapper against pycolmap 4.2.1's on the same databases.
 //!
-//! `cargo run --release -p endosfm-bench --bin mapper [-- --python PATH] [--frames N]`
+//! `cargo run --release -p endosfm-bench --bin mapper [-- --python PATH] [--frames N] [--points-per-frame P]`
 //! `cargo run --release -p endosfm-bench --bin mapper -- db DATABASE [--gt SCENE_DIR] [--python PATH]`
 //!
 //! Tubes (default): for each synthetic forward-moving tube (pinhole and fisheye, exact ground
@@ -31,7 +31,7 @@ use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, Segment};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
-const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N]   (synthetic tubes)
+const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N] [--points-per-frame P]   (synthetic tubes; P scales the points with the tube's length, default: 6000 points in all)
        mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none] [--options JSON_FILE]   (an existing database)";
 
 const PYCOLMAP_MAP: &str = r#"
@@ -87,6 +87,7 @@ fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let mut python: Option<PathBuf> = None;
     let mut frames = 40usize;
+    let mut points_per_frame: Option<usize> = None;
     let mut db_mode: Option<PathBuf> = None;
     let mut gt: Option<PathBuf> = None;
     let mut options_file: Option<PathBuf> = None;
@@ -102,6 +103,14 @@ fn main() -> Result<()> {
                     .get(i + 1)
                     .and_then(|s| s.parse().ok())
                     .context("--frames N")?;
+                i += 1;
+            }
+            "--points-per-frame" => {
+                points_per_frame = Some(
+                    args.get(i + 1)
+                        .and_then(|s| s.parse().ok())
+                        .context("--points-per-frame P")?,
+                );
                 i += 1;
             }
             "db" => {
@@ -148,7 +157,7 @@ fn main() -> Result<()> {
             python.as_deref(),
             &work,
         ),
-        None => bench_tubes(frames, python.as_deref(), &work),
+        None => bench_tubes(frames, points_per_frame, python.as_deref(), &work),
     };
     let _ = std::fs::remove_dir_all(&work);
     result
@@ -338,15 +347,23 @@ fn cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-fn bench_tubes(frames: usize, python: Option<&Path>, work: &Path) -> Result<()> {
+fn bench_tubes(
+    frames: usize,
+    points_per_frame: Option<usize>,
+    python: Option<&Path>,
+    work: &Path,
+) -> Result<()> {
     println!("| scene | frames | endosfm registered | pycolmap registered | median rot err (deg) | ATE (% path) | endosfm s | pycolmap s | ratio |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for (name, fisheye) in [("tube-pinhole", false), ("tube-fisheye", true)] {
+        let defaults = TubeSpec::default();
         let spec = TubeSpec {
             num_frames: frames,
+            // The same density of wall points for every length, so times grow with the video only.
+            num_points: points_per_frame.map_or(defaults.num_points, |p| p * frames),
             fisheye,
             seed: 3,
-            ..Default::default()
+            ..defaults
         };
         let problem = generate(&spec);
         let db_path = work.join(format!("{name}.db"));

@@ -1077,26 +1077,17 @@ fn with_frames_note(e: anyhow::Error, database: &Path, image_list: Option<&Path>
 }
 
 fn frames_note(out: &Path, image_list: Option<&Path>) -> Option<String> {
-    let csv = std::fs::read_to_string(out.join("frames.csv")).ok()?;
-    let (mut decoded, mut kept) = (0usize, 0usize);
-    let mut dropped: BTreeMap<String, usize> = BTreeMap::new();
-    for row in csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect::<Vec<_>>())
-    {
-        if let [_, _, k, reason, ..] = row[..] {
-            decoded += 1;
-            if k == "1" {
-                kept += 1;
-            } else {
-                *dropped.entry(reason.to_string()).or_default() += 1;
-            }
-        }
-    }
-    let mut note = format!("frame selection kept {kept} of {decoded} decoded frames");
-    if !dropped.is_empty() {
-        let why: Vec<String> = dropped.iter().map(|(r, n)| format!("{n} {r}")).collect();
+    let counts = endosfm_eval::report_page::selection_counts(out).ok()??;
+    let mut note = format!(
+        "frame selection kept {} of {} decoded frames",
+        counts.kept, counts.decoded
+    );
+    if !counts.dropped.is_empty() {
+        let why: Vec<String> = counts
+            .dropped
+            .iter()
+            .map(|(r, n)| format!("{n} {r}"))
+            .collect();
         note += &format!(" (dropped: {})", why.join(", "));
     }
     let keyframes = image_list.filter(|l| *l == keyframe_list(out));

@@ -31,7 +31,7 @@ use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, Segment};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
-const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N] [--points-per-frame P]   (synthetic tubes; P scales the points with the tube's length, default: 6000 points in all)
+const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N] [--points-per-frame P] [--tube pinhole|fisheye]   (synthetic tubes, both unless --tube; P scales the points with the tube's length, default: 6000 points in all; RUST_LOG=endosfm_sfm=debug logs every BA)
        mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none] [--options JSON_FILE]   (an existing database)";
 
 const PYCOLMAP_MAP: &str = r#"
@@ -91,6 +91,7 @@ fn main() -> Result<()> {
     let mut db_mode: Option<PathBuf> = None;
     let mut gt: Option<PathBuf> = None;
     let mut options_file: Option<PathBuf> = None;
+    let mut tubes = vec![("tube-pinhole", false), ("tube-fisheye", true)];
     let mut i = 1;
     while i < args.len() {
         match args[i].as_str() {
@@ -111,6 +112,12 @@ fn main() -> Result<()> {
                         .and_then(|s| s.parse().ok())
                         .context("--points-per-frame P")?,
                 );
+                i += 1;
+            }
+            "--tube" => {
+                let kind = args.get(i + 1).map(String::as_str);
+                tubes.retain(|t| Some(t.0.trim_start_matches("tube-")) == kind);
+                anyhow::ensure!(!tubes.is_empty(), "--tube pinhole|fisheye\n{USAGE}");
                 i += 1;
             }
             "db" => {
@@ -141,6 +148,12 @@ fn main() -> Result<()> {
         }
         i += 1;
     }
+    if std::env::var_os("RUST_LOG").is_some() {
+        tracing_subscriber::fmt()
+            .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+            .with_writer(std::io::stderr)
+            .init();
+    }
     let python = python.or_else(|| {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.endosfm/venv/bin/python");
         p.exists().then_some(p)
@@ -157,7 +170,7 @@ fn main() -> Result<()> {
             python.as_deref(),
             &work,
         ),
-        None => bench_tubes(frames, points_per_frame, python.as_deref(), &work),
+        None => bench_tubes(&tubes, frames, points_per_frame, python.as_deref(), &work),
     };
     let _ = std::fs::remove_dir_all(&work);
     result
@@ -348,6 +361,7 @@ fn cpu_seconds() -> f64 {
 }
 
 fn bench_tubes(
+    tubes: &[(&str, bool)],
     frames: usize,
     points_per_frame: Option<usize>,
     python: Option<&Path>,
@@ -355,7 +369,7 @@ fn bench_tubes(
 ) -> Result<()> {
     println!("| scene | frames | endosfm registered | pycolmap registered | median rot err (deg) | ATE (% path) | endosfm s | pycolmap s | ratio |");
     println!("|---|---|---|---|---|---|---|---|---|");
-    for (name, fisheye) in [("tube-pinhole", false), ("tube-fisheye", true)] {
+    for &(name, fisheye) in tubes {
         let defaults = TubeSpec::default();
         let spec = TubeSpec {
             num_frames: frames,

@@ -115,6 +115,35 @@ pub fn decoded_frames(run: &Path) -> Result<Vec<u64>, EvalError> {
     Ok(read_frames_csv(&path)?.iter().map(|r| r.index).collect())
 }
 
+/// How frame selection ended for the decoded frames of a run (RUN/frames.csv).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SelectionCounts {
+    /// Decoded frames listed.
+    pub decoded: usize,
+    /// Frames kept by the selection.
+    pub kept: usize,
+    /// Dropped frames per reason (`blurred`, `underexposed`, ...).
+    pub dropped: BTreeMap<String, usize>,
+}
+
+/// [`SelectionCounts`] of RUN/frames.csv (None without one).
+pub fn selection_counts(run: &Path) -> Result<Option<SelectionCounts>, EvalError> {
+    let path = run.join("frames.csv");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let mut counts = SelectionCounts::default();
+    for row in read_frames_csv(&path)? {
+        counts.decoded += 1;
+        if row.reason == "kept" {
+            counts.kept += 1;
+        } else {
+            *counts.dropped.entry(row.reason).or_default() += 1;
+        }
+    }
+    Ok(Some(counts))
+}
+
 /// What a written page holds (for the caller's message and for tests).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PageInfo {
@@ -585,6 +614,25 @@ mod tests {
             .next()
             .unwrap()
             .contains('<'));
+    }
+
+    #[test]
+    fn selection_counts_count_kept_and_dropped_frames_per_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(selection_counts(dir.path()).unwrap(), None);
+        std::fs::write(
+            dir.path().join("frames.csv"),
+            "index,timestamp_s,kept,reason\n0,0.0,1,kept\n1,0.1,0,blurred\n2,0.2,0,underexposed\n3,0.3,0,blurred\n",
+        )
+        .unwrap();
+        let counts = selection_counts(dir.path()).unwrap().unwrap();
+        assert_eq!((counts.decoded, counts.kept), (4, 1));
+        let dropped: Vec<(&str, usize)> = counts
+            .dropped
+            .iter()
+            .map(|(r, &n)| (r.as_str(), n))
+            .collect();
+        assert_eq!(dropped, [("blurred", 2), ("underexposed", 1)]);
     }
 
     #[test]

@@ -502,12 +502,19 @@ impl Run<'_> {
             .copied()
             .collect();
         self.complete_and_merge(seg, Some(&touched));
+        let complete_s = t.elapsed().as_secs_f64();
         let mut pids: BTreeSet<u64> = BTreeSet::new();
         for id in &variable {
             pids.extend(seg.images[id].point3d_ids.iter().flatten().copied());
         }
         self.filter_points(seg, Some(&pids));
         self.stats.time_filter_s += t.elapsed().as_secs_f64();
+        tracing::debug!(
+            "after local BA: complete {complete_s:.3} s over {} points, filter {:.3} s over {} points",
+            touched.len(),
+            t.elapsed().as_secs_f64() - complete_s,
+            pids.len()
+        );
     }
 }
 

@@ -458,11 +458,19 @@ impl<'a> Run<'a> {
             let scope = self.guarded_global_ba(seg, kind);
             let t = Instant::now();
             let removed = self.filter_points(seg, scope.as_ref().map(|s| &s.1));
-            self.stats.time_filter_s += t.elapsed().as_secs_f64();
+            let filter_s = t.elapsed().as_secs_f64();
+            self.stats.time_filter_s += filter_s;
             let t = Instant::now();
             let mut changed = self.retriangulate(seg, scope.as_ref().map(|s| &s.0));
+            let retriangulate_s = t.elapsed().as_secs_f64();
             changed += self.complete_and_merge(seg, scope.as_ref().map(|s| &s.1));
             self.stats.time_triangulate_s += t.elapsed().as_secs_f64();
+            tracing::debug!(
+                "global refinement ({kind:?}): filter {filter_s:.3} s over {} points, retriangulate {retriangulate_s:.3} s over {} images, complete {:.3} s",
+                scope.as_ref().map_or(seg.points.len(), |s| s.1.len()),
+                scope.as_ref().map_or(seg.images.len(), |s| s.0.len()),
+                t.elapsed().as_secs_f64() - retriangulate_s
+            );
             // Another pass only when filtering and retriangulation changed more than 1 %.
             if removed + changed < seg.num_observations() / 100 + 1 {
                 break;

@@ -54,6 +54,10 @@ struct ImageEntry {
 struct Index {
     /// Per image: (first keypoint slot in `starts`, first entry in `entries`).
     bases: BTreeMap<u32, (usize, usize)>,
+    /// The same as `bases` plus the keypoint count, indexed by image id when the ids are dense
+    /// enough (database ids are 1..=N): track completion asks for the correspondences of every
+    /// observation of every refined point, and a map lookup there cost more than the scan.
+    by_id: Vec<Option<(usize, usize, u32)>>,
     /// Per keypoint of every image (image order, then keypoint order), plus one end slot per
     /// image: the offset of its first entry relative to the image's first entry.
     starts: Vec<u32>,
@@ -108,16 +112,38 @@ impl Index {
                 fill[s2] += 1;
             }
         }
+        let max_id = images.keys().next_back().map_or(0, |&id| id as usize);
+        let mut by_id = Vec::new();
+        if max_id <= 2 * images.len() + 1024 {
+            by_id = vec![None; max_id + 1];
+            for (&id, e) in images {
+                let (kb, eb) = bases[&id];
+                by_id[id as usize] = Some((kb, eb, e.num_points));
+            }
+        }
         Index {
             bases,
+            by_id,
             starts,
             entries,
         }
     }
 
+    /// (first keypoint slot, first entry, keypoint count) of an image in the index.
+    fn locate(
+        &self,
+        image_id: u32,
+        images: &BTreeMap<u32, ImageEntry>,
+    ) -> Option<(usize, usize, u32)> {
+        if self.by_id.is_empty() {
+            let &(kb, eb) = self.bases.get(&image_id)?;
+            return Some((kb, eb, images[&image_id].num_points));
+        }
+        self.by_id.get(image_id as usize).copied().flatten()
+    }
+
     /// The entries of a keypoint (`point2d` below the image's keypoint count).
-    fn get(&self, image_id: u32, point2d: u32) -> &[Observation] {
-        let (kb, eb) = self.bases[&image_id];
+    fn get(&self, kb: usize, eb: usize, point2d: u32) -> &[Observation] {
         let k = kb + point2d as usize;
         let (s, e) = (self.starts[k] as usize, self.starts[k + 1] as usize);
         &self.entries[eb + s..eb + e]
@@ -264,8 +290,9 @@ impl CorrespondenceGraph {
 
     /// The correspondences of one keypoint.
     pub fn correspondences(&self, image_id: u32, point2d: u32) -> &[Observation] {
-        match self.images.get(&image_id) {
-            Some(e) if point2d < e.num_points => self.index().get(image_id, point2d),
+        let index = self.index();
+        match index.locate(image_id, &self.images) {
+            Some((kb, eb, n)) if point2d < n => index.get(kb, eb, point2d),
             _ => &[],
         }
     }
@@ -410,6 +437,25 @@ mod tests {
         assert_eq!(g.num_correspondences(2), 5);
         assert_eq!(g.num_observations(2), 4);
         assert_eq!(g.neighbors(2), vec![(1, 3), (3, 2)]);
+    }
+
+    #[test]
+    fn sparse_image_ids_give_the_same_correspondences() {
+        // Ids far apart take the map instead of the dense table; the answers are the same.
+        let mut g = CorrespondenceGraph::new();
+        g.add_image(1, 5);
+        g.add_image(4_000_000_000, 5);
+        g.add_pair(1, 4_000_000_000, &[(0, 1), (4, 4)]).unwrap();
+        assert!(g.index().by_id.is_empty());
+        assert_eq!(g.correspondences(1, 0), &[(4_000_000_000, 1)]);
+        assert_eq!(g.correspondences(4_000_000_000, 4), &[(1, 4)]);
+        assert!(g.correspondences(4_000_000_000, 5).is_empty());
+        assert!(g.correspondences(2, 0).is_empty());
+        let dense = graph();
+        assert!(!dense.index().by_id.is_empty());
+        assert!(dense.correspondences(7, 2).is_empty());
+        assert!(dense.correspondences(6, 0).is_empty());
+        assert!(dense.correspondences(100, 0).is_empty());
     }
 
     #[test]

@@ -1,11 +1,13 @@
 //! Filtering: observations over the reprojection limit, points under the triangulation-angle
 //! limit.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
-use nalgebra::Vector3;
+use endosfm_geometry::{Camera, Rigid3};
+use nalgebra::{Vector2, Vector3};
+use rayon::prelude::*;
 
-use super::{Run, Segment};
+use super::{reprojection_error, Run, Segment, SegmentPoint};
 use crate::correspondence::Observation;
 use crate::triangulation::triangulation_angle;
 
@@ -26,43 +28,113 @@ enum Verdict {
     /// Fewer than two good observations, or none wide enough: the point goes.
     Delete,
     /// These observations go; the rest keep the point at this mean error.
-    Trim(f64),
+    Trim(Vec<Observation>, f64),
+}
+
+/// A segment image as filtering reads it.
+struct View<'a> {
+    pose: Rigid3,
+    center: Vector3<f64>,
+    keypoints: &'a [Vector2<f32>],
+    camera: &'a Camera,
+}
+
+/// The segment's images by id in a table (a map where the ids are too sparse for one):
+/// filtering reads a pose, a camera and a keypoint for every observation of every point it
+/// visits, and two map lookups each cost more than the projection.
+struct Views<'a> {
+    dense: Vec<Option<View<'a>>>,
+    sparse: BTreeMap<u32, View<'a>>,
+}
+
+impl<'a> Views<'a> {
+    fn new(run: &'a Run<'_>, seg: &Segment) -> Self {
+        let view = |id: &u32, im: &super::SegmentImage| {
+            let input = &run.input.images[id];
+            View {
+                pose: im.cam_from_world,
+                center: im.cam_from_world.center(),
+                keypoints: &input.keypoints,
+                camera: &run.cameras[&input.camera_id],
+            }
+        };
+        let max_id = seg.images.keys().next_back().map_or(0, |&id| id as usize);
+        let mut views = Views {
+            dense: Vec::new(),
+            sparse: BTreeMap::new(),
+        };
+        if max_id <= 2 * seg.images.len() + 1024 {
+            views.dense.resize_with(max_id + 1, || None);
+            for (id, im) in &seg.images {
+                views.dense[*id as usize] = Some(view(id, im));
+            }
+        } else {
+            views.sparse = seg
+                .images
+                .iter()
+                .map(|(id, im)| (*id, view(id, im)))
+                .collect();
+        }
+        views
+    }
+
+    fn get(&self, image_id: u32) -> &View<'a> {
+        match self.dense.get(image_id as usize) {
+            Some(Some(v)) => v,
+            _ => &self.sparse[&image_id],
+        }
+    }
 }
 
 impl Run<'_> {
-    /// Filtering's verdict on point `pid`; `bad` receives the observations over the error limit.
-    fn verdict(
-        &self,
-        seg: &Segment,
-        pid: u64,
-        bad: &mut Vec<Observation>,
-        centers: &mut Vec<Vector3<f64>>,
-    ) -> Option<Verdict> {
-        let pt = seg.points.get(&pid)?;
+    /// Filtering's verdict on `point`.
+    fn verdict(&self, views: &Views, point: &SegmentPoint) -> Verdict {
         let min_angle = self.opts.filter_min_tri_angle.to_radians();
         let max_error = self.opts.filter_max_reproj_error;
-        bad.clear();
-        centers.clear();
+        let mut bad = Vec::new();
+        let mut centers = Vec::with_capacity(point.track.len());
         let mut sum = 0.0;
-        for &o in &pt.track {
-            let pose = &seg.images[&o.0].cam_from_world;
-            let e = self.reproj_error(pose, o, &pt.xyz);
+        for &o in &point.track {
+            let view = views.get(o.0);
+            let e = reprojection_error(
+                view.camera,
+                &view.pose,
+                &view.keypoints[o.1 as usize],
+                &point.xyz,
+            );
             if e > max_error {
                 bad.push(o);
             } else {
                 sum += e;
-                centers.push(pose.center());
+                centers.push(view.center);
             }
         }
-        let good = pt.track.len() - bad.len();
+        let good = point.track.len() - bad.len();
         // Early exit on the first pair of rays that is wide enough (all pairs only for the
         // points that fail).
-        let wide = good >= 2 && any_angle_at_least(centers, &pt.xyz, min_angle);
-        Some(if good < 2 || !wide {
+        let wide = good >= 2 && any_angle_at_least(&centers, &point.xyz, min_angle);
+        if good < 2 || !wide {
             Verdict::Delete
         } else {
-            Verdict::Trim(sum / good as f64)
-        })
+            Verdict::Trim(bad, sum / good as f64)
+        }
+    }
+
+    /// The verdicts on the given points or all, in their order (absent points are skipped);
+    /// a verdict reads only its point and the poses, so they are computed in parallel before
+    /// any is carried out.
+    fn verdicts(&self, seg: &Segment, only: Option<&BTreeSet<u64>>) -> Vec<(u64, Verdict)> {
+        let views = Views::new(self, seg);
+        let ids: Vec<u64> = match only {
+            Some(s) => s.iter().copied().collect(),
+            None => seg.points.keys().copied().collect(),
+        };
+        ids.par_iter()
+            .filter_map(|pid| {
+                let p = seg.points.get(pid)?;
+                Some((*pid, self.verdict(&views, p)))
+            })
+            .collect()
     }
 
     /// Removes observations over the reprojection limit and points under the angle limit, of
@@ -72,21 +144,14 @@ impl Run<'_> {
         seg: &mut Segment,
         only: Option<&BTreeSet<u64>>,
     ) -> usize {
-        let ids: Vec<u64> = match only {
-            Some(s) => s.iter().copied().collect(),
-            None => seg.points.keys().copied().collect(),
-        };
         let mut removed = 0;
-        let mut bad = Vec::new();
-        let mut centers = Vec::new();
-        for pid in ids {
-            match self.verdict(seg, pid, &mut bad, &mut centers) {
-                None => {}
-                Some(Verdict::Delete) => {
+        for (pid, verdict) in self.verdicts(seg, only) {
+            match verdict {
+                Verdict::Delete => {
                     removed += seg.points[&pid].track.len();
                     self.delete_point(seg, pid);
                 }
-                Some(Verdict::Trim(error)) => {
+                Verdict::Trim(bad, error) => {
                     for &o in &bad {
                         removed += 1;
                         self.delete_observation(seg, pid, o);
@@ -102,17 +167,12 @@ impl Run<'_> {
 
     /// Observations [`Self::filter_points`] would remove from the whole segment now.
     pub(super) fn observations_filtering_removes(&self, seg: &Segment) -> usize {
-        let mut bad = Vec::new();
-        let mut centers = Vec::new();
-        seg.points
+        self.verdicts(seg, None)
             .iter()
-            .map(
-                |(&pid, p)| match self.verdict(seg, pid, &mut bad, &mut centers) {
-                    Some(Verdict::Delete) => p.track.len(),
-                    Some(Verdict::Trim(_)) => bad.len(),
-                    None => 0,
-                },
-            )
+            .map(|(pid, v)| match v {
+                Verdict::Delete => seg.points[pid].track.len(),
+                Verdict::Trim(bad, _) => bad.len(),
+            })
             .sum()
     }
 }

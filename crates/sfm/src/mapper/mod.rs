@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use endosfm_geometry::{Camera, Rigid3};
 use endosfm_progress::Progress;
-use nalgebra::Vector3;
+use nalgebra::{Vector2, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -313,6 +313,19 @@ struct Run<'a> {
     diverged_intrinsics: BTreeSet<u32>,
 }
 
+/// Pixel distance between `keypoint` and the projection of `xyz` (infinite where it has none).
+fn reprojection_error(
+    camera: &Camera,
+    pose: &Rigid3,
+    keypoint: &Vector2<f32>,
+    xyz: &Vector3<f64>,
+) -> f64 {
+    match camera.project(&pose.transform_point(xyz)) {
+        Some(uv) => (uv - keypoint.cast::<f64>()).norm(),
+        None => f64::INFINITY,
+    }
+}
+
 /// A kept segment has at least this many observations per registered image on average.
 const MIN_OBSERVATIONS_PER_IMAGE: f64 = 10.0;
 
@@ -379,12 +392,12 @@ impl<'a> Run<'a> {
     /// Pixel reprojection error of `xyz` at observation `obs` with pose `pose`.
     pub(super) fn reproj_error(&self, pose: &Rigid3, obs: Observation, xyz: &Vector3<f64>) -> f64 {
         let im = &self.input.images[&obs.0];
-        let cam = &self.cameras[&im.camera_id];
-        let p = pose.transform_point(xyz);
-        match cam.project(&p) {
-            Some(uv) => (uv - im.keypoints[obs.1 as usize].cast::<f64>()).norm(),
-            None => f64::INFINITY,
-        }
+        reprojection_error(
+            &self.cameras[&im.camera_id],
+            pose,
+            &im.keypoints[obs.1 as usize],
+            xyz,
+        )
     }
 
     pub(super) fn grow(

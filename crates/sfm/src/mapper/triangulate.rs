@@ -203,6 +203,12 @@ impl Run<'_> {
         // image's keypoint slots (a cache miss each; the scan is quadratic in the track length).
         let num_ids = seg.images.keys().next_back().map_or(0, |&k| k as usize + 1);
         let mut in_track = vec![false; num_ids];
+        // Which images are registered (the set does not change here): correspondences into the
+        // frames ahead of a sequential model's frontier are answered without a map lookup.
+        let mut registered = vec![false; num_ids];
+        for &id in seg.images.keys() {
+            registered[id as usize] = true;
+        }
         for pid in ids {
             let Some(pt) = seg.points.get(&pid) else {
                 continue;
@@ -216,7 +222,9 @@ impl Run<'_> {
             mark(&mut in_track, &track, true);
             for &o in &track {
                 for &(img, q) in input.graph.correspondences(o.0, o.1) {
-                    if in_track.get(img as usize).copied().unwrap_or(false) {
+                    if in_track.get(img as usize).copied().unwrap_or(false)
+                        || !registered.get(img as usize).copied().unwrap_or(false)
+                    {
                         continue;
                     }
                     let Some(si) = seg.images.get(&img) else {

@@ -3,6 +3,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
 
+use super::id_table::IdTable;
 use super::settle::pose_motion_px;
 use super::{GlobalBaKind, Run, Segment};
 use crate::bundle_adjustment::{
@@ -230,11 +231,14 @@ impl Run<'_> {
             }
         }
         let image_list: Vec<u32> = image_ids.iter().copied().collect();
-        let image_index: BTreeMap<u32, usize> = image_list
-            .iter()
-            .enumerate()
-            .map(|(i, &id)| (id, i))
-            .collect();
+        // Problem index and keypoints of each image, read for every observation below.
+        let image_index = IdTable::new(
+            image_list
+                .iter()
+                .enumerate()
+                .map(|(i, &id)| (id, (i, self.input.images[&id].keypoints.as_slice()))),
+            self.input.images.len(),
+        );
         let camera_list: Vec<u32> = image_list
             .iter()
             .map(|id| self.input.images[id].camera_id)
@@ -269,10 +273,11 @@ impl Run<'_> {
             let mut constant_obs = 0;
             for &o in &seg.points[pid].track {
                 if keep(&mut constant_obs, o.0, *var) {
+                    let (image, keypoints) = image_index[o.0];
                     problem.observations.push(BaObservation {
-                        image: image_index[&o.0],
+                        image,
                         point: k,
-                        uv: self.input.images[&o.0].keypoints[o.1 as usize].cast::<f64>(),
+                        uv: keypoints[o.1 as usize].cast::<f64>(),
                     });
                 }
             }

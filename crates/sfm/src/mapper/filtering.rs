@@ -1,12 +1,13 @@
 //! Filtering: observations over the reprojection limit, points under the triangulation-angle
 //! limit.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 use endosfm_geometry::{Camera, Rigid3};
 use nalgebra::{Vector2, Vector3};
 use rayon::prelude::*;
 
+use super::id_table::IdTable;
 use super::{reprojection_error, Run, Segment, SegmentPoint};
 use crate::correspondence::Observation;
 use crate::triangulation::triangulation_angle;
@@ -39,63 +40,33 @@ struct View<'a> {
     camera: &'a Camera,
 }
 
-/// The segment's images by id in a table (a map where the ids are too sparse for one):
-/// filtering reads a pose, a camera and a keypoint for every observation of every point it
-/// visits, and two map lookups each cost more than the projection.
-struct Views<'a> {
-    dense: Vec<Option<View<'a>>>,
-    sparse: BTreeMap<u32, View<'a>>,
-}
-
-impl<'a> Views<'a> {
-    fn new(run: &'a Run<'_>, seg: &Segment) -> Self {
-        let view = |id: &u32, im: &super::SegmentImage| {
-            let input = &run.input.images[id];
-            View {
-                pose: im.cam_from_world,
-                center: im.cam_from_world.center(),
-                keypoints: &input.keypoints,
-                camera: &run.cameras[&input.camera_id],
-            }
+/// The segment's images by id: filtering reads a pose, a camera and a keypoint for every
+/// observation of every point it visits, and two map lookups each cost more than the
+/// projection.
+fn views<'a>(run: &'a Run<'_>, seg: &Segment) -> IdTable<View<'a>> {
+    let views = seg.images.iter().map(|(&id, im)| {
+        let input = &run.input.images[&id];
+        let view = View {
+            pose: im.cam_from_world,
+            center: im.cam_from_world.center(),
+            keypoints: &input.keypoints,
+            camera: &run.cameras[&input.camera_id],
         };
-        let max_id = seg.images.keys().next_back().map_or(0, |&id| id as usize);
-        let mut views = Views {
-            dense: Vec::new(),
-            sparse: BTreeMap::new(),
-        };
-        if max_id <= 2 * seg.images.len() + 1024 {
-            views.dense.resize_with(max_id + 1, || None);
-            for (id, im) in &seg.images {
-                views.dense[*id as usize] = Some(view(id, im));
-            }
-        } else {
-            views.sparse = seg
-                .images
-                .iter()
-                .map(|(id, im)| (*id, view(id, im)))
-                .collect();
-        }
-        views
-    }
-
-    fn get(&self, image_id: u32) -> &View<'a> {
-        match self.dense.get(image_id as usize) {
-            Some(Some(v)) => v,
-            _ => &self.sparse[&image_id],
-        }
-    }
+        (id, view)
+    });
+    IdTable::new(views, run.input.images.len())
 }
 
 impl Run<'_> {
     /// Filtering's verdict on `point`.
-    fn verdict(&self, views: &Views, point: &SegmentPoint) -> Verdict {
+    fn verdict(&self, views: &IdTable<View>, point: &SegmentPoint) -> Verdict {
         let min_angle = self.opts.filter_min_tri_angle.to_radians();
         let max_error = self.opts.filter_max_reproj_error;
         let mut bad = Vec::new();
         let mut centers = Vec::with_capacity(point.track.len());
         let mut sum = 0.0;
         for &o in &point.track {
-            let view = views.get(o.0);
+            let view = &views[o.0];
             let e = reprojection_error(
                 view.camera,
                 &view.pose,
@@ -124,7 +95,7 @@ impl Run<'_> {
     /// a verdict reads only its point and the poses, so they are computed in parallel before
     /// any is carried out.
     fn verdicts(&self, seg: &Segment, only: Option<&BTreeSet<u64>>) -> Vec<(u64, Verdict)> {
-        let views = Views::new(self, seg);
+        let views = views(self, seg);
         let ids: Vec<u64> = match only {
             Some(s) => s.iter().copied().collect(),
             None => seg.points.keys().copied().collect(),

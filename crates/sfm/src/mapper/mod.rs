@@ -32,6 +32,7 @@ use crate::input::MapperInput;
 
 mod bundle;
 mod filtering;
+mod id_table;
 mod initial_pair;
 mod next_image;
 mod options;

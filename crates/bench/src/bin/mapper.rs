@@ -31,7 +31,7 @@ use endosfm_sfm::input::MapperInput;
 use endosfm_sfm::mapper::{IncrementalMapper, MapperOptions, Segment};
 use endosfm_sfm::tube::{generate, TubeSpec};
 
-const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N] [--points-per-frame P] [--tube pinhole|fisheye]   (synthetic tubes, both unless --tube; P scales the points with the tube's length, default: 6000 points in all; RUST_LOG=endosfm_sfm=debug logs every BA)
+const USAGE: &str = "usage: mapper [--python PATH|none] [--frames N] [--points-per-frame P] [--tube pinhole|fisheye] [--save-db DIR]   (synthetic tubes, both unless --tube; --save-db keeps each tube's database as DIR/tube-KIND-N.db; P scales the points with the tube's length, default: 6000 points in all; RUST_LOG=endosfm_sfm=debug logs every BA)
        mapper db DATABASE [--gt SCENE_DIR] [--python PATH|none] [--options JSON_FILE]   (an existing database)";
 
 const PYCOLMAP_MAP: &str = r#"
@@ -92,6 +92,7 @@ fn main() -> Result<()> {
     let mut gt: Option<PathBuf> = None;
     let mut options_file: Option<PathBuf> = None;
     let mut tubes = vec![("tube-pinhole", false), ("tube-fisheye", true)];
+    let mut save_db: Option<PathBuf> = None;
     let mut i = 1;
     while i < args.len() {
         match args[i].as_str() {
@@ -118,6 +119,14 @@ fn main() -> Result<()> {
                 let kind = args.get(i + 1).map(String::as_str);
                 tubes.retain(|t| Some(t.0.trim_start_matches("tube-")) == kind);
                 anyhow::ensure!(!tubes.is_empty(), "--tube pinhole|fisheye\n{USAGE}");
+                i += 1;
+            }
+            "--save-db" => {
+                save_db = Some(
+                    args.get(i + 1)
+                        .map(PathBuf::from)
+                        .context("--save-db DIR")?,
+                );
                 i += 1;
             }
             "db" => {
@@ -170,7 +179,14 @@ fn main() -> Result<()> {
             python.as_deref(),
             &work,
         ),
-        None => bench_tubes(&tubes, frames, points_per_frame, python.as_deref(), &work),
+        None => bench_tubes(
+            &tubes,
+            frames,
+            points_per_frame,
+            python.as_deref(),
+            &work,
+            save_db.as_deref(),
+        ),
     };
     let _ = std::fs::remove_dir_all(&work);
     result
@@ -366,6 +382,7 @@ fn bench_tubes(
     points_per_frame: Option<usize>,
     python: Option<&Path>,
     work: &Path,
+    save_db: Option<&Path>,
 ) -> Result<()> {
     println!("| scene | frames | endosfm registered | pycolmap registered | median rot err (deg) | ATE (% path) | endosfm s | pycolmap s | ratio |");
     println!("|---|---|---|---|---|---|---|---|---|");
@@ -383,6 +400,10 @@ fn bench_tubes(
         let db_path = work.join(format!("{name}.db"));
         let _ = std::fs::remove_file(&db_path);
         problem.write_database(&db_path)?;
+        if let Some(dir) = save_db {
+            std::fs::create_dir_all(dir)?;
+            std::fs::copy(&db_path, dir.join(format!("{name}-{frames}.db")))?;
+        }
         let t = Instant::now();
         let db = Database::open_read_only(&db_path)?;
         let input = mapper_input(&db, 15)?;

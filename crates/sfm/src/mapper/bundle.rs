@@ -472,15 +472,25 @@ impl Run<'_> {
     pub(super) fn local_ba(&mut self, seg: &mut Segment, image_id: u32) {
         let t = Instant::now();
         // The new image and the images sharing the most points with it.
-        let mut shared: BTreeMap<u32, usize> = BTreeMap::new();
+        // Counted in a vector by image slot (slots follow the ids): the new image's points'
+        // tracks hold tens of observations each on video, and a map entry per observation cost
+        // more than the rest of the BA's set-up.
+        let mut shared = vec![0usize; self.input.images.len()];
         for pid in seg.images[&image_id].point3d_ids.iter().flatten() {
             for o in &seg.points[pid].track {
                 if o.0 != image_id {
-                    *shared.entry(o.0).or_insert(0) += 1;
+                    shared[self.slots[o.0]] += 1;
                 }
             }
         }
-        let mut order: Vec<(usize, u32)> = shared.into_iter().map(|(id, n)| (n, id)).collect();
+        let mut order: Vec<(usize, u32)> = self
+            .input
+            .images
+            .keys()
+            .zip(shared)
+            .filter(|&(_, n)| n > 0)
+            .map(|(&id, n)| (n, id))
+            .collect();
         order.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
         let mut variable = vec![image_id];
         variable.extend(

@@ -45,6 +45,7 @@ mod stats;
 mod test_scene;
 mod triangulate;
 
+use id_table::IdTable;
 pub use options::MapperOptions;
 use settle::{GlobalBaKind, Settle};
 use stats::summarize;
@@ -312,6 +313,9 @@ struct Run<'a> {
     started: BTreeSet<(u32, u32)>,
     /// Cameras whose intrinsics diverged in a global BA: kept constant from then on.
     diverged_intrinsics: BTreeSet<u32>,
+    /// Each input image's position in id order: per-image counters and flags of the hot loops
+    /// are vectors indexed by it, whatever the ids.
+    slots: std::sync::Arc<IdTable<usize>>,
 }
 
 /// Pixel distance between `keypoint` and the projection of `xyz` (infinite where it has none).
@@ -353,6 +357,10 @@ impl<'a> Run<'a> {
             init_relaxations: 0,
             started: BTreeSet::new(),
             diverged_intrinsics: BTreeSet::new(),
+            slots: std::sync::Arc::new(IdTable::new(
+                input.images.keys().enumerate().map(|(k, &id)| (id, k)),
+                input.images.len(),
+            )),
         };
         let t = Instant::now();
         let ids: Vec<u32> = input.images.keys().copied().collect();

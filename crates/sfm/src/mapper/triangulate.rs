@@ -6,6 +6,7 @@ use std::collections::BTreeSet;
 use endosfm_geometry::Rigid3;
 use nalgebra::Vector3;
 
+use super::id_table::IdTable;
 use super::{Run, Segment};
 use crate::correspondence::Observation;
 use crate::triangulation::{triangulate_checked, TriangulationChecks};
@@ -14,10 +15,10 @@ use crate::triangulation::{triangulate_checked, TriangulationChecks};
 /// `re_min_ratio`).
 const RETRI_MIN_RATIO: f64 = 0.2;
 
-/// Sets the flags of the images of `track` to `value`.
-fn mark(flags: &mut [bool], track: &[Observation], value: bool) {
+/// Sets the flags (by image slot) of the images of `track` to `value`.
+fn mark(flags: &mut [bool], slots: &IdTable<usize>, track: &[Observation], value: bool) {
     for o in track {
-        flags[o.0 as usize] = value;
+        flags[slots[o.0]] = value;
     }
 }
 
@@ -201,13 +202,14 @@ impl Run<'_> {
         // merged because the two share that image (`try_merge`'s first test). On long tracks
         // nearly every correspondence is such, and this flag answers without visiting the
         // image's keypoint slots (a cache miss each; the scan is quadratic in the track length).
-        let num_ids = seg.images.keys().next_back().map_or(0, |&k| k as usize + 1);
-        let mut in_track = vec![false; num_ids];
-        // Which images are registered (the set does not change here): correspondences into the
-        // frames ahead of a sequential model's frontier are answered without a map lookup.
-        let mut registered = vec![false; num_ids];
+        // Both by image slot. Which images are registered (the set does not change here):
+        // correspondences into the frames ahead of a sequential model's frontier are answered
+        // without a map lookup.
+        let slots = std::sync::Arc::clone(&self.slots);
+        let mut in_track = vec![false; input.images.len()];
+        let mut registered = vec![false; input.images.len()];
         for &id in seg.images.keys() {
-            registered[id as usize] = true;
+            registered[slots[id]] = true;
         }
         for pid in ids {
             let Some(pt) = seg.points.get(&pid) else {
@@ -219,12 +221,11 @@ impl Run<'_> {
             }
             track.clear();
             track.extend_from_slice(&pt.track);
-            mark(&mut in_track, &track, true);
+            mark(&mut in_track, &slots, &track, true);
             for &o in &track {
                 for &(img, q) in input.graph.correspondences(o.0, o.1) {
-                    if in_track.get(img as usize).copied().unwrap_or(false)
-                        || !registered.get(img as usize).copied().unwrap_or(false)
-                    {
+                    let image_slot = slots[img];
+                    if in_track[image_slot] || !registered[image_slot] {
                         continue;
                     }
                     let Some(si) = seg.images.get(&img) else {
@@ -252,14 +253,14 @@ impl Run<'_> {
                             {
                                 self.add_observation(seg, pid, (img, q));
                                 changes += 1;
-                                in_track[img as usize] = true;
+                                in_track[image_slot] = true;
                             }
                         }
                         Some(other) if other != pid => {
                             if self.try_merge(seg, pid, other) {
                                 changes += 1;
                                 if let Some(p) = seg.points.get(&pid) {
-                                    mark(&mut in_track, &p.track, true);
+                                    mark(&mut in_track, &slots, &p.track, true);
                                 }
                             }
                         }
@@ -267,9 +268,9 @@ impl Run<'_> {
                     }
                 }
             }
-            mark(&mut in_track, &track, false);
+            mark(&mut in_track, &slots, &track, false);
             if let Some(p) = seg.points.get(&pid) {
-                mark(&mut in_track, &p.track, false);
+                mark(&mut in_track, &slots, &p.track, false);
             }
         }
         changes

@@ -10,7 +10,10 @@ use anyhow::Context;
 use endosfm_colmap::{Database, Reconstruction};
 use endosfm_controllers::mapper_input::mapper_input;
 use endosfm_sfm::input::MapperInput;
-use endosfm_sfm::localise::{apply, localise_all, registered_images, LocaliseOptions, Outcome};
+use endosfm_sfm::localise::{
+    apply, localise_all, refine_jointly, registered_images, JointOptions, JointReport,
+    LocaliseOptions, Outcome,
+};
 
 use crate::commands::UsageError;
 use crate::lock::{Access, Lock};
@@ -51,6 +54,12 @@ pub struct Args {
     /// frames.csv to update (default: frames.csv beside the database, if it exists).
     #[arg(long, value_name = "FILE")]
     pub frames_csv: Option<PathBuf>,
+    /// Then refine each model that gained frames: one bundle adjustment of its keyframes,
+    /// localised frames and points together (intrinsics constant), the mapper's filter of
+    /// observations over 4 px and of narrow points, and a second adjustment when the filter
+    /// removed more than 1 %. Points then move; without it they stay as the mapper left them.
+    #[arg(long)]
+    pub bundle_adjust: bool,
 }
 
 /// What [`prepare`] resolved.
@@ -285,6 +294,11 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
     let mut recs = recs;
     let added = apply(&mut recs, &input, &outcomes).context("adding the localised images")?;
     let num_localised: usize = added.iter().sum();
+    let joint = if args.bundle_adjust {
+        refine_models(&mut recs, &added)?
+    } else {
+        Vec::new()
+    };
 
     let tw = Instant::now();
     if num_localised > 0 {
@@ -364,6 +378,7 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
             dropped,
             reasons: &reasons,
             localise_s,
+            joint: &joint,
             write_s,
             total_s: t0.elapsed().as_secs_f64(),
         },
@@ -377,6 +392,33 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
         tracing::info!("not localised: {n} x {kind}");
     }
     Ok(())
+}
+
+/// The joint refinement of every model that gained localised frames; (model index, report).
+fn refine_models(
+    recs: &mut [Reconstruction],
+    added: &[usize],
+) -> anyhow::Result<Vec<(usize, JointReport)>> {
+    let mut reports = Vec::new();
+    for (m, (rec, &a)) in recs.iter_mut().zip(added).enumerate() {
+        if a == 0 {
+            continue;
+        }
+        let report = refine_jointly(rec, &JointOptions::default())
+            .with_context(|| format!("bundle adjustment of model {m} with its localised frames"))?;
+        tracing::info!(
+            "model {m}: joint bundle adjustment of {} images, {} observations: {:.3} -> {:.3} px, {} observations and {} points filtered, {:.2} s",
+            report.images,
+            report.observations,
+            report.initial_rms_px,
+            report.final_rms_px,
+            report.removed_observations,
+            report.removed_points,
+            report.seconds
+        );
+        reports.push((m, report));
+    }
+    Ok(reports)
 }
 
 /// Observations of a registered image and their mean reprojection error.
@@ -450,6 +492,8 @@ struct JsonCounts<'a> {
     dropped: Option<usize>,
     reasons: &'a BTreeMap<&'static str, usize>,
     localise_s: f64,
+    /// Per refined model: its segment number and what the joint refinement did.
+    joint: &'a [(usize, JointReport)],
     write_s: f64,
     total_s: f64,
 }
@@ -510,6 +554,7 @@ fn write_json(
         "segments": per_segment,
         "options": plan.options,
         "time_localise_s": c.localise_s,
+        "bundle_adjustment": c.joint.iter().map(|(m, r)| serde_json::json!({"segment": models[*m].0, "report": r})).collect::<Vec<_>>(),
         "time_per_candidate_s": if outcomes.is_empty() { 0.0 } else { c.localise_s / outcomes.len() as f64 },
         "time_write_s": c.write_s,
         "time_total_s": c.total_s,

@@ -153,6 +153,10 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // Keyframes are sparse (easy_pinhole: 7 of 120 frames, all posed in the end), so the
             // mapper's minimum model size of 10 images would drop a good model.
             map.set("min-model-size", Some("3"));
+            // The localised frames then join the keyframes in one bundle adjustment, so that
+            // their observations refine the structure they were posed against.
+            let localise = stages.get_mut("localise").expect("stage exists");
+            localise.set_switch("bundle-adjust", true);
         }
     }
 }

@@ -48,6 +48,19 @@ pub fn max_triangulation_angle(centers: &[Vector3<f64>], point: &Vector3<f64>) -
     best
 }
 
+/// Whether some pair of the camera centres sees `point` under at least `min_angle` (radians);
+/// stops at the first such pair (filters test every point, and most pass early).
+pub fn any_angle_at_least(centers: &[Vector3<f64>], point: &Vector3<f64>, min_angle: f64) -> bool {
+    for i in 0..centers.len() {
+        for j in i + 1..centers.len() {
+            if triangulation_angle(&centers[i], &centers[j], point) >= min_angle {
+                return true;
+            }
+        }
+    }
+    false
+}
+
 /// Linear multi-view triangulation from bearings (`bearings[i]` in the frame of `poses[i]`).
 /// Returns None with fewer than two views or a degenerate configuration. No cheirality check.
 pub fn triangulate_linear(poses: &[Rigid3], bearings: &[Vector3<f64>]) -> Option<Vector3<f64>> {

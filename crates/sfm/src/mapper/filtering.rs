@@ -7,19 +7,7 @@ use nalgebra::Vector3;
 
 use super::{Run, Segment};
 use crate::correspondence::Observation;
-use crate::triangulation::triangulation_angle;
-
-/// Whether some pair of camera centres sees `point` under at least `min_angle`.
-fn any_angle_at_least(centers: &[Vector3<f64>], point: &Vector3<f64>, min_angle: f64) -> bool {
-    for i in 0..centers.len() {
-        for j in i + 1..centers.len() {
-            if triangulation_angle(&centers[i], &centers[j], point) >= min_angle {
-                return true;
-            }
-        }
-    }
-    false
-}
+use crate::triangulation::any_angle_at_least;
 
 /// What filtering does to one point.
 enum Verdict {

@@ -11,6 +11,10 @@
 //! Every image is localised against the mapper's registrations only (not against images
 //! localised in the same run), so results do not depend on order or thread count, and each image
 //! draws its RANSAC samples from its own seeded generator.
+//!
+//! [`refine_jointly`] then optionally refines a model's keyframes and localised frames together
+//! over its points (one global bundle adjustment and the mapper's filter), so that the localised
+//! frames take part in the structure too (`endosfm localise --bundle-adjust`, the fast preset).
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -28,6 +32,9 @@ use crate::bundle_adjustment::{
 };
 use crate::input::MapperInput;
 use endosfm_estimators::{estimate_absolute_pose, AbsolutePoseOptions};
+
+mod joint;
+pub use joint::{refine_jointly, JointOptions, JointReport};
 
 /// Acceptance rules and estimator settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]

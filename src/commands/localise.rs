@@ -22,10 +22,12 @@ use crate::GlobalArgs;
 #[derive(Debug, clap::Args)]
 #[command(
     after_help = "Examples:\n  endosfm localise run1/database.db --sparse run1\n  \
-endosfm localise run1/database.db --sparse run1/sparse --min-inliers 50 --max-error 3\n\n\
+endosfm localise run1/database.db --sparse run1/sparse --min-inliers 50 --max-error 3\n  \
+endosfm localise run1/database.db --sparse run1 --bundle-adjust\n\n\
 Every image of the database that no model under DIR registers is localised against the model it\n\
 shares most 2D-3D correspondences with (its verified pairs with registered images), by P3P\n\
-LO-RANSAC and a motion-only refinement, and added to that model (points unchanged, tracks grow).\n\
+LO-RANSAC and a motion-only refinement, and added to that model (points unchanged, tracks grow;\n\
+with --bundle-adjust the model's images and points are then refined together and filtered).\n\
 The models and their points.ply are rewritten in place (atomically). frames.csv (default: beside\n\
 the database, when it exists) gets the columns status (keyframe, localised, dropped-by-selection,\n\
 unregistered), segment, inliers, reproj_error_px and status_reason; localise.json beside it has the\n\
@@ -295,7 +297,7 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
     let added = apply(&mut recs, &input, &outcomes).context("adding the localised images")?;
     let num_localised: usize = added.iter().sum();
     let joint = if args.bundle_adjust {
-        refine_models(&mut recs, &added)?
+        refine_models(&mut recs, &added, &input, &outcomes)?
     } else {
         Vec::new()
     };
@@ -398,16 +400,26 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
 fn refine_models(
     recs: &mut [Reconstruction],
     added: &[usize],
+    input: &MapperInput,
+    outcomes: &[Outcome],
 ) -> anyhow::Result<Vec<(usize, JointReport)>> {
     let mut reports = Vec::new();
     for (m, (rec, &a)) in recs.iter_mut().zip(added).enumerate() {
         if a == 0 {
             continue;
         }
-        let report = refine_jointly(rec, &JointOptions::default())
+        let localised: Vec<u32> = outcomes
+            .iter()
+            .filter(|o| o.model == Some(m) && o.result.is_ok())
+            .map(|o| o.image_id)
+            .collect();
+        let report = refine_jointly(rec, input, &localised, &JointOptions::default())
             .with_context(|| format!("bundle adjustment of model {m} with its localised frames"))?;
         tracing::info!(
-            "model {m}: joint bundle adjustment of {} images, {} observations: {:.3} -> {:.3} px, {} observations and {} points filtered, {:.2} s",
+            "model {m}: {} new points ({} observations) and {} observations added through the localised frames; joint bundle adjustment of {} images, {} observations: {:.3} -> {:.3} px, {} observations and {} points filtered, {:.2} s",
+            report.extension.new_points,
+            report.extension.new_point_observations,
+            report.extension.continued_observations,
             report.images,
             report.observations,
             report.initial_rms_px,

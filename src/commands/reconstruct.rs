@@ -90,8 +90,8 @@ pub struct Args {
     #[arg(long)]
     pub force: bool,
     /// The stage defaults to start from (a config file, the flags above and `--set` override
-    /// them): `fast` picks keyframes by measured motion, maps them at a 640-px working resolution
-    /// and localises every other frame against the map; `exhaustive` maps every kept frame at full
+    /// them): `fast` picks keyframes by measured motion, maps them at a 640-px working resolution,
+    /// localises every other frame against the map and refines all together; `exhaustive` maps every kept frame at full
     /// resolution, matched with the next 10, with refined keypoints (the last hundredth of a
     /// degree, at many times the cost).
     #[arg(long, value_enum, default_value_t = Preset::Exhaustive)]

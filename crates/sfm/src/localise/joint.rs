@@ -18,7 +18,10 @@ use crate::bundle_adjustment::{
     solve, BaError, BaOptions, BaSelection, BaSummary, Gauge, LossFunction, ReconstructionProblem,
     SolverOptions,
 };
+use crate::input::MapperInput;
 use crate::triangulation::any_angle_at_least;
+
+use super::extend::{extend_tracks, Extension};
 
 /// Settings of [`refine_jointly`] (the mapper's defaults).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -31,6 +34,10 @@ pub struct JointOptions {
     pub min_tri_angle_deg: f64,
     /// LM iterations of each adjustment (the mapper's `ba_global_max_iterations`).
     pub max_iterations: usize,
+    /// Before the adjustment, follow the localised frames' free keypoints through their
+    /// verified matches into new points and longer tracks ([`extend_tracks`]; new points are
+    /// checked against `max_error_px` and `min_tri_angle_deg`, as the mapper's).
+    pub extend_tracks: bool,
 }
 
 impl Default for JointOptions {
@@ -39,6 +46,7 @@ impl Default for JointOptions {
             max_error_px: 4.0,
             min_tri_angle_deg: 1.5,
             max_iterations: 50,
+            extend_tracks: true,
         }
     }
 }
@@ -62,17 +70,34 @@ pub struct JointReport {
     pub removed_observations: usize,
     /// Points the filter deleted (too few observations left, or too narrow).
     pub removed_points: usize,
+    /// What the tracks through the localised frames added before the adjustment.
+    pub extension: Extension,
     /// Wall time (seconds).
     pub seconds: f64,
 }
 
 /// Refines every registered image and point of `rec` together, filters, and refines again
 /// when the filter changed more than 1 % of the observations. Intrinsics stay constant.
+/// `localised`: the images localised into `rec`, whose tracks are extended first (`input`'s
+/// verified matches; see [`JointOptions::extend_tracks`]).
 pub fn refine_jointly(
     rec: &mut Reconstruction,
+    input: &MapperInput,
+    localised: &[u32],
     options: &JointOptions,
 ) -> Result<JointReport, BaError> {
     let t0 = Instant::now();
+    let extension = if options.extend_tracks {
+        extend_tracks(
+            rec,
+            input,
+            localised,
+            options.max_error_px,
+            options.min_tri_angle_deg,
+        )
+    } else {
+        Extension::default()
+    };
     let first = adjust(rec, options)?;
     let points_before = rec.points3d().len();
     let removed_observations = filter(rec, options);
@@ -86,6 +111,7 @@ pub fn refine_jointly(
         final_rms_px: BaSummary::rms(first.final_cost, first.num_observations),
         removed_observations,
         removed_points,
+        extension,
         seconds: 0.0,
     };
     if removed_observations > first.num_observations / 100 {
@@ -365,7 +391,8 @@ mod tests {
         let rot_localised = localised.iter().sum::<f64>() / localised.len() as f64;
 
         let mut rec = model.clone();
-        let report = refine_jointly(&mut rec, &JointOptions::default()).unwrap();
+        let report =
+            refine_jointly(&mut rec, &MapperInput::new(), &[], &JointOptions::default()).unwrap();
         rec.validate().unwrap();
         let (rot_after, pts_after) = s.errors(&rec);
         assert_eq!(report.images, IMAGES as usize);
@@ -383,7 +410,13 @@ mod tests {
         );
         // Deterministic: the same model twice gives the same result, bit for bit.
         let mut again = model.clone();
-        refine_jointly(&mut again, &JointOptions::default()).unwrap();
+        refine_jointly(
+            &mut again,
+            &MapperInput::new(),
+            &[],
+            &JointOptions::default(),
+        )
+        .unwrap();
         assert_eq!(again, rec);
     }
 
@@ -412,7 +445,8 @@ mod tests {
         let mut rec = s.model();
         let observations = rec.num_observations();
 
-        let report = refine_jointly(&mut rec, &JointOptions::default()).unwrap();
+        let report =
+            refine_jointly(&mut rec, &MapperInput::new(), &[], &JointOptions::default()).unwrap();
         rec.validate().unwrap();
         assert_eq!(report.removed_points, 1, "{report:?}");
         assert!(rec.point3d(201).is_none(), "the far point is gone");

@@ -33,7 +33,9 @@ use crate::bundle_adjustment::{
 use crate::input::MapperInput;
 use endosfm_estimators::{estimate_absolute_pose, AbsolutePoseOptions};
 
+mod extend;
 mod joint;
+pub use extend::{extend_tracks, Extension};
 pub use joint::{refine_jointly, JointOptions, JointReport};
 
 /// Acceptance rules and estimator settings.

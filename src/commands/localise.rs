@@ -27,7 +27,8 @@ endosfm localise run1/database.db --sparse run1 --bundle-adjust\n\n\
 Every image of the database that no model under DIR registers is localised against the model it\n\
 shares most 2D-3D correspondences with (its verified pairs with registered images), by P3P\n\
 LO-RANSAC and a motion-only refinement, and added to that model (points unchanged, tracks grow;\n\
-with --bundle-adjust the model's images and points are then refined together and filtered).\n\
+with --bundle-adjust new points are made through the localised frames' matches and the model's\n\
+images and points are then refined together and filtered).\n\
 The models and their points.ply are rewritten in place (atomically). frames.csv (default: beside\n\
 the database, when it exists) gets the columns status (keyframe, localised, dropped-by-selection,\n\
 unregistered), segment, inliers, reproj_error_px and status_reason; localise.json beside it has the\n\
@@ -56,10 +57,11 @@ pub struct Args {
     /// frames.csv to update (default: frames.csv beside the database, if it exists).
     #[arg(long, value_name = "FILE")]
     pub frames_csv: Option<PathBuf>,
-    /// Then refine each model that gained frames: one bundle adjustment of its keyframes,
-    /// localised frames and points together (intrinsics constant), the mapper's filter of
-    /// observations over 4 px and of narrow points, and a second adjustment when the filter
-    /// removed more than 1 %. Points then move; without it they stay as the mapper left them.
+    /// Then refine each model that gained frames: the localised frames' free keypoints followed
+    /// through their verified matches into new points (or onto a matched point), one bundle
+    /// adjustment of keyframes, localised frames and points together (intrinsics constant), the
+    /// mapper's filter of observations over 4 px and of narrow points, and a second adjustment
+    /// when the filter removed more than 1 %. Without it the points stay as the mapper left them.
     #[arg(long)]
     pub bundle_adjust: bool,
 }

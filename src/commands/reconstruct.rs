@@ -90,8 +90,8 @@ pub struct Args {
     #[arg(long)]
     pub force: bool,
     /// The stage defaults to start from (a config file, the flags above and `--set` override
-    /// them): `fast` picks keyframes by measured motion, maps them at a 640-px working resolution
-    /// and localises every other frame against the map; `exhaustive` maps every kept frame at full
+    /// them): `fast` picks keyframes by measured motion, maps them at a 640-px working resolution,
+    /// localises every other frame against the map and refines all together; `exhaustive` maps every kept frame at full
     /// resolution, matched with the next 10, with refined keypoints (the last hundredth of a
     /// degree, at many times the cost).
     #[arg(long, value_enum, default_value_t = Preset::Exhaustive)]
@@ -153,6 +153,10 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // Keyframes are sparse (easy_pinhole: 7 of 120 frames, all posed in the end), so the
             // mapper's minimum model size of 10 images would drop a good model.
             map.set("min-model-size", Some("3"));
+            // The localised frames then join the keyframes in one bundle adjustment, so that
+            // their observations refine the structure they were posed against.
+            let localise = stages.get_mut("localise").expect("stage exists");
+            localise.set_switch("bundle-adjust", true);
         }
     }
 }

@@ -69,6 +69,11 @@ pub struct Args {
     /// Re-match with the epipolar constraint after verification.
     #[arg(long)]
     pub guided: bool,
+    /// How verification's RANSAC draws its minimal samples: `uniform` (from all matches), or
+    /// `progressive` (PROSAC: the matches of highest descriptor similarity first, stopping as soon
+    /// as they prove the model; see docs/BENCHMARKS.md "Progressive sampling").
+    #[arg(long, value_name = "MODE", default_value = "uniform")]
+    pub sampler: String,
     /// How pairs within the sequential window are searched: `exhaustive` (every keypoint against
     /// every keypoint) or `predicted` (each keypoint only around where the pair's measured motion
     /// puts it, falling back to exhaustive when the motion cannot be measured; experimental, see
@@ -179,6 +184,16 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             .into())
         }
     };
+    let progressive_sampling = match args.sampler.as_str() {
+        "progressive" => true,
+        "uniform" => false,
+        other => {
+            return Err(UsageError(format!(
+                "--sampler {other:?}: expected uniform or progressive"
+            ))
+            .into())
+        }
+    };
     if matches!(
         mode,
         PairMode::Sequential | PairMode::Retrieval | PairMode::Keyframes
@@ -236,6 +251,7 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             max_error_px: args.max_error,
             confidence: args.confidence,
             min_num_inliers: args.min_inliers,
+            progressive_sampling,
             ..Default::default()
         },
         descriptor_format,

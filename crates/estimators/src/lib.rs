@@ -10,7 +10,8 @@
 //! * Absolute pose ([`estimate_absolute_pose`]): Lambda Twist P3P in [`LoRansac`], the pose then
 //!   refined with its inlier set to a fixed point.
 //! * RANSAC: the [`Estimator`] trait and [`LoRansac`] (confidence-driven iteration count, MSAC
-//!   scoring, local optimisation by re-estimation on the inliers, deterministic for a seed).
+//!   scoring, local optimisation by re-estimation on the inliers, uniform or progressive (PROSAC)
+//!   sampling, deterministic for a seed).
 //!
 //! Conventions: correspondences are (x1 in camera 1, x2 in camera 2); essential and fundamental
 //! matrices satisfy `x2ᵀ E x1 = 0`; relative poses are `cam2_from_cam1` (`x2 = R x1 + t`), as in
@@ -25,6 +26,7 @@ mod linalg;
 mod p3p;
 mod poly;
 mod pose;
+mod prosac;
 mod ransac;
 mod sim3;
 
@@ -49,6 +51,7 @@ pub use pose::{
 };
 pub use ransac::{
     required_iterations, Estimator, LoRansac, Ranking, RansacError, RansacOptions, RansacReport,
+    Sampler,
 };
 pub use sim3::{PointPair, Sim3Estimator};
 

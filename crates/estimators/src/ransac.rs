@@ -11,10 +11,14 @@
 //! soon as the likelihood ratio of "bad model" over "good model" exceeds a threshold, so bad
 //! hypotheses cost a few residuals instead of all of them; the iteration bound accounts for the
 //! small chance of rejecting a good model.
-//! Sampling uses ChaCha8 seeded by [`RansacOptions::seed`], so results are reproducible.
+//! Samples are drawn uniformly or, for data ordered best first, progressively
+//! ([`Sampler::Progressive`], PROSAC). Sampling uses ChaCha8 seeded by [`RansacOptions::seed`], so
+//! results are reproducible.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+
+use crate::prosac::{min_stopping_prefix, stopping_prefix, Schedule};
 
 /// Residuals computed per batch in full scores (the model's entries loaded once per batch).
 const BLOCK: usize = 64;
@@ -95,6 +99,29 @@ impl Ranking {
     }
 }
 
+/// How minimal samples are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Sampler {
+    /// Every sample uniformly from all data; the iteration bound from the best model's inlier
+    /// ratio over all data.
+    #[default]
+    Uniform,
+    /// PROSAC (Chum and Matas, "Matching with PROSAC: progressive sample consensus") for data
+    /// ordered best first: the samples are drawn from a prefix of the data that grows on the
+    /// paper's schedule (its `T_N` is [`RansacOptions::max_iterations`]) from the best `m` to all
+    /// data, and the run stops by the paper's criterion. That is, when the best model's inliers
+    /// within some prefix of `n` data are more than chance gives (non-randomness at 5 %, with a
+    /// bad model's inlier probability taken as 5 %) and enough samples were drawn for that
+    /// prefix's inlier ratio (maximality); the prefix then stops growing. Unlike the paper, only
+    /// prefixes of at least a quarter of the data (and the current one) count: the best-ranked
+    /// matches of an image pair crowd into its most textured part, and a model proven on a few of
+    /// them alone can be a local one (measured on video pairs: 4 % fewer inliers than uniform
+    /// sampling without the bound, 1 % with it). When the best-ranked data hold more inliers than
+    /// the rest, it stops far earlier than uniform sampling; with data in random order it
+    /// behaves as uniform sampling.
+    Progressive,
+}
+
 /// RANSAC settings. Defaults follow COLMAP and the paper: confidence 0.9999.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RansacOptions {
@@ -115,6 +142,8 @@ pub struct RansacOptions {
     pub sprt: bool,
     /// How models are ranked.
     pub ranking: Ranking,
+    /// How minimal samples are drawn.
+    pub sampler: Sampler,
 }
 
 impl Default for RansacOptions {
@@ -128,6 +157,7 @@ impl Default for RansacOptions {
             seed: 0,
             sprt: true,
             ranking: Ranking::Msac,
+            sampler: Sampler::Uniform,
         }
     }
 }
@@ -186,7 +216,15 @@ pub fn required_iterations(inlier_ratio: f64, min_samples: usize, confidence: f6
     if inlier_ratio >= 1.0 {
         return 1;
     }
-    let p_good = inlier_ratio.powi(min_samples as i32);
+    iterations_for_good_sample(inlier_ratio.powi(min_samples as i32), confidence)
+}
+
+/// Iterations needed so that a sample that is good with probability `p_good` each time was
+/// drawn with probability `confidence`.
+pub(crate) fn iterations_for_good_sample(p_good: f64, confidence: f64) -> usize {
+    if p_good >= 1.0 {
+        return 1;
+    }
     if p_good <= 0.0 {
         return usize::MAX;
     }
@@ -421,14 +459,23 @@ impl<E: Estimator> LoRansac<E> {
             Vec::new()
         };
         let mut models_seen = 0usize;
+        let mut schedule =
+            (o.sampler == Sampler::Progressive).then(|| Schedule::new(m, n, o.max_iterations));
+        let mut picks = Vec::with_capacity(m);
         while iterations < max_iter.max(o.min_iterations) && iterations < o.max_iterations {
             iterations += 1;
             sample.clear();
-            sample.extend(
-                rand::seq::index::sample(&mut rng, n, m)
-                    .into_iter()
-                    .map(|i| data[i].clone()),
-            );
+            match schedule.as_mut() {
+                None => sample.extend(
+                    rand::seq::index::sample(&mut rng, n, m)
+                        .into_iter()
+                        .map(|i| data[i].clone()),
+                ),
+                Some(s) => {
+                    s.sample(iterations, &mut rng, &mut picks);
+                    sample.extend(picks.iter().map(|&i| data[i].clone()));
+                }
+            }
             for model in self.estimator.estimate(&sample) {
                 models_seen += 1;
                 let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1.score);
@@ -448,7 +495,7 @@ impl<E: Estimator> LoRansac<E> {
                 };
                 if best.as_ref().is_none_or(|b| o.ranking.better(q, b.1)) {
                     let (model, q) = self.local_optimize(model, q, data, t2, &mut buffer);
-                    let (_, count) = self.inliers(&model, data, t2);
+                    let (mask, count) = self.inliers(&model, data, t2);
                     best = Some((model, q));
                     let w = count as f64 / n as f64;
                     if o.sprt && w > sprt.epsilon {
@@ -463,6 +510,25 @@ impl<E: Estimator> LoRansac<E> {
                         w
                     };
                     max_iter = required_iterations(w_eff, m, o.confidence).min(o.max_iterations);
+                    if let Some(s) = schedule.as_mut() {
+                        let survival = if o.sprt {
+                            1.0 - 1.0 / sprt.threshold
+                        } else {
+                            1.0
+                        };
+                        let stop = stopping_prefix(
+                            &mask,
+                            s.non_random(),
+                            m,
+                            s.prefix().max(min_stopping_prefix(n)),
+                            o.confidence,
+                            survival,
+                        );
+                        if let Some((prefix, k)) = stop {
+                            max_iter = k.min(o.max_iterations);
+                            s.limit_to(prefix);
+                        }
+                    }
                 }
             }
         }
@@ -680,6 +746,89 @@ mod tests {
             .unwrap();
             assert_eq!(r.num_inliers, 100, "sprt {sprt}");
         }
+    }
+
+    /// 400 points on y = 2x - 1 or random: 135 of the first 150 on the line, 30 of the other 250
+    /// (41 % in all), as matches ranked by quality tend to be.
+    fn ranked_line_data() -> Vec<(f64, f64)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        (0..400)
+            .map(|i| {
+                let x = rng.random_range(0.0..20.0);
+                let on_line = if i < 150 { i % 10 != 0 } else { i % 25 < 3 };
+                if on_line {
+                    (x, 2.0 * x - 1.0)
+                } else {
+                    (x, rng.random_range(-50.0..50.0))
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn progressive_sampling_finds_the_model_in_fewer_iterations_when_the_best_come_first() {
+        let data = ranked_line_data();
+        let truth: Vec<bool> = data
+            .iter()
+            .map(|&(x, y)| (y - (2.0 * x - 1.0)).abs() < 1e-9)
+            .collect();
+        assert_eq!(truth.iter().filter(|&&b| b).count(), 165);
+        let run = |sampler: Sampler, seed: u64| {
+            LoRansac::new(
+                Line,
+                RansacOptions {
+                    max_error: 1e-6,
+                    min_iterations: 1,
+                    seed,
+                    sampler,
+                    ..Default::default()
+                },
+            )
+            .run(&data)
+            .unwrap()
+        };
+        let (mut uniform, mut progressive) = (0, 0);
+        for seed in 0..10 {
+            let (u, p) = (run(Sampler::Uniform, seed), run(Sampler::Progressive, seed));
+            for r in [&u, &p] {
+                assert!((r.model.0 - 2.0).abs() < 1e-9 && (r.model.1 + 1.0).abs() < 1e-9);
+                assert_eq!(r.inliers, truth, "seed {seed}");
+            }
+            // The same seed gives the same run.
+            let again = run(Sampler::Progressive, seed);
+            assert_eq!((again.model, again.iterations), (p.model, p.iterations));
+            uniform += u.iterations;
+            progressive += p.iterations;
+        }
+        // Uniform sampling needs about log(1e-4) / log(1 - 0.41²) = 50 iterations (more with the
+        // SPRT's margin); the first 150 points, 90 % inliers, need 6.
+        assert!(
+            uniform >= 10 * 45,
+            "uniform: {uniform} iterations over 10 seeds"
+        );
+        assert!(
+            progressive <= 10 * 10,
+            "progressive: {progressive} iterations over 10 seeds"
+        );
+    }
+
+    #[test]
+    fn progressive_sampling_of_unranked_data_still_finds_the_model() {
+        // The inliers last: the schedule reaches them and the stopping rule waits for them.
+        let mut data = ranked_line_data();
+        data.reverse();
+        let r = LoRansac::new(
+            Line,
+            RansacOptions {
+                max_error: 1e-6,
+                sampler: Sampler::Progressive,
+                ..Default::default()
+            },
+        )
+        .run(&data)
+        .unwrap();
+        assert!((r.model.0 - 2.0).abs() < 1e-9 && (r.model.1 + 1.0).abs() < 1e-9);
+        assert_eq!(r.num_inliers, 165);
     }
 
     #[test]

@@ -36,13 +36,14 @@ pub use error::MatchError;
 pub use guided::guided_match;
 pub use keyframes::{match_keyframes, KeyframeOptions, KeyframeRun, Role};
 pub use matcher::{
-    match_descriptors, match_descriptors_f32, DescriptorFormat, DescriptorSet, MatchOptions,
+    match_descriptors, match_descriptors_f32, match_quality, DescriptorFormat, DescriptorSet,
+    MatchOptions,
 };
 pub use metrics::{
     evaluate_matches, reference_poses, specular_flags, MatchMetrics, MetricsInput, MetricsReport,
 };
 pub use pipeline::{
-    match_images, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
+    match_images, pair_seed, select_pairs, MatchingOptions, MatchingSummary, PairMode, PairOptions,
 };
 pub use predicted::{match_predicted, PredictedOptions};
 pub use refine::{

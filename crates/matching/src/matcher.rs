@@ -408,6 +408,23 @@ pub fn match_descriptors(
     match_descriptors_f32(a, b, options)
 }
 
+/// The descriptor similarity of each match (dot product of the two L2-normalised rows: the
+/// cosine, higher is better), the quality by which verification may try the best matches first.
+/// Every match must index existing rows (`verify_pair` checks the same before using it).
+pub fn match_quality(a: &DescriptorSet, b: &DescriptorSet, matches: &[[u32; 2]]) -> Vec<f32> {
+    fn row(s: &DescriptorSet, i: u32) -> Option<&[f32]> {
+        let i = i as usize;
+        s.data.get(i * s.dim..(i + 1) * s.dim)
+    }
+    matches
+        .iter()
+        .map(|&[i, j]| match (row(a, i), row(b, j)) {
+            (Some(x), Some(y)) if a.dim == b.dim => x.iter().zip(y).map(|(p, q)| p * q).sum(),
+            _ => f32::NEG_INFINITY,
+        })
+        .collect()
+}
+
 /// [`match_descriptors`] on the portable f32 path only (blocked `sgemm` and scans), whatever
 /// the CPU: the reference the int8 kernel is checked against. Same results up to ties within
 /// f32 rounding.

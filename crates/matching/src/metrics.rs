@@ -210,6 +210,7 @@ pub fn evaluate_matches(
                     &cam_of[b],
                     &kps[b],
                     &kept,
+                    None,
                     verify,
                     crate_pair_seed(seed, *a, *b),
                 )?;

@@ -8,7 +8,9 @@ use rayon::prelude::*;
 
 use crate::error::MatchError;
 use crate::guided::guided_match;
-use crate::matcher::{match_descriptors, DescriptorFormat, DescriptorSet, MatchOptions};
+use crate::matcher::{
+    match_descriptors, match_quality, DescriptorFormat, DescriptorSet, MatchOptions,
+};
 use crate::pairs::{
     exhaustive_pairs, read_match_list, retrieval_pairs, sequential_pairs, Vocabulary,
 };
@@ -288,8 +290,9 @@ pub fn select_pairs<S: FeatureSource + ?Sized>(
     .collect())
 }
 
-/// A reproducible per-pair seed.
-pub(crate) fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
+/// The seed of pair (`a`, `b`) under the run's `seed` (its RANSAC runs): reproducible, and the same for
+/// every caller that verifies the pair again.
+pub fn pair_seed(seed: u64, a: u32, b: u32) -> u64 {
     let mut x = seed ^ (endosfm_colmap::pair_id(a, b) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     // splitmix64 finaliser
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -461,12 +464,17 @@ impl<'a> PairContext<'a> {
                 .map_err(|e| MatchError::Descriptors(format!("pair ({ia}, {ib}): {e}")))?,
         };
         let seed = pair_seed(options.seed, ia, ib);
+        let quality = options
+            .verify
+            .progressive_sampling
+            .then(|| match_quality(xa, xb, &raw));
         let mut v = verify_pair(
             c1,
             &da.keypoints,
             c2,
             &db_.keypoints,
             &raw,
+            quality.as_deref(),
             &options.verify,
             seed,
         )?;

@@ -25,7 +25,7 @@ use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometr
 use endosfm_estimators::{
     angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
     relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
-    HomographyEstimator, LoRansac, Ranking, RansacOptions, RansacReport, RelativePose,
+    HomographyEstimator, LoRansac, Ranking, RansacOptions, RansacReport, RelativePose, Sampler,
 };
 use endosfm_geometry::{Camera, Rigid3};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -59,6 +59,11 @@ pub struct VerifyOptions {
     /// pair, about 15% more CPU); 1, the default, suits `endosfm match`, which already verifies
     /// pairs in parallel. Results depend on this number, never on the thread count.
     pub ransac_chains: usize,
+    /// Progressive sampling (PROSAC, `Sampler::Progressive`) when the matches come with a
+    /// quality: minimal samples are drawn first from the best matches, and a pair whose best
+    /// matches are mostly inliers stops long before uniform sampling's bound on all of them.
+    /// Without a quality the samples are uniform.
+    pub progressive_sampling: bool,
 }
 
 impl Default for VerifyOptions {
@@ -74,6 +79,7 @@ impl Default for VerifyOptions {
             panoramic_max_deviation: 1e-3,
             refine: true,
             ransac_chains: 1,
+            progressive_sampling: false,
         }
     }
 }
@@ -148,19 +154,34 @@ pub fn homography_rotation(h: &Matrix3<f64>, max_deviation: f64) -> Option<UnitQ
     (s.amax() < max_deviation).then(|| UnitQuaternion::from_matrix(&hn))
 }
 
-/// Verifies one pair. `matches` are (index in image 1, index in image 2); `seed` makes the
-/// RANSAC runs reproducible (callers derive it from the global seed and the pair).
+/// Verifies one pair. `matches` are (index in image 1, index in image 2); `quality`, when given,
+/// one value per match, higher for a match more likely right (e.g. `match_quality`), for
+/// [`VerifyOptions::progressive_sampling`]; `seed` makes the RANSAC runs reproducible (callers
+/// derive it from the global seed and the pair). The inlier matches keep the order of `matches`.
+#[allow(clippy::too_many_arguments)]
 pub fn verify_pair(
     cam1: &DbCamera,
     kp1: &Keypoints,
     cam2: &DbCamera,
     kp2: &Keypoints,
     matches: &[[u32; 2]],
+    quality: Option<&[f32]>,
     options: &VerifyOptions,
     seed: u64,
 ) -> Result<Verification, MatchError> {
     check_matches(matches, kp1.len(), kp2.len(), "verification")?;
-    let (data, index) = match_rays(cam1, kp1, cam2, kp2, matches);
+    if let Some(q) = quality.filter(|q| q.len() != matches.len()) {
+        return Err(MatchError::Invalid(format!(
+            "verification: {} quality values for {} matches",
+            q.len(),
+            matches.len()
+        )));
+    }
+    let (mut data, mut index) = match_rays(cam1, kp1, cam2, kp2, matches);
+    let ranked = options.progressive_sampling && quality.is_some();
+    if let Some(q) = quality.filter(|_| ranked) {
+        rank_by_quality(&mut data, &mut index, q);
+    }
     let mut geometry = TwoViewGeometry::new(TwoViewConfig::Degenerate, Vec::new());
     geometry.camera1 = Some(cam1.clone());
     geometry.camera2 = Some(cam2.clone());
@@ -183,7 +204,7 @@ pub fn verify_pair(
         )));
     }
     let calibrated = cam1.has_prior_focal_length && cam2.has_prior_focal_length;
-    let models = estimate_models(&data, options, f, seed, calibrated);
+    let models = estimate_models(&data, options, f, seed, calibrated, ranked);
     let (ne, nf, nh) = (
         num_inliers(&models.e),
         num_inliers(&models.f),
@@ -216,14 +237,35 @@ pub fn verify_pair(
         &PixelFrames::new(&cam1.camera, &cam2.camera),
         calibrated,
     );
-    out.geometry.inlier_matches = chosen
+    let mut inliers: Vec<usize> = chosen
         .inlier_mask
         .iter()
         .zip(&index)
         .filter(|(b, _)| **b)
-        .map(|(_, &k)| matches[k])
-        .collect::<Matches>();
+        .map(|(_, &k)| k)
+        .collect();
+    if ranked {
+        inliers.sort_unstable();
+    }
+    out.geometry.inlier_matches = inliers.into_iter().map(|k| matches[k]).collect::<Matches>();
     Ok(out)
+}
+
+/// Orders the ray pairs and their match indices by decreasing `quality` (of the matches; ties
+/// and non-finite values in match order, the latter last), as progressive sampling takes them.
+fn rank_by_quality(data: &mut Vec<BearingPair>, index: &mut Vec<usize>, quality: &[f32]) {
+    let key = |k: usize| {
+        let q = quality[k];
+        if q.is_finite() {
+            q
+        } else {
+            f32::NEG_INFINITY
+        }
+    };
+    let mut order: Vec<usize> = (0..index.len()).collect();
+    order.sort_by(|&a, &b| key(index[b]).total_cmp(&key(index[a])).then(a.cmp(&b)));
+    *data = order.iter().map(|&i| data[i]).collect();
+    *index = order.iter().map(|&i| index[i]).collect();
 }
 
 /// The matches both of whose keypoints unproject, as ray pairs, with their indices in `matches`.
@@ -265,13 +307,15 @@ fn num_inliers(report: &Option<RansacReport<Matrix3<f64>>>) -> usize {
 }
 
 /// E (calibrated pairs only), then F and H in parallel, each by LO-RANSAC with its own seed salt;
-/// `f` converts the pixel threshold into an angle.
+/// `f` converts the pixel threshold into an angle; `ranked`: `data` are ordered best first, for
+/// progressive sampling.
 fn estimate_models(
     data: &[BearingPair],
     options: &VerifyOptions,
     f: f64,
     seed: u64,
     calibrated: bool,
+    ranked: bool,
 ) -> Models {
     let ropts = |salt: u64| RansacOptions {
         max_error: options.max_error_px / f,
@@ -282,9 +326,21 @@ fn estimate_models(
         sprt: true,
         seed: seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15),
         ranking: Ranking::Msac,
+        sampler: Sampler::Uniform,
+    };
+    // The epipolar models sample progressively. H stays uniform: in a tube it is a local model
+    // (the largest near-planar patch), which need not hold the best-ranked matches; sampled
+    // progressively it lost 9 % of its inliers and half the PLANAR pairs of `long`.
+    let epipolar = |salt: u64| RansacOptions {
+        sampler: if ranked {
+            Sampler::Progressive
+        } else {
+            Sampler::Uniform
+        },
+        ..ropts(salt)
     };
     let e_rep = if calibrated {
-        LoRansac::new(EssentialEstimator, ropts(1))
+        LoRansac::new(EssentialEstimator, epipolar(1))
             .run_chains(data, options.ransac_chains)
             .ok()
     } else {
@@ -295,8 +351,7 @@ fn estimate_models(
     // the requested confidence cannot change the decision, so they are capped accordingly.
     let n = data.len() as f64;
     let ne0 = e_rep.as_ref().map_or(0, |r| r.num_inliers) as f64;
-    let cap = |ratio: f64, m: usize, salt: u64| {
-        let mut o = ropts(salt);
+    let cap = |ratio: f64, m: usize, mut o: RansacOptions| {
         if ne0 > 0.0 {
             let w = (ne0 * ratio / n).min(1.0);
             let it = endosfm_estimators::required_iterations(w, m, options.confidence);
@@ -304,8 +359,8 @@ fn estimate_models(
         }
         o
     };
-    let f_opts = cap(1.0 / options.min_e_f_inlier_ratio.max(1e-6), 7, 2);
-    let h_opts = cap(options.max_h_inlier_ratio, 4, 3);
+    let f_opts = cap(1.0 / options.min_e_f_inlier_ratio.max(1e-6), 7, epipolar(2));
+    let h_opts = cap(options.max_h_inlier_ratio, 4, ropts(3));
     let (f_rep, h_rep) = rayon::join(
         || {
             LoRansac::new(FundamentalEstimator, f_opts)
@@ -675,7 +730,8 @@ mod tests {
     fn general_fisheye_and_pinhole_pairs_are_calibrated() {
         for (cam, seed) in [(fisheye(), 1u64), (pinhole(), 2)] {
             let (k1, k2, m, r, t) = scene(Kind::General, &cam.camera, 300, 300, seed);
-            let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 7).unwrap();
+            let v =
+                verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 7).unwrap();
             let g = &v.geometry;
             assert_eq!(g.config, TwoViewConfig::Calibrated);
             let pose = g.cam2_from_cam1.as_ref().unwrap();
@@ -706,13 +762,13 @@ mod tests {
     fn rotation_is_panoramic_and_plane_is_planar() {
         let cam = pinhole();
         let (k1, k2, m, r, _) = scene(Kind::Rotation, &cam.camera, 200, 100, 3);
-        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 1).unwrap();
         assert_eq!(v.geometry.config, TwoViewConfig::Panoramic);
         let pose = v.geometry.cam2_from_cam1.unwrap();
         assert!(pose.rotation.angle_to(&r) < 1e-3);
         assert!(pose.translation.norm() == 0.0);
         let (k1, k2, m, r, _) = scene(Kind::Plane, &cam.camera, 200, 100, 4);
-        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 1).unwrap();
         assert_eq!(v.geometry.config, TwoViewConfig::Planar);
         assert!(v.geometry.h.is_some());
         let _ = r;
@@ -739,25 +795,77 @@ mod tests {
     fn degenerate_and_bad_input() {
         let cam = pinhole();
         let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 10, 0, 5);
-        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 1).unwrap();
         assert_eq!(v.geometry.config, TwoViewConfig::Degenerate);
         assert!(v.geometry.inlier_matches.is_empty());
         let bad = vec![[0u32, 99u32]];
-        let e = verify_pair(&cam, &k1, &cam, &k2, &bad, &VerifyOptions::default(), 1).unwrap_err();
+        let e = verify_pair(
+            &cam,
+            &k1,
+            &cam,
+            &k2,
+            &bad,
+            None,
+            &VerifyOptions::default(),
+            1,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("match 0 = (0, 99)"), "{e}");
         // Only noise: no geometry. (With several hundred random matches an F with 7 degrees of
         // freedom finds 15 chance inliers at 3 px, in COLMAP too; 80 stay below that.)
         let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 0, 80, 6);
-        let v = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 1).unwrap();
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 1).unwrap();
         assert_eq!(v.geometry.config, TwoViewConfig::Degenerate);
+    }
+
+    #[test]
+    fn progressive_sampling_ranked_by_quality_finds_the_pose() {
+        // 150 true correspondences and 450 random matches (25 % inliers); the quality ranks 120 of
+        // the true ones first, as descriptor similarity tends to.
+        let cam = pinhole();
+        let (k1, k2, m, r, t) = scene(Kind::General, &cam.camera, 150, 450, 9);
+        let quality: Vec<f32> = (0..m.len())
+            .map(|i| if i < 120 { 1.0 - i as f32 * 1e-3 } else { 0.5 })
+            .collect();
+        let ranked = VerifyOptions {
+            progressive_sampling: true,
+            ..Default::default()
+        };
+        let v = verify_pair(&cam, &k1, &cam, &k2, &m, Some(&quality), &ranked, 4).unwrap();
+        let g = &v.geometry;
+        assert_eq!(g.config, TwoViewConfig::Calibrated);
+        // All 150 true matches are inliers, with the 7 random ones that fall within 3 px of the
+        // true epipolar lines; they pull the pose by 0.1°, by uniform sampling too.
+        let pose = g.cam2_from_cam1.as_ref().unwrap();
+        assert!(pose.rotation.angle_to(&r) < 3e-3);
+        assert!(pose.translation.dot(&t) > 0.999);
+        assert_eq!(g.inlier_matches.iter().filter(|m| m[0] < 150).count(), 150);
+        // The inliers keep the order of the matches.
+        assert!(g.inlier_matches.windows(2).all(|w| w[0][0] < w[1][0]));
+        // Same seed, same result; uniform sampling finds the same inliers.
+        let again = verify_pair(&cam, &k1, &cam, &k2, &m, Some(&quality), &ranked, 4).unwrap();
+        assert_eq!(v, again);
+        let uniform = verify_pair(&cam, &k1, &cam, &k2, &m, None, &ranked, 4).unwrap();
+        let true_inliers = |v: &Verification| {
+            v.geometry
+                .inlier_matches
+                .iter()
+                .filter(|m| m[0] < 150)
+                .count()
+        };
+        assert!(true_inliers(&uniform).abs_diff(true_inliers(&v)) <= 2);
+        let uniform_pose = uniform.geometry.cam2_from_cam1.unwrap();
+        assert!(uniform_pose.rotation.angle_to(&pose.rotation) < 1e-3);
+        // A quality per match or none.
+        assert!(verify_pair(&cam, &k1, &cam, &k2, &m, Some(&quality[1..]), &ranked, 4).is_err());
     }
 
     #[test]
     fn deterministic_for_a_seed() {
         let cam = fisheye();
         let (k1, k2, m, _, _) = scene(Kind::General, &cam.camera, 200, 200, 8);
-        let a = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 3).unwrap();
-        let b = verify_pair(&cam, &k1, &cam, &k2, &m, &VerifyOptions::default(), 3).unwrap();
+        let a = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 3).unwrap();
+        let b = verify_pair(&cam, &k1, &cam, &k2, &m, None, &VerifyOptions::default(), 3).unwrap();
         assert_eq!(a, b);
     }
 }

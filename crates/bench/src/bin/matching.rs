@@ -107,7 +107,7 @@ fn main() -> anyhow::Result<()> {
                 ..Default::default()
             };
             let t0 = Instant::now();
-            let v = verify_pair(&cam, &k1, &cam, &k2, &m, &options, run as u64)?;
+            let v = verify_pair(&cam, &k1, &cam, &k2, &m, None, &options, run as u64)?;
             times.push(t0.elapsed().as_secs_f64() * 1e3);
             inliers.push(v.geometry.inlier_matches.len());
         }
@@ -234,7 +234,7 @@ fn bench_verify_throughput(
             .par_iter()
             .enumerate()
             .map(|(i, (k1, k2, m))| {
-                verify_pair(cam, k1, cam, k2, m, &options, i as u64)
+                verify_pair(cam, k1, cam, k2, m, None, &options, i as u64)
                     .map(|v| v.geometry.inlier_matches.len())
                     .unwrap_or(0)
             })

@@ -316,6 +316,63 @@ fn bad_arguments_are_usage_errors() {
     );
     let out = endosfm(&["eval", "matches", db_s, "--format", "xml"]);
     assert_eq!(out.status.code(), Some(2));
+    let out = endosfm(&["match", "--database", db_s, "--sampler", "prosac"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected uniform or progressive"));
+}
+
+#[test]
+fn progressive_sampling_verifies_as_well_and_is_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut geometries = Vec::new();
+    for run in 0..2 {
+        let db_path = dir.path().join(format!("database{run}.db"));
+        let gt = dir.path().join(format!("gt{run}"));
+        build(&db_path, &gt);
+        let db_s = db_path.to_str().unwrap();
+        if run == 1 {
+            // Matched uniformly first: the progressive run replaces those results.
+            let out = endosfm(&["match", "--database", db_s, "--overlap", "2"]);
+            assert!(out.status.success());
+        }
+        let args = [
+            "match",
+            "--database",
+            db_s,
+            "--overlap",
+            "2",
+            "--sampler",
+            "progressive",
+        ];
+        let out = endosfm(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let out = endosfm(&[
+            "eval",
+            "matches",
+            db_s,
+            "--reference",
+            gt.to_str().unwrap(),
+            "--format",
+            "json",
+        ]);
+        assert!(out.status.success());
+        let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let all = &j["all"];
+        assert_eq!(all["num_pairs"], 7);
+        assert!(all["rotation_error_deg"][4].as_f64().unwrap() < 0.1);
+        geometries.push(
+            Database::open_read_only(&db_path)
+                .unwrap()
+                .all_two_view_geometries()
+                .unwrap(),
+        );
+    }
+    // The same seed gives the same geometries, whether the database was matched before or not.
+    assert_eq!(geometries[0], geometries[1]);
 }
 
 #[test]

@@ -71,6 +71,13 @@ fn reconstructs_a_rendered_colonoscopy_video_accurately() {
             .args(["--camera", model, "--camera-params", &params])
             .args(["--step", "2", "--preset", "fast"]);
         run_ok(&mut cmd);
+        let stages: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fast.join("stages.json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            stages["stages"]["match"]["options"]["sampler"][0], "progressive",
+            "the fast preset samples verification progressively"
+        );
         let keyframes = std::fs::read_to_string(fast.join("keyframes.txt")).unwrap();
         let num_keyframes = keyframes.lines().count();
         assert!((3..24).contains(&num_keyframes), "{keyframes}");

@@ -143,6 +143,12 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             let matching = stages.get_mut("match").expect("stage exists");
             matching.set("pairs", Some("keyframes"));
             matching.set("keyframe-list", Some(keyframe_list(out).into_os_string()));
+            // The keyframe pairs reach far (a keyframe and its 10th successor), where inliers
+            // are few and uniform sampling needs thousands of iterations; sampling the most
+            // similar descriptors first cuts verification to a third and the preset's time by
+            // 0.82x on `long`, accuracy within the seeds' spread (docs/BENCHMARKS.md,
+            // "Progressive sampling").
+            matching.set("sampler", Some("progressive"));
             // Refinement removes the detector's scale bias that forward motion turns into drift
             // (without it `long` drifts to 3.2 % ATE against 0.24 %), and it stays on every
             // written pair: on the keyframe pairs alone (`refine.image-list`) it costs half as

@@ -99,6 +99,10 @@ pub struct Args {
     /// Keyframes: ... or when it has fewer verified inliers against the keyframe than this.
     #[arg(long, value_name = "N", default_value_t = KeyframeOptions::default().min_inliers)]
     pub keyframe_min_inliers: usize,
+    /// Keyframes: ... or when it keeps fewer than this fraction of the inliers of the keyframe's
+    /// first successor (0 turns the bound off).
+    #[arg(long, value_name = "F", default_value_t = KeyframeOptions::default().min_overlap)]
+    pub keyframe_min_overlap: f64,
     /// Keyframes: the keyframe list (image names, one per line: COLMAP's image_list, for
     /// `map --image-list`); default keyframes.txt beside the database. The per-frame decisions go
     /// beside it, with the extension .csv.
@@ -206,6 +210,13 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             return Err(UsageError(format!(
                 "--keyframe-motion {} must be in (0, 1] (a fraction of the longer image side)",
                 args.keyframe_motion
+            ))
+            .into());
+        }
+        if !(0.0..1.0).contains(&args.keyframe_min_overlap) {
+            return Err(UsageError(format!(
+                "--keyframe-min-overlap {} must be in [0, 1) (a fraction of the first successor's inliers)",
+                args.keyframe_min_overlap
             ))
             .into());
         }
@@ -318,6 +329,7 @@ fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> 
         max_motion: args.keyframe_motion,
         min_inliers: args.keyframe_min_inliers,
         overlap: args.overlap,
+        min_overlap: args.keyframe_min_overlap,
     };
     let bar = StageBar::bar("match");
     let run = match_keyframes(db, opts, &kf, &bar)

@@ -11,7 +11,10 @@ pub(crate) fn null_space_9(rows: &[[f64; 9]]) -> Option<Vec<SMatrix<f64, 9, 1>>>
     if m >= 9 || !rows.iter().flatten().all(|v| v.is_finite()) {
         return None;
     }
-    let mut a: Vec<[f64; 9]> = rows.to_vec();
+    // On the stack: this runs once per minimal sample, hundreds of times per image pair.
+    let mut storage = [[0.0f64; 9]; 8];
+    storage[..m].copy_from_slice(rows);
+    let a = &mut storage[..m];
     let scale = a.iter().flatten().fold(0.0f64, |s, v| s.max(v.abs()));
     if scale == 0.0 {
         return None;

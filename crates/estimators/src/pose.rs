@@ -128,22 +128,26 @@ pub fn refine_relative_pose(
         Some(s) => s * s * (r2 / (s * s)).ln_1p(),
         None => r2,
     };
-    use crate::essential::angular_epipolar_error_sq;
+    use crate::essential::EpipolarRows;
     use nalgebra::{SMatrix, SVector};
-    let cost = |p: &RelativePose| -> f64 {
-        let e = p.essential();
-        pairs
-            .iter()
-            .map(|d| rho(angular_epipolar_error_sq(&e, &d.x1, &d.x2)))
-            .sum()
+    // The squared angular errors come from the batched kernel (four pairs at a time, the same
+    // values bit for bit as `angular_epipolar_error_sq`): the refinement evaluates every pair
+    // some 70 times, and this was a fifth of verification's time.
+    let mut errors = vec![0.0; pairs.len()];
+    let mut cost = |p: &RelativePose| -> f64 {
+        EpipolarRows::new(&p.essential()).errors_sq(pairs, &mut errors);
+        errors.iter().map(|&r2| rho(r2)).sum()
     };
-    let residuals = |p: &RelativePose, out: &mut Vec<f64>| {
+    let mut squared = vec![0.0; pairs.len()];
+    let mut residuals = |p: &RelativePose, out: &mut Vec<f64>| {
         let e = p.essential();
+        EpipolarRows::new(&e).errors_sq(pairs, &mut squared);
         out.clear();
         out.extend(
-            pairs
+            squared
                 .iter()
-                .map(|d| angular_epipolar_error_sq(&e, &d.x1, &d.x2).sqrt() * sign_of(&e, d)),
+                .zip(pairs)
+                .map(|(&r2, d)| r2.sqrt() * sign_of(&e, d)),
         );
     };
     let mut current = *pose;
@@ -171,13 +175,13 @@ pub fn refine_relative_pose(
     };
     let mut lambda = 1e-4;
     let (mut r0, mut r1) = (Vec::new(), Vec::new());
+    let mut jac = vec![[0.0f64; 5]; pairs.len()];
     for _ in 0..iterations {
         residuals(&current, &mut r0);
         let mut jtj = SMatrix::<f64, 5, 5>::zeros();
         let mut jtr = SVector::<f64, 5>::zeros();
         // Forward differences: five extra residual evaluations per iteration are cheap here.
         let h = 1e-7;
-        let mut jac = vec![[0.0f64; 5]; pairs.len()];
         for k in 0..5 {
             let mut d = SVector::<f64, 5>::zeros();
             d[k] = h;

@@ -35,6 +35,12 @@ use crate::pipeline::{
 use crate::store::MatchStore;
 use crate::verify::keypoint_ray;
 
+/// [`KeyframeOptions::min_overlap`]'s default: on memory_2000's first 400 frames (forward motion,
+/// 13.3 fps) motion alone left 47 keyframes, two segments at 36 % ATE; 0.5 gives 69 keyframes and
+/// one segment at 0.35 %, 0.6 and 0.7 cost more for no better model (docs/BENCHMARKS.md,
+/// "Keyframes by overlap").
+pub const MIN_OVERLAP: f64 = 0.5;
+
 /// Keyframe selection settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct KeyframeOptions {
@@ -48,6 +54,12 @@ pub struct KeyframeOptions {
     pub min_inliers: usize,
     /// Keyframe ↔ keyframe pairs: each keyframe with the next `overlap` keyframes.
     pub overlap: usize,
+    /// A frame keeping fewer than this fraction of the inliers that the keyframe's first
+    /// measured successor had is not tracked by it (0: no such bound). Forward motion in a tube
+    /// loses the image border's points while the median parallax stays small, so motion alone
+    /// spaces keyframes too far apart there (docs/BENCHMARKS.md, "Keyframes by overlap").
+    #[serde(default)]
+    pub min_overlap: f64,
 }
 
 impl Default for KeyframeOptions {
@@ -56,6 +68,7 @@ impl Default for KeyframeOptions {
             max_motion: 0.03,
             min_inliers: 60,
             overlap: 10,
+            min_overlap: MIN_OVERLAP,
         }
     }
 }
@@ -98,8 +111,13 @@ pub struct Decision {
     pub reason: String,
 }
 
-/// Why a measurement is not tracked (None when it is).
-fn exceeds(m: &Measurement, opts: &KeyframeOptions) -> Option<String> {
+/// Why a measurement is not tracked (None when it is); `first_inliers`: the inliers of the
+/// keyframe's first measured successor.
+fn exceeds(
+    m: &Measurement,
+    opts: &KeyframeOptions,
+    first_inliers: Option<usize>,
+) -> Option<String> {
     if !m.verified {
         return Some(format!(
             "no verified geometry: {} matches, {} inliers",
@@ -108,6 +126,15 @@ fn exceeds(m: &Measurement, opts: &KeyframeOptions) -> Option<String> {
     }
     if m.inliers < opts.min_inliers {
         return Some(format!("inliers {} < {}", m.inliers, opts.min_inliers));
+    }
+    if let Some(first) = first_inliers.filter(|_| opts.min_overlap > 0.0) {
+        let kept = m.inliers as f64 / first.max(1) as f64;
+        if kept < opts.min_overlap {
+            return Some(format!(
+                "overlap {kept:.2} < {:.2} (inliers {} of the first successor's {first})",
+                opts.min_overlap, m.inliers
+            ));
+        }
     }
     match m.motion {
         Some(f) if f > opts.max_motion => Some(format!("motion {f:.3} > {:.3}", opts.max_motion)),
@@ -140,6 +167,8 @@ pub fn select_keyframes<E>(
     let mut key: Option<usize> = None;
     // The last frame tracked by `key`: it becomes the keyframe when a later frame is not tracked.
     let mut last_tracked: Option<usize> = None;
+    // The inliers of the first frame measured against `key` (what the keyframe can track).
+    let mut first_inliers: Option<usize> = None;
     let mut i = 0;
     while i < n {
         if !usable(i) {
@@ -168,6 +197,7 @@ pub fn select_keyframes<E>(
                 },
             });
             key = Some(i);
+            first_inliers = None;
             i += 1;
             continue;
         };
@@ -186,7 +216,8 @@ pub fn select_keyframes<E>(
             verified: false,
             motion: None,
         });
-        match exceeds(&m, opts) {
+        let first = *first_inliers.get_or_insert(m.inliers);
+        match exceeds(&m, opts, Some(first)) {
             None => {
                 out.push(Decision {
                     role: Role::Tracked,
@@ -204,6 +235,7 @@ pub fn select_keyframes<E>(
                     d.role = Role::Keyframe;
                     d.reason = format!("{}; next frame {i}: {why}", d.reason);
                     key = Some(j);
+                    first_inliers = None;
                 } else if m.verified {
                     out.push(Decision {
                         role: Role::Keyframe,
@@ -212,6 +244,7 @@ pub fn select_keyframes<E>(
                         reason: why,
                     });
                     key = Some(i);
+                    first_inliers = None;
                     i += 1;
                 } else {
                     out.push(Decision {
@@ -221,6 +254,7 @@ pub fn select_keyframes<E>(
                         reason: format!("tracking lost: {why}"),
                     });
                     key = Some(i);
+                    first_inliers = None;
                     i += 1;
                 }
             }
@@ -560,6 +594,7 @@ mod tests {
             max_motion,
             min_inliers,
             overlap: 3,
+            min_overlap: 0.0,
         }
     }
 
@@ -632,6 +667,37 @@ mod tests {
         assert_eq!(keys(&d), vec![0, 4, 8, 12, 16]);
         assert!(
             d[4].reason.contains("next frame 5: inliers") && d[4].reason.ends_with("< 280"),
+            "{}",
+            d[4].reason
+        );
+    }
+
+    /// The overlap bound: inliers fall by 10 % of the first successor's per frame while the
+    /// motion stays far under its bound, so the keyframes follow the lost overlap alone.
+    #[test]
+    fn keyframe_overlap_drop() {
+        // 0.001 per frame; inliers 1000 (1 - m / 0.01): 900 at one frame, 500 at five.
+        let pos: Vec<f64> = (0..25).map(|i| 0.001 * i as f64).collect();
+        let run = |min_overlap| {
+            let mut calls = Vec::new();
+            select_keyframes(
+                &[1000; 25],
+                &KeyframeOptions {
+                    min_overlap,
+                    ..opts(0.5, 60)
+                },
+                3,
+                path_measure(&pos, 1000.0, 0.01, &mut calls),
+            )
+            .unwrap()
+        };
+        // Without the bound the inlier minimum (60) decides: 9 frames apart.
+        assert_eq!(keys(&run(0.0)), vec![0, 9, 18]);
+        // With 0.6: frame k+4 keeps 600/900 = 0.67 of k+1's inliers, k+5 500/900 = 0.56.
+        let d = run(0.6);
+        assert_eq!(keys(&d), vec![0, 4, 8, 12, 16, 20]);
+        assert!(
+            d[4].reason.contains("next frame 5: overlap 0.5") && d[4].reason.contains("< 0.60"),
             "{}",
             d[4].reason
         );

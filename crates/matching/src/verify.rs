@@ -23,9 +23,9 @@
 
 use endosfm_colmap::{DbCamera, Keypoints, Matches, TwoViewConfig, TwoViewGeometry};
 use endosfm_estimators::{
-    angular_epipolar_error_sq, project_to_essential_matrix, refine_relative_pose,
-    relative_pose_from_essential, BearingPair, EssentialEstimator, Estimator, FundamentalEstimator,
-    HomographyEstimator, LoRansac, Ranking, RansacOptions, RansacReport, RelativePose, Sampler,
+    project_to_essential_matrix, refine_relative_pose, relative_pose_from_essential, BearingPair,
+    EssentialEstimator, Estimator, FundamentalEstimator, HomographyEstimator, LoRansac, Ranking,
+    RansacOptions, RansacReport, RelativePose, Sampler,
 };
 use endosfm_geometry::{Camera, Rigid3};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -436,13 +436,17 @@ fn epipolar_model(
         Choice::E => models.e.as_ref().map(|r| (r.model, r.inliers.clone())),
         Choice::F | Choice::H => models.f.as_ref().and_then(|r| {
             let e = project_to_essential_matrix(&r.model)?;
-            let mask: Vec<bool> = data
-                .iter()
-                .map(|d| angular_epipolar_error_sq(&e, &d.x1, &d.x2) <= t2)
-                .collect();
-            Some((e, mask))
+            Some((e, essential_inliers(&e, data, t2)))
         }),
     }
+}
+
+/// The pairs within the squared angular threshold `t2` of `e`, by the estimator's batched
+/// residuals (the same values as `angular_epipolar_error_sq`, four pairs at a time).
+fn essential_inliers(e: &Matrix3<f64>, data: &[BearingPair], t2: f64) -> Vec<bool> {
+    let mut errors = vec![0.0; data.len()];
+    EssentialEstimator.residuals(e, data, &mut errors);
+    errors.iter().map(|&r| r <= t2).collect()
 }
 
 /// The outcome of the selection: the final configuration, the inliers and the relative pose.
@@ -550,11 +554,7 @@ fn refine_pose(
     }
     let inl = select(data, mask);
     let (refined, _) = refine_relative_pose(&p, &inl, 10, Some(max_error / 3.0));
-    let e = refined.essential();
-    let new_mask: Vec<bool> = data
-        .iter()
-        .map(|d| EssentialEstimator.residual(&e, d) <= t2)
-        .collect();
+    let new_mask = essential_inliers(&refined.essential(), data, t2);
     if count(&new_mask) >= count(mask) {
         chosen.pose = Some(refined);
         if matches!(chosen.config, TwoViewConfig::Calibrated) {

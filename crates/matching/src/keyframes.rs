@@ -154,11 +154,13 @@ fn describe(m: &Measurement) -> String {
 /// `k`. It is asked for up to `batch` frames at once, the next ones a decision may need, so that
 /// it can match them in parallel; results for a keyframe that is superseded before a frame's
 /// turn are not used. The decisions depend on the measurements only, never on `batch`.
+/// `label(i)` names frame i in the reasons (a keyframe's reason names the frame that ended it).
 pub fn select_keyframes<E>(
     num_keypoints: &[usize],
     opts: &KeyframeOptions,
     batch: usize,
     mut measure: impl FnMut(usize, &[usize]) -> Result<Vec<Measurement>, E>,
+    label: impl Fn(usize) -> String,
 ) -> Result<Vec<Decision>, E> {
     let n = num_keypoints.len();
     let usable = |i: usize| num_keypoints[i] >= opts.min_inliers.max(1);
@@ -233,7 +235,7 @@ pub fn select_keyframes<E>(
                     // Promote the last tracked frame and measure i again against it.
                     let d = &mut out[j];
                     d.role = Role::Keyframe;
-                    d.reason = format!("{}; next frame {i}: {why}", d.reason);
+                    d.reason = format!("{}; next {}: {why}", d.reason, label(i));
                     key = Some(j);
                     first_inliers = None;
                 } else if m.verified {
@@ -432,32 +434,38 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
     let mut computed: HashMap<(usize, usize), PairResult> = HashMap::new();
     let mut selection_pairs = 0usize;
     let batch = rayon::current_num_threads().max(1);
-    let decisions = select_keyframes(&num_keypoints, kf, batch, |k, frames| {
-        held.retain(|&i, _| i == k || frames.contains(&i));
-        for &i in std::iter::once(&k).chain(frames) {
-            if let Entry::Vacant(slot) = held.entry(i) {
-                slot.insert(load_descriptors(store, &images[i], format)?);
+    let decisions = select_keyframes(
+        &num_keypoints,
+        kf,
+        batch,
+        |k, frames| {
+            held.retain(|&i, _| i == k || frames.contains(&i));
+            for &i in std::iter::once(&k).chain(frames) {
+                if let Entry::Vacant(slot) = held.entry(i) {
+                    slot.insert(load_descriptors(store, &images[i], format)?);
+                }
             }
-        }
-        let results: Vec<PairResult> = frames
-            .par_iter()
-            .map(|&i| ctx.match_pair(k, i, &held[&k], &held[&i], true))
-            .collect::<Result<_, _>>()?;
-        selection_pairs += results.len();
-        // Every result is kept until the decisions are made (a tracked frame's pair is written
-        // as computed): about one pair per frame, its matches and inliers, some 20 kB each.
-        Ok::<_, MatchError>(
-            frames
-                .iter()
-                .zip(results)
-                .map(|(&i, r)| {
-                    let m = measurement_of(&ctx, k, i, &r);
-                    computed.insert((k, i), r);
-                    m
-                })
-                .collect(),
-        )
-    })?;
+            let results: Vec<PairResult> = frames
+                .par_iter()
+                .map(|&i| ctx.match_pair(k, i, &held[&k], &held[&i], true))
+                .collect::<Result<_, _>>()?;
+            selection_pairs += results.len();
+            // Every result is kept until the decisions are made (a tracked frame's pair is written
+            // as computed): about one pair per frame, its matches and inliers, some 20 kB each.
+            Ok::<_, MatchError>(
+                frames
+                    .iter()
+                    .zip(results)
+                    .map(|(&i, r)| {
+                        let m = measurement_of(&ctx, k, i, &r);
+                        computed.insert((k, i), r);
+                        m
+                    })
+                    .collect(),
+            )
+        },
+        |i| images[i].image.name.clone(),
+    )?;
     drop(held);
     let selection_seconds = start.elapsed().as_secs_f64();
 
@@ -611,6 +619,7 @@ mod tests {
             &opts(0.05 + 1e-9, 60),
             1,
             path_measure(&pos, 500.0, 1.0, &mut calls),
+            |i| format!("frame {i}"),
         )
         .unwrap();
         assert_eq!(keys(&d), vec![0, 35, 40, 45, 50, 55]);
@@ -641,6 +650,7 @@ mod tests {
                 &opts(0.04, 60),
                 batch,
                 path_measure(&pos, 400.0, 0.3, &mut calls),
+                |i| format!("frame {i}"),
             )
             .unwrap()
         };
@@ -662,6 +672,7 @@ mod tests {
             &opts(0.5, 280),
             4,
             path_measure(&pos, 500.0, 0.1, &mut calls),
+            |i| format!("frame {i}"),
         )
         .unwrap();
         assert_eq!(keys(&d), vec![0, 4, 8, 12, 16]);
@@ -688,6 +699,7 @@ mod tests {
                 },
                 3,
                 path_measure(&pos, 1000.0, 0.01, &mut calls),
+                |i| format!("frame {i}"),
             )
             .unwrap()
         };
@@ -730,10 +742,16 @@ mod tests {
         .into_iter()
         .collect();
         let mut asked = Vec::new();
-        let d = select_keyframes(&nk, &opts(0.05, 60), 1, |k, frames| {
-            asked.extend(frames.iter().map(|&i| (k, i)));
-            Ok::<_, ()>(frames.iter().map(|&i| table[&(k, i)]).collect())
-        })
+        let d = select_keyframes(
+            &nk,
+            &opts(0.05, 60),
+            1,
+            |k, frames| {
+                asked.extend(frames.iter().map(|&i| (k, i)));
+                Ok::<_, ()>(frames.iter().map(|&i| table[&(k, i)]).collect())
+            },
+            |i| format!("frame {i}"),
+        )
         .unwrap();
         let roles: Vec<Role> = d.iter().map(|x| x.role).collect();
         use Role::*;
@@ -776,9 +794,13 @@ mod tests {
     /// No usable frame: every frame still gets a decision.
     #[test]
     fn keyframe_all_black() {
-        let d = select_keyframes(&[0, 3, 7], &opts(0.05, 60), 2, |_, _| {
-            Err::<Vec<Measurement>, ()>(())
-        })
+        let d = select_keyframes(
+            &[0, 3, 7],
+            &opts(0.05, 60),
+            2,
+            |_, _| Err::<Vec<Measurement>, ()>(()),
+            |i| format!("frame {i}"),
+        )
         .unwrap();
         assert!(d.iter().all(|x| x.role == Role::Unusable));
         assert!(keyframe_pairs(&d, 10).is_empty());

@@ -6,7 +6,11 @@
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 use crate::fundamental::{hartley_normalized_pairs, unit_frobenius};
-use crate::linalg::{least_squares_null_vector_9, mat3_from_row_major, null_space_9};
+#[cfg(target_arch = "x86_64")]
+use crate::linalg::ray_lanes;
+use crate::linalg::{
+    four_at_a_time, least_squares_null_vector_9, mat3_from_row_major, null_space_9, FourLaneKernel,
+};
 use crate::ransac::Estimator;
 use crate::BearingPair;
 
@@ -101,15 +105,7 @@ impl TransferRows {
     /// [`Self::error_sq`] of every pair of `data` into `out`: four at a time in AVX2 where the
     /// CPU has it (separate multiplies and adds, no fused multiply-add: the scalar values).
     fn errors_sq(&self, data: &[BearingPair], out: &mut [f64]) {
-        let mut done = 0;
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present (checked just above).
-            done = unsafe { self.errors_sq_avx2(data, out) };
-        }
-        for (o, d) in out[done..].iter_mut().zip(&data[done..]) {
-            *o = self.error_sq([d.x1[0], d.x1[1], d.x1[2]], [d.x2[0], d.x2[1], d.x2[2]]);
-        }
+        four_at_a_time(self, data, out);
     }
 
     /// The whole groups of four of [`Self::errors_sq`]; returns how many pairs it wrote.
@@ -127,12 +123,7 @@ impl TransferRows {
             |a, b| _mm256_sub_pd(a, b),
         );
         for k in (0..n).step_by(4) {
-            let d = &data[k..k + 4];
-            let lane = |f: &dyn Fn(&BearingPair) -> f64| {
-                _mm256_setr_pd(f(&d[0]), f(&d[1]), f(&d[2]), f(&d[3]))
-            };
-            let x1 = [lane(&|p| p.x1[0]), lane(&|p| p.x1[1]), lane(&|p| p.x1[2])];
-            let x2 = [lane(&|p| p.x2[0]), lane(&|p| p.x2[1]), lane(&|p| p.x2[2])];
+            let (x1, x2) = ray_lanes(&data[k..k + 4]);
             let y: [__m256d; 3] = std::array::from_fn(|r| {
                 add(
                     add(mul(h[r][0], x1[0]), mul(h[r][1], x1[1])),
@@ -157,6 +148,18 @@ impl TransferRows {
             );
         }
         n
+    }
+}
+
+impl FourLaneKernel for TransferRows {
+    fn value(&self, d: &BearingPair) -> f64 {
+        self.error_sq([d.x1[0], d.x1[1], d.x1[2]], [d.x2[0], d.x2[1], d.x2[2]])
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn groups_avx2(&self, data: &[BearingPair], out: &mut [f64]) -> usize {
+        // SAFETY: the caller guarantees AVX2.
+        unsafe { self.errors_sq_avx2(data, out) }
     }
 }
 

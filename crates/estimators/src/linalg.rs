@@ -2,6 +2,8 @@
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
+use crate::BearingPair;
+
 /// Basis of the right null space of an underdetermined `m x 9` system (`m < 9`), by Gauss-Jordan
 /// elimination with full pivoting: one vector per free column. Minimal solvers call this in their
 /// inner loop, where an SVD would dominate the cost. `None` if the rows are rank deficient or
@@ -220,4 +222,56 @@ mod tests {
         assert!(real_cubic_roots(0.0, 1.0, 0.0, 1.0).is_empty());
         assert_eq!(real_cubic_roots(0.0, 0.0, 2.0, -4.0), vec![2.0]);
     }
+}
+
+/// A residual of ray pairs with a scalar form and a four-lane AVX2 form that performs the same
+/// operations per lane (separate multiplies and adds, no fused multiply-add), so both give the
+/// same values bit for bit; [`four_at_a_time`] picks between them.
+pub(crate) trait FourLaneKernel {
+    /// The value of one pair.
+    fn value(&self, d: &BearingPair) -> f64;
+
+    /// The values of the whole groups of four at the start of `data` into `out`; returns how
+    /// many it wrote.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn groups_avx2(&self, data: &[BearingPair], out: &mut [f64]) -> usize;
+}
+
+/// `kernel`'s value of every pair of `data` into `out` (equal lengths): four pairs at a time in
+/// AVX2 where the CPU has it, the rest one by one.
+pub(crate) fn four_at_a_time(kernel: &impl FourLaneKernel, data: &[BearingPair], out: &mut [f64]) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (checked just above).
+        done = unsafe { kernel.groups_avx2(data, out) };
+    }
+    for (o, d) in out[done..].iter_mut().zip(&data[done..]) {
+        *o = kernel.value(d);
+    }
+}
+
+/// Four ray pairs as AVX2 lanes: `x1` and `x2` by component.
+///
+/// # Safety
+/// The CPU must have AVX2; `d` holds at least four pairs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn ray_lanes(
+    d: &[BearingPair],
+) -> (
+    [std::arch::x86_64::__m256d; 3],
+    [std::arch::x86_64::__m256d; 3],
+) {
+    use std::arch::x86_64::_mm256_setr_pd;
+    let lane =
+        |f: &dyn Fn(&BearingPair) -> f64| _mm256_setr_pd(f(&d[0]), f(&d[1]), f(&d[2]), f(&d[3]));
+    (
+        [lane(&|p| p.x1[0]), lane(&|p| p.x1[1]), lane(&|p| p.x1[2])],
+        [lane(&|p| p.x2[0]), lane(&|p| p.x2[1]), lane(&|p| p.x2[2])],
+    )
 }

@@ -217,7 +217,7 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         "refine: {} of {} pairs aligned ({} beyond the {}-frame window), {} of {} matches aligned; \
          not aligned: {}; {} keypoints moved (median {:.3} px, p95 {:.3} px, {} rejected); constraint residual \
          {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images, {} for {} weakly confirmed images); align {:.1} s, \
-         solve {:.1} s",
+         solve {:.1} s ({} tracks, the largest {} keypoints)",
         summary.pairs_aligned,
         summary.pairs,
         summary.pairs_out_of_window,
@@ -237,7 +237,9 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         summary.pairs_weak_image,
         summary.images_weak,
         summary.align_s,
-        summary.solve_s
+        summary.solve_s,
+        summary.components,
+        summary.largest_component
     );
     if !summary.images_missing.is_empty() && summary.images_decoded > 0 {
         let n = summary.images_missing.len();

@@ -29,6 +29,7 @@ use std::collections::HashMap;
 
 use image::GrayImage;
 use nalgebra::{SMatrix, SVector, Vector2, Vector6};
+use rayon::prelude::*;
 
 use crate::MatchError;
 
@@ -177,8 +178,12 @@ pub struct RefineSummary {
     pub residual_rms_before_px: f64,
     /// RMS of the constraints' residuals after refinement (pixels).
     pub residual_rms_after_px: f64,
-    /// Conjugate-gradient iterations of the two solves.
+    /// Conjugate-gradient iterations of the solves, summed over the components.
     pub solver_iterations: usize,
+    /// Independent problems the constraints fall into (connected components: tracks).
+    pub components: usize,
+    /// Keypoints of the largest component.
+    pub largest_component: usize,
     /// Wall-clock seconds of decoding and patch alignment.
     pub align_s: f64,
     /// Wall-clock seconds of the displacement solves (with their outlier passes).
@@ -318,9 +323,8 @@ const HOPELESS_AFTER_STEPS: usize = 3;
 const HOPELESS_NCC_MARGIN: f64 = 0.3;
 
 /// The patch of an image around a keypoint, prepared for alignment in any other image: what
-/// `align_patch` computes from `a` alone. The refine stage builds one per alignment; a keypoint
-/// matched in several later frames could share one (822 k templates for 995 k alignments on
-/// long's 120 frames), which is not done.
+/// `align_patch` computes from `a` alone. The refine stage prepares one per keypoint and frame,
+/// shared by all the keypoint's later partners.
 pub struct Template {
     /// Gray levels of the (2r+1)² pixels, row by row.
     tmpl: Vec<f32>,
@@ -652,7 +656,9 @@ pub fn local_affines(pa: &[[f32; 2]], pb: &[[f32; 2]], radius: f32) -> Vec<[f32;
         }
         Some(ata.cholesky()?.solve(&atb))
     };
-    pa.iter()
+    // Each match's fit is its own: in parallel (serial, it held the stage's driving thread
+    // while the alignments waited).
+    pa.par_iter()
         .map(|&p| {
             let (gx, gy) = key(p);
             let mut nb = Vec::new();
@@ -684,8 +690,9 @@ pub fn local_affines(pa: &[[f32; 2]], pb: &[[f32; 2]], radius: f32) -> Vec<[f32;
                     })
                     .collect();
                 let mut sorted = res2.clone();
-                sorted.sort_by(f64::total_cmp);
-                let cut2 = (9.0 * sorted[sorted.len() / 2]).max(1.5 * 1.5);
+                let mid = sorted.len() / 2;
+                let (_, median, _) = sorted.select_nth_unstable_by(mid, f64::total_cmp);
+                let cut2 = (9.0 * *median).max(1.5 * 1.5);
                 let kept: Vec<usize> = nb
                     .iter()
                     .zip(&res2)

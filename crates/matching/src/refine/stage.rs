@@ -22,6 +22,10 @@ struct Cached {
     image: Intensity,
     arrival: usize,
     pending: usize,
+    /// The patches of its keypoints prepared so far, by keypoint index: a keypoint matched in
+    /// several later frames is prepared once (memory_2000's fast preset: 4.6 M templates for
+    /// 8.0 M alignments).
+    templates: Vec<Option<Result<Template, Rejection>>>,
 }
 
 /// What refining a database's verified pairs reads from it (see [`refine_pairs`]).
@@ -323,7 +327,7 @@ where
             let pair = (other, id);
             align_pair(
                 pair,
-                &earlier.image,
+                (&earlier.image, &mut earlier.templates),
                 &image,
                 paired,
                 mask,
@@ -345,6 +349,7 @@ where
                     image,
                     arrival,
                     pending: later,
+                    templates: Vec::new(),
                 },
             );
         }
@@ -352,12 +357,13 @@ where
     Ok(out)
 }
 
-/// Aligns the inliers of pair (`earlier`, `later`) from image `a_img` into `b_img`: one
-/// constraint per converged alignment into `out`, the rejections counted in `summary`.
+/// Aligns the inliers of pair (`earlier`, `later`) from image `a_img` (with the templates of its
+/// keypoints prepared so far, extended here) into `b_img`: one constraint per converged
+/// alignment into `out`, the rejections counted in `summary`.
 #[allow(clippy::too_many_arguments)]
 fn align_pair(
     (other, id): (u32, u32),
-    a_img: &Intensity,
+    (a_img, templates): (&Intensity, &mut Vec<Option<Result<Template, Rejection>>>),
     image: &Intensity,
     paired: &Paired,
     mask: Option<&GrayImage>,
@@ -386,10 +392,31 @@ fn align_pair(
     let density_radius = (wf * hf / pa.len().max(1) as f32).sqrt() * 3.0;
     let radius = density_radius.max(3.0 * opts.patch_radius as f32);
     let affines = local_affines(&pa, &pb, radius);
+    templates.resize_with(kpa.len(), || None);
+    let mut missing: Vec<u32> = geometry
+        .inlier_matches
+        .iter()
+        .map(|&[ia, _]| ia)
+        .filter(|&ia| templates[ia as usize].is_none())
+        .collect();
+    missing.sort_unstable();
+    missing.dedup();
+    let prepared: Vec<(u32, Result<Template, Rejection>)> = missing
+        .into_par_iter()
+        .map(|ia| (ia, Template::new(a_img, mask, kpa.xy(ia as usize), opts)))
+        .collect();
+    for (ia, t) in prepared {
+        templates[ia as usize] = Some(t);
+    }
+    let templates = &*templates;
     let aligned: Vec<Result<Alignment, Rejection>> = (0..pa.len())
         .into_par_iter()
         .map(|k| {
-            Template::new(a_img, mask, pa[k], opts)?.align(image, mask, pb[k], affines[k], opts)
+            let ia = geometry.inlier_matches[k][0];
+            match templates[ia as usize].as_ref().expect("prepared above") {
+                Ok(t) => t.align(image, mask, pb[k], affines[k], opts),
+                Err(why) => Err(*why),
+            }
         })
         .collect();
     let (oa, ob) = (paired.offsets[&other], paired.offsets[&id]);
@@ -434,6 +461,12 @@ fn align_pair(
 
 /// Solves the constraints over the `num` keypoints, dropping those the solution disagrees with
 /// at a tightening threshold and solving again.
+///
+/// The constraints tie keypoints along their tracks only, so the system falls apart into one
+/// independent problem per connected component (a track, or tracks joined by a wrong match).
+/// Each is solved on its own, in parallel: one global conjugate-gradient run went on until its
+/// slowest component converged and passed over every constraint each time (61 of refine's 245 s
+/// on memory_2000's 3.3 M constraints).
 fn solve_constraints(
     mut constraints: Vec<Constraint>,
     num: usize,
@@ -454,13 +487,135 @@ fn solve_constraints(
             *node = *slot;
         }
     }
-    let mut x = vec![[0f64; 2]; touched as usize];
-    summary.solver_iterations = solve_displacements(&constraints, opts.regularization, &mut x, 500);
-    // Drop the constraints the solution disagrees with (misaligned patches, wrong matches) and
-    // solve again from there, with a tightening threshold: one wrong constraint spreads its error
-    // over its neighbours in the first solve, so a single cut at the final threshold would also
-    // drop good constraints near it.
+    let components = Components::of(&constraints, touched as usize);
+    summary.components = components.sizes.len();
+    summary.largest_component = components.sizes.iter().copied().max().unwrap_or(0);
+    let groups = components.split(constraints);
     let final_r = opts.max_constraint_residual as f64;
+    let solved: Vec<SolvedComponent> = groups
+        .into_par_iter()
+        .map(|group| solve_component(group, opts.regularization, final_r))
+        .collect();
+    let mut x = vec![[0f64; 2]; touched as usize];
+    let mut confirmed = vec![false; summary.matches as usize];
+    let (mut used, mut r2, mut iterations) = (0u64, 0f64, 0usize);
+    for (component, slots) in solved.iter().zip(&components.members) {
+        for (&slot, &xi) in slots.iter().zip(&component.x) {
+            x[slot as usize] = xi;
+        }
+        for &edge in &component.confirmed_edges {
+            confirmed[edge as usize] = true;
+        }
+        used += component.confirmed_edges.len() as u64;
+        r2 += component.r2;
+        iterations += component.iterations;
+    }
+    summary.solver_iterations = iterations;
+    summary.constraints_used = used;
+    if used > 0 {
+        summary.residual_rms_after_px = (r2 / used as f64).sqrt();
+    }
+    Solved {
+        compact,
+        x,
+        confirmed,
+    }
+}
+
+/// The connected components of the constraint graph over `n` unknowns.
+struct Components {
+    /// Component of each unknown, numbered by first appearance.
+    of: Vec<u32>,
+    /// Position of each unknown within its component.
+    local: Vec<u32>,
+    /// Unknowns per component.
+    sizes: Vec<usize>,
+    /// The unknowns of each component, in order of `local`.
+    members: Vec<Vec<u32>>,
+}
+
+impl Components {
+    fn of(constraints: &[Constraint], n: usize) -> Components {
+        // Union-find with path halving; the smaller root becomes the parent, so that the result
+        // does not depend on anything but the constraints.
+        let mut parent: Vec<u32> = (0..n as u32).collect();
+        fn root(parent: &mut [u32], mut i: u32) -> u32 {
+            while parent[i as usize] != i {
+                let grand = parent[parent[i as usize] as usize];
+                parent[i as usize] = grand;
+                i = grand;
+            }
+            i
+        }
+        for c in constraints {
+            let (ra, rb) = (root(&mut parent, c.a), root(&mut parent, c.b));
+            if ra != rb {
+                parent[ra.max(rb) as usize] = ra.min(rb);
+            }
+        }
+        let mut number = vec![u32::MAX; n];
+        let mut of = vec![0u32; n];
+        let mut local = vec![0u32; n];
+        let mut members: Vec<Vec<u32>> = Vec::new();
+        for i in 0..n as u32 {
+            let r = root(&mut parent, i) as usize;
+            if number[r] == u32::MAX {
+                number[r] = members.len() as u32;
+                members.push(Vec::new());
+            }
+            let k = number[r];
+            of[i as usize] = k;
+            local[i as usize] = members[k as usize].len() as u32;
+            members[k as usize].push(i);
+        }
+        let sizes = members.iter().map(Vec::len).collect();
+        Components {
+            of,
+            local,
+            sizes,
+            members,
+        }
+    }
+
+    /// The constraints of each component, in their given order, on the component's own
+    /// numbering of its unknowns.
+    fn split(&self, constraints: Vec<Constraint>) -> Vec<Vec<Constraint>> {
+        let mut counts = vec![0usize; self.sizes.len()];
+        for c in &constraints {
+            counts[self.of[c.a as usize] as usize] += 1;
+        }
+        let mut groups: Vec<Vec<Constraint>> = counts.into_iter().map(Vec::with_capacity).collect();
+        for mut c in constraints {
+            let k = self.of[c.a as usize] as usize;
+            c.a = self.local[c.a as usize];
+            c.b = self.local[c.b as usize];
+            groups[k].push(c);
+        }
+        groups
+    }
+}
+
+/// One component's solution: its unknowns' displacements, the edges whose constraints survived,
+/// their Σ|r|² and the conjugate-gradient iterations spent.
+struct SolvedComponent {
+    x: Vec<[f64; 2]>,
+    confirmed_edges: Vec<u32>,
+    r2: f64,
+    iterations: usize,
+}
+
+/// Solves one component, then drops the constraints the solution disagrees with (misaligned
+/// patches, wrong matches) and solves again from there, with a tightening threshold ending at
+/// `final_r`: one wrong constraint spreads its error over its neighbours in the first solve, so
+/// a single cut at the final threshold would also drop good constraints near it.
+fn solve_component(mut constraints: Vec<Constraint>, lambda: f64, final_r: f64) -> SolvedComponent {
+    let n = constraints
+        .iter()
+        .map(|c| c.a.max(c.b) as usize + 1)
+        .max()
+        .unwrap_or(0);
+    let mut x = vec![[0f64; 2]; n];
+    let mut iterations = solve_displacements(&constraints, lambda, &mut x, 500);
     for threshold in [4.0 * final_r, 2.0 * final_r, final_r] {
         let max_r2 = threshold * threshold;
         let before = constraints.len();
@@ -469,30 +624,21 @@ fn solve_constraints(
             e[0] * e[0] + e[1] * e[1] <= max_r2
         });
         if constraints.len() < before {
-            summary.solver_iterations +=
-                solve_displacements(&constraints, opts.regularization, &mut x, 500);
+            iterations += solve_displacements(&constraints, lambda, &mut x, 500);
         }
     }
-    summary.constraints_used = constraints.len() as u64;
-    if !constraints.is_empty() {
-        let r2: f64 = constraints
-            .iter()
-            .map(|c| {
-                let e = residual(c, &x);
-                e[0] * e[0] + e[1] * e[1]
-            })
-            .sum();
-        summary.residual_rms_after_px = (r2 / constraints.len() as f64).sqrt();
-    }
-    // The matches whose constraint survived: photometrically confirmed.
-    let mut confirmed = vec![false; summary.matches as usize];
-    for c in &constraints {
-        confirmed[c.edge as usize] = true;
-    }
-    Solved {
-        compact,
+    let r2 = constraints
+        .iter()
+        .map(|c| {
+            let e = residual(c, &x);
+            e[0] * e[0] + e[1] * e[1]
+        })
+        .sum();
+    SolvedComponent {
         x,
-        confirmed,
+        confirmed_edges: constraints.iter().map(|c| c.edge).collect(),
+        r2,
+        iterations,
     }
 }
 
@@ -619,4 +765,89 @@ fn refined_keypoints(
         summary.shift_p95_px = shifts[(shifts.len() * 95 / 100).min(shifts.len() - 1)];
     }
     Ok(refined)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A chain of `len` keypoints from `first` on, each displaced by `d(k)` and tied to the next
+    /// by an exact constraint under a slight zoom.
+    fn chain(first: u32, len: u32, edge: &mut u32, d: impl Fn(u32) -> [f32; 2]) -> Vec<Constraint> {
+        (first..first + len - 1)
+            .map(|k| {
+                let s = 1.05;
+                let (da, db) = (d(k), d(k + 1));
+                *edge += 1;
+                Constraint {
+                    a: k,
+                    b: k + 1,
+                    affine: [s, 0.0, 0.0, s],
+                    r: [db[0] - s * da[0], db[1] - s * da[1]],
+                    edge: *edge - 1,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tracks_are_solved_apart_as_together() {
+        // Three independent tracks, interleaved in the constraint list as pairs deliver them,
+        // and one wrong constraint in the second, which the tightening cuts must drop.
+        let mut edge = 0;
+        let d = |k: u32| [0.1 * (k % 5) as f32, -0.07 * (k % 3) as f32];
+        let mut all = chain(0, 6, &mut edge, d);
+        all.extend(chain(6, 9, &mut edge, d));
+        all.extend(chain(15, 3, &mut edge, d));
+        let wrong = edge;
+        all.push(Constraint {
+            a: 7,
+            b: 10,
+            affine: [1.0, 0.0, 0.0, 1.0],
+            r: [3.0, -2.5],
+            edge: wrong,
+        });
+        all.swap(2, 12);
+        let opts = RefineOptions::default();
+        let mut summary = RefineSummary {
+            matches: (wrong + 1) as u64,
+            ..Default::default()
+        };
+        let solved = solve_constraints(all.clone(), 20, &opts, &mut summary);
+        assert_eq!(summary.components, 3);
+        assert_eq!(summary.largest_component, 9);
+        assert!(
+            !solved.confirmed[wrong as usize],
+            "the wrong constraint survived"
+        );
+        // Against the same cuts on one solve of everything together (how the stage solved
+        // before): the same surviving constraints and displacements.
+        let mut together = all.clone();
+        let mut x = vec![[0f64; 2]; 18];
+        solve_displacements(&together, opts.regularization, &mut x, 500);
+        let final_r = opts.max_constraint_residual as f64;
+        for threshold in [4.0 * final_r, 2.0 * final_r, final_r] {
+            together.retain(|c| {
+                let e = residual(c, &x);
+                e[0] * e[0] + e[1] * e[1] <= threshold * threshold
+            });
+            solve_displacements(&together, opts.regularization, &mut x, 500);
+        }
+        let mut kept: Vec<u32> = together.iter().map(|c| c.edge).collect();
+        kept.sort_unstable();
+        let confirmed: Vec<u32> = (0..=wrong)
+            .filter(|&e| solved.confirmed[e as usize])
+            .collect();
+        assert_eq!(confirmed, kept);
+        assert_eq!(summary.constraints_used, kept.len() as u64);
+        for (k, xk) in x.iter().enumerate() {
+            let got = solved.displacement(k);
+            assert!(
+                (got[0] - xk[0]).abs() < 1e-6 && (got[1] - xk[1]).abs() < 1e-6,
+                "keypoint {k}: {got:?} against {xk:?}"
+            );
+        }
+        // Keypoints 18 and 19 are in no constraint.
+        assert_eq!(solved.displacement(19), [0.0, 0.0]);
+    }
 }

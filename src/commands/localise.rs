@@ -64,6 +64,10 @@ pub struct Args {
     /// when the filter removed more than 1 %. Without it the points stay as the mapper left them.
     #[arg(long)]
     pub bundle_adjust: bool,
+    /// With --bundle-adjust: Levenberg-Marquardt iterations of each adjustment (the mapper's
+    /// global maximum).
+    #[arg(long, value_name = "N", default_value_t = JointOptions::default().max_iterations)]
+    pub ba_max_iterations: usize,
 }
 
 /// What [`prepare`] resolved.
@@ -97,6 +101,9 @@ pub fn check(args: &Args) -> anyhow::Result<()> {
         if !(v.is_finite() && v > 0.0) {
             return Err(UsageError(format!("{flag} {v} must be a positive number")).into());
         }
+    }
+    if args.ba_max_iterations == 0 {
+        return Err(UsageError("--ba-max-iterations 0: at least one iteration".into()).into());
     }
     Ok(())
 }
@@ -299,7 +306,11 @@ pub fn execute(args: &Args, plan: &Plan) -> anyhow::Result<()> {
     let added = apply(&mut recs, &input, &outcomes).context("adding the localised images")?;
     let num_localised: usize = added.iter().sum();
     let joint = if args.bundle_adjust {
-        refine_models(&mut recs, &added, &input, &outcomes)?
+        let joint = JointOptions {
+            max_iterations: args.ba_max_iterations,
+            ..JointOptions::default()
+        };
+        refine_models(&mut recs, &added, &input, &outcomes, &joint)?
     } else {
         Vec::new()
     };
@@ -404,6 +415,7 @@ fn refine_models(
     added: &[usize],
     input: &MapperInput,
     outcomes: &[Outcome],
+    options: &JointOptions,
 ) -> anyhow::Result<Vec<(usize, JointReport)>> {
     let mut reports = Vec::new();
     for (m, (rec, &a)) in recs.iter_mut().zip(added).enumerate() {
@@ -415,7 +427,7 @@ fn refine_models(
             .filter(|o| o.model == Some(m) && o.result.is_ok())
             .map(|o| o.image_id)
             .collect();
-        let report = refine_jointly(rec, input, &localised, &JointOptions::default())
+        let report = refine_jointly(rec, input, &localised, options)
             .with_context(|| format!("bundle adjustment of model {m} with its localised frames"))?;
         tracing::info!(
             "model {m}: {} new points ({} observations) and {} observations added through the localised frames; joint bundle adjustment of {} images, {} observations: {:.3} -> {:.3} px, {} observations and {} points filtered, {:.2} s",

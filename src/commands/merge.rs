@@ -21,7 +21,8 @@ use endosfm_colmap::{Database, DbCamera, Reconstruction};
 use endosfm_geometry::nalgebra::Vector2;
 use endosfm_geometry::Sim3;
 use endosfm_sfm::merge::{
-    align, merge_models, refine, Alignment, GroupMember, MergeOptions, MergedImage, RefineReport,
+    align, merge_models, refine, seam_images, Alignment, GroupMember, MergeOptions, MergedImage,
+    RefineReport,
 };
 
 /// One finished chunk.
@@ -531,7 +532,8 @@ fn merge_group(
     }
     let mut rec = merge_models(&group, &images, (camera.camera_id, camera.camera.clone()))?;
     let refinement = if rec.num_registered_images() >= 2 && !rec.points3d().is_empty() {
-        Some(refine(&mut rec, options)?)
+        let seams = seam_images(&rec, &images);
+        Some(refine(&mut rec, options, Some(&seams))?)
     } else {
         None
     };

@@ -18,8 +18,8 @@ use nalgebra::{Vector2, Vector3};
 use serde::Serialize;
 
 use crate::bundle_adjustment::{
-    global_bundle_adjustment_reconstruction, BaOptions, BaSummary, Gauge, LossFunction,
-    SolverOptions,
+    global_bundle_adjustment_reconstruction, local_bundle_adjustment_reconstruction, BaOptions,
+    BaSummary, Gauge, LossFunction, SolverOptions,
 };
 
 /// Settings of alignment and refinement.
@@ -369,13 +369,47 @@ pub struct RefineReport {
     pub removed_observations: usize,
     /// Points left with fewer than two observations and deleted.
     pub removed_points: usize,
+    /// Images adjusted (the seam's, or all of them in a global adjustment).
+    pub adjusted_images: usize,
+    /// Seconds of the two adjustments and the filter between them.
+    pub seconds: f64,
 }
 
-/// Global bundle adjustment of a merged model (soft-L1 loss, as the mapper's), removal of the
+/// The images a merge joined: those that observe a point whose track holds images of more than
+/// one owner (a track fused across chunks, or one chunk's track into frames another chunk
+/// owns), in id order. Away from them every pose and point is as its chunk's own bundle
+/// adjustment left it, moved by one similarity.
+pub fn seam_images(rec: &Reconstruction, images: &BTreeMap<String, MergedImage>) -> Vec<u32> {
+    let owner_of: HashMap<u32, usize> = rec
+        .images()
+        .values()
+        .filter_map(|img| images.get(&img.name).map(|m| (img.image_id, m.owner)))
+        .collect();
+    let mut seam = std::collections::BTreeSet::new();
+    for p in rec.points3d().values() {
+        let mut owners = p.track.iter().filter_map(|e| owner_of.get(&e.image_id));
+        let Some(first) = owners.next() else {
+            continue;
+        };
+        if owners.any(|o| o != first) {
+            seam.extend(p.track.iter().map(|e| e.image_id));
+        }
+    }
+    seam.into_iter().collect()
+}
+
+/// Bundle adjustment of a merged model (soft-L1 loss, as the mapper's), removal of the
 /// observations whose reprojection error exceeds the limit, and a second adjustment.
+///
+/// With `seams` (see [`seam_images`]) and intrinsics held, only those images and the points they
+/// observe are adjusted, the other images that see those points held constant: each chunk's
+/// interior was adjusted by its own mapper and the alignment moved it as a whole, so a global
+/// adjustment spent its iterations re-settling it (memory_2000, five chunks: 261 s, 17 % of the
+/// run). Refined intrinsics are shared by every image, so they keep the global adjustment.
 pub fn refine(
     rec: &mut Reconstruction,
     options: &MergeOptions,
+    seams: Option<&[u32]>,
 ) -> Result<RefineReport, MergeError> {
     let ba = BaOptions {
         refine_focal_length: options.refine_intrinsics,
@@ -390,7 +424,14 @@ pub fn refine(
             ..Default::default()
         },
     };
-    let first: BaSummary = global_bundle_adjustment_reconstruction(rec, &ba)?;
+    let t0 = std::time::Instant::now();
+    let seams = seams.filter(|_| !options.refine_intrinsics);
+    let adjusted_images = seams.map_or(rec.num_registered_images(), <[u32]>::len);
+    let adjust = |rec: &mut Reconstruction| match seams {
+        Some(images) => local_bundle_adjustment_reconstruction(rec, images, &ba),
+        None => global_bundle_adjustment_reconstruction(rec, &ba),
+    };
+    let first: BaSummary = adjust(rec)?;
     let points_before = rec.points3d().len();
     let mut bad = Vec::new();
     for (&id, p) in rec.points3d() {
@@ -414,13 +455,15 @@ pub fn refine(
         }
     }
     let removed_points = points_before - rec.points3d().len();
-    let second = global_bundle_adjustment_reconstruction(rec, &ba)?;
+    let second = adjust(rec)?;
     Ok(RefineReport {
         iterations: first.iterations + second.iterations,
         initial_rms_px: BaSummary::rms(first.initial_cost, first.num_observations),
         final_rms_px: BaSummary::rms(second.final_cost, second.num_observations),
         removed_observations,
         removed_points,
+        adjusted_images,
+        seconds: t0.elapsed().as_secs_f64(),
     })
 }
 
@@ -553,12 +596,16 @@ mod tests {
             })
             .count();
         assert!(spanning > 20, "{spanning} tracks span the overlap");
+        // Every track here runs through all frames, so every image is at the seam.
+        let seams = seam_images(&merged, &images);
+        assert_eq!(seams.len(), 34);
         let report = refine(
             &mut merged,
             &MergeOptions {
                 refine_intrinsics: false,
                 ..Default::default()
             },
+            Some(&seams),
         )
         .unwrap();
         assert!(report.final_rms_px < 1e-3, "{report:?}");
@@ -567,6 +614,58 @@ mod tests {
         let c0 = merged.image(1).unwrap().projection_center().unwrap();
         assert!(c0.norm() < 1e-6, "{c0}");
         let _ = CameraModelId::Pinhole;
+    }
+
+    #[test]
+    fn the_seam_is_the_images_that_see_tracks_of_two_owners() {
+        // Six frames, 0-2 owned by one chunk and 3-5 by the next, two keypoints each; tracks
+        // {0,1}, {1,2} and {4,5} stay within one owner, {2,3} crosses, and so does {3,4} once
+        // frame 3 is owned by the first chunk.
+        let build = |owner_of_3: usize| {
+            let mut rec = Reconstruction::new();
+            rec.add_camera(1, camera());
+            let mut images = BTreeMap::new();
+            for i in 0..6u32 {
+                let kps = vec![Point2D::new(10.0, 10.0), Point2D::new(50.0, 50.0)];
+                rec.add_image(Image::new(i, 1, format!("frame_{i:06}.png"), kps))
+                    .unwrap();
+                let pose = Rigid3 {
+                    rotation: UnitQuaternion::identity(),
+                    translation: Vector3::new(0.0, 0.0, -(i as f64)),
+                };
+                rec.register_image(i, pose).unwrap();
+                let owner = match i {
+                    0..=2 => 0,
+                    3 => owner_of_3,
+                    _ => 1,
+                };
+                images.insert(
+                    format!("frame_{i:06}.png"),
+                    MergedImage {
+                        image_id: i,
+                        keypoints: Vec::new(),
+                        owner,
+                    },
+                );
+            }
+            let el = |image_id, point2d_idx| TrackElement {
+                image_id,
+                point2d_idx,
+            };
+            for track in [
+                [el(0, 0), el(1, 0)],
+                [el(1, 1), el(2, 0)],
+                [el(2, 1), el(3, 0)],
+                [el(3, 1), el(4, 0)],
+                [el(4, 1), el(5, 0)],
+            ] {
+                rec.add_point3d(Vector3::new(0.0, 0.0, 10.0), [0; 3], track.to_vec())
+                    .unwrap();
+            }
+            seam_images(&rec, &images)
+        };
+        assert_eq!(build(1), vec![2, 3]);
+        assert_eq!(build(0), vec![3, 4]);
     }
 
     #[test]

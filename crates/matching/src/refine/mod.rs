@@ -34,6 +34,7 @@ use rayon::prelude::*;
 use crate::MatchError;
 
 mod stage;
+mod warp;
 pub use stage::{pairs_to_refine, refine_pairs, RefineInput, Refinement};
 
 /// An error of the frame source, passed through unchanged.
@@ -472,17 +473,7 @@ impl Template {
         let mut warped = vec![0f32; n];
         let mut converged = false;
         for iter in 0..=opts.max_iterations {
-            // Sample the warped patch of b.
-            let mut k = 0;
-            for v in -r..=r {
-                for u in -r..=r {
-                    let (uf, vf) = (u as f64, v as f64);
-                    let x = c[0] + m[0] * uf + m[1] * vf;
-                    let y = c[1] + m[2] * uf + m[3] * vf;
-                    warped[k] = sample(b, x as f32, y as f32).ok_or(Rejection::Outside)?;
-                    k += 1;
-                }
-            }
+            warp::sample_warped(b, c, m, r, &mut warped)?;
             if converged || iter == opts.max_iterations {
                 break;
             }

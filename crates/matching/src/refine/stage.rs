@@ -488,13 +488,14 @@ fn solve_constraints(
         }
     }
     let components = Components::of(&constraints, touched as usize);
-    summary.components = components.sizes.len();
-    summary.largest_component = components.sizes.iter().copied().max().unwrap_or(0);
+    summary.components = components.members.len();
+    summary.largest_component = components.members.iter().map(Vec::len).max().unwrap_or(0);
     let groups = components.split(constraints);
     let final_r = opts.max_constraint_residual as f64;
     let solved: Vec<SolvedComponent> = groups
         .into_par_iter()
-        .map(|group| solve_component(group, opts.regularization, final_r))
+        .zip(&components.members)
+        .map(|(group, members)| solve_component(group, members.len(), opts.regularization, final_r))
         .collect();
     let mut x = vec![[0f64; 2]; touched as usize];
     let mut confirmed = vec![false; summary.matches as usize];
@@ -528,8 +529,6 @@ struct Components {
     of: Vec<u32>,
     /// Position of each unknown within its component.
     local: Vec<u32>,
-    /// Unknowns per component.
-    sizes: Vec<usize>,
     /// The unknowns of each component, in order of `local`.
     members: Vec<Vec<u32>>,
 }
@@ -568,19 +567,13 @@ impl Components {
             local[i as usize] = members[k as usize].len() as u32;
             members[k as usize].push(i);
         }
-        let sizes = members.iter().map(Vec::len).collect();
-        Components {
-            of,
-            local,
-            sizes,
-            members,
-        }
+        Components { of, local, members }
     }
 
     /// The constraints of each component, in their given order, on the component's own
     /// numbering of its unknowns.
     fn split(&self, constraints: Vec<Constraint>) -> Vec<Vec<Constraint>> {
-        let mut counts = vec![0usize; self.sizes.len()];
+        let mut counts = vec![0usize; self.members.len()];
         for c in &constraints {
             counts[self.of[c.a as usize] as usize] += 1;
         }
@@ -604,16 +597,16 @@ struct SolvedComponent {
     iterations: usize,
 }
 
-/// Solves one component, then drops the constraints the solution disagrees with (misaligned
-/// patches, wrong matches) and solves again from there, with a tightening threshold ending at
-/// `final_r`: one wrong constraint spreads its error over its neighbours in the first solve, so
+/// Solves one component (its `n` unknowns), then drops the constraints the solution disagrees
+/// with (misaligned patches, wrong matches) and solves again from there, with a tightening
+/// threshold ending at `final_r`: one wrong constraint spreads its error over its neighbours in the first solve, so
 /// a single cut at the final threshold would also drop good constraints near it.
-fn solve_component(mut constraints: Vec<Constraint>, lambda: f64, final_r: f64) -> SolvedComponent {
-    let n = constraints
-        .iter()
-        .map(|c| c.a.max(c.b) as usize + 1)
-        .max()
-        .unwrap_or(0);
+fn solve_component(
+    mut constraints: Vec<Constraint>,
+    n: usize,
+    lambda: f64,
+    final_r: f64,
+) -> SolvedComponent {
     let mut x = vec![[0f64; 2]; n];
     let mut iterations = solve_displacements(&constraints, lambda, &mut x, 500);
     for threshold in [4.0 * final_r, 2.0 * final_r, final_r] {

@@ -154,6 +154,13 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // written pair: on the keyframe pairs alone (`refine.image-list`) it costs half as
             // much, but the localised frames keep the detector's keypoints (1.4 px against
             // 0.3 px) and `long` ends at 0.265 % / 0.167° instead of 0.227 % / 0.123°.
+            // The mapper sees the keyframes' pairs only: a keyframe whose confirmed matches are
+            // with the frames around it would lose its keyframe pairs to the filter and not
+            // register (`long`'s turn at frame 172: 43 of 635 inliers kept to the previous
+            // keyframe, and the model split there). The pairs kept whole are verified again at
+            // 1 px (docs/BENCHMARKS.md, "Pairs kept whole").
+            let refine = stages.get_mut("refine").expect("stage exists");
+            refine.set("mapped-list", Some(keyframe_list(out).into_os_string()));
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));
             // Keyframes are sparse (easy_pinhole: 7 of 120 frames, all posed in the end), so the
@@ -574,7 +581,7 @@ fn check_stages(
     // exactly the frames the keypoints came from.
     refine_args.decode = Some(extract::decode_options(&extract_args)?);
     refine_args.mask = extract_args.mask.clone();
-    let refine_opts = refine::check(&refine_args)?;
+    let refine_opts = refine::check(&refine_args, global)?;
     if map_args.image_path.is_none() {
         // Point colours from a second decode of the input: extraction keeps no frames on disk,
         // and decoding again (streamed, only up to the last registered frame) costs far less

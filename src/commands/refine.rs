@@ -68,6 +68,18 @@ pub struct Args {
     /// detections. Read when the stage runs, so an earlier stage may write it.
     #[arg(long, value_name = "FILE")]
     pub image_list: Option<PathBuf>,
+    /// The images the mapper will map, in the same format (the keyframes, when `map
+    /// --image-list` gets them): a pair of two listed images keeps its inliers whole by
+    /// --min-confirmed-matches and --min-image-confirmed counted over the listed images' pairs
+    /// alone, since the mapper sees no other. Read when the stage runs.
+    #[arg(long, value_name = "FILE")]
+    pub mapped_list: Option<PathBuf>,
+    /// A pair left whole (by the two rules above) keeps only the inliers of a new verification
+    /// at this threshold on the refined keypoints, when at least --min-confirmed-matches remain;
+    /// its confirmed matches alone when, for calibrated cameras, only a fundamental matrix
+    /// explains them. 0: keep its inliers as the match stage verified them.
+    #[arg(long, value_name = "PX", default_value_t = RefineOptions::default().whole_pair_max_error_px)]
+    pub whole_pair_max_error: f64,
     /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
     #[arg(long)]
     pub off: bool,
@@ -85,6 +97,7 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
         drop_unconfirmed: !args.keep_unconfirmed,
         min_confirmed_matches: args.min_confirmed_matches,
         min_image_confirmed: args.min_image_confirmed,
+        whole_pair_max_error_px: args.whole_pair_max_error,
         ..Default::default()
     };
     opts.validate()
@@ -93,9 +106,9 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
 }
 
 /// The names of an image list: one per line, surrounding blanks and empty lines ignored.
-fn read_image_list(path: &Path) -> anyhow::Result<std::collections::BTreeSet<String>> {
+fn read_image_list(flag: &str, path: &Path) -> anyhow::Result<std::collections::BTreeSet<String>> {
     let text = std::fs::read_to_string(path)
-        .with_context(|| format!("--image-list {}: cannot be read", path.display()))?;
+        .with_context(|| format!("{flag} {}: cannot be read", path.display()))?;
     let names: std::collections::BTreeSet<String> = text
         .lines()
         .map(str::trim)
@@ -103,7 +116,7 @@ fn read_image_list(path: &Path) -> anyhow::Result<std::collections::BTreeSet<Str
         .map(String::from)
         .collect();
     if names.is_empty() {
-        anyhow::bail!("--image-list {}: names no image", path.display());
+        anyhow::bail!("{flag} {}: names no image", path.display());
     }
     Ok(names)
 }
@@ -137,8 +150,9 @@ fn load_mask(
 }
 
 /// Checks every argument and builds the refinement options (before any work).
-pub fn check(args: &Args) -> anyhow::Result<RefineOptions> {
-    let opts = options(args)?;
+pub fn check(args: &Args, global: &GlobalArgs) -> anyhow::Result<RefineOptions> {
+    let mut opts = options(args)?;
+    opts.seed = global.seed;
     if !args.off && !args.input.exists() {
         anyhow::bail!(
             "{}: no such video file or frame folder",
@@ -153,8 +167,8 @@ pub fn check(args: &Args) -> anyhow::Result<RefineOptions> {
     Ok(opts)
 }
 
-pub fn run(args: Args, _global: &GlobalArgs) -> anyhow::Result<()> {
-    let opts = check(&args)?;
+pub fn run(args: Args, global: &GlobalArgs) -> anyhow::Result<()> {
+    let opts = check(&args, global)?;
     let _lock = args
         .database
         .is_file()
@@ -193,7 +207,10 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         .with_context(|| format!("decoding {}", args.input.display()))?;
     let mut opts = opts.clone();
     if let Some(list) = &args.image_list {
-        opts.only_images = Some(read_image_list(list)?);
+        opts.only_images = Some(read_image_list("--image-list", list)?);
+    }
+    if let Some(list) = &args.mapped_list {
+        opts.mapped_images = Some(read_image_list("--mapped-list", list)?);
     }
     let opts = &opts;
     let bar = StageBar::bar("refine");
@@ -216,7 +233,7 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
     tracing::info!(
         "refine: {} of {} pairs aligned ({} beyond the {}-frame window), {} of {} matches aligned; \
          not aligned: {}; {} keypoints moved (median {:.3} px, p95 {:.3} px, {} rejected); constraint residual \
-         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images, {} for {} weakly confirmed images); align {:.1} s, \
+         {:.3} -> {:.3} px RMS; {} unconfirmed matches removed from {} pairs ({} weak pairs kept whole to connect their images, {} for {} weakly confirmed images; {} of them verified again at {} px, {} matches out, {} cut to their confirmed matches); align {:.1} s, \
          solve {:.1} s ({} tracks, the largest {} keypoints)",
         summary.pairs_aligned,
         summary.pairs,
@@ -236,6 +253,10 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         summary.pairs_bridging,
         summary.pairs_weak_image,
         summary.images_weak,
+        summary.pairs_reverified,
+        opts.whole_pair_max_error_px,
+        summary.matches_reverified_out,
+        summary.pairs_whole_unverified,
         summary.align_s,
         summary.solve_s,
         summary.components,

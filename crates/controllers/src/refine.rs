@@ -68,14 +68,14 @@ pub fn decoded_frames(
     }))
 }
 
-/// The images, the pairs to refine with their geometries, and the keypoints and camera sizes of
+/// The images, the pairs to refine with their geometries, and the keypoints and cameras of
 /// the paired images.
 fn read_input(db: &Database, opts: &RefineOptions) -> Result<RefineInput, MatchError> {
     let images = db.images()?;
     let pairs = pairs_to_refine(db.verified_pairs()?, &images, opts);
     let paired: HashSet<u32> = pairs.iter().flat_map(|&(i, j)| [i, j]).collect();
     let mut keypoints = HashMap::new();
-    let mut sizes = HashMap::new();
+    let mut cameras = HashMap::new();
     for im in images.iter().filter(|im| paired.contains(&im.image_id)) {
         let kp = db.keypoints(im.image_id)?.ok_or_else(|| {
             MatchError::Invalid(format!(
@@ -89,10 +89,7 @@ fn read_input(db: &Database, opts: &RefineOptions) -> Result<RefineInput, MatchE
                 im.name, im.camera_id
             ))
         })?;
-        sizes.insert(
-            im.image_id,
-            (cam.camera.width as u32, cam.camera.height as u32),
-        );
+        cameras.insert(im.image_id, cam);
         keypoints.insert(im.image_id, kp);
     }
     let mut with_geometry = Vec::with_capacity(pairs.len());
@@ -106,6 +103,6 @@ fn read_input(db: &Database, opts: &RefineOptions) -> Result<RefineInput, MatchE
         images,
         pairs: with_geometry,
         keypoints,
-        sizes,
+        cameras,
     })
 }

@@ -83,6 +83,23 @@ pub struct RefineOptions {
     /// keyframes the mapper builds the model from); every other pair keeps its detections and
     /// inliers. `None`: every verified pair.
     pub only_images: Option<std::collections::BTreeSet<String>>,
+    /// The images the mapper builds the model from (the fast preset's keyframes). The mapper
+    /// sees no pair with another image, so the rules that keep pairs whole
+    /// ([`Self::min_confirmed_matches`], [`Self::min_image_confirmed`]) judge a pair of two
+    /// mapped images by the pairs among mapped images alone; other pairs (a localised frame and
+    /// a keyframe) by all pairs. `None`: every image is mapped.
+    pub mapped_images: Option<std::collections::BTreeSet<String>>,
+    /// A pair left whole keeps the inliers of a new verification of its inliers at this
+    /// threshold (pixels, on the refined keypoints; 0: as verified). Its unconfirmed inliers
+    /// carry the detector's error and near misses along folds, which the match stage's 3 px
+    /// admit: on `long`'s turn a third of them lie over 2 px from the true epipolar line, and a
+    /// model through those pairs bent by 6-15° (docs/BENCHMARKS.md, "Pairs kept whole"). A pair
+    /// that two calibrated cameras see explained by a fundamental matrix alone keeps its
+    /// confirmed inliers only; one whose new verification keeps fewer than
+    /// [`Self::min_confirmed_matches`] stays as it was.
+    pub whole_pair_max_error_px: f64,
+    /// Seed of the new verifications' RANSAC (per pair, as the match stage derives it).
+    pub seed: u64,
 }
 
 impl Default for RefineOptions {
@@ -102,6 +119,9 @@ impl Default for RefineOptions {
             min_confirmed_matches: 30,
             min_image_confirmed: 300,
             only_images: None,
+            mapped_images: None,
+            whole_pair_max_error_px: 1.0,
+            seed: 0,
         }
     }
 }
@@ -115,6 +135,9 @@ impl RefineOptions {
         }
         if self.max_iterations == 0 {
             return bad("max iterations must be at least 1");
+        }
+        if !(self.whole_pair_max_error_px >= 0.0 && self.whole_pair_max_error_px.is_finite()) {
+            return bad("the whole pairs' verification threshold must be 0 or more pixels");
         }
         if !(self.max_shift > 0.0 && self.max_shift.is_finite()) {
             return bad("max shift must be a positive number of pixels");
@@ -165,6 +188,15 @@ pub struct RefineSummary {
     pub pairs_weak_image: usize,
     /// Unconfirmed inlier matches removed from the filtered pairs, over all of them.
     pub matches_dropped: u64,
+    /// Pairs left whole whose inliers were verified again at
+    /// [`RefineOptions::whole_pair_max_error_px`], and the matches that verification removed.
+    pub pairs_reverified: usize,
+    /// See [`Self::pairs_reverified`].
+    pub matches_reverified_out: u64,
+    /// Pairs left whole whose new verification found only a fundamental matrix for calibrated
+    /// cameras: they keep their confirmed inliers alone, and the others count in
+    /// [`Self::matches_dropped`].
+    pub pairs_whole_unverified: usize,
     /// Constraints in the final solve.
     pub constraints_used: u64,
     /// Keypoints that moved.
@@ -869,7 +901,14 @@ struct AlignedPair {
 /// Which pairs keep all their inliers because the pairs with at least `min_confirmed` confirmed
 /// matches do not connect their two images otherwise (a stretch of weak texture, fast motion or
 /// frames dropped by selection): removing the unconfirmed inliers there would split the model.
-fn bridging_pairs(pairs: &[AlignedPair], kept: &[usize], min_confirmed: usize) -> Vec<bool> {
+/// Only the pairs marked in `graph` connect and are judged (the others get `false`): the graph a
+/// consumer of the pairs sees.
+fn bridging_pairs(
+    pairs: &[AlignedPair],
+    kept: &[usize],
+    min_confirmed: usize,
+    graph: &[bool],
+) -> Vec<bool> {
     let mut index: HashMap<u32, usize> = HashMap::new();
     for p in pairs {
         let n = index.len();
@@ -885,7 +924,7 @@ fn bridging_pairs(pairs: &[AlignedPair], kept: &[usize], min_confirmed: usize) -
         }
         i
     }
-    for (p, &n) in pairs.iter().zip(kept) {
+    for ((p, &n), _) in pairs.iter().zip(kept).zip(graph).filter(|(_, &g)| g) {
         if n >= min_confirmed {
             let (ra, rb) = (
                 find(&mut parent, index[&p.earlier]),
@@ -898,7 +937,7 @@ fn bridging_pairs(pairs: &[AlignedPair], kept: &[usize], min_confirmed: usize) -
     // the gap needs several frames' points).
     let mut bridge = vec![false; pairs.len()];
     for (i, p) in pairs.iter().enumerate() {
-        if kept[i] < min_confirmed {
+        if graph[i] && kept[i] < min_confirmed {
             let (ra, rb) = (
                 find(&mut parent, index[&p.earlier]),
                 find(&mut parent, index[&p.later]),
@@ -1083,8 +1122,14 @@ mod tests {
             pair(1, 3, 300),
         ];
         let kept = [120, 90, 100, 60, 5, 2, 3];
-        let bridge = bridging_pairs(&pairs, &kept, 30);
+        let bridge = bridging_pairs(&pairs, &kept, 30, &[true; 7]);
         assert_eq!(bridge, [false, false, false, false, true, true, false]);
+        // Seen by a mapper without image 3 (a localised frame), the chain 1-2-4-5-6 has one cut,
+        // 2-4, and the pairs with image 3 are not its to judge.
+        let mapped = |p: &AlignedPair| p.earlier != 3 && p.later != 3;
+        let graph: Vec<bool> = pairs.iter().map(mapped).collect();
+        let bridge = bridging_pairs(&pairs, &kept, 30, &graph);
+        assert_eq!(bridge, [false, false, false, false, false, true, false]);
     }
 
     #[test]

@@ -6,7 +6,7 @@ use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
-use endosfm_colmap::{DbImage as Image, Keypoints, TwoViewGeometry};
+use endosfm_colmap::{DbCamera, DbImage as Image, Keypoints, TwoViewConfig, TwoViewGeometry};
 use image::GrayImage;
 use rayon::prelude::*;
 
@@ -14,6 +14,8 @@ use super::{
     bridging_pairs, local_affines, residual, solve_displacements, AlignedPair, Alignment,
     Constraint, FrameError, Intensity, RefineOptions, RefineSummary, Rejection, Template,
 };
+use crate::pipeline::pair_seed;
+use crate::verify::{verify_pair, VerifyOptions};
 use crate::MatchError;
 use endosfm_progress::Progress;
 
@@ -38,8 +40,8 @@ pub struct RefineInput {
     pub pairs: Vec<((u32, u32), TwoViewGeometry)>,
     /// The keypoints of every image in `pairs`.
     pub keypoints: HashMap<u32, Keypoints>,
-    /// The camera size (width, height) of every image in `pairs`.
-    pub sizes: HashMap<u32, (u32, u32)>,
+    /// The camera of every image in `pairs`.
+    pub cameras: HashMap<u32, DbCamera>,
 }
 
 /// What [`refine_pairs`] produced, for the caller to write in one transaction.
@@ -60,6 +62,7 @@ struct Paired {
     partners: HashMap<u32, Vec<u32>>,
     keypoints: HashMap<u32, Keypoints>,
     offsets: HashMap<u32, u32>,
+    cameras: HashMap<u32, DbCamera>,
     sizes: HashMap<u32, (u32, u32)>,
     /// Number of keypoints (unknowns) over all paired images.
     num: usize,
@@ -145,11 +148,11 @@ where
             ..Default::default()
         });
     }
-    let paired = paired_images(
+    let mut paired = paired_images(
         &input.images,
         input.pairs,
         input.keypoints,
-        input.sizes,
+        input.cameras,
         mask,
     )?;
     progress.set_total(images.len() as u64);
@@ -175,12 +178,41 @@ where
     let solved = solve_constraints(aligned.constraints, paired.num, opts, &mut summary);
     summary.solve_s = t_solve.elapsed().as_secs_f64();
 
-    let geometries = if opts.drop_unconfirmed {
-        filter_unconfirmed(&aligned.pairs, &paired, &solved, opts, &mut summary)?
+    let (mut geometries, whole) = if opts.drop_unconfirmed {
+        let mapped: Option<HashSet<u32>> = opts.mapped_images.as_ref().map(|names| {
+            images
+                .iter()
+                .filter(|im| names.contains(&im.name))
+                .map(|im| im.image_id)
+                .collect()
+        });
+        filter_unconfirmed(
+            &aligned.pairs,
+            &paired,
+            &solved,
+            mapped.as_ref(),
+            opts,
+            &mut summary,
+        )?
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
-    let keypoints = refined_keypoints(paired, &solved, opts, &mut summary)?;
+    let moved = refine_in_place(&mut paired, &solved, opts, &mut summary)?;
+    if opts.whole_pair_max_error_px > 0.0 {
+        geometries.extend(verify_whole_pairs(whole, &paired, opts, &mut summary)?);
+    }
+    let keypoints = moved
+        .into_iter()
+        .map(|id| {
+            (
+                id,
+                paired
+                    .keypoints
+                    .remove(&id)
+                    .expect("moved images are paired"),
+            )
+        })
+        .collect();
     Ok(Refinement {
         summary,
         keypoints,
@@ -213,9 +245,13 @@ fn paired_images(
     images: &[Image],
     pairs: Vec<((u32, u32), TwoViewGeometry)>,
     keypoints: HashMap<u32, Keypoints>,
-    sizes: HashMap<u32, (u32, u32)>,
+    cameras: HashMap<u32, DbCamera>,
     mask: Option<&GrayImage>,
 ) -> Result<Paired, MatchError> {
+    let sizes: HashMap<u32, (u32, u32)> = cameras
+        .iter()
+        .map(|(&id, c)| (id, (c.camera.width as u32, c.camera.height as u32)))
+        .collect();
     let mut partners: HashMap<u32, Vec<u32>> = HashMap::new();
     for &((i, j), _) in &pairs {
         partners.entry(i).or_default().push(j);
@@ -262,6 +298,7 @@ fn paired_images(
         partners,
         keypoints,
         offsets,
+        cameras,
         sizes,
         num,
         geometries: pairs.into_iter().collect(),
@@ -641,9 +678,10 @@ fn filter_unconfirmed(
     aligned_pairs: &[AlignedPair],
     paired: &Paired,
     solved: &Solved,
+    mapped: Option<&HashSet<u32>>,
     opts: &RefineOptions,
     summary: &mut RefineSummary,
-) -> Result<Vec<(u32, u32, TwoViewGeometry)>, MatchError> {
+) -> Result<FilteredPairs, MatchError> {
     let max_shift = opts.max_shift as f64;
     let mut keeps: Vec<Vec<bool>> = Vec::with_capacity(aligned_pairs.len());
     for p in aligned_pairs {
@@ -673,52 +711,165 @@ fn filter_unconfirmed(
         .iter()
         .map(|k| k.iter().filter(|&&f| f).count())
         .collect();
-    let mut unchanged = bridging_pairs(aligned_pairs, &kept, opts.min_confirmed_matches);
+    // The mapper sees only the pairs of two mapped images: those are judged among themselves,
+    // the others (a localised frame with a keyframe) among all pairs.
+    let mapped_pair: Vec<bool> = aligned_pairs
+        .iter()
+        .map(|p| mapped.map_or(true, |m| m.contains(&p.earlier) && m.contains(&p.later)))
+        .collect();
+    let all = vec![true; aligned_pairs.len()];
+    let min_confirmed = opts.min_confirmed_matches;
+    let mut unchanged = bridging_pairs(aligned_pairs, &kept, min_confirmed, &all);
+    if mapped.is_some() {
+        let among_mapped = bridging_pairs(aligned_pairs, &kept, min_confirmed, &mapped_pair);
+        for ((u, &m), &b) in unchanged.iter_mut().zip(&mapped_pair).zip(&among_mapped) {
+            if m {
+                *u = b;
+            }
+        }
+    }
     summary.pairs_bridging = unchanged.iter().filter(|&&u| u).count();
     // An image with little confirmed support over all its pairs (a specular, blurred or fast
     // stretch) keeps all its pairs whole: with only its few confirmed matches it would not
-    // register, and the model would split there.
+    // register, and the model would split there. A mapped image's support for its pairs with
+    // mapped images counts those pairs only: confirmed matches with the frames between
+    // keyframes do not register it.
     let mut support: HashMap<u32, usize> = HashMap::new();
-    for (p, &n) in aligned_pairs.iter().zip(&kept) {
+    let mut mapped_support: HashMap<u32, usize> = HashMap::new();
+    for ((p, &n), &m) in aligned_pairs.iter().zip(&kept).zip(&mapped_pair) {
         *support.entry(p.earlier).or_default() += n;
         *support.entry(p.later).or_default() += n;
+        if m {
+            *mapped_support.entry(p.earlier).or_default() += n;
+            *mapped_support.entry(p.later).or_default() += n;
+        }
     }
-    let weak = |id: u32| support[&id] < opts.min_image_confirmed;
-    summary.images_weak = support.keys().filter(|&&id| weak(id)).count();
-    for (p, u) in aligned_pairs.iter().zip(unchanged.iter_mut()) {
-        if !*u && (weak(p.earlier) || weak(p.later)) {
+    let weak = |id: u32, among_mapped: bool| {
+        let s = if among_mapped && mapped.is_some() {
+            &mapped_support
+        } else {
+            &support
+        };
+        s[&id] < opts.min_image_confirmed
+    };
+    let mut weak_images: HashSet<u32> = HashSet::new();
+    for (p, (u, &m)) in aligned_pairs
+        .iter()
+        .zip(unchanged.iter_mut().zip(&mapped_pair))
+    {
+        for id in [p.earlier, p.later] {
+            if weak(id, m) {
+                weak_images.insert(id);
+            }
+        }
+        if !*u && (weak(p.earlier, m) || weak(p.later, m)) {
             *u = true;
             summary.pairs_weak_image += 1;
         }
     }
+    summary.images_weak = weak_images.len();
     let mut filtered = Vec::new();
+    let mut whole = Vec::new();
     for ((p, keep), (&n, &bridge)) in aligned_pairs
         .iter()
         .zip(&keeps)
         .zip(kept.iter().zip(&unchanged))
     {
-        if bridge || n == keep.len() {
+        if n == keep.len() {
             continue;
         }
         let mut g = paired.geometry(p.earlier, p.later)?.into_owned();
         let mut k = keep.iter();
         g.inlier_matches
             .retain(|_| *k.next().expect("one flag per match"));
+        if bridge {
+            whole.push((p.earlier, p.later, g));
+            continue;
+        }
         summary.pairs_filtered += 1;
         summary.matches_dropped += (keep.len() - n) as u64;
         filtered.push((p.earlier, p.later, g));
     }
-    Ok(filtered)
+    Ok((filtered, whole))
 }
 
-/// The moved keypoints of every paired image (those that moved at all, by image id), and the
-/// shift statistics into `summary`.
-fn refined_keypoints(
-    mut paired: Paired,
+/// The pairs with unconfirmed inliers removed, and the pairs left whole with their confirmed
+/// inliers alone, each as (earlier frame, later frame, the geometry oriented so).
+type FilteredPairs = (
+    Vec<(u32, u32, TwoViewGeometry)>,
+    Vec<(u32, u32, TwoViewGeometry)>,
+);
+
+/// The new geometries of the pairs left whole (`whole`, with their confirmed inliers): the
+/// verification of all their inliers at [`RefineOptions::whole_pair_max_error_px`] on the
+/// refined keypoints where it keeps at least [`RefineOptions::min_confirmed_matches`]; the
+/// confirmed inliers alone where, for two calibrated cameras, only a fundamental matrix explains
+/// them; none (the pair stays as verified) where too few inliers remain, as in a blurred stretch
+/// whose keypoints are a pixel or more off.
+/// On `long`'s turn the pairs of a weakly confirmed keyframe with keyframes 15-23° away kept 125-171
+/// inliers at 1 px 29-34 px from the true epipolar lines, all as UNCALIBRATED (F only) on a
+/// calibrated camera; a true pair there verifies as CALIBRATED.
+fn verify_whole_pairs(
+    whole: Vec<(u32, u32, TwoViewGeometry)>,
+    paired: &Paired,
+    opts: &RefineOptions,
+    summary: &mut RefineSummary,
+) -> Result<Vec<(u32, u32, TwoViewGeometry)>, MatchError> {
+    let verify = VerifyOptions {
+        max_error_px: opts.whole_pair_max_error_px,
+        ..Default::default()
+    };
+    let verified: Vec<Option<(u32, u32, TwoViewGeometry, usize, bool)>> = whole
+        .into_par_iter()
+        .map(|(a, b, confirmed)| {
+            let g = paired.geometry(a, b)?;
+            let (ca, cb) = (&paired.cameras[&a], &paired.cameras[&b]);
+            let v = verify_pair(
+                ca,
+                &paired.keypoints[&a],
+                cb,
+                &paired.keypoints[&b],
+                &g.inlier_matches,
+                None,
+                &verify,
+                pair_seed(opts.seed, a, b),
+            )?;
+            let n = v.geometry.inlier_matches.len();
+            let calibrated = ca.has_prior_focal_length && cb.has_prior_focal_length;
+            Ok(
+                if calibrated && v.geometry.config == TwoViewConfig::Uncalibrated {
+                    let removed = g.inlier_matches.len() - confirmed.inlier_matches.len();
+                    Some((a, b, confirmed, removed, false))
+                } else if n >= opts.min_confirmed_matches.max(1) {
+                    Some((a, b, v.geometry, g.inlier_matches.len() - n, true))
+                } else {
+                    None
+                },
+            )
+        })
+        .collect::<Result<_, MatchError>>()?;
+    let mut out = Vec::with_capacity(verified.len());
+    for (a, b, g, removed, verified) in verified.into_iter().flatten() {
+        if verified {
+            summary.pairs_reverified += 1;
+            summary.matches_reverified_out += removed as u64;
+        } else {
+            summary.pairs_whole_unverified += 1;
+            summary.matches_dropped += removed as u64;
+        }
+        out.push((a, b, g));
+    }
+    Ok(out)
+}
+
+/// Moves the paired images' keypoints by their solved displacements, in place, and returns the
+/// ids of the images whose keypoints moved at all; the shift statistics go into `summary`.
+fn refine_in_place(
+    paired: &mut Paired,
     solved: &Solved,
     opts: &RefineOptions,
     summary: &mut RefineSummary,
-) -> Result<Vec<(u32, Keypoints)>, MatchError> {
+) -> Result<Vec<u32>, MatchError> {
     let max_shift = opts.max_shift as f64;
     let mut shifts = Vec::new();
     let mut ids: Vec<u32> = paired.keypoints.keys().copied().collect();
@@ -747,9 +898,11 @@ fn refined_keypoints(
             shifts.push(len);
             changed = true;
         }
+        let kp = Keypoints::new(cols, data)?;
         if changed {
-            refined.push((id, Keypoints::new(cols, data)?));
+            refined.push(id);
         }
+        paired.keypoints.insert(id, kp);
     }
     summary.keypoints_moved = shifts.len() as u64;
     if !shifts.is_empty() {

@@ -105,8 +105,13 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
     Ok(opts)
 }
 
-/// The names of an image list: one per line, surrounding blanks and empty lines ignored.
-fn read_image_list(flag: &str, path: &Path) -> anyhow::Result<std::collections::BTreeSet<String>> {
+/// The names of an image list: one per line, surrounding blanks and empty lines ignored; an
+/// error when it names none, unless `allow_empty`.
+fn read_image_list(
+    flag: &str,
+    path: &Path,
+    allow_empty: bool,
+) -> anyhow::Result<std::collections::BTreeSet<String>> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{flag} {}: cannot be read", path.display()))?;
     let names: std::collections::BTreeSet<String> = text
@@ -115,7 +120,7 @@ fn read_image_list(flag: &str, path: &Path) -> anyhow::Result<std::collections::
         .filter(|l| !l.is_empty())
         .map(String::from)
         .collect();
-    if names.is_empty() {
+    if names.is_empty() && !allow_empty {
         anyhow::bail!("{flag} {}: names no image", path.display());
     }
     Ok(names)
@@ -207,10 +212,12 @@ pub fn execute(args: &Args, opts: &RefineOptions) -> anyhow::Result<()> {
         .with_context(|| format!("decoding {}", args.input.display()))?;
     let mut opts = opts.clone();
     if let Some(list) = &args.image_list {
-        opts.only_images = Some(read_image_list("--image-list", list)?);
+        opts.only_images = Some(read_image_list("--image-list", list, false)?);
     }
     if let Some(list) = &args.mapped_list {
-        opts.mapped_images = Some(read_image_list("--mapped-list", list)?);
+        // Empty where the match stage chose no keyframe: then nothing is mapped, and the map
+        // stage says why.
+        opts.mapped_images = Some(read_image_list("--mapped-list", list, true)?);
     }
     let opts = &opts;
     let bar = StageBar::bar("refine");

@@ -94,33 +94,45 @@ pub fn merge_chunks(
     let db_path = out.join("database.db");
     let tmp_path = out.join(format!("database.db.merge-{}", std::process::id()));
     let _ = std::fs::remove_file(&tmp_path);
-    let (merged_images, num_verified_pairs) = {
-        let mut db = Database::create(&tmp_path)
-            .with_context(|| format!("creating {}", tmp_path.display()))?;
-        db.write(|w| w.write_camera(&camera))?;
-        let merged_images = write_images(&mut db, chunks, &dbs, &index, &camera)?;
-        let num_pairs = write_pairs(&mut db, &dbs, &index)?;
-        (merged_images, num_pairs)
-    };
-
+    let merged_images = merged_images(chunks, &dbs, &index)?;
     let nodes = read_chunk_models(chunks)?;
     let label = |n: usize| format!("{:03}/{}", chunks[nodes[n].0].index, nodes[n].1);
-    let (edges, alignments) = align_neighbours(&nodes, &label, options)?;
-    let (group_of, groups) = connected_groups(nodes.len(), &edges);
-    let mut models = Vec::new();
-    for members in &groups {
-        let (rec, refinement) = merge_group(
-            members,
-            &nodes,
-            &group_of,
-            &merged_images,
-            &camera,
-            &label,
-            options,
-        )?;
-        let merged_from = members.iter().map(|&n| label(n)).collect();
-        models.push((rec, merged_from, refinement));
-    }
+    // The database is written on a thread of its own while the models are aligned and adjusted:
+    // the writer waits on SQLite and the disk, the adjustment on the CPU.
+    let (num_verified_pairs, mut models, alignments) = std::thread::scope(|scope| {
+        let (index, camera, tmp_path) = (&index, &camera, &tmp_path);
+        let writer = scope.spawn(move || -> anyhow::Result<usize> {
+            let mut db = Database::create(tmp_path)
+                .with_context(|| format!("creating {}", tmp_path.display()))?;
+            db.write(|w| w.write_camera(camera))?;
+            write_images(&mut db, &dbs, index, camera)?;
+            write_pairs(&mut db, &dbs, index)
+        });
+        let merged = (|| -> anyhow::Result<_> {
+            let (edges, alignments) = align_neighbours(&nodes, &label, options)?;
+            let (group_of, groups) = connected_groups(nodes.len(), &edges);
+            let mut models = Vec::new();
+            for members in &groups {
+                let (rec, refinement) = merge_group(
+                    members,
+                    &nodes,
+                    &group_of,
+                    &merged_images,
+                    camera,
+                    &label,
+                    options,
+                )?;
+                let merged_from: Vec<String> = members.iter().map(|&n| label(n)).collect();
+                models.push((rec, merged_from, refinement));
+            }
+            Ok((models, alignments))
+        })();
+        let written = writer
+            .join()
+            .map_err(|_| anyhow::anyhow!("the thread writing the merged database panicked"))?;
+        let (models, alignments) = merged?;
+        anyhow::Ok((written?, models, alignments))
+    })?;
     models.sort_by_key(|m| std::cmp::Reverse(m.0.num_registered_images()));
     models.retain(|m| m.0.num_registered_images() > 0);
 
@@ -263,14 +275,12 @@ impl ImageIndex {
     }
 }
 
-/// Writes every image with its owner's keypoints and descriptors, after checking that the other
-/// chunks holding it extracted it alike; returns the images as the model merge takes them.
-fn write_images(
-    db: &mut Database,
+/// The images as the model merge takes them (merged id, the owner's keypoints), after checking
+/// that every chunk holding an image extracted it alike.
+fn merged_images(
     chunks: &[Chunk],
     dbs: &[Database],
     index: &ImageIndex,
-    camera: &DbCamera,
 ) -> anyhow::Result<BTreeMap<String, MergedImage>> {
     let mut merged_images = BTreeMap::new();
     for name in &index.names {
@@ -282,42 +292,34 @@ fn write_images(
             .expect("owner holds it")
             .1;
         let keypoints = dbs[own].keypoints(own_id)?;
-        let descriptors = dbs[own].descriptors(own_id)?;
-        for &(k, id) in places.iter().filter(|p| p.0 != own) {
-            let (kp, ds) = (dbs[k].keypoints(id)?, dbs[k].descriptors(id)?);
-            let same_count = kp.as_ref().map(|x| x.len()) == keypoints.as_ref().map(|x| x.len());
-            if !same_count || ds != descriptors {
-                bail!(
-                    "frame {name}: chunks {} and {} extracted it differently ({} vs {} \
-                     keypoints{}); extraction must be deterministic for a merge — were the \
-                     chunks made with different options or endosfm versions?",
-                    chunks[own].index,
-                    chunks[k].index,
-                    keypoints.as_ref().map_or(0, |x| x.len()),
-                    kp.as_ref().map_or(0, |x| x.len()),
-                    if ds != descriptors {
-                        ", other descriptors"
-                    } else {
-                        ""
-                    }
-                );
+        if places.len() > 1 {
+            let descriptors = dbs[own].descriptors(own_id)?;
+            for &(k, id) in places.iter().filter(|p| p.0 != own) {
+                let (kp, ds) = (dbs[k].keypoints(id)?, dbs[k].descriptors(id)?);
+                let same_count =
+                    kp.as_ref().map(|x| x.len()) == keypoints.as_ref().map(|x| x.len());
+                if !same_count || ds != descriptors {
+                    bail!(
+                        "frame {name}: chunks {} and {} extracted it differently ({} vs {} \
+                         keypoints{}); extraction must be deterministic for a merge — were the \
+                         chunks made with different options or endosfm versions?",
+                        chunks[own].index,
+                        chunks[k].index,
+                        keypoints.as_ref().map_or(0, |x| x.len()),
+                        kp.as_ref().map_or(0, |x| x.len()),
+                        if ds != descriptors {
+                            ", other descriptors"
+                        } else {
+                            ""
+                        }
+                    );
+                }
             }
         }
-        let id = index.new_id[name];
-        db.write(|w| {
-            w.add_image_with_id(id, name, camera.camera_id)?;
-            if let Some(k) = &keypoints {
-                w.write_keypoints(id, k)?;
-            }
-            if let Some(d) = &descriptors {
-                w.write_descriptors(id, d)?;
-            }
-            Ok(())
-        })?;
         merged_images.insert(
             name.clone(),
             MergedImage {
-                image_id: id,
+                image_id: index.new_id[name],
                 keypoints: keypoints
                     .as_ref()
                     .map(|k| {
@@ -331,6 +333,37 @@ fn write_images(
         );
     }
     Ok(merged_images)
+}
+
+/// Writes every image with its owner's keypoints and descriptors (checked alike by
+/// [`merged_images`]), one transaction per image: the WAL stays small.
+fn write_images(
+    db: &mut Database,
+    dbs: &[Database],
+    index: &ImageIndex,
+    camera: &DbCamera,
+) -> anyhow::Result<()> {
+    for name in &index.names {
+        let own = index.owners[name];
+        let own_id = index.per_name[name]
+            .iter()
+            .find(|p| p.0 == own)
+            .expect("owner holds it")
+            .1;
+        let (keypoints, descriptors) = (dbs[own].keypoints(own_id)?, dbs[own].descriptors(own_id)?);
+        let id = index.new_id[name];
+        db.write(|w| {
+            w.add_image_with_id(id, name, camera.camera_id)?;
+            if let Some(k) = &keypoints {
+                w.write_keypoints(id, k)?;
+            }
+            if let Some(d) = &descriptors {
+                w.write_descriptors(id, d)?;
+            }
+            Ok(())
+        })?;
+    }
+    Ok(())
 }
 
 /// Writes every chunk's matches and two-view geometries under the merged ids: a pair from the

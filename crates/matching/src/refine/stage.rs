@@ -63,11 +63,15 @@ struct Paired {
     keypoints: HashMap<u32, Keypoints>,
     offsets: HashMap<u32, u32>,
     cameras: HashMap<u32, DbCamera>,
-    sizes: HashMap<u32, (u32, u32)>,
     /// Number of keypoints (unknowns) over all paired images.
     num: usize,
     /// Verified geometry by (smaller id, larger id).
     geometries: HashMap<(u32, u32), TwoViewGeometry>,
+}
+
+/// A camera's (width, height) in pixels.
+fn camera_size(c: &DbCamera) -> (u32, u32) {
+    (c.camera.width as u32, c.camera.height as u32)
 }
 
 impl Paired {
@@ -248,10 +252,6 @@ fn paired_images(
     cameras: HashMap<u32, DbCamera>,
     mask: Option<&GrayImage>,
 ) -> Result<Paired, MatchError> {
-    let sizes: HashMap<u32, (u32, u32)> = cameras
-        .iter()
-        .map(|(&id, c)| (id, (c.camera.width as u32, c.camera.height as u32)))
-        .collect();
     let mut partners: HashMap<u32, Vec<u32>> = HashMap::new();
     for &((i, j), _) in &pairs {
         partners.entry(i).or_default().push(j);
@@ -269,7 +269,7 @@ fn paired_images(
                 im.name, im.image_id
             ))
         })?;
-        if !sizes.contains_key(&im.image_id) {
+        if !cameras.contains_key(&im.image_id) {
             return Err(MatchError::Invalid(format!(
                 "image '{}' refers to missing camera {}",
                 im.name, im.camera_id
@@ -284,7 +284,7 @@ fn paired_images(
         )));
     }
     if let Some(m) = mask {
-        if let Some((&id, &(w, h))) = sizes.iter().next() {
+        if let Some((&id, (w, h))) = cameras.iter().next().map(|(id, c)| (id, camera_size(c))) {
             if (m.width(), m.height()) != (w, h) {
                 return Err(MatchError::Invalid(format!(
                     "the mask is {}x{} but image {id}'s camera is {w}x{h}",
@@ -299,7 +299,6 @@ fn paired_images(
         keypoints,
         offsets,
         cameras,
-        sizes,
         num,
         geometries: pairs.into_iter().collect(),
     })
@@ -338,7 +337,7 @@ where
                 "frame '{name}' was delivered twice"
             )));
         }
-        let (w, h) = paired.sizes[&id];
+        let (w, h) = camera_size(&paired.cameras[&id]);
         if (image.width(), image.height()) != (w, h) {
             return Err(MatchError::Invalid(format!(
                 "frame '{name}' is {}x{} but its camera in the database is {w}x{h} (decode with \
@@ -424,7 +423,7 @@ fn align_pair(
         pa.push(kpa.xy(ia as usize));
         pb.push(kpb.xy(ib as usize));
     }
-    let (w, h) = paired.sizes[&id];
+    let (w, h) = camera_size(&paired.cameras[&id]);
     let (wf, hf) = (w as f32, h as f32);
     let density_radius = (wf * hf / pa.len().max(1) as f32).sqrt() * 3.0;
     let radius = density_radius.max(3.0 * opts.patch_radius as f32);
@@ -876,14 +875,12 @@ fn refine_in_place(
     ids.sort_unstable();
     let mut refined = Vec::new();
     for id in ids {
-        // Taken out of `paired` as it is replaced: the keypoints are held once, not twice.
         let kp = paired.keypoints.remove(&id).expect("listed above");
         let start = paired.offsets[&id] as usize;
         let cols = kp.cols();
-        let mut data = kp.data().to_vec();
-        drop(kp);
-        let mut changed = false;
-        for k in 0..data.len() / cols {
+        // Copied on the first move only: an image whose keypoints stay keeps its own.
+        let mut moved: Option<Vec<f32>> = None;
+        for k in 0..kp.len() {
             let d = solved.displacement(start + k);
             let len = d[0].hypot(d[1]);
             if len == 0.0 {
@@ -893,15 +890,18 @@ fn refine_in_place(
                 summary.keypoints_rejected += 1;
                 continue;
             }
+            let data = moved.get_or_insert_with(|| kp.data().to_vec());
             data[k * cols] += d[0] as f32;
             data[k * cols + 1] += d[1] as f32;
             shifts.push(len);
-            changed = true;
         }
-        let kp = Keypoints::new(cols, data)?;
-        if changed {
-            refined.push(id);
-        }
+        let kp = match moved {
+            Some(data) => {
+                refined.push(id);
+                Keypoints::new(cols, data)?
+            }
+            None => kp,
+        };
         paired.keypoints.insert(id, kp);
     }
     summary.keypoints_moved = shifts.len() as u64;

@@ -1,7 +1,8 @@
 //! `endosfm match --pairs keyframes` on a rendered video whose camera rests for 1 s and then
 //! moves (crates/bench/scenes/static_then_moving.toml): keyframes follow the ground-truth
-//! motion (none while the camera is at rest), the pairs written are exactly the keyframe pairs,
-//! and the same database and seed give the same files.
+//! motion (none while the camera is at rest), the pairs written are the keyframe pairs (the
+//! farther window pairs only where the chain check cuts them), and the same database and seed
+//! give the same files.
 
 mod common;
 
@@ -159,11 +160,16 @@ fn keyframes_follow_the_camera_motion() {
     );
 
     // The pairs written: keyframes with the next 3 keyframes, every other frame with its
-    // reference (the previous keyframe) and the next keyframe.
+    // reference (the previous keyframe) and the next keyframe. Each of these is required but
+    // the window pairs of offset 2 and 3, which the chain check may cut.
     let mut expected = BTreeSet::new();
+    let mut required = BTreeSet::new();
     for (j, k) in keys.iter().enumerate() {
-        for l in keys.iter().skip(j + 1).take(3) {
+        for (d, l) in keys.iter().skip(j + 1).take(3).enumerate() {
             expected.insert((k.to_string(), l.to_string()));
+            if d == 0 {
+                required.insert((k.to_string(), l.to_string()));
+            }
         }
     }
     for (i, r) in rows.iter().enumerate() {
@@ -173,8 +179,10 @@ fn keyframes_follow_the_camera_motion() {
         let prev = rows[..i].iter().rev().find(|r| r.keyframe).unwrap();
         assert_eq!(r.reference, prev.name, "{}", r.name);
         expected.insert((prev.name.clone(), r.name.clone()));
+        required.insert((prev.name.clone(), r.name.clone()));
         if let Some(next) = rows[i..].iter().find(|r| r.keyframe) {
             expected.insert((r.name.clone(), next.name.clone()));
+            required.insert((r.name.clone(), next.name.clone()));
         }
     }
     let db = Database::open_read_only(a.join("database.db")).unwrap();
@@ -198,14 +206,17 @@ fn keyframes_follow_the_camera_motion() {
         .iter()
         .map(|((x, y), _)| ordered(*x, *y))
         .collect();
-    assert_eq!(geoms, expected);
+    assert!(
+        required.is_subset(&geoms) && geoms.is_subset(&expected),
+        "written {geoms:?}, expected {expected:?}"
+    );
     let matched: BTreeSet<(String, String)> = db
         .all_matches()
         .unwrap()
         .iter()
         .map(|((x, y), _)| ordered(*x, *y))
         .collect();
-    assert_eq!(matched, expected);
+    assert_eq!(matched, geoms);
     // Non-keyframes are tracked by verified pairs with their keyframe.
     let verified = db
         .all_two_view_geometries()
@@ -241,4 +252,18 @@ fn keyframes_follow_the_camera_motion() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", common::stderr(&out));
+    let out = endosfm()
+        .args([
+            "match",
+            "--pairs",
+            "keyframes",
+            "--keyframe-min-chain-confirmed",
+            "1.5",
+        ])
+        .arg("--database")
+        .arg(a.join("database.db"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", common::stderr(&out));
+    assert!(common::stderr(&out).contains("--keyframe-min-chain-confirmed 1.5"));
 }

@@ -103,6 +103,11 @@ pub struct Args {
     /// first successor (0 turns the bound off).
     #[arg(long, value_name = "F", default_value_t = KeyframeOptions::default().min_overlap)]
     pub keyframe_min_overlap: f64,
+    /// Keyframes: a keyframe's window of pairs ends at the first pair of which fewer than this
+    /// fraction of the inliers compose through the window's last kept pair and that keyframe's
+    /// pair with the later one (0 turns the check off).
+    #[arg(long, value_name = "F", default_value_t = KeyframeOptions::default().min_chain_confirmed)]
+    pub keyframe_min_chain_confirmed: f64,
     /// Keyframes: the keyframe list (image names, one per line: COLMAP's image_list, for
     /// `map --image-list`); default keyframes.txt beside the database. The per-frame decisions go
     /// beside it, with the extension .csv.
@@ -210,6 +215,13 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
             return Err(UsageError(format!(
                 "--keyframe-motion {} must be in (0, 1] (a fraction of the longer image side)",
                 args.keyframe_motion
+            ))
+            .into());
+        }
+        if !(0.0..=1.0).contains(&args.keyframe_min_chain_confirmed) {
+            return Err(UsageError(format!(
+                "--keyframe-min-chain-confirmed {} must be in [0, 1] (a fraction of a pair's inliers)",
+                args.keyframe_min_chain_confirmed
             ))
             .into());
         }
@@ -330,6 +342,7 @@ fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> 
         min_inliers: args.keyframe_min_inliers,
         overlap: args.overlap,
         min_overlap: args.keyframe_min_overlap,
+        min_chain_confirmed: args.keyframe_min_chain_confirmed,
     };
     let bar = StageBar::bar("match");
     let run = match_keyframes(db, opts, &kf, &bar)
@@ -345,7 +358,7 @@ fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> 
     crate::commands::write_atomically(&csv, keyframe_csv(&run).as_bytes())?;
     let s = &run.summary;
     tracing::info!(
-        "{} images: {} keyframes ({}), {} tracked, {} unusable; {} pairs measured in selection ({:.1} s); {} pairs written ({} from the selection), {} verified; {:.1} inliers per pair; {:.1} s",
+        "{} images: {} keyframes ({}), {} tracked, {} unusable; {} pairs measured in selection ({:.1} s); {} pairs written ({} from the selection, {} window pairs cut by the chain check), {} verified; {:.1} inliers per pair; {:.1} s",
         s.num_images,
         run.keyframe_names().len(),
         list.display(),
@@ -355,6 +368,7 @@ fn execute_keyframes(args: &Args, db: &mut Database, opts: &MatchingOptions) -> 
         run.selection_seconds,
         s.num_pairs,
         run.reused_pairs,
+        run.window_pairs_cut,
         s.num_verified_pairs,
         s.num_inliers as f64 / s.num_pairs.max(1) as f64,
         s.seconds

@@ -19,7 +19,7 @@
 //!   written as it was computed, not matched again) and ↔ its next keyframe.
 
 use std::collections::hash_map::Entry;
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeSet, HashMap, HashSet};
 use std::time::Instant;
 
 use endosfm_colmap::{DbCamera, Keypoints};
@@ -60,6 +60,23 @@ pub struct KeyframeOptions {
     /// spaces keyframes too far apart there (docs/BENCHMARKS.md, "Keyframes by overlap").
     #[serde(default)]
     pub min_overlap: f64,
+    /// A keyframe's window ends at the first pair of which fewer than this fraction of the
+    /// inliers are confirmed by the chain through the window's last kept pair: inlier x ↔ z of
+    /// (a, b) is confirmed when a's last kept partner p matches x to some y and (p, b) matches y
+    /// to z (0: no check). In a tube, wrong matches between keyframes that no longer share a
+    /// view are displaced radially, and an essential matrix of forward motion verifies them
+    /// with hundreds of inliers; on `long` and memory_2000 half of the window pairs were such
+    /// (docs/BENCHMARKS.md, "Keyframe windows that end where the chain breaks"). Their inliers
+    /// are confirmed at 2-19 %, the right pairs' at 17-34 % (5th percentile, median).
+    #[serde(default = "default_min_chain_confirmed")]
+    pub min_chain_confirmed: f64,
+}
+
+/// [`KeyframeOptions::min_chain_confirmed`]'s default.
+pub const MIN_CHAIN_CONFIRMED: f64 = 0.2;
+
+fn default_min_chain_confirmed() -> f64 {
+    MIN_CHAIN_CONFIRMED
 }
 
 impl Default for KeyframeOptions {
@@ -69,6 +86,7 @@ impl Default for KeyframeOptions {
             min_inliers: 60,
             overlap: 10,
             min_overlap: MIN_OVERLAP,
+            min_chain_confirmed: MIN_CHAIN_CONFIRMED,
         }
     }
 }
@@ -347,6 +365,9 @@ pub struct KeyframeRun {
     pub selection_pairs: usize,
     /// Pairs of the selection written as they were computed.
     pub reused_pairs: usize,
+    /// Keyframe window pairs not written: cut by the chain check
+    /// ([`KeyframeOptions::min_chain_confirmed`]).
+    pub window_pairs_cut: usize,
     /// Seconds spent in selection.
     pub selection_seconds: f64,
 }
@@ -386,6 +407,77 @@ pub fn keyframe_pairs(decisions: &[Decision], overlap: usize) -> Vec<(usize, usi
         }
     }
     set.into_iter().collect()
+}
+
+/// The chain check of the keyframe windows ([`KeyframeOptions::min_chain_confirmed`]), on
+/// keyframe indices. Fed every window pair (a, b) (a < b) in the order of b, the nearer a
+/// first, it keeps (a, b) when enough of its inliers compose through a's last kept partner p:
+/// (a, p) is older and (p, b) comes just before in b's group. A pair that fails, or whose (p, b)
+/// was not kept, closes a's window: its farther pairs are cut without being looked at.
+#[derive(Debug, Default)]
+struct WindowChain {
+    /// 0: every pair is kept.
+    min_confirmed: f64,
+    /// The window length (keyframes), to forget windows that have ended.
+    overlap: usize,
+    /// Each open keyframe's last kept partner with that pair's inliers (keypoint in a → in it).
+    last: HashMap<usize, (usize, HashMap<u32, u32>)>,
+    /// The later keyframe of the current group and its kept pairs' inliers, by earlier keyframe.
+    group_b: usize,
+    group: HashMap<usize, HashMap<u32, u32>>,
+    closed: HashSet<usize>,
+    num_cut: usize,
+}
+
+impl WindowChain {
+    fn new(min_confirmed: f64, overlap: usize) -> Self {
+        WindowChain {
+            min_confirmed,
+            overlap,
+            ..Default::default()
+        }
+    }
+
+    fn is_closed(&self, a: usize) -> bool {
+        self.closed.contains(&a)
+    }
+
+    /// Whether pair (a, b) is kept; `inliers`: its verified inlier matches (None: unverified,
+    /// kept as it is).
+    fn keep(&mut self, a: usize, b: usize, inliers: Option<&[[u32; 2]]>) -> bool {
+        if self.min_confirmed <= 0.0 {
+            return true;
+        }
+        if b != self.group_b {
+            self.group.clear();
+            self.group_b = b;
+            let overlap = self.overlap;
+            self.last.retain(|&k, _| k + overlap >= b);
+            self.closed.retain(|&k| k + overlap >= b);
+        }
+        if !self.closed.contains(&a) {
+            if let (Some(m_ab), Some((p, m_ap))) = (inliers, self.last.get(&a)) {
+                let confirmed = self.group.get(p).map_or(0, |m_pb| {
+                    m_ab.iter()
+                        .filter(|[x, z]| m_ap.get(x).and_then(|y| m_pb.get(y)) == Some(z))
+                        .count()
+                });
+                if (confirmed as f64) < self.min_confirmed * m_ab.len() as f64 {
+                    self.closed.insert(a);
+                }
+            }
+        }
+        if self.closed.contains(&a) {
+            self.num_cut += 1;
+            return false;
+        }
+        if let Some(m) = inliers {
+            let map: HashMap<u32, u32> = m.iter().map(|&[x, z]| (x, z)).collect();
+            self.group.insert(a, map.clone());
+            self.last.insert(a, (b, map));
+        }
+        true
+    }
 }
 
 fn measurement_of(ctx: &PairContext, a: usize, b: usize, r: &PairResult) -> Measurement {
@@ -470,8 +562,10 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
     let selection_seconds = start.elapsed().as_secs_f64();
 
     // The measured pair of each decision is written as it was computed (keyframe pairs that
-    // were measured are reused as well); the rest is matched now.
-    let pairs = keyframe_pairs(&decisions, kf.overlap);
+    // were measured are reused as well); the rest is matched now. Each pair comes after the
+    // pairs its window check needs: ordered by the later image, the nearer partner first.
+    let mut pairs = keyframe_pairs(&decisions, kf.overlap);
+    pairs.sort_by_key(|&(a, b)| (b, std::cmp::Reverse(a)));
     let mut reused: HashMap<(usize, usize), PairResult> = HashMap::new();
     for (i, d) in decisions.iter().enumerate() {
         if let (Some(r), Some(_)) = (d.reference, d.measurement) {
@@ -495,17 +589,19 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
         pairs.len(),
         reused_pairs
     );
+    // Keyframe index of each keyframe's position; a pair of two keyframes is a window pair.
+    let key_index: HashMap<usize, usize> = (0..decisions.len())
+        .filter(|&i| decisions[i].role == Role::Keyframe)
+        .enumerate()
+        .map(|(k, i)| (i, k))
+        .collect();
+    let window_pair = |(a, b): (usize, usize)| Some((*key_index.get(&a)?, *key_index.get(&b)?));
+    let mut chain = WindowChain::new(kf.min_chain_confirmed, kf.overlap);
     let mut summary = MatchingSummary {
         num_images: images.len(),
-        num_pairs: pairs.len(),
         ..Default::default()
     };
     let chunk_size = options.chunk_size.max(1);
-    let to_match: Vec<(usize, usize)> = pairs
-        .iter()
-        .copied()
-        .filter(|p| !reused.contains_key(p))
-        .collect();
     let chunks: Vec<&[(usize, usize)]> = pairs.chunks(chunk_size).collect();
     // The cache is told only about the pairs still to match (reused ones need no descriptors).
     let match_chunks: Vec<Vec<(usize, usize)>> = chunks
@@ -523,24 +619,45 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
     let mut done = 0;
     for (c, chunk) in chunks.iter().enumerate() {
         cache.prepare(refs[c], |i| load_descriptors(store, &images[i], format))?;
-        let fresh: Vec<PairResult> = refs[c]
+        // Windows closed in earlier chunks need not be matched further.
+        let to_match: Vec<(usize, usize)> = refs[c]
+            .iter()
+            .copied()
+            .filter(|&p| !window_pair(p).is_some_and(|(a, _)| chain.is_closed(a)))
+            .collect();
+        let fresh: Vec<PairResult> = to_match
             .par_iter()
             .map(|&(a, b)| ctx.match_pair(a, b, cache.get(a), cache.get(b), true))
             .collect::<Result<_, _>>()?;
-        let mut fresh = fresh.into_iter();
-        let results: Vec<PairResult> = chunk
-            .iter()
-            .map(|p| match reused.remove(p) {
-                Some(r) => r,
-                None => fresh.next().expect("one fresh result per pair to match"),
-            })
-            .collect();
+        let mut fresh: HashMap<(usize, usize), PairResult> =
+            to_match.into_iter().zip(fresh).collect();
+        let mut results = Vec::with_capacity(chunk.len());
+        for &p in chunk.iter() {
+            let result = reused.remove(&p).or_else(|| fresh.remove(&p));
+            if let Some((a, b)) = window_pair(p) {
+                let inliers = result
+                    .as_ref()
+                    .filter(|r| r.is_verified())
+                    .map(|r| r.verification.geometry.inlier_matches.as_slice());
+                if !chain.keep(a, b, inliers) {
+                    continue;
+                }
+            }
+            results.push(result.expect("every pair outside a closed window is matched"));
+        }
+        summary.num_pairs += results.len();
         write_pair_results(store, &results, &mut summary)?;
         cache.release(c);
         done += chunk.len();
         progress.set_done(done as u64);
     }
-    debug_assert_eq!(to_match.len() + reused_pairs, pairs.len());
+    let window_pairs_cut = chain.num_cut;
+    if kf.min_chain_confirmed > 0.0 {
+        tracing::info!(
+            "{window_pairs_cut} keyframe window pairs cut: under {:.0} % of their inliers (or of an earlier pair's in the window) confirmed through the window's chain",
+            100.0 * kf.min_chain_confirmed
+        );
+    }
     summary.seconds = start.elapsed().as_secs_f64();
     let frames = decisions
         .into_iter()
@@ -557,6 +674,7 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
         summary,
         selection_pairs,
         reused_pairs,
+        window_pairs_cut,
         selection_seconds,
     })
 }
@@ -564,6 +682,75 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Window pairs of `n` keyframes (window `w`) fed as `match_keyframes` feeds them; `inliers`
+    /// gives each pair's verified inliers. Returns the kept pairs and the count cut.
+    fn chain_run(
+        n: usize,
+        w: usize,
+        min_confirmed: f64,
+        inliers: impl Fn(usize, usize) -> Option<Vec<[u32; 2]>>,
+    ) -> (BTreeSet<(usize, usize)>, usize) {
+        let mut pairs: Vec<(usize, usize)> = (0..n)
+            .flat_map(|a| (a + 1..n.min(a + w + 1)).map(move |b| (a, b)))
+            .collect();
+        pairs.sort_by_key(|&(a, b)| (b, std::cmp::Reverse(a)));
+        let mut chain = WindowChain::new(min_confirmed, w);
+        let kept = pairs
+            .into_iter()
+            .filter(|&(a, b)| chain.keep(a, b, inliers(a, b).as_deref()))
+            .collect();
+        (kept, chain.num_cut)
+    }
+
+    /// Keyframe k sees tracks 10k..10k + 100, track t as its keypoint (7t + 3k) mod 1000; a
+    /// `wrong` pair matches keypoints that share no track.
+    fn tracks(wrong: &[(usize, usize)]) -> impl Fn(usize, usize) -> Option<Vec<[u32; 2]>> + '_ {
+        move |a, b| {
+            let kp = |t: usize, k: usize| ((7 * t + 3 * k) % 1000) as u32;
+            let shared = 10 * b..10 * a + 100;
+            Some(if wrong.contains(&(a, b)) {
+                shared.map(|t| [kp(t, a), kp(t + 1, b)]).collect()
+            } else {
+                shared.map(|t| [kp(t, a), kp(t, b)]).collect()
+            })
+        }
+    }
+
+    #[test]
+    fn window_chain_keeps_pairs_whose_inliers_compose() {
+        let (kept, cut) = chain_run(8, 4, 0.2, tracks(&[]));
+        assert_eq!((kept.len(), cut), (4 + 4 + 4 + 4 + 3 + 2 + 1, 0));
+        // Unverified pairs pass as they are (nothing written as inliers).
+        let (kept, cut) = chain_run(8, 4, 0.2, |a, b| {
+            (b - a != 4).then(|| tracks(&[])(a, b)).flatten()
+        });
+        assert_eq!((kept.len(), cut), (22, 0));
+    }
+
+    #[test]
+    fn window_chain_ends_a_window_at_its_first_wrong_pair() {
+        // (0, 3) is wrong: 0's window ends there, (0, 4) goes with it although it is right.
+        let (kept, cut) = chain_run(8, 4, 0.2, tracks(&[(0, 3)]));
+        assert!(kept.contains(&(0, 2)) && !kept.contains(&(0, 3)) && !kept.contains(&(0, 4)));
+        assert!(kept.contains(&(1, 4)) && kept.contains(&(1, 5)));
+        assert_eq!(cut, 2);
+        // (2, 5) wrong: (2, 5) and (2, 6) go; 1's window confirms (1, 5) through 4, 0's (0, 4)
+        // through 3, 3's (3, 6) through 5.
+        let (kept, cut) = chain_run(8, 4, 0.2, tracks(&[(2, 5)]));
+        assert!(!kept.contains(&(2, 5)) && !kept.contains(&(2, 6)));
+        assert!(kept.contains(&(1, 5)) && kept.contains(&(0, 4)) && kept.contains(&(3, 6)));
+        assert_eq!(cut, 2);
+        // A wrong consecutive pair is not checked itself, but it confirms nothing: (2, 3) closes
+        // 1 and 0 at b = 3, and 2 at (2, 4).
+        let (kept, cut) = chain_run(6, 4, 0.2, tracks(&[(2, 3)]));
+        assert!(!kept.contains(&(1, 3)) && !kept.contains(&(0, 3)) && kept.contains(&(0, 2)));
+        assert!(kept.contains(&(3, 4)) && !kept.contains(&(2, 4)));
+        assert_eq!(cut, 3 + 2 + 2);
+        // Off: every pair is kept.
+        let (kept, cut) = chain_run(8, 4, 0.0, tracks(&[(0, 3), (2, 5)]));
+        assert_eq!((kept.len(), cut), (22, 0));
+    }
 
     /// Measurements from a 1-D camera path: motion is the distance travelled between the two
     /// frames, inliers fall linearly with it from `full` (none at `reach`).
@@ -603,6 +790,7 @@ mod tests {
             min_inliers,
             overlap: 3,
             min_overlap: 0.0,
+            min_chain_confirmed: 0.0,
         }
     }
 

@@ -80,6 +80,11 @@ impl Run<'_> {
             );
             self.settle.loop_pending = true;
         }
+        tracing::debug!(
+            "image {image_id}: registered on {} of {} 2D-3D correspondences",
+            res.num_inliers,
+            bearings.len()
+        );
         self.settle.register(image_id);
         let pose = res.pose;
         self.add_image(seg, image_id, pose);

@@ -127,6 +127,56 @@ pub fn keyframe_outputs(args: &Args) -> (PathBuf, PathBuf) {
     (list, csv)
 }
 
+/// The keyframe options' checks (`--pairs keyframes`), before any work.
+fn check_keyframe_args(args: &Args) -> anyhow::Result<()> {
+    if !(args.keyframe_motion > 0.0 && args.keyframe_motion <= 1.0) {
+        return Err(UsageError(format!(
+            "--keyframe-motion {} must be in (0, 1] (a fraction of the longer image side)",
+            args.keyframe_motion
+        ))
+        .into());
+    }
+    if !(0.0..=1.0).contains(&args.keyframe_min_chain_confirmed) {
+        return Err(UsageError(format!(
+            "--keyframe-min-chain-confirmed {} must be in [0, 1] (a fraction of a pair's inliers)",
+            args.keyframe_min_chain_confirmed
+        ))
+        .into());
+    }
+    if !(0.0..1.0).contains(&args.keyframe_min_overlap) {
+        return Err(UsageError(format!(
+            "--keyframe-min-overlap {} must be in [0, 1) (a fraction of the first successor's inliers)",
+            args.keyframe_min_overlap
+        ))
+        .into());
+    }
+    if args.keyframe_min_inliers == 0 {
+        return Err(UsageError("--keyframe-min-inliers must be at least 1".into()).into());
+    }
+    if args.list_pairs {
+        return Err(UsageError(
+            "--list-pairs cannot list keyframe pairs: they depend on the matches".into(),
+        )
+        .into());
+    }
+    let (list, csv) = keyframe_outputs(args);
+    for p in [&list, &csv] {
+        if p.is_dir() {
+            return Err(UsageError(format!("{} is a folder", p.display())).into());
+        }
+        let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+        if let Some(d) = dir.filter(|d| !d.is_dir()) {
+            return Err(UsageError(format!(
+                "{}: folder {} does not exist",
+                p.display(),
+                d.display()
+            ))
+            .into());
+        }
+    }
+    Ok(())
+}
+
 /// Checks every argument and builds the matching options (before any work).
 pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptions> {
     let mode = match args.pairs.as_str() {
@@ -211,51 +261,7 @@ pub fn options(args: &Args, global: &GlobalArgs) -> anyhow::Result<MatchingOptio
         return Err(UsageError("--overlap must be at least 1".into()).into());
     }
     if mode == PairMode::Keyframes {
-        if !(args.keyframe_motion > 0.0 && args.keyframe_motion <= 1.0) {
-            return Err(UsageError(format!(
-                "--keyframe-motion {} must be in (0, 1] (a fraction of the longer image side)",
-                args.keyframe_motion
-            ))
-            .into());
-        }
-        if !(0.0..=1.0).contains(&args.keyframe_min_chain_confirmed) {
-            return Err(UsageError(format!(
-                "--keyframe-min-chain-confirmed {} must be in [0, 1] (a fraction of a pair's inliers)",
-                args.keyframe_min_chain_confirmed
-            ))
-            .into());
-        }
-        if !(0.0..1.0).contains(&args.keyframe_min_overlap) {
-            return Err(UsageError(format!(
-                "--keyframe-min-overlap {} must be in [0, 1) (a fraction of the first successor's inliers)",
-                args.keyframe_min_overlap
-            ))
-            .into());
-        }
-        if args.keyframe_min_inliers == 0 {
-            return Err(UsageError("--keyframe-min-inliers must be at least 1".into()).into());
-        }
-        if args.list_pairs {
-            return Err(UsageError(
-                "--list-pairs cannot list keyframe pairs: they depend on the matches".into(),
-            )
-            .into());
-        }
-        let (list, csv) = keyframe_outputs(args);
-        for p in [&list, &csv] {
-            if p.is_dir() {
-                return Err(UsageError(format!("{} is a folder", p.display())).into());
-            }
-            let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
-            if let Some(d) = dir.filter(|d| !d.is_dir()) {
-                return Err(UsageError(format!(
-                    "{}: folder {} does not exist",
-                    p.display(),
-                    d.display()
-                ))
-                .into());
-            }
-        }
+        check_keyframe_args(args)?;
     }
     Ok(MatchingOptions {
         pairs: PairOptions {

@@ -29,7 +29,7 @@ use rayon::prelude::*;
 use crate::error::MatchError;
 use crate::matcher::DescriptorSet;
 use crate::pipeline::{
-    load_descriptors, load_images_and_cameras, write_pair_results, DescriptorCache,
+    load_descriptors, load_images_and_cameras, write_pair_results, DescriptorCache, ImageData,
     MatchingOptions, MatchingSummary, PairContext, PairResult,
 };
 use crate::store::MatchStore;
@@ -504,6 +504,94 @@ fn measurement_of(ctx: &PairContext, a: usize, b: usize, r: &PairResult) -> Meas
     }
 }
 
+/// Matches the keyframe run's `pairs` not in `reused` (ordered so that each window pair's chain
+/// check finds its pairs already judged), checks the window pairs with [`WindowChain`] and writes
+/// the kept results chunk by chunk. Returns the summary of what was written and the count cut.
+#[allow(clippy::too_many_arguments)]
+fn write_keyframe_pairs<S: MatchStore + ?Sized>(
+    store: &mut S,
+    ctx: &PairContext,
+    images: &[ImageData],
+    decisions: &[Decision],
+    pairs: &[(usize, usize)],
+    mut reused: HashMap<(usize, usize), PairResult>,
+    kf: &KeyframeOptions,
+    options: &MatchingOptions,
+    progress: &dyn Progress,
+) -> Result<(MatchingSummary, usize), MatchError> {
+    let format = options.descriptor_format;
+    // Keyframe index of each keyframe's position; a pair of two keyframes is a window pair.
+    let key_index: HashMap<usize, usize> = (0..decisions.len())
+        .filter(|&i| decisions[i].role == Role::Keyframe)
+        .enumerate()
+        .map(|(k, i)| (i, k))
+        .collect();
+    let window_pair = |(a, b): (usize, usize)| Some((*key_index.get(&a)?, *key_index.get(&b)?));
+    let mut chain = WindowChain::new(kf.min_chain_confirmed, kf.overlap);
+    let mut summary = MatchingSummary {
+        num_images: images.len(),
+        ..Default::default()
+    };
+    let chunk_size = options.chunk_size.max(1);
+    let chunks: Vec<&[(usize, usize)]> = pairs.chunks(chunk_size).collect();
+    // The cache is told only about the pairs still to match (reused ones need no descriptors).
+    let match_chunks: Vec<Vec<(usize, usize)>> = chunks
+        .iter()
+        .map(|c| {
+            c.iter()
+                .copied()
+                .filter(|p| !reused.contains_key(p))
+                .collect()
+        })
+        .collect();
+    let refs: Vec<&[(usize, usize)]> = match_chunks.iter().map(|c| c.as_slice()).collect();
+    let mut cache = DescriptorCache::new(images.len(), &refs);
+    progress.set_total(pairs.len() as u64);
+    let mut done = 0;
+    for (c, chunk) in chunks.iter().enumerate() {
+        cache.prepare(refs[c], |i| load_descriptors(store, &images[i], format))?;
+        // Windows closed in earlier chunks need not be matched further.
+        let to_match: Vec<(usize, usize)> = refs[c]
+            .iter()
+            .copied()
+            .filter(|&p| !window_pair(p).is_some_and(|(a, _)| chain.is_closed(a)))
+            .collect();
+        let fresh: Vec<PairResult> = to_match
+            .par_iter()
+            .map(|&(a, b)| ctx.match_pair(a, b, cache.get(a), cache.get(b), true))
+            .collect::<Result<_, _>>()?;
+        let mut fresh: HashMap<(usize, usize), PairResult> =
+            to_match.into_iter().zip(fresh).collect();
+        let mut results = Vec::with_capacity(chunk.len());
+        for &p in chunk.iter() {
+            let result = reused.remove(&p).or_else(|| fresh.remove(&p));
+            if let Some((a, b)) = window_pair(p) {
+                let inliers = result
+                    .as_ref()
+                    .filter(|r| r.is_verified())
+                    .map(|r| r.verification.geometry.inlier_matches.as_slice());
+                if !chain.keep(a, b, inliers) {
+                    continue;
+                }
+            }
+            results.push(result.expect("every pair outside a closed window is matched"));
+        }
+        summary.num_pairs += results.len();
+        write_pair_results(store, &results, &mut summary)?;
+        cache.release(c);
+        done += chunk.len();
+        progress.set_done(done as u64);
+    }
+    if kf.min_chain_confirmed > 0.0 {
+        tracing::info!(
+            "{} keyframe window pairs cut: under {:.0} % of their inliers (or of an earlier pair's in the window) confirmed through the window's chain",
+            chain.num_cut,
+            100.0 * kf.min_chain_confirmed
+        );
+    }
+    Ok((summary, chain.num_cut))
+}
+
 /// Selects keyframes on `store` and writes the keyframe pairs' matches and geometries
 /// (replacing earlier results of those pairs; verified on the keypoints `store` gives, as in
 /// [`crate::match_images`]). `options.pairs.mode` is not consulted; the matcher, verification,
@@ -589,75 +677,9 @@ pub fn match_keyframes<S: MatchStore + ?Sized>(
         pairs.len(),
         reused_pairs
     );
-    // Keyframe index of each keyframe's position; a pair of two keyframes is a window pair.
-    let key_index: HashMap<usize, usize> = (0..decisions.len())
-        .filter(|&i| decisions[i].role == Role::Keyframe)
-        .enumerate()
-        .map(|(k, i)| (i, k))
-        .collect();
-    let window_pair = |(a, b): (usize, usize)| Some((*key_index.get(&a)?, *key_index.get(&b)?));
-    let mut chain = WindowChain::new(kf.min_chain_confirmed, kf.overlap);
-    let mut summary = MatchingSummary {
-        num_images: images.len(),
-        ..Default::default()
-    };
-    let chunk_size = options.chunk_size.max(1);
-    let chunks: Vec<&[(usize, usize)]> = pairs.chunks(chunk_size).collect();
-    // The cache is told only about the pairs still to match (reused ones need no descriptors).
-    let match_chunks: Vec<Vec<(usize, usize)>> = chunks
-        .iter()
-        .map(|c| {
-            c.iter()
-                .copied()
-                .filter(|p| !reused.contains_key(p))
-                .collect()
-        })
-        .collect();
-    let refs: Vec<&[(usize, usize)]> = match_chunks.iter().map(|c| c.as_slice()).collect();
-    let mut cache = DescriptorCache::new(images.len(), &refs);
-    progress.set_total(pairs.len() as u64);
-    let mut done = 0;
-    for (c, chunk) in chunks.iter().enumerate() {
-        cache.prepare(refs[c], |i| load_descriptors(store, &images[i], format))?;
-        // Windows closed in earlier chunks need not be matched further.
-        let to_match: Vec<(usize, usize)> = refs[c]
-            .iter()
-            .copied()
-            .filter(|&p| !window_pair(p).is_some_and(|(a, _)| chain.is_closed(a)))
-            .collect();
-        let fresh: Vec<PairResult> = to_match
-            .par_iter()
-            .map(|&(a, b)| ctx.match_pair(a, b, cache.get(a), cache.get(b), true))
-            .collect::<Result<_, _>>()?;
-        let mut fresh: HashMap<(usize, usize), PairResult> =
-            to_match.into_iter().zip(fresh).collect();
-        let mut results = Vec::with_capacity(chunk.len());
-        for &p in chunk.iter() {
-            let result = reused.remove(&p).or_else(|| fresh.remove(&p));
-            if let Some((a, b)) = window_pair(p) {
-                let inliers = result
-                    .as_ref()
-                    .filter(|r| r.is_verified())
-                    .map(|r| r.verification.geometry.inlier_matches.as_slice());
-                if !chain.keep(a, b, inliers) {
-                    continue;
-                }
-            }
-            results.push(result.expect("every pair outside a closed window is matched"));
-        }
-        summary.num_pairs += results.len();
-        write_pair_results(store, &results, &mut summary)?;
-        cache.release(c);
-        done += chunk.len();
-        progress.set_done(done as u64);
-    }
-    let window_pairs_cut = chain.num_cut;
-    if kf.min_chain_confirmed > 0.0 {
-        tracing::info!(
-            "{window_pairs_cut} keyframe window pairs cut: under {:.0} % of their inliers (or of an earlier pair's in the window) confirmed through the window's chain",
-            100.0 * kf.min_chain_confirmed
-        );
-    }
+    let (mut summary, window_pairs_cut) = write_keyframe_pairs(
+        store, &ctx, &images, &decisions, &pairs, reused, kf, options, progress,
+    )?;
     summary.seconds = start.elapsed().as_secs_f64();
     let frames = decisions
         .into_iter()

@@ -14,7 +14,9 @@
 //! [`select_keyframes`] is the decision logic on measurements alone (unit-tested on synthetic
 //! motion); [`match_keyframes`] runs it on a [`MatchStore`], matching each measured pair once,
 //! and writes the pairs the mapper and the localisation of non-keyframes need:
-//! * keyframe ↔ keyframe within a window of `overlap` over the keyframe sequence;
+//! * keyframe ↔ keyframe within a window of `overlap` over the keyframe sequence, a window
+//!   ending at its first pair whose inliers the chain through its earlier pairs does not confirm
+//!   (`KeyframeOptions::min_chain_confirmed`);
 //! * every tracked non-keyframe ↔ its previous keyframe (the pair measured during selection,
 //!   written as it was computed, not matched again) and ↔ its next keyframe.
 

@@ -414,7 +414,7 @@ pub fn keyframe_pairs(decisions: &[Decision], overlap: usize) -> Vec<(usize, usi
 /// The chain check of the keyframe windows ([`KeyframeOptions::min_chain_confirmed`]), on
 /// keyframe indices. Fed every window pair (a, b) (a < b) in the order of b, the nearer a
 /// first, it keeps (a, b) when enough of its inliers compose through a's last kept partner p:
-/// (a, p) is older and (p, b) comes just before in b's group. A pair that fails, or whose (p, b)
+/// (a, p) is older and (p, b), p's last kept pair now, comes just before in b's group. A pair that fails, or whose (p, b)
 /// was not kept, closes a's window: its farther pairs are cut without being looked at.
 #[derive(Debug, Default)]
 struct WindowChain {
@@ -423,10 +423,10 @@ struct WindowChain {
     /// The window length (keyframes), to forget windows that have ended.
     overlap: usize,
     /// Each open keyframe's last kept partner with that pair's inliers (keypoint in a → in it).
+    /// In b's group, p's entry names b exactly when (p, b) was kept.
     last: HashMap<usize, (usize, HashMap<u32, u32>)>,
-    /// The later keyframe of the current group and its kept pairs' inliers, by earlier keyframe.
+    /// The later keyframe of the current group, to forget ended windows once per group.
     group_b: usize,
-    group: HashMap<usize, HashMap<u32, u32>>,
     closed: HashSet<usize>,
     num_cut: usize,
 }
@@ -451,7 +451,6 @@ impl WindowChain {
             return true;
         }
         if b != self.group_b {
-            self.group.clear();
             self.group_b = b;
             let overlap = self.overlap;
             self.last.retain(|&k, _| k + overlap >= b);
@@ -459,7 +458,8 @@ impl WindowChain {
         }
         if !self.closed.contains(&a) {
             if let (Some(m_ab), Some((p, m_ap))) = (inliers, self.last.get(&a)) {
-                let confirmed = self.group.get(p).map_or(0, |m_pb| {
+                let m_pb = self.last.get(p).filter(|(q, _)| *q == b).map(|(_, m)| m);
+                let confirmed = m_pb.map_or(0, |m_pb| {
                     m_ab.iter()
                         .filter(|[x, z]| m_ap.get(x).and_then(|y| m_pb.get(y)) == Some(z))
                         .count()
@@ -474,9 +474,8 @@ impl WindowChain {
             return false;
         }
         if let Some(m) = inliers {
-            let map: HashMap<u32, u32> = m.iter().map(|&[x, z]| (x, z)).collect();
-            self.group.insert(a, map.clone());
-            self.last.insert(a, (b, map));
+            self.last
+                .insert(a, (b, m.iter().map(|&[x, z]| (x, z)).collect()));
         }
         true
     }

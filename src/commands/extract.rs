@@ -49,7 +49,9 @@ pub struct Args {
     #[arg(long)]
     pub keep_all_frames: bool,
     /// Frame selection: a frame is blurred when its sharpness (variance of the Laplacian) is
-    /// below this fraction of the median over the last 31 frames [default: 0.5].
+    /// below this fraction of the median over the 31 frames centred on it (a dip below the
+    /// frames on both sides; a slow fall, as when the scope nears the wall, is kept)
+    /// [default: 0.5].
     #[arg(long, value_name = "R")]
     pub blur_ratio: Option<f64>,
     /// Frame selection: a frame is dropped for too little motion when its mean absolute

@@ -161,6 +161,12 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // 1 px (docs/BENCHMARKS.md, "Pairs kept whole").
             let refine = stages.get_mut("refine").expect("stage exists");
             refine.set("mapped-list", Some(keyframe_list(out).into_os_string()));
+            // The match stage's chain check removes the far window pairs whose wrong inliers
+            // verified as F only; the F-only pairs left are true pairs with a pixel of keypoint
+            // noise (E/F 0.74-0.94 at 1 px on memory_2000's wall-facing stretch and `long`'s
+            // last frames), which COLMAP's 0.95 cut to their few confirmed matches, splitting
+            // the model (docs/BENCHMARKS.md, "Pairs kept whole on a calibrated camera").
+            refine.set("whole-pair-min-e-f-ratio", Some("0.7"));
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));
             // Keyframes are sparse (easy_pinhole: 7 of 120 frames, all posed in the end), so the

@@ -80,6 +80,11 @@ pub struct Args {
     /// explains them. 0: keep its inliers as the match stage verified them.
     #[arg(long, value_name = "PX", default_value_t = RefineOptions::default().whole_pair_max_error_px)]
     pub whole_pair_max_error: f64,
+    /// That new verification counts a pair of calibrated cameras explained by an essential
+    /// matrix when E's inliers reach this fraction of F's (COLMAP's 0.95; the fast preset,
+    /// whose match stage checks its keyframe pairs' chains, sets 0.7).
+    #[arg(long, value_name = "R", default_value_t = RefineOptions::default().whole_pair_min_e_f_ratio)]
+    pub whole_pair_min_e_f_ratio: f64,
     /// Leave the keypoints as detected (in `reconstruct`: `--set refine.off`).
     #[arg(long)]
     pub off: bool,
@@ -98,6 +103,7 @@ fn options(args: &Args) -> anyhow::Result<RefineOptions> {
         min_confirmed_matches: args.min_confirmed_matches,
         min_image_confirmed: args.min_image_confirmed,
         whole_pair_max_error_px: args.whole_pair_max_error,
+        whole_pair_min_e_f_ratio: args.whole_pair_min_e_f_ratio,
         ..Default::default()
     };
     opts.validate()

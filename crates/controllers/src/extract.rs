@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use endosfm_colmap::{Database, DescriptorType, Descriptors, Keypoints};
 use endosfm_progress::Progress;
-use endosfm_video::{DecodeOptions, FrameSource};
+use endosfm_video::{DecodeOptions, Frame, FrameDecision, FrameSource};
 use rusqlite::{params, Connection, OptionalExtension};
 
 use endosfm_features::ResolvedModel;
@@ -567,12 +567,22 @@ fn extract_frames(
     let size = (geom.width, geom.height);
     // Selection runs on every frame, resumed ones too, so that a rerun decides exactly as before.
     let mut selector = job_selector(job, mask, size);
-    let mask_writer = job_mask_writer(job, mask, size)?;
-    let mut frames_csv = match &job.frames_csv {
-        Some(path) => Some(endosfm_video::FramesCsvWriter::create(path)?),
-        None => None,
+    let mut sink = FrameSink {
+        job,
+        extractor,
+        mask,
+        done,
+        tx,
+        progress,
+        summary,
+        mask_writer: job_mask_writer(job, mask, size)?,
+        frames_csv: match &job.frames_csv {
+            Some(path) => Some(endosfm_video::FramesCsvWriter::create(path)?),
+            None => None,
+        },
     };
     let mut failure = None;
+    let mut stopped = false;
     for frame in source {
         let frame = match frame {
             Ok(f) => f,
@@ -581,23 +591,92 @@ fn extract_frames(
                 break;
             }
         };
-        summary.frames += 1;
-        if let Some(selector) = selector.as_mut() {
-            let decision = selector.decide(&frame);
-            if let Some(csv) = frames_csv.as_mut() {
+        sink.summary.frames += 1;
+        let decided = match selector.as_mut() {
+            Some(selector) => selector.push(frame).into_iter().map(selected).collect(),
+            None => vec![(frame, None)],
+        };
+        if let Flow::Stop(error) = sink.take_all(decided)? {
+            failure = error;
+            stopped = true;
+            break;
+        }
+    }
+    // The frames still in the selector's window decoded well: they are processed after a
+    // decoding error too.
+    if let (false, Some(selector)) = (stopped, selector.as_mut()) {
+        let decided = selector.finish().into_iter().map(selected).collect();
+        if let Flow::Stop(error) = sink.take_all(decided)? {
+            failure = failure.or(error);
+        }
+    }
+    if let Some(csv) = sink.frames_csv {
+        csv.finish()?;
+    }
+    Ok(failure)
+}
+
+/// A frame with its selection decision, as [`FrameSink::take`] takes it.
+fn selected((frame, decision): (Frame, FrameDecision)) -> (Frame, Option<FrameDecision>) {
+    (frame, Some(decision))
+}
+
+/// Whether the stream goes on after a frame.
+enum Flow {
+    Continue,
+    /// Stop: with the error that ended it (decoding, mask or network), or none when the writer
+    /// failed (its error is reported by the writer).
+    Stop(Option<PipelineError>),
+}
+
+/// Where the selected frames go: frames.csv, the mask files, the network and the writer.
+struct FrameSink<'a> {
+    job: &'a ExtractJob,
+    extractor: &'a mut dyn Extractor,
+    mask: Option<&'a [u8]>,
+    done: &'a HashSet<String>,
+    tx: &'a mpsc::SyncSender<Produced>,
+    progress: &'a dyn Progress,
+    summary: &'a mut ExtractSummary,
+    mask_writer: Option<(endosfm_video::MaskWriter, endosfm_video::EndoscopeMask)>,
+    frames_csv: Option<endosfm_video::FramesCsvWriter>,
+}
+
+impl FrameSink<'_> {
+    /// Takes frames in order until one stops the stream.
+    fn take_all(
+        &mut self,
+        decided: Vec<(Frame, Option<FrameDecision>)>,
+    ) -> Result<Flow, PipelineError> {
+        for (frame, decision) in decided {
+            if let Flow::Stop(error) = self.take(frame, decision)? {
+                return Ok(Flow::Stop(error));
+            }
+        }
+        Ok(Flow::Continue)
+    }
+
+    /// Takes one frame with its selection decision (none: every frame is kept).
+    fn take(
+        &mut self,
+        frame: Frame,
+        decision: Option<FrameDecision>,
+    ) -> Result<Flow, PipelineError> {
+        if let Some(decision) = decision {
+            if let Some(csv) = self.frames_csv.as_mut() {
                 csv.write(&decision)?;
             }
             if !decision.kept() {
-                summary.dropped += 1;
-                continue;
+                self.summary.dropped += 1;
+                return Ok(Flow::Continue);
             }
         }
         let name = frame.image_name();
-        if done.contains(&name) {
-            summary.resumed += 1;
-            continue;
+        if self.done.contains(&name) {
+            self.summary.resumed += 1;
+            return Ok(Flow::Continue);
         }
-        if let Some((writer, endoscope)) = &mask_writer {
+        if let Some((writer, endoscope)) = &self.mask_writer {
             let specular = endosfm_video::specular_pixels(&frame.gray);
             let weights = endosfm_video::specularity_weight(&frame.gray);
             writer.write_frame(&name, endoscope, &specular, &weights)?;
@@ -607,46 +686,40 @@ fn extract_frames(
         let gray = frame.gray.into_raw();
         let gf = GrayFrame::new(fw, fh, &gray)?;
         let opts = MaskOptions {
-            valid: mask,
-            max_gray: job.max_gray,
+            valid: self.mask,
+            max_gray: self.job.max_gray,
         };
         if let Err(e) = check_mask(&gf, &opts) {
-            failure = Some(e.into());
-            break;
+            return Ok(Flow::Stop(Some(e.into())));
         }
-        let raw = match extractor.run_network(&gf) {
+        let raw = match self.extractor.run_network(&gf) {
             Ok(r) => r,
             Err(source) => {
-                failure = Some(PipelineError::AtFrame {
+                return Ok(Flow::Stop(Some(PipelineError::AtFrame {
                     frame: name,
                     error: source,
-                });
-                break;
+                })))
             }
         };
-        summary.extract_seconds += t.elapsed().as_secs_f64();
-        summary.extracted += 1;
-        if tx
-            .send(Produced {
-                name,
-                frame_index: frame.index,
-                timestamp_s: frame.timestamp_s,
-                width: fw,
-                height: fh,
-                gray,
-                raw,
-            })
-            .is_err()
-        {
-            break; // the writer failed; its error is reported below
+        self.summary.extract_seconds += t.elapsed().as_secs_f64();
+        self.summary.extracted += 1;
+        let produced = Produced {
+            name,
+            frame_index: frame.index,
+            timestamp_s: frame.timestamp_s,
+            width: fw,
+            height: fh,
+            gray,
+            raw,
+        };
+        if self.tx.send(produced).is_err() {
+            return Ok(Flow::Stop(None)); // the writer failed; its error is reported below
         }
-        progress.set_done(summary.frames);
-        progress.set_note(&format!("{} extracted", summary.extracted));
+        self.progress.set_done(self.summary.frames);
+        self.progress
+            .set_note(&format!("{} extracted", self.summary.extracted));
+        Ok(Flow::Continue)
     }
-    if let Some(csv) = frames_csv {
-        csv.finish()?;
-    }
-    Ok(failure)
 }
 
 /// Appends the run's row to [`RUNS_TABLE`].

@@ -26,17 +26,22 @@
 //! let mut log = FramesCsvWriter::create("out/frames.csv".as_ref())?;
 //! let masks = MaskWriter::new("out/masks".as_ref())?;
 //! masks.write_endoscope(&mask)?;
-//! for frame in first.into_iter().map(Ok).chain(&mut src) {
-//!     let frame = frame?;
-//!     let decision = selector.decide(&frame);
+//! let mut process = |(frame, decision): (Frame, FrameDecision)| -> Result<()> {
 //!     log.write(&decision)?;
 //!     if !decision.kept() {
-//!         continue;
+//!         return Ok(());
 //!     }
 //!     let weights = specularity_weight(&frame.gray); // drop keypoints where weight is high
 //!     masks.write_frame(&frame.image_name(), &mask, &specular_pixels(&frame.gray), &weights)?;
 //!     // ... extract features on frame.gray where mask.contains(x, y), with `camera.camera` ...
+//!     Ok(())
+//! };
+//! // A frame is decided once the frames after it in its blur window are in; the last ones
+//! // when the stream ends.
+//! for frame in first.into_iter().map(Ok).chain(&mut src) {
+//!     selector.push(frame?).into_iter().try_for_each(&mut process)?;
 //! }
+//! selector.finish().into_iter().try_for_each(&mut process)?;
 //! log.finish()?;
 //! if src.report().truncated {
 //!     eprintln!("the video broke off; kept what was decoded");

@@ -12,7 +12,8 @@ use crate::source::Frame;
 /// Thresholds of the selection policy.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SelectionOptions {
-    /// Frames in the running window of sharpness values (including the current one).
+    /// Frames in the window of sharpness values, centred on the frame judged (half of them
+    /// before it, half after; the frame itself counts too).
     pub blur_window: usize,
     /// A frame is blurred when its sharpness is below this fraction of the window's median.
     pub blur_ratio: f64,
@@ -134,19 +135,40 @@ struct MaskCache {
 /// Decides, frame by frame in decoding order, which frames to keep.
 ///
 /// Frame selection for structure from motion: drop badly exposed frames, blurred frames
-/// (variance of the Laplacian below a fraction of its running median) and frames that barely
-/// differ from the last kept one. Every frame gets a decision with its reason and measurements,
-/// written to `frames.csv` so that a user can see why a stretch was skipped.
+/// (variance of the Laplacian below a fraction of the median over the frames around it) and
+/// frames that barely differ from the last kept one. Every frame gets a decision with its
+/// reason and measurements, written to `frames.csv` so that a user can see why a stretch was
+/// skipped.
 ///
 /// The checks run in this order: exposure, blur, motion. Only the masked (valid) region of the
 /// frame is measured when an endoscope mask is set.
+///
+/// The blur window is centred on the frame: a frame is decided once the `blur_window / 2`
+/// frames after it are measured ([`FrameSelector::push`]; the last ones at
+/// [`FrameSelector::finish`]). Motion blur is a dip below the frames on both sides; a slow
+/// fall of the Laplacian's variance is the scene, not the lens. With a trailing window,
+/// memory_2000's approach to the wall (variance 260 -> 47 in 1.5 s) lagged the median by a
+/// second and dropped 14 frames that matched with 1,500-2,100 inliers each.
 #[derive(Debug, Clone)]
 pub struct FrameSelector {
     opts: SelectionOptions,
     mask: Option<MaskCache>,
-    history: VecDeque<f64>,
+    /// The sharpness of the last `blur_window / 2` well-exposed frames already decided.
+    before: VecDeque<f64>,
+    /// The frames measured and not yet decided, in order.
+    pending: VecDeque<Measured>,
     last_kept: Option<Thumbnail>,
     static_run: usize,
+}
+
+/// A frame waiting for the frames after it, with the measurements taken on arrival.
+#[derive(Debug, Clone)]
+struct Measured {
+    frame: Frame,
+    decision: FrameDecision,
+    /// Badly exposed: decided already, and its sharpness stays out of every window (it says
+    /// nothing about focus).
+    exposure_dropped: bool,
 }
 
 impl FrameSelector {
@@ -155,7 +177,8 @@ impl FrameSelector {
         FrameSelector {
             opts,
             mask: None,
-            history: VecDeque::new(),
+            before: VecDeque::new(),
+            pending: VecDeque::new(),
             last_kept: None,
             static_run: 0,
         }
@@ -172,13 +195,48 @@ impl FrameSelector {
         self
     }
 
-    /// Decides about `frame`.
-    pub fn decide(&mut self, frame: &Frame) -> FrameDecision {
-        self.decide_gray(frame.index, frame.timestamp_s, &frame.gray)
+    /// Frames on each side of the centred blur window.
+    fn half_window(&self) -> usize {
+        self.opts.blur_window / 2
     }
 
-    /// Decides about a gray image with the given index and time stamp.
-    pub fn decide_gray(&mut self, index: u64, timestamp_s: f64, gray: &GrayImage) -> FrameDecision {
+    /// Takes the next frame in decoding order and returns the frames decided now (those with
+    /// `blur_window / 2` frames after them), in order, each with its decision.
+    pub fn push(&mut self, frame: Frame) -> Vec<(Frame, FrameDecision)> {
+        let measured = self.measure(frame);
+        self.pending.push_back(measured);
+        let mut out = Vec::new();
+        while self.pending.len() > self.half_window() {
+            out.push(self.decide_front());
+        }
+        out
+    }
+
+    /// Decides the frames still waiting (the window after them is what the stream had).
+    pub fn finish(&mut self) -> Vec<(Frame, FrameDecision)> {
+        let mut out = Vec::with_capacity(self.pending.len());
+        while !self.pending.is_empty() {
+            out.push(self.decide_front());
+        }
+        out
+    }
+
+    /// Decides every frame of `frames` in order (all of them: the selector is finished).
+    pub fn decide_all(
+        &mut self,
+        frames: impl IntoIterator<Item = Frame>,
+    ) -> Vec<(Frame, FrameDecision)> {
+        let mut out = Vec::new();
+        for f in frames {
+            out.extend(self.push(f));
+        }
+        out.extend(self.finish());
+        out
+    }
+
+    /// Exposure and sharpness, on arrival.
+    fn measure(&mut self, frame: Frame) -> Measured {
+        let gray = &frame.gray;
         if let Some(m) = self
             .mask
             .as_ref()
@@ -197,54 +255,80 @@ impl FrameSelector {
         let mask = self.mask.as_ref();
         let (mean, saturated_fraction) = exposure(gray, mask.map(|m| m.valid01.as_slice()));
         let sharpness = laplacian_variance01(gray, mask.map(|m| m.eroded01.as_slice()));
-        let mut d = FrameDecision {
-            index,
-            timestamp_s,
-            dropped: None,
+        let o = &self.opts;
+        let dropped = if mean < o.min_mean {
+            Some(DropReason::UnderExposed)
+        } else if mean > o.max_mean || saturated_fraction > o.max_saturated_fraction {
+            Some(DropReason::OverExposed)
+        } else {
+            None
+        };
+        let decision = FrameDecision {
+            index: frame.index,
+            timestamp_s: frame.timestamp_s,
+            dropped,
             sharpness,
             sharpness_threshold: 0.0,
             mean,
             saturated_fraction,
             motion: None,
         };
+        Measured {
+            frame,
+            decision,
+            exposure_dropped: dropped.is_some(),
+        }
+    }
+
+    /// Decides the first waiting frame: blur against the well-exposed frames around it, then
+    /// motion against the last kept frame.
+    fn decide_front(&mut self) -> (Frame, FrameDecision) {
+        let Measured {
+            frame,
+            mut decision,
+            exposure_dropped,
+        } = self.pending.pop_front().expect("a frame waits");
+        if exposure_dropped {
+            return (frame, decision);
+        }
+        let h = self.half_window();
+        let after = self
+            .pending
+            .iter()
+            .filter(|m| !m.exposure_dropped)
+            .map(|m| m.decision.sharpness);
+        let mut window: Vec<f64> = self.before.iter().copied().chain(after).collect();
+        window.push(decision.sharpness);
+        window.sort_by(f64::total_cmp);
+        let median = window[window.len() / 2];
+        self.before.push_back(decision.sharpness);
+        while self.before.len() > h {
+            self.before.pop_front();
+        }
         let o = &self.opts;
-        if mean < o.min_mean {
-            d.dropped = Some(DropReason::UnderExposed);
-            return d;
-        }
-        if mean > o.max_mean || saturated_fraction > o.max_saturated_fraction {
-            d.dropped = Some(DropReason::OverExposed);
-            return d;
-        }
-        // Badly exposed frames stay out of the history: their sharpness says nothing about focus.
-        self.history.push_back(sharpness);
-        while self.history.len() > o.blur_window.max(1) {
-            self.history.pop_front();
-        }
-        let mut sorted: Vec<f64> = self.history.iter().copied().collect();
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted[sorted.len() / 2];
-        d.sharpness_threshold = (o.blur_ratio * median).max(o.min_sharpness);
-        if sharpness < d.sharpness_threshold {
-            d.dropped = Some(DropReason::Blurred);
-            return d;
+        decision.sharpness_threshold = (o.blur_ratio * median).max(o.min_sharpness);
+        if decision.sharpness < decision.sharpness_threshold {
+            decision.dropped = Some(DropReason::Blurred);
+            return (frame, decision);
         }
         // Cells of about 1/80 of the frame: coarse enough to average out noise, fine enough
         // that a pixel of motion at small sizes still shows.
+        let gray = &frame.gray;
         let cell = (gray.width().max(gray.height()) as usize / 80).clamp(2, 8);
+        let mask = self.mask.as_ref();
         let thumb = thumbnail01(gray, mask.map(|m| m.valid01.as_slice()), cell);
         if let Some(last) = &self.last_kept {
-            d.motion = thumb.mean_abs_diff(last);
+            decision.motion = thumb.mean_abs_diff(last);
             let forced = o.max_static_run > 0 && self.static_run >= o.max_static_run;
-            if d.motion.is_some_and(|m| m < o.min_motion) && !forced {
+            if decision.motion.is_some_and(|m| m < o.min_motion) && !forced {
                 self.static_run += 1;
-                d.dropped = Some(DropReason::TooLittleMotion);
-                return d;
+                decision.dropped = Some(DropReason::TooLittleMotion);
+                return (frame, decision);
             }
         }
         self.static_run = 0;
         self.last_kept = Some(thumb);
-        d
+        (frame, decision)
     }
 }
 
@@ -351,24 +435,41 @@ mod tests {
         })
     }
 
+    fn frame(index: u64, gray: GrayImage) -> Frame {
+        Frame {
+            index,
+            timestamp_s: index as f64 / 25.0,
+            gray,
+            rgb: None,
+            file_name: None,
+        }
+    }
+
+    /// The decisions about `images`, in order.
+    fn decide(s: &mut FrameSelector, images: Vec<GrayImage>) -> Vec<FrameDecision> {
+        let frames = images
+            .into_iter()
+            .enumerate()
+            .map(|(i, g)| frame(i as u64, g));
+        let decided = s.decide_all(frames);
+        for (k, (f, d)) in decided.iter().enumerate() {
+            assert_eq!((f.index, d.index), (k as u64, k as u64), "decided in order");
+        }
+        decided.into_iter().map(|(_, d)| d).collect()
+    }
+
     #[test]
     fn exposure_checks() {
         let mut s = FrameSelector::new(SelectionOptions::default());
         let dark = GrayImage::from_pixel(32, 32, image::Luma([10]));
-        assert_eq!(
-            s.decide_gray(0, 0.0, &dark).dropped,
-            Some(DropReason::UnderExposed)
-        );
         let bright = GrayImage::from_pixel(32, 32, image::Luma([240]));
-        assert_eq!(
-            s.decide_gray(1, 0.0, &bright).dropped,
-            Some(DropReason::OverExposed)
-        );
         // 40% saturated pixels with a normal mean are still over-exposed.
         let sat = GrayImage::from_fn(40, 10, |x, _| image::Luma([if x < 16 { 255 } else { 60 }]));
-        let d = s.decide_gray(2, 0.0, &sat);
-        assert_eq!(d.dropped, Some(DropReason::OverExposed));
-        assert!((d.saturated_fraction - 0.4).abs() < 1e-12);
+        let d = decide(&mut s, vec![dark, bright, sat]);
+        assert_eq!(d[0].dropped, Some(DropReason::UnderExposed));
+        assert_eq!(d[1].dropped, Some(DropReason::OverExposed));
+        assert_eq!(d[2].dropped, Some(DropReason::OverExposed));
+        assert!((d[2].saturated_fraction - 0.4).abs() < 1e-12);
         // The mask decides what is measured: a dark border does not make a frame under-exposed.
         let mut framed = noise(32, 32, 1, 100);
         let mut mask = GrayImage::new(32, 32);
@@ -382,35 +483,61 @@ mod tests {
                 p[0] = 0;
             }
         }
-        let d = FrameSelector::new(SelectionOptions {
+        let mut masked = FrameSelector::new(SelectionOptions {
             min_mean: 60.0,
             ..Default::default()
         })
-        .with_mask(mask)
-        .decide_gray(0, 0.0, &framed);
-        assert!(d.kept(), "{d:?}");
+        .with_mask(mask);
+        let d = decide(&mut masked, vec![framed]);
+        assert!(d[0].kept(), "{d:?}");
     }
 
     #[test]
-    fn blur_is_relative_to_the_running_median_and_motion_to_the_last_kept() {
+    fn blur_is_relative_to_the_frames_around_and_motion_to_the_last_kept() {
         let mut s = FrameSelector::new(SelectionOptions::default());
-        // Sharp noisy frames with changing content are kept.
-        for i in 0..10 {
-            let d = s.decide_gray(i, 0.0, &noise(48, 48, i as u32, 100));
-            assert!(d.kept(), "{d:?}");
-        }
-        // Lower-contrast noise has a quarter of the Laplacian variance or less: blurred.
-        let d = s.decide_gray(10, 0.0, &noise(48, 48, 99, 40));
-        assert_eq!(d.dropped, Some(DropReason::Blurred), "{d:?}");
-        assert!(d.sharpness < d.sharpness_threshold);
+        // Sharp noisy frames with changing content, then lower-contrast noise (a quarter of the
+        // Laplacian variance or less), then the last sharp frame again.
+        let mut images: Vec<GrayImage> = (0..10).map(|i| noise(48, 48, i, 100)).collect();
+        images.push(noise(48, 48, 99, 40));
+        images.push(noise(48, 48, 9, 100));
+        let d = decide(&mut s, images);
+        assert!(d[..10].iter().all(|d| d.kept()), "{d:?}");
+        assert_eq!(d[10].dropped, Some(DropReason::Blurred), "{:?}", d[10]);
+        assert!(d[10].sharpness < d[10].sharpness_threshold);
         // The same image as the last kept frame: too little motion.
-        let d = s.decide_gray(11, 0.0, &noise(48, 48, 9, 100));
-        assert_eq!(d.dropped, Some(DropReason::TooLittleMotion), "{d:?}");
-        assert_eq!(d.motion, Some(0.0));
+        assert_eq!(
+            d[11].dropped,
+            Some(DropReason::TooLittleMotion),
+            "{:?}",
+            d[11]
+        );
+        assert_eq!(d[11].motion, Some(0.0));
         // keep_all keeps even that.
         let mut all = FrameSelector::new(SelectionOptions::keep_all());
-        assert!(all.decide_gray(0, 0.0, &noise(48, 48, 1, 100)).kept());
-        assert!(all.decide_gray(1, 0.0, &noise(48, 48, 1, 100)).kept());
+        let same = vec![noise(48, 48, 1, 100), noise(48, 48, 1, 100)];
+        assert!(decide(&mut all, same).iter().all(|d| d.kept()));
+    }
+
+    #[test]
+    fn a_slow_fall_of_sharpness_is_the_scene_and_a_dip_in_it_is_blur() {
+        // Contrast falls from 100 to 30 over 20 frames and stays there (the wall approaching):
+        // a trailing window's median lags, a centred one follows.
+        let amp = |i: u32| if i < 20 { 100 - 7 * i / 2 } else { 30 };
+        let images: Vec<GrayImage> = (0..50).map(|i| noise(48, 48, i, amp(i))).collect();
+        let mut s = FrameSelector::new(SelectionOptions::default());
+        let d = decide(&mut s, images.clone());
+        assert!(
+            d.iter().all(|d| d.kept()),
+            "{:?}",
+            d.iter().filter(|d| !d.kept()).collect::<Vec<_>>()
+        );
+        // The same fall with one frame at a third of its neighbours' contrast.
+        let mut dipped = images;
+        dipped[30] = noise(48, 48, 30, 10);
+        let d = decide(&mut FrameSelector::new(SelectionOptions::default()), dipped);
+        let dropped: Vec<u64> = d.iter().filter(|d| !d.kept()).map(|d| d.index).collect();
+        assert_eq!(dropped, vec![30]);
+        assert_eq!(d[30].dropped, Some(DropReason::Blurred));
     }
 
     #[test]
@@ -421,7 +548,10 @@ mod tests {
         };
         let mut s = FrameSelector::new(opts);
         let img = noise(32, 32, 5, 100);
-        let kept: Vec<bool> = (0..9).map(|i| s.decide_gray(i, 0.0, &img).kept()).collect();
+        let kept: Vec<bool> = decide(&mut s, vec![img; 9])
+            .iter()
+            .map(|d| d.kept())
+            .collect();
         assert_eq!(
             kept,
             vec![true, false, false, false, true, false, false, false, true]

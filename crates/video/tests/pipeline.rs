@@ -75,9 +75,12 @@ fn one_pass_writes_frames_csv_and_masks() {
     let masks = MaskWriter::new(&out.join("masks")).unwrap();
     masks.write_endoscope(&mask).unwrap();
     let mut kept = Vec::new();
-    for frame in first.into_iter().map(Ok).chain(&mut src) {
-        let frame = frame.unwrap();
-        let decision = selector.decide(&frame);
+    let frames = first
+        .into_iter()
+        .map(Ok)
+        .chain(&mut src)
+        .map(|f| f.unwrap());
+    for (frame, decision) in selector.decide_all(frames) {
         log.write(&decision).unwrap();
         if !decision.kept() {
             continue;

@@ -44,9 +44,8 @@ fn blurred_stretch_is_dropped_and_logged() {
     let mut sel = FrameSelector::new(SelectionOptions::default()).with_mask(mask.mask.clone());
     let csv = d.path().join("frames.csv");
     let mut log = FramesCsvWriter::create(&csv).unwrap();
-    for f in &decoded {
-        let dec = sel.decide(f);
-        log.write(&dec).unwrap();
+    for (f, dec) in &sel.decide_all(decoded.clone()) {
+        log.write(dec).unwrap();
         if blurred.contains(&f.index) {
             assert_eq!(
                 dec.dropped,
@@ -83,11 +82,14 @@ fn blurred_stretch_is_dropped_and_logged() {
     let path = d.path().join("still.mp4");
     encode_gray(&t, &still, "25", H264, &path);
     let mut sel = FrameSelector::new(SelectionOptions::default()).with_mask(mask.mask.clone());
-    let reasons: Vec<Option<DropReason>> =
-        FrameSource::open_video(&t, &path, &DecodeOptions::default())
-            .unwrap()
-            .map(|f| sel.decide(&f.unwrap()).dropped)
-            .collect();
+    let decoded = FrameSource::open_video(&t, &path, &DecodeOptions::default())
+        .unwrap()
+        .map(|f| f.unwrap());
+    let reasons: Vec<Option<DropReason>> = sel
+        .decide_all(decoded)
+        .into_iter()
+        .map(|(_, d)| d.dropped)
+        .collect();
     assert!(reasons[..10].iter().all(Option::is_none), "{reasons:?}");
     assert!(
         reasons[10..]

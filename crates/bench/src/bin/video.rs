@@ -115,15 +115,20 @@ fn run(path: &Path, opts: &DecodeOptions) -> Run {
     let mut sel = FrameSelector::new(SelectionOptions::default()).with_mask(mask.mask.clone());
     let (mut frames, mut kept) = (0u64, 0u64);
     let mut checksum = 0f64;
-    for f in first.into_iter().map(Ok).chain(&mut src) {
-        let f: endosfm_video::Frame = f.unwrap();
-        frames += 1;
-        if sel.decide(&f).kept() {
-            kept += 1;
-            let w = specularity_weight(&f.gray);
-            checksum += w.as_raw()[w.as_raw().len() / 2] as f64;
+    let mut take = |decided: Vec<(endosfm_video::Frame, endosfm_video::FrameDecision)>| {
+        for (f, d) in decided {
+            frames += 1;
+            if d.kept() {
+                kept += 1;
+                let w = specularity_weight(&f.gray);
+                checksum += w.as_raw()[w.as_raw().len() / 2] as f64;
+            }
         }
+    };
+    for f in first.into_iter().map(Ok).chain(&mut src) {
+        take(sel.push(f.unwrap()));
     }
+    take(sel.finish());
     let pass_s = t0.elapsed().as_secs_f64() - mask_s;
     std::hint::black_box(checksum);
     let t2 = Instant::now();

@@ -98,6 +98,15 @@ pub struct RefineOptions {
     /// confirmed inliers only; one whose new verification keeps fewer than
     /// [`Self::min_confirmed_matches`] stays as it was.
     pub whole_pair_max_error_px: f64,
+    /// The new verification of a pair left whole counts it explained by an essential matrix
+    /// (CALIBRATED, keeping E's inliers) when E's inliers reach this fraction of F's
+    /// (COLMAP's `min_E_F_inlier_ratio`, 0.95, by default). At 1 px on keypoints with a pixel
+    /// of noise F's two extra degrees of freedom absorb part of the noise: true pairs on
+    /// memory_2000's wall-facing stretch and `long`'s last frames reach 0.74-0.94 and, judged
+    /// F-only, kept 2-5 % of their inliers, and the model split there. Wrong far pairs reach
+    /// 0.51-0.84, so a lower ratio suits pairs already checked otherwise (the fast preset's
+    /// keyframe chain check, docs/BENCHMARKS.md, "Pairs kept whole on a calibrated camera").
+    pub whole_pair_min_e_f_ratio: f64,
     /// Seed of the new verifications' RANSAC (per pair, as the match stage derives it).
     pub seed: u64,
 }
@@ -121,6 +130,7 @@ impl Default for RefineOptions {
             only_images: None,
             mapped_images: None,
             whole_pair_max_error_px: 1.0,
+            whole_pair_min_e_f_ratio: 0.95,
             seed: 0,
         }
     }
@@ -138,6 +148,9 @@ impl RefineOptions {
         }
         if !(self.whole_pair_max_error_px >= 0.0 && self.whole_pair_max_error_px.is_finite()) {
             return bad("the whole pairs' verification threshold must be 0 or more pixels");
+        }
+        if !(0.0..=1.0).contains(&self.whole_pair_min_e_f_ratio) {
+            return bad("the whole pairs' E/F inlier ratio must be in 0..=1");
         }
         if !(self.max_shift > 0.0 && self.max_shift.is_finite()) {
             return bad("max shift must be a positive number of pixels");

@@ -816,6 +816,7 @@ fn verify_whole_pairs(
 ) -> Result<Vec<(u32, u32, TwoViewGeometry)>, MatchError> {
     let verify = VerifyOptions {
         max_error_px: opts.whole_pair_max_error_px,
+        min_e_f_inlier_ratio: opts.whole_pair_min_e_f_ratio,
         ..Default::default()
     };
     let verified: Vec<Option<(u32, u32, TwoViewGeometry, usize, bool)>> = whole
@@ -835,6 +836,16 @@ fn verify_whole_pairs(
             )?;
             let n = v.geometry.inlier_matches.len();
             let calibrated = ca.has_prior_focal_length && cb.has_prior_focal_length;
+            tracing::debug!(
+                "refine: pair {a}-{b} left whole: {} inliers, {} confirmed; at {} px {:?} with {n} (E {}, F {}, H {})",
+                g.inlier_matches.len(),
+                confirmed.inlier_matches.len(),
+                opts.whole_pair_max_error_px,
+                v.geometry.config,
+                v.num_e_inliers,
+                v.num_f_inliers,
+                v.num_h_inliers
+            );
             Ok(
                 if calibrated && v.geometry.config == TwoViewConfig::Uncalibrated {
                     let removed = g.inlier_matches.len() - confirmed.inlier_matches.len();

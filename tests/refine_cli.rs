@@ -92,7 +92,10 @@ fn refine_reports_bad_input_clearly_and_leaves_the_database() {
     assert!(stderr.contains("max shift"), "{stderr}");
     let (code, stderr) = refine(&frames, &db, &["--whole-pair-min-e-f-ratio", "1.5"]);
     assert_eq!(code, Some(2), "{stderr}");
-    assert!(stderr.contains("E/F inlier ratio must be in 0..=1"), "{stderr}");
+    assert!(
+        stderr.contains("E/F inlier ratio must be in 0..=1"),
+        "{stderr}"
+    );
 
     assert_eq!(
         keypoints(&db),

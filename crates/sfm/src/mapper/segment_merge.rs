@@ -62,6 +62,12 @@ impl Run<'_> {
             }
         }
         if src.len() < self.opts.merge_min_common_points {
+            tracing::debug!(
+                "segments of {} and {} images: {} corresponding points, too few to merge",
+                a.images.len(),
+                b.images.len(),
+                src.len()
+            );
             return None;
         }
         // The generic LO-RANSAC with the Sim3 estimator; inliers within 5 % of the scene extent
@@ -94,6 +100,12 @@ impl Run<'_> {
         let report = ransac.run(&data).ok()?;
         let n = report.num_inliers;
         if n < self.opts.merge_min_common_points || (n as f64) < 0.5 * src.len() as f64 {
+            tracing::debug!(
+                "segments of {} and {} images: {n} of {} corresponding points fit one Sim3, too few to merge",
+                a.images.len(),
+                b.images.len(),
+                src.len()
+            );
             return None;
         }
         // The least-squares fit on all inliers, as the result.

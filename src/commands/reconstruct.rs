@@ -165,7 +165,7 @@ fn preset_flags(preset: Preset, out: &Path, stages: &mut BTreeMap<&'static str, 
             // verified as F only; the F-only pairs left are true pairs with a pixel of keypoint
             // noise (E/F 0.74-0.94 at 1 px on memory_2000's wall-facing stretch and `long`'s
             // last frames), which COLMAP's 0.95 cut to their few confirmed matches, splitting
-            // the model (docs/BENCHMARKS.md, "Pairs kept whole on a calibrated camera").
+            // the model (docs/BENCHMARKS.md, "A blur window centred on the frame").
             refine.set("whole-pair-min-e-f-ratio", Some("0.7"));
             let map = stages.get_mut("map").expect("stage exists");
             map.set("image-list", Some(keyframe_list(out).into_os_string()));

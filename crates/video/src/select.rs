@@ -161,14 +161,13 @@ pub struct FrameSelector {
     static_run: usize,
 }
 
-/// A frame waiting for the frames after it, with the measurements taken on arrival.
+/// A frame waiting for the frames after it, with the measurements taken on arrival. Only the
+/// exposure checks decide on arrival, so a waiting frame with a drop reason is badly exposed:
+/// decided already, and its sharpness stays out of every window (it says nothing about focus).
 #[derive(Debug, Clone)]
 struct Measured {
     frame: Frame,
     decision: FrameDecision,
-    /// Badly exposed: decided already, and its sharpness stays out of every window (it says
-    /// nothing about focus).
-    exposure_dropped: bool,
 }
 
 impl FrameSelector {
@@ -273,11 +272,7 @@ impl FrameSelector {
             saturated_fraction,
             motion: None,
         };
-        Measured {
-            frame,
-            decision,
-            exposure_dropped: dropped.is_some(),
-        }
+        Measured { frame, decision }
     }
 
     /// Decides the first waiting frame: blur against the well-exposed frames around it, then
@@ -286,16 +281,15 @@ impl FrameSelector {
         let Measured {
             frame,
             mut decision,
-            exposure_dropped,
         } = self.pending.pop_front().expect("a frame waits");
-        if exposure_dropped {
-            return (frame, decision);
+        if !decision.kept() {
+            return (frame, decision); // badly exposed
         }
         let h = self.half_window();
         let after = self
             .pending
             .iter()
-            .filter(|m| !m.exposure_dropped)
+            .filter(|m| m.decision.kept())
             .map(|m| m.decision.sharpness);
         let mut window: Vec<f64> = self.before.iter().copied().chain(after).collect();
         window.push(decision.sharpness);

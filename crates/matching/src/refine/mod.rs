@@ -105,7 +105,7 @@ pub struct RefineOptions {
     /// memory_2000's wall-facing stretch and `long`'s last frames reach 0.74-0.94 and, judged
     /// F-only, kept 2-5 % of their inliers, and the model split there. Wrong far pairs reach
     /// 0.51-0.84, so a lower ratio suits pairs already checked otherwise (the fast preset's
-    /// keyframe chain check, docs/BENCHMARKS.md, "Pairs kept whole on a calibrated camera").
+    /// keyframe chain check, docs/BENCHMARKS.md, "A blur window centred on the frame").
     pub whole_pair_min_e_f_ratio: f64,
     /// Seed of the new verifications' RANSAC (per pair, as the match stage derives it).
     pub seed: u64,
